@@ -1,0 +1,35 @@
+"""The exceptions a user of avlips sees.
+
+Every message names the file (where there is one) and says what to do. The command line turns these into one line
+on stderr and a non-zero exit status; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+
+class AvlipsError(Exception):
+    """Base class of every error avlips raises on bad input or bad use."""
+
+
+class MediaError(AvlipsError):
+    """A media file cannot be read or written: corrupt, empty, unsupported, or missing a needed track."""
+
+
+class FaceNotFoundError(AvlipsError):
+    """No face (or too few frames with a face) where one is needed."""
+
+
+class FeatureError(AvlipsError):
+    """Features are missing, inconsistent (another feature configuration) or malformed."""
+
+
+class ModelFormatError(AvlipsError):
+    """A model file is truncated, corrupted, from elsewhere, or does not fit the data it is used with."""
+
+
+class TrainingError(AvlipsError):
+    """Training cannot proceed on the data given (too few frames, degenerate streams, non-finite values)."""
+
+
+class InputShapeError(AvlipsError, ValueError):
+    """Arrays of the wrong shape, or holding NaN or inf, were passed to the API."""

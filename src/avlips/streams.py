@@ -1,0 +1,183 @@
+"""Streams, their dynamic features, and putting them on one clock.
+
+A stream is a time-major ``(T, D)`` float64 array with a frame rate carried beside it. With dynamic features it is
+laid out window-major, ``[static | delta | delta-delta]``, each block ``D`` wide (nnmnkwii's convention).
+
+Windows are ``(left, right, coefficients)`` triples, as in nnmnkwii: the window value at frame ``t`` is
+``sum_k coefficients[k] * x[t - left + k]``. There is one definition of the edges, shared by :func:`apply_windows`
+and the matrix :func:`window_matrix` used by MLPG: frames outside ``[0, T)`` are zero. So ``Y = W y`` holds exactly,
+edges included. Streams are mean-normalised before their deltas are taken, so zero beyond the edges is the mean.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from avlips.errors import InputShapeError
+
+Window = tuple[int, int, np.ndarray]
+
+STATIC_WINDOW: Window = (0, 0, np.array([1.0]))
+#: The paper's delta: 1/2 (x[t+1] - x[t-1]).
+DELTA_WINDOW: Window = (1, 1, np.array([-0.5, 0.0, 0.5]))
+#: The paper's delta-delta: x[t+1] - 2 x[t] + x[t-1].
+DELTA2_WINDOW: Window = (1, 1, np.array([1.0, -2.0, 1.0]))
+
+STATIC_DELTA: tuple[Window, ...] = (STATIC_WINDOW, DELTA_WINDOW)
+STATIC_DELTA_DELTA2: tuple[Window, ...] = (STATIC_WINDOW, DELTA_WINDOW, DELTA2_WINDOW)
+
+
+@dataclass(frozen=True)
+class StreamSpec:
+    """A named stream: its static dimension and the windows that give its dynamic features."""
+
+    name: str
+    static_dim: int
+    windows: tuple[Window, ...]
+
+    @property
+    def dim(self) -> int:
+        """Width of the stream with its dynamic features."""
+        return self.static_dim * len(self.windows)
+
+
+def default_streams(n_mfcc: int = 13, n_lips: int = 20) -> tuple[StreamSpec, ...]:
+    """The paper's streams: MFCC + delta + delta-delta (39), 4 lip AUs with both (12), lips PCA + delta (40)."""
+    return (
+        StreamSpec("mfcc", n_mfcc, STATIC_DELTA_DELTA2),
+        StreamSpec("au", 4, STATIC_DELTA_DELTA2),
+        StreamSpec("lips", n_lips, STATIC_DELTA),
+    )
+
+
+INPUT_STREAMS = ("mfcc", "au")
+OUTPUT_STREAM = "lips"
+
+
+@dataclass(frozen=True)
+class JointLayout:
+    """Where each stream sits in the joint frame vector ``[mfcc | au | lips]``."""
+
+    streams: tuple[StreamSpec, ...]
+
+    @property
+    def dim(self) -> int:
+        return sum(s.dim for s in self.streams)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.streams)
+
+    def spec(self, name: str) -> StreamSpec:
+        for s in self.streams:
+            if s.name == name:
+                return s
+        raise KeyError(f"no stream {name!r}; streams are {self.names}")
+
+    def slice(self, name: str) -> slice:
+        start = 0
+        for s in self.streams:
+            if s.name == name:
+                return slice(start, start + s.dim)
+            start += s.dim
+        raise KeyError(f"no stream {name!r}; streams are {self.names}")
+
+    def indices(self, names: Sequence[str]) -> np.ndarray:
+        """Column indices of the named streams, in layout order."""
+        return np.concatenate([np.arange(self.dim)[self.slice(n)] for n in self.names if n in names])
+
+    def stack(self, parts: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Concatenate per-stream arrays (each with its dynamic features) into joint frames."""
+        arrays = [np.asarray(parts[s.name], dtype=np.float64) for s in self.streams]
+        lengths = {a.shape[0] for a in arrays}
+        if len(lengths) != 1:
+            raise InputShapeError(f"streams have different lengths {sorted(lengths)}")
+        for s, a in zip(self.streams, arrays, strict=True):
+            if a.ndim != 2 or a.shape[1] != s.dim:
+                raise InputShapeError(f"stream {s.name!r} must be (T, {s.dim}), got {a.shape}")
+        return np.concatenate(arrays, axis=1)
+
+
+def _check_windows(windows: Sequence[Window]) -> None:
+    if len(windows) == 0:
+        raise ValueError("at least one window is needed")
+    for left, right, coef in windows:
+        if left < 0 or right < 0 or len(coef) != left + right + 1:
+            raise ValueError(f"window ({left}, {right}, {coef}) must have left + right + 1 coefficients")
+
+
+def apply_windows(x: np.ndarray, windows: Sequence[Window]) -> np.ndarray:
+    """Static and dynamic features ``[w_0 x | w_1 x | ...]`` of a ``(T, D)`` array; zero beyond the edges.
+
+    Equal to ``nnmnkwii.preprocessing.delta_features`` and to ``window_matrix(T, windows) @ x`` per dimension.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2:
+        raise InputShapeError(f"expected a (T, D) array, got shape {x.shape}")
+    _check_windows(windows)
+    T, D = x.shape
+    out = np.zeros((T, D * len(windows)))
+    for i, (left, _right, coef) in enumerate(windows):
+        block = out[:, i * D : (i + 1) * D]
+        for k, c in enumerate(coef):
+            if c == 0.0:
+                continue
+            shift = k - left  # this coefficient multiplies x[t + shift]
+            if shift >= 0:
+                block[: T - shift] += c * x[shift:]
+            else:
+                block[-shift:] += c * x[: T + shift]
+    return out
+
+
+def window_matrix(T: int, windows: Sequence[Window]) -> sp.csr_matrix:
+    """The paper's W for one dimension: ``(T * n_windows, T)``, rows frame-major (frame t, window i at t*n + i)."""
+    _check_windows(windows)
+    n = len(windows)
+    rows: list[int] = []
+    cols: list[int] = []
+    vals: list[float] = []
+    for t in range(T):
+        for i, (left, _right, coef) in enumerate(windows):
+            for k, c in enumerate(coef):
+                j = t + k - left
+                if 0 <= j < T and c != 0.0:
+                    rows.append(t * n + i)
+                    cols.append(j)
+                    vals.append(float(c))
+    return sp.csr_matrix((vals, (rows, cols)), shape=(T * n, T))
+
+
+def check_finite(name: str, x: np.ndarray) -> None:
+    """Raise :class:`InputShapeError` naming ``name`` when ``x`` holds NaN or inf."""
+    if not np.all(np.isfinite(x)):
+        bad = int(np.size(x) - np.count_nonzero(np.isfinite(x)))
+        raise InputShapeError(f"{name} holds {bad} NaN or infinite values")
+
+
+def resample_to_times(values: np.ndarray, times: np.ndarray, target_times: np.ndarray) -> np.ndarray:
+    """Linear interpolation of ``(T, D)`` frames taken at ``times`` onto ``target_times`` (held at the ends).
+
+    This is how AUs and eigenlips (25 fps video) are put on the MFCC clock (200 fps), as the paper does.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    times = np.asarray(times, dtype=np.float64)
+    if values.ndim != 2 or times.shape != (values.shape[0],):
+        raise InputShapeError(f"values {values.shape} and times {times.shape} do not match")
+    if values.shape[0] == 0:
+        raise InputShapeError("cannot resample an empty stream")
+    if np.any(np.diff(times) <= 0):
+        raise InputShapeError("frame times must increase strictly")
+    out = np.empty((len(target_times), values.shape[1]))
+    for d in range(values.shape[1]):
+        out[:, d] = np.interp(target_times, times, values[:, d])
+    return out
+
+
+def frame_times(n_frames: int, rate: float, offset: float = 0.0) -> np.ndarray:
+    """Times in seconds of ``n_frames`` frames at ``rate`` frames per second, the first at ``offset``."""
+    return offset + np.arange(n_frames, dtype=np.float64) / rate

@@ -1,0 +1,1 @@
+"""A synthetic talking-head corpus with known mouth parameters."""

@@ -1,0 +1,72 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from avlips.errors import InputShapeError
+from avlips.streams import (
+    STATIC_DELTA,
+    STATIC_DELTA_DELTA2,
+    JointLayout,
+    apply_windows,
+    default_streams,
+    frame_times,
+    resample_to_times,
+    window_matrix,
+)
+
+
+def test_default_streams_match_the_paper() -> None:
+    layout = JointLayout(default_streams())
+    assert [(s.name, s.dim) for s in layout.streams] == [("mfcc", 39), ("au", 12), ("lips", 40)]
+    assert layout.dim == 91
+    assert layout.slice("au") == slice(39, 51)
+    np.testing.assert_array_equal(layout.indices(["lips", "mfcc"]), np.r_[0:39, 51:91])
+
+
+@settings(max_examples=30, deadline=None)
+@given(T=st.integers(1, 30), D=st.integers(1, 4), seed=st.integers(0, 2**16))
+def test_apply_windows_equals_w_times_x(T: int, D: int, seed: int) -> None:
+    x = np.random.default_rng(seed).standard_normal((T, D))
+    for windows in (STATIC_DELTA, STATIC_DELTA_DELTA2):
+        feats = apply_windows(x, windows)
+        W = window_matrix(T, windows).toarray()
+        n = len(windows)
+        for d in range(D):
+            np.testing.assert_allclose((W @ x[:, d]).reshape(T, n), feats[:, d::D], atol=1e-12)
+
+
+def test_apply_windows_equals_nnmnkwii() -> None:
+    from nnmnkwii.preprocessing import delta_features
+
+    x = np.random.default_rng(0).standard_normal((50, 5))
+    np.testing.assert_allclose(apply_windows(x, STATIC_DELTA_DELTA2), delta_features(x, list(STATIC_DELTA_DELTA2)))
+
+
+def test_paper_delta_definitions_inside() -> None:
+    x = np.arange(10.0)[:, None] ** 2
+    f = apply_windows(x, STATIC_DELTA_DELTA2)
+    t = 4
+    assert f[t, 1] == pytest.approx(0.5 * (x[t + 1, 0] - x[t - 1, 0]))
+    assert f[t, 2] == pytest.approx(x[t + 1, 0] - 2 * x[t, 0] + x[t - 1, 0])
+    # edges: zero outside [0, T)
+    assert f[0, 1] == pytest.approx(0.5 * x[1, 0])
+
+
+def test_resample_interpolates_and_holds_ends() -> None:
+    v = np.array([[0.0], [1.0], [3.0]])
+    out = resample_to_times(v, np.array([0.0, 1.0, 2.0]), np.array([-1.0, 0.5, 1.5, 5.0]))
+    np.testing.assert_allclose(out[:, 0], [0.0, 0.5, 2.0, 3.0])
+    np.testing.assert_allclose(frame_times(3, 200.0), [0.0, 0.005, 0.01])
+
+
+def test_bad_shapes_raise() -> None:
+    with pytest.raises(InputShapeError):
+        apply_windows(np.zeros(5), STATIC_DELTA)
+    with pytest.raises(InputShapeError):
+        resample_to_times(np.zeros((3, 1)), np.array([0.0, 0.0, 1.0]), np.zeros(2))
+    layout = JointLayout(default_streams())
+    with pytest.raises(InputShapeError):
+        layout.stack({"mfcc": np.zeros((3, 39)), "au": np.zeros((3, 12)), "lips": np.zeros((4, 40))})
