@@ -1,0 +1,241 @@
+"""Trajectory exports: the converted lips PCA coefficients and the AUs that drove them, per frame with timestamps.
+
+For users who drive their own (3-D) avatars, ``avlips animate ... -o OUT`` writes, by the extension of OUT:
+
+``.csv`` / ``.tsv``
+    One header line, then one line per frame: ``frame``, ``time`` (seconds), ``pca_0`` ... ``pca_{K-1}`` and, when
+    AUs drove the conversion, one column per AU (``features.action_units.AU_NAMES``). Numbers are written with
+    Python's shortest round-trip representation, so reading them back gives the same float64 values.
+``.json``
+    ``{"format": "avlips-trajectory", "version": 1, "fps", "mode", "pca_columns", "au_names", "meta", "frames":
+    [{"frame", "time", "pca": [...], "au": [...]}, ...]}`` (``au`` only when AUs drove the conversion).
+``.npz``
+    Everything: the per-frame arrays above plus any extra arrays (the trajectory at the feature rate, the input
+    streams, the transforms, ...), written with ``avlips.fileio.save_npz`` (no pickles, JSON metadata).
+
+All writes are atomic. :func:`read_trajectory` parses any of them back.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from avlips.errors import AvlipsError, FeatureError, InputShapeError
+from avlips.fileio import atomic_path, load_npz, save_npz
+from avlips.streams import check_finite
+
+FORMAT = "avlips-trajectory"
+NPZ_KIND = "trajectory"
+VERSION = 1
+#: The paper's four lip AUs (AU0, AU1, AU2, AU4), as ``features.action_units.AU_NAMES`` names them.
+AU_NAMES: tuple[str, ...] = ("upper_lip_raiser", "jaw_lowerer", "lip_stretcher", "lip_corner_depressor")
+EXTENSIONS: dict[str, str] = {".csv": "csv", ".tsv": "tsv", ".json": "json", ".npz": "npz"}
+_RESERVED = {"times", "lips", "au"}
+
+
+@dataclass
+class Trajectory:
+    """A lips trajectory per output frame.
+
+    Parameters
+    ----------
+    times
+        ``(N,)`` frame times in seconds.
+    lips
+        ``(N, K)`` eigenlips PCA coefficients (the converted trajectory, resampled to the frames).
+    fps
+        Frames per second of these rows.
+    mode
+        The conversion's input: ``"speech"``, ``"au"`` or ``"speech+au"``.
+    au
+        ``(N, n_au)`` lip action units that drove the conversion, or None (speech mode).
+    au_names
+        Names of the AU columns.
+    meta
+        JSON-serialisable information (model, sources, settings).
+    extra
+        Further arrays, kept by ``.npz`` only.
+    """
+
+    times: np.ndarray
+    lips: np.ndarray
+    fps: float
+    mode: str
+    au: np.ndarray | None = None
+    au_names: tuple[str, ...] = AU_NAMES
+    meta: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.times = np.asarray(self.times, dtype=np.float64)
+        self.lips = np.asarray(self.lips, dtype=np.float64)
+        n = self.times.shape[0]
+        if self.times.ndim != 1 or self.lips.ndim != 2 or self.lips.shape[0] != n:
+            raise InputShapeError(f"times {self.times.shape} and lips {self.lips.shape} do not match")
+        check_finite("trajectory times", self.times)
+        check_finite("lips trajectory", self.lips)
+        if self.au is not None:
+            self.au = np.asarray(self.au, dtype=np.float64)
+            if self.au.shape != (n, len(self.au_names)):
+                raise InputShapeError(f"AUs must be ({n}, {len(self.au_names)}), got {self.au.shape}")
+            check_finite("AU trajectory", self.au)
+        self.au_names = tuple(self.au_names)
+        self.fps = float(self.fps)
+
+    @property
+    def pca_columns(self) -> list[str]:
+        return [f"pca_{k}" for k in range(self.lips.shape[1])]
+
+    @property
+    def columns(self) -> list[str]:
+        """Column names of the table formats, in order."""
+        return ["frame", "time", *self.pca_columns, *(self.au_names if self.au is not None else ())]
+
+
+def export_format(path: str | os.PathLike[str]) -> str:
+    """``"csv"``, ``"tsv"``, ``"json"`` or ``"npz"`` from ``path``'s extension; AvlipsError for any other."""
+    ext = Path(path).suffix.lower()
+    if ext not in EXTENSIONS:
+        raise AvlipsError(f"{path}: unknown trajectory format {ext!r}; use one of {', '.join(EXTENSIONS)}")
+    return EXTENSIONS[ext]
+
+
+def _header_meta(traj: Trajectory) -> dict[str, Any]:
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "fps": traj.fps,
+        "mode": traj.mode,
+        "frame_count": int(traj.times.shape[0]),
+        "pca_columns": traj.pca_columns,
+        "au_names": list(traj.au_names) if traj.au is not None else [],
+        "meta": dict(traj.meta),
+    }
+
+
+def write_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None:
+    """Write ``traj`` to ``path`` atomically, in the format its extension names (see the module's docstring)."""
+    fmt = export_format(path)
+    if fmt == "npz":
+        arrays: dict[str, np.ndarray] = {"times": traj.times, "lips": traj.lips}
+        if traj.au is not None:
+            arrays["au"] = traj.au
+        clash = _RESERVED & set(traj.extra)
+        if clash:
+            raise InputShapeError(f"extra arrays may not be named {sorted(clash)}")
+        arrays.update(traj.extra)
+        meta = _header_meta(traj)
+        meta["format"] = NPZ_KIND
+        meta["extra"] = sorted(traj.extra)
+        save_npz(path, arrays, meta, compress=True)
+        return
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8", newline="") as fh:
+            if fmt == "json":
+                doc = _header_meta(traj)
+                frames = []
+                for i in range(traj.times.shape[0]):
+                    row: dict[str, Any] = {"frame": i, "time": float(traj.times[i]), "pca": traj.lips[i].tolist()}
+                    if traj.au is not None:
+                        row["au"] = traj.au[i].tolist()
+                    frames.append(row)
+                doc["frames"] = frames
+                json.dump(doc, fh, allow_nan=False)
+                fh.write("\n")
+            else:
+                sep = "," if fmt == "csv" else "\t"
+                fh.write(sep.join(traj.columns) + "\n")
+                values = traj.lips if traj.au is None else np.concatenate([traj.lips, traj.au], axis=1)
+                for i, (t, row_values) in enumerate(zip(traj.times.tolist(), values.tolist(), strict=True)):
+                    # repr of a float is its shortest exact representation: the file parses back bit for bit.
+                    fh.write(sep.join([str(i), repr(t), *map(repr, row_values)]) + "\n")
+
+
+def _fps_from_times(times: np.ndarray) -> float:
+    if times.shape[0] < 2 or times[-1] <= times[0]:
+        return 0.0
+    return float((times.shape[0] - 1) / (times[-1] - times[0]))
+
+
+def _read_table(path: Path, sep: str) -> Trajectory:
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FeatureError(f"{path}: cannot read the trajectory ({exc})") from exc
+    if not lines:
+        raise FeatureError(f"{path}: empty file, not an avlips trajectory")
+    header = lines[0].split(sep)
+    if header[:2] != ["frame", "time"] or len(header) < 3 or not header[2].startswith("pca_"):
+        raise FeatureError(f"{path}: not an avlips trajectory table (header {lines[0][:80]!r})")
+    n_pca = sum(1 for h in header if h.startswith("pca_"))
+    au_names = tuple(header[2 + n_pca :])
+    try:
+        rows = np.array([[float(v) for v in line.split(sep)] for line in lines[1:] if line], dtype=np.float64)
+    except ValueError as exc:
+        raise FeatureError(f"{path}: malformed number in the trajectory ({exc})") from exc
+    rows = rows.reshape(-1, len(header))
+    if rows.shape[0] == 0:
+        raise FeatureError(f"{path}: the trajectory has no frames")
+    times = rows[:, 1]
+    au = rows[:, 2 + n_pca :] if au_names else None
+    mode = "speech" if au is None else "au-driven"
+    return Trajectory(times=times, lips=rows[:, 2 : 2 + n_pca], fps=_fps_from_times(times), mode=mode, au=au,
+                      au_names=au_names or AU_NAMES)
+
+
+def _read_json(path: Path) -> Trajectory:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FeatureError(f"{path}: not a readable JSON trajectory ({exc})") from exc
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        found = doc.get("format") if isinstance(doc, dict) else None
+        raise FeatureError(f"{path}: not an avlips trajectory (format {found!r})")
+    if doc.get("version") != VERSION:
+        raise FeatureError(f"{path}: trajectory version {doc.get('version')!r} is not supported (supported: {VERSION})")
+    try:
+        frames = doc["frames"]
+        times = np.array([f["time"] for f in frames], dtype=np.float64)
+        lips = np.array([f["pca"] for f in frames], dtype=np.float64).reshape(len(frames), -1)
+        au_names = tuple(doc.get("au_names") or ())
+        au = np.array([f["au"] for f in frames], dtype=np.float64).reshape(len(frames), -1) if au_names else None
+        return Trajectory(times=times, lips=lips, fps=float(doc["fps"]), mode=str(doc["mode"]), au=au,
+                          au_names=au_names or AU_NAMES, meta=dict(doc.get("meta") or {}))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FeatureError(f"{path}: malformed trajectory ({type(exc).__name__}: {exc})") from exc
+
+
+def _read_npz(path: Path) -> Trajectory:
+    arrays, meta = load_npz(path, kind=NPZ_KIND, versions=(VERSION,), error=FeatureError)
+    try:
+        extra = {k: arrays[k] for k in meta.get("extra", [])}
+        au_names = tuple(meta.get("au_names") or ())
+        return Trajectory(times=arrays["times"], lips=arrays["lips"], fps=float(meta["fps"]), mode=str(meta["mode"]),
+                          au=arrays.get("au") if au_names else None, au_names=au_names or AU_NAMES,
+                          meta=dict(meta.get("meta") or {}), extra=extra)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FeatureError(f"{path}: malformed trajectory ({type(exc).__name__}: {exc})") from exc
+
+
+def read_trajectory(path: str | os.PathLike[str]) -> Trajectory:
+    """Parse a file written by :func:`write_trajectory` back into a :class:`Trajectory`.
+
+    ``.csv`` / ``.tsv`` carry no metadata: ``fps`` is taken from the timestamps and ``mode`` is ``"speech"`` without
+    AU columns, ``"au-driven"`` with them. Raises :class:`~avlips.errors.FeatureError` naming the file when it is not
+    an avlips trajectory.
+    """
+    p = Path(path)
+    fmt = export_format(p)
+    if not p.is_file():
+        raise FeatureError(f"{p}: no such file")
+    if fmt == "npz":
+        return _read_npz(p)
+    if fmt == "json":
+        return _read_json(p)
+    return _read_table(p, "," if fmt == "csv" else "\t")

@@ -1,0 +1,492 @@
+"""Rendering: a lips PCA trajectory back into photo-realistic mouth images, composited into a target face.
+
+This is the last box of the paper's Fig. 2 ("the converted PCA trajectories are used in rendering photo-realistic
+lips movement for an avatar"). The steps, per output video frame:
+
+1. The trajectory (at the feature rate, 200 fps) is resampled to the frame's time (:func:`resample_trajectory`) and
+   turned into a mouth image in the canonical crop frame by the eigenlips basis (``Eigenlips.inverse_transform``,
+   the inverse of the PCA projection: mean + coefficients @ components).
+2. The image is colour matched to the target (:class:`ColourMatch`: per-channel mean and standard deviation in Lab,
+   measured in a ring of skin around the mouth, smoothed over time so the correction does not flicker).
+3. It is warped into the frame by the inverse of the alignment transform that maps frame pixels to crop pixels
+   (``features.mouth.mouth_transforms``), with transforms smoothed over time (:func:`smooth_transforms`) so landmark
+   jitter does not make the mouth swim, and blended in with a feathered elliptical mask (:func:`feathered_mask`), so
+   there is no visible box. Pixels where the mask is zero are left exactly as they were.
+
+Targets (:class:`RenderTarget`) are either the speaker's own video (its frames and per-frame transforms) or a still
+portrait animated as an avatar (:func:`avatar_target`: one transform, the head held still). Frames are produced
+lazily (:func:`render_frames`), so long videos are never held in memory, and go to ``media.write_video``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import cv2
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+from avlips.errors import FaceNotFoundError, InputShapeError
+from avlips.progress import progress
+from avlips.streams import check_finite, frame_times, resample_to_times
+
+ColourMode = Literal["lab", "none"]
+
+
+class InverseTransformer(Protocol):
+    """What rendering needs of ``features.eigenlips.Eigenlips``."""
+
+    def inverse_transform(self, coefs: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How mouths are blended into the target.
+
+    Parameters
+    ----------
+    mask_inner, mask_outer
+        The blend mask is an ellipse inscribed in the mouth crop; at normalised elliptical radius ``r`` (1 at the
+        crop's edge) it is 1 for ``r <= mask_inner``, 0 for ``r >= mask_outer``, with a smooth (C1) ramp between.
+    colour
+        ``"lab"``: match the mouth's per-channel mean and standard deviation in Lab to the target's, in a ring of
+        skin around the mouth; ``"none"``: paste the reconstructed colours as they are.
+    ring_inner, ring_outer
+        The ring (normalised elliptical radii) where colour statistics are measured: skin inside the crop, around
+        the lips, where mouth and target should agree.
+    max_gain
+        The colour gain (ratio of standard deviations) is clipped to ``[1 / max_gain, max_gain]``.
+    colour_smoothing_s
+        Time constant in seconds of the exponential smoothing of the colour correction (0: none).
+    transform_sigma_s
+        Standard deviation in seconds of the Gaussian smoothing of the transforms over time (0: none).
+    """
+
+    mask_inner: float = 0.55
+    mask_outer: float = 0.97
+    colour: ColourMode = "lab"
+    ring_inner: float = 0.75
+    ring_outer: float = 0.97
+    max_gain: float = 1.5
+    colour_smoothing_s: float = 0.25
+    transform_sigma_s: float = 0.04
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.mask_inner < self.mask_outer <= 1.0:
+            raise InputShapeError(f"need 0 <= mask_inner < mask_outer <= 1, got {self.mask_inner}, {self.mask_outer}")
+        if not 0.0 <= self.ring_inner < self.ring_outer <= 1.0:
+            raise InputShapeError(f"need 0 <= ring_inner < ring_outer <= 1, got {self.ring_inner}, {self.ring_outer}")
+        if self.colour not in ("lab", "none"):
+            raise InputShapeError(f"colour must be 'lab' or 'none', got {self.colour!r}")
+        if self.max_gain < 1.0 or self.colour_smoothing_s < 0.0 or self.transform_sigma_s < 0.0:
+            raise InputShapeError("max_gain must be >= 1 and the smoothing times >= 0")
+
+
+def _elliptical_radius(height: int, width: int) -> np.ndarray:
+    """Normalised elliptical radius at each pixel centre: 1 on the ellipse inscribed in the ``height x width`` box."""
+    y = (np.arange(height) + 0.5 - height / 2.0) / (height / 2.0)
+    x = (np.arange(width) + 0.5 - width / 2.0) / (width / 2.0)
+    return np.sqrt(y[:, None] ** 2 + x[None, :] ** 2)
+
+
+def feathered_mask(height: int, width: int, *, inner: float = 0.55, outer: float = 0.97) -> np.ndarray:
+    """A feathered elliptical blend mask over a mouth crop, float32 ``(height, width)`` in [0, 1].
+
+    1 inside normalised radius ``inner``, 0 beyond ``outer``, a smoothstep between, so the pasted mouth has no edge.
+    With ``outer < 1`` the crop's border pixels are 0, so the warped mask is exactly 0 outside the mouth's place.
+    """
+    if height < 2 or width < 2:
+        raise InputShapeError(f"mask size must be at least 2x2, got {height}x{width}")
+    if not 0.0 <= inner < outer <= 1.0:
+        raise InputShapeError(f"need 0 <= inner < outer <= 1, got {inner}, {outer}")
+    r = _elliptical_radius(height, width)
+    u = np.clip((outer - r) / (outer - inner), 0.0, 1.0)
+    return (u * u * (3.0 - 2.0 * u)).astype(np.float32)
+
+
+def ring_mask(height: int, width: int, *, inner: float = 0.75, outer: float = 0.97) -> np.ndarray:
+    """Boolean ``(height, width)`` ring between normalised elliptical radii ``inner`` and ``outer``."""
+    r = _elliptical_radius(height, width)
+    ring = (r >= inner) & (r < outer)
+    if not ring.any():
+        raise InputShapeError(f"the colour ring ({inner}, {outer}) holds no pixel of a {height}x{width} crop")
+    return ring
+
+
+def invert_affine(transform: np.ndarray) -> np.ndarray:
+    """Inverse of a ``(2, 3)`` affine map (cv2.warpAffine convention), or of each of a ``(T, 2, 3)`` stack."""
+    m = np.asarray(transform, dtype=np.float64)
+    if m.shape[-2:] != (2, 3):
+        raise InputShapeError(f"affine transforms must be (..., 2, 3), got {m.shape}")
+    a = m[..., :2]
+    det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    if np.any(np.abs(det) < 1e-12):
+        raise InputShapeError("a transform is singular (zero scale)")
+    inv_a = np.empty_like(a)
+    inv_a[..., 0, 0] = a[..., 1, 1] / det
+    inv_a[..., 0, 1] = -a[..., 0, 1] / det
+    inv_a[..., 1, 0] = -a[..., 1, 0] / det
+    inv_a[..., 1, 1] = a[..., 0, 0] / det
+    inv_t = -np.einsum("...ij,...j->...i", inv_a, m[..., 2])
+    return np.concatenate([inv_a, inv_t[..., None]], axis=-1)
+
+
+def smooth_transforms(
+    transforms: np.ndarray, *, sigma_frames: float, valid: np.ndarray | None = None
+) -> np.ndarray:
+    """Smooth frame-to-crop transforms over time, filling frames without a face from their neighbours.
+
+    The crop-to-frame maps (where the mouth sits in frame pixels) are smoothed element-wise with a Gaussian of
+    ``sigma_frames`` (a mean of similarity matrices is again a similarity), then inverted back. Frames where
+    ``valid`` is False get transforms interpolated linearly from the valid ones (held at the ends).
+
+    Parameters
+    ----------
+    transforms
+        ``(T, 2, 3)`` frame-to-crop matrices; entries of invalid frames may be anything, NaN included.
+    sigma_frames
+        Standard deviation of the Gaussian in frames; 0 leaves the (filled) transforms as they are.
+    valid
+        ``(T,)`` bool, frames whose transform is trustworthy; all by default.
+
+    Returns
+    -------
+    ``(T, 2, 3)`` smoothed frame-to-crop matrices.
+
+    Raises
+    ------
+    FaceNotFoundError
+        When no frame is valid.
+    """
+    m = np.asarray(transforms, dtype=np.float64)
+    if m.ndim != 3 or m.shape[1:] != (2, 3):
+        raise InputShapeError(f"transforms must be (T, 2, 3), got {m.shape}")
+    T = m.shape[0]
+    ok = np.ones(T, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+    if ok.shape != (T,):
+        raise InputShapeError(f"valid must be ({T},), got {ok.shape}")
+    ok = ok & np.all(np.isfinite(m.reshape(T, 6)), axis=1)
+    if not ok.any():
+        raise FaceNotFoundError("no frame has a face to place the mouth in")
+    inv = np.zeros_like(m)
+    inv[ok] = invert_affine(m[ok])
+    flat = inv.reshape(T, 6)
+    t = np.arange(T, dtype=np.float64)
+    if not ok.all():
+        for d in range(6):
+            flat[:, d] = np.interp(t, t[ok], flat[ok, d])
+    if sigma_frames > 0 and T > 1:
+        flat = gaussian_filter1d(flat, sigma_frames, axis=0, mode="nearest")
+    return invert_affine(flat.reshape(T, 2, 3))
+
+
+def resample_trajectory(
+    trajectory: np.ndarray, rate: float, target_times: np.ndarray, *, start: float = 0.0
+) -> np.ndarray:
+    """A ``(T, K)`` trajectory at ``rate`` frames per second (frame t at ``start + t / rate`` s), at ``target_times``.
+
+    Linear interpolation (``streams.resample_to_times``), held at the ends.
+    """
+    traj = np.asarray(trajectory, dtype=np.float64)
+    if traj.ndim != 2 or traj.shape[0] == 0:
+        raise InputShapeError(f"a trajectory must be a non-empty (T, K) array, got {traj.shape}")
+    check_finite("the lips trajectory", traj)
+    if traj.shape[0] == 1:
+        return np.repeat(traj, len(target_times), axis=0)
+    return resample_to_times(traj, frame_times(traj.shape[0], rate, start), np.asarray(target_times, float))
+
+
+def mouth_images(eigenlips: InverseTransformer, coefs: np.ndarray, *, chunk: int = 64) -> Iterator[np.ndarray]:
+    """Mouth images ``float32 (h, w, 3)`` in [0, 255] of each row of ``coefs`` (``Eigenlips.inverse_transform``).
+
+    Reconstructed ``chunk`` frames at a time, so a long trajectory never becomes one huge image array.
+    """
+    coefs = np.asarray(coefs, dtype=np.float64)
+    if coefs.ndim != 2:
+        raise InputShapeError(f"PCA coefficients must be (T, K), got {coefs.shape}")
+    for start in range(0, coefs.shape[0], chunk):
+        images = np.asarray(eigenlips.inverse_transform(coefs[start : start + chunk]), dtype=np.float32)
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise InputShapeError(f"inverse_transform must give (T, h, w, 3) images, got {images.shape}")
+        yield from np.clip(images, 0.0, 255.0)
+
+
+def _to_lab(rgb255: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(np.ascontiguousarray(rgb255, dtype=np.float32) * np.float32(1 / 255), cv2.COLOR_RGB2Lab)
+
+
+def _from_lab(lab: np.ndarray) -> np.ndarray:
+    rgb = cv2.cvtColor(np.ascontiguousarray(lab, dtype=np.float32), cv2.COLOR_Lab2RGB)
+    return np.clip(rgb * np.float32(255.0), 0.0, 255.0)
+
+
+class ColourMatch:
+    """Colour correction of reconstructed mouths to the target, steady over time.
+
+    Per Lab channel, the gain ``g = std_target / std_mouth`` (clipped to ``[1/max_gain, max_gain]``) and offset
+    ``o = mean_target - g * mean_mouth`` are measured on the ``ring`` pixels of the mouth and of the target's crop
+    at the same place, then smoothed exponentially over frames with weight ``alpha`` for the newest (1: none).
+
+    Parameters
+    ----------
+    ring
+        ``(h, w)`` bool, the pixels where both images show the skin around the lips.
+    alpha
+        Weight of the newest frame's correction in the running average, in (0, 1].
+    max_gain
+        Bound on the gain, >= 1.
+    """
+
+    def __init__(self, ring: np.ndarray, *, alpha: float = 1.0, max_gain: float = 1.5) -> None:
+        if not 0.0 < alpha <= 1.0:
+            raise InputShapeError(f"alpha must be in (0, 1], got {alpha}")
+        self.ring = np.asarray(ring, dtype=bool)
+        self.alpha = float(alpha)
+        self.max_gain = float(max_gain)
+        self.gain: np.ndarray | None = None
+        self.offset: np.ndarray | None = None
+
+    def update(self, mouth: np.ndarray, target_crop: np.ndarray) -> None:
+        """Fold this frame's correction (``mouth`` float RGB [0, 255], ``target_crop`` RGB) into the running one."""
+        src = _to_lab(mouth)[self.ring]
+        dst = _to_lab(target_crop)[self.ring]
+        gain = np.clip(dst.std(axis=0) / np.maximum(src.std(axis=0), 1e-3), 1.0 / self.max_gain, self.max_gain)
+        offset = dst.mean(axis=0) - gain * src.mean(axis=0)
+        if self.gain is None or self.offset is None:
+            self.gain, self.offset = gain, offset
+        else:
+            self.gain = self.gain + self.alpha * (gain - self.gain)
+            self.offset = self.offset + self.alpha * (offset - self.offset)
+
+    def apply(self, mouth: np.ndarray) -> np.ndarray:
+        """The corrected ``mouth`` (float32 RGB in [0, 255]); unchanged before the first :meth:`update`."""
+        if self.gain is None or self.offset is None:
+            return np.asarray(mouth, dtype=np.float32)
+        lab = _to_lab(mouth) * self.gain.astype(np.float32) + self.offset.astype(np.float32)
+        return _from_lab(lab)
+
+
+def _bounding_box(inverse: np.ndarray, h: int, w: int, height: int, width: int) -> tuple[int, int, int, int] | None:
+    """Frame-pixel box ``(x0, y0, x1, y1)`` holding the crop rectangle mapped by ``inverse``, clipped; None if empty."""
+    corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], dtype=np.float64)
+    pts = corners @ inverse.T
+    x0 = max(int(np.floor(pts[:, 0].min())) - 1, 0)
+    y0 = max(int(np.floor(pts[:, 1].min())) - 1, 0)
+    x1 = min(int(np.ceil(pts[:, 0].max())) + 2, width)
+    y1 = min(int(np.ceil(pts[:, 1].max())) + 2, height)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return x0, y0, x1, y1
+
+
+def paste_mouth(
+    frame: np.ndarray,
+    mouth: np.ndarray,
+    transform: np.ndarray,
+    mask: np.ndarray,
+    *,
+    colour: ColourMatch | None = None,
+) -> np.ndarray:
+    """Composite one mouth image into one frame at the place given by the frame-to-crop ``transform``.
+
+    Parameters
+    ----------
+    frame
+        ``uint8 (H, W, 3)`` RGB target frame (not modified).
+    mouth
+        ``(h, w, 3)`` RGB mouth image in [0, 255], in the canonical crop frame.
+    transform
+        ``(2, 3)`` matrix mapping frame pixels to crop pixels; the mouth is warped by its inverse.
+    mask
+        ``(h, w)`` blend weights in [0, 1] over the crop (:func:`feathered_mask`).
+    colour
+        If given, updated with this frame's statistics and applied to the mouth first.
+
+    Returns
+    -------
+    A new ``uint8 (H, W, 3)`` frame; pixels where the warped mask is 0 equal ``frame``'s exactly.
+    """
+    frame = np.asarray(frame)
+    if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+        raise InputShapeError(f"frames must be uint8 (H, W, 3), got {frame.dtype} {frame.shape}")
+    h, w = mask.shape
+    if mouth.shape != (h, w, 3):
+        raise InputShapeError(f"mouth image {mouth.shape} does not match the mask {mask.shape}")
+    m = np.asarray(transform, dtype=np.float64)
+    if colour is not None:
+        target_crop = cv2.warpAffine(frame, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        colour.update(mouth, target_crop)
+        mouth = colour.apply(mouth)
+    H, W = frame.shape[:2]
+    box = _bounding_box(invert_affine(m), h, w, H, W)
+    out = frame.copy()
+    if box is None:
+        return out
+    x0, y0, x1, y1 = box
+    # The same map, expressed for the sub-image at (x0, y0): dst pixel (x, y) samples crop pixel m @ (x + x0, y + y0).
+    sub = m.copy()
+    sub[:, 2] = m[:, 2] + m[:, :2] @ np.array([x0, y0], dtype=np.float64)
+    size = (x1 - x0, y1 - y0)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    warped = cv2.warpAffine(np.ascontiguousarray(mouth, np.float32), sub, size, flags=flags,
+                            borderMode=cv2.BORDER_REPLICATE)
+    alpha = cv2.warpAffine(np.ascontiguousarray(mask, np.float32), sub, size, flags=flags,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    roi = out[y0:y1, x0:x1].astype(np.float32)
+    blended = roi + alpha[:, :, None] * (warped - roi)
+    out[y0:y1, x0:x1] = np.clip(np.rint(blended), 0, 255).astype(np.uint8)
+    return out
+
+
+def side_by_side(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """``left | right`` as one frame, for reviewing a rendering against the original."""
+    if left.shape != right.shape:
+        raise InputShapeError(f"side-by-side frames differ in shape: {left.shape} and {right.shape}")
+    return np.concatenate([left, right], axis=1)
+
+
+@dataclass
+class RenderTarget:
+    """The face the mouth is rendered into: frames, their times, and where the mouth is in each.
+
+    Parameters
+    ----------
+    frames
+        ``uint8 (H, W, 3)`` RGB frames, one per output frame (a sequence, an array or a lazy iterable).
+    times
+        ``(N,)`` presentation times of the output frames in seconds.
+    fps
+        Output frame rate.
+    transforms
+        ``(N, 2, 3)`` frame-to-crop matrices (``features.mouth.mouth_transforms``), one per output frame.
+    valid
+        ``(N,)`` bool: frames with a face; the others are passed through unchanged.
+    still
+        True for a still portrait (the head held still): transforms are not smoothed.
+    """
+
+    frames: Iterable[np.ndarray]
+    times: np.ndarray
+    fps: float
+    transforms: np.ndarray
+    valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    still: bool = False
+
+    def __post_init__(self) -> None:
+        self.times = np.asarray(self.times, dtype=np.float64)
+        n = self.times.shape[0]
+        self.transforms = np.asarray(self.transforms, dtype=np.float64)
+        if self.transforms.shape != (n, 2, 3):
+            raise InputShapeError(f"target has {n} frame times but transforms of shape {self.transforms.shape}")
+        if self.valid.size == 0:
+            self.valid = np.ones(n, dtype=bool)
+        self.valid = np.asarray(self.valid, dtype=bool)
+        if self.valid.shape != (n,):
+            raise InputShapeError(f"target has {n} frame times but valid of shape {self.valid.shape}")
+        if not self.fps > 0:
+            raise InputShapeError(f"frame rate must be positive, got {self.fps}")
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.times.shape[0])
+
+
+def avatar_target(portrait: np.ndarray, transform: np.ndarray, *, duration: float, fps: float) -> RenderTarget:
+    """A still portrait as a target lasting ``duration`` seconds: the same frame and transform at every frame."""
+    portrait = np.asarray(portrait)
+    if portrait.ndim != 3 or portrait.shape[2] != 3 or portrait.dtype != np.uint8:
+        raise InputShapeError(f"a portrait must be uint8 (H, W, 3) RGB, got {portrait.dtype} {portrait.shape}")
+    if not duration > 0 or not fps > 0:
+        raise InputShapeError(f"duration and fps must be positive, got {duration}, {fps}")
+    # Enough frames to cover the whole duration: frame i shows [i / fps, (i + 1) / fps).
+    n = max(int(np.ceil(duration * fps - 1e-6)), 1)
+    m = np.asarray(transform, dtype=np.float64)
+    if m.shape != (2, 3):
+        raise InputShapeError(f"the portrait's transform must be (2, 3), got {m.shape}")
+    return RenderTarget(
+        frames=itertools.repeat(portrait, n),
+        times=frame_times(n, fps),
+        fps=fps,
+        transforms=np.repeat(m[None], n, axis=0),
+        still=True,
+    )
+
+
+def render_frames(
+    eigenlips: InverseTransformer,
+    trajectory: np.ndarray,
+    rate: float,
+    target: RenderTarget,
+    *,
+    settings: RenderSettings | None = None,
+    review: bool = False,
+    quiet: bool = True,
+    start: float = 0.0,
+) -> Iterator[np.ndarray]:
+    """Render a lips PCA trajectory into a target, one ``uint8 (H, W, 3)`` frame per target frame, lazily.
+
+    Parameters
+    ----------
+    eigenlips
+        The model's eigenlips basis (``Eigenlips``); its ``inverse_transform`` gives mouth images.
+    trajectory
+        ``(T, K)`` PCA coefficients (the converted trajectory, MLPG's output, Eq. 5) at ``rate`` frames per second,
+        frame t at ``start + t / rate`` seconds.
+    rate
+        The trajectory's frame rate (the feature rate, 200).
+    target
+        Where to render: :class:`RenderTarget` or :func:`avatar_target`.
+    settings
+        Blending, colour matching and smoothing (:class:`RenderSettings`).
+    review
+        Side by side: the original target frame left, the rendered one right (twice as wide).
+    quiet
+        No progress bar.
+
+    Yields
+    ------
+    The rendered frames, in order, ``target.n_frames`` of them.
+    """
+    s = settings or RenderSettings()
+    coefs = resample_trajectory(trajectory, rate, target.times, start=start)
+    transforms = target.transforms
+    if not target.still:
+        transforms = smooth_transforms(transforms, sigma_frames=s.transform_sigma_s * target.fps, valid=target.valid)
+    valid = target.valid
+    mouths = mouth_images(eigenlips, coefs)
+    first = next(iter(mouth_images(eigenlips, coefs[:1])))
+    h, w = first.shape[:2]
+    mask = feathered_mask(h, w, inner=s.mask_inner, outer=s.mask_outer)
+    colour: ColourMatch | None = None
+    if s.colour == "lab":
+        alpha = 1.0 if s.colour_smoothing_s == 0 else float(1.0 - np.exp(-1.0 / (s.colour_smoothing_s * target.fps)))
+        colour = ColourMatch(ring_mask(h, w, inner=s.ring_inner, outer=s.ring_outer), alpha=alpha,
+                             max_gain=s.max_gain)
+    n = 0
+    frames = progress(target.frames, total=target.n_frames, desc="render", quiet=quiet, unit="frame")
+    for frame, mouth, m, ok in zip(frames, mouths, transforms, valid, strict=False):
+        out = paste_mouth(frame, mouth, m, mask, colour=colour) if ok else np.asarray(frame).copy()
+        yield side_by_side(np.asarray(frame), out) if review else out
+        n += 1
+    if n != target.n_frames:
+        raise InputShapeError(f"the target gave {n} frames, expected {target.n_frames}")
+
+
+__all__: Sequence[str] = (
+    "ColourMatch",
+    "RenderSettings",
+    "RenderTarget",
+    "avatar_target",
+    "feathered_mask",
+    "invert_affine",
+    "mouth_images",
+    "paste_mouth",
+    "render_frames",
+    "resample_trajectory",
+    "ring_mask",
+    "side_by_side",
+    "smooth_transforms",
+)

@@ -1,0 +1,112 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from avlips.errors import AvlipsError, FeatureError, InputShapeError
+from avlips.export import AU_NAMES, Trajectory, export_format, read_trajectory, write_trajectory
+
+
+def _trajectory(rng: np.random.Generator, n: int = 30, k: int = 20, with_au: bool = True) -> Trajectory:
+    fps = 25.0
+    return Trajectory(
+        times=np.arange(n) / fps,
+        lips=rng.standard_normal((n, k)) * 1e3,
+        fps=fps,
+        mode="speech+au" if with_au else "speech",
+        au=rng.standard_normal((n, 4)) if with_au else None,
+        meta={"model": "m.npz", "audio": "a.wav"},
+    )
+
+
+@pytest.mark.parametrize("ext", [".csv", ".tsv", ".json", ".npz"])
+@pytest.mark.parametrize("with_au", [True, False])
+def test_round_trip_gives_the_same_numbers(tmp_path: Path, ext: str, with_au: bool) -> None:
+    traj = _trajectory(np.random.default_rng(1), with_au=with_au)
+    path = tmp_path / f"t{ext}"
+    write_trajectory(path, traj)
+    back = read_trajectory(path)
+    np.testing.assert_array_equal(back.times, traj.times)
+    np.testing.assert_array_equal(back.lips, traj.lips)
+    if with_au:
+        assert back.au is not None and traj.au is not None
+        np.testing.assert_array_equal(back.au, traj.au)
+        assert back.au_names == AU_NAMES
+    else:
+        assert back.au is None
+    assert back.fps == pytest.approx(traj.fps)
+    if ext in (".json", ".npz"):
+        assert back.mode == traj.mode and back.meta == traj.meta
+    assert not list(tmp_path.glob(".*.tmp")), "a temporary file was left behind"
+
+
+def test_table_layout_is_what_the_docs_say(tmp_path: Path) -> None:
+    traj = _trajectory(np.random.default_rng(2), n=3, k=2)
+    write_trajectory(tmp_path / "t.tsv", traj)
+    lines = (tmp_path / "t.tsv").read_text().splitlines()
+    assert lines[0].split("\t") == ["frame", "time", "pca_0", "pca_1", *AU_NAMES]
+    assert len(lines) == 4
+    first = lines[1].split("\t")
+    assert first[0] == "0" and float(first[1]) == 0.0 and float(first[2]) == traj.lips[0, 0]
+    write_trajectory(tmp_path / "t.json", traj)
+    doc = json.loads((tmp_path / "t.json").read_text())
+    assert doc["format"] == "avlips-trajectory" and doc["fps"] == 25.0 and len(doc["frames"]) == 3
+    assert doc["frames"][2]["pca"] == traj.lips[2].tolist()
+    assert traj.au is not None and doc["frames"][1]["au"] == traj.au[1].tolist()
+
+
+def test_npz_keeps_extra_arrays(tmp_path: Path) -> None:
+    traj = _trajectory(np.random.default_rng(3))
+    traj.extra = {"lips_native": np.arange(12.0).reshape(6, 2), "transforms": np.ones((30, 2, 3))}
+    write_trajectory(tmp_path / "t.npz", traj)
+    back = read_trajectory(tmp_path / "t.npz")
+    assert sorted(back.extra) == ["lips_native", "transforms"]
+    np.testing.assert_array_equal(back.extra["lips_native"], traj.extra["lips_native"])
+    traj.extra = {"lips": np.zeros(3)}
+    with pytest.raises(InputShapeError, match="lips"):
+        write_trajectory(tmp_path / "u.npz", traj)
+
+
+@settings(max_examples=25, deadline=None)
+@given(arrays(np.float64, st.tuples(st.integers(1, 6), st.integers(1, 5)),
+              elements=st.floats(allow_nan=False, allow_infinity=False, width=64)))
+def test_csv_round_trip_is_exact_for_any_finite_float(tmp_path_factory: pytest.TempPathFactory,
+                                                      lips: np.ndarray) -> None:
+    path = tmp_path_factory.mktemp("h") / "t.csv"
+    traj = Trajectory(times=np.arange(lips.shape[0]) * 0.04, lips=lips, fps=25.0, mode="speech")
+    write_trajectory(path, traj)
+    np.testing.assert_array_equal(read_trajectory(path).lips, lips)
+
+
+def test_bad_inputs_give_clear_errors(tmp_path: Path) -> None:
+    with pytest.raises(AvlipsError, match="unknown trajectory format"):
+        export_format(tmp_path / "t.xlsx")
+    with pytest.raises(InputShapeError, match="NaN"):
+        Trajectory(times=np.arange(2.0), lips=np.array([[0.0], [np.nan]]), fps=25.0, mode="speech")
+    with pytest.raises(InputShapeError, match="do not match"):
+        Trajectory(times=np.arange(3.0), lips=np.zeros((2, 4)), fps=25.0, mode="speech")
+    with pytest.raises(FeatureError, match="no such file"):
+        read_trajectory(tmp_path / "missing.csv")
+    (tmp_path / "other.csv").write_text("a,b,c\n1,2,3\n")
+    with pytest.raises(FeatureError, match=r"other\.csv.*not an avlips trajectory"):
+        read_trajectory(tmp_path / "other.csv")
+    (tmp_path / "bad.csv").write_text("frame,time,pca_0\n0,0.0,x\n")
+    with pytest.raises(FeatureError, match="malformed number"):
+        read_trajectory(tmp_path / "bad.csv")
+    (tmp_path / "other.json").write_text('{"format": "something-else"}')
+    with pytest.raises(FeatureError, match="not an avlips trajectory"):
+        read_trajectory(tmp_path / "other.json")
+    np.savez(tmp_path / "plain.npz", x=np.zeros(3))
+    with pytest.raises(FeatureError, match="plain.npz"):
+        read_trajectory(tmp_path / "plain.npz")
+
+
+def test_au_names_match_the_features_module() -> None:
+    action_units = pytest.importorskip("avlips.features.action_units")
+    assert tuple(action_units.AU_NAMES) == AU_NAMES
