@@ -1,0 +1,348 @@
+"""The model file: one ``.npz`` holding everything conversion needs, and nothing that needs a pickle.
+
+A file of format ``"avlips-model"``, version 1 (written through :mod:`avlips.fileio`, atomically) holds
+
+- arrays ``gmm.weights``, ``gmm.means``, ``gmm.covariances``, ``gmm.stream_weights``, ``gmm.log_likelihood_history``
+  (see :meth:`avlips.model.gmm.JointGMM.to_arrays`);
+- ``norm.<stream>.mean`` and ``norm.<stream>.std``: the input normalisation of each input stream's statics, computed
+  on the training data only;
+- ``eigenlips.<key>``: the eigenlips basis, as :meth:`avlips.features.eigenlips.Eigenlips.to_arrays` gives it;
+- JSON metadata: the format and version, the feature settings, the layout (streams, dimensions, windows), the GMM's
+  settings, the conversion stream weights and the training record (criterion, mixtures, ML log-likelihood and MCTE
+  loss histories, software version, date).
+
+Loading checks every array (presence, shape, dtype, finiteness, positive variances and standard deviations, weights
+summing to 1) against the layout and the feature settings, and raises :class:`~avlips.errors.ModelFormatError`
+naming the file for anything truncated, corrupted, foreign or inconsistent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import struct
+import zipfile
+import zlib
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from avlips import __version__
+from avlips.errors import AvlipsError, ModelFormatError
+from avlips.features.config import FeatureConfig
+from avlips.fileio import load_npz, save_npz
+from avlips.model.gmm import JointGMM
+from avlips.streams import JointLayout, StreamSpec
+
+if TYPE_CHECKING:
+    from avlips.features.eigenlips import Eigenlips
+
+FORMAT = "avlips-model"
+VERSION = 1
+TARGET_STREAM = "lips"
+_GMM_KEYS = ("weights", "means", "covariances", "stream_weights", "log_likelihood_history")
+
+
+@dataclass
+class TrainingInfo:
+    """How a model was trained: kept in the model file for the record and for reports.
+
+    Attributes
+    ----------
+    criterion
+        ``"ml"`` (EM only) or ``"mcte"`` (EM, then minimum converted trajectory error, Eq. 11-15).
+    mixtures
+        Number of GMM components.
+    ml_log_likelihood
+        Mean log-likelihood per frame after each EM iteration.
+    mcte_loss
+        Trajectory loss of Eq. 12 after each MCTE epoch (empty for ``"ml"``).
+    mcte_heldout_loss
+        The same on held-out utterances, where there were any.
+    n_utterances, n_frames
+        Training data size (frames on the MFCC clock).
+    software_version, date
+        avlips version and UTC time (ISO 8601) of training.
+    settings
+        Any further JSON-able training settings (seed, stream weights used in training, MCTE step size...).
+    """
+
+    criterion: str = "ml"
+    mixtures: int = 0
+    ml_log_likelihood: list[float] = field(default_factory=list)
+    mcte_loss: list[float] = field(default_factory=list)
+    mcte_heldout_loss: list[float] = field(default_factory=list)
+    n_utterances: int = 0
+    n_frames: int = 0
+    software_version: str = __version__
+    date: str = field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Any, *, source: str) -> TrainingInfo:
+        if not isinstance(data, dict):
+            raise ModelFormatError(f"{source}: training record is not an object")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ModelFormatError(f"{source}: unknown training record fields {sorted(unknown)}")
+        try:
+            info = cls(**data)
+            info.criterion = str(info.criterion)
+            info.mixtures = int(info.mixtures)
+            info.n_utterances, info.n_frames = int(info.n_utterances), int(info.n_frames)
+            info.ml_log_likelihood = [float(v) for v in info.ml_log_likelihood]
+            info.mcte_loss = [float(v) for v in info.mcte_loss]
+            info.mcte_heldout_loss = [float(v) for v in info.mcte_heldout_loss]
+            info.software_version, info.date = str(info.software_version), str(info.date)
+            if not isinstance(info.settings, dict):
+                raise TypeError("settings must be an object")
+        except (TypeError, ValueError) as exc:
+            raise ModelFormatError(f"{source}: malformed training record: {exc}") from exc
+        if info.criterion not in ("ml", "mcte"):
+            raise ModelFormatError(f"{source}: unknown training criterion {info.criterion!r}")
+        return info
+
+
+def layout_to_dict(layout: JointLayout) -> list[dict[str, Any]]:
+    """The layout as JSON: streams in order, each with its static dimension and windows ``[left, right, coefs]``."""
+    return [
+        {
+            "name": s.name,
+            "static_dim": s.static_dim,
+            "windows": [[int(lf), int(rt), [float(c) for c in np.asarray(co)]] for lf, rt, co in s.windows],
+        }
+        for s in layout.streams
+    ]
+
+
+def layout_from_dict(data: Any, *, source: str) -> JointLayout:
+    """Inverse of :func:`layout_to_dict`; raises :class:`ModelFormatError` naming ``source``."""
+    try:
+        streams = []
+        for item in data:
+            windows = tuple((int(lf), int(rt), np.asarray(co, dtype=np.float64)) for lf, rt, co in item["windows"])
+            for lf, rt, co in windows:
+                if lf < 0 or rt < 0 or co.shape != (lf + rt + 1,) or not np.all(np.isfinite(co)):
+                    raise ValueError(f"bad window ({lf}, {rt}, {co.tolist()})")
+            spec = StreamSpec(str(item["name"]), int(item["static_dim"]), windows)
+            if spec.static_dim < 1 or not windows:
+                raise ValueError(f"stream {spec.name!r} has no dimensions or no windows")
+            streams.append(spec)
+    except (TypeError, ValueError, KeyError) as exc:
+        raise ModelFormatError(f"{source}: malformed stream layout: {exc}") from exc
+    names = [s.name for s in streams]
+    if len(set(names)) != len(names) or TARGET_STREAM not in names or len(names) < 2:
+        raise ModelFormatError(f"{source}: the layout must name distinct streams including {TARGET_STREAM!r}: {names}")
+    return JointLayout(tuple(streams))
+
+
+@dataclass
+class LipsModel:
+    """Everything conversion needs, in one object and one file.
+
+    Attributes
+    ----------
+    feature_config
+        The feature settings of training; conversion must extract exactly these.
+    layout
+        The joint frame layout (streams, dimensions, windows) of the GMM.
+    normalization
+        ``{input stream: (mean, std)}`` of that stream's statics, ``(static_dim,)`` each, from the training data;
+        inputs are ``(x - mean) / std`` before their dynamic features are taken.
+    eigenlips
+        The eigenlips basis as arrays (:meth:`Eigenlips.to_arrays`); :meth:`eigenlips_model` rebuilds it.
+    gmm
+        The joint GMM (after MCTE, when trained so).
+    stream_weights
+        Default stream weights of the posteriors at conversion (``{stream: weight}``).
+    training
+        The training record.
+    """
+
+    feature_config: FeatureConfig
+    layout: JointLayout
+    normalization: dict[str, tuple[np.ndarray, np.ndarray]]
+    eigenlips: dict[str, np.ndarray]
+    gmm: JointGMM
+    stream_weights: dict[str, float] = field(default_factory=dict)
+    training: TrainingInfo = field(default_factory=TrainingInfo)
+
+    @property
+    def input_streams(self) -> tuple[str, ...]:
+        """The layout's streams other than the target (``lips``), in layout order."""
+        return tuple(n for n in self.layout.names if n != TARGET_STREAM)
+
+    def normalize(self, stream: str, statics: np.ndarray) -> np.ndarray:
+        """``(x - mean) / std`` of a ``(T, static_dim)`` input stream with the training statistics."""
+        mean, std = self.normalization[stream]
+        return (np.asarray(statics, dtype=np.float64) - mean) / std
+
+    def eigenlips_model(self) -> Eigenlips:
+        """The :class:`~avlips.features.eigenlips.Eigenlips` basis rebuilt from :attr:`eigenlips`."""
+        from avlips.features.eigenlips import Eigenlips
+
+        return Eigenlips.from_arrays(self.eigenlips, source="model eigenlips")
+
+    # ------------------------------------------------------------------------------------------------ checks
+    def validate(self, source: str = "model") -> None:
+        """Check that the parts fit together; raise :class:`ModelFormatError` naming ``source`` if not."""
+        cfg, layout = self.feature_config, self.layout
+        names = layout.names
+        if TARGET_STREAM not in names:
+            raise ModelFormatError(f"{source}: the layout has no {TARGET_STREAM!r} stream")
+        expected = {"mfcc": cfg.n_mfcc, TARGET_STREAM: cfg.n_lips_components}
+        for name, dim in expected.items():
+            if name in names and layout.spec(name).static_dim != dim:
+                raise ModelFormatError(
+                    f"{source}: stream {name!r} has {layout.spec(name).static_dim} statics, feature settings say {dim}"
+                )
+        if set(self.normalization) != set(self.input_streams):
+            raise ModelFormatError(
+                f"{source}: normalisation covers {sorted(self.normalization)}, inputs are {list(self.input_streams)}"
+            )
+        for name, (mean, std) in self.normalization.items():
+            dim = layout.spec(name).static_dim
+            for what, a in (("mean", mean), ("std", std)):
+                a = np.asarray(a)
+                if a.shape != (dim,) or a.dtype != np.float64 or not np.all(np.isfinite(a)):
+                    raise ModelFormatError(
+                        f"{source}: normalisation {what} of {name!r} must be ({dim},) finite float64, "
+                        f"got {a.shape} {a.dtype}"
+                    )
+            if np.any(np.asarray(std) <= 0):
+                raise ModelFormatError(f"{source}: normalisation std of {name!r} must be positive")
+        if not self.eigenlips:
+            raise ModelFormatError(f"{source}: no eigenlips basis")
+        for key, a in self.eigenlips.items():
+            a = np.asarray(a)
+            if a.dtype.kind not in "fiu" or not np.all(np.isfinite(a)):
+                raise ModelFormatError(f"{source}: eigenlips array {key!r} must be finite numbers, got {a.dtype}")
+        comps = self.eigenlips.get("components")
+        if comps is not None and np.asarray(comps).shape[0] != layout.spec(TARGET_STREAM).static_dim:
+            raise ModelFormatError(
+                f"{source}: the eigenlips basis has {np.asarray(comps).shape[0]} components, the lips stream "
+                f"{layout.spec(TARGET_STREAM).static_dim}"
+            )
+        if layout_to_dict(self.gmm.layout) != layout_to_dict(layout):
+            raise ModelFormatError(f"{source}: the GMM's layout differs from the model's")
+        for name, w in self.stream_weights.items():
+            if name not in names or not (np.isfinite(w) and w >= 0):
+                raise ModelFormatError(f"{source}: bad stream weight {name!r}: {w!r}")
+
+    # ------------------------------------------------------------------------------------------------- files
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the model atomically to ``path`` (``.npz``, no pickles)."""
+        self.validate(str(path))
+        arrays: dict[str, np.ndarray] = {f"gmm.{k}": v for k, v in self.gmm.to_arrays().items()}
+        for name, (mean, std) in self.normalization.items():
+            arrays[f"norm.{name}.mean"] = np.asarray(mean, dtype=np.float64)
+            arrays[f"norm.{name}.std"] = np.asarray(std, dtype=np.float64)
+        for key, a in self.eigenlips.items():
+            arrays[f"eigenlips.{key}"] = np.asarray(a)
+        meta = {
+            "format": FORMAT,
+            "version": VERSION,
+            "feature_config": self.feature_config.to_dict(),
+            "layout": layout_to_dict(self.layout),
+            "gmm": self.gmm.get_params(),
+            "normalization_streams": sorted(self.normalization),
+            "eigenlips_keys": sorted(self.eigenlips),
+            "stream_weights": {k: float(v) for k, v in self.stream_weights.items()},
+            "training": self.training.to_dict(),
+        }
+        save_npz(path, arrays, meta)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> LipsModel:
+        """Read and validate a model file.
+
+        Raises
+        ------
+        ModelFormatError
+            The file is missing, truncated, corrupted, not an avlips model, of another version, or its arrays do
+            not fit its layout and settings. The message names the file.
+        """
+        src = str(Path(path))
+        try:
+            arrays, meta = load_npz(path, kind=FORMAT, versions=(VERSION,), error=ModelFormatError)
+        except ModelFormatError:
+            raise
+        except (struct.error, zlib.error, UnicodeDecodeError, NotImplementedError, RuntimeError, TypeError) as exc:
+            # A damaged zip can fail below the checks of load_npz; it is still just a bad file.
+            raise ModelFormatError(f"{src}: not a readable avlips model file ({type(exc).__name__}: {exc})") from exc
+        except zipfile.LargeZipFile as exc:  # pragma: no cover - defensive
+            raise ModelFormatError(f"{src}: not a readable avlips model file ({exc})") from exc
+        try:
+            return cls._from_parts(arrays, meta, src)
+        except ModelFormatError as exc:
+            msg = str(exc)
+            raise ModelFormatError(msg if msg.startswith(src) else f"{src}: {msg}") from exc
+        except AvlipsError as exc:
+            raise ModelFormatError(f"{src}: {exc}") from exc
+
+    @classmethod
+    def _from_parts(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any], src: str) -> LipsModel:
+        for key in ("feature_config", "layout", "gmm", "normalization_streams", "eigenlips_keys", "training"):
+            if key not in meta:
+                raise ModelFormatError(f"{src}: metadata entry {key!r} is missing")
+        if not isinstance(meta["feature_config"], dict):
+            raise ModelFormatError(f"{src}: feature settings are not an object")
+        config = FeatureConfig.from_dict(meta["feature_config"], source=src)
+        layout = layout_from_dict(meta["layout"], source=src)
+        norm_streams = meta["normalization_streams"]
+        eig_keys = meta["eigenlips_keys"]
+        if not (isinstance(norm_streams, list) and isinstance(eig_keys, list)):
+            raise ModelFormatError(f"{src}: malformed metadata (stream and array lists)")
+        expected = {f"gmm.{k}" for k in _GMM_KEYS}
+        expected |= {f"norm.{n}.{w}" for n in norm_streams for w in ("mean", "std")}
+        expected |= {f"eigenlips.{k}" for k in eig_keys}
+        missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
+        if missing:
+            raise ModelFormatError(f"{src}: arrays {missing} are missing (truncated or damaged file?)")
+        if extra:
+            raise ModelFormatError(f"{src}: unexpected arrays {extra}")
+        gmm_params = meta["gmm"]
+        if not isinstance(gmm_params, dict):
+            raise ModelFormatError(f"{src}: GMM settings are not an object")
+        gmm_params = {k: v for k, v in gmm_params.items() if k in _GMM_SETTINGS}
+        try:
+            gmm = JointGMM.from_arrays({k: arrays[f"gmm.{k}"] for k in _GMM_KEYS}, layout=layout, **gmm_params)
+        except (TypeError, ValueError) as exc:
+            raise ModelFormatError(f"{src}: malformed GMM settings: {exc}") from exc
+        hist = arrays["gmm.log_likelihood_history"]
+        if hist.ndim != 1 or hist.dtype != np.float64:
+            raise ModelFormatError(f"{src}: GMM log-likelihood history must be a float64 vector")
+        normalization = {n: (arrays[f"norm.{n}.mean"], arrays[f"norm.{n}.std"]) for n in norm_streams}
+        eigen = {k: arrays[f"eigenlips.{k}"] for k in eig_keys}
+        weights = meta.get("stream_weights", {})
+        if not isinstance(weights, dict):
+            raise ModelFormatError(f"{src}: stream weights are not an object")
+        try:
+            stream_weights = {str(k): float(v) for k, v in weights.items()}
+        except (TypeError, ValueError) as exc:
+            raise ModelFormatError(f"{src}: malformed stream weights: {exc}") from exc
+        model = cls(
+            feature_config=config,
+            layout=layout,
+            normalization=normalization,
+            eigenlips=eigen,
+            gmm=gmm,
+            stream_weights=stream_weights,
+            training=TrainingInfo.from_dict(meta["training"], source=src),
+        )
+        model.validate(src)
+        if "components" in eigen:
+            from avlips.features.eigenlips import Eigenlips
+
+            Eigenlips.from_arrays(eigen, source=src)
+        return model
+
+
+_GMM_SETTINGS = ("covariance_type", "reg_covar", "max_iter", "tol", "n_init", "random_state")

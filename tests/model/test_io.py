@@ -1,0 +1,199 @@
+"""The model file: round trip, and every kind of bad file refused with ModelFormatError naming it."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avlips.errors import ModelFormatError
+from avlips.features.config import FeatureConfig
+from avlips.fileio import load_npz, save_npz
+from avlips.model.gmm import JointGMM
+from avlips.model.io import FORMAT, LipsModel, TrainingInfo
+from avlips.streams import STATIC_DELTA, STATIC_DELTA_DELTA2, JointLayout, StreamSpec
+
+CONFIG = FeatureConfig(n_mfcc=3, n_lips_components=2, mouth_height=4, mouth_width=5)
+LAYOUT = JointLayout(
+    (
+        StreamSpec("mfcc", 3, STATIC_DELTA_DELTA2),
+        StreamSpec("au", 4, STATIC_DELTA_DELTA2),
+        StreamSpec("lips", 2, STATIC_DELTA),
+    )
+)
+
+
+def _eigenlips_arrays(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    d = 4 * 5 * 3
+    q, _ = np.linalg.qr(rng.normal(size=(d, 2)))
+    return {
+        "mean": rng.uniform(0, 255, size=d),
+        "components": q.T.copy(),
+        "explained_variance": np.array([9.0, 4.0]),
+        "explained_variance_ratio": np.array([0.5, 0.2]),
+        "crop_shape": np.array([4, 5, 3], dtype=np.int64),
+    }
+
+
+def _model(covariance_type: str = "diag") -> LipsModel:
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(400, LAYOUT.dim)) + rng.integers(0, 3, size=(400, 1)) * 3.0
+    gmm = JointGMM(3, layout=LAYOUT, covariance_type=covariance_type, max_iter=5, stream_weights={"au": 0.5}).fit(X)
+    return LipsModel(
+        feature_config=CONFIG,
+        layout=LAYOUT,
+        normalization={
+            "mfcc": (rng.normal(size=3), rng.uniform(0.5, 2, size=3)),
+            "au": (rng.normal(size=4), rng.uniform(0.5, 2, size=4)),
+        },
+        eigenlips=_eigenlips_arrays(rng),
+        gmm=gmm,
+        stream_weights={"mfcc": 1.0, "au": 0.7},
+        training=TrainingInfo(
+            criterion="mcte",
+            mixtures=3,
+            ml_log_likelihood=list(gmm.log_likelihood_history_),
+            mcte_loss=[3.0, 2.5],
+            n_utterances=4,
+            n_frames=400,
+            settings={"random_state": 0},
+        ),
+    )
+
+
+@pytest.mark.parametrize("covariance_type", ["diag", "full"])
+def test_round_trip(tmp_path: Path, covariance_type: str) -> None:
+    model = _model(covariance_type)
+    path = tmp_path / "m.npz"
+    model.save(path)
+    back = LipsModel.load(path)
+    assert back.feature_config == CONFIG
+    assert back.layout.names == LAYOUT.names
+    assert [s.dim for s in back.layout.streams] == [s.dim for s in LAYOUT.streams]
+    for (_, _, c1), (_, _, c2) in zip(back.layout.spec("mfcc").windows, LAYOUT.spec("mfcc").windows, strict=True):
+        np.testing.assert_array_equal(c1, c2)
+    np.testing.assert_array_equal(back.gmm.means_, model.gmm.means_)
+    np.testing.assert_array_equal(back.gmm.covariances_, model.gmm.covariances_)
+    assert back.gmm.covariance_type == covariance_type
+    np.testing.assert_array_equal(back.gmm.stream_weight_vector(), [1.0, 0.5, 1.0])
+    for k in model.normalization:
+        np.testing.assert_array_equal(back.normalization[k][1], model.normalization[k][1])
+    for k in model.eigenlips:
+        np.testing.assert_array_equal(back.eigenlips[k], model.eigenlips[k])
+    assert back.stream_weights == model.stream_weights
+    assert back.training == model.training
+    x = np.random.default_rng(1).normal(size=(10, 9))
+    np.testing.assert_array_equal(back.gmm.predict_proba(x, ("mfcc",)), model.gmm.predict_proba(x, ("mfcc",)))
+    assert back.eigenlips_model().components_.shape == (2, 60)
+    assert back.input_streams == ("mfcc", "au")
+    np.testing.assert_allclose(back.normalize("au", model.normalization["au"][0][None]), 0.0)
+
+
+def _rewrite(src: Path, dst: Path, *, arrays: dict | None = None, meta: dict | None = None, drop: str = "") -> None:
+    a, m = load_npz(src, kind=FORMAT, versions=(1,), error=ModelFormatError)
+    a.update(arrays or {})
+    m.update(meta or {})
+    a.pop(drop, None)
+    save_npz(dst, a, m)
+
+
+@pytest.fixture
+def saved(tmp_path: Path) -> Path:
+    path = tmp_path / "good.npz"
+    _model().save(path)
+    return path
+
+
+def test_truncated_files(saved: Path, tmp_path: Path) -> None:
+    data = saved.read_bytes()
+    for frac in (0.0, 0.1, 0.5, 0.9, 0.999):
+        bad = tmp_path / f"trunc{frac}.npz"
+        bad.write_bytes(data[: int(len(data) * frac)])
+        with pytest.raises(ModelFormatError, match=str(bad)):
+            LipsModel.load(bad)
+
+
+def test_corrupted_bytes(saved: Path, tmp_path: Path) -> None:
+    data = bytearray(saved.read_bytes())
+    rng = np.random.default_rng(2)
+    for i, pos in enumerate(rng.choice(len(data), size=25, replace=False)):
+        bad = tmp_path / f"corrupt{i}.npz"
+        flipped = bytearray(data)
+        flipped[pos] ^= 0xFF
+        bad.write_bytes(bytes(flipped))
+        try:
+            LipsModel.load(bad)
+        except ModelFormatError as exc:
+            assert str(bad) in str(exc)
+        # A flip in a zip field nobody checks (e.g. a timestamp) may leave a valid model: then it must be the same.
+        else:
+            np.testing.assert_array_equal(LipsModel.load(bad).gmm.means_, LipsModel.load(saved).gmm.means_)
+
+
+def test_foreign_files(tmp_path: Path) -> None:
+    text = tmp_path / "notes.npz"
+    text.write_text("hello")
+    plain = tmp_path / "plain.npz"
+    np.savez(plain, x=np.zeros(3))
+    zipped = tmp_path / "other.npz"
+    with zipfile.ZipFile(zipped, "w") as zf:
+        zf.writestr("readme.txt", "not numpy")
+    other_kind = tmp_path / "features.npz"
+    save_npz(other_kind, {"x": np.zeros(2)}, {"format": "avlips-features", "version": 1})
+    for path in (text, plain, zipped, other_kind, tmp_path / "missing.npz"):
+        with pytest.raises(ModelFormatError, match=str(path)):
+            LipsModel.load(path)
+
+
+def test_other_version(saved: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "v2.npz"
+    _rewrite(saved, bad, meta={"version": 2})
+    with pytest.raises(ModelFormatError, match="version"):
+        LipsModel.load(bad)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"arrays": {"gmm.means": np.zeros((3, 5))}}, "means"),
+        ({"arrays": {"gmm.covariances": np.zeros((3, 31))}}, "covariances"),
+        ({"arrays": {"gmm.weights": np.array([0.5, 0.5, 0.5])}}, "sum to 1"),
+        ({"arrays": {"gmm.weights": np.array([1, 0, 0], dtype=np.int64)}}, "dtype"),
+        ({"arrays": {"norm.mfcc.std": np.array([1.0, 0.0, 1.0])}}, "positive"),
+        ({"arrays": {"norm.au.mean": np.zeros(3)}}, "normalisation mean"),
+        ({"arrays": {"norm.au.mean": np.array([0.0, np.nan, 0.0, 0.0])}}, "normalisation mean"),
+        ({"arrays": {"eigenlips.components": np.zeros((3, 60))}}, "components"),
+        ({"drop": "gmm.means"}, "missing"),
+        ({"arrays": {"extra": np.zeros(2)}}, "unexpected"),
+        ({"meta": {"layout": [{"name": "mfcc", "static_dim": 3, "windows": []}]}}, "layout"),
+        ({"meta": {"feature_config": {"n_mfcc": 5, "n_lips_components": 2}}}, "statics"),
+        ({"meta": {"feature_config": {"bogus": 1}}}, "unknown feature settings"),
+        ({"meta": {"training": {"criterion": "magic"}}}, "criterion"),
+        ({"meta": {"stream_weights": {"nose": 1.0}}}, "stream weight"),
+    ],
+)
+def test_inconsistent_contents(saved: Path, tmp_path: Path, change: dict, message: str) -> None:
+    bad = tmp_path / "bad.npz"
+    _rewrite(saved, bad, **change)
+    with pytest.raises(ModelFormatError, match=message) as info:
+        LipsModel.load(bad)
+    assert str(bad) in str(info.value)
+
+
+def test_save_refuses_an_inconsistent_model_and_leaves_no_file(tmp_path: Path) -> None:
+    model = _model()
+    model.normalization.pop("au")
+    with pytest.raises(ModelFormatError, match="normalisation"):
+        model.save(tmp_path / "m.npz")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_metadata_is_plain_json(saved: Path) -> None:
+    with np.load(saved, allow_pickle=False) as data:
+        meta = json.loads(str(data["__meta__"][()]))
+    assert meta["format"] == "avlips-model" and meta["version"] == 1
+    assert meta["training"]["mixtures"] == 3 and meta["gmm"]["covariance_type"] == "diag"
+    assert [s["name"] for s in meta["layout"]] == ["mfcc", "au", "lips"]
