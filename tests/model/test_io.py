@@ -49,7 +49,8 @@ def _model(covariance_type: str = "diag") -> LipsModel:
             "mfcc": (rng.normal(size=3), rng.uniform(0.5, 2, size=3)),
             "au": (rng.normal(size=4), rng.uniform(0.5, 2, size=4)),
         },
-        eigenlips=_eigenlips_arrays(rng),
+        eigenlips_arrays=_eigenlips_arrays(rng),
+        reference_face=rng.integers(0, 256, size=(6, 7, 3), dtype=np.uint8),
         gmm=gmm,
         stream_weights={"mfcc": 1.0, "au": 0.7},
         training=TrainingInfo(
@@ -81,13 +82,16 @@ def test_round_trip(tmp_path: Path, covariance_type: str) -> None:
     np.testing.assert_array_equal(back.gmm.stream_weight_vector(), [1.0, 0.5, 1.0])
     for k in model.normalization:
         np.testing.assert_array_equal(back.normalization[k][1], model.normalization[k][1])
-    for k in model.eigenlips:
-        np.testing.assert_array_equal(back.eigenlips[k], model.eigenlips[k])
+    for k in model.eigenlips_arrays:
+        np.testing.assert_array_equal(back.eigenlips_arrays[k], model.eigenlips_arrays[k])
+    assert back.reference_face is not None and model.reference_face is not None
+    np.testing.assert_array_equal(back.reference_face, model.reference_face)
     assert back.stream_weights == model.stream_weights
     assert back.training == model.training
     x = np.random.default_rng(1).normal(size=(10, 9))
     np.testing.assert_array_equal(back.gmm.predict_proba(x, ("mfcc",)), model.gmm.predict_proba(x, ("mfcc",)))
-    assert back.eigenlips_model().components_.shape == (2, 60)
+    assert back.eigenlips.components_.shape == (2, 60)
+    assert back.config is back.feature_config
     assert back.input_streams == ("mfcc", "au")
     np.testing.assert_allclose(back.normalize("au", model.normalization["au"][0][None]), 0.0)
 
@@ -173,6 +177,7 @@ def test_other_version(saved: Path, tmp_path: Path) -> None:
         ({"meta": {"feature_config": {"bogus": 1}}}, "unknown feature settings"),
         ({"meta": {"training": {"criterion": "magic"}}}, "criterion"),
         ({"meta": {"stream_weights": {"nose": 1.0}}}, "stream weight"),
+        ({"arrays": {"reference_face": np.zeros((4, 4, 3))}}, "reference face"),
     ],
 )
 def test_inconsistent_contents(saved: Path, tmp_path: Path, change: dict, message: str) -> None:

@@ -7,6 +7,7 @@ A file of format ``"avlips-model"``, version 1 (written through :mod:`avlips.fil
 - ``norm.<stream>.mean`` and ``norm.<stream>.std``: the input normalisation of each input stream's statics, computed
   on the training data only;
 - ``eigenlips.<key>``: the eigenlips basis, as :meth:`avlips.features.eigenlips.Eigenlips.to_arrays` gives it;
+- optionally ``reference_face``: one RGB frame of the training speaker;
 - JSON metadata: the format and version, the feature settings, the layout (streams, dimensions, windows), the GMM's
   settings, the conversion stream weights and the training record (criterion, mixtures, ML log-likelihood and MCTE
   loss histories, software version, date).
@@ -19,6 +20,7 @@ naming the file for anything truncated, corrupted, foreign or inconsistent.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import struct
 import zipfile
@@ -156,23 +158,31 @@ class LipsModel:
     normalization
         ``{input stream: (mean, std)}`` of that stream's statics, ``(static_dim,)`` each, from the training data;
         inputs are ``(x - mean) / std`` before their dynamic features are taken.
-    eigenlips
-        The eigenlips basis as arrays (:meth:`Eigenlips.to_arrays`); :meth:`eigenlips_model` rebuilds it.
+    eigenlips_arrays
+        The eigenlips basis as arrays (:meth:`Eigenlips.to_arrays`); :attr:`eigenlips` is the rebuilt basis.
     gmm
         The joint GMM (after MCTE, when trained so).
     stream_weights
         Default stream weights of the posteriors at conversion (``{stream: weight}``).
     training
         The training record.
+    reference_face
+        Optionally, one ``(H, W, 3)`` uint8 RGB frame of the training speaker (the default avatar of animation).
     """
 
     feature_config: FeatureConfig
     layout: JointLayout
     normalization: dict[str, tuple[np.ndarray, np.ndarray]]
-    eigenlips: dict[str, np.ndarray]
+    eigenlips_arrays: dict[str, np.ndarray]
     gmm: JointGMM
     stream_weights: dict[str, float] = field(default_factory=dict)
     training: TrainingInfo = field(default_factory=TrainingInfo)
+    reference_face: np.ndarray | None = None
+
+    @property
+    def config(self) -> FeatureConfig:
+        """The feature settings (an alias of :attr:`feature_config`)."""
+        return self.feature_config
 
     @property
     def input_streams(self) -> tuple[str, ...]:
@@ -184,11 +194,12 @@ class LipsModel:
         mean, std = self.normalization[stream]
         return (np.asarray(statics, dtype=np.float64) - mean) / std
 
-    def eigenlips_model(self) -> Eigenlips:
-        """The :class:`~avlips.features.eigenlips.Eigenlips` basis rebuilt from :attr:`eigenlips`."""
+    @functools.cached_property
+    def eigenlips(self) -> Eigenlips:
+        """The :class:`~avlips.features.eigenlips.Eigenlips` basis rebuilt from :attr:`eigenlips_arrays`."""
         from avlips.features.eigenlips import Eigenlips
 
-        return Eigenlips.from_arrays(self.eigenlips, source="model eigenlips")
+        return Eigenlips.from_arrays(self.eigenlips_arrays, source="model eigenlips")
 
     # ------------------------------------------------------------------------------------------------ checks
     def validate(self, source: str = "model") -> None:
@@ -218,18 +229,23 @@ class LipsModel:
                     )
             if np.any(np.asarray(std) <= 0):
                 raise ModelFormatError(f"{source}: normalisation std of {name!r} must be positive")
-        if not self.eigenlips:
+        if not self.eigenlips_arrays:
             raise ModelFormatError(f"{source}: no eigenlips basis")
-        for key, a in self.eigenlips.items():
+        for key, a in self.eigenlips_arrays.items():
             a = np.asarray(a)
             if a.dtype.kind not in "fiu" or not np.all(np.isfinite(a)):
                 raise ModelFormatError(f"{source}: eigenlips array {key!r} must be finite numbers, got {a.dtype}")
-        comps = self.eigenlips.get("components")
+        comps = self.eigenlips_arrays.get("components")
         if comps is not None and np.asarray(comps).shape[0] != layout.spec(TARGET_STREAM).static_dim:
             raise ModelFormatError(
                 f"{source}: the eigenlips basis has {np.asarray(comps).shape[0]} components, the lips stream "
                 f"{layout.spec(TARGET_STREAM).static_dim}"
             )
+        face = self.reference_face
+        if face is not None:
+            face = np.asarray(face)
+            if face.dtype != np.uint8 or face.ndim != 3 or face.shape[2] != 3 or min(face.shape) < 1:
+                raise ModelFormatError(f"{source}: reference face must be an (H, W, 3) uint8 image, got {face.shape}")
         if layout_to_dict(self.gmm.layout) != layout_to_dict(layout):
             raise ModelFormatError(f"{source}: the GMM's layout differs from the model's")
         for name, w in self.stream_weights.items():
@@ -244,8 +260,10 @@ class LipsModel:
         for name, (mean, std) in self.normalization.items():
             arrays[f"norm.{name}.mean"] = np.asarray(mean, dtype=np.float64)
             arrays[f"norm.{name}.std"] = np.asarray(std, dtype=np.float64)
-        for key, a in self.eigenlips.items():
+        for key, a in self.eigenlips_arrays.items():
             arrays[f"eigenlips.{key}"] = np.asarray(a)
+        if self.reference_face is not None:
+            arrays["reference_face"] = np.asarray(self.reference_face)
         meta = {
             "format": FORMAT,
             "version": VERSION,
@@ -253,7 +271,8 @@ class LipsModel:
             "layout": layout_to_dict(self.layout),
             "gmm": self.gmm.get_params(),
             "normalization_streams": sorted(self.normalization),
-            "eigenlips_keys": sorted(self.eigenlips),
+            "eigenlips_keys": sorted(self.eigenlips_arrays),
+            "reference_face": self.reference_face is not None,
             "stream_weights": {k: float(v) for k, v in self.stream_weights.items()},
             "training": self.training.to_dict(),
         }
@@ -303,6 +322,8 @@ class LipsModel:
         expected = {f"gmm.{k}" for k in _GMM_KEYS}
         expected |= {f"norm.{n}.{w}" for n in norm_streams for w in ("mean", "std")}
         expected |= {f"eigenlips.{k}" for k in eig_keys}
+        if meta.get("reference_face", False):
+            expected.add("reference_face")
         missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
         if missing:
             raise ModelFormatError(f"{src}: arrays {missing} are missing (truncated or damaged file?)")
@@ -332,10 +353,11 @@ class LipsModel:
             feature_config=config,
             layout=layout,
             normalization=normalization,
-            eigenlips=eigen,
+            eigenlips_arrays=eigen,
             gmm=gmm,
             stream_weights=stream_weights,
             training=TrainingInfo.from_dict(meta["training"], source=src),
+            reference_face=arrays.get("reference_face"),
         )
         model.validate(src)
         if "components" in eigen:
