@@ -288,18 +288,26 @@ def read_audio(path: PathLike, *, sample_rate: int | None = None) -> Audio:
         # Planar float at the native rate and layout; channels are averaged below (a plain mean, no weighting).
         resampler = av.AudioResampler(format="fltp", rate=rate)
         start: float | None = None
+        end: float | None = None  # the end of the last packet: where encoder padding of the last frame begins
         try:
-            for frame in container.decode(stream):
-                if start is None and frame.pts is not None:
-                    start = float(frame.pts * frame.time_base) - origin
-                for out in resampler.resample(frame):
-                    chunks.append(out.to_ndarray().mean(axis=0, dtype=np.float32))
+            for packet in container.demux(stream):
+                if packet.pts is not None and packet.duration and packet.time_base is not None:
+                    packet_end = float((packet.pts + packet.duration) * packet.time_base) - origin
+                    end = packet_end if end is None else max(end, packet_end)
+                for frame in packet.decode():
+                    if start is None and frame.pts is not None:
+                        start = float(frame.pts * frame.time_base) - origin
+                    for out in resampler.resample(frame):
+                        chunks.append(out.to_ndarray().mean(axis=0, dtype=np.float32))
             for out in resampler.resample(None):
                 chunks.append(out.to_ndarray().mean(axis=0, dtype=np.float32))
         except av.FFmpegError as exc:
             raise MediaError(f"{p}: cannot decode the audio ({exc.strerror or exc})") from exc
     _check_damage(p, messages)
     samples = np.concatenate(chunks) if chunks else np.zeros(0, dtype=np.float32)
+    if start is not None and end is not None and end > start:
+        # AAC pads its last frame to 1024 samples; mp4 / mov record the true length in the last packet's duration.
+        samples = samples[: max(1, int(round((end - start) * rate)))]
     if samples.size == 0:
         raise MediaError(f"{p}: the audio track holds no samples")
     np.clip(samples, -1.0, 1.0, out=samples)

@@ -1,0 +1,267 @@
+"""Media decoding and encoding: real GRID clips, round trips through the encoder, and bad files."""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+from scipy.signal import correlate
+
+from avlips.errors import InputShapeError, MediaError
+from avlips.media import Audio, iter_video, read_audio, read_video, write_audio, write_video
+
+
+@pytest.fixture(scope="module")
+def clip(s1_videos: list[Path]) -> Path:
+    """A GRID s1 clip with the full 75 frames."""
+    return next(p for p in s1_videos if p.stem == "bbaf2n")
+
+
+def tone(seconds: float, rate: int, freq: float = 440.0, amp: float = 0.5) -> Audio:
+    t = np.arange(int(seconds * rate)) / rate
+    return Audio((amp * np.sin(2 * np.pi * freq * t)).astype(np.float32), rate)
+
+
+def gradient_frames(n: int, h: int, w: int) -> np.ndarray:
+    """Smooth moving gradients (easy for H.264, so round-trip errors stay small)."""
+    y, x = np.mgrid[0:h, 0:w]
+    frames = np.empty((n, h, w, 3), dtype=np.uint8)
+    for i in range(n):
+        frames[i, ..., 0] = (x * 255 // max(w - 1, 1) + 4 * i) % 256
+        frames[i, ..., 1] = y * 255 // max(h - 1, 1)
+        frames[i, ..., 2] = 128
+    return frames
+
+
+def no_temp_files(folder: Path) -> bool:
+    return not [p for p in folder.iterdir() if p.name.startswith(".") and p.name.endswith(".tmp")]
+
+
+# -- the GRID recordings -------------------------------------------------------------------------------------------
+
+
+def test_read_grid_video(clip: Path) -> None:
+    video = read_video(clip)
+    assert video.frames.shape == (75, 288, 360, 3)
+    assert video.frames.dtype == np.uint8
+    assert video.fps == 25.0
+    assert video.size == (288, 360)
+    np.testing.assert_allclose(video.times, np.arange(75) / 25.0, atol=1e-9)
+    assert video.duration == pytest.approx(3.0)
+    # A real picture: not blank, not constant over time.
+    assert video.frames.std() > 20
+    assert np.abs(video.frames[40].astype(int) - video.frames[0]).mean() > 0.5
+
+
+def test_iter_video_streams_the_same_frames(clip: Path) -> None:
+    video = read_video(clip)
+    for i, (t, frame) in enumerate(iter_video(clip)):
+        assert t == pytest.approx(video.times[i])
+        np.testing.assert_array_equal(frame, video.frames[i])
+    assert i == 74
+
+
+def test_read_grid_audio(clip: Path) -> None:
+    audio = read_audio(clip)
+    assert audio.sample_rate == 44100
+    assert audio.samples.ndim == 1 and audio.samples.dtype == np.float32
+    assert audio.duration == pytest.approx(2.978, abs=0.01)
+    assert audio.start == 0.0
+    assert 0.05 < np.abs(audio.samples).max() <= 1.0
+    resampled = read_audio(clip, sample_rate=16000)
+    assert resampled.sample_rate == 16000
+    assert resampled.duration == pytest.approx(audio.duration, abs=1e-3)
+
+    # Resampling keeps the signal: the energy envelope (10 ms blocks) agrees.
+    def envelope(a: Audio) -> np.ndarray:
+        n = a.sample_rate // 100
+        x = a.samples[: len(a.samples) // n * n].reshape(-1, n)
+        return np.sqrt((x.astype(np.float64) ** 2).mean(axis=1))
+
+    e1, e2 = envelope(audio), envelope(resampled)
+    m = min(len(e1), len(e2))
+    assert np.corrcoef(e1[:m], e2[:m])[0, 1] > 0.99
+
+
+def test_mono_mix_is_the_channel_mean(tmp_path: Path) -> None:
+    rate = 16000
+    left = tone(0.5, rate, 300.0, 0.4).samples
+    right = tone(0.5, rate, 700.0, 0.2).samples
+    path = tmp_path / "stereo.wav"
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("pcm_s16le", rate=rate, layout="stereo")
+        frame = av.AudioFrame.from_ndarray(np.stack([left, right]), format="fltp", layout="stereo")
+        frame.sample_rate = rate
+        c.mux(s.encode(frame))
+        c.mux(s.encode(None))
+    audio = read_audio(path)
+    np.testing.assert_allclose(audio.samples, (left + right) / 2, atol=2e-4)
+
+
+def test_other_speakers_wav_matches_the_video_track(grid_dir: Path) -> None:
+    wav = grid_dir / "others" / "video" / "s30_bwwy5n.wav"
+    audio = read_audio(wav)
+    assert audio.sample_rate == 16000
+    assert audio.duration == pytest.approx(3.0, abs=0.01)
+    track = read_audio(wav.with_suffix(".mpg"), sample_rate=16000)
+    a, b = audio.samples.astype(np.float64), track.samples.astype(np.float64)
+    c = correlate(a - a.mean(), b - b.mean(), mode="full", method="fft")
+    peak = int(np.argmax(np.abs(c)))
+    lag_ms = (peak - (len(b) - 1)) / 16.0
+    assert abs(lag_ms) < 20  # the same utterance on (nearly) the same clock; the MP2 track lags ~11 ms (codec delay)
+    assert c[peak] / np.sqrt((a**2).sum() * (b**2).sum()) > 0.9
+
+
+# -- round trips through the encoder -------------------------------------------------------------------------------
+
+
+def test_write_video_round_trip_with_audio(tmp_path: Path, clip: Path) -> None:
+    video = read_video(clip)
+    audio = read_audio(clip, sample_rate=16000)
+    out = tmp_path / "out.mp4"
+    write_video(out, video.frames, video.fps, audio=audio)
+    assert no_temp_files(tmp_path)
+    back = read_video(out)
+    assert back.n_frames == 75 and back.fps == 25.0 and back.size == (288, 360)
+    np.testing.assert_allclose(back.times, np.arange(75) / 25.0, atol=1e-3)
+    assert np.abs(back.frames.astype(int) - video.frames).mean() < 4.0
+    sound = read_audio(out)
+    assert sound.sample_rate == 16000
+    assert abs(sound.duration - audio.duration) < 1 / 25
+    with av.open(str(out)) as c:
+        assert c.streams.video[0].codec_context.name == "h264"
+        assert c.streams.video[0].codec_context.pix_fmt == "yuv420p"
+        assert c.streams.audio[0].codec_context.name == "aac"
+
+
+def test_write_video_from_an_iterator_with_odd_size(tmp_path: Path) -> None:
+    frames = gradient_frames(12, 45, 61)
+    out = tmp_path / "odd.mp4"
+    write_video(out, (f for f in frames), 30.0)
+    back = read_video(out)
+    assert back.n_frames == 12 and back.size == (46, 62) and back.fps == pytest.approx(30.0)
+    assert np.abs(back.frames[:, :45, :61].astype(int) - frames).mean() < 4.0
+    # The padding repeats the last row and column.
+    assert np.abs(back.frames[:, 45].astype(int) - back.frames[:, 44]).mean() < 4.0
+
+
+@pytest.mark.parametrize("suffix", [".mov", ".mkv"])
+def test_other_containers_round_trip(tmp_path: Path, suffix: str) -> None:
+    frames = gradient_frames(10, 32, 48)
+    out = tmp_path / f"clip{suffix}"
+    write_video(out, frames, 25, audio=tone(0.4, 16000))
+    back = read_video(out)
+    assert back.n_frames == 10 and back.size == (32, 48)
+    # Matroska keeps no record of AAC's padding of the last frame (up to 1024 samples); mov does.
+    slack = 1024 / 16000 if suffix == ".mkv" else 0.0
+    assert abs(read_audio(out).duration - 0.4) < 1 / 25 + slack
+
+
+def test_reads_avi(tmp_path: Path) -> None:
+    frames = gradient_frames(8, 32, 48)
+    path = tmp_path / "clip.avi"
+    with av.open(str(path), "w") as c:
+        vs = c.add_stream("mpeg4", rate=Fraction(25))
+        vs.width, vs.height, vs.pix_fmt = 48, 32, "yuv420p"
+        aus = c.add_stream("pcm_s16le", rate=8000, layout="mono")
+        for i, f in enumerate(frames):
+            vf = av.VideoFrame.from_ndarray(f, format="rgb24")
+            vf.pts = i
+            c.mux(vs.encode(vf))
+        c.mux(vs.encode(None))
+        af = av.AudioFrame.from_ndarray(tone(0.32, 8000).samples[None, :], format="fltp", layout="mono")
+        af.sample_rate = 8000
+        c.mux(aus.encode(af))
+        c.mux(aus.encode(None))
+    video = read_video(path)
+    assert video.n_frames == 8 and video.fps == 25.0
+    np.testing.assert_allclose(np.diff(video.times), 0.04, atol=1e-6)
+    assert read_audio(path, sample_rate=16000).duration == pytest.approx(0.32, abs=0.01)
+
+
+@pytest.mark.parametrize("suffix", [".wav", ".flac"])
+def test_write_audio_round_trip(tmp_path: Path, suffix: str) -> None:
+    audio = tone(0.25, 22050)
+    out = tmp_path / f"a{suffix}"
+    write_audio(out, audio)
+    back = read_audio(out)
+    assert back.sample_rate == 22050
+    np.testing.assert_allclose(back.samples, audio.samples, atol=1.0 / 32768 + 1e-6)  # 16-bit PCM
+
+
+# -- bad inputs ------------------------------------------------------------------------------------------------------
+
+
+def test_truncated_video_is_reported(tmp_path: Path, clip: Path) -> None:
+    data = clip.read_bytes()
+    cut = tmp_path / "cut.mpg"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(MediaError, match=r"cut\.mpg.*(corrupt|truncated)"):
+        read_video(cut)
+
+
+def test_video_without_audio(tmp_path: Path) -> None:
+    path = tmp_path / "silent.mp4"
+    write_video(path, gradient_frames(5, 32, 32), 25)
+    assert read_video(path).n_frames == 5
+    with pytest.raises(MediaError, match=r"silent\.mp4: no audio track"):
+        read_audio(path)
+
+
+def test_audio_file_has_no_video(tmp_path: Path) -> None:
+    path = tmp_path / "speech.wav"
+    write_audio(path, tone(0.1, 16000))
+    with pytest.raises(MediaError, match=r"speech\.wav: no video stream"):
+        read_video(path)
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [(b"", "empty"), (b"this is not a video\n" * 10, "not a media file"), (bytes(range(256)) * 40, "not a media file")],
+)
+def test_not_media(tmp_path: Path, content: bytes, message: str) -> None:
+    path = tmp_path / "bad.mp4"
+    path.write_bytes(content)
+    for reader in (read_video, read_audio):
+        with pytest.raises(MediaError, match=rf"bad\.mp4: .*{message}"):
+            reader(path)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(MediaError, match="no such file"):
+        read_video(tmp_path / "nothing.mpg")
+
+
+def test_write_video_rejects_bad_input_and_leaves_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "v.mp4"
+    with pytest.raises(InputShapeError, match="no frames"):
+        write_video(out, [], 25)
+    with pytest.raises(InputShapeError, match="frame 1"):
+        write_video(out, [np.zeros((16, 16, 3), np.uint8), np.zeros((16, 18, 3), np.uint8)], 25)
+    with pytest.raises(InputShapeError, match="RGB"):
+        write_video(out, np.zeros((3, 16, 16), np.uint8), 25)
+    with pytest.raises(InputShapeError, match="fps"):
+        write_video(out, np.zeros((3, 16, 16, 3), np.uint8), 0)
+    with pytest.raises(MediaError, match="suffix"):
+        write_video(tmp_path / "v.gif", np.zeros((3, 16, 16, 3), np.uint8), 25)
+
+    def failing() -> object:
+        yield np.zeros((16, 16, 3), np.uint8)
+        raise RuntimeError("source failed")
+
+    with pytest.raises(RuntimeError):
+        write_video(out, failing(), 25)  # type: ignore[arg-type]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_write_audio_rejects_bad_input(tmp_path: Path) -> None:
+    with pytest.raises(MediaError, match="suffix"):
+        write_audio(tmp_path / "a.mp3", tone(0.1, 8000))
+    with pytest.raises(InputShapeError):
+        write_audio(tmp_path / "a.wav", Audio(np.zeros(0, np.float32), 8000))
+    with pytest.raises(InputShapeError):
+        write_audio(tmp_path / "a.wav", Audio(np.full(10, np.nan, np.float32), 8000))
+    assert list(tmp_path.iterdir()) == []
