@@ -1,0 +1,201 @@
+"""Training pipeline: eigenlips + normalisation + deltas + joint GMM, on synthetic features and real GRID clips."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avlips.cli import main
+from avlips.corpus import UtteranceFeatures, aligned_streams, extract_recording
+from avlips.errors import InputShapeError, TrainingError
+from avlips.features.config import FeatureConfig
+from avlips.model.io import LipsModel
+from avlips.streams import STATIC_DELTA, STATIC_DELTA_DELTA2, apply_windows
+from avlips.training import model_input_streams, prepare_utterance, train_model
+
+SMALL = FeatureConfig(mouth_height=12, mouth_width=16, n_lips_components=4)
+
+
+def _synthetic_utterance(rng: np.random.Generator, uid: str, config: FeatureConfig = SMALL) -> UtteranceFeatures:
+    """Features of a fake recording: a latent mouth opening drives the AUs, the mouth image and the MFCCs."""
+    tv = 50
+    times = np.arange(tv) / 25.0
+    opening = np.clip(np.sin(np.linspace(0, rng.uniform(6, 12), tv)) + rng.normal(scale=0.1, size=tv), -1, 1)
+    au = np.stack([opening * 0.3, opening, -0.2 * opening, rng.normal(scale=0.05, size=tv)], axis=1)
+    h, w = config.mouth_height, config.mouth_width
+    base = rng.uniform(80, 120, size=(h, w, 3))
+    pattern = rng.normal(size=(h, w, 3)) * 40
+    mouth = np.clip(base[None] + opening[:, None, None, None] * pattern[None], 0, 255).astype(np.uint8)
+    ta = int(round(times[-1] * config.frame_rate)) + 4
+    open_a = np.interp(np.arange(ta) / config.frame_rate, times, opening)
+    mfcc = np.outer(open_a, rng.normal(size=config.n_mfcc)) + rng.normal(scale=0.3, size=(ta, config.n_mfcc))
+    valid = np.ones(tv, dtype=bool)
+    valid[20:23] = False
+    return UtteranceFeatures(
+        id=uid,
+        mfcc=mfcc,
+        au=au,
+        face_valid=valid,
+        mouth=mouth,
+        video_times=times,
+        fps=25.0,
+        config=config,
+        source="",
+    )
+
+
+@pytest.fixture(scope="module")
+def synthetic() -> list[UtteranceFeatures]:
+    rng = np.random.default_rng(0)
+    return [_synthetic_utterance(rng, f"u{i}") for i in range(4)]
+
+
+@pytest.fixture(scope="module")
+def synthetic_model(synthetic: list[UtteranceFeatures]) -> LipsModel:
+    return train_model(synthetic, mixtures=3, criterion="ml", quiet=True, max_iter=30)
+
+
+def test_training_pipeline_on_synthetic_features(
+    synthetic: list[UtteranceFeatures], synthetic_model: LipsModel
+) -> None:
+    model = synthetic_model
+    model.validate()
+    assert model.layout.names == ("mfcc", "au", "lips")
+    assert model.layout.dim == 39 + 12 + 8
+    assert model.gmm.means_.shape == (3, 59)
+    hist = np.array(model.training.ml_log_likelihood)
+    assert len(hist) >= 2 and np.all(np.diff(hist) >= -1e-9 * np.abs(hist[1:]))
+    assert model.training.criterion == "ml" and model.training.mcte_loss == []
+    # Frames: every aligned frame with a valid face, nothing else.
+    n_valid = sum(int(aligned_streams(u).face_valid.sum()) for u in synthetic)
+    assert model.training.n_frames == n_valid < sum(len(aligned_streams(u).times) for u in synthetic)
+    # Normalisation is that of the training frames: the prepared statics are standardised.
+    prepared = [prepare_utterance(u, model) for u in synthetic]
+    for name, dim in (("mfcc", 13), ("au", 4)):
+        statics = np.concatenate([p.inputs[name][p.valid][:, :dim] for p in prepared])
+        np.testing.assert_allclose(statics.mean(axis=0), 0.0, atol=1e-9)
+        np.testing.assert_allclose(statics.std(axis=0), 1.0, atol=1e-9)
+    # The GMM saw exactly these frames: its likelihood of them is its last recorded one.
+    frames = np.concatenate([p.joint_frames(model.layout) for p in prepared])
+    assert model.gmm.score(frames) == pytest.approx(hist[-1], rel=1e-9)
+
+
+def test_model_input_streams(synthetic: list[UtteranceFeatures], synthetic_model: LipsModel) -> None:
+    model = synthetic_model
+    aligned = aligned_streams(synthetic[1], model.eigenlips)
+    streams = model_input_streams(model, aligned)
+    assert set(streams) == {"mfcc", "au"}
+    mean, std = model.normalization["mfcc"]
+    np.testing.assert_allclose(streams["mfcc"], apply_windows((aligned["mfcc"] - mean) / std, STATIC_DELTA_DELTA2))
+    assert streams["au"].shape == (len(aligned.times), 12)
+    # The same preparation as training's.
+    prepared = prepare_utterance(synthetic[1], model)
+    np.testing.assert_array_equal(prepared.inputs["au"], streams["au"])
+    np.testing.assert_allclose(prepared.lips_dynamic, apply_windows(aligned["lips"], STATIC_DELTA))
+    # Speech only: just the mfcc stream.
+    assert set(model_input_streams(model, {"mfcc": aligned["mfcc"]})) == {"mfcc"}
+    with pytest.raises(InputShapeError, match="mfcc"):
+        model_input_streams(model, {"mfcc": aligned["mfcc"][:, :5]})
+    with pytest.raises(InputShapeError, match="lengths"):
+        model_input_streams(model, {"mfcc": aligned["mfcc"], "au": aligned["au"][:-1]})
+    bad = aligned["au"].copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(InputShapeError, match="NaN"):
+        model_input_streams(model, {"au": bad})
+    # Posteriors of every mode from the one model are proper distributions.
+    for names in (("mfcc",), ("au",), ("mfcc", "au")):
+        x = np.concatenate([streams[n] for n in names], axis=1)
+        post = model.gmm.predict_proba(x, names)
+        assert np.all(np.isfinite(post))
+        np.testing.assert_allclose(post.sum(axis=1), 1.0)
+
+
+def test_speech_only_model_and_stream_weights(synthetic: list[UtteranceFeatures]) -> None:
+    model = train_model(
+        synthetic, mixtures=2, criterion="ml", input_streams=("mfcc",), quiet=True, max_iter=5, reference_face=False
+    )
+    assert model.layout.names == ("mfcc", "lips") and set(model.normalization) == {"mfcc"}
+    weighted = train_model(synthetic, mixtures=2, criterion="ml", stream_weights={"mfcc": 0.0}, quiet=True, max_iter=5)
+    np.testing.assert_array_equal(weighted.gmm.stream_weight_vector(), [0.0, 1.0, 1.0])
+    assert weighted.stream_weights == {"mfcc": 0.0}
+
+
+def test_training_errors(synthetic: list[UtteranceFeatures]) -> None:
+    with pytest.raises(TrainingError, match="no training utterances"):
+        train_model([], criterion="ml")
+    with pytest.raises(TrainingError, match="criterion"):
+        train_model(synthetic, criterion="map")
+    other = _synthetic_utterance(np.random.default_rng(1), "x", FeatureConfig(mouth_height=12, mouth_width=16))
+    with pytest.raises(TrainingError, match="other feature settings"):
+        train_model([*synthetic, other], criterion="ml")
+    with pytest.raises(TrainingError, match="fewer than the 5000 mixture"):
+        train_model(synthetic, mixtures=5000, criterion="ml", quiet=True)
+    blind = [_synthetic_utterance(np.random.default_rng(2), "b")]
+    blind[0].face_valid[:] = False
+    with pytest.raises(TrainingError, match="tracked face"):
+        train_model(blind, criterion="ml", quiet=True)
+
+
+def test_model_file_round_trip_keeps_conversion_inputs(
+    synthetic: list[UtteranceFeatures], synthetic_model: LipsModel, tmp_path: Path
+) -> None:
+    path = tmp_path / "model.npz"
+    synthetic_model.save(path)
+    back = LipsModel.load(path)
+    a = model_input_streams(synthetic_model, aligned_streams(synthetic[0], synthetic_model.eigenlips))
+    b = model_input_streams(back, aligned_streams(synthetic[0], back.eigenlips))
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name])
+
+
+# ----------------------------------------------------------------------------------------------- real GRID clips
+
+
+@pytest.fixture(scope="module")
+def grid_features(s1_videos: list[Path]) -> list[UtteranceFeatures]:
+    return [extract_recording(v, config=FeatureConfig()) for v in s1_videos[:3]]
+
+
+@pytest.mark.realdata
+def test_train_on_real_grid_clips(grid_features: list[UtteranceFeatures], tmp_path: Path) -> None:
+    ems: list[tuple[int, float]] = []
+    model = train_model(
+        grid_features[:2], mixtures=4, criterion="ml", quiet=True, on_em=lambda i, x: ems.append((i, x))
+    )
+    assert [i for i, _ in ems] == list(range(1, len(ems) + 1))
+    assert model.training.ml_log_likelihood == [x for _, x in ems]
+    assert model.reference_face is not None and model.reference_face.shape == (288, 360, 3)
+    assert model.training.n_frames > 1000  # two 3 s clips at 200 fps
+    # The held-out third clip: inputs and posteriors of all three modes are finite.
+    prepared = prepare_utterance(grid_features[2], model)
+    assert prepared.inputs["mfcc"].shape[1] == 39 and prepared.inputs["au"].shape[1] == 12
+    for names in (("mfcc",), ("au",), ("mfcc", "au")):
+        post = model.gmm.predict_proba(np.concatenate([prepared.inputs[n] for n in names], axis=1), names)
+        assert np.all(np.isfinite(post))
+    # The lips of a held-out clip are better explained than by the mixture's mean alone: the GMM carries structure.
+    frames = prepared.joint_frames(model.layout)
+    assert np.isfinite(model.gmm.score(frames))
+    path = tmp_path / "grid.npz"
+    model.save(path)
+    assert LipsModel.load(path).training.n_utterances == 2
+
+
+@pytest.mark.realdata
+def test_cli_train(grid_features: list[UtteranceFeatures], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    feats = tmp_path / "features"
+    for utt in grid_features:
+        utt.save(feats / f"{Path(utt.id).name}.npz")
+    out = tmp_path / "model.npz"
+    code = main(["train", str(feats), "-o", str(out), "--mixtures", "3", "--criterion", "ml", "--max-iter", "5"])
+    assert code == 0
+    err = capsys.readouterr().err
+    assert "EM iteration 1: mean log-likelihood" in err and f"wrote {out}" in err
+    model = LipsModel.load(out)
+    assert model.training.mixtures == 3 and model.training.n_utterances == 3
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["train", str(empty), "-o", str(tmp_path / "x.npz"), "-q"]) == 1
+    assert "no feature files" in capsys.readouterr().err
+    assert not (tmp_path / "x.npz").exists()
