@@ -68,6 +68,9 @@ def test_training_pipeline_on_synthetic_features(
     hist = np.array(model.training.ml_log_likelihood)
     assert len(hist) >= 2 and np.all(np.diff(hist) >= -1e-9 * np.abs(hist[1:]))
     assert model.training.criterion == "ml" and model.training.mcte_loss == []
+    lips = [aligned_streams(u, model.eigenlips)["lips"] for u in synthetic]
+    assert model.gv is not None
+    np.testing.assert_allclose(model.gv, np.mean([y.var(axis=0) for y in lips], axis=0))
     # Frames: every aligned frame with a valid face, nothing else.
     n_valid = sum(int(aligned_streams(u).face_valid.sum()) for u in synthetic)
     assert model.training.n_frames == n_valid < sum(len(aligned_streams(u).times) for u in synthetic)

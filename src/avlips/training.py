@@ -344,6 +344,10 @@ def train_model(
             _run_mcte(model, prepared, held, dict(mcte_options or {}), random_state, jobs, quiet, on_mcte)
     if reference_face:
         model.reference_face = _reference_face(features)
+    # Global variance of the true lips trajectories (Toda et al. 2007), for the optional GV correction.
+    lips = [p.lips for p in prepared if len(p.lips) >= 2]
+    if lips:
+        model.gv = np.mean([y.var(axis=0) for y in lips], axis=0)
     model.validate("trained model")
     return model
 

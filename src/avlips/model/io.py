@@ -7,7 +7,7 @@ A file of format ``"avlips-model"``, version 1 (written through :mod:`avlips.fil
 - ``norm.<stream>.mean`` and ``norm.<stream>.std``: the input normalisation of each input stream's statics, computed
   on the training data only;
 - ``eigenlips.<key>``: the eigenlips basis, as :meth:`avlips.features.eigenlips.Eigenlips.to_arrays` gives it;
-- optionally ``reference_face``: one RGB frame of the training speaker;
+- optionally ``reference_face``: one RGB frame of the training speaker, and ``gv``: the lips' global variance;
 - JSON metadata: the format and version, the feature settings, the layout (streams, dimensions, windows), the GMM's
   settings, the conversion stream weights and the training record (criterion, mixtures, ML log-likelihood and MCTE
   loss histories, software version, date).
@@ -168,6 +168,9 @@ class LipsModel:
         The training record.
     reference_face
         Optionally, one ``(H, W, 3)`` uint8 RGB frame of the training speaker (the default avatar of animation).
+    gv
+        Optionally, the training global variance of the lips statics ``(K,)``: the mean over training utterances of
+        each coefficient's variance over the utterance (for the optional GV correction at conversion).
     """
 
     feature_config: FeatureConfig
@@ -178,6 +181,7 @@ class LipsModel:
     stream_weights: dict[str, float] = field(default_factory=dict)
     training: TrainingInfo = field(default_factory=TrainingInfo)
     reference_face: np.ndarray | None = None
+    gv: np.ndarray | None = None
 
     @property
     def config(self) -> FeatureConfig:
@@ -246,6 +250,11 @@ class LipsModel:
             face = np.asarray(face)
             if face.dtype != np.uint8 or face.ndim != 3 or face.shape[2] != 3 or min(face.shape) < 1:
                 raise ModelFormatError(f"{source}: reference face must be an (H, W, 3) uint8 image, got {face.shape}")
+        if self.gv is not None:
+            gv = np.asarray(self.gv)
+            k = layout.spec(TARGET_STREAM).static_dim
+            if gv.shape != (k,) or gv.dtype != np.float64 or not np.all(np.isfinite(gv)) or np.any(gv < 0):
+                raise ModelFormatError(f"{source}: global variance must be ({k},) finite, >= 0, got {gv.shape}")
         if layout_to_dict(self.gmm.layout) != layout_to_dict(layout):
             raise ModelFormatError(f"{source}: the GMM's layout differs from the model's")
         for name, w in self.stream_weights.items():
@@ -264,6 +273,8 @@ class LipsModel:
             arrays[f"eigenlips.{key}"] = np.asarray(a)
         if self.reference_face is not None:
             arrays["reference_face"] = np.asarray(self.reference_face)
+        if self.gv is not None:
+            arrays["gv"] = np.asarray(self.gv, dtype=np.float64)
         meta = {
             "format": FORMAT,
             "version": VERSION,
@@ -273,6 +284,7 @@ class LipsModel:
             "normalization_streams": sorted(self.normalization),
             "eigenlips_keys": sorted(self.eigenlips_arrays),
             "reference_face": self.reference_face is not None,
+            "gv": self.gv is not None,
             "stream_weights": {k: float(v) for k, v in self.stream_weights.items()},
             "training": self.training.to_dict(),
         }
@@ -322,8 +334,9 @@ class LipsModel:
         expected = {f"gmm.{k}" for k in _GMM_KEYS}
         expected |= {f"norm.{n}.{w}" for n in norm_streams for w in ("mean", "std")}
         expected |= {f"eigenlips.{k}" for k in eig_keys}
-        if meta.get("reference_face", False):
-            expected.add("reference_face")
+        for optional in ("reference_face", "gv"):
+            if meta.get(optional, False):
+                expected.add(optional)
         missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
         if missing:
             raise ModelFormatError(f"{src}: arrays {missing} are missing (truncated or damaged file?)")
@@ -358,6 +371,7 @@ class LipsModel:
             stream_weights=stream_weights,
             training=TrainingInfo.from_dict(meta["training"], source=src),
             reference_face=arrays.get("reference_face"),
+            gv=arrays.get("gv"),
         )
         model.validate(src)
         if "components" in eigen:
