@@ -1,0 +1,626 @@
+"""The main job: a trained model plus speech (and, when a camera saw the face, its lip AUs) in, lip animation out.
+
+``animate(model, audio=..., video=..., avatar=..., mode=..., output=...)`` runs the conversion stage of the paper's
+Fig. 2 end to end, in three steps that can also be called one by one:
+
+1. :func:`prepare_inputs`: decode the driving audio (any file with an audio track) and compute its MFCCs with the
+   model's feature settings; with a face video, track the face, estimate the four lip AUs (neutral shape from the
+   first frames) and the mouth transforms that say where the mouth is in each frame.
+2. :func:`convert_lips`: the model's :class:`~avlips.model.convert.Converter` turns the input streams of the chosen
+   mode (``speech``, ``au`` or ``speech+au``) into the lips PCA trajectory at the feature rate (MAP mixture sequence,
+   Eq. 4, and MLPG, Eq. 5).
+3. :func:`write_outputs`: by the extension of the output, ``.mp4`` renders the trajectory into the target face
+   (:mod:`avlips.render`) and encodes it with the driving audio; ``.csv`` / ``.tsv`` / ``.json`` / ``.npz`` write the
+   trajectory per output frame (:mod:`avlips.export`).
+
+The target face
+    With a video, its own frames (the mouth replaced). Without one, a still portrait animated as an avatar (the head
+    held still, only the mouth moving): ``avatar`` if given; else the reference face the model keeps of its
+    training speaker (``LipsModel.reference_face``, when the model has one), since the mouths the model makes are
+    that speaker's; else, as a last resort, the built-in portrait ``skimage.data.astronaut()``, which is another
+    person, so :attr:`AnimationResult.notes` says so and suggests ``--avatar``.
+
+Modes
+    ``speech+au`` is the default with a video (the paper's A/V input), ``speech`` without one; ``au`` and
+    ``speech+au`` need a video.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, cast
+
+import numpy as np
+
+from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError
+from avlips.export import AU_NAMES, Trajectory, export_format, write_trajectory
+from avlips.features.config import FeatureConfig
+from avlips.media import Audio, Video, read_audio, read_video, resample_audio, write_video
+from avlips.render import InverseTransformer, RenderSettings, RenderTarget, avatar_target, render_frames
+from avlips.streams import frame_times, resample_to_times
+
+if TYPE_CHECKING:
+    from avlips.corpus import UtteranceFeatures
+    from avlips.features.eigenlips import Eigenlips
+
+Mode = Literal["speech", "au", "speech+au"]
+MODES: tuple[str, ...] = ("speech", "au", "speech+au")
+#: Output extensions: a rendered video, or trajectories (see :mod:`avlips.export`).
+VIDEO_EXTENSIONS = (".mp4",)
+#: Shortest driving audio accepted, in seconds: below this there is nothing to animate.
+MIN_AUDIO_S = 0.1
+#: Frame rate of avatar videos and trajectory exports when neither ``fps`` nor a video sets one.
+DEFAULT_FPS = 25.0
+#: Image files accepted as a portrait (anything else is read as a video and its first frame taken).
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+@dataclass
+class AnimationInputs:
+    """What the conversion and the rendering need of the driving media, on one clock.
+
+    The clock is the MFCC clock of :mod:`avlips.corpus`: 0 is the first sample of the driving audio.
+
+    Attributes
+    ----------
+    audio
+        The driving audio at its own rate (muxed into the output as it is).
+    mfcc
+        ``(Ta, n_mfcc)`` MFCC statics at ``config.frame_rate``; frame t at ``t / frame_rate`` seconds.
+    config
+        The model's feature settings they were computed with.
+    video
+        The face video (the rendering target), or None (avatar).
+    utterance
+        With a video, its features as training extracts them (``corpus.extract_recording``): lip AUs, face
+        validity, mouth transforms and video frame times on the MFCC clock, one per video frame.
+    sources
+        The files, for messages and metadata.
+    """
+
+    audio: Audio
+    mfcc: np.ndarray
+    config: FeatureConfig
+    video: Video | None = None
+    utterance: UtteranceFeatures | None = None
+    sources: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def video_times(self) -> np.ndarray | None:
+        """``(Tv,)`` video frame times on the MFCC clock, or None."""
+        return None if self.utterance is None else np.asarray(self.utterance.video_times, dtype=np.float64)
+
+    @property
+    def au(self) -> np.ndarray | None:
+        """``(Tv, 4)`` lip AUs per video frame, or None."""
+        return None if self.utterance is None else np.asarray(self.utterance.au, dtype=np.float64)
+
+    @property
+    def transforms(self) -> np.ndarray | None:
+        """``(Tv, 2, 3)`` frame-to-mouth-crop matrices per video frame, or None."""
+        if self.utterance is None or self.utterance.mouth_transforms is None:
+            return None
+        return np.asarray(self.utterance.mouth_transforms, dtype=np.float64)
+
+    @property
+    def face_valid(self) -> np.ndarray | None:
+        """``(Tv,)`` frames with a face, or None."""
+        return None if self.utterance is None else np.asarray(self.utterance.face_valid, dtype=bool)
+
+    @property
+    def mfcc_times(self) -> np.ndarray:
+        """Times in seconds of the MFCC frames."""
+        return frame_times(self.mfcc.shape[0], self.config.frame_rate)
+
+    def au_on_mfcc_clock(self) -> np.ndarray | None:
+        """The AUs interpolated to the MFCC frames (held at the ends), as the paper aligns its streams."""
+        if self.au is None or self.video_times is None:
+            return None
+        return resample_to_times(self.au, self.video_times, self.mfcc_times)
+
+    def au_missing_on_mfcc_clock(self) -> np.ndarray | None:
+        """``(Ta,)`` bool: MFCC frames to which a video frame without a face contributes (their AUs are not real)."""
+        if self.face_valid is None or self.video_times is None:
+            return None
+        invalid = np.interp(self.mfcc_times, self.video_times, (~self.face_valid).astype(np.float64))
+        missing: np.ndarray = invalid > 0.0
+        return missing
+
+
+@dataclass
+class AnimationResult:
+    """What :func:`animate` made.
+
+    Attributes
+    ----------
+    output
+        The file written.
+    mode
+        The conversion mode used.
+    trajectory
+        The lips trajectory (and driving AUs) per output frame, as exported.
+    lips
+        ``(T, K)`` the converted trajectory at the feature rate ``rate``.
+    rate
+        The feature rate (frames per second).
+    target
+        What the mouth was rendered into: ``"video"``, ``"avatar"``, ``"model reference face"``,
+        ``"default portrait"``, or ``"none"`` for a trajectory export.
+    notes
+        Messages for the user (e.g. that a default portrait of another person was used).
+    timings
+        Seconds per stage: ``decode``, ``features``, ``conversion``, ``render``, ``encode`` (or ``export``).
+    """
+
+    output: Path
+    mode: str
+    trajectory: Trajectory
+    lips: np.ndarray
+    rate: float
+    target: str
+    notes: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.trajectory.times.shape[0])
+
+    @property
+    def fps(self) -> float:
+        return self.trajectory.fps
+
+
+# ------------------------------------------------------------------------------------------------------ step 1
+
+
+def resolve_mode(mode: str | None, *, has_video: bool) -> Mode:
+    """The conversion mode: ``mode`` checked against the inputs, or the default (speech+au with a video)."""
+    if mode is None:
+        return "speech+au" if has_video else "speech"
+    if mode not in MODES:
+        raise AvlipsError(f"unknown mode {mode!r}; use one of {', '.join(MODES)}")
+    if mode in ("au", "speech+au") and not has_video:
+        raise AvlipsError(f"mode {mode!r} needs the lip AUs of a face video: give --video, or use --mode speech")
+    return cast(Mode, mode)
+
+
+def _check_audio(audio: Audio, source: str) -> None:
+    if audio.duration < MIN_AUDIO_S:
+        raise MediaError(f"{source}: the audio lasts {audio.duration:.3f} s, too short to animate "
+                         f"(at least {MIN_AUDIO_S} s)")
+
+
+def prepare_inputs(
+    audio: str | os.PathLike[str],
+    config: FeatureConfig,
+    *,
+    video: str | os.PathLike[str] | None = None,
+    quiet: bool = True,
+    timings: dict[str, float] | None = None,
+) -> AnimationInputs:
+    """Decode the driving media and compute the features the model's settings ask for, as training did.
+
+    Parameters
+    ----------
+    audio
+        Any file with an audio track (``.wav``, ``.flac``, a video's own track).
+    config
+        The model's feature settings.
+    video
+        A face video: its features (lip AUs, mouth transforms) come from ``corpus.extract_recording``, the same
+        extraction as training's, with ``audio`` as its sound track.
+    quiet
+        No progress bars.
+    timings
+        If given, ``decode`` and ``features`` seconds are added to it.
+
+    Raises
+    ------
+    MediaError
+        Unreadable media, no audio track, audio too short.
+    FaceNotFoundError
+        No face (or too few frames with one) in the video.
+    """
+    from avlips.features.audio import mfcc as compute_mfcc
+
+    t = timings if timings is not None else {}
+    t0 = time.perf_counter()
+    sound = read_audio(audio)
+    _check_audio(sound, str(audio))
+    sources = {"audio": str(audio)}
+    if video is None:
+        # The same samples read_audio(audio, sample_rate=config.sample_rate) gives, which is what extraction uses.
+        t1 = time.perf_counter()
+        feats = compute_mfcc(Audio(resample_audio(sound.samples, sound.sample_rate, config.sample_rate),
+                                   config.sample_rate), config)
+        t.update(decode=t.get("decode", 0.0) + t1 - t0, features=t.get("features", 0.0) + time.perf_counter() - t1)
+        return AnimationInputs(audio=sound, mfcc=feats, config=config, sources=sources)
+
+    from avlips.corpus import extract_recording
+
+    vid = read_video(video)
+    sources["video"] = str(video)
+    t1 = time.perf_counter()
+    same = Path(audio).resolve() == Path(video).resolve()
+    stages: dict[str, float] = {}
+    utt = extract_recording(video, audio_path=None if same else audio, config=config, timings=stages)
+    if utt.mouth_transforms is None:
+        raise FaceNotFoundError(f"{video}: no mouth transforms were extracted; the mouth cannot be placed")
+    # extract_recording decodes the media again; count that as decoding, the rest as features.
+    redecode = stages.get("decode", 0.0)
+    t.update(decode=t.get("decode", 0.0) + t1 - t0 + redecode,
+             features=t.get("features", 0.0) + time.perf_counter() - t1 - redecode)
+    return AnimationInputs(audio=sound, mfcc=np.asarray(utt.mfcc, dtype=np.float64), config=config, video=vid,
+                           utterance=utt, sources=sources)
+
+
+# ------------------------------------------------------------------------------------------------------ step 2
+
+
+def _model_config(model: Any) -> FeatureConfig:
+    config = getattr(model, "feature_config", None)
+    if not isinstance(config, FeatureConfig):
+        raise ModelFormatError("the model carries no feature settings; was it written by avlips?")
+    return config
+
+
+def model_eigenlips(model: Any) -> Eigenlips:
+    """The model's eigenlips basis (``LipsModel.eigenlips``), checked against its feature settings."""
+    config = _model_config(model)
+    eig = getattr(model, "eigenlips", None)
+    if eig is None or getattr(eig, "components_", None) is None:
+        raise ModelFormatError("the model holds no eigenlips basis, so its trajectories cannot be rendered")
+    shape = tuple(eig.crop_shape_ or ())
+    if shape != (config.mouth_height, config.mouth_width, 3):
+        raise ModelFormatError(f"the model's eigenlips are of {shape} crops but its feature settings say "
+                               f"{config.mouth_height}x{config.mouth_width}x3: another feature configuration")
+    return cast("Eigenlips", eig)
+
+
+def check_model(model: Any, mode: Mode) -> None:
+    """Raise :class:`ModelFormatError` when the model cannot serve ``mode``."""
+    _model_config(model)
+    names = tuple(getattr(getattr(model, "layout", None), "names", ()))
+    if "lips" not in names:
+        raise ModelFormatError("the model has no lips stream; was it written by avlips?")
+    need = {"speech": ("mfcc",), "au": ("au",), "speech+au": ("mfcc", "au")}[mode]
+    missing = [n for n in need if n not in names]
+    if missing:
+        raise ModelFormatError(f"the model was trained without the {', '.join(missing)} stream, so it cannot "
+                               f"convert in mode {mode!r}")
+
+
+def convert_lips(model: Any, inputs: AnimationInputs, mode: Mode) -> np.ndarray:
+    """The lips PCA trajectory ``(T, K)`` at the feature rate, from the input streams of ``mode`` (Eq. 4-5).
+
+    The AUs are put on the MFCC clock first (linear interpolation, as the paper does), every input is prepared as
+    in training (:func:`model_input_streams`) and the model's :class:`~avlips.model.convert.Converter` gives the
+    MAP mixture sequence (Eq. 4) and the MLPG trajectory (Eq. 5). Frame t is at ``t / frame_rate`` seconds.
+    """
+    from avlips.model.convert import Converter
+    from avlips.training import model_input_streams
+
+    check_model(model, mode)
+    # Speech is always given: where the face is lost (no AUs), the converter falls back on it.
+    statics: dict[str, np.ndarray] = {"mfcc": inputs.mfcc}
+    au_missing = None
+    if mode in ("au", "speech+au"):
+        au = inputs.au_on_mfcc_clock()
+        if au is None:
+            raise AvlipsError(f"mode {mode!r} needs the lip AUs of a face video")
+        statics["au"] = au
+        au_missing = inputs.au_missing_on_mfcc_clock()
+    converter = Converter(model, mode=mode)
+    lips = np.asarray(converter.convert(model_input_streams(model, statics), au_missing=au_missing), dtype=np.float64)
+    if lips.ndim != 2 or lips.shape[0] != inputs.mfcc.shape[0] or not np.all(np.isfinite(lips)):
+        raise ModelFormatError(f"the model's conversion gave an unusable trajectory of shape {lips.shape} for "
+                               f"{inputs.mfcc.shape[0]} input frames")
+    return lips
+
+
+# ------------------------------------------------------------------------------------------------------ step 3
+
+
+def load_portrait(path: str | os.PathLike[str]) -> np.ndarray:
+    """An RGB ``uint8`` portrait from an image file (or the first frame of a video); MediaError naming the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise MediaError(f"{p}: no such file")
+    if p.suffix.lower() in IMAGE_EXTENSIONS:
+        import cv2
+
+        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise MediaError(f"{p}: not an image OpenCV can read")
+        return np.ascontiguousarray(bgr[:, :, ::-1])
+    return np.ascontiguousarray(read_video(p).frames[0])
+
+
+def default_portrait() -> np.ndarray:
+    """The built-in portrait: ``skimage.data.astronaut()`` (a real face photo that ships with scikit-image)."""
+    from skimage import data
+
+    return np.ascontiguousarray(data.astronaut()[:, :, :3], dtype=np.uint8)
+
+
+def portrait_transform(portrait: np.ndarray, config: FeatureConfig, *, source: str) -> np.ndarray:
+    """The one frame-to-mouth-crop transform of a still portrait (its face tracked once)."""
+    from avlips.features.face import track_faces
+    from avlips.features.mouth import mouth_transforms
+
+    track = track_faces([portrait], times=np.zeros(1), max_gap=0, source=source)
+    if not track.valid.any():
+        raise FaceNotFoundError(f"{source}: no face found in the portrait; give a frontal, well-lit face photo")
+    return np.asarray(mouth_transforms(track, config)[0], dtype=np.float64)
+
+
+def _output_times(inputs: AnimationInputs, fps: float | None) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """Output frame times (seconds from the start of the audio), the frame rate, and video frame indices."""
+    audio_end = inputs.audio.duration
+    if inputs.video is None:
+        rate = float(fps or DEFAULT_FPS)
+        n = max(int(np.ceil(audio_end * rate - 1e-6)), 1)
+        return frame_times(n, rate), rate, None
+    video = inputs.video
+    vt = inputs.video_times
+    assert vt is not None
+    if fps is None or abs(fps - video.fps) < 1e-9:
+        keep = np.flatnonzero((vt >= -0.5 / video.fps) & (vt < audio_end))
+        if keep.size == 0:
+            raise MediaError(f"{inputs.sources.get('audio')}: the audio ({audio_end:.2f} s) does not overlap the "
+                             f"video's frames ({vt[0]:.2f} to {vt[-1]:.2f} s)")
+        return vt[keep], float(video.fps), keep
+    # Another rate: each output frame shows the video frame on screen at its time.
+    start, end = max(float(vt[0]), 0.0), min(float(vt[-1]) + 1.0 / video.fps, audio_end)
+    n = int(np.ceil((end - start) * fps - 1e-6))
+    if n < 1:
+        raise MediaError(f"{inputs.sources.get('audio')}: the audio does not overlap the video's frames")
+    times = start + frame_times(n, float(fps))
+    idx = np.clip(np.searchsorted(vt, times + 1e-9, side="right") - 1, 0, video.n_frames - 1)
+    return times, float(fps), idx
+
+
+def _trajectory(
+    inputs: AnimationInputs, lips: np.ndarray, mode: Mode, times: np.ndarray, fps: float, meta: dict[str, Any]
+) -> Trajectory:
+    rate = inputs.config.frame_rate
+    lips_t = resample_to_times(lips, frame_times(lips.shape[0], rate), times) if lips.shape[0] > 1 else \
+        np.repeat(lips, len(times), axis=0)
+    au = None
+    if mode != "speech" and inputs.au is not None and inputs.video is not None:
+        assert inputs.video_times is not None
+        au = resample_to_times(inputs.au, inputs.video_times, times)
+    extra: dict[str, np.ndarray] = {"lips_native": lips, "mfcc_native": inputs.mfcc}
+    au_native = inputs.au_on_mfcc_clock()
+    if au_native is not None and mode != "speech":
+        extra["au_native"] = au_native[: lips.shape[0]]
+    if inputs.transforms is not None:
+        extra["video_transforms"] = inputs.transforms
+    meta = {**meta, "native_rate": rate, "feature_config": inputs.config.to_dict(), "sources": dict(inputs.sources)}
+    return Trajectory(times=times, lips=lips_t, fps=fps, mode=mode, au=au, au_names=AU_NAMES, meta=meta, extra=extra)
+
+
+def _timed(frames: Iterator[np.ndarray], timings: dict[str, float], key: str) -> Iterator[np.ndarray]:
+    """Pass frames through, adding the time spent making them to ``timings[key]``."""
+    while True:
+        t0 = time.perf_counter()
+        try:
+            frame = next(frames)
+        except StopIteration:
+            timings[key] = timings.get(key, 0.0) + time.perf_counter() - t0
+            return
+        timings[key] = timings.get(key, 0.0) + time.perf_counter() - t0
+        yield frame
+
+
+def _muxed_audio(audio: Audio, first_time: float) -> Audio:
+    """The driving audio starting at the first output frame (``first_time`` s after its first sample)."""
+    shift = int(round(first_time * audio.sample_rate))
+    if shift > 0:
+        samples = audio.samples[shift:]
+    elif shift < 0:
+        samples = np.concatenate([np.zeros(-shift, dtype=np.float32), audio.samples])
+    else:
+        samples = audio.samples
+    return Audio(samples=np.ascontiguousarray(samples, dtype=np.float32), sample_rate=audio.sample_rate)
+
+
+def write_outputs(
+    output: str | os.PathLike[str],
+    inputs: AnimationInputs,
+    lips: np.ndarray,
+    mode: Mode,
+    *,
+    eigenlips: InverseTransformer | None = None,
+    avatar: np.ndarray | None = None,
+    avatar_transform: np.ndarray | None = None,
+    target_name: str = "video",
+    fps: float | None = None,
+    review: bool = False,
+    settings: RenderSettings | None = None,
+    quiet: bool = True,
+    meta: dict[str, Any] | None = None,
+    timings: dict[str, float] | None = None,
+) -> Trajectory:
+    """Write the converted trajectory: rendered into a face (``.mp4``) or as a trajectory file (by extension).
+
+    Parameters
+    ----------
+    output
+        ``.mp4``, or ``.csv`` / ``.tsv`` / ``.json`` / ``.npz`` (:mod:`avlips.export`).
+    inputs
+        From :func:`prepare_inputs`: the audio (muxed as it is), the video and its mouth transforms.
+    lips
+        ``(T, K)`` PCA trajectory at ``inputs.config.frame_rate``, frame t at t / rate s after the audio's start.
+    mode
+        The mode that made it (recorded; AUs are exported unless it is ``speech``).
+    eigenlips
+        The model's basis, for ``.mp4``.
+    avatar, avatar_transform
+        Without a video: the still portrait and its frame-to-crop transform.
+    fps
+        Output frame rate: the video's by default, else :data:`DEFAULT_FPS`.
+    review
+        ``.mp4`` side by side: original | converted.
+
+    Returns
+    -------
+    The trajectory per output frame (what a trajectory file holds).
+    """
+    t = timings if timings is not None else {}
+    out = Path(output)
+    is_video = out.suffix.lower() in VIDEO_EXTENSIONS
+    if not is_video:
+        export_format(out)  # refuses unknown extensions before any work
+    if fps is not None and not fps > 0:
+        raise AvlipsError(f"the frame rate must be positive, got {fps}")
+    times, rate, idx = _output_times(inputs, fps)
+    traj = _trajectory(inputs, lips, mode, times, rate, {**(meta or {}), "target": target_name, "review": review})
+    if not is_video:
+        t0 = time.perf_counter()
+        write_trajectory(out, traj)
+        t["export"] = t.get("export", 0.0) + time.perf_counter() - t0
+        return traj
+    if eigenlips is None:
+        raise AvlipsError("rendering a video needs the model's eigenlips basis")
+    if inputs.video is not None and inputs.transforms is not None and idx is not None:
+        video, transforms = inputs.video, inputs.transforms
+        valid = inputs.face_valid[idx] if inputs.face_valid is not None else np.ones(len(idx), dtype=bool)
+        target = RenderTarget(frames=(video.frames[i] for i in idx), times=times, fps=rate,
+                              transforms=transforms[idx], valid=valid)
+    elif avatar is not None and avatar_transform is not None:
+        target = avatar_target(avatar, avatar_transform, duration=inputs.audio.duration, fps=rate)
+    else:
+        raise AvlipsError("rendering a video needs a face video or a portrait")
+    t0 = time.perf_counter()
+    render: dict[str, float] = {}
+    frames = _timed(render_frames(eigenlips, lips, inputs.config.frame_rate, target, settings=settings,
+                                  review=review, quiet=quiet), render, "render")
+    write_video(out, frames, rate, audio=_muxed_audio(inputs.audio, float(times[0])))
+    total = time.perf_counter() - t0
+    t["render"] = t.get("render", 0.0) + render.get("render", 0.0)
+    t["encode"] = t.get("encode", 0.0) + total - render.get("render", 0.0)
+    return traj
+
+
+# ------------------------------------------------------------------------------------------------------ all
+
+
+def load_model(path: str | os.PathLike[str]) -> Any:
+    """``LipsModel.load(path)`` (ModelFormatError for anything that is not an avlips model)."""
+    from avlips.model.io import LipsModel
+
+    return LipsModel.load(path)
+
+
+def animate(
+    model: Any,
+    *,
+    audio: str | os.PathLike[str],
+    output: str | os.PathLike[str],
+    video: str | os.PathLike[str] | None = None,
+    avatar: str | os.PathLike[str] | np.ndarray | None = None,
+    mode: str | None = None,
+    fps: float | None = None,
+    review: bool = False,
+    settings: RenderSettings | None = None,
+    quiet: bool = True,
+) -> AnimationResult:
+    """Animate lips from speech (and the lip AUs of a face video): the conversion stage of the paper's Fig. 2.
+
+    Parameters
+    ----------
+    model
+        A trained ``LipsModel`` or the path of its file.
+    audio
+        The driving speech: any file with an audio track (a video's own track too).
+    output
+        ``.mp4`` (rendered video with the audio muxed in), ``.csv``, ``.tsv``, ``.json`` (trajectory per frame:
+        time, PCA coefficients, driving AUs) or ``.npz`` (everything).
+    video
+        The speaker's face video: its AUs drive ``au`` / ``speech+au`` modes and its frames are the target.
+    avatar
+        Without a video, the still portrait to animate (a file or an RGB array); default: the model's reference face
+        of its speaker, else ``skimage.data.astronaut()`` (see the module docstring).
+    mode
+        ``speech``, ``au`` or ``speech+au``; default ``speech+au`` with a video, ``speech`` without.
+    fps
+        Output frame rate; default the video's, else 25.
+    review
+        ``.mp4`` side by side: original | converted.
+    settings
+        Rendering settings.
+    quiet
+        No progress bars.
+
+    Returns
+    -------
+    AnimationResult
+
+    Raises
+    ------
+    MediaError, FaceNotFoundError, ModelFormatError, AvlipsError
+        Unreadable or too short media, no face, a model that does not fit the inputs or the mode, a bad output name.
+    """
+    timings: dict[str, float] = {}
+    out = Path(output)
+    if out.suffix.lower() not in VIDEO_EXTENSIONS:
+        export_format(out)
+    model_path = None
+    if isinstance(model, str | os.PathLike):
+        model_path = str(model)
+        model = load_model(model)
+    resolved = resolve_mode(mode, has_video=video is not None)
+    if video is not None and avatar is not None:
+        raise AvlipsError("give either --video (a face video as the target) or --avatar (a portrait), not both")
+    config = _model_config(model)
+    check_model(model, resolved)
+    eigenlips = model_eigenlips(model)
+    inputs = prepare_inputs(audio, config, video=video, quiet=quiet, timings=timings)
+    t0 = time.perf_counter()
+    lips = convert_lips(model, inputs, resolved)
+    timings["conversion"] = time.perf_counter() - t0
+    notes: list[str] = []
+    portrait = None
+    portrait_m = None
+    target_name = "video" if video is not None else "none"
+    if video is None and out.suffix.lower() in VIDEO_EXTENSIONS:
+        t0 = time.perf_counter()
+        if isinstance(avatar, np.ndarray):
+            portrait, source, target_name = np.ascontiguousarray(avatar, dtype=np.uint8), "the portrait", "avatar"
+        elif avatar is not None:
+            portrait, source, target_name = load_portrait(avatar), str(avatar), "avatar"
+        elif getattr(model, "reference_face", None) is not None:
+            portrait, source, target_name = np.asarray(model.reference_face, np.uint8), "the model's face", \
+                "model reference face"
+        else:
+            portrait, source, target_name = default_portrait(), "the default portrait", "default portrait"
+            notes.append("the model keeps no face of its speaker, so the mouth was rendered into the built-in portrait "
+                         "(skimage's astronaut, another person); pass --avatar PORTRAIT for the speaker's own face")
+        portrait_m = portrait_transform(portrait, config, source=source)
+        timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
+    meta = {"model": model_path or "", "mode": resolved}
+    traj = write_outputs(out, inputs, lips, resolved, eigenlips=eigenlips, avatar=portrait,
+                         avatar_transform=portrait_m, target_name=target_name, fps=fps, review=review,
+                         settings=settings, quiet=quiet, meta=meta, timings=timings)
+    return AnimationResult(output=out, mode=resolved, trajectory=traj, lips=lips, rate=config.frame_rate,
+                           target=target_name, notes=notes, timings=timings)
+
+
+__all__ = [
+    "AnimationInputs",
+    "AnimationResult",
+    "animate",
+    "check_model",
+    "model_eigenlips",
+    "convert_lips",
+    "default_portrait",
+    "load_portrait",
+    "prepare_inputs",
+    "resolve_mode",
+    "write_outputs",
+]

@@ -1,0 +1,232 @@
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import av
+import numpy as np
+import pytest
+from skimage.metrics import peak_signal_noise_ratio, structural_similarity
+
+from avlips.animate import (
+    AnimationInputs,
+    animate,
+    check_model,
+    default_portrait,
+    load_portrait,
+    model_eigenlips,
+    portrait_transform,
+    prepare_inputs,
+    resolve_mode,
+    write_outputs,
+)
+from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError
+from avlips.export import AU_NAMES, read_trajectory
+from avlips.features.config import FeatureConfig
+from avlips.features.eigenlips import Eigenlips
+from avlips.features.mouth import crop_mouths
+from avlips.media import Audio, read_audio, read_video, write_audio, write_video
+from avlips.render import RenderSettings, feathered_mask, invert_affine, smooth_transforms
+from avlips.streams import JointLayout, default_streams, resample_to_times
+
+CONFIG = FeatureConfig()
+
+
+@pytest.fixture(scope="module")
+def clip(s1_videos: list[Path]) -> Path:
+    return s1_videos[0]
+
+
+@pytest.fixture(scope="module")
+def inputs(clip: Path) -> AnimationInputs:
+    return prepare_inputs(clip, CONFIG, video=clip)
+
+
+@pytest.fixture(scope="module")
+def eigenlips(s1_videos: list[Path], inputs: AnimationInputs) -> Eigenlips:
+    """Eigenlips fitted on a few s1 clips (the animated clip among them), as a model's basis would be."""
+    from avlips.corpus import extract_recording
+
+    crops = [extract_recording(p, config=CONFIG).mouth for p in s1_videos[1:3]]
+    assert inputs.utterance is not None
+    crops.append(inputs.utterance.mouth)
+    return Eigenlips(CONFIG.n_lips_components).fit(np.concatenate(crops))
+
+
+@pytest.fixture(scope="module")
+def true_lips(inputs: AnimationInputs, eigenlips: Eigenlips) -> np.ndarray:
+    """The clip's own eigenlips coefficients on the MFCC clock: the trajectory a perfect conversion would give."""
+    assert inputs.utterance is not None and inputs.video_times is not None
+    coefs = eigenlips.transform(inputs.utterance.mouth)
+    return resample_to_times(coefs, inputs.video_times, inputs.mfcc_times)
+
+
+def _stand_in_model(eig: Eigenlips, config: FeatureConfig = CONFIG, streams: tuple[str, ...] = ("mfcc", "au")):
+    """What animate needs of a LipsModel, for the checks that come before any conversion."""
+    specs = tuple(s for s in default_streams() if s.name in (*streams, "lips"))
+    return SimpleNamespace(feature_config=config, layout=JointLayout(specs), eigenlips=eig)
+
+
+def _mouth_crops(frames: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+    return crop_mouths(frames, transforms, CONFIG)
+
+
+@pytest.mark.realdata
+def test_rendered_video_reproduces_the_mouth_with_duration_rate_and_audio(
+    tmp_path: Path, clip: Path, inputs: AnimationInputs, eigenlips: Eigenlips, true_lips: np.ndarray
+) -> None:
+    out = tmp_path / "out.mp4"
+    timings: dict[str, float] = {}
+    traj = write_outputs(out, inputs, true_lips, "speech+au", eigenlips=eigenlips, timings=timings)
+    assert set(timings) == {"render", "encode"}
+    original = read_video(clip)
+    video = read_video(out)
+    assert video.n_frames == original.n_frames == traj.times.shape[0]
+    assert video.fps == pytest.approx(25.0) and video.frames.shape[1:] == original.frames.shape[1:]
+    assert video.duration == pytest.approx(original.duration, abs=1e-6)
+    sound, back = read_audio(clip), read_audio(out)
+    assert back.duration == pytest.approx(sound.duration, abs=0.03)
+    # In sync: the audio tracks correlate best at zero lag (AAC's priming delay is removed by the decoder).
+    n = min(len(sound.samples), len(back.samples)) - 2000
+    lags = range(-400, 401, 20)
+    corr = [np.dot(sound.samples[1000 : 1000 + n - 800], back.samples[1000 + lag : 1000 + lag + n - 800])
+            for lag in lags]
+    assert abs(list(lags)[int(np.argmax(corr))]) <= 20
+
+    assert inputs.transforms is not None
+    smooth = smooth_transforms(inputs.transforms, sigma_frames=RenderSettings().transform_sigma_s * 25.0)
+    own = _mouth_crops(original.frames, inputs.transforms)
+    rendered = _mouth_crops(video.frames, inputs.transforms)
+    psnr = peak_signal_noise_ratio(own, rendered)
+    ssim = float(np.mean([structural_similarity(a, b, channel_axis=2) for a, b in zip(own, rendered, strict=True)]))
+    print(f"mouth region after H.264: PSNR {psnr:.2f} dB, SSIM {ssim:.3f}")
+    assert psnr > 28.0 and ssim > 0.85
+    # Outside the blend mask only the codec touched the frame: as close to the original as a plain re-encode is.
+    import cv2
+
+    plain = tmp_path / "plain.mp4"
+    write_video(plain, original.frames, original.fps)
+    reencoded = read_video(plain).frames
+    mask = feathered_mask(CONFIG.mouth_height, CONFIG.mouth_width)
+    for i in (0, 37, 74):
+        alpha = cv2.warpAffine(mask, smooth[i], original.frames.shape[2:0:-1], flags=cv2.WARP_INVERSE_MAP)
+        outside = cv2.dilate((alpha > 0).astype(np.uint8), np.ones((17, 17), np.uint8)) == 0
+        ours = np.abs(video.frames[i].astype(int) - original.frames[i].astype(int))[outside].mean()
+        codec = np.abs(reencoded[i].astype(int) - original.frames[i].astype(int))[outside].mean()
+        assert ours < 1.1 * codec + 0.2, f"frame {i}: {ours:.2f} vs {codec:.2f} for a plain re-encode"
+
+
+@pytest.mark.realdata
+def test_side_by_side_and_another_frame_rate(
+    tmp_path: Path, inputs: AnimationInputs, eigenlips: Eigenlips, true_lips: np.ndarray
+) -> None:
+    out = tmp_path / "sbs.mp4"
+    write_outputs(out, inputs, true_lips, "speech+au", eigenlips=eigenlips, review=True, fps=10.0)
+    with av.open(str(out)) as c:
+        stream = c.streams.video[0]
+        assert (stream.width, stream.height) == (720, 288)
+        assert float(stream.average_rate) == pytest.approx(10.0)
+        n = sum(1 for _ in c.decode(video=0))
+    assert n == 30  # the 3 s clip at 10 fps
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("ext", [".csv", ".tsv", ".json", ".npz"])
+def test_exports_parse_back_to_the_same_numbers(
+    tmp_path: Path, ext: str, inputs: AnimationInputs, true_lips: np.ndarray
+) -> None:
+    out = tmp_path / f"traj{ext}"
+    traj = write_outputs(out, inputs, true_lips, "speech+au")
+    back = read_trajectory(out)
+    np.testing.assert_array_equal(back.times, traj.times)
+    np.testing.assert_array_equal(back.lips, traj.lips)
+    assert back.au is not None and traj.au is not None
+    np.testing.assert_array_equal(back.au, traj.au)
+    assert back.au_names == AU_NAMES and traj.times.shape == (75,)
+    # The exported AUs are the video's own, frame for frame, and the lips the trajectory at the frame times.
+    assert inputs.au is not None and inputs.video_times is not None
+    np.testing.assert_allclose(traj.au, inputs.au, atol=1e-9)
+    np.testing.assert_allclose(traj.lips, resample_to_times(true_lips, inputs.mfcc_times, inputs.video_times))
+    if ext == ".npz":
+        np.testing.assert_array_equal(back.extra["lips_native"], true_lips)
+        assert back.meta["native_rate"] == 200.0 and back.mode == "speech+au"
+    speech = write_outputs(tmp_path / f"speech{ext}", inputs, true_lips, "speech")
+    assert speech.au is None and read_trajectory(tmp_path / f"speech{ext}").au is None
+
+
+@pytest.mark.realdata
+def test_avatar_video_from_audio_alone(tmp_path: Path, clip: Path, eigenlips: Eigenlips, true_lips: np.ndarray) -> None:
+    speech = prepare_inputs(clip, CONFIG)
+    assert speech.video is None and speech.utterance is None
+    portrait = default_portrait()
+    m = portrait_transform(portrait, CONFIG, source="astronaut")
+    out = tmp_path / "avatar.mp4"
+    lips = true_lips[: speech.mfcc.shape[0]]
+    write_outputs(out, speech, lips, "speech", eigenlips=eigenlips, avatar=portrait, avatar_transform=m, fps=30.0)
+    video = read_video(out)
+    assert video.fps == pytest.approx(30.0)
+    assert video.n_frames == int(np.ceil(speech.audio.duration * 30.0))
+    assert read_audio(out).duration == pytest.approx(speech.audio.duration, abs=0.03)
+    # Only the mouth moves: far from it, every frame equals the first up to codec noise.
+    changed = np.abs(video.frames.astype(int) - video.frames[:1].astype(int)).max(axis=(0, 3))
+    ys, xs = np.nonzero(changed > 40)
+    centre = invert_affine(m) @ np.array([CONFIG.mouth_width / 2, CONFIG.mouth_height / 2, 1.0])
+    half_width = CONFIG.mouth_width / 2 / np.sqrt(abs(np.linalg.det(m[:, :2])))  # in frame pixels
+    assert len(ys) > 0
+    assert np.hypot(xs - centre[0], ys - centre[1]).max() < half_width
+
+
+def test_modes_default_and_refuse_what_the_inputs_cannot_give() -> None:
+    assert resolve_mode(None, has_video=True) == "speech+au"
+    assert resolve_mode(None, has_video=False) == "speech"
+    assert resolve_mode("au", has_video=True) == "au"
+    with pytest.raises(AvlipsError, match="--video"):
+        resolve_mode("speech+au", has_video=False)
+    with pytest.raises(AvlipsError, match="unknown mode"):
+        resolve_mode("lips", has_video=True)
+
+
+def test_model_that_does_not_fit_is_refused() -> None:
+    eig = Eigenlips(2).fit(np.random.default_rng(0).integers(0, 255, (8, 48, 80, 3)).astype(np.uint8))
+    check_model(_stand_in_model(eig), "speech+au")
+    with pytest.raises(ModelFormatError, match="without the au stream"):
+        check_model(_stand_in_model(eig, streams=("mfcc",)), "au")
+    small = FeatureConfig(mouth_height=32, mouth_width=64)
+    with pytest.raises(ModelFormatError, match="another feature configuration"):
+        model_eigenlips(_stand_in_model(eig, config=small))
+    with pytest.raises(ModelFormatError, match="feature settings"):
+        check_model(SimpleNamespace(), "speech")
+
+
+def test_bad_inputs_give_clear_errors(tmp_path: Path) -> None:
+    eig = Eigenlips(2).fit(np.random.default_rng(0).integers(0, 255, (8, 48, 80, 3)).astype(np.uint8))
+    model = _stand_in_model(eig)
+    short = tmp_path / "short.wav"
+    write_audio(short, Audio(np.zeros(800, dtype=np.float32), 16000))
+    with pytest.raises(MediaError, match=r"short\.wav.*too short"):
+        prepare_inputs(short, CONFIG)
+    with pytest.raises(AvlipsError, match="unknown trajectory format"):
+        animate(model, audio=short, output=tmp_path / "out.avi")
+    with pytest.raises(AvlipsError, match="not both"):
+        animate(model, audio=short, output=tmp_path / "out.mp4", video=short, avatar=short)
+    with pytest.raises(AvlipsError, match="needs the lip AUs"):
+        animate(model, audio=short, output=tmp_path / "out.mp4", mode="au")
+    with pytest.raises(MediaError, match="no such file"):
+        load_portrait(tmp_path / "missing.png")
+    (tmp_path / "bad.png").write_bytes(b"not an image")
+    with pytest.raises(MediaError, match=r"bad\.png"):
+        load_portrait(tmp_path / "bad.png")
+    assert not list(tmp_path.glob("out*")), "nothing is written when the inputs are refused"
+
+
+@pytest.mark.realdata
+def test_a_video_without_a_face_is_refused(tmp_path: Path) -> None:
+    rng = np.random.default_rng(5)
+    noface = tmp_path / "noface.mp4"
+    frames = np.full((15, 96, 128, 3), 90, dtype=np.uint8) + rng.integers(0, 20, (15, 96, 128, 3), dtype=np.uint8)
+    write_video(noface, frames, 25.0, audio=Audio(rng.uniform(-0.1, 0.1, 9600).astype(np.float32), 16000))
+    with pytest.raises(FaceNotFoundError, match="noface"):
+        prepare_inputs(noface, CONFIG, video=noface)
+    blank = np.full((200, 200, 3), 128, dtype=np.uint8)
+    with pytest.raises(FaceNotFoundError, match="portrait"):
+        portrait_transform(blank, CONFIG, source="portrait.png")
