@@ -35,6 +35,86 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_animate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "animate",
+        help="animate lips from speech (and a face video's lip AUs) with a trained model",
+        description="Render the model's lips for SPEECH into a face video or a portrait (OUT .mp4), or write the "
+        "trajectory per frame (OUT .csv, .tsv, .json; .npz for everything).",
+    )
+    p.add_argument("model", help="trained model file (.npz)")
+    p.add_argument("--audio", required=True, metavar="SPEECH", help="driving speech: any file with an audio track")
+    p.add_argument("--video", metavar="FACE_VIDEO", help="the speaker's face video: its AUs drive the conversion "
+                   "(speech+au by default) and its frames are the target")
+    p.add_argument("--avatar", metavar="PORTRAIT", help="without --video: a portrait image to animate (default: the "
+                   "model's face of its speaker, else a built-in portrait)")
+    p.add_argument("--mode", choices=("speech", "au", "speech+au"),
+                   help="input streams (default: speech+au with --video, speech without)")
+    p.add_argument("--side-by-side", action="store_true", help="video: original | converted, for review")
+    p.add_argument("--fps", type=float, help="output frame rate (default: the video's, else 25)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT", help="output: .mp4, .csv, .tsv, .json or .npz")
+    _common(p)
+    p.set_defaults(handler=_run_animate)
+
+
+def _run_animate(args: argparse.Namespace) -> int:
+    from avlips.animate import animate
+
+    result = animate(args.model, audio=args.audio, output=args.output, video=args.video, avatar=args.avatar,
+                     mode=args.mode, fps=args.fps, review=args.side_by_side, quiet=args.quiet)
+    for note in result.notes:
+        print(f"avlips: note: {note}", file=sys.stderr)
+    if not args.quiet:
+        print(f"wrote {result.output}: {result.n_frames} frames at {result.fps:g} fps, mode {result.mode}, "
+              f"target {result.target}")
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="fit the eigenlips and the joint GMM (ML, then MCTE) on extracted features; write one model file",
+    )
+    p.add_argument("features_dir", metavar="FEATURES_DIR", help="folder of feature files from `avlips extract`")
+    p.add_argument("-o", "--output", required=True, metavar="MODEL", help="model file to write (.npz)")
+    p.add_argument("--mixtures", type=_positive_int, default=32, help="GMM components (default: 32)")
+    p.add_argument("--criterion", choices=("ml", "mcte"), default="mcte", help="training criterion (default: mcte)")
+    p.add_argument("--covariance", choices=("diag", "full"), default="diag", help="GMM covariance (default: diag)")
+    p.add_argument("--max-iter", type=_positive_int, default=100, help="EM iterations at most (default: 100)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="threads (default: 1)")
+    _common(p)
+    p.set_defaults(handler=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from avlips.corpus import load_features_dir
+    from avlips.training import train_model
+
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    features = load_features_dir(args.features_dir)
+    say(f"training on {len(features)} utterances ({args.mixtures} mixtures, {args.criterion})")
+    model = train_model(
+        features,
+        mixtures=args.mixtures,
+        criterion=args.criterion,
+        covariance_type=args.covariance,
+        max_iter=args.max_iter,
+        random_state=args.seed,
+        jobs=args.jobs,
+        quiet=args.quiet,
+        on_em=lambda it, ll: say(f"EM iteration {it}: mean log-likelihood {ll:.4f}"),
+        on_mcte=lambda ep, loss: say(f"MCTE epoch {ep}: trajectory loss {loss:.4f}"),
+    )
+    model.save(args.output)
+    info = model.training
+    say(f"wrote {args.output}: {info.mixtures} mixtures, {info.n_frames} frames of {info.n_utterances} utterances")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avlips",
@@ -42,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"avlips {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_demo,):
+    for add in (_add_demo, _add_animate):
         add(sub)
     return parser
 
