@@ -1,0 +1,347 @@
+"""Conversion: input streams of an utterance to a lips trajectory (section IV.A of the paper).
+
+One trained :class:`~avlips.model.gmm.JointGMM` serves all three modes; they differ only in which input streams
+the posteriors ``P(m | X_t)`` condition on (marginalising a joint GMM is exact):
+
+- ``"speech"``: ``mfcc``; ``"au"``: ``au``; ``"speech+au"``: both (with the model's or the given stream weights).
+
+Generation
+----------
+``sequence="map"`` (the paper): the MAP component of each frame ``m_t = argmax_m P(m | X_t)`` (Eq. 4), its
+conditional mean ``E_t`` and covariance ``D_t`` of ``Y = [y | delta y]`` (Eq. 8-9; Eq. 10 for diagonal covariance:
+``E = mu_Y``, ``D = Sigma_YY``), then ``y_hat = (W^T D^-1 W)^-1 W^T D^-1 E`` (Eq. 5) by :func:`~avlips.model.mlpg.mlpg`
+(or :func:`~avlips.model.mlpg.mlpg_full` for full covariance).
+
+``sequence="soft"``: the posterior-weighted approximation of Toda, Black & Tokuda (2007), i.e. the first step of
+their EM with ``P(m | X_t)`` in place of ``P(m | X, Y)``. Per frame the Gaussians of all components are combined
+with weights ``gamma_tm = P(m | X_t)`` in the natural (precision) parameters::
+
+    P_t = sum_m gamma_tm D_m^-1,      P_t E_t = sum_m gamma_tm D_m^-1 E_tm
+
+(elementwise for diagonal covariance, as matrices for full), and Eq. 5 is solved with mean ``E_t`` and covariance
+``P_t^-1``. This is exactly the maximiser of ``sum_t sum_m gamma_tm log N(W y; E_tm, D_m)``.
+
+Global variance
+---------------
+``gv`` enables a post-filter (not Toda's GV likelihood term): each static dimension's trajectory is scaled about its
+utterance mean so that its variance over the utterance equals the training global variance ``v_d`` (the mean over
+training utterances of the per-utterance variance of the true trajectory, :func:`global_variance`)::
+
+    y_td <- mean_d + sqrt(v_d / var_t(y_hat_d)) (y_hat_td - mean_d)
+
+Missing AUs
+-----------
+``au_missing`` (``(T,)`` bool) marks frames without AUs (face lost). For them the posteriors (and, for full
+covariance, the conditional) use speech alone; in ``"au"`` mode without speech given, they fall back to the mixture
+weights (no input at all). AU values at those frames are ignored (they may be NaN); when AU statics are given, the
+lost frames are set to 0 (the normalised mean) before the dynamic features are taken, so the deltas of their
+neighbours stay finite.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import numpy as np
+
+from avlips.errors import InputShapeError, ModelFormatError
+from avlips.model.mlpg import mlpg, mlpg_full
+from avlips.streams import JointLayout, apply_windows
+
+Mode = Literal["speech", "au", "speech+au"]
+MODES: dict[str, tuple[str, ...]] = {"speech": ("mfcc",), "au": ("au",), "speech+au": ("mfcc", "au")}
+SEQUENCES = ("map", "soft")
+TARGET = "lips"
+
+__all__ = ["MODES", "Converter", "global_variance", "apply_gv", "stream_frames"]
+
+
+def stream_frames(layout: JointLayout, name: str, x: np.ndarray, *, what: str = "") -> np.ndarray:
+    """One stream with its dynamic features, ``(T, spec.dim)``.
+
+    ``x`` may hold the statics only (``(T, static_dim)``: the layout's windows are applied) or already the full
+    ``[static | delta | ...]`` block (``(T, dim)``).
+    """
+    spec = layout.spec(name)
+    x = np.asarray(x, dtype=np.float64)
+    label = what or f"stream {name!r}"
+    if x.ndim == 2 and x.shape[1] == spec.dim:
+        return x
+    if x.ndim == 2 and x.shape[1] == spec.static_dim:
+        return apply_windows(x, spec.windows)
+    raise InputShapeError(
+        f"{label} must be (T, {spec.static_dim}) statics or (T, {spec.dim}) with dynamics, got {x.shape}"
+    )
+
+
+def global_variance(trajectories: Sequence[np.ndarray]) -> np.ndarray:
+    """Training global variance: the mean over utterances of each static dimension's variance over the utterance.
+
+    Parameters
+    ----------
+    trajectories : sequence of (T_i, D) arrays
+        True static trajectories (e.g. the lips PCA coefficients of the training utterances).
+
+    Returns
+    -------
+    (D,) array
+    """
+    if len(trajectories) == 0:
+        raise InputShapeError("global variance needs at least one trajectory")
+    vs = []
+    for i, y in enumerate(trajectories):
+        y = np.asarray(y, dtype=np.float64)
+        if y.ndim != 2 or y.shape[0] < 2 or not np.all(np.isfinite(y)):
+            raise InputShapeError(f"trajectory {i} must be a finite (T, D) array with T >= 2, got {y.shape}")
+        vs.append(y.var(axis=0))
+    if len({v.shape for v in vs}) != 1:
+        raise InputShapeError("trajectories have different dimensions")
+    return np.mean(vs, axis=0)
+
+
+def apply_gv(y: np.ndarray, gv: np.ndarray) -> np.ndarray:
+    """Scale each dimension of ``y`` (``(T, D)``) about its mean so its variance over time is ``gv`` (``(D,)``).
+
+    Constant dimensions (variance 0) are left as they are.
+    """
+    y = np.asarray(y, dtype=np.float64)
+    gv = np.asarray(gv, dtype=np.float64)
+    if gv.shape != (y.shape[1],) or not np.all(np.isfinite(gv)) or np.any(gv < 0):
+        raise InputShapeError(f"global variance must be ({y.shape[1]},) finite and non-negative, got {gv.shape}")
+    mean = y.mean(axis=0)
+    var = y.var(axis=0)
+    scale = np.where(var > 1e-300, np.sqrt(gv / np.maximum(var, 1e-300)), 1.0)
+    return mean + (y - mean) * scale
+
+
+class Converter:
+    """Converts the input streams of one utterance into the lips trajectory (Eq. 4-5, or soft generation).
+
+    Parameters
+    ----------
+    model
+        A fitted :class:`~avlips.model.gmm.JointGMM`, or a :class:`~avlips.model.io.LipsModel` (its ``gmm``; its
+        ``stream_weights`` are the default weights; its ``gv``, when it has one, serves ``gv=True``).
+    mode
+        ``"speech"`` (mfcc), ``"au"`` or ``"speech+au"``: which input streams the posteriors condition on.
+    sequence
+        ``"map"`` (Eq. 4, the paper) or ``"soft"`` (posterior-weighted, Toda et al. 2007; see the module docstring).
+    gv
+        ``False``; ``True`` to use the model's training global variance (``model.gv``); or a ``(Dy,)`` array of it.
+        See :func:`global_variance` and the module docstring.
+    stream_weights
+        Overrides the model's stream weights in the posteriors (``{stream: weight}``).
+    target
+        The output stream (``"lips"``).
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        mode: str = "speech",
+        sequence: str = "map",
+        gv: bool | np.ndarray = False,
+        *,
+        stream_weights: Mapping[str, float] | None = None,
+        target: str = TARGET,
+    ) -> None:
+        gmm = getattr(model, "gmm", model)
+        if not hasattr(gmm, "predict_proba") or not isinstance(getattr(gmm, "layout", None), JointLayout):
+            raise ModelFormatError(f"a JointGMM (or a LipsModel holding one) is needed, got {type(model).__name__}")
+        if mode not in MODES:
+            raise InputShapeError(f"unknown mode {mode!r}; modes are {sorted(MODES)}")
+        if sequence not in SEQUENCES:
+            raise InputShapeError(f"unknown sequence {sequence!r}; use one of {SEQUENCES}")
+        layout: JointLayout = gmm.layout
+        missing = [s for s in (*MODES[mode], target) if s not in layout.names]
+        if missing:
+            raise ModelFormatError(
+                f"the model has no {', '.join(missing)} stream, so it cannot convert in mode {mode!r}"
+            )
+        if getattr(gmm, "means_", None) is None:
+            raise ModelFormatError("the GMM is not fitted")
+        self.gmm = gmm
+        self.layout = layout
+        self.mode = mode
+        self.sequence = sequence
+        self.target = target
+        self.streams: tuple[str, ...] = tuple(n for n in layout.names if n in MODES[mode])
+        if stream_weights is None:
+            stream_weights = getattr(model, "stream_weights", None) or None
+        self.stream_weights = dict(stream_weights) if stream_weights else None
+        spec = layout.spec(target)
+        self.windows = spec.windows
+        self.ycols = layout.indices((target,))
+        self.gv: np.ndarray | None = None
+        if isinstance(gv, bool | np.bool_):
+            if gv:
+                stored = getattr(model, "gv", None)
+                if stored is None:
+                    stored = getattr(gmm, "gv_", None)
+                if stored is None:
+                    raise ModelFormatError("gv=True but the model stores no training global variance; pass it as gv=")
+                self.gv = np.asarray(stored, dtype=np.float64)
+        else:
+            self.gv = np.asarray(gv, dtype=np.float64)
+        if self.gv is not None and (self.gv.shape != (spec.static_dim,) or not np.all(np.isfinite(self.gv))):
+            raise InputShapeError(f"global variance must be ({spec.static_dim},) finite, got {self.gv.shape}")
+
+    # ------------------------------------------------------------------------------------------------ inputs
+    def _inputs(
+        self, inputs: Mapping[str, np.ndarray], au_missing: np.ndarray | None
+    ) -> tuple[dict[str, np.ndarray], np.ndarray | None, int]:
+        frames: dict[str, np.ndarray] = {}
+        for name in self.layout.names:
+            if name == self.target or name not in inputs:
+                continue
+            if name not in self.streams and not (name == "mfcc" and au_missing is not None):
+                continue
+            x = np.asarray(inputs[name], dtype=np.float64)
+            if (
+                name == "au"
+                and au_missing is not None
+                and x.ndim == 2
+                and x.shape[1] == self.layout.spec("au").static_dim
+            ):
+                # lost frames hold no AUs: fill them with 0 (the normalised mean) before the deltas are taken
+                lost = np.asarray(au_missing, dtype=bool)
+                if lost.shape == (x.shape[0],):
+                    x = np.where(lost[:, None], 0.0, x)
+            frames[name] = stream_frames(self.layout, name, x)
+        absent = [s for s in self.streams if s not in frames]
+        if absent:
+            raise InputShapeError(f"mode {self.mode!r} needs the input stream(s) {absent}; got {sorted(inputs)}")
+        lengths = {a.shape[0] for a in frames.values()}
+        if len(lengths) != 1:
+            raise InputShapeError(f"input streams have different lengths {sorted(lengths)}")
+        T = lengths.pop()
+        if T == 0:
+            raise InputShapeError("the utterance is empty (0 frames)")
+        mask: np.ndarray | None = None
+        if au_missing is not None:
+            mask = np.asarray(au_missing, dtype=bool)
+            if mask.shape != (T,):
+                raise InputShapeError(f"au_missing must be ({T},) bool, got {mask.shape}")
+            if "au" not in self.streams or not mask.any():
+                mask = None
+        for name, a in frames.items():
+            ok = np.isfinite(a)
+            if name == "au" and mask is not None:
+                ok[mask] = True
+            if not ok.all():
+                raise InputShapeError(f"input stream {name!r} holds {int(ok.size - ok.sum())} NaN or infinite values")
+        if mask is not None:
+            frames["au"] = np.where(mask[:, None], 0.0, frames["au"])
+        return frames, mask, T
+
+    def _fallback_streams(self, frames: Mapping[str, np.ndarray]) -> tuple[str, ...]:
+        return tuple(s for s in self.streams if s != "au") or (("mfcc",) if "mfcc" in frames else ())
+
+    @staticmethod
+    def _stack(frames: Mapping[str, np.ndarray], streams: Sequence[str], rows: np.ndarray | slice) -> np.ndarray:
+        return np.concatenate([frames[s][rows] for s in streams], axis=1)
+
+    # ---------------------------------------------------------------------------------------------- posteriors
+    def posteriors(self, inputs: Mapping[str, np.ndarray], au_missing: np.ndarray | None = None) -> np.ndarray:
+        """``P(m | X_t)`` of every frame, ``(T, M)``, from the mode's input streams (speech only where AUs miss).
+
+        Parameters
+        ----------
+        inputs
+            ``{stream: (T, static_dim) or (T, dim)}``; the mode's streams (and ``mfcc`` for the AU fallback).
+        au_missing
+            Optional ``(T,)`` bool: frames without AUs.
+        """
+        frames, mask, _T = self._inputs(inputs, au_missing)
+        return self._posteriors(frames, mask)
+
+    def _posteriors(self, frames: Mapping[str, np.ndarray], mask: np.ndarray | None) -> np.ndarray:
+        gmm = self.gmm
+        post = np.asarray(
+            gmm.predict_proba(self._stack(frames, self.streams, slice(None)), self.streams, self.stream_weights)
+        )
+        if mask is not None:
+            fb = self._fallback_streams(frames)
+            if fb:
+                post[mask] = gmm.predict_proba(self._stack(frames, fb, mask), fb, self.stream_weights)
+            else:
+                post[mask] = gmm.weights_
+        return post
+
+    def mixture_sequence(self, inputs: Mapping[str, np.ndarray], au_missing: np.ndarray | None = None) -> np.ndarray:
+        """The MAP component of each frame, ``argmax_m P(m | X_t)`` (Eq. 4), ``(T,)`` int."""
+        return np.argmax(self.posteriors(inputs, au_missing), axis=1)
+
+    # --------------------------------------------------------------------------------------------- conditional
+    def _conditional(self, frames: Mapping[str, np.ndarray], mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """``E`` and ``D`` of ``Y`` given ``X`` (Eq. 8-10) per component.
+
+        Diagonal (Eq. 10): ``E = mu_Y (M, Dy)`` and ``D = Sigma_YY (M, Dy)``, the same for every frame. Full
+        (Eq. 8-9): ``E (T, M, Dy)`` and ``D (2, M, Dy, Dy)``: ``D[0]`` for frames with AUs, ``D[1]`` for the
+        frames of ``mask`` (conditioned on speech only, or the marginal when there is no input left).
+        """
+        gmm = self.gmm
+        if gmm.covariance_type == "diag":
+            return gmm.means_[:, self.ycols], gmm.covariances_[:, self.ycols]
+        E, D = gmm.conditional(self._stack(frames, self.streams, slice(None)), self.streams, self.target)
+        D_fb = D
+        if mask is not None:
+            fb = self._fallback_streams(frames)
+            if fb:
+                E_fb, D_fb = gmm.conditional(self._stack(frames, fb, mask), fb, self.target)
+                E[mask] = E_fb
+            else:
+                E[mask] = gmm.means_[:, self.ycols]
+                D_fb = gmm.covariances_[np.ix_(np.arange(gmm.n_components), self.ycols, self.ycols)]
+        return E, np.stack([D, D_fb])
+
+    # ---------------------------------------------------------------------------------------------- conversion
+    def convert(self, inputs: Mapping[str, np.ndarray], au_missing: np.ndarray | None = None) -> np.ndarray:
+        """The lips trajectory ``(T, Dy)`` (statics) of one utterance.
+
+        Parameters
+        ----------
+        inputs
+            ``{stream: array}`` for the mode's input streams, on one clock, normalised as in training: statics
+            ``(T, static_dim)`` (the layout's windows are applied here) or with dynamic features ``(T, dim)``.
+            For the AU fallback (``au_missing``) give ``mfcc`` too.
+        au_missing
+            Optional ``(T,)`` bool: frames without AUs; their posteriors use speech only.
+
+        Returns
+        -------
+        (T, Dy) array
+            MAP: Eq. 4 then Eq. 5; soft: see the module docstring; then the GV post-filter if enabled.
+        """
+        frames, mask, T = self._inputs(inputs, au_missing)
+        post = self._posteriors(frames, mask)
+        E, D = self._conditional(frames, mask)
+        diag = self.gmm.covariance_type == "diag"
+        t = np.arange(T)
+        if self.sequence == "map":
+            m = np.argmax(post, axis=1)
+            if diag:
+                y = mlpg(E[m], D[m], self.windows)
+            else:
+                Dt = D[0][m]
+                if mask is not None:
+                    Dt[mask] = D[1][m[mask]]
+                y = mlpg_full(E[t, m], Dt, self.windows)
+        elif diag:
+            prec = post @ (1.0 / D)  # (T, Dy): sum_m gamma_tm D_m^-1
+            y = mlpg((post @ (E / D)) / prec, 1.0 / prec, self.windows)
+        else:
+            inv = np.linalg.inv(D)  # (2, M, Dy, Dy)
+            groups = [np.ones(T, dtype=bool)] if mask is None else [~mask, mask]
+            prec_t = np.empty((T, E.shape[2], E.shape[2]))
+            pe = np.empty((T, E.shape[2]))
+            for g, rows in enumerate(groups):
+                prec_t[rows] = (post[rows] @ inv[g].reshape(inv.shape[1], -1)).reshape(-1, E.shape[2], E.shape[2])
+                pe[rows] = np.einsum("tm,tma->ta", post[rows], np.einsum("mab,tmb->tma", inv[g], E[rows]))
+            cov_t = np.linalg.inv(prec_t)
+            cov_t = 0.5 * (cov_t + cov_t.transpose(0, 2, 1))
+            y = mlpg_full(np.einsum("tab,tb->ta", cov_t, pe), cov_t, self.windows)
+        if self.gv is not None and T > 1:
+            y = apply_gv(y, self.gv)
+        return y
