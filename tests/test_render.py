@@ -244,3 +244,33 @@ def test_rendered_mp4_has_duration_rate_and_audio(s1_videos: list[Path], tmp_pat
     back = read_audio(path)
     assert back.duration == pytest.approx(audio.duration, abs=0.05)
     assert aus is not None
+
+
+def test_a_still_target_with_a_constant_trajectory_gives_identical_frames() -> None:
+    """Nothing flickers: with the head still and the mouth not moving, every frame is the same."""
+    rng = np.random.default_rng(6)
+    eig = PCAStandIn(rng.integers(0, 256, (20, H, W, 3)).astype(np.uint8), n_components=3)
+    portrait = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    target = avatar_target(portrait, similarity(80, 70, 1.1, 0.1), duration=0.5, fps=25.0)
+    frames = np.stack(list(render_frames(eig, np.tile([[30.0, -20.0, 5.0]], (100, 1)), 200.0, target)))
+    assert frames.shape == (13, 120, 160, 3)
+    assert not np.array_equal(frames[0], portrait)
+    assert all(np.array_equal(f, frames[0]) for f in frames[1:])
+
+
+def test_colour_smoothing_steadies_a_flickering_target() -> None:
+    rng = np.random.default_rng(7)
+    mouth = np.clip(rng.normal(140, 25, (H, W, 3)), 0, 255).astype(np.float32)
+    ring = ring_mask(H, W)
+
+    def offsets(alpha: float) -> np.ndarray:
+        match = ColourMatch(ring, alpha=alpha)
+        out = []
+        for _ in range(40):
+            target = np.clip(mouth + rng.normal(0, 6), 0, 255).astype(np.uint8)  # per-frame brightness flicker
+            match.update(mouth, target)
+            assert match.offset is not None
+            out.append(match.offset.copy())
+        return np.array(out)
+
+    assert offsets(0.15)[10:, 0].std() < 0.6 * offsets(1.0)[10:, 0].std()
