@@ -20,6 +20,8 @@ from avlips.animate import (
     resolve_mode,
     write_outputs,
 )
+from avlips.cli import main
+from avlips.corpus import UtteranceFeatures, extract_recording
 from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError
 from avlips.export import AU_NAMES, read_trajectory
 from avlips.features.config import FeatureConfig
@@ -43,14 +45,26 @@ def inputs(clip: Path) -> AnimationInputs:
 
 
 @pytest.fixture(scope="module")
-def eigenlips(s1_videos: list[Path], inputs: AnimationInputs) -> Eigenlips:
-    """Eigenlips fitted on a few s1 clips (the animated clip among them), as a model's basis would be."""
-    from avlips.corpus import extract_recording
+def train_features(s1_videos: list[Path]) -> list[UtteranceFeatures]:
+    return [extract_recording(p, config=CONFIG) for p in s1_videos[1:3]]
 
-    crops = [extract_recording(p, config=CONFIG).mouth for p in s1_videos[1:3]]
+
+@pytest.fixture(scope="module")
+def eigenlips(train_features: list[UtteranceFeatures], inputs: AnimationInputs) -> Eigenlips:
+    """Eigenlips fitted on a few s1 clips (the animated clip among them), as a model's basis would be."""
     assert inputs.utterance is not None
-    crops.append(inputs.utterance.mouth)
+    crops = [utt.mouth for utt in train_features] + [inputs.utterance.mouth]
     return Eigenlips(CONFIG.n_lips_components).fit(np.concatenate(crops))
+
+
+@pytest.fixture(scope="module")
+def model_path(train_features: list[UtteranceFeatures], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small real model (ML, 4 mixtures) trained on two s1 clips."""
+    from avlips.training import train_model
+
+    path = tmp_path_factory.mktemp("model") / "model.npz"
+    train_model(train_features, mixtures=4, criterion="ml", max_iter=10, quiet=True).save(path)
+    return path
 
 
 @pytest.fixture(scope="module")
@@ -230,3 +244,30 @@ def test_a_video_without_a_face_is_refused(tmp_path: Path) -> None:
     blank = np.full((200, 200, 3), 128, dtype=np.uint8)
     with pytest.raises(FaceNotFoundError, match="portrait"):
         portrait_transform(blank, CONFIG, source="portrait.png")
+
+
+@pytest.mark.realdata
+def test_animate_end_to_end_with_a_trained_model(tmp_path: Path, clip: Path, model_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    result = animate(model_path, audio=clip, video=clip, output=tmp_path / "av.mp4")
+    assert result.mode == "speech+au" and result.target == "video"
+    assert result.lips.shape == (596, CONFIG.n_lips_components) and np.all(np.isfinite(result.lips))
+    assert set(result.timings) == {"decode", "features", "conversion", "render", "encode"}
+    assert read_video(tmp_path / "av.mp4").n_frames == 75
+    # The CLI: audio alone animates the model's own face of its speaker; a trajectory export by extension.
+    assert main(["animate", str(model_path), "--audio", str(clip), "-o", str(tmp_path / "speech.mp4"), "-q"]) == 0
+    video = read_video(tmp_path / "speech.mp4")
+    assert video.n_frames == 75 and video.fps == pytest.approx(25.0)
+    assert main(["animate", str(model_path), "--audio", str(clip), "--video", str(clip), "--mode", "au",
+                 "-o", str(tmp_path / "au.json"), "-q"]) == 0
+    traj = read_trajectory(tmp_path / "au.json")
+    assert traj.mode == "au" and traj.au is not None and traj.lips.shape == (75, CONFIG.n_lips_components)
+    capsys.readouterr()
+    # Errors are one line on stderr and exit status 1.
+    assert main(["animate", str(tmp_path / "missing.npz"), "--audio", str(clip), "-o", str(tmp_path / "x.mp4")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("avlips: error:") and "missing.npz" in err and len(err.strip().splitlines()) == 1
+    assert main(["animate", str(model_path), "--audio", str(clip), "--mode", "speech+au",
+                 "-o", str(tmp_path / "x.mp4")]) == 1
+    assert "--video" in capsys.readouterr().err
+    assert not (tmp_path / "x.mp4").exists()
