@@ -475,7 +475,7 @@ def _is_up_to_date(target: Path, rec: Recording, config: FeatureConfig) -> bool:
     meta = _read_meta(target) if target.is_file() else None
     if meta is None or meta.get("format") != FEATURES_FORMAT or meta.get("version") != FEATURES_VERSION:
         return False
-    if meta.get("config") != config.to_dict():
+    if meta.get("config") != config.to_dict() or meta.get("id") != rec.id:
         return False
     try:
         now = [s.to_dict() for s in rec.stamps()]

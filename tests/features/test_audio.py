@@ -46,14 +46,22 @@ def test_audio_at_another_rate_is_resampled_first() -> None:
     np.testing.assert_allclose(at_44k[5:-5], at_16k[5:-5], atol=0.01)  # edges: the resampler's filter warm-up
 
 
-def test_equals_librosa_mfcc() -> None:
+@pytest.mark.parametrize(
+    "config",
+    [CONFIG, FeatureConfig(sample_rate=22050, window_ms=25.0, hop_ms=10.0, n_mels=26, fmin=60.0, fmax=7600.0)],
+    ids=["paper", "other"],
+)
+def test_equals_librosa_mfcc(config: FeatureConfig) -> None:
     # A noisy tone has under 80 dB of dynamic range, where librosa's default top_db clipping does nothing.
-    x = noisy_tone(8000)
+    x = noisy_tone(9000, rate=config.sample_rate)
+    n_fft = 1 << (config.win_length - 1).bit_length()
     ref = librosa.feature.mfcc(
-        y=x.astype(np.float64), sr=16000, n_mfcc=13, n_fft=512, hop_length=80, win_length=320, n_mels=40, fmin=0.0,
-        fmax=8000.0, pad_mode="constant",
+        y=x.astype(np.float64), sr=config.sample_rate, n_mfcc=config.n_mfcc, n_fft=n_fft, hop_length=config.hop_length,
+        win_length=config.win_length, n_mels=config.n_mels, fmin=config.fmin, fmax=config.fmax, pad_mode="constant",
     ).T  # fmt: skip
-    np.testing.assert_allclose(mfcc(Audio(x, 16000), CONFIG), ref, rtol=1e-9, atol=1e-9)
+    ours = mfcc(Audio(x, config.sample_rate), config)
+    assert ours.shape == ref.shape
+    np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-9)
 
 
 def test_frame_t_is_centred_at_t_over_frame_rate() -> None:

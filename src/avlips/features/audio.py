@@ -14,12 +14,20 @@ Cepstra
     librosa's default ``top_db=80``), so a frame's features do not depend on the rest of the utterance, and digital
     silence gives finite values.
 
+The computation is librosa's (``librosa.feature.mfcc`` on ``librosa.feature.melspectrogram`` with these settings:
+the tests check agreement to 1e-9), written out in numpy: importing librosa and compiling its numba functions costs
+several seconds in every new process, longer than extracting a GRID clip.
+
 Dynamic features (delta, delta-delta) are added later, after normalisation, by :func:`avlips.streams.apply_windows`.
 """
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
+import scipy.fft
+import scipy.signal
 
 from avlips.errors import FeatureError, InputShapeError
 from avlips.features.config import FeatureConfig
@@ -31,6 +39,50 @@ POWER_FLOOR = 1e-10
 
 def _n_fft(win_length: int) -> int:
     return 1 << max(0, int(win_length - 1).bit_length())
+
+
+def _hz_to_mel(hz: np.ndarray) -> np.ndarray:
+    """Slaney's mel scale (librosa's default, ``htk=False``): linear below 1 kHz, logarithmic above."""
+    f_sp, min_log_hz, min_log_mel, logstep = 200.0 / 3, 1000.0, 15.0, np.log(6.4) / 27.0
+    hz = np.asarray(hz, dtype=np.float64)
+    mels = hz / f_sp
+    return np.where(hz >= min_log_hz, min_log_mel + np.log(np.maximum(hz, min_log_hz) / min_log_hz) / logstep, mels)
+
+
+def _mel_to_hz(mels: np.ndarray) -> np.ndarray:
+    f_sp, min_log_hz, min_log_mel, logstep = 200.0 / 3, 1000.0, 15.0, np.log(6.4) / 27.0
+    mels = np.asarray(mels, dtype=np.float64)
+    return np.where(mels >= min_log_mel, min_log_hz * np.exp(logstep * (mels - min_log_mel)), f_sp * mels)
+
+
+@lru_cache(maxsize=8)
+def _mel_basis(sr: int, n_fft: int, n_mels: int, fmin: float, fmax: float) -> np.ndarray:
+    """Triangular mel filters with Slaney area normalisation, ``(n_mels, 1 + n_fft // 2)``, as librosa's ``mel``.
+
+    In float32 like librosa's (its default dtype), so the features agree to the last bits.
+    """
+    fft_freqs = np.fft.rfftfreq(n_fft, 1.0 / sr)
+    mel_f = _mel_to_hz(np.linspace(_hz_to_mel(np.array(fmin)), _hz_to_mel(np.array(fmax)), n_mels + 2))
+    fdiff = np.diff(mel_f)
+    ramps = mel_f[:, None] - fft_freqs[None, :]
+    lower = -ramps[:-2] / fdiff[:-1, None]
+    upper = ramps[2:] / fdiff[1:, None]
+    # float32 throughout, rounded where librosa rounds (the triangles, then the normalised filters).
+    weights = np.maximum(0.0, np.minimum(lower, upper)).astype(np.float32)
+    weights *= (2.0 / (mel_f[2 : n_mels + 2] - mel_f[:n_mels]))[:, None]
+    weights.setflags(write=False)
+    return weights
+
+
+@lru_cache(maxsize=8)
+def _window(win_length: int, n_fft: int) -> np.ndarray:
+    """Periodic Hann window of ``win_length`` samples, zero-padded on both sides to ``n_fft`` (librosa's framing)."""
+    win = scipy.signal.get_window("hann", win_length, fftbins=True)
+    left = (n_fft - win_length) // 2
+    out = np.zeros(n_fft)
+    out[left : left + win_length] = win
+    out.setflags(write=False)
+    return out
 
 
 def mfcc(audio: Audio, config: FeatureConfig) -> np.ndarray:
@@ -56,8 +108,6 @@ def mfcc(audio: Audio, config: FeatureConfig) -> np.ndarray:
     FeatureError
         Settings that cannot work (``fmax`` above the Nyquist frequency, a window shorter than the hop, ...).
     """
-    import librosa
-
     samples = np.asarray(audio.samples, dtype=np.float32)
     if samples.ndim != 1:
         raise InputShapeError(f"audio must be mono (N,), got shape {samples.shape}")
@@ -75,20 +125,12 @@ def mfcc(audio: Audio, config: FeatureConfig) -> np.ndarray:
         raise FeatureError(f"MFCC: need 1 <= n_mfcc <= n_mels, got {config.n_mfcc} and {config.n_mels}")
     if audio.sample_rate != sr:
         samples = resample_audio(samples, int(audio.sample_rate), sr)
-    mel = librosa.feature.melspectrogram(
-        y=samples.astype(np.float64),
-        sr=sr,
-        n_fft=_n_fft(win),
-        hop_length=hop,
-        win_length=win,
-        window="hann",
-        center=True,
-        pad_mode="constant",
-        power=2.0,
-        n_mels=config.n_mels,
-        fmin=config.fmin,
-        fmax=config.fmax,
-    )
-    log_mel = librosa.power_to_db(mel, ref=1.0, amin=POWER_FLOOR, top_db=None)
-    cep = librosa.feature.mfcc(S=log_mel, n_mfcc=config.n_mfcc, dct_type=2, norm="ortho")
-    return np.ascontiguousarray(cep.T, dtype=np.float64)
+    n_fft = _n_fft(win)
+    # Centred frames: n_fft // 2 zeros on both sides, so frame t is centred on sample t * hop.
+    padded = np.pad(samples.astype(np.float64), n_fft // 2)
+    frames = np.lib.stride_tricks.sliding_window_view(padded, n_fft)[::hop]
+    power = np.abs(np.fft.rfft(frames * _window(win, n_fft), axis=1)) ** 2  # (T, 1 + n_fft // 2)
+    mel = power @ _mel_basis(sr, n_fft, config.n_mels, float(config.fmin), float(config.fmax)).T.astype(np.float64)
+    log_mel = 10.0 * np.log10(np.maximum(mel, POWER_FLOOR))
+    cep = scipy.fft.dct(log_mel, type=2, axis=1, norm="ortho")[:, : config.n_mfcc]
+    return np.ascontiguousarray(cep, dtype=np.float64)

@@ -1,0 +1,333 @@
+"""Corpus extraction on real GRID clips: the feature cache, failures, the manifest, loading and the common clock."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avlips.cli import main
+from avlips.corpus import (
+    AlignedStreams,
+    ExtractSummary,
+    Recording,
+    UtteranceFeatures,
+    aligned_streams,
+    extract_corpus,
+    extract_recording,
+    find_recordings,
+    load_features_dir,
+    read_manifest,
+)
+from avlips.errors import FeatureError, MediaError
+from avlips.features.audio import mfcc
+from avlips.features.config import FeatureConfig
+from avlips.fileio import save_npz
+from avlips.media import Audio, read_audio, read_video, write_video
+
+CONFIG = FeatureConfig()
+GOOD = ("good/bbaf2n", "good/bbaf4p", "good/s30_bwwy5n")
+BAD = ("bad/truncated", "bad/silent", "bad/notmedia", "bad/noface")
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory: pytest.TempPathFactory, s1_videos: list[Path], grid_dir: Path) -> Path:
+    """Copies of two s1 clips and one s30 clip with its .wav, and four bad recordings."""
+    root = tmp_path_factory.mktemp("corpus")
+    good, bad = root / "good", root / "bad"
+    good.mkdir()
+    bad.mkdir()
+    by_name = {p.stem: p for p in s1_videos}
+    for name in ("bbaf2n", "bbaf4p"):
+        shutil.copy(by_name[name], good / f"{name}.mpg")
+    others = grid_dir / "others" / "video"
+    for suffix in (".mpg", ".wav"):
+        shutil.copy(others / f"s30_bwwy5n{suffix}", good / f"s30_bwwy5n{suffix}")
+    data = by_name["bbaf2n"].read_bytes()
+    (bad / "truncated.mpg").write_bytes(data[: len(data) // 2])
+    write_video(bad / "silent.mp4", read_video(by_name["bbaf2n"]).frames[:20], 25)
+    (bad / "notmedia.mp4").write_text("not a video\n" * 50)
+    tone = (0.3 * np.sin(np.arange(16000) / 3)).astype(np.float32)
+    write_video(bad / "noface.mp4", np.full((25, 96, 128, 3), 120, np.uint8), 25, audio=Audio(tone, 16000))
+    (root / ".hidden.mpg").write_bytes(data)  # hidden files are not recordings
+    return root
+
+
+@pytest.fixture(scope="module")
+def extracted(corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, ExtractSummary]:
+    out = tmp_path_factory.mktemp("features")
+    return out, extract_corpus(corpus, out, config=CONFIG, jobs=1, quiet=True)
+
+
+# -- finding recordings --------------------------------------------------------------------------------------------
+
+
+def test_find_recordings(corpus: Path) -> None:
+    recs = {r.id: r for r in find_recordings(corpus)}
+    assert sorted(recs) == sorted(GOOD + BAD)
+    assert recs["good/s30_bwwy5n"].audio == corpus / "good" / "s30_bwwy5n.wav"
+    assert recs["good/bbaf2n"].audio is None
+    assert recs["good/bbaf2n"].video == corpus / "good" / "bbaf2n.mpg"
+
+
+def test_find_recordings_keeps_ids_unique(tmp_path: Path) -> None:
+    (tmp_path / "a.mpg").write_bytes(b"x")
+    (tmp_path / "a.mp4").write_bytes(b"x")
+    (tmp_path / "b.avi").write_bytes(b"x")
+    assert sorted(r.id for r in find_recordings(tmp_path)) == ["a.mp4", "a.mpg", "b"]
+
+
+def test_empty_or_missing_folder(tmp_path: Path) -> None:
+    (tmp_path / "notes.txt").write_text("no videos here")
+    (tmp_path / "speech.wav").write_bytes(b"")
+    with pytest.raises(MediaError, match=rf"{tmp_path}: no recordings found"):
+        find_recordings(tmp_path)
+    with pytest.raises(MediaError, match="no recordings found"):
+        extract_corpus(tmp_path, tmp_path / "out", config=CONFIG, quiet=True)
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(MediaError, match="no such folder"):
+        find_recordings(tmp_path / "missing")
+
+
+# -- extraction ------------------------------------------------------------------------------------------------------
+
+
+def test_summary_reports_every_failure_by_name(extracted: tuple[Path, ExtractSummary]) -> None:
+    out, summary = extracted
+    assert not summary.ok
+    assert summary.count("extracted") == 3 and summary.count("failed") == 4
+    errors = {u.id: u.error or "" for u in summary.failures}
+    assert sorted(errors) == sorted(BAD)
+    assert "truncated.mpg" in errors["bad/truncated"] and "truncated" in errors["bad/truncated"]
+    assert "silent.mp4" in errors["bad/silent"] and "no audio" in errors["bad/silent"]
+    assert "notmedia.mp4" in errors["bad/notmedia"] and "not a media file" in errors["bad/notmedia"]
+    assert "noface.mp4" in errors["bad/noface"] and "tracked in only 0 of 25 frames" in errors["bad/noface"]
+    report = summary.report()
+    for uid in BAD:
+        assert uid in report
+    assert "3 extracted" in report and "4 failed" in report
+    assert summary.video_frames == 75 * 3
+    assert set(summary.timings) == {"decode", "mfcc", "tracking", "aus", "crops", "write"}
+
+
+def test_manifest_and_no_partial_files(extracted: tuple[Path, ExtractSummary]) -> None:
+    out, summary = extracted
+    manifest = read_manifest(out)
+    entries = {e["id"]: e for e in manifest["utterances"]}
+    assert sorted(entries) == sorted(GOOD + BAD)
+    assert manifest["config"] == CONFIG.to_dict()
+    for uid in GOOD:
+        assert entries[uid]["status"] == "extracted" and entries[uid]["error"] is None
+        assert (out / entries[uid]["file"]).is_file()
+    for uid in BAD:
+        assert entries[uid]["status"] == "failed" and entries[uid]["error"]
+        assert not (out / f"{uid}.npz").exists()
+    files = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
+    assert files == sorted([f"{uid}.npz" for uid in GOOD] + ["manifest.json"])
+
+
+def test_features_of_a_grid_clip(extracted: tuple[Path, ExtractSummary], corpus: Path) -> None:
+    out, _ = extracted
+    utt = UtteranceFeatures.load(out / "good" / "bbaf2n.npz")
+    assert utt.id == "good/bbaf2n" and utt.source == str(corpus / "good" / "bbaf2n.mpg") and utt.audio_source == ""
+    assert utt.mfcc.shape == (596, 13)
+    assert utt.au.shape == (75, 4) and utt.face_valid.shape == (75,)
+    assert utt.face_valid.all()  # the face is tracked in every frame of the s1 clips
+    assert utt.mouth.shape == (75, 48, 80, 3) and utt.mouth.dtype == np.uint8
+    np.testing.assert_allclose(utt.video_times, np.arange(75) / 25, atol=1e-9)
+    assert utt.fps == 25.0 and utt.config == CONFIG
+    np.testing.assert_array_equal(utt.mfcc, mfcc(read_audio(corpus / "good" / "bbaf2n.mpg"), CONFIG))
+    s30 = UtteranceFeatures.load(out / "good" / "s30_bwwy5n.npz")
+    assert s30.audio_source == str(corpus / "good" / "s30_bwwy5n.wav")
+    assert s30.mfcc.shape == (601, 13)  # the .wav (3.00 s at 16 kHz), not the video's track (2.98 s)
+
+
+def test_reextraction_reproduces_identical_features(extracted: tuple[Path, ExtractSummary], corpus: Path) -> None:
+    out, _ = extracted
+    stored = UtteranceFeatures.load(out / "good" / "bbaf4p.npz")
+    again = extract_recording(corpus / "good" / "bbaf4p.mpg", config=CONFIG, utt_id="good/bbaf4p")
+    for name in ("mfcc", "au", "face_valid", "mouth", "video_times", "mouth_transforms"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(stored, name), err_msg=name)
+    assert again.stamps == stored.stamps
+
+
+def test_cache_is_skipped_when_up_to_date(extracted: tuple[Path, ExtractSummary], corpus: Path) -> None:
+    out, _ = extracted
+    before = {uid: (out / f"{uid}.npz").stat().st_mtime_ns for uid in GOOD}
+    second = extract_corpus(corpus, out, config=CONFIG, jobs=1, quiet=True)
+    assert {u.id: u.status for u in second.utterances if u.id in GOOD} == dict.fromkeys(GOOD, "cached")
+    assert {uid: (out / f"{uid}.npz").stat().st_mtime_ns for uid in GOOD} == before
+    assert second.count("failed") == 4
+    # A changed source (its modification time) is extracted again; the others stay cached.
+    src = corpus / "good" / "bbaf4p.mpg"
+    st = src.stat()
+    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns + 5_000_000_000))
+    third = extract_corpus(corpus, out, config=CONFIG, jobs=1, quiet=True)
+    status = {u.id: u.status for u in third.utterances}
+    assert status["good/bbaf4p"] == "extracted"
+    assert status["good/bbaf2n"] == status["good/s30_bwwy5n"] == "cached"
+
+
+def test_other_settings_are_extracted_again_and_not_mixed(
+    extracted: tuple[Path, ExtractSummary], corpus: Path, tmp_path: Path
+) -> None:
+    out, _ = extracted
+    for uid in GOOD[:2]:
+        (tmp_path / "good").mkdir(exist_ok=True)
+        shutil.copy(out / f"{uid}.npz", tmp_path / f"{uid}.npz")
+    other = dataclasses.replace(CONFIG, n_mels=32)
+    recs = [r for r in find_recordings(corpus) if r.id == "good/bbaf2n"]
+    summary = extract_corpus(corpus, tmp_path, config=other, quiet=True, recordings=recs)
+    assert [u.status for u in summary.utterances] == ["extracted"]
+    assert UtteranceFeatures.load(tmp_path / "good" / "bbaf2n.npz").config == other
+    with pytest.raises(FeatureError, match=r"bbaf\S*\.npz: made with other feature settings.*n_mels"):
+        load_features_dir(tmp_path)
+
+
+@pytest.mark.slow
+def test_two_jobs_give_the_same_features(extracted: tuple[Path, ExtractSummary], corpus: Path, tmp_path: Path) -> None:
+    out, _ = extracted
+    recs = [r for r in find_recordings(corpus) if r.id in GOOD[:2]] + [
+        Recording("bad/notmedia", corpus / "bad" / "notmedia.mp4")
+    ]
+    summary = extract_corpus(corpus, tmp_path, config=CONFIG, jobs=2, quiet=True, recordings=recs)
+    assert summary.jobs == 2 and summary.count("extracted") == 2
+    assert [u.id for u in summary.failures] == ["bad/notmedia"]
+    for uid in GOOD[:2]:
+        a, b = UtteranceFeatures.load(out / f"{uid}.npz"), UtteranceFeatures.load(tmp_path / f"{uid}.npz")
+        for name in ("mfcc", "au", "face_valid", "mouth", "video_times"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{uid} {name}")
+
+
+def test_cli_extract(
+    extracted: tuple[Path, ExtractSummary], corpus: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, _ = extracted
+    assert main(["extract", str(corpus), "-o", str(out), "-q"]) == 1
+    err = capsys.readouterr().err
+    for name in ("truncated.mpg", "silent.mp4", "notmedia.mp4", "noface.mp4"):
+        assert name in err
+    one = tmp_path / "one"
+    one.mkdir()
+    shutil.copy(corpus / "good" / "bbaf2n.mpg", one / "bbaf2n.mpg")
+    assert main(["extract", str(one), "-o", str(tmp_path / "feats"), "--jobs", "1"]) == 0
+    assert "1 extracted, 0 up to date, 0 failed" in capsys.readouterr().out
+    assert main(["extract", str(one), "-o", str(tmp_path / "feats"), "-q"]) == 0
+    assert capsys.readouterr().out == ""
+    assert [u.id for u in load_features_dir(tmp_path / "feats")] == ["bbaf2n"]
+    assert main(["extract", str(corpus / "missing"), "-o", str(out)]) == 1
+    assert "no such folder" in capsys.readouterr().err
+
+
+# -- loading ---------------------------------------------------------------------------------------------------------
+
+
+def test_load_features_dir(extracted: tuple[Path, ExtractSummary]) -> None:
+    out, _ = extracted
+    utts = load_features_dir(out)
+    assert [u.id for u in utts] == sorted(GOOD)
+
+
+def test_load_features_dir_refuses_bad_folders(tmp_path: Path, extracted: tuple[Path, ExtractSummary]) -> None:
+    out, _ = extracted
+    with pytest.raises(FeatureError, match="no feature files"):
+        load_features_dir(tmp_path)
+    with pytest.raises(FeatureError, match="no such folder"):
+        load_features_dir(tmp_path / "missing")
+    utt = UtteranceFeatures.load(out / "good" / "bbaf2n.npz")
+    meta = {"format": "avlips-features", "version": 1, "id": "x", "fps": 25.0, "config": CONFIG.to_dict(),
+            "source": "x.mpg", "sources": []}  # fmt: skip
+    save_npz(tmp_path / "nomouth.npz", {"mfcc": utt.mfcc, "au": utt.au, "face_valid": utt.face_valid,
+                                        "video_times": utt.video_times}, meta)  # fmt: skip
+    with pytest.raises(FeatureError, match=r"nomouth\.npz: .*mouth"):
+        load_features_dir(tmp_path)
+    (tmp_path / "nomouth.npz").unlink()
+    save_npz(tmp_path / "model.npz", {"w": np.ones(3)}, {"format": "avlips-model", "version": 1})
+    with pytest.raises(FeatureError, match=r"model\.npz: not an avlips avlips-features file"):
+        load_features_dir(tmp_path)
+
+
+def test_features_are_validated() -> None:
+    base = dict(
+        id="u", mfcc=np.zeros((100, 13)), au=np.zeros((10, 4)), face_valid=np.ones(10, bool),
+        mouth=np.zeros((10, 48, 80, 3), np.uint8), video_times=np.arange(10) / 25.0, fps=25.0, config=CONFIG,
+        source="u.mpg",
+    )  # fmt: skip
+    UtteranceFeatures(**base)  # type: ignore[arg-type]
+    bad = {
+        "mfcc": np.zeros((100, 12)), "au": np.zeros((9, 4)), "mouth": np.zeros((10, 40, 80, 3), np.uint8),
+        "video_times": np.arange(10)[::-1] / 25.0, "face_valid": np.ones(10, int),
+    }  # fmt: skip
+    for name, value in bad.items():
+        with pytest.raises(FeatureError, match="u.mpg"):
+            UtteranceFeatures(**{**base, name: value})  # type: ignore[arg-type]
+
+
+# -- the common clock ---------------------------------------------------------------------------------------------
+
+
+class MeanColour:
+    """A stand-in for eigenlips with an exactly known projection: the mean of each colour channel."""
+
+    def transform(self, crops: np.ndarray) -> np.ndarray:
+        return crops.reshape(len(crops), -1, 3).mean(axis=1)
+
+
+def test_aligned_streams_on_a_grid_clip(extracted: tuple[Path, ExtractSummary]) -> None:
+    from avlips.features.eigenlips import Eigenlips
+
+    out, _ = extracted
+    utts = load_features_dir(out)
+    utt = next(u for u in utts if u.id == "good/bbaf2n")
+    eig = Eigenlips(n_components=5).fit(np.concatenate([u.mouth for u in utts]))
+    streams = aligned_streams(utt, eig)
+    assert isinstance(streams, AlignedStreams) and set(streams) == {"mfcc", "au", "lips"}
+    # MFCC frames 0..592 (0 .. 2.96 s) lie within the video's span; 593..595 would need extrapolation.
+    assert {k: v.shape for k, v in streams.items()} == {"mfcc": (593, 13), "au": (593, 4), "lips": (593, 5)}
+    assert streams.first_frame == 0 and streams.face_valid.all()
+    np.testing.assert_allclose(streams.times, np.arange(593) / 200)
+    np.testing.assert_array_equal(streams["mfcc"], utt.mfcc[:593])
+    # Video frame k is at MFCC frame 8k: the values there are the video's; in between, linear.
+    np.testing.assert_allclose(streams["au"][::8], utt.au, atol=1e-12)
+    lips = eig.transform(utt.mouth)
+    np.testing.assert_allclose(streams["lips"][::8], lips, atol=1e-9)
+    np.testing.assert_allclose(streams["lips"][4], (lips[0] + lips[1]) / 2, atol=1e-9)
+    assert set(aligned_streams(utt)) == {"mfcc", "au"}
+
+
+def test_aligned_streams_offsets_and_invalid_frames() -> None:
+    Tv = 10
+    au = np.tile(np.arange(Tv, dtype=float)[:, None], (1, 4))
+    valid = np.ones(Tv, bool)
+    valid[3] = False
+    au[3] = 0.0  # what the AU estimator leaves in a frame without a face
+    mouth = np.repeat(np.arange(Tv, dtype=np.uint8)[:, None, None, None] * 20, 48, axis=1)
+    mouth = np.ascontiguousarray(np.broadcast_to(mouth, (Tv, 48, 80, 3)))
+    utt = UtteranceFeatures(
+        id="u", mfcc=np.random.default_rng(0).normal(size=(300, 13)), au=au, face_valid=valid, mouth=mouth,
+        video_times=0.125 + np.arange(Tv) / 8.0, fps=8.0, config=CONFIG, source="u.mpg",
+    )  # fmt: skip
+    s = aligned_streams(utt, MeanColour())
+    # Video from 0.125 to 1.25 s: MFCC frames 25..250 (nothing before the first video frame, nothing extrapolated).
+    assert s.first_frame == 25 and len(s["mfcc"]) == 226
+    np.testing.assert_allclose(s.times, np.arange(25, 251) / 200)
+    np.testing.assert_array_equal(s["mfcc"], utt.mfcc[25:251])
+    # The frame without a face (at 0.5 s) is filled from its neighbours, and marked wherever it contributes.
+    np.testing.assert_allclose(s["au"][:, 0], (s.times - 0.125) * 8, atol=1e-9)
+    np.testing.assert_array_equal(s.face_valid, ~((s.times > 0.375) & (s.times < 0.625)))
+    assert np.all(np.isfinite(s["lips"]))
+    # No overlap at all is an error naming the recording.
+    late = dataclasses.replace(utt, video_times=10.0 + np.arange(Tv) / 8.0)
+    with pytest.raises(FeatureError, match="u.mpg.*do not overlap"):
+        aligned_streams(late)
+
+
+def test_manifest_is_json(extracted: tuple[Path, ExtractSummary]) -> None:
+    out, _ = extracted
+    doc = json.loads((out / "manifest.json").read_text())
+    assert doc["format"] == "avlips-features-manifest" and doc["version"] == 1
