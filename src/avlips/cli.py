@@ -35,6 +35,40 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def _add_extract(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "extract",
+        help="extract MFCC, AU and mouth-crop features of every recording of a folder into cached feature files",
+    )
+    p.add_argument("corpus_dir", metavar="CORPUS_DIR", help="folder searched recursively for videos (+ .wav/.flac)")
+    p.add_argument("-o", "--output", required=True, metavar="FEATURES_DIR", help="folder for the feature files")
+    p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="worker processes (default: 1)")
+    _common(p)
+    p.set_defaults(handler=_run_extract)
+
+
+def _run_extract(args: argparse.Namespace) -> int:
+    from avlips.corpus import extract_corpus
+
+    summary = extract_corpus(args.corpus_dir, args.output, jobs=args.jobs, quiet=args.quiet)
+    *failures, counts = summary.report().splitlines()
+    for line in failures:
+        print(f"avlips: {line}", file=sys.stderr)
+    if not args.quiet or not summary.ok:
+        print(counts, file=sys.stderr if not summary.ok else sys.stdout)
+    return 0 if summary.ok else 1
+
+
 def _add_animate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "animate",
@@ -77,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"avlips {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_demo, _add_animate):
+    for add in (_add_demo, _add_extract, _add_animate):
         add(sub)
     return parser
 
