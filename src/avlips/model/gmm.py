@@ -33,7 +33,10 @@ collapses and constant inputs never give NaN. The floor is a constraint, not a b
 
 from __future__ import annotations
 
+import os
+import threading
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -118,7 +121,10 @@ class JointGMM:
         k-means for the initialisation runs on at most this many frames drawn at random (all frames are then assigned
         to their nearest centre); the data are standardised per dimension for it.
     chunk_size
-        Frames per block in the E- and M-steps (memory is ``O(chunk_size * (D + M))``).
+        Frames per block in the E- and M-steps (memory is ``O(chunk_size * (D + M))`` per thread).
+    n_jobs
+        Threads of the diagonal EM passes (each on whole blocks, with a single-threaded BLAS); None: the CPUs this
+        process may use (at most 16). The result does not depend on it.
 
     Attributes
     ----------
@@ -147,7 +153,8 @@ class JointGMM:
         means_init: np.ndarray | None = None,
         precisions_init: np.ndarray | None = None,
         kmeans_max_frames: int = 50_000,
-        chunk_size: int = 4096,
+        chunk_size: int = 2048,
+        n_jobs: int | None = None,
     ) -> None:
         self.n_components = n_components
         self.layout = layout
@@ -163,6 +170,8 @@ class JointGMM:
         self.precisions_init = precisions_init
         self.kmeans_max_frames = kmeans_max_frames
         self.chunk_size = chunk_size
+        self.n_jobs = n_jobs
+        self._pool: ThreadPoolExecutor | None = None
         self.log_likelihood_history_: list[float] = []
         self.converged_ = False
         self.n_iter_ = 0
@@ -365,6 +374,33 @@ class JointGMM:
         self.weights_ = nk / nk.sum()
 
     def _em(self, X: np.ndarray, callback: Callback | None) -> None:
+        n_jobs = self._n_threads(X.shape[0])
+        if n_jobs <= 1 or self.covariance_type != "diag":
+            self._pool = None
+            self._em_loop(X, callback)
+            return
+        from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
+
+        # Our threads each take whole chunks with a single-threaded BLAS: no BLAS synchronisation per small product,
+        # and the exp/log-sum-exp work runs in parallel too (numpy releases the GIL there).
+        with ThreadPoolExecutor(max_workers=n_jobs) as pool, threadpool_limits(limits=1, user_api="blas"):
+            self._pool = pool
+            try:
+                self._em_loop(X, callback)
+            finally:
+                self._pool = None
+
+    def _n_threads(self, n_frames: int) -> int:
+        n_chunks = -(-n_frames // self.chunk_size)
+        if self.n_jobs is not None:
+            return max(1, min(int(self.n_jobs), n_chunks))
+        try:
+            cpus = len(os.sched_getaffinity(0))
+        except AttributeError:  # pragma: no cover - not Linux
+            cpus = os.cpu_count() or 1
+        return max(1, min(cpus, n_chunks, 16))
+
+    def _em_loop(self, X: np.ndarray, callback: Callback | None) -> None:
         self.log_likelihood_history_ = []
         self.converged_ = False
         ll, stats = self._pass(X, need_stats=True)
@@ -389,19 +425,32 @@ class JointGMM:
         d = self.layout.dim
         if self.covariance_type == "diag":
             A, const = self._diag_coefficients(self.means_ - self._center, self.covariances_, self._wd)
-            z = np.empty((min(self.chunk_size, X.shape[0]), 2 * d))
-            for start in range(0, X.shape[0], self.chunk_size):
+            local = threading.local()
+
+            def chunk(start: int) -> tuple[float, np.ndarray, np.ndarray]:
+                # One block: [x**2 | x] in a per-thread buffer, its log-densities (one GEMM), posteriors, and the
+                # M-step sums resp.T @ [x**2 | x] (a second GEMM) while the block is still in cache.
                 xb = X[start : start + self.chunk_size]
+                z = getattr(local, "z", None)
+                if z is None:
+                    z = local.z = np.empty((min(self.chunk_size, X.shape[0]), 2 * d))
                 zb = z[: xb.shape[0]]
                 np.subtract(xb, self._center, out=zb[:, d:])
                 np.multiply(zb[:, d:], zb[:, d:], out=zb[:, :d])
                 L = zb @ A.T
                 L += const
                 resp, lse = _logsumexp_rows(L)
-                total += float(lse.sum())
+                if not need_stats:
+                    return float(lse.sum()), np.zeros(0), np.zeros(0)
+                return float(lse.sum()), resp.sum(axis=0), resp.T @ zb
+
+            starts = range(0, X.shape[0], self.chunk_size)
+            pool = self._pool
+            # Results are summed in chunk order, so the threads never change the numbers.
+            for ll, nk, s in pool.map(chunk, starts) if pool is not None else map(chunk, starts):
+                total += ll
                 if need_stats:
-                    stats["nk"] += resp.sum(axis=0)
-                    s = resp.T @ zb
+                    stats["nk"] += nk
                     stats["sxx"] += s[:, :d]
                     stats["sx"] += s[:, d:]
         else:
