@@ -1,0 +1,353 @@
+"""Minimum converted trajectory error (MCTE) training by probabilistic descent (section IV.B, Eq. 11-15).
+
+For each training utterance the MAP mixture sequence ``m_t = argmax_m P(m | X_t)`` is computed once from the inputs
+and held fixed, as the paper says; the converted trajectory is then a function of the lips parameters alone,
+``y_hat = (W^T P W)^-1 W^T P E`` (Eq. 5, ``E_t = mu_{m_t}`` and ``P_t = Sigma_{m_t}^-1`` of the lips block for
+diagonal covariance, Eq. 10), and the loss of an utterance is ``D(y, y_hat) = ||y - y_hat||^2`` (Eq. 11).
+
+Gradients (Eq. 13-15), through one adjoint solve: with ``A = W^T P W``, ``g = dD/dy_hat = -2 (y - y_hat)`` and
+``lambda = A^-1 g`` (the same banded Cholesky factor as the forward pass),
+
+    dD/dE_t = P_t (W lambda)_t                              (Eq. 14, all frames and dimensions at once)
+    dD/dP_t = (W lambda)_t * (E_t - (W y_hat)_t)            (Eq. 15, elementwise)
+
+and the gradient of a mixture's parameter is the sum over the frames that use it (scatter-add). Precisions are
+optimised as log-precisions ``theta = log(1 / sigma^2)`` (``dD/dtheta = P dD/dP``), so they stay positive. Features
+MLPG ignores (the dynamic features of the edge frames, see :func:`avlips.model.mlpg.edge_mask`) get no gradient.
+
+Updates (Eq. 13), one utterance at a time in shuffled order, with ``eps_n = eps_0 / (1 + n / N_0)`` (``n`` counts
+updates, ``N_0`` defaults to the number of utterances, so the step halves after the first epoch):
+
+    mu    <- mu    - clip(eps_n / T_n * dD/dmu, -sigma, +sigma)
+    theta <- theta - clip(eps_n' / (T_n s^2) * dD/dtheta, -0.5, +0.5)
+
+The step is taken on the per-frame loss ``D / T_n`` so its size does not depend on the utterance length, and the
+log-precision step is divided by ``s^2`` (the mean variance of the static lips over the training frames) so the
+same ``eps`` serves any feature scale (``dD/dmu`` has the units of ``y``, ``dD/dtheta`` those of ``y^2``). The clips
+are a trust region that keeps the descent stable with large steps: a mean moves by at most one standard deviation
+``sigma`` of its Gaussian per update, a log-precision by at most 0.5, and a log-precision stays within ``+-10`` of
+its ML value. With ``valid`` frames given, ``D`` sums over those frames only.
+
+Only the lips (target) means and variances of a diagonal-covariance GMM are updated (the paper's case); full
+covariance is not supported (it raises :class:`~avlips.errors.TrainingError`).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from avlips.errors import InputShapeError, TrainingError
+from avlips.model.convert import TARGET, Converter
+from avlips.model.mlpg import _check_windows, _mlpg_precision, edge_mask
+from avlips.progress import progress
+from avlips.streams import Window, apply_windows
+
+__all__ = ["MCTEResult", "train_mcte", "trajectory_loss", "mixture_gradients"]
+
+EpochCallback = Callable[[int, float], None]
+
+_MAX_THETA_STEP = 0.5
+_MAX_THETA_DRIFT = 10.0
+
+
+@dataclass
+class MCTEResult:
+    """What :func:`train_mcte` returns.
+
+    Attributes
+    ----------
+    gmm
+        A copy of the input GMM with the refined lips means and variances (those of the best epoch).
+    loss_history
+        Eq. 12, ``(1/N) sum_i D(y^i, y_hat^i)``, on the training utterances: before training (ML), then after each
+        epoch.
+    heldout_loss_history
+        The same on the held-out utterances (empty without them).
+    best_epoch
+        The epoch whose parameters were kept (0: the ML parameters).
+    """
+
+    gmm: Any
+    loss_history: list[float] = field(default_factory=list)
+    heldout_loss_history: list[float] = field(default_factory=list)
+    best_epoch: int = 0
+
+
+@dataclass
+class _Utt:
+    seq: np.ndarray  # (T,) MAP components, fixed
+    y: np.ndarray  # (T, Dy) true statics (0 where not valid)
+    used: np.ndarray  # (T, n_win * Dy) float: 1 where MLPG uses the feature
+    valid: np.ndarray | None = None  # (T, 1) float: 1 where the truth counts in the loss (None: everywhere)
+
+
+def _forward(
+    mu: np.ndarray, theta: np.ndarray, u: _Utt, windows: Sequence[tuple[int, int, np.ndarray]]
+) -> tuple[float, np.ndarray, Any, np.ndarray, np.ndarray, np.ndarray]:
+    E = mu[u.seq]
+    P = np.exp(theta[u.seq])
+    y_hat, factor = _mlpg_precision(E, P, windows)
+    r = u.y - y_hat
+    if u.valid is not None:
+        r *= u.valid
+    return float(np.sum(r * r)), r, factor, E, P, y_hat
+
+
+def _frame_gradients(
+    r: np.ndarray, factor: Any, E: np.ndarray, P: np.ndarray, y_hat: np.ndarray, used: np.ndarray, windows: Any
+) -> tuple[np.ndarray, np.ndarray]:
+    """``dD/dE`` and ``dD/dtheta`` per frame (Eq. 14-15 through the adjoint ``lambda = A^-1 (-2 r)``)."""
+    lam = factor.solve(-2.0 * r)
+    w_lam = apply_windows(lam, windows) * used
+    g_E = P * w_lam
+    g_theta = P * w_lam * (E - apply_windows(y_hat, windows))
+    return g_E, g_theta
+
+
+def trajectory_loss(
+    means: np.ndarray, log_precisions: np.ndarray, sequence: np.ndarray, y: np.ndarray, windows: Sequence[Window]
+) -> float:
+    """``D(y, y_hat)`` of Eq. 11 for one utterance, ``y_hat`` from Eq. 5 with the mixture sequence held fixed.
+
+    Parameters
+    ----------
+    means, log_precisions : (M, n_win * Dy) arrays
+        The mixtures' lips means and log inverse variances (static and dynamic, window-major).
+    sequence : (T,) int array
+        The (MAP) component of each frame.
+    y : (T, Dy) array
+        The true static trajectory.
+    windows
+        The lips windows.
+    """
+    wins = _check_windows(windows)
+    u = _Utt(np.asarray(sequence), np.asarray(y, dtype=np.float64), _used(len(y), wins, y.shape[1]))
+    return _forward(np.asarray(means, np.float64), np.asarray(log_precisions, np.float64), u, wins)[0]
+
+
+def mixture_gradients(
+    means: np.ndarray, log_precisions: np.ndarray, sequence: np.ndarray, y: np.ndarray, windows: Sequence[Window]
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """``D(y, y_hat)`` and its analytic gradients w.r.t. every mixture's lips means and log-precisions (Eq. 14-15).
+
+    Same arguments as :func:`trajectory_loss`. Returns ``(loss, dD/dmeans (M, n_win * Dy),
+    dD/dlog_precisions (M, n_win * Dy))``; mixtures not in ``sequence`` get zero.
+    """
+    wins = _check_windows(windows)
+    mu = np.asarray(means, np.float64)
+    theta = np.asarray(log_precisions, np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    u = _Utt(np.asarray(sequence), y, _used(len(y), wins, y.shape[1]))
+    loss, r, factor, E, P, y_hat = _forward(mu, theta, u, wins)
+    g_E, g_theta = _frame_gradients(r, factor, E, P, y_hat, u.used, wins)
+    G_mu = np.zeros_like(mu)
+    G_theta = np.zeros_like(theta)
+    np.add.at(G_mu, u.seq, g_E)
+    np.add.at(G_theta, u.seq, g_theta)
+    return loss, G_mu, G_theta
+
+
+def _used(T: int, windows: Sequence[tuple[int, int, np.ndarray]], Dy: int) -> np.ndarray:
+    return np.repeat(edge_mask(T, windows), Dy, axis=1).astype(np.float64)
+
+
+def _parts(utt: Any) -> tuple[Mapping[str, np.ndarray], Any, Any]:
+    """``(inputs, lips, valid)`` of an utterance given as a mapping or as an object with those attributes."""
+    if isinstance(utt, Mapping):
+        return utt, utt.get(TARGET), utt.get("valid")
+    inputs = getattr(utt, "inputs", None)
+    if not isinstance(inputs, Mapping):
+        raise InputShapeError(f"an utterance must be a mapping of streams or have .inputs and .lips, got {type(utt)}")
+    return inputs, getattr(utt, TARGET, None), getattr(utt, "valid", None)
+
+
+def _prepare(conv: Converter, utterances: Sequence[Any], what: str, windows: Any, Dy: int) -> list[_Utt]:
+    out = []
+    for i, utt in enumerate(utterances):
+        inputs, lips, valid = _parts(utt)
+        if lips is None:
+            raise InputShapeError(f"{what} utterance {i} has no {TARGET!r} stream (the true trajectory)")
+        y = np.asarray(lips, dtype=np.float64)
+        if y.ndim == 2 and y.shape[1] == Dy * len(windows):
+            y = y[:, :Dy]  # given with its dynamic features: the statics are the first block
+        if y.ndim != 2 or y.shape[1] != Dy or y.shape[0] == 0:
+            raise InputShapeError(
+                f"{what} utterance {i}: {TARGET!r} must be a non-empty (T, {Dy}) array, got {y.shape}"
+            )
+        T = y.shape[0]
+        mask = None
+        if valid is not None:
+            mask = np.asarray(valid, dtype=bool)
+            if mask.shape != (T,):
+                raise InputShapeError(f"{what} utterance {i}: valid must be ({T},) bool, got {mask.shape}")
+            y = np.where(mask[:, None], y, 0.0)
+        if not np.all(np.isfinite(y)):
+            raise InputShapeError(f"{what} utterance {i}: {TARGET!r} holds NaN or infinite values")
+        try:
+            seq = conv.mixture_sequence(inputs, au_missing=None if mask is None else ~mask)
+        except InputShapeError as exc:
+            raise InputShapeError(f"{what} utterance {i}: {exc}") from exc
+        if seq.shape[0] != T:
+            raise InputShapeError(f"{what} utterance {i}: inputs have {seq.shape[0]} frames, {TARGET!r} {T}")
+        weight = None if mask is None or mask.all() else mask[:, None].astype(np.float64)
+        out.append(_Utt(seq, y, _used(T, windows, Dy), weight))
+    return out
+
+
+def _mean_loss(mu: np.ndarray, theta: np.ndarray, utts: Sequence[_Utt], windows: Any) -> float:
+    return float(np.mean([_forward(mu, theta, u, windows)[0] for u in utts]))
+
+
+def train_mcte(
+    gmm: Any,
+    utterances: Sequence[Any],
+    *,
+    mode: str | None = None,
+    stream_weights: Mapping[str, float] | None = None,
+    epochs: int = 10,
+    learning_rate: float = 1.0,
+    precision_learning_rate: float | None = None,
+    decay_updates: int | None = None,
+    update: Sequence[str] = ("means", "precisions"),
+    heldout: Sequence[Any] | None = None,
+    patience: int = 2,
+    random_state: int | np.random.Generator | None = 0,
+    callback: EpochCallback | None = None,
+    quiet: bool = True,
+) -> MCTEResult:
+    """Refine the lips means and precisions of a diagonal joint GMM by MCTE (Eq. 11-15, probabilistic descent).
+
+    Parameters
+    ----------
+    gmm
+        A fitted diagonal :class:`~avlips.model.gmm.JointGMM` (or a ``LipsModel``: its ``gmm``); it is not modified.
+    utterances
+        Training utterances, each ``{stream: array}`` as :meth:`Converter.convert` takes them (the mode's input
+        streams, statics or with dynamics, normalised as in training) plus ``"lips"``: the true statics ``(T, Dy)``
+        (or ``(T, n_win * Dy)`` with dynamics) and optionally ``"valid"``: ``(T,)`` bool, the frames whose truth
+        counts (a face was tracked; elsewhere the AUs are treated as missing and the frame is left out of the
+        loss). An object with attributes ``inputs``, ``lips`` and ``valid`` works too.
+    mode, stream_weights
+        Which inputs give the MAP sequence (as :class:`~avlips.model.convert.Converter`); by default every input
+        stream of the model (``"speech+au"`` for the paper's layout).
+    epochs
+        Passes over the training utterances (fewer with early stopping).
+    learning_rate, precision_learning_rate
+        ``eps_0`` for the means and for the log-precisions (default: 3 times ``learning_rate``); see the module
+        docstring.
+    decay_updates
+        ``N_0`` of ``eps_n = eps_0 / (1 + n / N_0)`` (default: the number of training utterances).
+    update
+        Which parameters to train: ``"means"``, ``"precisions"`` or both.
+    heldout
+        Optional held-out utterances (same form): the kept parameters are those of the epoch with the lowest
+        held-out loss, and training stops after ``patience`` epochs without improvement. Without them the epoch
+        with the lowest training loss is kept.
+    random_state
+        Seeds the shuffled order of the utterances in each epoch.
+    callback
+        Called as ``callback(epoch, train_loss)`` (Eq. 12) after each epoch, and once before with the ML loss
+        (epoch 0). The held-out losses are in the result.
+    quiet
+        No progress bar.
+
+    Returns
+    -------
+    MCTEResult
+        The refined copy of the GMM and the losses of Eq. 12 per epoch.
+
+    Raises
+    ------
+    TrainingError
+        No utterances, full covariance, or bad settings.
+    InputShapeError
+        Malformed utterances.
+    """
+    model = getattr(gmm, "gmm", gmm)
+    if getattr(model, "covariance_type", None) != "diag":
+        raise TrainingError("MCTE supports diagonal-covariance GMMs only (the paper's case, Eq. 10)")
+    if len(utterances) == 0:
+        raise TrainingError("MCTE needs at least one training utterance")
+    if epochs < 0 or learning_rate <= 0 or (precision_learning_rate is not None and precision_learning_rate <= 0):
+        raise TrainingError("MCTE needs epochs >= 0 and positive learning rates")
+    unknown = set(update) - {"means", "precisions"}
+    if unknown or not update:
+        raise TrainingError(f"update must name 'means' and/or 'precisions', got {list(update)}")
+    if decay_updates is not None and decay_updates <= 0:
+        raise TrainingError("decay_updates must be positive")
+    if stream_weights is None:
+        stream_weights = getattr(gmm, "stream_weights", None) or None
+    if mode is None:  # every input stream the model has
+        present = tuple(s for s in ("mfcc", "au") if s in model.layout.names)
+        mode = {("mfcc",): "speech", ("au",): "au", ("mfcc", "au"): "speech+au"}.get(present)
+        if mode is None:
+            raise TrainingError(f"the model has no mfcc or au input stream (streams {model.layout.names})")
+    conv = Converter(model, mode=mode, stream_weights=stream_weights)
+    windows = _check_windows(conv.windows)
+    Dy = model.layout.spec(TARGET).static_dim
+    train = _prepare(conv, utterances, "training", windows, Dy)
+    held = _prepare(conv, heldout, "held-out", windows, Dy) if heldout else []
+
+    ycols = conv.ycols
+    mu = np.array(model.means_[:, ycols], dtype=np.float64)
+    theta0 = -np.log(np.asarray(model.covariances_[:, ycols], dtype=np.float64))
+    theta = theta0.copy()
+    all_y = np.concatenate([u.y for u in train])
+    s2 = float(np.mean(all_y.var(axis=0))) if all_y.shape[0] > 1 else 0.0
+    s2 = s2 if s2 > 0 else 1.0
+    eps_mu = learning_rate if "means" in update else 0.0
+    eps_theta = (precision_learning_rate or 3.0 * learning_rate) if "precisions" in update else 0.0
+    N0 = decay_updates or len(train)
+    rng = np.random.default_rng(random_state)
+
+    result = MCTEResult(gmm=None)
+    result.loss_history.append(_mean_loss(mu, theta, train, windows))
+    if held:
+        result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows))
+    if callback is not None:
+        callback(0, result.loss_history[0])
+    criterion = result.heldout_loss_history if held else result.loss_history
+    best = (criterion[0], mu.copy(), theta.copy(), 0)
+    n = 0
+    for epoch in progress(range(1, epochs + 1), total=epochs, desc="MCTE", quiet=quiet, unit="epoch"):
+        for i in rng.permutation(len(train)):
+            u = train[i]
+            T = u.y.shape[0]
+            _, r, factor, E, P, y_hat = _forward(mu, theta, u, windows)
+            g_E, g_theta = _frame_gradients(r, factor, E, P, y_hat, u.used, windows)
+            step = 1.0 / (1.0 + n / N0)
+            if eps_mu:
+                G = np.zeros_like(mu)
+                np.add.at(G, u.seq, g_E)
+                # trust region: no mean moves by more than one standard deviation of its Gaussian per update
+                sd = np.exp(-0.5 * theta)
+                mu -= np.clip((eps_mu * step / T) * G, -sd, sd)
+            if eps_theta:
+                G = np.zeros_like(theta)
+                np.add.at(G, u.seq, g_theta)
+                theta -= np.clip((eps_theta * step / (T * s2)) * G, -_MAX_THETA_STEP, _MAX_THETA_STEP)
+                np.clip(theta, theta0 - _MAX_THETA_DRIFT, theta0 + _MAX_THETA_DRIFT, out=theta)
+            n += 1
+        result.loss_history.append(_mean_loss(mu, theta, train, windows))
+        if held:
+            result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows))
+        if callback is not None:
+            callback(epoch, result.loss_history[-1])
+        if not np.isfinite(criterion[-1]):
+            raise TrainingError(f"MCTE diverged at epoch {epoch} (loss {criterion[-1]}); lower the learning rate")
+        if criterion[-1] < best[0]:
+            best = (criterion[-1], mu.copy(), theta.copy(), epoch)
+        elif held and epoch - best[3] >= patience:
+            break
+
+    out = copy.deepcopy(model)
+    out.means_[:, ycols] = best[1]
+    out.covariances_[:, ycols] = np.exp(-best[2])
+    result.gmm = out
+    result.best_epoch = best[3]
+    return result
