@@ -104,6 +104,51 @@ def _run_animate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="fit the eigenlips and the joint GMM (ML, then MCTE) on extracted features; write one model file",
+    )
+    p.add_argument("features_dir", metavar="FEATURES_DIR", help="folder of feature files from `avlips extract`")
+    p.add_argument("-o", "--output", required=True, metavar="MODEL", help="model file to write (.npz)")
+    p.add_argument("--mixtures", type=_positive_int, default=32, help="GMM components (default: 32)")
+    p.add_argument("--criterion", choices=("ml", "mcte"), default="mcte", help="training criterion (default: mcte)")
+    p.add_argument("--covariance", choices=("diag", "full"), default="diag", help="GMM covariance (default: diag)")
+    p.add_argument("--max-iter", type=_positive_int, default=100, help="EM iterations at most (default: 100)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="threads (default: 1)")
+    _common(p)
+    p.set_defaults(handler=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from avlips.corpus import load_features_dir
+    from avlips.training import train_model
+
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    features = load_features_dir(args.features_dir)
+    say(f"training on {len(features)} utterances ({args.mixtures} mixtures, {args.criterion})")
+    model = train_model(
+        features,
+        mixtures=args.mixtures,
+        criterion=args.criterion,
+        covariance_type=args.covariance,
+        max_iter=args.max_iter,
+        random_state=args.seed,
+        jobs=args.jobs,
+        quiet=args.quiet,
+        on_em=lambda it, ll: say(f"EM iteration {it}: mean log-likelihood {ll:.4f}"),
+        on_mcte=lambda ep, loss: say(f"MCTE epoch {ep}{' (ML)' if ep == 0 else ''}: trajectory loss {loss:.4f}"),
+    )
+    model.save(args.output)
+    info = model.training
+    say(f"wrote {args.output}: {info.mixtures} mixtures, {info.n_frames} frames of {info.n_utterances} utterances")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avlips",
@@ -111,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"avlips {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_demo, _add_extract, _add_animate):
+    for add in (_add_demo, _add_extract, _add_animate, _add_train):
         add(sub)
     return parser
 
