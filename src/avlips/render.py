@@ -223,6 +223,11 @@ def _from_lab(lab: np.ndarray) -> np.ndarray:
     return np.clip(rgb * np.float32(255.0), 0.0, 255.0)
 
 
+def _ring_stats(lab: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pixels = lab[ring]
+    return pixels.mean(axis=0), pixels.std(axis=0)
+
+
 class ColourMatch:
     """Colour correction of reconstructed mouths to the target, steady over time.
 
@@ -249,24 +254,37 @@ class ColourMatch:
         self.gain: np.ndarray | None = None
         self.offset: np.ndarray | None = None
 
-    def update(self, mouth: np.ndarray, target_crop: np.ndarray) -> None:
-        """Fold this frame's correction (``mouth`` float RGB [0, 255], ``target_crop`` RGB) into the running one."""
-        src = _to_lab(mouth)[self.ring]
-        dst = _to_lab(target_crop)[self.ring]
-        gain = np.clip(dst.std(axis=0) / np.maximum(src.std(axis=0), 1e-3), 1.0 / self.max_gain, self.max_gain)
-        offset = dst.mean(axis=0) - gain * src.mean(axis=0)
+    def target_stats(self, target_crop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lab mean and standard deviation of the target crop's ring pixels (reusable while the target is still)."""
+        return _ring_stats(_to_lab(target_crop), self.ring)
+
+    def update(self, mouth: np.ndarray, target_crop: np.ndarray | None = None, *,
+               target: tuple[np.ndarray, np.ndarray] | None = None, mouth_lab: np.ndarray | None = None) -> None:
+        """Fold this frame's correction into the running one.
+
+        ``mouth`` is float RGB in [0, 255] (or give its Lab image as ``mouth_lab``); the target is its crop (RGB) or
+        its ring statistics ``target`` from :meth:`target_stats`.
+        """
+        src_mean, src_std = _ring_stats(_to_lab(mouth) if mouth_lab is None else mouth_lab, self.ring)
+        if target is None:
+            if target_crop is None:
+                raise InputShapeError("ColourMatch.update needs the target crop or its statistics")
+            target = self.target_stats(target_crop)
+        dst_mean, dst_std = target
+        gain = np.clip(dst_std / np.maximum(src_std, 1e-3), 1.0 / self.max_gain, self.max_gain)
+        offset = dst_mean - gain * src_mean
         if self.gain is None or self.offset is None:
             self.gain, self.offset = gain, offset
         else:
             self.gain = self.gain + self.alpha * (gain - self.gain)
             self.offset = self.offset + self.alpha * (offset - self.offset)
 
-    def apply(self, mouth: np.ndarray) -> np.ndarray:
+    def apply(self, mouth: np.ndarray, *, mouth_lab: np.ndarray | None = None) -> np.ndarray:
         """The corrected ``mouth`` (float32 RGB in [0, 255]); unchanged before the first :meth:`update`."""
         if self.gain is None or self.offset is None:
             return np.asarray(mouth, dtype=np.float32)
-        lab = _to_lab(mouth) * self.gain.astype(np.float32) + self.offset.astype(np.float32)
-        return _from_lab(lab)
+        lab = _to_lab(mouth) if mouth_lab is None else mouth_lab
+        return _from_lab(lab * self.gain.astype(np.float32) + self.offset.astype(np.float32))
 
 
 def _bounding_box(inverse: np.ndarray, h: int, w: int, height: int, width: int) -> tuple[int, int, int, int] | None:
@@ -289,6 +307,7 @@ def paste_mouth(
     mask: np.ndarray,
     *,
     colour: ColourMatch | None = None,
+    target_stats: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Composite one mouth image into one frame at the place given by the frame-to-crop ``transform``.
 
@@ -304,6 +323,8 @@ def paste_mouth(
         ``(h, w)`` blend weights in [0, 1] over the crop (:func:`feathered_mask`).
     colour
         If given, updated with this frame's statistics and applied to the mouth first.
+    target_stats
+        The target's ring statistics (:meth:`ColourMatch.target_stats`), when known (a still target); else measured.
 
     Returns
     -------
@@ -317,9 +338,12 @@ def paste_mouth(
         raise InputShapeError(f"mouth image {mouth.shape} does not match the mask {mask.shape}")
     m = np.asarray(transform, dtype=np.float64)
     if colour is not None:
-        target_crop = cv2.warpAffine(frame, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        colour.update(mouth, target_crop)
-        mouth = colour.apply(mouth)
+        if target_stats is None:
+            target_stats = colour.target_stats(
+                cv2.warpAffine(frame, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+        lab = _to_lab(mouth)
+        colour.update(mouth, target=target_stats, mouth_lab=lab)
+        mouth = colour.apply(mouth, mouth_lab=lab)
     H, W = frame.shape[:2]
     box = _bounding_box(invert_affine(m), h, w, H, W)
     out = frame.copy()
@@ -466,9 +490,15 @@ def render_frames(
         colour = ColourMatch(ring_mask(h, w, inner=s.ring_inner, outer=s.ring_outer), alpha=alpha,
                              max_gain=s.max_gain)
     n = 0
+    still_stats: tuple[np.ndarray, np.ndarray] | None = None
     frames = progress(target.frames, total=target.n_frames, desc="render", quiet=quiet, unit="frame")
     for frame, mouth, m, ok in zip(frames, mouths, transforms, valid, strict=False):
-        out = paste_mouth(frame, mouth, m, mask, colour=colour) if ok else np.asarray(frame).copy()
+        if colour is not None and target.still and still_stats is None:
+            # A still target: its colour around the mouth is measured once.
+            still_stats = colour.target_stats(cv2.warpAffine(np.asarray(frame), m, (w, h), flags=cv2.INTER_LINEAR,
+                                                             borderMode=cv2.BORDER_REPLICATE))
+        out = paste_mouth(frame, mouth, m, mask, colour=colour, target_stats=still_stats) if ok else \
+            np.asarray(frame).copy()
         yield side_by_side(np.asarray(frame), out) if review else out
         n += 1
     if n != target.n_frames:
