@@ -191,14 +191,49 @@ def test_cli_train(grid_features: list[UtteranceFeatures], tmp_path: Path, capsy
     for utt in grid_features:
         utt.save(feats / f"{Path(utt.id).name}.npz")
     out = tmp_path / "model.npz"
-    code = main(["train", str(feats), "-o", str(out), "--mixtures", "3", "--criterion", "ml", "--max-iter", "5"])
+    code = main(["train", str(feats), "-o", str(out), "--mixtures", "3", "--max-iter", "5"])
     assert code == 0
     err = capsys.readouterr().err
-    assert "EM iteration 1: mean log-likelihood" in err and f"wrote {out}" in err
+    assert "EM iteration 5: mean log-likelihood" in err and "MCTE epoch 1: trajectory loss" in err
+    assert f"wrote {out}" in err
     model = LipsModel.load(out)
     assert model.training.mixtures == 3 and model.training.n_utterances == 3
+    assert model.training.criterion == "mcte" and len(model.training.mcte_loss) > 1
     empty = tmp_path / "empty"
     empty.mkdir()
     assert main(["train", str(empty), "-o", str(tmp_path / "x.npz"), "-q"]) == 1
     assert "no feature files" in capsys.readouterr().err
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_mcte_refines_only_the_lips_and_lowers_the_trajectory_loss(synthetic: list[UtteranceFeatures]) -> None:
+    epochs: list[tuple[int, float]] = []
+    common = {"mixtures": 3, "quiet": True, "max_iter": 30, "reference_face": False}
+    model = train_model(
+        synthetic[:3],
+        criterion="mcte",
+        mcte_options={"epochs": 3},
+        on_mcte=lambda e, loss: epochs.append((e, loss)),
+        **common,
+    )
+    ml = train_model(synthetic[:3], criterion="ml", **common)
+    info = model.training
+    assert info.criterion == "mcte" and [e for e, _ in epochs] == [0, 1, 2, 3]
+    assert info.mcte_loss == [loss for _, loss in epochs]
+    assert min(info.mcte_loss[1:]) < info.mcte_loss[0]  # below the ML model's trajectory error
+    assert info.settings["mcte"]["best_epoch"] == int(np.argmin(info.mcte_loss)) > 0
+    lips = model.layout.indices(("lips",))
+    inputs = model.layout.indices(("mfcc", "au"))
+    np.testing.assert_array_equal(model.gmm.means_[:, inputs], ml.gmm.means_[:, inputs])
+    np.testing.assert_array_equal(model.gmm.covariances_[:, inputs], ml.gmm.covariances_[:, inputs])
+    assert not np.allclose(model.gmm.means_[:, lips], ml.gmm.means_[:, lips])
+    assert info.ml_log_likelihood == ml.training.ml_log_likelihood
+    # With held-out utterances the kept epoch is the one with the lowest held-out loss.
+    held = train_model(
+        synthetic[:3], criterion="mcte", heldout=synthetic[3:], mcte_options={"epochs": 2, "patience": 5}, **common
+    )
+    hl = held.training.mcte_heldout_loss
+    assert len(hl) == len(held.training.mcte_loss) == 3
+    assert held.training.settings["mcte"]["best_epoch"] == int(np.argmin(hl))
+    with pytest.raises(TrainingError, match="diagonal"):
+        train_model(synthetic, criterion="mcte", covariance_type="full", quiet=True)

@@ -20,7 +20,6 @@ through it, so inputs are prepared one way only.
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -29,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from avlips.corpus import AlignedStreams, UtteranceFeatures, aligned_streams
-from avlips.errors import AvlipsError, InputShapeError, MediaError, TrainingError
+from avlips.errors import InputShapeError, MediaError, TrainingError
 from avlips.features.config import FeatureConfig
 from avlips.features.eigenlips import Eigenlips
 from avlips.model.gmm import JointGMM
@@ -234,14 +233,14 @@ def train_model(
     eigenlips_max_samples
         Mouth crops the PCA is fitted on, at most.
     mcte_options
-        Keyword arguments for :func:`avlips.model.mcte.train_mcte` (epochs, step size...).
+        Keyword arguments for :func:`avlips.model.mcte.train_mcte` (``epochs``, ``learning_rate``, ``patience``...).
     heldout
         Utterances for MCTE's early stopping (never used for anything else).
     reference_face
         Keep the first frame of the first training video in the model (the default avatar of animation).
     on_em, on_mcte
         Called after each EM iteration with ``(iteration, mean log-likelihood)`` and after each MCTE epoch with
-        ``(epoch, loss of Eq. 12)``.
+        ``(epoch, loss of Eq. 12)`` (epoch 0: the loss of the ML model).
 
     Returns
     -------
@@ -259,6 +258,8 @@ def train_model(
     unknown = [s for s in input_streams if s not in INPUT_STREAMS]
     if unknown or not input_streams:
         raise TrainingError(f"input streams must be a non-empty subset of {INPUT_STREAMS}, got {tuple(input_streams)}")
+    if criterion == "mcte" and covariance_type != "diag":
+        raise TrainingError("MCTE refines diagonal-covariance GMMs only (the paper's case); use criterion='ml'")
     config = _check_features(features)
     rng = np.random.default_rng(random_state)
     specs = {s.name: s for s in default_streams(n_mfcc=config.n_mfcc, n_lips=config.n_lips_components)}
@@ -292,6 +293,7 @@ def train_model(
             max_iter=max_iter,
             tol=tol,
             random_state=random_state,
+            n_jobs=jobs,
         )
         bar = progress(range(max_iter), desc="EM", quiet=quiet, unit="it")
 
@@ -341,7 +343,7 @@ def train_model(
         del frames
         if criterion == "mcte":
             held = [prepare_utterance(u, model) for u in heldout]
-            _run_mcte(model, prepared, held, dict(mcte_options or {}), random_state, jobs, quiet, on_mcte)
+            _run_mcte(model, prepared, held, dict(mcte_options or {}), random_state, quiet, on_mcte)
     if reference_face:
         model.reference_face = _reference_face(features)
     # Global variance of the true lips trajectories (Toda et al. 2007), for the optional GV correction.
@@ -358,40 +360,24 @@ def _run_mcte(
     held: list[PreparedUtterance],
     options: dict[str, Any],
     random_state: int,
-    jobs: int,
     quiet: bool,
     on_mcte: Callable[[int, float], None] | None,
 ) -> None:
-    """MCTE refinement of the lips means and precisions in place (Eq. 11-15); records the loss histories."""
-    try:
-        from avlips.model.mcte import train_mcte
-    except ImportError as exc:  # pragma: no cover - the module is part of the package
-        raise TrainingError("MCTE is not available in this installation; train with criterion='ml'") from exc
-    accepted = inspect.signature(train_mcte).parameters
-    kwargs: dict[str, Any] = dict(options)
-    extras = {
-        "heldout": held or None,
-        "random_state": random_state,
-        "quiet": quiet,
-        "callback": on_mcte,
-        "stream_weights": model.stream_weights or None,
-        "jobs": jobs,
-    }
-    for key, value in extras.items():
-        if key in accepted and key not in kwargs:
-            kwargs[key] = value
-    try:
-        result = train_mcte(model.gmm, train, **kwargs)
-    except AvlipsError:
-        raise
-    history = getattr(result, "loss_history", None) or getattr(result, "loss_history_", None)
-    heldout_history = getattr(result, "heldout_loss_history", None) or []
-    if isinstance(result, JointGMM):
-        model.gmm = result
-    elif getattr(result, "gmm", None) is not None:
-        model.gmm = result.gmm
-    if history is None and isinstance(result, list | tuple):
-        history = list(result)
-    model.training.mcte_loss = [float(v) for v in (history or [])]
-    model.training.mcte_heldout_loss = [float(v) for v in heldout_history]
-    model.training.settings["mcte"] = {k: v for k, v in options.items() if isinstance(v, int | float | str | bool)}
+    """MCTE refinement of the lips means and precisions (Eq. 11-15); keeps the refined GMM and the loss histories."""
+    from avlips.model.mcte import train_mcte
+
+    result = train_mcte(
+        model.gmm,
+        train,
+        heldout=held or None,
+        stream_weights=model.stream_weights or None,
+        random_state=random_state,
+        callback=on_mcte,
+        quiet=quiet,
+        **options,
+    )
+    model.gmm = result.gmm
+    model.training.mcte_loss = [float(v) for v in result.loss_history]
+    model.training.mcte_heldout_loss = [float(v) for v in result.heldout_loss_history]
+    settings = {k: v for k, v in options.items() if isinstance(v, int | float | str | bool)}
+    model.training.settings["mcte"] = {**settings, "best_epoch": int(result.best_epoch)}
