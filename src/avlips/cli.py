@@ -149,6 +149,27 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_synth_corpus(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "synth-corpus",
+        help="generate a synthetic talking-head corpus (espeak-ng speech, a warped face photo, true mouth parameters)",
+    )
+    p.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for the clips and their parameters")
+    p.add_argument("--utterances", type=_positive_int, default=20, help="number of clips (default: 20)")
+    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same clips (default: 0)")
+    _common(p)
+    p.set_defaults(handler=_run_synth_corpus)
+
+
+def _run_synth_corpus(args: argparse.Namespace) -> int:
+    from avlips.synth.corpus import write_synth_corpus
+
+    corpus = write_synth_corpus(args.output, n_utterances=args.utterances, seed=args.seed, quiet=args.quiet)
+    if not args.quiet:
+        print(corpus.report())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avlips",
@@ -156,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"avlips {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_demo, _add_extract, _add_animate, _add_train):
+    for add in (_add_demo, _add_extract, _add_animate, _add_train, _add_synth_corpus):
         add(sub)
     return parser
 
