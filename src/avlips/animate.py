@@ -39,7 +39,7 @@ import numpy as np
 from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError
 from avlips.export import AU_NAMES, Trajectory, export_format, write_trajectory
 from avlips.features.config import FeatureConfig
-from avlips.media import Audio, Video, read_audio, read_video, resample_audio, write_video
+from avlips.media import Audio, iter_video, read_audio, read_video, resample_audio, write_video
 from avlips.render import InverseTransformer, RenderSettings, RenderTarget, avatar_target, render_frames
 from avlips.streams import frame_times, resample_to_times
 
@@ -74,7 +74,8 @@ class AnimationInputs:
     config
         The model's feature settings they were computed with.
     video
-        The face video (the rendering target), or None (avatar).
+        The face video file (the rendering target; its frames are decoded again, one at a time, when rendering),
+        or None (avatar).
     utterance
         With a video, its features as training extracts them (``corpus.extract_recording``): lip AUs, face
         validity, mouth transforms and video frame times on the MFCC clock, one per video frame.
@@ -85,9 +86,30 @@ class AnimationInputs:
     audio: Audio
     mfcc: np.ndarray
     config: FeatureConfig
-    video: Video | None = None
+    video: Path | None = None
     utterance: UtteranceFeatures | None = None
     sources: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def fps(self) -> float | None:
+        """The video's frame rate, or None."""
+        return None if self.utterance is None else float(self.utterance.fps)
+
+    def video_frames(self, indices: np.ndarray) -> Iterator[np.ndarray]:
+        """The video's frames at ``indices`` (non-decreasing; repeats allowed), decoded one at a time."""
+        if self.video is None:
+            raise AvlipsError("no face video was given")
+        frames = iter_video(self.video)
+        current, frame = -1, None
+        for want in np.asarray(indices, dtype=np.int64):
+            while current < want:
+                try:
+                    _, frame = next(frames)
+                except StopIteration:
+                    raise MediaError(f"{self.video}: the video ended before frame {want}") from None
+                current += 1
+            assert frame is not None
+            yield frame
 
     @property
     def video_times(self) -> np.ndarray | None:
@@ -242,7 +264,6 @@ def prepare_inputs(
 
     from avlips.corpus import extract_recording
 
-    vid = read_video(video)
     sources["video"] = str(video)
     t1 = time.perf_counter()
     same = Path(audio).resolve() == Path(video).resolve()
@@ -254,7 +275,7 @@ def prepare_inputs(
     redecode = stages.get("decode", 0.0)
     t.update(decode=t.get("decode", 0.0) + t1 - t0 + redecode,
              features=t.get("features", 0.0) + time.perf_counter() - t1 - redecode)
-    return AnimationInputs(audio=sound, mfcc=np.asarray(utt.mfcc, dtype=np.float64), config=config, video=vid,
+    return AnimationInputs(audio=sound, mfcc=np.asarray(utt.mfcc, dtype=np.float64), config=config, video=Path(video),
                            utterance=utt, sources=sources)
 
 
@@ -365,22 +386,22 @@ def _output_times(inputs: AnimationInputs, fps: float | None) -> tuple[np.ndarra
         rate = float(fps or DEFAULT_FPS)
         n = max(int(np.ceil(audio_end * rate - 1e-6)), 1)
         return frame_times(n, rate), rate, None
-    video = inputs.video
     vt = inputs.video_times
-    assert vt is not None
-    if fps is None or abs(fps - video.fps) < 1e-9:
-        keep = np.flatnonzero((vt >= -0.5 / video.fps) & (vt < audio_end))
+    video_fps = inputs.fps
+    assert vt is not None and video_fps is not None
+    if fps is None or abs(fps - video_fps) < 1e-9:
+        keep = np.flatnonzero((vt >= -0.5 / video_fps) & (vt < audio_end))
         if keep.size == 0:
             raise MediaError(f"{inputs.sources.get('audio')}: the audio ({audio_end:.2f} s) does not overlap the "
                              f"video's frames ({vt[0]:.2f} to {vt[-1]:.2f} s)")
-        return vt[keep], float(video.fps), keep
+        return vt[keep], video_fps, keep
     # Another rate: each output frame shows the video frame on screen at its time.
-    start, end = max(float(vt[0]), 0.0), min(float(vt[-1]) + 1.0 / video.fps, audio_end)
+    start, end = max(float(vt[0]), 0.0), min(float(vt[-1]) + 1.0 / video_fps, audio_end)
     n = int(np.ceil((end - start) * fps - 1e-6))
     if n < 1:
         raise MediaError(f"{inputs.sources.get('audio')}: the audio does not overlap the video's frames")
     times = start + frame_times(n, float(fps))
-    idx = np.clip(np.searchsorted(vt, times + 1e-9, side="right") - 1, 0, video.n_frames - 1)
+    idx = np.clip(np.searchsorted(vt, times + 1e-9, side="right") - 1, 0, len(vt) - 1)
     return times, float(fps), idx
 
 
@@ -488,9 +509,9 @@ def write_outputs(
     if eigenlips is None:
         raise AvlipsError("rendering a video needs the model's eigenlips basis")
     if inputs.video is not None and inputs.transforms is not None and idx is not None:
-        video, transforms = inputs.video, inputs.transforms
+        transforms = inputs.transforms
         valid = inputs.face_valid[idx] if inputs.face_valid is not None else np.ones(len(idx), dtype=bool)
-        target = RenderTarget(frames=(video.frames[i] for i in idx), times=times, fps=rate,
+        target = RenderTarget(frames=inputs.video_frames(idx), times=times, fps=rate,
                               transforms=transforms[idx], valid=valid)
     elif avatar is not None and avatar_transform is not None:
         target = avatar_target(avatar, avatar_transform, duration=inputs.audio.duration, fps=rate)
