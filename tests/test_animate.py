@@ -271,3 +271,21 @@ def test_animate_end_to_end_with_a_trained_model(tmp_path: Path, clip: Path, mod
                  "-o", str(tmp_path / "x.mp4")]) == 1
     assert "--video" in capsys.readouterr().err
     assert not (tmp_path / "x.mp4").exists()
+
+
+@pytest.mark.realdata
+def test_separate_audio_longer_or_shorter_than_the_video(tmp_path: Path, clip: Path, eigenlips: Eigenlips) -> None:
+    sound = read_audio(clip, sample_rate=16000)
+    cases = {
+        "longer": (np.concatenate([sound.samples, np.zeros(32000, np.float32)]), 75, 3.0),  # 2 s more than the video
+        "shorter": (sound.samples[:32000], 50, 2.0),  # the first 2 s
+    }
+    for name, (samples, n_frames, seconds) in cases.items():
+        wav = tmp_path / f"{name}.wav"
+        write_audio(wav, Audio(samples, 16000))
+        inputs = prepare_inputs(wav, CONFIG, video=clip)
+        lips = np.zeros((inputs.mfcc.shape[0], CONFIG.n_lips_components))
+        out = tmp_path / f"{name}.mp4"
+        write_outputs(out, inputs, lips, "speech+au", eigenlips=eigenlips)
+        assert read_video(out).n_frames == n_frames, name
+        assert read_audio(out).duration == pytest.approx(seconds, abs=0.03), name

@@ -438,15 +438,16 @@ def _timed(frames: Iterator[np.ndarray], timings: dict[str, float], key: str) ->
         yield frame
 
 
-def _muxed_audio(audio: Audio, first_time: float) -> Audio:
-    """The driving audio starting at the first output frame (``first_time`` s after its first sample)."""
+def _muxed_audio(audio: Audio, first_time: float, end_time: float | None = None) -> Audio:
+    """The driving audio from the first output frame (``first_time`` s after its first sample) to ``end_time``."""
     shift = int(round(first_time * audio.sample_rate))
+    samples = audio.samples
+    if end_time is not None:
+        samples = samples[: max(int(round(end_time * audio.sample_rate)), 0)]
     if shift > 0:
-        samples = audio.samples[shift:]
+        samples = samples[shift:]
     elif shift < 0:
-        samples = np.concatenate([np.zeros(-shift, dtype=np.float32), audio.samples])
-    else:
-        samples = audio.samples
+        samples = np.concatenate([np.zeros(-shift, dtype=np.float32), samples])
     return Audio(samples=np.ascontiguousarray(samples, dtype=np.float32), sample_rate=audio.sample_rate)
 
 
@@ -521,7 +522,9 @@ def write_outputs(
     render: dict[str, float] = {}
     frames = _timed(render_frames(eigenlips, lips, inputs.config.frame_rate, target, settings=settings,
                                   review=review, quiet=quiet), render, "render")
-    write_video(out, frames, rate, audio=_muxed_audio(inputs.audio, float(times[0])))
+    # With a video, the sound ends with its last frame shown (an audio track longer than the video is cut).
+    end = float(times[-1]) + 1.0 / rate if inputs.video is not None else None
+    write_video(out, frames, rate, audio=_muxed_audio(inputs.audio, float(times[0]), end))
     total = time.perf_counter() - t0
     t["render"] = t.get("render", 0.0) + render.get("render", 0.0)
     t["encode"] = t.get("encode", 0.0) + total - render.get("render", 0.0)
