@@ -331,3 +331,21 @@ def test_manifest_is_json(extracted: tuple[Path, ExtractSummary]) -> None:
     out, _ = extracted
     doc = json.loads((out / "manifest.json").read_text())
     assert doc["format"] == "avlips-features-manifest" and doc["version"] == 1
+
+
+def test_frames_without_a_face_are_marked_not_filled(s1_videos: list[Path], tmp_path: Path) -> None:
+    clip = next(p for p in s1_videos if p.stem == "bbaf2n")
+    frames = read_video(clip).frames.copy()
+    frames[30:40] = 128  # ten frames with no face: longer than max_gap, so never interpolated
+    path = tmp_path / "gap.mp4"
+    write_video(path, frames, 25, audio=read_audio(clip, sample_rate=16000))
+    utt = extract_recording(path, config=CONFIG)
+    expected = np.ones(75, bool)
+    expected[30:40] = False
+    np.testing.assert_array_equal(utt.face_valid, expected)
+    assert np.all(np.isfinite(utt.au))
+    s = aligned_streams(utt, MeanColour())
+    # On the MFCC clock: invalid from just after video frame 29 to just before frame 40 (MFCC frames 233..319).
+    invalid = np.flatnonzero(~s.face_valid)
+    assert (invalid[0], invalid[-1], len(invalid)) == (233, 319, 87)
+    assert np.all(np.isfinite(s["au"])) and np.all(np.isfinite(s["lips"]))

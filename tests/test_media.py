@@ -11,7 +11,7 @@ import pytest
 from scipy.signal import correlate
 
 from avlips.errors import InputShapeError, MediaError
-from avlips.media import Audio, iter_video, read_audio, read_video, write_audio, write_video
+from avlips.media import Audio, has_audio, iter_video, read_audio, read_video, write_audio, write_video
 
 
 @pytest.fixture(scope="module")
@@ -265,3 +265,38 @@ def test_write_audio_rejects_bad_input(tmp_path: Path) -> None:
     with pytest.raises(InputShapeError):
         write_audio(tmp_path / "a.wav", Audio(np.full(10, np.nan, np.float32), 8000))
     assert list(tmp_path.iterdir()) == []
+
+
+def write_offset_clip(path: Path, video_start_frames: int, audio_start_samples: int) -> None:
+    """An mkv whose video and audio streams start at chosen times (video 25 fps, audio 8 kHz)."""
+    with av.open(str(path), "w") as c:
+        vs = c.add_stream("libx264", rate=Fraction(25))
+        vs.width, vs.height, vs.pix_fmt = 64, 48, "yuv420p"
+        aus = c.add_stream("pcm_s16le", rate=8000, layout="mono")
+        for i, f in enumerate(gradient_frames(10, 48, 64)):
+            vf = av.VideoFrame.from_ndarray(f, format="rgb24")
+            vf.pts = video_start_frames + i
+            c.mux(vs.encode(vf))
+        c.mux(vs.encode(None))
+        af = av.AudioFrame.from_ndarray(tone(0.5, 8000).samples[None, :], format="fltp", layout="mono")
+        af.sample_rate, af.pts = 8000, audio_start_samples
+        c.mux(aus.encode(af))
+        c.mux(aus.encode(None))
+
+
+@pytest.mark.parametrize(("video_start", "audio_start"), [(10, 1600), (0, 1600), (5, 0)])
+def test_streams_share_the_file_clock(tmp_path: Path, video_start: int, audio_start: int) -> None:
+    path = tmp_path / "offset.mkv"
+    write_offset_clip(path, video_start, audio_start)
+    video, audio = read_video(path), read_audio(path)
+    origin = min(video_start / 25, audio_start / 8000)  # the container starts with its earliest stream
+    np.testing.assert_allclose(video.times, video_start / 25 - origin + np.arange(10) / 25, atol=1e-3)
+    assert audio.start == pytest.approx(audio_start / 8000 - origin, abs=1e-3)
+    assert audio.duration == pytest.approx(0.5, abs=1e-3)
+
+
+def test_has_audio(tmp_path: Path, clip: Path) -> None:
+    assert has_audio(clip)
+    silent = tmp_path / "silent.mp4"
+    write_video(silent, gradient_frames(3, 16, 16), 25)
+    assert not has_audio(silent)

@@ -177,6 +177,16 @@ def _nominal_fps(stream: Any) -> float | None:
     return None
 
 
+def _decode_frames(container: Any, stream: Any, path: PathLike) -> Iterator[tuple[float, np.ndarray]]:
+    origin = _container_start(container)
+    try:
+        for frame in container.decode(stream):
+            t = float(frame.pts * frame.time_base) - origin if frame.pts is not None else math.nan
+            yield t, frame.to_ndarray(format="rgb24")
+    except av.FFmpegError as exc:
+        raise MediaError(f"{Path(path)}: cannot decode the video ({exc.strerror or exc})") from exc
+
+
 def iter_video(path: PathLike) -> Iterator[tuple[float, np.ndarray]]:
     """Decode the first video stream of ``path`` one frame at a time.
 
@@ -193,14 +203,7 @@ def iter_video(path: PathLike) -> Iterator[tuple[float, np.ndarray]]:
     """
     container = _open(path)
     with container, _ffmpeg_errors() as messages:
-        stream = _video_stream(container, path)
-        origin = _container_start(container)
-        try:
-            for frame in container.decode(stream):
-                t = float(frame.pts * frame.time_base) - origin if frame.pts is not None else math.nan
-                yield t, frame.to_ndarray(format="rgb24")
-        except av.FFmpegError as exc:
-            raise MediaError(f"{Path(path)}: cannot decode the video ({exc.strerror or exc})") from exc
+        yield from _decode_frames(container, _video_stream(container, path), path)
     _check_damage(path, messages)
 
 
@@ -223,14 +226,16 @@ def read_video(path: PathLike) -> Video:
     MediaError
         Missing, empty, not media, no video stream, no frames, or damaged (truncated / corrupt).
     """
-    with _open(path) as container:
-        stream = _video_stream(container, path)
-        fps = _nominal_fps(stream)
     times: list[float] = []
     frames: list[np.ndarray] = []
-    for t, frame in iter_video(path):
-        times.append(t)
-        frames.append(frame)
+    container = _open(path)
+    with container, _ffmpeg_errors() as messages:
+        stream = _video_stream(container, path)
+        fps = _nominal_fps(stream)
+        for t, frame in _decode_frames(container, stream, path):
+            times.append(t)
+            frames.append(frame)
+    _check_damage(path, messages)
     if not frames:
         raise MediaError(f"{Path(path)}: the video stream holds no decodable frames")
     shapes = {f.shape for f in frames}
