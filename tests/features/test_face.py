@@ -20,6 +20,7 @@ from avlips.features.face import (
     canonical_face,
     similarity_fit,
     track_faces,
+    _landmarks_array,
     track_from_landmarks,
 )
 from avlips.media import read_video
@@ -146,6 +147,20 @@ def test_bad_shapes_are_refused() -> None:
 def tracker() -> FaceTracker:
     with FaceTracker() as trk:
         yield trk  # type: ignore[misc]
+
+
+def test_landmarks_are_read_exactly_from_mediapipe_messages() -> None:
+    from mediapipe.framework.formats import landmark_pb2
+
+    rng = np.random.default_rng(5)
+    values = rng.uniform(-1, 1, size=(N_LANDMARKS, 3)).astype(np.float32)
+    plain = landmark_pb2.NormalizedLandmarkList()
+    odd = landmark_pb2.NormalizedLandmarkList()  # extra fields: not the fast layout
+    for x, y, z in values:
+        plain.landmark.add(x=x, y=y, z=z)
+        odd.landmark.add(x=x, y=y, z=z, visibility=0.5)
+    for message in (plain, odd):
+        np.testing.assert_array_equal(_landmarks_array(message), values.astype(np.float64))
 
 
 def test_blank_and_black_frames_have_no_face(tracker: FaceTracker) -> None:

@@ -187,7 +187,7 @@ class FaceTracker:
         if not faces:
             return None
         h, w = rgb.shape[:2]
-        pts = np.array([(p.x, p.y, p.z) for p in faces[0].landmark], dtype=np.float64)
+        pts = _landmarks_array(faces[0])
         pts *= np.array([w, h, w], dtype=np.float64)
         return pts
 
@@ -214,6 +214,27 @@ class FaceTracker:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+# A NormalizedLandmarkList whose landmarks hold just x, y, z serialises to 17 bytes per landmark: the field tag and
+# length of the landmark (0x0a 0x0f), then three tagged little-endian float32s (0x0d x, 0x15 y, 0x1d z).
+_LANDMARK_BYTES = 17
+_TAGS = {0: 0x0A, 1: 0x0F, 2: 0x0D, 7: 0x15, 12: 0x1D}
+
+
+def _landmarks_array(landmark_list: Any) -> np.ndarray:
+    """(N, 3) float64 normalised landmarks of a mediapipe ``NormalizedLandmarkList``.
+
+    Reads the serialised message with numpy (about 20 times faster than 468 x 3 Python attribute reads); falls back
+    to the attribute reads if the layout is not the plain x, y, z one.
+    """
+    raw = np.frombuffer(landmark_list.SerializeToString(), dtype=np.uint8)
+    if raw.size and raw.size % _LANDMARK_BYTES == 0:
+        rows = raw.reshape(-1, _LANDMARK_BYTES)
+        if all(np.all(rows[:, col] == tag) for col, tag in _TAGS.items()):
+            cols = np.concatenate([rows[:, 3:7], rows[:, 8:12], rows[:, 13:17]], axis=1)
+            return np.ascontiguousarray(cols).view("<f4").astype(np.float64)
+    return np.array([(p.x, p.y, p.z) for p in landmark_list.landmark], dtype=np.float64)
 
 
 def similarity_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
