@@ -17,10 +17,10 @@ from avlips.features.face import (
     STABLE_LANDMARKS,
     FaceTrack,
     FaceTracker,
+    _landmarks_array,
     canonical_face,
     similarity_fit,
     track_faces,
-    _landmarks_array,
     track_from_landmarks,
 )
 from avlips.media import read_video
