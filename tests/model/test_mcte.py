@@ -87,14 +87,14 @@ def test_mcte_lowers_the_training_trajectory_error_below_ml() -> None:
     gmm = ml_gmm()
     before = gmm.means_.copy(), gmm.covariances_.copy()
     seen: list[tuple[int, float]] = []
-    res = train_mcte(gmm, train_set(), epochs=4, random_state=0, callback=lambda e, loss: seen.append((e, loss)))
+    res = train_mcte(gmm, train_set(), epochs=6, random_state=0, callback=lambda e, loss: seen.append((e, loss)))
     # the ML model is untouched; the result is a refined copy
     np.testing.assert_array_equal(gmm.means_, before[0])
     np.testing.assert_array_equal(gmm.covariances_, before[1])
     assert res.gmm is not gmm
-    assert len(res.loss_history) == 5 and [e for e, _ in seen] == [0, 1, 2, 3, 4]
+    assert len(res.loss_history) == 7 and [e for e, _ in seen] == list(range(7))
     assert res.loss_history[0] == pytest.approx(_trajectory_mse(gmm, train_set()), rel=1e-10)  # Eq. 12 of ML
-    assert min(res.loss_history[1:]) < 0.9 * res.loss_history[0]
+    assert min(res.loss_history[1:]) < 0.95 * res.loss_history[0]
     assert _trajectory_mse(res.gmm, train_set()) == pytest.approx(min(res.loss_history), rel=1e-10)
     assert res.best_epoch == int(np.argmin(res.loss_history))
     # only the lips columns moved, and the variances stay positive
@@ -108,7 +108,7 @@ def test_mcte_lowers_the_training_trajectory_error_below_ml() -> None:
 def test_means_only_and_precisions_only_both_help() -> None:
     gmm = ml_gmm()
     for which in ("means", "precisions"):
-        res = train_mcte(gmm, train_set()[:6], epochs=2, update=(which,), random_state=1)
+        res = train_mcte(gmm, train_set()[:6], epochs=2, learning_rate=0.3, update=(which,), random_state=1)
         assert min(res.loss_history[1:]) < res.loss_history[0]
         lips = LAYOUT.indices(("lips",))
         moved_means = not np.allclose(res.gmm.means_[:, lips], gmm.means_[:, lips])

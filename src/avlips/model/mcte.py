@@ -210,7 +210,7 @@ def train_mcte(
     mode: str | None = None,
     stream_weights: Mapping[str, float] | None = None,
     epochs: int = 10,
-    learning_rate: float = 1.0,
+    learning_rate: float = 0.1,
     precision_learning_rate: float | None = None,
     decay_updates: int | None = None,
     update: Sequence[str] = ("means", "precisions"),

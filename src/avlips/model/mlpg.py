@@ -77,13 +77,17 @@ def _check_frames(mean_frames: np.ndarray, variance_frames: np.ndarray, n_win: i
         var = np.broadcast_to(var, mean.shape)
     if var.shape != mean.shape:
         raise InputShapeError(f"MLPG variances have shape {var.shape}; the means have {mean.shape}")
+    return mean, var
+
+
+def _check_values(mean: np.ndarray, var: np.ndarray) -> None:
+    """Raise the precise error for bad values (the kernel only reports that there are some)."""
     if not np.all(np.isfinite(mean)):
         raise InputShapeError("MLPG means hold NaN or infinite values")
     if not np.all(np.isfinite(var)):
         raise InputShapeError("MLPG variances hold NaN or infinite values")
     if np.any(var <= 0):
         raise InputShapeError(f"MLPG variances must be positive; {int(np.count_nonzero(var <= 0))} are zero or below")
-    return mean, var
 
 
 def _frame_range(T: int, shift: int) -> tuple[slice, slice]:
@@ -95,50 +99,65 @@ def _frame_range(T: int, shift: int) -> tuple[slice, slice]:
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _cholesky_kernel(ab: np.ndarray) -> bool:  # pragma: no cover - compiled
-    """In-place lower banded Cholesky of ``K`` independent systems: ``ab[k, j, :] = A[j + k, j]`` per system.
+def _ldl_kernel(ab: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """In-place banded ``L D L^T`` (square-root-free Cholesky) of ``K`` independent systems.
 
-    The loop over frames is compiled; the innermost loop runs over the ``K`` systems, which are independent, so it
-    vectorises (LAPACK's ``dpbtrf`` factors one system at a time and, for a band this narrow, spends its time in a
-    BLAS call per column).
+    ``ab[k, j, :] = A[j + k, j]`` (lower band) per system; on return ``ab[0, j]`` holds ``D_j`` and ``ab[k, j]``
+    the unit-lower ``L[j + k, j]``. The loop over frames is compiled; the innermost loop runs over the ``K``
+    independent systems, so it vectorises. Returns False if a pivot is not positive (not positive definite).
     """
     bw = ab.shape[0] - 1
     T = ab.shape[1]
     K = ab.shape[2]
+    inv = np.empty(K)
     for j in range(T):
         reach = min(bw, T - 1 - j)
+        d0 = ab[0, j]
+        ok = True
         for q in range(K):
-            if not ab[0, j, q] > 0.0:  # also catches NaN
-                return False
-            ab[0, j, q] = np.sqrt(ab[0, j, q])
+            ok &= d0[q] > 0.0  # also False for NaN
+            inv[q] = 1.0 / d0[q]
+        if not ok:
+            return False
         for k in range(1, reach + 1):
-            for q in range(K):
-                ab[k, j, q] /= ab[0, j, q]
-        for k in range(1, reach + 1):
+            ak = ab[k, j]
             for m in range(k, reach + 1):
+                am = ab[m, j]
+                tgt = ab[m - k, j + k]
                 for q in range(K):
-                    ab[m - k, j + k, q] -= ab[m, j, q] * ab[k, j, q]
+                    tgt[q] -= am[q] * inv[q] * ak[q]
+        for k in range(1, reach + 1):
+            ak = ab[k, j]
+            for q in range(K):
+                ak[q] *= inv[q]
     return True
 
 
 @numba.njit(cache=True, error_model="numpy")
 def _solve_kernel(cb: np.ndarray, y: np.ndarray) -> None:  # pragma: no cover - compiled
-    """In-place ``L L^T x = y`` for the factors of :func:`_cholesky_kernel`; ``y`` is ``(T, K)``."""
+    """In-place ``L D L^T x = y`` with the factors of :func:`_ldl_kernel`; ``y`` is ``(T, K)``."""
     bw = cb.shape[0] - 1
     T = cb.shape[1]
     K = cb.shape[2]
     for j in range(T):
-        for q in range(K):
-            y[j, q] /= cb[0, j, q]
+        yj = y[j]
         for k in range(1, min(bw, T - 1 - j) + 1):
+            lk = cb[k, j]
+            yk = y[j + k]
             for q in range(K):
-                y[j + k, q] -= cb[k, j, q] * y[j, q]
+                yk[q] -= lk[q] * yj[q]
+    for j in range(T):
+        d0 = cb[0, j]
+        yj = y[j]
+        for q in range(K):
+            yj[q] /= d0[q]
     for j in range(T - 1, -1, -1):
+        yj = y[j]
         for k in range(1, min(bw, T - 1 - j) + 1):
+            lk = cb[k, j]
+            yk = y[j + k]
             for q in range(K):
-                y[j, q] -= cb[k, j, q] * y[j + k, q]
-        for q in range(K):
-            y[j, q] /= cb[0, j, q]
+                yj[q] -= lk[q] * yk[q]
 
 
 @dataclass(frozen=True)
@@ -185,10 +204,13 @@ def _generate_kernel(
     half: int,
     stride: int,
     bandwidth: int,
-) -> tuple[np.ndarray, np.ndarray, bool]:  # pragma: no cover - compiled
-    """Assemble, factor and solve Eq. 5 for every dimension at once; returns ``(factor, y, positive_definite)``.
+) -> tuple[np.ndarray, np.ndarray, int]:  # pragma: no cover - compiled
+    """Assemble, factor and solve Eq. 5 for every dimension at once; returns ``(factor, y, status)``.
 
     ``weights`` are precisions (or variances when ``invert``), ``(T, n_win * D)`` window-major like ``mean``.
+    ``status`` is 0 on success, 1 for a non-finite mean or a weight that is not positive and finite, 2 for a system
+    that is not positive definite.
+
     Row ``t`` of window ``i`` holds ``coefs[i, c]`` in column ``t + c - lefts[i]``; so ``A[j + k, j]`` gains
     ``coefs[i, c1] coefs[i, c2] p[t]`` for ``c1 - c2 = k`` and ``j = t + c2 - lefts[i]``, and ``b[j]`` gains
     ``coefs[i, c1] p[t] mean[t]`` with ``j = t + c1 - lefts[i]``. Columns outside ``[0, T)`` do not exist (the
@@ -198,13 +220,28 @@ def _generate_kernel(
     which frame ``j`` of dimension ``d`` is frame ``j // stride`` of system ``(j % stride) * D + d``.
     """
     T = mean.shape[0]
+    width = mean.shape[1]
     n_win = lefts.shape[0]
-    D = mean.shape[1] // n_win
+    D = width // n_win
     n = (T + stride - 1) // stride
     kb = bandwidth // stride
     band = np.zeros((kb + 1, n * stride, D))
     rhs = np.zeros((n * stride, D))
-    prec = 1.0 / weights if invert else weights
+    cb = band.reshape((kb + 1, n, stride * D))
+    y = rhs.reshape((n, stride * D))
+    prec = np.empty((T, width))
+    pm = np.empty((T, width))
+    good = True
+    for t in range(T):
+        wr, mr, pr, qr = weights[t], mean[t], prec[t], pm[t]
+        for c in range(width):
+            w = wr[c]
+            good &= (w > 0.0) & (w < np.inf) & (np.abs(mr[c]) < np.inf)
+            p = 1.0 / w if invert else w
+            pr[c] = p
+            qr[c] = p * mr[c]
+    if not good:
+        return cb, y, 1
     for i in range(n_win):
         left = lefts[i]
         t_first = half if i > 0 else 0
@@ -217,30 +254,30 @@ def _generate_kernel(
             lo = max(t_first, left - c1)
             hi = min(t_end, T + left - c1)
             for t in range(lo, hi):
-                j1 = t + c1 - left
+                dst = rhs[t + c1 - left]
+                src = pm[t]
                 for d in range(D):
-                    rhs[j1, d] += a * prec[t, off + d] * mean[t, off + d]
+                    dst[d] += a * src[off + d]
             for c2 in range(c1 + 1):
                 b = coefs[i, c2]
                 if b == 0.0:
                     continue
-                k = (c1 - c2) // stride
+                bk = band[(c1 - c2) // stride]
                 ab_coef = a * b
                 lo = max(t_first, left - c2)
                 hi = min(t_end, T + left - c1)
                 for t in range(lo, hi):
-                    j2 = t + c2 - left
+                    dst = bk[t + c2 - left]
+                    src = prec[t]
                     for d in range(D):
-                        band[k, j2, d] += ab_coef * prec[t, off + d]
+                        dst[d] += ab_coef * src[off + d]
     for j in range(T, n * stride):
         for d in range(D):
             band[0, j, d] = 1.0
-    cb = band.reshape((kb + 1, n, stride * D))
-    y = rhs.reshape((n, stride * D))
-    ok = _cholesky_kernel(cb)
-    if ok:
-        _solve_kernel(cb, y)
-    return cb, y, ok
+    if not _ldl_kernel(cb):
+        return cb, y, 2
+    _solve_kernel(cb, y)
+    return cb, y, 0
 
 
 class _BandedFactor:
@@ -259,10 +296,13 @@ class _BandedFactor:
         plan = _plan(windows)
         T, width = mean.shape
         self.T, self.D, self.s = T, width // len(windows), plan.stride
-        self.cb, y, ok = _generate_kernel(
+        self.cb, y, status = _generate_kernel(
             mean, weights, invert, plan.lefts, plan.coefs, plan.half, plan.stride, plan.bandwidth
         )
-        if not ok:
+        if status == 1:
+            what = "variances" if invert else "precisions"
+            raise InputShapeError(f"MLPG means must be finite and {what} positive and finite")
+        if status == 2:
             raise InputShapeError("MLPG system is not positive definite (variances too far apart in scale?)")
         self.y = self._unfold(y)
 
@@ -325,7 +365,11 @@ def mlpg(mean_frames: np.ndarray, variance_frames: np.ndarray, windows: Sequence
     """
     wins = _check_windows(windows)
     mean, var = _check_frames(mean_frames, variance_frames, len(wins))
-    return _BandedFactor(np.ascontiguousarray(mean), np.ascontiguousarray(var), wins, invert=True).y
+    try:
+        return _BandedFactor(np.ascontiguousarray(mean), np.ascontiguousarray(var), wins, invert=True).y
+    except InputShapeError:
+        _check_values(mean, var)  # the precise message, when the values are at fault
+        raise
 
 
 def _block_reach(windows: Sequence[tuple[int, int, np.ndarray]]) -> int:
