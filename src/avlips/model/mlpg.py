@@ -5,12 +5,20 @@ Given per-frame means ``E`` and variances ``D`` of the static and dynamic featur
 
     y_hat = (W^T D^-1 W)^-1 W^T D^-1 E                                                      (Eq. 5)
 
-:func:`mlpg` keeps the signature, layout and result of ``nnmnkwii.paramgen.mlpg``, but solves every dimension at once:
-the ``D`` independent ``T x T`` systems are laid end to end as one banded system of size ``D * T`` (dimension-major,
-so no band crosses from one dimension to the next) and factored by one banded Cholesky. :func:`mlpg_full` handles a
-full conditional covariance per frame (Eq. 8-9), which couples the dimensions; its system is block-banded and is
-solved on the frame-major interleaved layout (index ``t * D + d``) with a banded Cholesky of bandwidth
-``D * (b + 1) - 1``, ``b`` being the reach of ``W^T W`` in frames.
+:func:`mlpg` keeps the signature, layout and result of ``nnmnkwii.paramgen.mlpg``, but solves every dimension at once.
+``W^T D^-1 W`` is block-diagonal over dimensions (``D`` independent banded ``T x T`` systems); it is assembled for
+all dimensions in one pass and factored by a banded square-root-free Cholesky (``L D L^T``) whose innermost loop runs
+over the independent systems, so it vectorises. Only the diagonals ``k = c1 - c2`` of window-coefficient pairs can be
+non-zero: for the paper's static + delta windows that is ``k = 2`` alone, so even and odd frames never meet and each
+dimension splits into two tridiagonal systems (the "stride" of the band). The kernels are compiled with numba (a
+dependency of librosa already), cached on disk after the first call. LAPACK's ``dpbtrf``, which
+``scipy.linalg.cholesky_banded`` calls, factors one system at a time and for a band this narrow spends its time in a
+BLAS call per column: on one ``12000``-unknown band it is as slow as nnmnkwii (about 1.3 ms for T = 600, D = 20).
+
+:func:`mlpg_full` handles a full conditional covariance per frame (Eq. 8-9), which couples the dimensions; its
+system is block-banded and is solved on the frame-major interleaved layout (unknown ``t * D + d``) with
+``scipy.linalg.cholesky_banded`` / ``cho_solve_banded``, bandwidth ``D * (b + 1) - 1``, ``b = max(right) + max(left)``
+over the windows (there the band is wide and LAPACK is efficient).
 
 Edges: ``W`` is :func:`avlips.streams.window_matrix` (frames beyond the ends are zero), and, as in nnmnkwii, the
 dynamic features of the first and last ``max_window_half`` frames are ignored (their precision is zero), where
@@ -328,14 +336,6 @@ def _mlpg_precision(
     """
     factor = _BandedFactor(np.ascontiguousarray(mean), np.ascontiguousarray(prec), windows, invert=False)
     return factor.y, factor
-
-
-def masked_precision(variance: np.ndarray, windows: Sequence[Window]) -> np.ndarray:
-    """``1 / variance`` (``(T, n_win * D)``) with the ignored edge dynamics (see :func:`edge_mask`) set to zero."""
-    T, width = variance.shape
-    n_win = len(windows)
-    mask = edge_mask(T, windows)
-    return (1.0 / variance) * np.repeat(mask, width // n_win, axis=1)
 
 
 def mlpg(mean_frames: np.ndarray, variance_frames: np.ndarray, windows: Sequence[Window]) -> np.ndarray:
