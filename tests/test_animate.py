@@ -289,3 +289,17 @@ def test_separate_audio_longer_or_shorter_than_the_video(tmp_path: Path, clip: P
         write_outputs(out, inputs, lips, "speech+au", eigenlips=eigenlips)
         assert read_video(out).n_frames == n_frames, name
         assert read_audio(out).duration == pytest.approx(seconds, abs=0.03), name
+
+
+@pytest.mark.realdata
+def test_a_model_without_its_speakers_face_uses_the_default_portrait_and_says_so(
+    tmp_path: Path, clip: Path, model_path: Path
+) -> None:
+    from avlips.model.io import LipsModel
+
+    model = LipsModel.load(model_path)
+    model.reference_face = None
+    result = animate(model, audio=clip, output=tmp_path / "astronaut.mp4", fps=10.0)
+    assert result.target == "default portrait" and any("--avatar" in n for n in result.notes)
+    video = read_video(tmp_path / "astronaut.mp4")
+    assert video.frames.shape[1:] == default_portrait().shape and video.n_frames == 30
