@@ -561,6 +561,9 @@ def extract_corpus(
         raise InputShapeError(f"jobs must be a positive integer, got {jobs!r}")
     start = time.perf_counter()
     recs = list(recordings) if recordings is not None else find_recordings(corpus_dir)
+    ids = [r.id for r in recs]
+    if len(set(ids)) != len(ids):
+        raise InputShapeError(f"recordings share ids {sorted({i for i in ids if ids.count(i) > 1})[:5]}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     statuses: dict[str, UtteranceStatus] = {}
@@ -580,11 +583,12 @@ def extract_corpus(
 
     timings: dict[str, float] = {}
 
-    def finish(rec: Recording, target: Path, result: tuple[str | None, int | None, int | None, dict[str, float]],
-               seconds: float) -> None:  # fmt: skip
+    def finish(
+        rec: Recording, target: Path, result: tuple[str | None, int | None, int | None, dict[str, float]]
+    ) -> None:
         error, n_video, n_mfcc, stage_times = result
         entry = statuses[rec.id]
-        entry.seconds = seconds
+        entry.seconds = sum(stage_times.values())  # work on this recording, wherever and whenever it ran
         for k, v in stage_times.items():
             timings[k] = timings.get(k, 0.0) + v
         if error is None:
@@ -600,22 +604,21 @@ def extract_corpus(
         if todo:
             with FaceTracker() as tracker:
                 for rec, target in progress(todo, desc="extract", quiet=quiet, unit="utt"):
-                    t0 = time.perf_counter()
-                    finish(rec, target, _extract_to_file(rec, target, config, tracker), time.perf_counter() - t0)
+                    finish(rec, target, _extract_to_file(rec, target, config, tracker))
     else:
         # spawn, not fork: mediapipe, PyAV and tqdm hold threads that a forked child would inherit half-dead.
         with ProcessPoolExecutor(n_workers, mp_context=get_context("spawn"), initializer=_worker_init) as pool:
-            submitted: dict[Future[Any], tuple[Recording, Path, float]] = {}
+            submitted: dict[Future[Any], tuple[Recording, Path]] = {}
             for rec, target in todo:
-                submitted[pool.submit(_worker_run, rec, target, config)] = (rec, target, time.perf_counter())
+                submitted[pool.submit(_worker_run, rec, target, config)] = (rec, target)
             done = as_completed(submitted)
             for fut in progress(done, total=len(submitted), desc="extract", quiet=quiet, unit="utt"):
-                rec, target, t0 = submitted[fut]
+                rec, target = submitted[fut]
                 try:
                     result = fut.result()
                 except BrokenProcessPool:
                     result = (f"{rec.video}: the worker process died while extracting it", None, None, {})
-                finish(rec, target, result, time.perf_counter() - t0)
+                finish(rec, target, result)
 
     entries = [statuses[r.id] for r in recs]
     manifest = out / MANIFEST_NAME
