@@ -170,6 +170,75 @@ def _run_synth_corpus(args: argparse.Namespace) -> int:
     return 0
 
 
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def _csv_ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(t) for t in _csv(text))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="the paper's Table 1 on extracted features (closed set, leave-K-out), baselines, noise and face loss",
+        description="Train and convert fold by fold, and write REPORT_DIR/report.md, report.json and the figures.",
+    )
+    p.add_argument("features_dir", metavar="FEATURES_DIR", help="folder of feature files from `avlips extract`")
+    p.add_argument("-o", "--output", required=True, metavar="REPORT_DIR", help="folder for the report")
+    p.add_argument("--protocol", choices=("closed", "open", "both"), default="both",
+                   help="closed: train and convert all; open: leave-K-out cross-validation (default: both)")
+    p.add_argument("--holdout", type=_positive_int, default=20, help="K of leave-K-out (default: 20)")
+    p.add_argument("--modes", type=_csv, default=("speech", "au", "speech+au"),
+                   help="conversion modes, comma-separated (default: speech,au,speech+au)")
+    p.add_argument("--criteria", type=_csv, default=("ml", "mcte"), help="training criteria (default: ml,mcte)")
+    p.add_argument("--mixtures", type=_csv_ints, default=(32,),
+                   help="GMM components; several (e.g. 8,16,32) are each trained and reported, the first is the "
+                   "headline and the robustness model (default: 32)")
+    p.add_argument("--max-iter", type=_positive_int, default=100, help="EM iterations at most (default: 100)")
+    p.add_argument("--mcte-epochs", type=_positive_int, default=10, help="MCTE epochs (default: 10)")
+    p.add_argument("--no-robustness", action="store_true", help="skip the noise and face-loss conditions")
+    p.add_argument("--other", metavar="FEATURES_OR_VIDEO",
+                   help="another speaker for Fig. 6: a feature file or folder, or a video (default: GRID others/)")
+    p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="folds run in parallel processes (default: 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of folds, EM, MCTE and noise (default: 0)")
+    _common(p)
+    p.set_defaults(handler=_run_evaluate)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from avlips.evaluate import EvalSettings, evaluate
+    from avlips.evaluation.engine import GMMEngine
+
+    settings = EvalSettings(
+        protocols=("closed", "open") if args.protocol == "both" else (args.protocol,),
+        holdout=args.holdout,
+        modes=args.modes,
+        criteria=args.criteria,
+        mixtures=args.mixtures,
+        seed=args.seed,
+        robustness=not args.no_robustness,
+    )
+    engine = GMMEngine(max_iter=args.max_iter, mcte_options={"epochs": args.mcte_epochs})
+
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    summary = evaluate(args.features_dir, args.output, settings=settings, engine=engine, jobs=args.jobs,
+                       other=args.other, quiet=args.quiet, log=say)
+    if not args.quiet:
+        for e in summary["results"]:
+            if e["mixtures"] in (None, settings.mixtures[0]):
+                nmse = "—" if e["nmse"] is None else f"{e['nmse']:.3f}"
+                print(f"{e['protocol']:6s} {e['mode']:9s} {e['criterion']:5s} mse {e['mse']:.4g} nmse {nmse}")
+        print(f"wrote {args.output}/report.md and report.json in {summary['info']['seconds']:.0f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avlips",
@@ -177,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"avlips {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_demo, _add_extract, _add_animate, _add_train, _add_synth_corpus):
+    for add in (_add_demo, _add_extract, _add_animate, _add_train, _add_synth_corpus, _add_evaluate):
         add(sub)
     return parser
 

@@ -1,0 +1,341 @@
+"""From fold outcomes to figures: averaging over folds, relative improvements, ``report.json`` and ``report.md``."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from avlips.evaluation.metrics import Metrics, average_folds, pool, relative_improvement
+from avlips.evaluation.protocol import CLEAN, EvalSettings, FoldOutcome
+from avlips.fileio import atomic_path
+
+#: Table 1 of the paper: MSE by (mode, criterion, protocol).
+PAPER_TABLE1: dict[tuple[str, str, str], float] = {
+    ("speech", "ml", "closed"): 8.93e5,
+    ("speech", "mcte", "closed"): 5.21e5,
+    ("speech", "ml", "open"): 9.36e5,
+    ("speech", "mcte", "open"): 7.62e5,
+    ("au", "ml", "closed"): 6.03e5,
+    ("au", "mcte", "closed"): 4.47e5,
+    ("au", "ml", "open"): 7.23e5,
+    ("au", "mcte", "open"): 6.45e5,
+    ("speech+au", "ml", "closed"): 6.95e5,
+    ("speech+au", "mcte", "closed"): 4.47e5,
+    ("speech+au", "ml", "open"): 7.08e5,
+    ("speech+au", "mcte", "open"): 5.96e5,
+}
+MODE_LABELS = {"speech": "Speech", "au": "AUs", "speech+au": "AUs + Speech", "none": "(no input)"}
+
+MSE_NOTE = (
+    "MSE is Eq. 16 with the squared norm: (1/T) sum_t ||yhat_t - y_t||^2, summed over the 20 PCA dimensions and "
+    "averaged over frames (pooled over a fold's test utterances), in the PCA units of the fold's eigenlips basis "
+    "(mouth crops in 0-255 pixel values); open-set figures are the unweighted mean over folds. The paper prints "
+    "||.|| but its figures (1e5-1e6) only fit a squared norm. nmse divides the same squared error by the total "
+    "variance of the true trajectory about its mean over the same frames; corr is Pearson's r per utterance and PCA "
+    "dimension, averaged."
+)
+
+
+def _fold_metrics(outcomes: Sequence[FoldOutcome]) -> dict[tuple[Any, ...], list[Metrics]]:
+    groups: dict[tuple[Any, ...], list[Metrics]] = {}
+    for o in outcomes:
+        for (mode, crit, n_comp, cond), scores in o.scores.items():
+            groups.setdefault((o.protocol, mode, crit, n_comp, cond), []).append(pool(scores))
+    return groups
+
+
+def _entry(key: tuple[Any, ...], per_fold: list[Metrics]) -> dict[str, Any]:
+    protocol, mode, crit, n_comp, cond = key
+    avg = average_folds(per_fold).to_dict()
+    mses = np.array([m.mse for m in per_fold])
+    return {
+        "protocol": protocol,
+        "mode": mode,
+        "criterion": crit,
+        "mixtures": n_comp,
+        **cond.to_dict(),
+        **avg,
+        "mse_fold_std": float(mses.std()) if len(mses) > 1 else 0.0,
+        "mse_folds": [float(x) for x in mses],
+        "n_folds": len(per_fold),
+    }
+
+
+def summarise(
+    outcomes: Sequence[FoldOutcome],
+    settings: EvalSettings,
+    *,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Average the folds into the report's figures (every one of them ends up in ``report.json``).
+
+    Returns
+    -------
+    dict
+        ``results`` (clean condition; GMM criteria and baselines ``mean`` and ``ridge``), ``robustness`` (noise and
+        face loss, open protocol), ``improvements`` (speech+au over speech, MCTE over ML, with the paper's), ``folds``
+        (ids tested, ids that fed each fitted piece, and any leak found), ``settings`` and ``extra``.
+    """
+    groups = _fold_metrics(outcomes)
+    results: list[dict[str, Any]] = []
+    robustness: list[dict[str, Any]] = []
+    for key in sorted(groups, key=_sort_key):
+        entry = _entry(key, groups[key])
+        (results if key[4] == CLEAN else robustness).append(entry)
+
+    def mse(protocol: str, mode: str, crit: str, n_comp: int | None) -> float:
+        for e in results:
+            if (e["protocol"], e["mode"], e["criterion"], e["mixtures"]) == (protocol, mode, crit, n_comp):
+                return float(e["mse"]) if e["mse"] is not None else float("nan")
+        return float("nan")
+
+    improvements = []
+    for protocol in settings.protocols:
+        for n_comp in settings.mixtures:
+            for crit in (*settings.criteria, "ridge"):
+                nc = None if crit == "ridge" else n_comp
+                if crit == "ridge" and n_comp != settings.mixtures[0]:
+                    continue
+                if "speech" in settings.modes and "speech+au" in settings.modes:
+                    ours = relative_improvement(mse(protocol, "speech", crit, nc), mse(protocol, "speech+au", crit, nc))
+                    paper = _paper_gain(("speech", crit, protocol), ("speech+au", crit, protocol))
+                    improvements.append(_gain("speech+au over speech", protocol, crit, "speech+au", nc, ours, paper))
+            if "ml" in settings.criteria and "mcte" in settings.criteria:
+                for mode in settings.modes:
+                    ours = relative_improvement(mse(protocol, mode, "ml", n_comp), mse(protocol, mode, "mcte", n_comp))
+                    paper = _paper_gain((mode, "ml", protocol), (mode, "mcte", protocol))
+                    improvements.append(_gain("mcte over ml", protocol, "mcte", mode, n_comp, ours, paper))
+
+    folds = []
+    for o in outcomes:
+        leaked = o.record.leaked(o.fold.test_ids) if o.protocol == "open" else {}
+        folds.append(
+            {
+                "protocol": o.protocol,
+                "index": o.fold.index,
+                "test_ids": list(o.fold.test_ids),
+                "n_train": len(o.fold.train_ids),
+                "fitted_on": o.record.to_dict(),
+                "leaked": leaked,
+                "seconds": round(o.seconds, 3),
+                "training": o.training,
+            }
+        )
+    trajectory = next((o.trajectory for o in outcomes if o.protocol == "open" and o.trajectory), None)
+    if trajectory is None:
+        trajectory = next((o.trajectory for o in outcomes if o.trajectory), None)
+    return {
+        "mse_definition": MSE_NOTE,
+        "settings": settings.to_dict(),
+        "results": results,
+        "robustness": robustness,
+        "improvements": improvements,
+        "paper_table1": [{"mode": m, "criterion": c, "protocol": p, "mse": v} for (m, c, p), v in PAPER_TABLE1.items()],
+        "folds": folds,
+        "trajectory": trajectory,
+        **dict(extra or {}),
+    }
+
+
+def _sort_key(key: tuple[Any, ...]) -> tuple[Any, ...]:
+    protocol, mode, crit, n_comp, cond = key
+
+    def rank(x: Any, order: Sequence[Any]) -> int:
+        return list(order).index(x) if x in order else len(order)
+
+    return (
+        rank(protocol, ("closed", "open")),
+        rank(mode, ("speech", "au", "speech+au", "none")),
+        rank(crit, ("ml", "mcte", "ridge", "mean")),
+        n_comp or 0,
+        rank(cond.kind, ("clean", "noise", "face_lost")),
+        rank(cond.noise, ("white", "babble")),
+        -(cond.snr_db or 0.0),
+        cond.lost_share or 0.0,
+    )
+
+
+def _paper_gain(base: tuple[str, str, str], new: tuple[str, str, str]) -> float | None:
+    if base in PAPER_TABLE1 and new in PAPER_TABLE1:
+        return relative_improvement(PAPER_TABLE1[base], PAPER_TABLE1[new])
+    return None
+
+
+def _gain(
+    what: str, protocol: str, crit: str, mode: str, n_comp: int | None, ours: float, paper: float | None
+) -> dict[str, Any]:
+    return {
+        "what": what,
+        "protocol": protocol,
+        "criterion": crit,
+        "mode": mode,
+        "mixtures": n_comp,
+        "ours": None if not np.isfinite(ours) else float(ours),
+        "paper": paper,
+    }
+
+
+# ------------------------------------------------------------------------------------------------------ writing
+
+
+def readable(tmp: Path) -> None:
+    """Give a report file the usual permissions (the temporary file of an atomic write is private to its owner)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+
+
+def write_json(path: str | os.PathLike[str], data: Mapping[str, Any]) -> None:
+    """Write ``data`` as JSON atomically (NaN is not JSON: callers give None)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+        readable(tmp)
+
+
+def write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+        readable(tmp)
+
+
+def _fmt(x: float | None, kind: str = "mse") -> str:
+    if x is None or not np.isfinite(x):
+        return "—"
+    if kind == "mse":
+        return f"{x:.3g}"
+    if kind == "pct":
+        return f"{100 * x:+.1f}%"
+    return f"{x:.3f}"
+
+
+def _find(entries: Sequence[Mapping[str, Any]], **want: Any) -> Mapping[str, Any] | None:
+    for e in entries:
+        if all(e.get(k) == v for k, v in want.items()):
+            return e
+    return None
+
+
+def render_markdown(summary: Mapping[str, Any], *, figures: Sequence[str] = ()) -> str:
+    """``report.md``: Table 1 with our figures, the relative improvements beside the paper's, and the rest."""
+    s = summary["settings"]
+    results = summary["results"]
+    protocols = [p for p in ("closed", "open") if p in s["protocols"]]
+    modes = s["modes"]
+    criteria = s["criteria"]
+    n0 = s["mixtures"][0]
+    lines = ["# avlips evaluation", ""]
+    info = summary.get("info", {})
+    if info:
+        lines.append(
+            f"{info.get('n_utterances', '?')} utterances from `{info.get('features_dir', '?')}`; "
+            f"avlips {info.get('version', '?')}; seed {s['seed']}; leave-{s['holdout']}-out for the open set; "
+            f"wall time {info.get('seconds', 0.0):.0f} s with {info.get('jobs', 1)} job(s)."
+        )
+        lines.append("")
+    lines += [summary["mse_definition"], ""]
+
+    for n_comp in s["mixtures"]:
+        lines += [f"## Table 1: MSE of the converted lips trajectory, {n_comp} mixtures", ""]
+        cols = [(c, p) for p in protocols for c in criteria] + [("ridge", p) for p in protocols]
+        head = "| Mode | " + " | ".join(f"{c.upper() if c != 'ridge' else 'ridge'} {p}" for c, p in cols) + " |"
+        lines += [head, "|" + " --- |" * (len(cols) + 1)]
+        for mode in modes:
+            row = [MODE_LABELS[mode]]
+            for c, p in cols:
+                e = _find(results, protocol=p, mode=mode, criterion=c, mixtures=None if c == "ridge" else n_comp)
+                row.append(_fmt(e["mse"] if e else None))
+            lines.append("| " + " | ".join(row) + " |")
+        means = [(p, _find(results, protocol=p, criterion="mean")) for p in protocols]
+        lines.append(
+            "Baseline without input, the training mean trajectory: "
+            + ", ".join(f"{p} {_fmt(e['mse'] if e else None)}" for p, e in means)
+            + "."
+        )
+        lines.append("")
+        lines += ["Paper, Table 1 (LIPS 2008 corpus, one female speaker; its PCA units differ from ours):", ""]
+        pcols = [(c, p) for p in protocols for c in criteria]
+        lines += [
+            "| Mode | " + " | ".join(f"{c.upper()} {p}" for c, p in pcols) + " |",
+            "|" + " --- |" * (len(pcols) + 1),
+        ]
+        for mode in modes:
+            lines.append(
+                "| " + " | ".join([MODE_LABELS[mode]] + [_fmt(PAPER_TABLE1.get((mode, c, p))) for c, p in pcols]) + " |"
+            )
+        lines.append("")
+
+    imps = summary["improvements"]
+    if imps:
+        lines += ["## Relative improvements (share of the MSE removed), ours and the paper's", ""]
+        lines += ["| improvement | protocol | criterion | mode | mixtures | ours | paper |", "|" + " --- |" * 7]
+        for g in imps:
+            lines.append(
+                f"| {g['what']} | {g['protocol']} | {g['criterion']} | {g['mode']} | {g['mixtures'] or '—'} | "
+                f"{_fmt(g['ours'], 'pct')} | {_fmt(g['paper'], 'pct')} |"
+            )
+        lines.append("")
+
+    lines += ["## Normalised MSE and correlation", ""]
+    lines += ["| protocol | mode | criterion | mixtures | mse | nmse | corr | mse fold std |", "|" + " --- |" * 8]
+    for e in results:
+        lines.append(
+            f"| {e['protocol']} | {e['mode']} | {e['criterion']} | {e['mixtures'] or '—'} | {_fmt(e['mse'])} | "
+            f"{_fmt(e['nmse'], 'r')} | {_fmt(e['corr'], 'r')} | {_fmt(e['mse_fold_std'])} |"
+        )
+    lines.append("")
+
+    rob = summary["robustness"]
+    if rob:
+        lines += [f"## Robustness (open set, {n0} mixtures): MSE per mode and condition", ""]
+        conds = ["clean"] + list(dict.fromkeys(e["condition"] for e in rob))
+        cols2 = [(m, c) for m in modes for c in (*criteria, "ridge")]
+        lines += ["| condition | " + " | ".join(f"{m} {c}" for m, c in cols2) + " |", "|" + " --- |" * (len(cols2) + 1)]
+        pool_ = list(results) + list(rob)
+        for cond in conds:
+            row = [cond]
+            for m, c in cols2:
+                e = _find(
+                    pool_, protocol="open", mode=m, criterion=c, condition=cond, mixtures=None if c == "ridge" else n0
+                )
+                row.append(_fmt(e["mse"] if e else None))
+            lines.append("| " + " | ".join(row) + " |")
+        lines.append("")
+        lines.append(
+            "Noise is added to the test utterances only, at the SNR over the whole utterance, and MFCCs are extracted "
+            "again from the noisy audio; babble is the sum of "
+            f"{s['babble_talkers']} training utterances of the fold. Face loss marks bursts of video frames "
+            f"(mean {s['mean_burst']:g} frames) as untracked; speech+au falls back to speech on them, AU mode to the "
+            "model's prior (the ridge baseline: its speech model, and the training mean)."
+        )
+        lines.append("")
+
+    folds = summary["folds"]
+    if folds:
+        open_folds = [f for f in folds if f["protocol"] == "open"]
+        leaks = [f for f in open_folds if f["leaked"]]
+        tested = [i for f in open_folds for i in f["test_ids"]]
+        lines += ["## Folds", ""]
+        if open_folds:
+            lines.append(
+                f"{len(open_folds)} open folds; {len(tested)} tests of {len(set(tested))} distinct utterances; "
+                + (
+                    "no test utterance fed any fitted piece of its fold (eigenlips, normalisation, GMM, MCTE, "
+                    "baselines, babble)."
+                    if not leaks
+                    else f"LEAK in folds {[f['index'] for f in leaks]}."
+                )
+            )
+        secs = [f["seconds"] for f in folds]
+        lines.append(f"Seconds per fold: mean {np.mean(secs):.1f}, max {np.max(secs):.1f}.")
+        lines.append("")
+    if figures:
+        lines += ["## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in figures] + [""]
+    for note in summary.get("notes", []):
+        lines.append(f"- {note}")
+    return "\n".join(lines).rstrip() + "\n"
