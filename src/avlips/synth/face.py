@@ -156,6 +156,21 @@ def face_rig() -> FaceRig:
     y_nose = lm[_SUBNASALE, 1]
     y_lip = float(points[lip_index["upper_outer"][5], 1])
     soft *= np.clip((points[other, 1] - y_nose) / max(y_lip - y_nose, 1.0), 0.0, 1.0)[:, None]
+    # Right above the upper lip (between it and the nose) the skin follows the lip in proportion to its height: a
+    # linear compression, which cannot fold however far the lip rises.
+    upper = points[lip_index["upper_outer"]]
+    for row, k in enumerate(other):
+        x, y = points[k]
+        if not (upper[0, 0] < x < upper[-1, 0]):
+            continue
+        y_edge = float(np.interp(x, upper[:, 0], upper[:, 1]))
+        if not (y_nose < y < y_edge):
+            continue
+        j = int(np.clip(np.searchsorted(upper[:, 0], x), 1, len(upper) - 1))
+        f = (x - upper[j - 1, 0]) / (upper[j, 0] - upper[j - 1, 0])  # linear interpolation along the lip
+        share = (y - y_nose) / (y_edge - y_nose)
+        soft[row] = 0.0
+        soft[row, j - 1], soft[row, j] = share * (1.0 - f), share * f
     return FaceRig(
         canvas=canvas,
         points=points,
@@ -246,34 +261,52 @@ def mesh_targets(rig: FaceRig, params: np.ndarray) -> np.ndarray:
 
 def _affines(src: np.ndarray, dst: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """(K, 2, 3) affine maps from each destination triangle back to its source triangle."""
-    a = dst[tri]  # (K, 3, 2)
-    b = src[tri]
-    ones = np.ones((tri.shape[0], 3, 1))
-    A = np.concatenate([a, ones], axis=2)  # (K, 3, 3)
-    # Degenerate (collapsed) triangles cover no pixels; give them the identity instead of a singular solve.
-    det = np.linalg.det(A)
-    ok = np.abs(det) > 1e-9
-    M = np.zeros((tri.shape[0], 3, 2))
-    M[ok] = np.linalg.solve(A[ok], b[ok])
-    M[~ok] = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
-    return np.transpose(M, (0, 2, 1))  # (K, 2, 3): [x_src, y_src] = M @ [x, y, 1]
+    a0, a1, a2 = (dst[tri[:, i]] for i in range(3))
+    b0, b1, b2 = (src[tri[:, i]] for i in range(3))
+    u, v = a1 - a0, a2 - a0  # destination edges
+    det = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    # Degenerate (collapsed) triangles cover no pixels; any finite map will do.
+    inv_det = np.where(np.abs(det) > 1e-9, 1.0 / np.where(det == 0, 1.0, det), 0.0)
+    p, q = b1 - b0, b2 - b0  # source edges
+    # L = [p q] @ inv([u v]), inv([u v]) = [[v1, -v0], [-u1, u0]] / det
+    L = np.empty((tri.shape[0], 2, 2))
+    L[:, :, 0] = (p * v[:, 1:2] - q * u[:, 1:2]) * inv_det[:, None]
+    L[:, :, 1] = (q * u[:, 0:1] - p * v[:, 0:1]) * inv_det[:, None]
+    degenerate = inv_det == 0
+    L[degenerate] = np.eye(2)
+    offset = b0 - np.einsum("kij,kj->ki", L, a0)
+    offset[degenerate] = 0.0
+    return np.concatenate([L, offset[:, :, None]], axis=2)
 
 
 def _warp_roi(rig: FaceRig, targets: np.ndarray, canvas: np.ndarray) -> None:
-    """Warp the mesh region of ``canvas`` (in place) from the rest mesh to ``targets``, piecewise-affinely."""
-    x0, y0, x1, y1 = rig.roi
-    h, w = y1 - y0, x1 - x0
+    """Warp the mesh region of ``canvas`` (in place) from the rest mesh to ``targets``, piecewise-affinely.
+
+    Triangles whose corners all move less than 0.05 px are left as they are (the identity), and only the bounding box
+    of the others is remapped.
+    """
+    moved = np.abs(targets - rig.points).max(axis=1) > 0.05
+    tri_ids = rig.moving_triangles[moved[rig.triangles[rig.moving_triangles]].any(axis=1)]
+    if tri_ids.size == 0:
+        return
+    corners = targets[rig.triangles[tri_ids]].reshape(-1, 2)  # the pixels that change lie in these triangles
+    rx0, ry0, rx1, ry1 = rig.roi
+    x0 = max(rx0, int(np.floor(corners[:, 0].min())) - 1)
+    y0 = max(ry0, int(np.floor(corners[:, 1].min())) - 1)
+    x1 = min(rx1, int(np.ceil(corners[:, 0].max())) + 2)
+    y1 = min(ry1, int(np.ceil(corners[:, 1].max())) + 2)
     n_tri = rig.triangles.shape[0]
-    ids = np.full((h, w), n_tri, dtype=np.int32)  # n_tri: outside every moving triangle, the identity
+    ids = np.full((y1 - y0, x1 - x0), n_tri, dtype=np.int32)  # n_tri: no moving triangle here, the identity
     shift = 4  # sub-pixel vertex positions, 1/16 px
     local = np.round((targets - [x0, y0]) * (1 << shift)).astype(np.int32)
-    for k in rig.moving_triangles:
+    for k in tri_ids:
         cv2.fillConvexPoly(ids, local[rig.triangles[k]], int(k), lineType=cv2.LINE_8, shift=shift)
-    M = np.empty((n_tri + 1, 2, 3), np.float32)
-    M[:n_tri] = _affines(rig.points, targets, rig.triangles)
-    M[n_tri] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+    M = np.zeros((n_tri + 1, 2, 3), np.float32)
+    M[:, 0, 0] = M[:, 1, 1] = 1.0  # the identity, for the triangles that do not move
+    M[tri_ids] = _affines(rig.points, targets, rig.triangles[tri_ids])
     Mi = M.reshape(n_tri + 1, 6)[ids]  # (h, w, 6)
-    xx, yy = rig.grid
+    xx = rig.grid[0][y0 - ry0 : y1 - ry0, x0 - rx0 : x1 - rx0]
+    yy = rig.grid[1][y0 - ry0 : y1 - ry0, x0 - rx0 : x1 - rx0]
     map_x = Mi[..., 0] * xx + Mi[..., 1] * yy + Mi[..., 2]
     map_y = Mi[..., 3] * xx + Mi[..., 4] * yy + Mi[..., 5]
     canvas[y0:y1, x0:x1] = cv2.remap(rig.canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
