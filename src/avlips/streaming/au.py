@@ -1,0 +1,315 @@
+"""Lip action units from a live camera: per-frame face tracking, then AUs on the MFCC clock as video arrives.
+
+Two stages, each the offline computation applied to what has arrived so far:
+
+:class:`StreamingFaceAU`
+    Video frames in, one AU vector (or "no face") per video frame out, in order. Offline
+    (:func:`avlips.features.face.track_faces`, :func:`avlips.features.action_units.action_units`) the canonical face
+    is the Procrustes mean of the first ``canonical_frames`` detected frames, the neutral shape the mean
+    pose-normalised shape of the first ``neutral_frames`` valid frames, and runs of at most ``max_gap`` frames without
+    a face are interpolated. So a frame's AUs are known once the canonical and neutral shapes are (a warm-up of
+    ``canonical_frames`` detected frames, 0.4 s at 25 fps) and, in a gap, once the face is back or the gap is longer
+    than ``max_gap``; until then the frame is held back, and the converter treats it as "no AU yet".
+:class:`AuClock`
+    Video-rate AUs in, their values on the MFCC clock out: the offline :func:`avlips.corpus.aligned_streams` (linear
+    interpolation, held at the ends, ``face_valid`` false wherever a frame without a face contributes) applied to
+    the video frames known at the time of asking.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from avlips.errors import InputShapeError
+
+N_AU = 4
+
+
+class AuClock:
+    """Video-rate AU frames, put on the MFCC clock the way :func:`avlips.corpus.aligned_streams` does.
+
+    Frames are pushed in time order with :meth:`push` (``None`` for a frame without a face), each with the time at
+    which it became known. :meth:`values` gives the AUs and the valid mask at any MFCC times from the frames known by
+    a given time; :meth:`settled_time` says up to when those values can no longer change. Memory: the frames since
+    :meth:`forget` was last called.
+    """
+
+    def __init__(self) -> None:
+        self._t = np.zeros(256)
+        self._au = np.zeros((256, N_AU))
+        self._invalid = np.zeros(256)  # 1.0 where the frame has no face
+        self._known = np.zeros(256)
+        self._n = 0
+        self.ended = False
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def last_time(self) -> float:
+        """Time of the latest frame pushed (-inf before any)."""
+        return float(self._t[self._n - 1]) if self._n else -np.inf
+
+    def push(self, t: float, au: np.ndarray | None, known_at: float | None = None) -> None:
+        """Add the AUs of the video frame at ``t`` seconds (MFCC clock), or None where it has no face.
+
+        ``known_at`` is when it became known (``t`` by default): :meth:`values` can leave out frames known later.
+        """
+        t = float(t)
+        if self.ended:
+            raise InputShapeError("AU frames pushed after the end of the video")
+        if not np.isfinite(t) or (self._n and t <= self._t[self._n - 1]):
+            raise InputShapeError(f"AU frame times must increase strictly: {t} after {self.last_time}")
+        a = np.zeros(N_AU)
+        if au is not None:
+            a = np.asarray(au, dtype=np.float64).reshape(-1)
+            if a.shape != (N_AU,) or not np.all(np.isfinite(a)):
+                raise InputShapeError(f"an AU frame must be {N_AU} finite values, got {np.asarray(au).shape}")
+        if self._n == self._t.shape[0]:
+            size = 2 * self._n
+            self._t = np.resize(self._t, size)
+            self._au = np.resize(self._au, (size, N_AU))
+            self._invalid = np.resize(self._invalid, size)
+            self._known = np.resize(self._known, size)
+        k = self._n
+        self._t[k], self._au[k], self._invalid[k] = t, a, 0.0 if au is not None else 1.0
+        self._known[k] = t if known_at is None else float(known_at)
+        self._n += 1
+
+    def end(self) -> None:
+        """No more frames will come."""
+        self.ended = True
+
+    def n_known(self, by: float) -> int:
+        """How many frames were known by time ``by`` (known times never decrease)."""
+        return int(np.searchsorted(self._known[: self._n], by, side="right"))
+
+    def settled_time(self, n: int | None = None) -> float:
+        """Values at MFCC times up to this one are final, from the first ``n`` frames (all by default).
+
+        A value and its mask depend only on the two frames around it, so everything up to the latest frame is settled
+        (everything, once the video has ended and all its frames are counted).
+        """
+        n = self._n if n is None else n
+        if self.ended and n == self._n:
+            return np.inf
+        return float(self._t[n - 1]) if n else -np.inf
+
+    def values(self, times: np.ndarray, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """AUs ``(k, 4)`` and valid mask ``(k,)`` at MFCC ``times`` from the first ``n`` frames (all by default).
+
+        Linear interpolation between the frames around each time, held before the first frame and after the last
+        (the offline resampling does so at the ends); a time is valid where every frame with a non-zero weight has a
+        face (after the last known frame: if that frame has one). A frame without a face counts with AUs 0 (the
+        neutral face, as :func:`avlips.features.action_units.action_units` gives it). With no frame with a face
+        known, AUs are 0 and nothing is valid.
+        """
+        times = np.asarray(times, dtype=np.float64)
+        n = self._n if n is None else n
+        k = times.shape[0]
+        if n == 0:
+            return np.zeros((k, N_AU)), np.zeros(k, dtype=bool)
+        vt = self._t[:n]
+        # the frames around each time and the weight of the later one (np.interp's rule, vectorised over the AUs)
+        if n == 1:
+            return np.repeat(self._au[:1], k, axis=0), np.full(k, self._invalid[0] == 0.0)
+        hi = np.clip(np.searchsorted(vt, times, side="right"), 1, n - 1)
+        lo = hi - 1
+        x = np.clip(times, vt[0], vt[n - 1])[:, None] - vt[lo][:, None]  # held at the ends
+        span = (vt[hi] - vt[lo])[:, None]
+        out = (self._au[hi] - self._au[lo]) / span * x + self._au[lo]  # np.interp's formula
+        bad = (self._invalid[hi] - self._invalid[lo])[:, None] / span * x + self._invalid[lo][:, None]
+        last = times >= vt[n - 1]
+        out[last] = self._au[n - 1]
+        bad[last, 0] = self._invalid[n - 1]
+        return out, bad[:, 0] == 0.0
+
+    def forget(self, before: float) -> int:
+        """Drop the frames no value at MFCC times ``>= before`` depends on (all but the last one before it).
+
+        Returns how many were dropped.
+        """
+        i = int(np.searchsorted(self._t[: self._n], before, side="right")) - 1
+        if i <= 0:
+            return 0
+        for a in (self._t, self._au, self._invalid, self._known):
+            a[: self._n - i] = a[i : self._n].copy()
+        self._n -= i
+        return i
+
+
+class StreamingFaceAU:
+    """Face tracking and lip AUs one video frame at a time, equal to the offline features after the warm-up.
+
+    Parameters
+    ----------
+    neutral_frames, max_gap
+        As in :class:`avlips.features.config.FeatureConfig`.
+    canonical_frames
+        Detected frames whose Procrustes mean is the canonical face (as :func:`avlips.features.face.track_faces`).
+    tracker
+        Anything with ``process(rgb) -> (N, 3) | None`` (a :class:`avlips.features.face.FaceTracker`); made on
+        first use when None, and closed by :meth:`close`.
+
+    Notes
+    -----
+    :meth:`push` returns the ``(time, au | None)`` of every video frame whose AUs became known, in order.
+    """
+
+    def __init__(
+        self,
+        *,
+        neutral_frames: int = 5,
+        max_gap: int = 3,
+        canonical_frames: int = 10,
+        tracker: Any | None = None,
+        tracker_factory: Callable[[], Any] | None = None,
+    ) -> None:
+        self.neutral_frames = int(neutral_frames)
+        self.max_gap = int(max_gap)
+        self.canonical_frames = int(canonical_frames)
+        self._tracker = tracker
+        self._own_tracker = tracker is None
+        self._factory = tracker_factory
+        self._times: list[float] = []  # frames not yet emitted
+        self._points: list[np.ndarray | None] = []
+        self._last_detected: tuple[float, np.ndarray] | None = None  # for interpolating a gap
+        self._canonical: np.ndarray | None = None
+        self._neutral_measures: np.ndarray | None = None
+        self._warm: list[tuple[float, np.ndarray | None]] = []  # frames of the warm-up, all kept
+        self._long_gap = False  # inside a run of frames without a face longer than max_gap
+        self.seconds_tracking = 0.0
+
+    def close(self) -> None:
+        """Close the tracker if this object made it."""
+        if self._own_tracker and self._tracker is not None:
+            self._tracker.close()
+            self._tracker = None
+
+    def _track(self, rgb: np.ndarray) -> np.ndarray | None:
+        import time
+
+        if self._tracker is None:
+            if self._factory is not None:
+                self._tracker = self._factory()
+            else:
+                from avlips.features.face import FaceTracker
+
+                self._tracker = FaceTracker()
+        t0 = time.perf_counter()
+        pts = self._tracker.process(rgb)
+        self.seconds_tracking += time.perf_counter() - t0
+        return None if pts is None else np.asarray(pts, dtype=np.float64)
+
+    def push(self, rgb: np.ndarray, t: float) -> list[tuple[float, np.ndarray | None]]:
+        """Track one RGB frame taken at ``t`` seconds; return the frames whose AUs are now known."""
+        return self.push_landmarks(self._track(rgb), t)
+
+    def push_landmarks(self, points: np.ndarray | None, t: float) -> list[tuple[float, np.ndarray | None]]:
+        """As :meth:`push`, from landmarks already tracked (``None``, or any NaN, for no face)."""
+        if points is not None and not np.all(np.isfinite(points)):
+            points = None
+        if self._canonical is None:
+            self._warm.append((float(t), points))
+            n_detected = sum(p is not None for _, p in self._warm)
+            if n_detected < self.canonical_frames:
+                return []
+            return self._start([])
+        self._times.append(float(t))
+        self._points.append(points)
+        return self._drain(final=False)
+
+    def end(self) -> list[tuple[float, np.ndarray | None]]:
+        """The video has ended: settle every frame held back."""
+        if self._canonical is None:
+            return self._start([], final=True) if any(p is not None for _, p in self._warm) else self._no_face()
+        return self._drain(final=True)
+
+    def _no_face(self) -> list[tuple[float, np.ndarray | None]]:
+        out: list[tuple[float, np.ndarray | None]] = [(t, None) for t, _ in self._warm]
+        self._warm = []
+        return out
+
+    def _start(self, _: list[Any], *, final: bool = False) -> list[tuple[float, np.ndarray | None]]:
+        """The warm-up is complete: fix the canonical face and the neutral shape, then emit the frames so far."""
+        from avlips.features.face import canonical_face, track_from_landmarks
+
+        times = np.array([t for t, _ in self._warm])
+        n = next(p for _, p in self._warm if p is not None).shape[0]
+        pts = np.stack([p if p is not None else np.full((n, 3), np.nan) for _, p in self._warm])
+        detected = np.all(np.isfinite(pts), axis=(1, 2))
+        self._canonical = canonical_face(pts[np.flatnonzero(detected)[: self.canonical_frames]])
+        # the offline track of the warm-up frames gives their gap filling and the neutral shape
+        track = track_from_landmarks(pts, times=times, max_gap=self.max_gap, canonical=self._canonical)
+        valid_idx = np.flatnonzero(track.valid)[: self.neutral_frames]
+        if len(valid_idx) < self.neutral_frames:  # pragma: no cover - the warm-up holds enough detected frames
+            raise InputShapeError("too few frames with a face for the neutral shape")
+        from avlips.features.action_units import lip_measures
+
+        shapes = track.normalized_landmarks()[valid_idx]
+        self._neutral_measures = lip_measures(shapes.mean(axis=0))
+        self._times = [float(t) for t in times]
+        self._points = [p for _, p in self._warm]
+        self._warm = []
+        return self._drain(final=final)
+
+    def _au_of(self, points: np.ndarray) -> np.ndarray:
+        from avlips.features.action_units import AU_RANGES, FULL_CHANGE, lip_measures
+        from avlips.features.face import STABLE_LANDMARKS, similarity_fit
+
+        assert self._canonical is not None and self._neutral_measures is not None
+        stable = list(STABLE_LANDMARKS)
+        s, R, tr = similarity_fit(self._canonical[stable], points[None, stable])
+        norm = ((points - tr[0]) @ R[0]) / s[0]
+        au = (lip_measures(norm) - self._neutral_measures) / FULL_CHANGE
+        low = np.array([r[0] for r in AU_RANGES])
+        high = np.array([r[1] for r in AU_RANGES])
+        return np.asarray(np.clip(au, low, high))
+
+    def _drain(self, *, final: bool) -> list[tuple[float, np.ndarray | None]]:
+        """Emit the leading frames whose status is settled (detected, or in a gap that is closed or too long)."""
+        out: list[tuple[float, np.ndarray | None]] = []
+        while self._times:
+            p0 = self._points[0]
+            if p0 is not None:
+                out.append((self._times[0], self._au_of(p0)))
+                self._last_detected = (self._times[0], p0)
+                self._long_gap = False
+                del self._times[0], self._points[0]
+                continue
+            # a gap starts here: how long is it?
+            run = 0
+            while run < len(self._points) and self._points[run] is None:
+                run += 1
+            closed = run < len(self._points)
+            if run > self.max_gap or self._long_gap:  # too long: no face in these frames, whatever comes next
+                for _ in range(run):
+                    out.append((self._times[0], None))
+                    del self._times[0], self._points[0]
+                self._long_gap = True
+                continue
+            if not closed and not final:
+                break  # a short gap so far: wait for the face to come back or the gap to grow
+            before = self._last_detected
+            after: tuple[float, np.ndarray] | None = None
+            if closed:
+                p_after = self._points[run]
+                assert p_after is not None
+                after = (self._times[run], p_after)
+            for k in range(run):
+                tk = self._times[0]
+                pk: np.ndarray | None = None
+                if before is None and after is not None:
+                    pk = after[1]
+                elif after is None and before is not None:
+                    pk = before[1]
+                elif before is not None and after is not None:
+                    span = after[0] - before[0]
+                    w = (tk - before[0]) / span if span > 0 else (k + 1) / (run + 1)
+                    pk = (1 - w) * before[1] + w * after[1]
+                out.append((tk, None if pk is None else self._au_of(pk)))
+                del self._times[0], self._points[0]
+        return out

@@ -1,0 +1,446 @@
+"""The streaming converter: speech (and AUs) in as they arrive, lips PCA frames out with a fixed look-ahead.
+
+Per MFCC frame (200 a second) it does what the offline conversion does for a whole utterance:
+
+1. MFCC statics, incrementally (:class:`~avlips.streaming.mfcc.StreamingMFCC`, the offline numbers);
+2. normalised with the model's statistics, then Δ and ΔΔ (:class:`~avlips.streaming.windows.StreamingWindows`,
+   zero before the first frame as offline);
+3. with AUs: the AUs of the video frames known so far on the MFCC clock (:class:`~avlips.streaming.au.AuClock`),
+   normalised, with their Δ and ΔΔ; a frame whose AUs are missing (no face, or not known yet) uses speech alone;
+4. the MAP mixture of the frame (Eq. 4) from the streams of the mode, and its lips mean and variance (Eq. 10);
+5. MLPG (Eq. 5) over the window ``[t - past, t + lookahead]`` (:func:`~avlips.streaming.mlpg.mlpg_windows`): frame
+   ``t`` of that solution is output.
+
+Frame ``t`` (centred at ``t / 200`` s) is output as soon as frame ``t + lookahead`` has its features, i.e. once the
+audio up to ``t / 200 + lookahead + 5 ms (the Δ window) + 10 ms (half an analysis window)`` is in: that is the
+algorithmic latency (:attr:`StreamingConverter.algorithmic_latency`). Memory and time per frame depend on the window,
+never on the length of the stream.
+
+Determinism: the output depends on the inputs only, never on how they are chunked. Audio may come in chunks of any
+size. The AUs used for frame ``t`` are those of the video frames whose time is at most the frame's deadline (the
+time of the last audio sample it needs), so frame ``t`` waits until the video has reached its deadline (a frame
+at or after it, by ``video_fps``) or :meth:`~StreamingConverter.end_video` was called.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from avlips.errors import InputShapeError, ModelFormatError
+from avlips.streaming.au import AuClock, StreamingFaceAU
+from avlips.streaming.mfcc import MfccParams, StreamingMFCC
+from avlips.streaming.mlpg import WindowedMLPG
+from avlips.streaming.windows import StreamingWindows, WindowSums
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+class _MapScorer:
+    """``argmax_m log w_m + sum_s w_s log N_s(x_s)`` (Eq. 4) for one set of input streams of a diagonal GMM.
+
+    The same stream-weighted log-density as :meth:`avlips.model.gmm.JointGMM.weighted_log_prob`, with its
+    coefficients computed once: ``[x**2 | x] @ A.T + c``, one small product per batch of frames.
+    """
+
+    def __init__(self, gmm: Any, streams: tuple[str, ...], stream_weights: Mapping[str, float] | None) -> None:
+        layout = gmm.layout
+        cols = layout.indices(streams)
+        wv = gmm.stream_weight_vector(stream_weights)
+        wd = np.concatenate([np.full(s.dim, wv[i]) for i, s in enumerate(layout.streams) if s.name in streams])
+        means = np.asarray(gmm.means_)[:, cols]
+        var = np.asarray(gmm.covariances_)[:, cols]
+        P = wd / var
+        self.A_sq = np.ascontiguousarray((-0.5 * P).T)
+        self.A_lin = np.ascontiguousarray((means * P).T)
+        self.const = (
+            np.log(gmm.weights_) - 0.5 * (wd * (_LOG_2PI + np.log(var))).sum(axis=1) - 0.5 * (means**2 * P).sum(axis=1)
+        )
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        if x.shape[0] == 0:
+            return np.zeros(0, dtype=np.int64)
+        L = (x * x) @ self.A_sq + x @ self.A_lin + self.const
+        return np.argmax(L, axis=1)
+
+
+class _Frames:
+    """A growing per-frame array that forgets its oldest frames: frames ``[base, base + n)``, amortised O(1)."""
+
+    def __init__(self, width: int, dtype: Any = np.float64, fill: float = 0.0) -> None:
+        self._a = np.full((1024, width), fill, dtype=dtype)
+        self._fill = fill
+        self.base = 0
+        self.n = 0
+
+    @property
+    def end(self) -> int:
+        return self.base + self.n
+
+    def append(self, rows: np.ndarray) -> None:
+        k = rows.shape[0]
+        if self.n + k > self._a.shape[0]:
+            bigger = np.full((max(2 * self._a.shape[0], self.n + k), self._a.shape[1]), self._fill, dtype=self._a.dtype)
+            bigger[: self.n] = self._a[: self.n]
+            self._a = bigger
+        self._a[self.n : self.n + k] = rows
+        self.n += k
+
+    def get(self, start: int, stop: int) -> np.ndarray:
+        return self._a[start - self.base : stop - self.base]
+
+    def set(self, start: int, stop: int, rows: np.ndarray) -> None:
+        self._a[start - self.base : stop - self.base] = rows
+
+    def truncate(self, stop: int) -> None:
+        self.n = max(0, stop - self.base)
+
+    def forget(self, before: int) -> None:
+        drop = before - self.base
+        if drop <= 0:
+            return
+        drop = min(drop, self.n)
+        self._a[: self.n - drop] = self._a[drop : self.n].copy()
+        self.n -= drop
+        self.base += drop
+
+
+MODES = ("speech", "au", "speech+au")
+
+
+class StreamingConverter:
+    """Speech (and lip AUs) to a lips PCA trajectory, frame by frame, with a fixed look-ahead.
+
+    Parameters
+    ----------
+    model
+        A :class:`avlips.model.io.LipsModel` (anything with ``feature_config``, ``layout``, ``gmm``,
+        ``normalize(stream, statics)`` and ``stream_weights``), with a diagonal-covariance GMM (the paper's, Eq. 10).
+    mode
+        ``"speech"``, ``"au"`` or ``"speech+au"``: the input streams of the posteriors. With AUs, frames that have
+        none use speech alone. Audio is always needed: it is the clock.
+    lookahead_ms
+        Future context of the MLPG window (rounded to whole 5 ms frames).
+    past_ms
+        Past context of the MLPG window. Both large: the offline conversion.
+    video_fps
+        Frame rate of the video (or AU) frames; it tells when no frame can arrive before a given time.
+    tracker
+        A face tracker for :meth:`push_video_frame` (``process(rgb) -> landmarks | None``); a
+        :class:`~avlips.features.face.FaceTracker` is made on first use when None.
+    stream_weights
+        Stream weights of the posteriors; the model's by default.
+
+    Examples
+    --------
+    >>> conv = StreamingConverter(model, "speech", lookahead_ms=50)  # doctest: +SKIP
+    >>> for chunk in chunks:  # doctest: +SKIP
+    ...     conv.push_audio(chunk)
+    ...     times, lips = conv.pull()
+    >>> conv.flush(); times, lips = conv.pull()  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        mode: str = "speech",
+        *,
+        lookahead_ms: float = 50.0,
+        past_ms: float = 250.0,
+        video_fps: float = 25.0,
+        tracker: Any | None = None,
+        stream_weights: Mapping[str, float] | None = None,
+    ) -> None:
+        if mode not in MODES:
+            raise InputShapeError(f"mode must be one of {MODES}, got {mode!r}")
+        if not (lookahead_ms >= 0 and past_ms >= 0 and np.isfinite(lookahead_ms) and np.isfinite(past_ms)):
+            raise InputShapeError(f"look-ahead and past must be >= 0 ms, got {lookahead_ms} and {past_ms}")
+        if not (video_fps > 0 and np.isfinite(video_fps)):
+            raise InputShapeError(f"video_fps must be positive, got {video_fps}")
+        gmm = model.gmm
+        if getattr(gmm, "covariance_type", "diag") != "diag":
+            raise ModelFormatError(
+                "streaming conversion needs a diagonal-covariance model (the paper's Eq. 10); this one is "
+                f"{gmm.covariance_type!r}"
+            )
+        self.model = model
+        self.mode = mode
+        self.config = model.feature_config
+        self.layout = model.layout
+        self.rate = float(self.config.frame_rate)
+        self.lookahead = int(round(lookahead_ms * self.rate / 1000.0))
+        self.past = int(round(past_ms * self.rate / 1000.0))
+        self.video_period = 1.0 / float(video_fps)
+        self.stream_weights = dict(model.stream_weights if stream_weights is None else stream_weights)
+        self.use_au = mode in ("au", "speech+au")
+        if self.use_au and "au" not in self.layout.names:
+            raise ModelFormatError(f"mode {mode!r} needs a model with an 'au' stream; it has {self.layout.names}")
+        self._mfcc_spec = self.layout.spec("mfcc")
+        self._lips_spec = self.layout.spec("lips")
+        lips_cols = self.layout.indices(("lips",))
+        self._mlpg = WindowedMLPG(
+            self._lips_spec.windows, np.asarray(gmm.means_)[:, lips_cols], np.asarray(gmm.covariances_)[:, lips_cols]
+        )
+        self._streams_full: tuple[str, ...] = (
+            ("mfcc", "au") if mode == "speech+au" else ("au",) if mode == "au" else ("mfcc",)
+        )
+        self._score_speech = _MapScorer(gmm, ("mfcc",), self.stream_weights or None)
+        self._score_full = (
+            _MapScorer(gmm, self._streams_full, self.stream_weights or None) if self.use_au else self._score_speech
+        )
+        self._au_spec = self.layout.spec("au") if self.use_au else None
+        self._au_reach = max(max(w[0], w[1]) for w in self._au_spec.windows) if self._au_spec else 0
+        self._au_sums = WindowSums(self._au_spec.windows) if self._au_spec else None
+
+        self._mfcc = StreamingMFCC(MfccParams.from_config(self.config))
+        self._mwin = StreamingWindows(self._mfcc_spec.windows, self._mfcc_spec.static_dim)
+        self._delta_right = self._mwin.right
+        self._sr = float(self.config.sample_rate)
+        self._hop = int(self.config.hop_length)
+        # per-frame stores: normalised MFCC with dynamics, and the MAP mixture of each frame (-1 while it may
+        # still change)
+        self._xm = _Frames(self._mfcc_spec.dim)
+        self._mix = _Frames(1, dtype=np.int64, fill=-1)
+        self._n_feat = 0  # frames whose MFCC dynamics are known
+        mean, std = model.normalization["mfcc"]
+        self._m_mean, self._m_std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+        if self.use_au:
+            mean, std = model.normalization["au"]
+            self._a_mean, self._a_std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+        self._next_out = 0
+        self._n_total: int | None = None  # known at flush
+        self._flushed = False
+        self._out_t: list[np.ndarray] = []
+        self._out_y: list[np.ndarray] = []
+        # AUs
+        self._clock = AuClock()
+        self._face: StreamingFaceAU | None = None
+        self._tracker = tracker
+        self._video_last = -np.inf  # time of the latest video/AU frame pushed
+        self._video_ended = not self.use_au
+        self.frames_out = 0
+
+    # ------------------------------------------------------------------------------------------------ properties
+    @property
+    def algorithmic_latency(self) -> float:
+        """Seconds from a frame's centre to the last audio sample its output needs (look-ahead, Δ, half window)."""
+        return ((self.lookahead + self._delta_right) * self._hop + self._mfcc.lookahead_samples) / self._sr
+
+    @property
+    def window_frames(self) -> int:
+        """Length of the MLPG window in frames (past + 1 + look-ahead)."""
+        return self.past + 1 + self.lookahead
+
+    # ---------------------------------------------------------------------------------------------------- input
+    def push_audio(self, samples: np.ndarray) -> None:
+        """Add mono samples at the model's sample rate (any chunk size, even 0)."""
+        self._check_open()
+        cep = self._mfcc.push(samples)
+        self._add_mfcc(cep)
+        self._advance()
+
+    def push_au(self, au: np.ndarray | None, t: float) -> None:
+        """Add the 4 lip AUs of the video frame at ``t`` seconds (audio clock), or None where it has no face."""
+        self._check_open()
+        if not self.use_au:
+            return
+        self._add_au_frames([(float(t), None if au is None else np.asarray(au, dtype=np.float64))], float(t))
+        self._advance()
+
+    def push_video_frame(self, rgb: np.ndarray, t: float) -> None:
+        """Track the face in an RGB frame taken at ``t`` seconds (audio clock) and add its AUs when known."""
+        self._check_open()
+        if not self.use_au:
+            return
+        face = self._face_stage()
+        self._add_au_frames(face.push(rgb, float(t)), float(t))
+        self._advance()
+
+    def push_landmarks(self, points: np.ndarray | None, t: float) -> None:
+        """As :meth:`push_video_frame`, from face landmarks tracked elsewhere (None for no face)."""
+        self._check_open()
+        if not self.use_au:
+            return
+        face = self._face_stage()
+        self._add_au_frames(face.push_landmarks(points, float(t)), float(t))
+        self._advance()
+
+    def end_video(self) -> None:
+        """No more video frames will come (the camera stopped, or there is none): frames stop waiting for them."""
+        if self._video_ended:
+            return
+        if self._face is not None:
+            self._add_au_frames(self._face.end(), self._video_last + self.video_period)
+        self._clock.end()
+        self._video_ended = True
+        if not self._flushed:
+            self._advance()
+
+    def flush(self) -> None:
+        """The audio has ended: pad it as the offline analysis does and output every remaining frame."""
+        if self._flushed:
+            return
+        self.end_video()
+        cep = self._mfcc.flush()
+        self._add_mfcc(cep, final=True)
+        n = self._n_feat
+        self._n_total = n
+        self._flushed = True
+        self._advance()
+
+    def pull(self) -> tuple[np.ndarray, np.ndarray]:
+        """The frames output since the last call: times ``(k,)`` in seconds and lips PCA coefficients ``(k, K)``."""
+        if not self._out_t:
+            return np.zeros(0), np.zeros((0, self._lips_spec.static_dim))
+        t = np.concatenate(self._out_t)
+        y = np.concatenate(self._out_y)
+        self._out_t, self._out_y = [], []
+        return t, y
+
+    def close(self) -> None:
+        """Release the face tracker, if this converter made one."""
+        if self._face is not None:
+            self._face.close()
+
+    def __enter__(self) -> StreamingConverter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------------------------------------- internals
+    def _check_open(self) -> None:
+        if self._flushed:
+            raise InputShapeError("the stream was flushed; make a new StreamingConverter")
+
+    def _face_stage(self) -> StreamingFaceAU:
+        if self._face is None:
+            cfg = self.config
+            self._face = StreamingFaceAU(neutral_frames=cfg.neutral_frames, max_gap=cfg.max_gap, tracker=self._tracker)
+        return self._face
+
+    def _add_au_frames(self, frames: list[tuple[float, np.ndarray | None]], pushed_time: float) -> None:
+        if self._video_ended:
+            raise InputShapeError("video frames pushed after end_video()")
+        if pushed_time <= self._video_last:
+            raise InputShapeError(f"video frame times must increase: {pushed_time} after {self._video_last}")
+        self._video_last = pushed_time
+        for t, au in frames:
+            self._clock.push(t, au, known_at=pushed_time)
+
+    def _add_mfcc(self, cep: np.ndarray, *, final: bool = False) -> None:
+        stat = (cep - self._m_mean) / self._m_std
+        dyn = self._mwin.push(stat)
+        if final:
+            dyn = np.concatenate([dyn, self._mwin.flush()])
+        self._xm.append(dyn)
+        self._mix.append(np.full((dyn.shape[0], 1), -1, dtype=np.int64))
+        self._n_feat += dyn.shape[0]
+
+    def _deadline(self, t: int) -> float:
+        """Time of the last audio sample frame ``t``'s output needs (the video must have reached it too)."""
+        return ((t + self.lookahead + self._delta_right) * self._hop + self._mfcc.lookahead_samples) / self._sr
+
+    def _advance(self) -> None:
+        """Output every frame whose inputs are complete."""
+        if self._n_total is not None:
+            stop = self._n_total
+        else:
+            stop = self._n_feat - self.lookahead  # frame t needs features up to t + lookahead
+        if stop <= self._next_out:
+            return
+        if not self.use_au:
+            self._emit(self._next_out, stop, np.inf)
+            return
+        # frames wait for the video to reach their deadline; group them by what is known of the video then
+        t = self._next_out
+        while t < stop:
+            tau = self._deadline(t)
+            if not self._video_ended and self._video_last + self.video_period <= tau + 1e-9:
+                break  # a video frame at or before the deadline may still come
+            known = self._clock.n_known(tau)
+            t_end = t + 1
+            while t_end < stop and self._clock.n_known(self._deadline(t_end)) == known:
+                if not self._video_ended and self._video_last + self.video_period <= self._deadline(t_end) + 1e-9:
+                    break
+                t_end += 1
+            self._emit(t, t_end, tau)
+            t = t_end
+
+    def _mixtures(self, start: int, stop: int, tau: float) -> np.ndarray:
+        """MAP mixture of frames ``[start, stop)`` from what is known at ``tau``; settled ones are cached."""
+        mix = self._mix.get(start, stop)[:, 0].copy()
+        todo = np.flatnonzero(mix < 0)
+        if todo.size == 0:
+            return mix
+        xm = self._xm.get(start, stop)[todo]
+        if not self.use_au:
+            mix[todo] = self._score_speech(xm)
+            self._mix.set(start, stop, mix[:, None])
+            return mix
+        frames = start + todo
+        au_dyn, valid, settled = self._au_features(frames, tau)
+        out = np.empty(todo.size, dtype=np.int64)
+        if valid.any():
+            x_av = np.concatenate([xm[valid], au_dyn[valid]], axis=1) if self.mode == "speech+au" else au_dyn[valid]
+            out[valid] = self._score_full(x_av)
+        if (~valid).any():  # no AUs: speech alone (in AU mode too; the audio is always there)
+            out[~valid] = self._score_speech(xm[~valid])
+        mix[todo] = out
+        cached = self._mix.get(start, stop)
+        cached[todo[settled], 0] = out[settled]
+        return mix
+
+    def _au_features(self, frames: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Normalised AUs with dynamics of ``frames`` (sorted), their valid masks and whether they are settled."""
+        assert self._au_sums is not None
+        r = self._au_reach
+        lo, hi = int(frames[0]) - r, int(frames[-1]) + r + 1
+        idx = np.arange(lo, hi)
+        n_known = self._clock.n_known(tau)
+        au, valid = self._clock.values(idx / self.rate, n_known)
+        stat = (au - self._a_mean) / self._a_std
+        # zero beyond the stream's edges (apply_windows' convention); frames without a face keep the interpolated
+        # AUs (the tracker's neutral 0 for a lost frame), as the offline conversion of animate does: they only
+        # reach the deltas of their neighbours, their own posteriors use speech alone
+        end = self._n_total if self._n_total is not None else np.inf
+        stat[(idx < 0) | (idx >= end)] = 0.0
+        dyn = self._au_sums(stat)
+        sel = frames - lo
+        settled_t = self._clock.settled_time(n_known)
+        settled = (frames + r) / self.rate <= settled_t + 1e-9
+        if self._n_total is not None:
+            settled[:] = True
+        return dyn[sel], valid[sel], settled
+
+    def _emit(self, start: int, stop: int, tau: float) -> None:
+        """Solve the MLPG windows of output frames ``[start, stop)`` and queue their frames."""
+        P, F = self.past, self.lookahead
+        L = P + 1 + F
+        end = self._n_total if self._n_total is not None else self._n_feat
+        lo_f, hi_f = max(0, start - P), min(end, stop + F)  # the frames the windows touch
+        mix = self._mixtures(lo_f, hi_f, tau)
+        t = np.arange(start, stop)
+        starts = t - P - lo_f  # window position 0 of output t, as an index into mix (negative: before the stream)
+        lo = np.maximum(0, -starts)
+        hi = np.minimum(L, mix.shape[0] - starts)
+        # positions outside [lo, hi) (before the stream's start, after its end) are padding the kernel never reads
+        y = self._mlpg.solve(mix, starts, L, lo, hi, P)
+        self._out_t.append(t / self.rate)
+        self._out_y.append(y)
+        self._next_out = stop
+        self.frames_out = stop
+        self._forget()
+
+    def _forget(self) -> None:
+        """Drop per-frame state no later output can use (bounded memory)."""
+        keep_from = max(0, self._next_out - self.past - 2)
+        if keep_from - self._xm.base < 512:  # in blocks, so the copies stay cheap
+            return
+        for store in (self._xm, self._mix):
+            store.forget(keep_from)
+        if self.use_au:
+            before = (keep_from - self._au_reach - 1) / self.rate
+            self._clock.forget(before)

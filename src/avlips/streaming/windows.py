@@ -1,0 +1,99 @@
+"""Dynamic features (delta windows) computed as frames arrive, equal to :func:`avlips.streams.apply_windows`."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from avlips.errors import InputShapeError
+from avlips.streams import Window
+
+
+class WindowSums:
+    """:func:`avlips.streams.apply_windows` for a fixed set of windows, as one product (fast on a few frames)."""
+
+    def __init__(self, windows: Sequence[Window]) -> None:
+        self.windows = tuple(windows)
+        self.left = max(w[0] for w in self.windows)
+        self.right = max(w[1] for w in self.windows)
+        # coefficient of frame t + o (o = -left .. right) in window i
+        self.coef = np.zeros((len(self.windows), self.left + self.right + 1))
+        for i, (lw, _rw, c) in enumerate(self.windows):
+            for k, ck in enumerate(np.asarray(c, dtype=np.float64)):
+                self.coef[i, k - lw + self.left] = ck
+
+    def inner(self, ctx: np.ndarray) -> np.ndarray:
+        """Windowed features of ``ctx[left : len - right]``, from the context around them: ``(n, n_win * dim)``."""
+        n = ctx.shape[0] - self.left - self.right
+        if n <= 0:
+            return np.zeros((0, ctx.shape[1] * len(self.windows)))
+        stacked = np.stack([ctx[k : k + n] for k in range(self.coef.shape[1])], axis=1)  # (n, width, dim)
+        return np.einsum("nkd,ik->nid", stacked, self.coef).reshape(n, -1)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Equal to ``apply_windows(x, windows)``: zero beyond the edges."""
+        pad = np.zeros((self.left, x.shape[1])), np.zeros((self.right, x.shape[1]))
+        return self.inner(np.concatenate([pad[0], x, pad[1]]))
+
+
+class StreamingWindows:
+    """``[w_0 x | w_1 x | ...]`` of a stream pushed a few frames at a time.
+
+    A frame's windowed features come out once its right context (the widest window's ``right`` frames) is in; before
+    the first frame and, after :meth:`flush`, beyond the last, frames are zero, the edge convention of
+    :func:`avlips.streams.apply_windows` and of the MLPG matrix ``W``. So the concatenated output of a whole stream
+    equals ``apply_windows`` on it, whatever the chunking. Memory: ``left + right`` frames.
+
+    Parameters
+    ----------
+    windows
+        ``(left, right, coefficients)`` triples, nnmnkwii's convention.
+    dim
+        Static dimension of the stream.
+    """
+
+    def __init__(self, windows: Sequence[Window], dim: int) -> None:
+        self.windows = tuple(windows)
+        self.dim = int(dim)
+        self.left = max(w[0] for w in self.windows)
+        self.right = max(w[1] for w in self.windows)
+        self._hist = np.zeros((self.left, self.dim))  # the zeros before the stream, then the last frames seen
+        self._pending = np.zeros((0, self.dim))  # frames waiting for their right context
+        self._flushed = False
+        self._sums = WindowSums(self.windows)
+
+    @property
+    def width(self) -> int:
+        """Output width, ``dim * len(windows)``."""
+        return self.dim * len(self.windows)
+
+    def push(self, frames: np.ndarray) -> np.ndarray:
+        """Add ``(k, dim)`` static frames; return the windowed features of the frames now complete."""
+        x = np.asarray(frames, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.dim:
+            raise InputShapeError(f"expected (k, {self.dim}) frames, got shape {x.shape}")
+        if self._flushed:
+            raise InputShapeError("the stream was flushed; start a new one")
+        self._pending = np.concatenate([self._pending, x])
+        n_ready = self._pending.shape[0] - self.right
+        if n_ready <= 0:
+            return np.zeros((0, self.width))
+        return self._emit(n_ready, self._pending)
+
+    def flush(self) -> np.ndarray:
+        """Windowed features of the frames still waiting, with zeros beyond the end."""
+        if self._flushed:
+            return np.zeros((0, self.width))
+        self._flushed = True
+        n_ready = self._pending.shape[0]
+        if n_ready == 0:
+            return np.zeros((0, self.width))
+        return self._emit(n_ready, np.concatenate([self._pending, np.zeros((self.right, self.dim))]))
+
+    def _emit(self, n_ready: int, ahead: np.ndarray) -> np.ndarray:
+        out = self._sums.inner(np.concatenate([self._hist, ahead[: n_ready + self.right]]))
+        seen = np.concatenate([self._hist, self._pending[:n_ready]])
+        self._hist = seen[seen.shape[0] - self.left :] if self.left else np.zeros((0, self.dim))
+        self._pending = self._pending[n_ready:]
+        return out

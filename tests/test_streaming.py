@@ -1,0 +1,360 @@
+"""Streaming conversion: each incremental piece equals its offline counterpart, and the whole converter tends to
+the offline conversion as its look-ahead grows, whatever the chunking, in bounded memory."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from avlips.errors import InputShapeError, ModelFormatError
+from avlips.features.audio import mfcc
+from avlips.features.config import FeatureConfig
+from avlips.media import Audio
+from avlips.model.convert import Converter
+from avlips.model.gmm import JointGMM
+from avlips.model.mlpg import mlpg
+from avlips.streaming import (
+    AuClock,
+    MfccParams,
+    StreamingConverter,
+    StreamingFaceAU,
+    StreamingMFCC,
+    StreamingWindows,
+    WindowedMLPG,
+    mlpg_windows,
+)
+from avlips.streams import (
+    STATIC_DELTA,
+    STATIC_DELTA_DELTA2,
+    JointLayout,
+    apply_windows,
+    default_streams,
+    resample_to_times,
+)
+
+CONFIG = FeatureConfig()
+RATE = CONFIG.sample_rate
+
+
+def _speech_like(seconds: float, seed: int = 0) -> np.ndarray:
+    """Noise bursts with pauses (one of digital silence), float32 like decoded audio."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds * RATE)
+    env = np.abs(np.sin(np.arange(n) * 2 * np.pi * 3.1 / RATE)) ** 3
+    x = rng.standard_normal(n) * 0.2 * env
+    x[n // 3 : n // 3 + 2000] = 0.0
+    return x.astype(np.float32)
+
+
+def _chunks(n: int, sizes: list[int]) -> list[slice]:
+    out, i, k = [], 0, 0
+    while i < n:
+        step = sizes[k % len(sizes)]
+        out.append(slice(i, i + step))
+        i += step
+        k += 1
+    return out
+
+
+# --------------------------------------------------------------------------------------------------- MFCC
+
+
+@pytest.mark.parametrize("sizes", [[1, 3, 7], [160], [441, 1000], [10**6]])
+def test_incremental_mfcc_equals_offline_frame_for_frame(sizes: list[int]) -> None:
+    x = _speech_like(1.3)
+    ref = mfcc(Audio(x, RATE), CONFIG)
+    s = StreamingMFCC(MfccParams.from_config(CONFIG))
+    parts = [s.push(x[sl]) for sl in _chunks(x.size, sizes)]
+    parts.append(s.flush())
+    out = np.concatenate(parts)
+    assert out.shape == ref.shape == (1 + x.size // CONFIG.hop_length, CONFIG.n_mfcc)
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+
+
+def test_incremental_mfcc_emits_a_frame_as_soon_as_its_window_is_in() -> None:
+    s = StreamingMFCC(MfccParams.from_config(CONFIG))
+    half = s.lookahead_samples  # 160 samples = 10 ms at 16 kHz
+    assert half == CONFIG.win_length // 2
+    assert s.push(np.zeros(half - 1, dtype=np.float32)).shape[0] == 0
+    assert s.push(np.zeros(1, dtype=np.float32)).shape[0] == 1  # frame 0 needs samples [-160, 160)
+    assert s.push(np.zeros(CONFIG.hop_length, dtype=np.float32)).shape[0] == 1
+
+
+def test_incremental_mfcc_rejects_bad_chunks() -> None:
+    s = StreamingMFCC(MfccParams.from_config(CONFIG))
+    with pytest.raises(InputShapeError):
+        s.push(np.zeros((10, 2)))
+    with pytest.raises(InputShapeError):
+        s.push(np.array([0.0, np.nan]))
+    s.flush()
+    with pytest.raises(InputShapeError):
+        s.push(np.zeros(3))
+
+
+# ------------------------------------------------------------------------------------------------- deltas
+
+
+@pytest.mark.parametrize("windows", [STATIC_DELTA, STATIC_DELTA_DELTA2])
+@pytest.mark.parametrize("sizes", [[1], [2, 5], [50]])
+def test_streaming_windows_equal_apply_windows(windows: Any, sizes: list[int]) -> None:
+    x = np.random.default_rng(1).standard_normal((37, 5))
+    w = StreamingWindows(windows, 5)
+    parts = [w.push(x[sl]) for sl in _chunks(x.shape[0], sizes)]
+    parts.append(w.flush())
+    np.testing.assert_allclose(np.concatenate(parts), apply_windows(x, windows), rtol=0, atol=1e-13)
+
+
+# --------------------------------------------------------------------------------------------------- MLPG
+
+
+@pytest.mark.parametrize("windows", [STATIC_DELTA, STATIC_DELTA_DELTA2])
+def test_one_window_over_the_stream_is_the_offline_mlpg(windows: Any) -> None:
+    rng = np.random.default_rng(2)
+    T, D = 41, 3
+    mean = rng.standard_normal((T, D * len(windows)))
+    var = rng.uniform(0.05, 2.0, mean.shape)
+    ref = mlpg(mean, var, windows)
+    np.testing.assert_allclose(mlpg_windows(mean[None], var[None], windows)[0], ref, rtol=0, atol=1e-12)
+    # padding around the real frames changes nothing
+    pm, pv = np.zeros((1, T + 9, mean.shape[1])), np.ones((1, T + 9, mean.shape[1]))
+    pm[0, 4 : 4 + T], pv[0, 4 : 4 + T] = mean, var
+    out = mlpg_windows(pm, pv, windows, lo=np.array([4]), hi=np.array([4 + T]))[0]
+    np.testing.assert_allclose(out[4 : 4 + T], ref, rtol=0, atol=1e-12)
+    assert np.all(out[:4] == 0) and np.all(out[4 + T :] == 0)
+
+
+def test_windowed_mlpg_tends_to_the_offline_solution_as_the_window_grows() -> None:
+    rng = np.random.default_rng(3)
+    M, T, D = 6, 400, 4
+    means = rng.standard_normal((M, 2 * D))
+    var = np.concatenate([rng.uniform(0.5, 1.0, (M, D)), rng.uniform(0.002, 0.01, (M, D))], axis=1)
+    mix = rng.integers(0, M, T)
+    ref = mlpg(means[mix], var[mix], STATIC_DELTA)
+    solver = WindowedMLPG(STATIC_DELTA, means, var)
+    t = np.arange(150, 250)
+    errors = []
+    for half in (1, 4, 16, 64, 150):
+        L = 2 * half + 1
+        y = solver.solve(mix, t - half, L, np.zeros(t.size, int), np.full(t.size, L), half)
+        errors.append(float(np.sqrt(np.mean((y - ref[t]) ** 2))))
+    assert all(b < a for a, b in zip(errors, errors[1:], strict=False)), errors
+    assert errors[-1] < 1e-4 * np.sqrt(np.mean(ref**2)) < errors[0]
+
+
+# ----------------------------------------------------------------------------------------------- the AUs
+
+
+def _face(rng: np.random.Generator) -> np.ndarray:
+    """A face-like cloud of 468 landmarks (pixels), with the points the lip measures use where a face has them."""
+    from avlips.features import action_units as au
+
+    pts = np.column_stack([rng.uniform(100, 260, 468), rng.uniform(60, 260, 468), rng.uniform(-20, 20, 468)])
+    pts[au.SUBNASALE] = (180, 190, 0)
+    pts[au.UPPER_LIP_OUTER] = (180, 205, 0)
+    pts[au.UPPER_LIP_INNER] = (180, 210, 0)
+    pts[au.LOWER_LIP_INNER] = (180, 212, 0)
+    pts[au.MOUTH_CORNER_RIGHT] = (155, 212, 0)
+    pts[au.MOUTH_CORNER_LEFT] = (205, 212, 0)
+    return pts
+
+
+def _talking(n: int, seed: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Landmarks of a face moving its head and opening its jaw, with short and long runs without a face."""
+    from avlips.features import action_units as au
+
+    rng = np.random.default_rng(seed)
+    base = _face(rng)
+    pts = np.repeat(base[None], n, axis=0)
+    k = np.arange(n)
+    pts[:, au.LOWER_LIP_INNER, 1] += 8 * np.abs(np.sin(k / 3.0))
+    pts[:, au.MOUTH_CORNER_LEFT, 0] += 3 * np.sin(k / 5.0)
+    ang = 0.05 * np.sin(k / 7.0)
+    c, s = np.cos(ang), np.sin(ang)
+    centre = base.mean(axis=0)
+    x, y = pts[..., 0] - centre[0], pts[..., 1] - centre[1]
+    pts[..., 0] = centre[0] + c[:, None] * x - s[:, None] * y + 2 * np.sin(k / 4.0)[:, None]
+    pts[..., 1] = centre[1] + s[:, None] * x + c[:, None] * y
+    pts += rng.normal(0, 0.05, pts.shape)
+    for a, b in ((3, 4), (20, 23), (30, 37), (n - 2, n)):  # a lost first-frames run, short gaps, a long one, the end
+        pts[a:b] = np.nan
+    times = 0.013 + k * 0.04
+    return pts, times
+
+
+def test_face_au_stage_gives_the_offline_aus_and_validity() -> None:
+    from avlips.features.action_units import action_units, neutral_shape
+    from avlips.features.face import track_from_landmarks
+
+    pts, times = _talking(50)
+    track = track_from_landmarks(pts, times=times, max_gap=CONFIG.max_gap)
+    ref = action_units(track, neutral_shape(track, CONFIG.neutral_frames))
+    stage = StreamingFaceAU(neutral_frames=CONFIG.neutral_frames, max_gap=CONFIG.max_gap)
+    got: list[tuple[float, np.ndarray | None]] = []
+    for p, t in zip(pts, times, strict=True):
+        got += stage.push_landmarks(None if np.isnan(p).any() else p, t)
+        assert len(got) <= np.searchsorted(times, t, side="right")  # never ahead of the video
+    got += stage.end()
+    assert [t for t, _ in got] == list(times)
+    valid = np.array([a is not None for _, a in got])
+    np.testing.assert_array_equal(valid, track.valid)
+    out = np.array([a if a is not None else np.zeros(4) for _, a in got])
+    np.testing.assert_allclose(out[valid], ref[valid], rtol=0, atol=1e-10)
+
+
+def test_au_clock_is_the_offline_resampling_of_the_frames_known() -> None:
+    rng = np.random.default_rng(5)
+    vt = 0.013 + np.arange(30) * 0.04
+    au = rng.standard_normal((30, 4))
+    valid = rng.random(30) > 0.25
+    clock = AuClock()
+    for t, a, v in zip(vt, au, valid, strict=True):
+        clock.push(t, a if v else None)
+    times = np.arange(300) / 200.0
+    raw = np.where(valid[:, None], au, 0.0)  # action_units gives 0 where there is no face
+    values, ok = clock.values(times)
+    np.testing.assert_allclose(values, resample_to_times(raw, vt, times), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(ok, np.interp(times, vt, (~valid).astype(float)) == 0.0)
+    # from the first 10 frames only: held after the last of them
+    values10, _ = clock.values(times, 10)
+    np.testing.assert_allclose(values10, resample_to_times(raw[:10], vt[:10], times), rtol=0, atol=1e-15)
+    with pytest.raises(InputShapeError):
+        clock.push(vt[-1], au[0])
+
+
+# ---------------------------------------------------------------------------------------- the converter
+
+
+@pytest.fixture(scope="module")
+def standin_model() -> SimpleNamespace:
+    """A LipsModel stand-in: a diagonal joint GMM fitted on frames where lips, MFCC and AUs are related."""
+    rng = np.random.default_rng(6)
+    layout = JointLayout(default_streams())
+    n = 4000
+    z = rng.standard_normal((n, 3))
+    blocks = {
+        "mfcc": np.tanh(z @ rng.standard_normal((3, 39))) + 0.3 * rng.standard_normal((n, 39)),
+        "au": z @ rng.standard_normal((3, 12)) + 0.3 * rng.standard_normal((n, 12)),
+        "lips": np.concatenate([z @ rng.standard_normal((3, 20)), 0.05 * rng.standard_normal((n, 20))], axis=1),
+    }
+    gmm = JointGMM(8, layout=layout, max_iter=20, random_state=0).fit(layout.stack(blocks))
+    return SimpleNamespace(
+        feature_config=CONFIG,
+        layout=layout,
+        gmm=gmm,
+        stream_weights={},
+        normalization={"mfcc": (np.full(13, -20.0), np.full(13, 40.0)), "au": (np.zeros(4), np.full(4, 0.5))},
+    )
+
+
+def _offline(model: Any, x: np.ndarray, mode: str = "speech", au: Any = None) -> np.ndarray:
+    """The offline conversion of animate.convert_lips: MFCC, AUs on its clock, model_input_streams, Converter."""
+    cep = mfcc(Audio(x, RATE), CONFIG)
+    mean, std = model.normalization["mfcc"]
+    inputs = {"mfcc": apply_windows((cep - mean) / std, model.layout.spec("mfcc").windows)}
+    missing = None
+    if au is not None:
+        vt, values, valid = au
+        times = np.arange(cep.shape[0]) / CONFIG.frame_rate
+        mean, std = model.normalization["au"]
+        au_t = resample_to_times(np.where(valid[:, None], values, 0.0), vt, times)
+        inputs["au"] = apply_windows((au_t - mean) / std, model.layout.spec("au").windows)
+        missing = np.interp(times, vt, (~valid).astype(float)) > 0
+    return Converter(model, mode=mode).convert(inputs, au_missing=missing)
+
+
+def _stream(conv: StreamingConverter, x: np.ndarray, sizes: list[int], au: Any = None) -> np.ndarray:
+    """Play audio (and AU frames, each when the audio reaches its time) through ``conv``; all frames out."""
+    ys, ts, k = [], [], 0
+    for sl in _chunks(x.size, sizes):
+        conv.push_audio(x[sl])
+        if au is not None:
+            vt, values, valid = au
+            while k < vt.size and vt[k] <= min(sl.stop, x.size) / RATE:
+                conv.push_au(values[k] if valid[k] else None, vt[k])
+                k += 1
+        t, y = conv.pull()
+        ts.append(t)
+        ys.append(y)
+    conv.flush()
+    t, y = conv.pull()
+    times = np.concatenate([*ts, t])
+    np.testing.assert_allclose(times, np.arange(times.size) / CONFIG.frame_rate)
+    return np.concatenate([*ys, y])
+
+
+def _aus(seconds: float, seed: int = 7) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    vt = np.arange(0.0, seconds, 0.04)
+    values = np.cumsum(rng.normal(0, 0.2, (vt.size, 4)), axis=0)
+    valid = np.ones(vt.size, dtype=bool)
+    valid[10:14] = False  # face lost for 160 ms
+    valid[30:31] = False
+    return vt, values, valid
+
+
+def test_streaming_equals_offline_with_a_look_ahead_over_the_whole_stream(standin_model: SimpleNamespace) -> None:
+    x = _speech_like(1.5)
+    conv = StreamingConverter(standin_model, "speech", lookahead_ms=2000, past_ms=2000)
+    np.testing.assert_allclose(_stream(conv, x, [160]), _offline(standin_model, x), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["au", "speech+au"])
+def test_streaming_with_aus_equals_offline_with_a_long_look_ahead(standin_model: SimpleNamespace, mode: str) -> None:
+    x = _speech_like(1.5)
+    au = _aus(1.5)
+    conv = StreamingConverter(standin_model, mode, lookahead_ms=2000, past_ms=2000)
+    np.testing.assert_allclose(_stream(conv, x, [160], au), _offline(standin_model, x, mode, au), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["speech", "speech+au"])
+def test_chunk_size_does_not_change_the_result(standin_model: SimpleNamespace, mode: str) -> None:
+    x = _speech_like(1.2)
+    au = _aus(1.2) if mode != "speech" else None
+    results = [
+        _stream(StreamingConverter(standin_model, mode, lookahead_ms=30, past_ms=100), x, sizes, au)
+        for sizes in ([160], [37, 1000, 5], [x.size])
+    ]
+    for other in results[1:]:
+        np.testing.assert_allclose(other, results[0], rtol=0, atol=1e-10)
+
+
+def test_frames_come_out_at_the_look_ahead_and_no_later(standin_model: SimpleNamespace) -> None:
+    conv = StreamingConverter(standin_model, "speech", lookahead_ms=50)
+    # frame t needs the audio up to t/200 s + 50 ms + 5 ms (delta) + 10 ms (half a window)
+    assert conv.algorithmic_latency == pytest.approx(0.065)
+    x = _speech_like(0.5)
+    n_in = int(round((0.2 + conv.algorithmic_latency) * RATE))
+    conv.push_audio(x[: n_in - 1])
+    t, _ = conv.pull()
+    assert t.size == 40  # frames 0..39 (up to 0.195 s)
+    conv.push_audio(x[n_in - 1 : n_in])
+    t, _ = conv.pull()
+    assert t.tolist() == [0.2]
+
+
+def test_aus_wait_for_the_video_to_reach_a_frames_deadline(standin_model: SimpleNamespace) -> None:
+    conv = StreamingConverter(standin_model, "speech+au", lookahead_ms=0, video_fps=25)
+    conv.push_audio(_speech_like(0.5))
+    assert conv.pull()[0].size == 0  # the video has not started: nothing can be decided
+    conv.push_au(np.zeros(4), 0.0)
+    n = conv.pull()[0].size
+    assert 0 < n <= 8  # frames whose deadline is before the next video frame (40 ms)
+    conv.end_video()
+    assert conv.pull()[0].size > 0
+
+
+def test_converter_refuses_bad_settings(standin_model: SimpleNamespace) -> None:
+    with pytest.raises(InputShapeError):
+        StreamingConverter(standin_model, "lips")
+    with pytest.raises(InputShapeError):
+        StreamingConverter(standin_model, "speech", lookahead_ms=-5)
+    full = SimpleNamespace(**{**vars(standin_model), "gmm": SimpleNamespace(covariance_type="full")})
+    with pytest.raises(ModelFormatError):
+        StreamingConverter(full, "speech")
+    conv = StreamingConverter(standin_model, "speech")
+    conv.flush()
+    with pytest.raises(InputShapeError):
+        conv.push_audio(np.zeros(10))
