@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import cv2
@@ -387,7 +387,7 @@ class RenderTarget:
     transforms
         ``(N, 2, 3)`` frame-to-crop matrices (``features.mouth.mouth_transforms``), one per output frame.
     valid
-        ``(N,)`` bool: frames with a face; the others are passed through unchanged.
+        ``(N,)`` bool: frames with a face; the others are passed through unchanged. All frames by default.
     still
         True for a still portrait (the head held still): transforms are not smoothed.
     """
@@ -396,7 +396,7 @@ class RenderTarget:
     times: np.ndarray
     fps: float
     transforms: np.ndarray
-    valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    valid: np.ndarray | None = None
     still: bool = False
 
     def __post_init__(self) -> None:
@@ -405,9 +405,7 @@ class RenderTarget:
         self.transforms = np.asarray(self.transforms, dtype=np.float64)
         if self.transforms.shape != (n, 2, 3):
             raise InputShapeError(f"target has {n} frame times but transforms of shape {self.transforms.shape}")
-        if self.valid.size == 0:
-            self.valid = np.ones(n, dtype=bool)
-        self.valid = np.asarray(self.valid, dtype=bool)
+        self.valid = np.ones(n, dtype=bool) if self.valid is None else np.asarray(self.valid, dtype=bool)
         if self.valid.shape != (n,):
             raise InputShapeError(f"target has {n} frame times but valid of shape {self.valid.shape}")
         if not self.fps > 0:
@@ -479,7 +477,7 @@ def render_frames(
     transforms = target.transforms
     if not target.still:
         transforms = smooth_transforms(transforms, sigma_frames=s.transform_sigma_s * target.fps, valid=target.valid)
-    valid = target.valid
+    valid = target.valid if target.valid is not None else np.ones(target.n_frames, dtype=bool)
     mouths = mouth_images(eigenlips, coefs)
     first = next(iter(mouth_images(eigenlips, coefs[:1])))
     h, w = first.shape[:2]
