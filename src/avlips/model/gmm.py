@@ -541,8 +541,12 @@ class JointGMM:
             A, const = self._diag_coefficients(
                 means - center, self.covariances_[:, cols], self._dim_weights(streams, stream_weights)
             )
-            xc = X_sub - center
-            return np.concatenate([xc * xc, xc], axis=1) @ A.T + const
+            out = np.empty((X_sub.shape[0], self.n_components))
+            for start in range(0, X_sub.shape[0], self.chunk_size):  # blocks bound the memory of [x**2 | x]
+                xc = X_sub[start : start + self.chunk_size] - center
+                np.matmul(np.concatenate([xc * xc, xc], axis=1), A.T, out=out[start : start + self.chunk_size])
+            out += const
+            return out
         covs = self.covariances_[np.ix_(np.arange(self.n_components), cols, cols)]
         return self._full_log_prob(X_sub, means, covs, self._blocks(streams, stream_weights))
 
