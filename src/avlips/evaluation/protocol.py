@@ -203,6 +203,13 @@ class FoldOutcome:
     training: dict[str, Any] = field(default_factory=dict)
     trajectory: dict[str, Any] | None = None
     seconds: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def tick(self, stage: str, since: float) -> float:
+        """Add the seconds since ``since`` to ``stage``; returns now."""
+        now = time.perf_counter()
+        self.timings[stage] = round(self.timings.get(stage, 0.0) + now - since, 3)
+        return now
 
     def add(self, key: ScoreKey, score: UtteranceScore) -> None:
         self.scores.setdefault(key, []).append(score)
@@ -269,17 +276,21 @@ def run_fold(
     headline: dict[str, dict[str, Any]] = {}
     headline_streams: dict[str, Streams] = {}
     train_streams: list[Streams] = []
+    tic = t0
     for k, n_comp in enumerate(settings.mixtures):
         ml = engine.fit(train_utts, n_components=n_comp, random_state=settings.seed)
         for piece in ("eigenlips", "normalisation", "gmm"):
             record.add(piece, fold.train_ids)
+        tic = out.tick("ml", tic)
         models: dict[str, dict[str, Any]] = {"ml": {mode: ml for mode in settings.modes}}
         train_streams = [engine.streams(ml, u) for u in train_utts]
+        tic = out.tick("streams", tic)
         if "mcte" in settings.criteria:
             models["mcte"] = {
                 mode: engine.refine(ml, train_streams, mode=mode, random_state=settings.seed) for mode in settings.modes
             }
             record.add("mcte", fold.train_ids)
+            tic = out.tick("mcte", tic)
         out.training[str(n_comp)] = {
             "ml": engine.training_info(ml),
             **{f"mcte/{mode}": engine.training_info(m) for mode, m in models.get("mcte", {}).items()},
@@ -294,6 +305,7 @@ def run_fold(
         if k == 0:
             headline, headline_streams = models, test_streams
             headline_train = train_streams
+        tic = out.tick("convert", tic)
 
     # baselines on the same folds and features (the headline model's basis)
     train_streams = headline_train
@@ -315,9 +327,11 @@ def run_fold(
     wanted = settings.trajectory_id or min(utterances)
     if wanted in headline_streams:
         out.trajectory = _trajectory(wanted, headline_streams[wanted], headline, engine)
+    tic = out.tick("baselines", tic)
 
     if protocol == "open" and settings.robustness:
         _robustness(out, headline, ridge, train_utts, test_utts, headline_streams, truth, settings, engine)
+        tic = out.tick("robustness", tic)
     out.seconds = time.perf_counter() - t0
     return out
 

@@ -123,6 +123,7 @@ def summarise(
                 "fitted_on": o.record.to_dict(),
                 "leaked": leaked,
                 "seconds": round(o.seconds, 3),
+                "timings": o.timings,
                 "training": o.training,
             }
         )
