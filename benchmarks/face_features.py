@@ -4,10 +4,12 @@ Run from the project root (one process; the machine's other load changes the fig
 
     nice .venv/bin/python benchmarks/face_features.py --clips 24 --held-out 4
 
-It prints, per video frame: decoding (avlips.media), bare ``mp.solutions.face_mesh.FaceMesh.process`` (the peer),
-avlips' ``track_faces`` (the same model plus landmark conversion, gap filling and the pose fit), the AUs, the mouth
-transforms and crops, with the ratio of ``track_faces`` to bare MediaPipe; then the PSNR of held-out mouth crops
-reconstructed from 20 eigenlips against the mean image.
+It prints, per video frame, wall-clock and CPU time (``time.process_time``: on a shared machine the CPU time is what
+says how many frames a free core would do) of: decoding (avlips.media), bare MediaPipe
+(``mp.solutions.face_mesh.FaceMesh.process``, the peer), avlips' ``track_faces`` (the same model plus landmark
+conversion, gap filling and the pose fit), the AUs, the mouth transforms and the crops, with the ratio of
+``track_faces`` to bare MediaPipe; then the PSNR of held-out mouth crops reconstructed from 20 eigenlips against the
+mean image.
 """
 
 from __future__ import annotations
@@ -44,7 +46,9 @@ def main() -> None:
     paths = sorted(args.data.glob("*.mpg"))
     paths = paths[:: max(1, len(paths) // args.clips)][: args.clips]
     config = FeatureConfig()
-    times = dict.fromkeys(("decode", "mediapipe", "track_faces", "action_units", "mouth_transforms", "crop"), 0.0)
+    stages = ("decode", "mediapipe", "track_faces", "action_units", "mouth_transforms", "crop")
+    times = dict.fromkeys((*stages, "setup"), 0.0)
+    cpu = dict.fromkeys((*stages, "setup"), 0.0)
     n_frames = 0
     crops = []
 
@@ -52,30 +56,32 @@ def main() -> None:
     mesh = mp.solutions.face_mesh.FaceMesh(static_image_mode=False, max_num_faces=1, refine_landmarks=False)
     tracker = FaceTracker()
     setup = time.perf_counter() - t0
-    for path in paths:
-        t = time.perf_counter()
-        video = read_video(path)
-        times["decode"] += time.perf_counter() - t
-        n_frames += video.n_frames
+    clock = [time.perf_counter(), time.process_time()]
 
+    def lap(stage: str) -> None:
+        """Charge the time since the last lap to ``stage``."""
+        now = [time.perf_counter(), time.process_time()]
+        times[stage] += now[0] - clock[0]
+        cpu[stage] += now[1] - clock[1]
+        clock[:] = now
+
+    for path in paths:
+        lap("setup")
+        video = read_video(path)
+        n_frames += video.n_frames
         mesh.reset()
-        t = time.perf_counter()
+        lap("decode")
         for frame in video.frames:
             mesh.process(frame)
-        times["mediapipe"] += time.perf_counter() - t
-
-        t = time.perf_counter()
+        lap("mediapipe")
         track = track_faces(video.frames, times=video.times, tracker=tracker, source=path.name)
-        times["track_faces"] += time.perf_counter() - t
-        t = time.perf_counter()
+        lap("track_faces")
         action_units(track, neutral_shape(track, config.neutral_frames))
-        times["action_units"] += time.perf_counter() - t
-        t = time.perf_counter()
+        lap("action_units")
         mats = mouth_transforms(track, config)
-        times["mouth_transforms"] += time.perf_counter() - t
-        t = time.perf_counter()
+        lap("mouth_transforms")
         crops.append(crop_mouths(video.frames, mats, config))
-        times["crop"] += time.perf_counter() - t
+        lap("crop")
     mesh.close()
     tracker.close()
 
@@ -83,14 +89,22 @@ def main() -> None:
         f"{len(paths)} clips, {n_frames} frames of {video.frames.shape[2]}x{video.frames.shape[1]}; "
         f"making the two trackers took {setup:.2f} s (once per process)"
     )
-    print(f"{'stage':<18}{'ms/frame':>10}{'frames/s':>10}")
-    for name, total in times.items():
-        print(f"{name:<18}{1000 * total / n_frames:>10.2f}{n_frames / total:>10.0f}")
-    print(f"track_faces / bare mediapipe time: {times['track_faces'] / times['mediapipe']:.3f}")
-    face_total = sum(v for k, v in times.items() if k not in ("mediapipe",))
+    print(f"{'stage':<18}{'wall ms/frame':>14}{'cpu ms/frame':>14}{'frames/s (cpu)':>16}")
+    for name in stages:
+        print(
+            f"{name:<18}{1000 * times[name] / n_frames:>14.2f}{1000 * cpu[name] / n_frames:>14.2f}"
+            f"{n_frames / cpu[name]:>16.0f}"
+        )
     print(
-        f"decode + face + AUs + crops: {1000 * face_total / n_frames:.2f} ms/frame, {n_frames / face_total:.0f} "
-        f"frames/s in one process"
+        f"track_faces / bare mediapipe: wall {times['track_faces'] / times['mediapipe']:.3f}, "
+        f"cpu {cpu['track_faces'] / cpu['mediapipe']:.3f}"
+    )
+    ours = [k for k in stages if k != "mediapipe"]
+    wall_total, cpu_total = sum(times[k] for k in ours), sum(cpu[k] for k in ours)
+    print(
+        f"decode + face + AUs + crops, one process: {1000 * wall_total / n_frames:.2f} ms/frame wall "
+        f"({n_frames / wall_total:.0f} frames/s), {1000 * cpu_total / n_frames:.2f} ms/frame cpu "
+        f"({n_frames / cpu_total:.0f} frames/s per free core)"
     )
 
     train = np.concatenate(crops[: -args.held_out])

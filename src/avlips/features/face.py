@@ -194,8 +194,9 @@ class FaceTracker:
     def reset(self) -> None:
         """Forget the face of the previous frames, so the next frame starts a new clip.
 
-        Costs a few milliseconds where making a tracker costs about a second; results after ``reset`` are identical
-        to those of a fresh tracker, so a worker can keep one tracker for many clips.
+        Costs a millisecond or so (making a tracker: about 20 ms, plus mediapipe's import, about 1 s once per
+        process); results after ``reset`` are identical to those of a fresh tracker, so a worker can keep one
+        tracker for many clips.
         """
         if self._mesh is None:
             raise RuntimeError("FaceTracker is closed")
@@ -380,7 +381,7 @@ def track_faces(
         (:func:`canonical_face`).
     tracker
         A :class:`FaceTracker` to use and leave open; it is :meth:`~FaceTracker.reset` first, so the result does not
-        depend on what it saw before. Pass one when tracking many clips: making a tracker costs about a second.
+        depend on what it saw before. Pass one when tracking many clips (making one costs about 20 ms).
         By default one is made for this clip and closed.
     quiet
         No progress bar.
