@@ -239,6 +239,43 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_live(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "live",
+        help="stream speech (and a face video) through the real-time converter and report its latency",
+        description="Play SPEECH (and FACE_VIDEO) through the streaming converter, in real time (--realtime) or as "
+        "fast as possible, write the lips trajectory (OUT .csv, .tsv, .json or .npz) and print latency figures. "
+        "A capture device ('default', 'device:N'; 'camera:N') needs sounddevice and a microphone (OpenCV and a "
+        "camera).",
+    )
+    p.add_argument("model", help="trained model file (.npz)")
+    p.add_argument("--audio", required=True, metavar="FILE_OR_DEVICE", help="driving speech: a file with an audio "
+                   "track, or a capture device")
+    p.add_argument("--video", metavar="FILE_OR_DEVICE", help="the speaker's face video (its lip AUs join the "
+                   "speech: speech+au by default)")
+    p.add_argument("--mode", choices=("speech", "au", "speech+au"),
+                   help="input streams (default: speech+au with --video, speech without)")
+    p.add_argument("--lookahead-ms", type=float, default=50.0, help="MLPG look-ahead in ms (default: 50)")
+    p.add_argument("--past-ms", type=float, default=250.0, help="MLPG past context in ms (default: 250)")
+    p.add_argument("--chunk-ms", type=float, default=10.0, help="audio chunk length in ms (default: 10)")
+    p.add_argument("--realtime", action="store_true", help="play at the pace of the speech (default: as fast as "
+                   "possible, with simulated arrival times)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT", help="trajectory file: .csv, .tsv, .json or .npz")
+    _common(p)
+    p.set_defaults(handler=_run_live)
+
+
+def _run_live(args: argparse.Namespace) -> int:
+    from avlips.streaming.live import run_live
+
+    report = run_live(args.model, args.audio, video=args.video, mode=args.mode, lookahead_ms=args.lookahead_ms,
+                      past_ms=args.past_ms, chunk_ms=args.chunk_ms, realtime=args.realtime, output=args.output)
+    if not args.quiet:
+        print(report.summary())
+        print(f"wrote {report.output}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avlips",
@@ -246,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"avlips {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_demo, _add_extract, _add_animate, _add_train, _add_synth_corpus, _add_evaluate):
+    for add in (_add_demo, _add_extract, _add_animate, _add_train, _add_synth_corpus, _add_evaluate, _add_live):
         add(sub)
     return parser
 

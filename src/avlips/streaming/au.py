@@ -245,8 +245,9 @@ class StreamingFaceAU:
         # the offline track of the warm-up frames gives their gap filling and the neutral shape
         track = track_from_landmarks(pts, times=times, max_gap=self.max_gap, canonical=self._canonical)
         valid_idx = np.flatnonzero(track.valid)[: self.neutral_frames]
-        if len(valid_idx) < self.neutral_frames:  # pragma: no cover - the warm-up holds enough detected frames
-            raise InputShapeError("too few frames with a face for the neutral shape")
+        if len(valid_idx) < self.neutral_frames:  # the video ended first: too few faces for a neutral shape
+            self._canonical = None
+            return self._no_face()
         from avlips.features.action_units import lip_measures
 
         shapes = track.normalized_landmarks()[valid_idx]

@@ -214,6 +214,8 @@ class StreamingConverter:
         self._flushed = False
         self._out_t: list[np.ndarray] = []
         self._out_y: list[np.ndarray] = []
+        self._out_au: list[np.ndarray] = []
+        self._out_valid: list[np.ndarray] = []
         # AUs
         self._clock = AuClock()
         self._face: StreamingFaceAU | None = None
@@ -292,12 +294,21 @@ class StreamingConverter:
 
     def pull(self) -> tuple[np.ndarray, np.ndarray]:
         """The frames output since the last call: times ``(k,)`` in seconds and lips PCA coefficients ``(k, K)``."""
-        if not self._out_t:
-            return np.zeros(0), np.zeros((0, self._lips_spec.static_dim))
-        t = np.concatenate(self._out_t)
-        y = np.concatenate(self._out_y)
-        self._out_t, self._out_y = [], []
+        t, y, _, _ = self.pull_frames()
         return t, y
+
+    def pull_frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """As :meth:`pull`, with the AUs ``(k, 4)`` that drove each frame and their valid mask ``(k,)`` (None in
+        speech mode): the AUs of the frame's own time as known at its deadline."""
+        k = self._lips_spec.static_dim
+        t = np.concatenate(self._out_t) if self._out_t else np.zeros(0)
+        y = np.concatenate(self._out_y) if self._out_y else np.zeros((0, k))
+        au = valid = None
+        if self.use_au:
+            au = np.concatenate(self._out_au) if self._out_au else np.zeros((0, 4))
+            valid = np.concatenate(self._out_valid) if self._out_valid else np.zeros(0, dtype=bool)
+        self._out_t, self._out_y, self._out_au, self._out_valid = [], [], [], []
+        return t, y, au, valid
 
     def close(self) -> None:
         """Release the face tracker, if this converter made one."""
@@ -430,6 +441,10 @@ class StreamingConverter:
         y = self._mlpg.solve(mix, starts, L, lo, hi, P)
         self._out_t.append(t / self.rate)
         self._out_y.append(y)
+        if self.use_au:
+            au, valid = self._clock.values(t / self.rate, self._clock.n_known(tau))
+            self._out_au.append(au)
+            self._out_valid.append(valid)
         self._next_out = stop
         self.frames_out = stop
         self._forget()

@@ -1,0 +1,365 @@
+"""``avlips live``: play speech (and a face video) through the streaming converter, as a live session would.
+
+The audio is cut into chunks of ``chunk_ms`` (what a sound card delivers); each chunk is pushed when it would have
+arrived, i.e. at the stream time of its last sample, and the video frames up to that time are pushed with it (a
+camera delivers a frame when it is taken). With ``realtime`` the session waits for the wall clock, so the frames
+come out at the pace of the speech; without, it runs as fast as it can and *simulates* the arrival times, measuring
+only the compute. Either way every output frame gets a latency: the time it came out minus its own time (its
+centre, ``t / 200`` s), which is the algorithmic look-ahead, plus the wait for the chunk to fill, plus the compute.
+
+Sources are files; a capture device (``--audio default`` or ``--audio device:N``, ``--video camera:N``) needs the
+``sounddevice`` package and a microphone (or a camera for OpenCV), and a clear error says which is missing.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from avlips.errors import AvlipsError, MediaError
+from avlips.streaming.converter import StreamingConverter
+
+#: Names that mean "a capture device" rather than a file.
+_AUDIO_DEVICE = re.compile(r"^(default|mic|microphone|device(:\d+)?)$")
+_VIDEO_DEVICE = re.compile(r"^(camera|webcam|camera:\d+|/dev/video\d+)$")
+
+
+@dataclass
+class LiveReport:
+    """What a live session did and how fast.
+
+    Attributes
+    ----------
+    output
+        The trajectory file written (None when not asked for).
+    mode
+        Conversion mode.
+    n_frames
+        Lips frames output (at the feature rate).
+    duration
+        Seconds of speech streamed.
+    lookahead_ms
+        The MLPG look-ahead.
+    algorithmic_latency
+        Seconds from a frame's time to the last sample it needs (look-ahead, Δ window, half an analysis window).
+    latencies
+        ``(n_frames,)`` seconds from each frame's time to its output (algorithmic + waiting for the chunk +
+        compute; in real time, measured on the wall clock).
+    compute_seconds
+        Time spent in the converter (face tracking included).
+    tracking_seconds
+        Of which face tracking.
+    chunk_ms
+        Audio chunk length.
+    realtime
+        Whether the session waited for the wall clock.
+    """
+
+    output: Path | None
+    mode: str
+    n_frames: int
+    duration: float
+    lookahead_ms: float
+    algorithmic_latency: float
+    latencies: np.ndarray
+    compute_seconds: float
+    tracking_seconds: float
+    chunk_ms: float
+    realtime: bool
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def compute_per_10ms(self) -> float:
+        """Milliseconds of compute per 10 ms of speech."""
+        return 1000.0 * self.compute_seconds / max(self.duration, 1e-9) * 0.01
+
+    @property
+    def real_time_factor(self) -> float:
+        """Compute time over speech time (below 1: faster than real time)."""
+        return self.compute_seconds / max(self.duration, 1e-9)
+
+    def latency_ms(self, q: float) -> float:
+        """The ``q``-th percentile of the per-frame latency, in milliseconds."""
+        return float(np.percentile(self.latencies, q) * 1000.0) if self.latencies.size else float("nan")
+
+    def summary(self) -> str:
+        """The latency figures, one line each."""
+        lines = [
+            f"streamed {self.duration:.2f} s of speech in {self.chunk_ms:g} ms chunks, mode {self.mode}, "
+            f"look-ahead {self.lookahead_ms:g} ms: {self.n_frames} lips frames",
+            f"algorithmic latency {self.algorithmic_latency * 1000:.1f} ms (look-ahead + 5 ms delta + half window)",
+            f"end-to-end latency: median {self.latency_ms(50):.1f} ms, 99th percentile {self.latency_ms(99):.1f} ms, "
+            f"max {self.latency_ms(100):.1f} ms" + (" (wall clock)" if self.realtime else " (simulated arrival)"),
+            f"compute {self.compute_per_10ms:.3f} ms per 10 ms of speech (real-time factor {self.real_time_factor:.3f}"
+            + (f", face tracking {1000 * self.tracking_seconds / max(self.duration, 1e-9) * 0.01:.3f} ms)"
+               if self.tracking_seconds else ")"),
+        ]  # fmt: skip
+        return "\n".join(lines)
+
+
+def is_audio_device(source: str) -> bool:
+    """Whether ``source`` names a capture device (``default``, ``mic``, ``device:N``) rather than a file."""
+    return bool(_AUDIO_DEVICE.match(str(source))) and not Path(source).exists()
+
+
+def is_video_device(source: str) -> bool:
+    """Whether ``source`` names a camera (``camera``, ``camera:N``, ``/dev/videoN``) rather than a file."""
+    return bool(_VIDEO_DEVICE.match(str(source))) and not Path(source).is_file()
+
+
+def _check_audio_device(source: str) -> None:
+    """Raise :class:`MediaError` saying why the capture device cannot be used (on this machine: always)."""
+    import importlib
+
+    try:  # optional, and not a dependency: imported by name so that its absence is an ordinary error
+        sounddevice: Any = importlib.import_module("sounddevice")
+    except (ImportError, OSError) as exc:
+        raise MediaError(
+            f"{source}: live capture needs the 'sounddevice' package and a microphone ({exc}); "
+            "give a file with an audio track instead (--audio FILE)"
+        ) from exc
+    try:
+        devices = [d for d in sounddevice.query_devices() if d.get("max_input_channels", 0) > 0]
+    except Exception as exc:  # noqa: BLE001 - PortAudio raises its own error types
+        raise MediaError(f"{source}: cannot list the audio devices ({exc}); give a file instead") from exc
+    if not devices:
+        raise MediaError(f"{source}: this machine has no audio capture device; give a file instead (--audio FILE)")
+    raise MediaError(  # pragma: no cover - only where a microphone exists
+        f"{source}: capture from a device is not supported by this version; record to a file and give --audio FILE"
+    )
+
+
+def _check_video_device(source: str) -> None:
+    import cv2
+
+    index = int(source.rsplit(":", 1)[1]) if ":" in source else 0
+    if source.startswith("/dev/video"):
+        index = int(source[len("/dev/video") :])
+    cap = cv2.VideoCapture(index)
+    opened = bool(cap.isOpened())
+    cap.release()
+    if not opened:
+        raise MediaError(f"{source}: no camera can be opened on this machine; give a video file instead (--video FILE)")
+    raise MediaError(  # pragma: no cover - only where a camera exists
+        f"{source}: capture from a camera is not supported by this version; give --video FILE"
+    )
+
+
+def _video_frames(path: str | os.PathLike[str], start: float) -> Iterator[tuple[float, np.ndarray]]:
+    """The frames of ``path`` on the audio clock (``start``: the audio track's first sample on the file's clock)."""
+    from avlips.media import iter_video
+
+    last = -np.inf
+    for t, frame in iter_video(path):
+        if not np.isfinite(t) or t - start <= last:
+            continue  # no timestamp, or not increasing: a frame the offline extraction would not time either
+        last = t - start
+        yield last, frame
+
+
+def run_live(
+    model: Any,
+    audio: str | os.PathLike[str],
+    *,
+    video: str | os.PathLike[str] | None = None,
+    mode: str | None = None,
+    lookahead_ms: float = 50.0,
+    past_ms: float = 250.0,
+    chunk_ms: float = 10.0,
+    realtime: bool = False,
+    output: str | os.PathLike[str] | None = None,
+    tracker: Any | None = None,
+) -> LiveReport:
+    """Stream a recording through :class:`StreamingConverter` and report the latency.
+
+    Parameters
+    ----------
+    model
+        A :class:`~avlips.model.io.LipsModel` or the path of a model file.
+    audio
+        A file with an audio track (a video's own, too), or a capture device name (see the module docstring).
+    video
+        A face video (its frames are tracked as they come, for the AUs), or a camera name; optional.
+    mode
+        ``speech``, ``au`` or ``speech+au``; default ``speech+au`` with a video, ``speech`` without.
+    lookahead_ms, past_ms
+        The MLPG window of the converter.
+    chunk_ms
+        Audio chunk length.
+    realtime
+        Wait for the wall clock (a live session); otherwise as fast as possible.
+    output
+        Where to write the trajectory (``.csv``, ``.tsv``, ``.json``, ``.npz``; :mod:`avlips.export`).
+    tracker
+        A face tracker to use (a :class:`~avlips.features.face.FaceTracker`); one is made when needed.
+
+    Raises
+    ------
+    MediaError
+        Unreadable media, or a capture device this machine does not have.
+    ModelFormatError
+        A model file that cannot be read or a model the mode cannot use.
+    """
+    from avlips.export import export_format
+    from avlips.media import read_audio
+    from avlips.model.io import LipsModel
+
+    if output is not None:
+        export_format(output)  # refuse an unknown extension before any work
+    if is_audio_device(str(audio)):
+        _check_audio_device(str(audio))
+    if video is not None and is_video_device(str(video)):
+        _check_video_device(str(video))
+    if not (chunk_ms > 0 and np.isfinite(chunk_ms)):
+        raise AvlipsError(f"chunk length must be positive, got {chunk_ms} ms")
+    lips_model = model if not isinstance(model, str | os.PathLike) else LipsModel.load(model)
+    if mode is None:
+        mode = "speech+au" if video is not None else "speech"
+    if mode != "speech" and video is None:
+        raise AvlipsError(f"mode {mode!r} needs the lip AUs of a face video: give --video")
+    cfg = lips_model.feature_config
+    sound = read_audio(audio, sample_rate=cfg.sample_rate)
+    x = np.asarray(sound.samples)
+    if x.size == 0:
+        raise MediaError(f"{audio}: the audio track is empty")
+    rate = cfg.sample_rate
+    fps = 25.0
+    frames: Iterator[tuple[float, np.ndarray]] | None = None
+    if video is not None and mode != "speech":
+        # video times on the driving audio's clock, as the offline extraction puts them (corpus.extract_recording)
+        fps = _nominal_fps(video)
+        frames = _video_frames(video, sound.start)
+    own_tracker = None
+    if frames is not None and tracker is None:
+        from avlips.features.face import FaceTracker
+
+        tracker = own_tracker = FaceTracker()
+    try:
+        return _play(lips_model, mode, x, rate, frames, fps, tracker, lookahead_ms=lookahead_ms, past_ms=past_ms,
+                     chunk_ms=chunk_ms, realtime=realtime, output=output, audio=audio, video=video)  # fmt: skip
+    finally:
+        if own_tracker is not None:
+            own_tracker.close()
+
+
+def warm_up(model: Any, mode: str, tracker: Any | None = None, frame: np.ndarray | None = None) -> None:
+    """Run the converter once on a little silence (and ``frame``) so that nothing is compiled or loaded while a
+    session's first frames wait: librosa's filters, the compiled MLPG kernel, the face tracker's graph."""
+    conv = StreamingConverter(model, "speech" if frame is None else mode, lookahead_ms=0, past_ms=5, tracker=tracker)
+    conv.push_audio(np.zeros(int(0.1 * model.feature_config.sample_rate), dtype=np.float32))
+    if frame is not None:
+        conv.push_video_frame(frame, 0.0)
+    conv.flush()
+    conv.pull()
+    if tracker is not None and hasattr(tracker, "reset"):
+        tracker.reset()
+
+
+def _play(
+    lips_model: Any,
+    mode: str,
+    x: np.ndarray,
+    rate: int,
+    frames: Iterator[tuple[float, np.ndarray]] | None,
+    fps: float,
+    tracker: Any | None,
+    *,
+    lookahead_ms: float,
+    past_ms: float,
+    chunk_ms: float,
+    realtime: bool,
+    output: str | os.PathLike[str] | None,
+    audio: str | os.PathLike[str],
+    video: str | os.PathLike[str] | None,
+) -> LiveReport:
+    from avlips.export import AU_NAMES, Trajectory, write_trajectory
+
+    pending = next(frames, None) if frames is not None else None
+    warm_up(lips_model, mode, tracker, None if pending is None else pending[1])
+    conv = StreamingConverter(lips_model, mode, lookahead_ms=lookahead_ms, past_ms=past_ms, video_fps=fps,
+                              tracker=tracker)  # fmt: skip
+    chunk = max(1, int(round(chunk_ms * rate / 1000.0)))
+    times_out: list[np.ndarray] = []
+    lips_out: list[np.ndarray] = []
+    au_out: list[np.ndarray] = []
+    lat: list[np.ndarray] = []
+    compute = 0.0
+    wall0 = time.perf_counter()
+    try:
+        for i in range(0, x.size, chunk):
+            arrival = min(i + chunk, x.size) / rate  # stream time at which the chunk is complete
+            if realtime:
+                delay = wall0 + arrival - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            c0 = time.perf_counter()
+            conv.push_audio(x[i : i + chunk])
+            while frames is not None and pending is not None and pending[0] <= arrival:
+                conv.push_video_frame(pending[1], pending[0])
+                pending = next(frames, None)
+            t, y, au, _ = conv.pull_frames()
+            c1 = time.perf_counter()
+            compute += c1 - c0
+            out_time = (c1 - wall0) if realtime else arrival + (c1 - c0)
+            times_out.append(t)
+            lips_out.append(y)
+            if au is not None:
+                au_out.append(au)
+            lat.append(out_time - t)
+        c0 = time.perf_counter()
+        conv.flush()
+        t, y, au, _ = conv.pull_frames()
+        c1 = time.perf_counter()
+        compute += c1 - c0
+        end_time = (c1 - wall0) if realtime else x.size / rate + (c1 - c0)
+        times_out.append(t)
+        lips_out.append(y)
+        if au is not None:
+            au_out.append(au)
+        # the frames of the last milliseconds come out only when the stream ends: timed from its end
+        lat.append(np.maximum(end_time - t, 0.0))
+    finally:
+        conv.close()
+    tracking = conv._face.seconds_tracking if conv._face is not None else 0.0
+    times = np.concatenate(times_out)
+    lips = np.concatenate(lips_out)
+    latencies = np.concatenate(lat)
+    n_stream = max(0, times.size - conv.lookahead - 3)  # frames that did not wait for the end of the stream
+    report = LiveReport(
+        output=Path(output) if output is not None else None, mode=mode, n_frames=int(times.size),
+        duration=x.size / rate, lookahead_ms=conv.lookahead * 1000.0 / conv.rate,
+        algorithmic_latency=conv.algorithmic_latency, latencies=latencies[:n_stream], compute_seconds=compute,
+        tracking_seconds=tracking, chunk_ms=chunk * 1000.0 / rate, realtime=realtime,
+    )  # fmt: skip
+    if output is not None:
+        traj = Trajectory(
+            times=times, lips=lips, fps=conv.rate, mode=mode, au=np.concatenate(au_out) if au_out else None,
+            au_names=AU_NAMES,
+            meta={"source": "avlips live", "audio": str(audio), "video": None if video is None else str(video),
+                  "lookahead_ms": report.lookahead_ms, "past_ms": conv.past * 1000.0 / conv.rate,
+                  "algorithmic_latency_ms": report.algorithmic_latency * 1000.0,
+                  "latency_median_ms": report.latency_ms(50), "latency_p99_ms": report.latency_ms(99)},
+        )  # fmt: skip
+        write_trajectory(output, traj)
+    return report
+
+
+def _nominal_fps(video: str | os.PathLike[str]) -> float:
+    """The video's frame rate (25 when it does not say), for the converter's wait for video frames."""
+    from avlips.media import iter_video
+
+    times = []
+    for t, _ in iter_video(video):
+        times.append(t)
+        if len(times) >= 8:
+            break
+    d = np.diff(np.asarray(times, dtype=np.float64))
+    d = d[np.isfinite(d) & (d > 0)]
+    return float(1.0 / np.median(d)) if d.size else 25.0
