@@ -237,3 +237,14 @@ def test_short_utterances_convert() -> None:
         for seq in ("map", "soft"):
             y = Converter(gmm, mode="speech+au", sequence=seq, gv=np.ones(2)).convert(u)
             assert y.shape == (T, 2) and np.all(np.isfinite(y))
+
+
+def test_batched_mixture_sequences_equal_one_at_a_time() -> None:
+    gmm = fitted(8)
+    conv = Converter(gmm, mode="speech+au")
+    utts = train_set()[:4]
+    masks = [None, np.arange(200) < 30, None, np.arange(200) % 5 == 0]
+    batched = conv.mixture_sequences([(u, m) for u, m in zip(utts, masks, strict=True)])
+    for u, m, seq in zip(utts, masks, batched, strict=True):
+        np.testing.assert_array_equal(seq, conv.mixture_sequence(u, au_missing=m))
+    assert conv.mixture_sequences([]) == []

@@ -273,6 +273,26 @@ class Converter:
         """The MAP component of each frame, ``argmax_m P(m | X_t)`` (Eq. 4), ``(T,)`` int."""
         return np.argmax(self.posteriors(inputs, au_missing), axis=1)
 
+    def mixture_sequences(
+        self, utterances: Sequence[tuple[Mapping[str, np.ndarray], np.ndarray | None]]
+    ) -> list[np.ndarray]:
+        """:meth:`mixture_sequence` of many ``(inputs, au_missing)`` utterances, with one posterior computation.
+
+        The dynamic features are taken per utterance; the frames are then scored together (the posteriors are per
+        frame), which saves the per-call cost of many short utterances.
+        """
+        prepared = [self._inputs(inputs, au_missing) for inputs, au_missing in utterances]
+        if not prepared:
+            return []
+        keys = {tuple(sorted(frames)) for frames, _, _ in prepared}
+        if len(keys) != 1:  # utterances with different optional streams: one at a time
+            return [np.argmax(self._posteriors(f, m), axis=1) for f, m, _ in prepared]
+        frames = {k: np.concatenate([f[k] for f, _, _ in prepared]) for k in keys.pop()}
+        masks = [m if m is not None else np.zeros(T, dtype=bool) for _, m, T in prepared]
+        mask = np.concatenate(masks)
+        seq = np.argmax(self._posteriors(frames, mask if mask.any() else None), axis=1)
+        return np.split(seq, np.cumsum([T for _, _, T in prepared])[:-1])
+
     # --------------------------------------------------------------------------------------------- conditional
     def _conditional(self, frames: Mapping[str, np.ndarray], mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """``E`` and ``D`` of ``Y`` given ``X`` (Eq. 8-10) per component.

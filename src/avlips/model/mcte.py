@@ -167,7 +167,8 @@ def _parts(utt: Any) -> tuple[Mapping[str, np.ndarray], Any, Any]:
 
 
 def _prepare(conv: Converter, utterances: Sequence[Any], what: str, windows: Any, Dy: int) -> list[_Utt]:
-    out = []
+    truths: list[tuple[np.ndarray, np.ndarray | None]] = []
+    queries: list[tuple[Mapping[str, np.ndarray], np.ndarray | None]] = []
     for i, utt in enumerate(utterances):
         inputs, lips, valid = _parts(utt)
         if lips is None:
@@ -188,14 +189,22 @@ def _prepare(conv: Converter, utterances: Sequence[Any], what: str, windows: Any
             y = np.where(mask[:, None], y, 0.0)
         if not np.all(np.isfinite(y)):
             raise InputShapeError(f"{what} utterance {i}: {TARGET!r} holds NaN or infinite values")
-        try:
-            seq = conv.mixture_sequence(inputs, au_missing=None if mask is None else ~mask)
-        except InputShapeError as exc:
-            raise InputShapeError(f"{what} utterance {i}: {exc}") from exc
-        if seq.shape[0] != T:
-            raise InputShapeError(f"{what} utterance {i}: inputs have {seq.shape[0]} frames, {TARGET!r} {T}")
+        try:  # check each utterance's inputs here, so that an error names it
+            lengths = {np.shape(inputs[s])[0] for s in conv.streams if s in inputs}
+        except (IndexError, TypeError) as exc:
+            raise InputShapeError(f"{what} utterance {i}: malformed input streams ({exc})") from exc
+        if lengths and lengths != {T}:
+            raise InputShapeError(f"{what} utterance {i}: inputs have {sorted(lengths)} frames, {TARGET!r} {T}")
+        truths.append((y, mask))
+        queries.append((inputs, None if mask is None else ~mask))
+    try:
+        seqs = conv.mixture_sequences(queries)
+    except InputShapeError as exc:
+        raise InputShapeError(f"{what} utterances: {exc}") from exc
+    out = []
+    for seq, (y, mask) in zip(seqs, truths, strict=True):
         weight = None if mask is None or mask.all() else mask[:, None].astype(np.float64)
-        out.append(_Utt(seq, y, _used(T, windows, Dy), weight))
+        out.append(_Utt(seq, y, _used(y.shape[0], windows, Dy), weight))
     return out
 
 
