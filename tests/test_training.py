@@ -68,6 +68,8 @@ def test_training_pipeline_on_synthetic_features(
     hist = np.array(model.training.ml_log_likelihood)
     assert len(hist) >= 2 and np.all(np.diff(hist) >= -1e-9 * np.abs(hist[1:]))
     assert model.training.criterion == "ml" and model.training.mcte_loss == []
+    assert set(model.training.settings["seconds"]) == {"eigenlips", "prepare", "em"}
+    assert model.training.settings["em_iterations"] == len(hist)
     lips = [aligned_streams(u, model.eigenlips)["lips"] for u in synthetic]
     assert model.gv is not None
     np.testing.assert_allclose(model.gv, np.mean([y.var(axis=0) for y in lips], axis=0))
@@ -135,6 +137,10 @@ def test_training_errors(synthetic: list[UtteranceFeatures]) -> None:
         train_model([*synthetic, other], criterion="ml")
     with pytest.raises(TrainingError, match="fewer than the 5000 mixture"):
         train_model(synthetic, mixtures=5000, criterion="ml", quiet=True)
+    with pytest.raises(TrainingError, match="bad stream weight nose"):
+        train_model(synthetic, criterion="ml", stream_weights={"nose": 1.0})
+    with pytest.raises(TrainingError, match="bad stream weight au"):
+        train_model(synthetic, criterion="ml", stream_weights={"au": -1.0})
     blind = [_synthetic_utterance(np.random.default_rng(2), "b")]
     blind[0].face_valid[:] = False
     with pytest.raises(TrainingError, match="tracked face"):
@@ -199,6 +205,15 @@ def test_cli_train(grid_features: list[UtteranceFeatures], tmp_path: Path, capsy
     model = LipsModel.load(out)
     assert model.training.mixtures == 3 and model.training.n_utterances == 3
     assert model.training.criterion == "mcte" and len(model.training.mcte_loss) > 1
+    weighted = tmp_path / "weighted.npz"
+    args = ["train", str(feats), "-o", str(weighted), "--mixtures", "2", "--criterion", "ml", "--max-iter", "2", "-q"]
+    assert main([*args, "--weight", "mfcc=0", "--weight", "au=2"]) == 0
+    assert capsys.readouterr().err == ""
+    np.testing.assert_array_equal(LipsModel.load(weighted).gmm.stream_weight_vector(), [0.0, 2.0, 1.0])
+    with pytest.raises(SystemExit):
+        main([*args, "--weight", "mfcc"])
+    assert main([*args, "--weight", "nose=1"]) == 1
+    assert "bad stream weight nose" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
     assert main(["train", str(empty), "-o", str(tmp_path / "x.npz"), "-q"]) == 1

@@ -116,9 +116,28 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--covariance", choices=("diag", "full"), default="diag", help="GMM covariance (default: diag)")
     p.add_argument("--max-iter", type=_positive_int, default=100, help="EM iterations at most (default: 100)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument(
+        "--weight",
+        action="append",
+        default=[],
+        type=_stream_weight,
+        metavar="STREAM=W",
+        help="stream weight of the GMM likelihood, e.g. mfcc=0 (the paper's AU mode); repeatable (default: all 1)",
+    )
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="threads (default: 1)")
     _common(p)
     p.set_defaults(handler=_run_train)
+
+
+def _stream_weight(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        weight = float(value)
+    except ValueError:
+        weight = -1.0
+    if not sep or not name or not weight >= 0:
+        raise argparse.ArgumentTypeError(f"expected STREAM=WEIGHT with a weight >= 0, got {text!r}")
+    return name, weight
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -138,6 +157,7 @@ def _run_train(args: argparse.Namespace) -> int:
         covariance_type=args.covariance,
         max_iter=args.max_iter,
         random_state=args.seed,
+        stream_weights=dict(args.weight) or None,
         jobs=args.jobs,
         quiet=args.quiet,
         on_em=lambda it, ll: say(f"EM iteration {it}: mean log-likelihood {ll:.4f}"),

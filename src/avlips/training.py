@@ -20,6 +20,7 @@ through it, so inputs are prepared one way only.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -264,11 +265,24 @@ def train_model(
     rng = np.random.default_rng(random_state)
     specs = {s.name: s for s in default_streams(n_mfcc=config.n_mfcc, n_lips=config.n_lips_components)}
     layout = JointLayout(tuple(specs[n] for n in (*INPUT_STREAMS, TARGET_STREAM) if n in (*input_streams, "lips")))
+    for name, w in (stream_weights or {}).items():
+        if name not in layout.names or not (np.isfinite(w) and w >= 0):
+            raise TrainingError(f"bad stream weight {name}={w!r}: streams are {layout.names}, weights finite and >= 0")
     from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
+
+    seconds: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[stage] = round(now - clock, 3)
+        clock = now
 
     with threadpool_limits(limits=jobs):
         eigen = Eigenlips(config.n_lips_components, random_state=random_state)
         eigen.fit(_eigenlips_crops(features, eigenlips_max_samples, rng))
+        lap("eigenlips")
 
         def align(utt: UtteranceFeatures) -> AlignedStreams:
             return aligned_streams(utt, eigen)
@@ -283,6 +297,7 @@ def train_model(
         normalization = _normalization(aligned, names)
         prepared = [_prepare(u.id, a, layout, normalization) for u, a in zip(features, aligned, strict=True)]
         frames = np.concatenate([p.joint_frames(layout) for p in prepared])
+        lap("prepare")
 
         gmm = JointGMM(
             mixtures,
@@ -312,6 +327,7 @@ def train_model(
             close = getattr(bar, "close", None)
             if close is not None:
                 close()
+        lap("em")
 
         model = LipsModel(
             feature_config=config,
@@ -337,6 +353,9 @@ def train_model(
                         min(eigenlips_max_samples, sum(int(np.sum(u.face_valid)) for u in features))
                     ),
                     "eigenlips_explained_variance_ratio": float(np.sum(eigen.to_arrays()["explained_variance_ratio"])),
+                    "em_iterations": int(gmm.n_iter_),
+                    "em_converged": bool(gmm.converged_),
+                    "seconds": seconds,
                 },
             ),
         )
@@ -344,6 +363,7 @@ def train_model(
         if criterion == "mcte":
             held = [prepare_utterance(u, model) for u in heldout]
             _run_mcte(model, prepared, held, dict(mcte_options or {}), random_state, quiet, on_mcte)
+            lap("mcte")
     if reference_face:
         model.reference_face = _reference_face(features)
     # Global variance of the true lips trajectories (Toda et al. 2007), for the optional GV correction.
