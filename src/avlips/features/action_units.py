@@ -8,16 +8,13 @@ adult), in the upright face plane (``x`` along the eye line, ``y`` down). Each i
 neutral shape (the paper's shape units: :func:`neutral_shape`, the mean of a recording's first frames, then fixed),
 divided by the change that means "fully" (``FULL_*`` constants), then clipped to the Kinect range:
 
-====  =====================  =====================================================  ================  ==========
-AU    name                   measure ``m`` (landmarks; ``y`` grows downwards)       AU                range
-====  =====================  =====================================================  ================  ==========
-AU0   upper lip raiser       ``y[2] - y[0]``: subnasale above the upper lip's       ``(m - m0)/0.08``  [-1, 1]
-                             outer centre (negative: lip pushed down)
-AU1   jaw lowerer            ``y[14] - y[13]``: inner-lip gap at the centre         ``(m - m0)/0.40``  [0, 1]
-AU2   lip stretcher          ``|(x, y)[291] - (x, y)[61]|``: mouth-corner distance  ``(m - m0)/0.20``  [-1, 1]
-AU4   lip corner depressor   ``(y[61] + y[291])/2 - (y[13] + y[14])/2``: corners    ``(m - m0)/0.08``  [-1, 1]
-                             below the inner-lip centre (frown +, smile -)
-====  =====================  =====================================================  ================  ==========
+- AU0 upper lip raiser: ``m = y[2] - y[0]``, the subnasale above the upper lip's outer centre (it grows as the
+  lip rises); ``AU0 = (m - m0) / 0.08`` in [-1, 1] (negative: the lip pushed down).
+- AU1 jaw lowerer: ``m = y[14] - y[13]``, the inner-lip gap at the centre; ``AU1 = (m - m0) / 0.40`` in [0, 1].
+- AU2 lip stretcher: ``m = |(x, y)[291] - (x, y)[61]|``, the mouth-corner distance in the face plane;
+  ``AU2 = (m - m0) / 0.20`` in [-1, 1].
+- AU4 lip corner depressor: ``m = (y[61] + y[291]) / 2 - (y[13] + y[14]) / 2``, the corners below the inner-lip
+  centre; ``AU4 = (m - m0) / 0.08`` in [-1, 1] (frown +, smile -).
 
 The "full" changes, in ``E``: the outer upper lip rising 0.08 (≈ 8 mm) bares the teeth (AU0 = 1); an inner-lip gap
 0.40 wider than at rest (≈ 4 cm) is a fully open mouth (AU1 = 1); a mouth 0.20 wider (+35 % of a resting 0.58) is
