@@ -3,6 +3,8 @@ the offline conversion as its look-ahead grows, whatever the chunking, in bounde
 
 from __future__ import annotations
 
+import tracemalloc
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
@@ -232,14 +234,14 @@ def standin_model() -> SimpleNamespace:
     """A LipsModel stand-in: a diagonal joint GMM fitted on frames where lips, MFCC and AUs are related."""
     rng = np.random.default_rng(6)
     layout = JointLayout(default_streams())
-    n = 4000
+    n = 2000
     z = rng.standard_normal((n, 3))
     blocks = {
         "mfcc": np.tanh(z @ rng.standard_normal((3, 39))) + 0.3 * rng.standard_normal((n, 39)),
         "au": z @ rng.standard_normal((3, 12)) + 0.3 * rng.standard_normal((n, 12)),
         "lips": np.concatenate([z @ rng.standard_normal((3, 20)), 0.05 * rng.standard_normal((n, 20))], axis=1),
     }
-    gmm = JointGMM(8, layout=layout, max_iter=20, random_state=0).fit(layout.stack(blocks))
+    gmm = JointGMM(8, layout=layout, max_iter=10, random_state=0).fit(layout.stack(blocks))
     return SimpleNamespace(
         feature_config=CONFIG,
         layout=layout,
@@ -358,3 +360,176 @@ def test_converter_refuses_bad_settings(standin_model: SimpleNamespace) -> None:
     conv.flush()
     with pytest.raises(InputShapeError):
         conv.push_audio(np.zeros(10))
+
+
+# ------------------------------------------------------------------------------------------- real GRID clips
+
+
+@pytest.fixture(scope="module")
+def grid_model(s1_videos: list[Path]) -> Any:
+    """A tiny real model (ML, 8 mixtures) trained on three s1 clips."""
+    from avlips.corpus import extract_recording
+    from avlips.training import train_model
+
+    feats = [extract_recording(p, config=CONFIG) for p in s1_videos[:3]]
+    return train_model(feats, mixtures=8, criterion="ml", max_iter=15, quiet=True)
+
+
+@pytest.fixture(scope="module")
+def grid_clip(s1_videos: list[Path]) -> Path:
+    return s1_videos[10]  # not among the training clips
+
+
+@pytest.fixture(scope="module")
+def grid_inputs(grid_clip: Path) -> Any:
+    from avlips.animate import prepare_inputs
+
+    return prepare_inputs(grid_clip, CONFIG, video=grid_clip)
+
+
+def _grid_audio(clip: Path) -> np.ndarray:
+    from avlips.media import read_audio
+
+    return np.asarray(read_audio(clip, sample_rate=RATE).samples)
+
+
+@pytest.mark.realdata
+def test_grid_speech_streaming_equals_offline_animate_conversion(grid_model: Any, grid_clip: Path) -> None:
+    from avlips.animate import convert_lips, prepare_inputs
+
+    ref = convert_lips(grid_model, prepare_inputs(grid_clip, CONFIG), "speech")
+    x = _grid_audio(grid_clip)
+    out = _stream(StreamingConverter(grid_model, "speech", lookahead_ms=3000, past_ms=3000), x, [160])
+    assert out.shape == ref.shape
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+    # and it tends there as the look-ahead grows (past 500 ms)
+    rms = [
+        float(
+            np.sqrt(np.mean((_stream(StreamingConverter(grid_model, "speech", lookahead_ms=la), x, [800]) - ref) ** 2))
+        )
+        for la in (0, 50, 200, 800)
+    ]
+    assert all(b < a for a, b in zip(rms, rms[1:], strict=False)), rms
+    assert rms[-1] < 0.02 * np.sqrt(np.mean(ref**2))
+
+
+@pytest.mark.realdata
+def test_grid_video_streaming_equals_offline_animate_conversion(
+    grid_model: Any, grid_clip: Path, grid_inputs: Any
+) -> None:
+    """Face tracked frame by frame as the video plays; at a long look-ahead, the offline speech+au conversion."""
+    from avlips.animate import convert_lips
+    from avlips.media import read_audio, read_video
+
+    ref = convert_lips(grid_model, grid_inputs, "speech+au")
+    sound = read_audio(grid_clip, sample_rate=RATE)
+    video = read_video(grid_clip)
+    vt = video.times - sound.start
+    conv = StreamingConverter(grid_model, "speech+au", lookahead_ms=3000, past_ms=3000, video_fps=video.fps)
+    x, ys, k = np.asarray(sound.samples), [], 0
+    for i in range(0, x.size, 640):
+        conv.push_audio(x[i : i + 640])
+        while k < vt.size and vt[k] <= (i + 640) / RATE:
+            conv.push_video_frame(video.frames[k], vt[k])
+            k += 1
+        ys.append(conv.pull()[1])
+    conv.flush()
+    ys.append(conv.pull()[1])
+    conv.close()
+    out = np.concatenate(ys)
+    assert out.shape == ref.shape
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
+
+
+@pytest.mark.realdata
+def test_grid_face_lost_falls_back_to_speech_without_a_jump(grid_model: Any, grid_inputs: Any, grid_clip: Path) -> None:
+    import dataclasses
+
+    from avlips.animate import convert_lips
+
+    utt = grid_inputs.utterance
+    valid = utt.face_valid.copy()
+    valid[25:40] = False  # the face is lost for 0.6 s mid-sentence
+    lost = dataclasses.replace(utt, face_valid=valid, au=np.where(valid[:, None], utt.au, 0.0))
+    ref_lost = convert_lips(grid_model, dataclasses.replace(grid_inputs, utterance=lost), "speech+au")
+    au = (utt.video_times, utt.au, valid)
+    x = _grid_audio(grid_clip)
+    # a long look-ahead gives the offline conversion with the same frames lost: speech alone there
+    long = _stream(StreamingConverter(grid_model, "speech+au", lookahead_ms=3000, past_ms=3000), x, [160], au)
+    np.testing.assert_allclose(long, ref_lost, rtol=0, atol=1e-9 * np.abs(ref_lost).max())
+    # at the default look-ahead the hand-overs are smooth: no step there is larger than the trajectory's largest
+    # step elsewhere, and they are smaller than switching between the two offline trajectories would make
+    y = _stream(StreamingConverter(grid_model, "speech+au"), x, [160], au)
+    step = np.linalg.norm(np.diff(y, axis=0), axis=1)
+    speech = convert_lips(grid_model, grid_inputs, "speech")
+    both = convert_lips(grid_model, grid_inputs, "speech+au")
+    edges = [int(round(utt.video_times[k] * CONFIG.frame_rate)) for k in (25, 40)]
+    away = np.ones(step.size, dtype=bool)
+    for t in edges:
+        away[t - 8 : t + 8] = False
+    for k, t in zip((25, 40), edges, strict=True):
+        near = slice(t - 8, t + 8)
+        switched = np.where((np.arange(y.shape[0]) < t)[:, None] == (k == 25), both, speech)
+        hard = np.linalg.norm(np.diff(switched, axis=0), axis=1)[near].max()
+        assert step[near].max() <= step[away].max()
+        assert step[near].max() < hard
+
+
+@pytest.mark.realdata
+def test_memory_stays_flat_over_a_long_stream(grid_model: Any, s1_videos: list[Path]) -> None:
+    """tracemalloc's peak over 10 s and over 100 s of concatenated GRID speech: the same."""
+    x = np.concatenate([_grid_audio(p) for p in s1_videos[:4]])
+
+    def peak(seconds: float) -> tuple[int, int]:
+        conv = StreamingConverter(grid_model, "speech")
+        n, i, frames = int(seconds * RATE), 0, 0
+        tracemalloc.start()
+        while i < n:
+            piece = x[i % x.size : i % x.size + min(8000, n - i)]
+            conv.push_audio(piece)
+            i += piece.size
+            frames += conv.pull()[0].size
+        conv.flush()
+        frames += conv.pull()[0].size
+        _, top = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        return top, frames
+
+    peak(2.0)  # warm: first calls allocate caches once
+    short, n_short = peak(10.0)
+    long, n_long = peak(100.0)
+    assert (n_short, n_long) == (1 + 10 * 200, 1 + 100 * 200)
+    assert long <= 1.05 * short + 64 * 1024, (short, long)
+
+
+@pytest.mark.realdata
+def test_live_command_writes_the_trajectory_and_prints_latency(
+    grid_model: Any, grid_clip: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from avlips.cli import main
+    from avlips.export import read_trajectory
+
+    model_path = tmp_path / "model.npz"
+    grid_model.save(model_path)
+    out = tmp_path / "lips.csv"
+    assert main(["live", str(model_path), "--audio", str(grid_clip), "--lookahead-ms", "50", "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "algorithmic latency 65.0 ms" in printed and "99th percentile" in printed
+    traj = read_trajectory(out)
+    x = _grid_audio(grid_clip)
+    expected = _stream(StreamingConverter(grid_model, "speech", lookahead_ms=50), x, [160])
+    np.testing.assert_array_equal(traj.lips, expected)
+    np.testing.assert_allclose(traj.times, np.arange(expected.shape[0]) / CONFIG.frame_rate)
+
+
+def test_live_command_says_clearly_when_there_is_no_capture_device(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from avlips.cli import main
+
+    model = tmp_path / "m.npz"
+    model.write_bytes(b"")
+    assert main(["live", str(model), "--audio", "default", "-o", str(tmp_path / "o.csv")]) == 1
+    err = capsys.readouterr().err
+    assert "default" in err and ("microphone" in err or "capture device" in err)
+    assert not (tmp_path / "o.csv").exists()
