@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from avlips.errors import InputShapeError, TrainingError
 from avlips.model.convert import TARGET, Converter
@@ -84,13 +85,14 @@ class _Utt:
     y: np.ndarray  # (T, Dy) true statics (0 where not valid)
     used: np.ndarray  # (T, n_win * Dy) float: 1 where MLPG uses the feature
     valid: np.ndarray | None = None  # (T, 1) float: 1 where the truth counts in the loss (None: everywhere)
+    gather: Any = None  # (M, T) sparse 0/1: row m sums the frames of mixture m (the scatter-add of the gradients)
 
 
 def _forward(
     mu: np.ndarray, theta: np.ndarray, u: _Utt, windows: Sequence[tuple[int, int, np.ndarray]]
 ) -> tuple[float, np.ndarray, Any, np.ndarray, np.ndarray, np.ndarray]:
     E = mu[u.seq]
-    P = np.exp(theta[u.seq])
+    P = np.exp(theta)[u.seq]  # exp of the M mixtures, then gathered: cheaper than exp of every frame
     y_hat, factor = _mlpg_precision(E, P, windows)
     r = u.y - y_hat
     if u.valid is not None:
@@ -103,9 +105,12 @@ def _frame_gradients(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``dD/dE`` and ``dD/dtheta`` per frame (Eq. 14-15 through the adjoint ``lambda = A^-1 (-2 r)``)."""
     lam = factor.solve(-2.0 * r)
-    w_lam = apply_windows(lam, windows) * used
+    T, Dy = lam.shape
+    # W lambda and W y_hat in one pass: columns [static(lam) | static(y_hat) | delta(lam) | delta(y_hat) | ...]
+    both = apply_windows(np.hstack([lam, y_hat]), windows).reshape(T, len(windows), 2, Dy)
+    w_lam = both[:, :, 0, :].reshape(T, -1) * used
     g_E = P * w_lam
-    g_theta = P * w_lam * (E - apply_windows(y_hat, windows))
+    g_theta = g_E * (E - both[:, :, 1, :].reshape(T, -1))
     return g_E, g_theta
 
 
@@ -145,11 +150,14 @@ def mixture_gradients(
     u = _Utt(np.asarray(sequence), y, _used(len(y), wins, y.shape[1]))
     loss, r, factor, E, P, y_hat = _forward(mu, theta, u, wins)
     g_E, g_theta = _frame_gradients(r, factor, E, P, y_hat, u.used, wins)
-    G_mu = np.zeros_like(mu)
-    G_theta = np.zeros_like(theta)
-    np.add.at(G_mu, u.seq, g_E)
-    np.add.at(G_theta, u.seq, g_theta)
-    return loss, G_mu, G_theta
+    S = _gather_matrix(u.seq, mu.shape[0])
+    return loss, S @ g_E, S @ g_theta
+
+
+def _gather_matrix(seq: np.ndarray, M: int) -> sp.csr_matrix:
+    """``(M, T)`` 0/1 matrix with ``S @ g`` the sum of the frame rows of ``g`` over each mixture's frames."""
+    T = seq.shape[0]
+    return sp.csr_matrix((np.ones(T), (seq, np.arange(T))), shape=(M, T))
 
 
 def _used(T: int, windows: Sequence[tuple[int, int, np.ndarray]], Dy: int) -> np.ndarray:
@@ -204,7 +212,7 @@ def _prepare(conv: Converter, utterances: Sequence[Any], what: str, windows: Any
     out = []
     for seq, (y, mask) in zip(seqs, truths, strict=True):
         weight = None if mask is None or mask.all() else mask[:, None].astype(np.float64)
-        out.append(_Utt(seq, y, _used(y.shape[0], windows, Dy), weight))
+        out.append(_Utt(seq, y, _used(y.shape[0], windows, Dy), weight, _gather_matrix(seq, conv.gmm.n_components)))
     return out
 
 
@@ -331,14 +339,12 @@ def train_mcte(
             g_E, g_theta = _frame_gradients(r, factor, E, P, y_hat, u.used, windows)
             step = 1.0 / (1.0 + n / N0)
             if eps_mu:
-                G = np.zeros_like(mu)
-                np.add.at(G, u.seq, g_E)
+                G = u.gather @ g_E
                 # trust region: no mean moves by more than one standard deviation of its Gaussian per update
                 sd = np.exp(-0.5 * theta)
                 mu -= np.clip((eps_mu * step / T) * G, -sd, sd)
             if eps_theta:
-                G = np.zeros_like(theta)
-                np.add.at(G, u.seq, g_theta)
+                G = u.gather @ g_theta
                 theta -= np.clip((eps_theta * step / (T * s2)) * G, -_MAX_THETA_STEP, _MAX_THETA_STEP)
                 np.clip(theta, theta0 - _MAX_THETA_DRIFT, theta0 + _MAX_THETA_DRIFT, out=theta)
             n += 1
