@@ -3,7 +3,8 @@
 The whole extraction (`avlips.corpus.extract_corpus`, as `avlips extract` runs it) into a fresh temporary folder:
 decoding (video and audio), MFCC, face tracking, AUs, mouth crops and the compressed feature-file write, worker
 start-up included. Goal (issue 3): at least 300 video frames per second with 2 jobs, i.e. the 360 clips (27,000
-frames) in 90 s. The stage times are summed over the worker processes (seconds of work, not of wall clock).
+frames) in 90 s. The stage times are summed over the worker processes; the CPU seconds (all threads of a worker)
+say what idle cores would give where the machine is shared, as the project's is.
 
     nice .venv/bin/python benchmarks/extract.py              # all 360 clips, --jobs 1 then --jobs 2
     nice .venv/bin/python benchmarks/extract.py --clips 40   # a quick run
@@ -59,15 +60,25 @@ def main(argv: list[str] | None = None) -> int:
         fps = frames / wall
         results[jobs] = fps
         work = sum(summary.timings.get(s, 0.0) for s in STAGES)
+        cpu = sum(summary.cpu_timings.get(s, 0.0) for s in STAGES)
         print(
             f"--jobs {jobs}: {frames} video frames in {wall:.1f} s = {fps:.0f} frames/s "
             f"({fps / GOAL_FPS:.2f} x the {GOAL_FPS:.0f} frames/s goal)"
         )
+        print(f"    {'stage':9s} {'wall s':>7s} {'ms/frame':>8s} {'share':>6s} {'CPU s':>7s} {'CPU ms/frame':>12s}")
         for stage in STAGES:
-            sec = summary.timings.get(stage, 0.0)
-            print(f"    {stage:9s} {sec:7.1f} s  {1000 * sec / max(frames, 1):6.2f} ms/frame  {sec / work:6.1%}")
-        idle = jobs * wall - work
-        print(f"    {'other':9s} {idle:7.1f} s  (start-up, scheduling, waiting: jobs x wall - stage seconds)")
+            sec, cpu_sec = summary.timings.get(stage, 0.0), summary.cpu_timings.get(stage, 0.0)
+            print(
+                f"    {stage:9s} {sec:7.1f} {1000 * sec / max(frames, 1):8.2f} {sec / work:6.1%} {cpu_sec:7.1f} "
+                f"{1000 * cpu_sec / max(frames, 1):12.2f}"
+            )
+        print(f"    {'other':9s} {jobs * wall - work:7.1f}  (start-up, scheduling, waiting: jobs x wall - stage time)")
+        # On a shared machine the wall clock mostly measures the other users; the CPU time does not.
+        per_frame = cpu / max(frames, 1)
+        print(
+            f"    CPU {1000 * per_frame:.2f} ms per frame: {jobs / per_frame:.0f} frames/s on {jobs} idle core(s), "
+            "start-up aside"
+        )
     if 1 in results:
         for jobs, fps in results.items():
             if jobs != 1:

@@ -112,7 +112,8 @@ def test_summary_reports_every_failure_by_name(extracted: tuple[Path, ExtractSum
         assert uid in report
     assert "3 extracted" in report and "4 failed" in report
     assert summary.video_frames == 75 * 3
-    assert set(summary.timings) == {"decode", "mfcc", "tracking", "aus", "crops", "write"}
+    assert set(summary.timings) == set(summary.cpu_timings) == {"decode", "mfcc", "tracking", "aus", "crops", "write"}
+    assert 0 < summary.cpu_timings["tracking"] and summary.timings["tracking"] > 0
 
 
 def test_manifest_and_no_partial_files(extracted: tuple[Path, ExtractSummary]) -> None:

@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
@@ -310,13 +310,15 @@ def find_recordings(corpus_dir: PathLike) -> list[Recording]:
 
 
 @contextmanager
-def _timed(timings: dict[str, float] | None, stage: str) -> Iterator[None]:
-    start = time.perf_counter()
+def _timed(timings: dict[str, float] | None, cpu_timings: dict[str, float] | None, stage: str) -> Iterator[None]:
+    start, cpu_start = time.perf_counter(), time.process_time()
     try:
         yield
     finally:
         if timings is not None:
             timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - start
+        if cpu_timings is not None:
+            cpu_timings[stage] = cpu_timings.get(stage, 0.0) + time.process_time() - cpu_start
 
 
 def extract_recording(
@@ -327,6 +329,7 @@ def extract_recording(
     utt_id: str | None = None,
     tracker: FaceTracker | None = None,
     timings: dict[str, float] | None = None,
+    cpu_timings: dict[str, float] | None = None,
 ) -> UtteranceFeatures:
     """Extract the MFCC, AU and mouth-crop streams of one recording (also used on a single clip for conversion).
 
@@ -342,8 +345,9 @@ def extract_recording(
         The id to record; the video's file name without suffix by default.
     tracker
         A :class:`avlips.features.face.FaceTracker` to reuse (it is reset first); making one costs about a second.
-    timings
-        If given, seconds spent per stage (:data:`STAGES`) are added to it.
+    timings, cpu_timings
+        If given, the wall-clock / CPU seconds (this process, all its threads) spent per stage (:data:`STAGES`) are
+        added to them.
 
     Returns
     -------
@@ -369,12 +373,12 @@ def extract_recording(
     stamps: tuple[SourceStamp, ...] = (SourceStamp.of(video_path),) if video_path.is_file() else ()
     if audio_file is not None and audio_file.is_file():
         stamps += (SourceStamp.of(audio_file),)
-    with _timed(timings, "decode"):
+    with _timed(timings, cpu_timings, "decode"):
         video = media.read_video(video_path)
         audio = media.read_audio(audio_file or video_path, sample_rate=config.sample_rate)
-    with _timed(timings, "mfcc"):
+    with _timed(timings, cpu_timings, "mfcc"):
         cep = mfcc(audio, config)
-    with _timed(timings, "tracking"):
+    with _timed(timings, cpu_timings, "tracking"):
         track = track_faces(
             video.frames, times=video.times, max_gap=config.max_gap, source=str(video_path), tracker=tracker
         )
@@ -384,9 +388,9 @@ def extract_recording(
             f"{video_path}: the face was tracked in only {n_valid} of {video.n_frames} frames (at least "
             f"{MIN_VALID_FRACTION:.0%} are needed); is the face visible, lit and frontal?"
         )
-    with _timed(timings, "aus"):
+    with _timed(timings, cpu_timings, "aus"):
         au = action_units(track, neutral_shape(track, config.neutral_frames))
-    with _timed(timings, "crops"):
+    with _timed(timings, cpu_timings, "crops"):
         transforms = mouth_transforms(track, config)
         crops = crop_mouths(video.frames, transforms, config)
     return UtteranceFeatures(
@@ -432,13 +436,18 @@ class UtteranceStatus:
 
 @dataclass
 class ExtractSummary:
-    """What :func:`extract_corpus` did: one :class:`UtteranceStatus` per recording, the manifest, time per stage."""
+    """What :func:`extract_corpus` did: one :class:`UtteranceStatus` per recording, the manifest, time per stage.
+
+    ``timings`` and ``cpu_timings`` are wall-clock and CPU seconds per stage (:data:`STAGES`), summed over the
+    recordings extracted in this run (over all workers).
+    """
 
     utterances: list[UtteranceStatus]
     manifest: Path
     elapsed: float
     jobs: int
     timings: dict[str, float] = field(default_factory=dict)
+    cpu_timings: dict[str, float] = field(default_factory=dict)
 
     def count(self, status: str) -> int:
         return sum(1 for u in self.utterances if u.status == status)
@@ -484,39 +493,61 @@ def _is_up_to_date(target: Path, rec: Recording, config: FeatureConfig) -> bool:
     return bool(meta.get("sources") == now)
 
 
+#: What a worker returns: error message or None, video frames, MFCC frames, wall and CPU seconds per stage.
+_Result = tuple[str | None, int | None, int | None, dict[str, float], dict[str, float]]
+
 # The worker's tracker: one per process, made by the pool initializer, because mediapipe's graph must be created in
 # the process that uses it and costs about a second to make; it is reset before every clip.
 _WORKER_TRACKER: FaceTracker | None = None
+
+
+def _limit_threads() -> Callable[[], None]:
+    """One BLAS and one OpenCV thread while extracting, since the parallelism is across recordings (``jobs``).
+
+    The arrays of one clip are small; OpenBLAS's threads would only spin against the other jobs (a 596 x 257 x 40
+    product takes 0.25 ms on one thread and 5-8 ms of CPU on two busy cores). Returns what restores the settings.
+    """
+    import cv2
+    from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]  # a dependency of scikit-learn
+
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    limits = threadpool_limits(limits=1)
+
+    def restore() -> None:
+        limits.restore_original_limits()
+        cv2.setNumThreads(cv_threads)
+
+    return restore
 
 
 def _worker_init() -> None:
     global _WORKER_TRACKER
     from avlips.features.face import FaceTracker
 
+    _limit_threads()  # this process only extracts: the limits stay for its lifetime
     _WORKER_TRACKER = FaceTracker()
 
 
-def _extract_to_file(
-    rec: Recording, target: Path, config: FeatureConfig, tracker: FaceTracker | None
-) -> tuple[str | None, int | None, int | None, dict[str, float]]:
-    """Extract one recording into ``target``; returns (error or None, video frames, mfcc frames, stage timings)."""
-    timings: dict[str, float] = {}
+def _extract_to_file(rec: Recording, target: Path, config: FeatureConfig, tracker: FaceTracker | None) -> _Result:
+    """Extract one recording into ``target``; returns (error or None, video frames, mfcc frames, wall and CPU times)."""
+    wall: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     try:
         feats = extract_recording(
-            rec.video, audio_path=rec.audio, config=config, utt_id=rec.id, tracker=tracker, timings=timings
-        )
-        with _timed(timings, "write"):
+            rec.video, audio_path=rec.audio, config=config, utt_id=rec.id, tracker=tracker, timings=wall,
+            cpu_timings=cpu,
+        )  # fmt: skip
+        with _timed(wall, cpu, "write"):
             feats.save(target)
-        return None, feats.n_video_frames, len(feats.mfcc), timings
+        return None, feats.n_video_frames, len(feats.mfcc), wall, cpu
     except AvlipsError as exc:
-        return str(exc), None, None, timings
+        return str(exc), None, None, wall, cpu
     except Exception as exc:  # a bug or a library failure on one file must not stop the corpus; it is reported
-        return f"{rec.video}: unexpected {type(exc).__name__}: {exc}", None, None, timings
+        return f"{rec.video}: unexpected {type(exc).__name__}: {exc}", None, None, wall, cpu
 
 
-def _worker_run(
-    rec: Recording, target: Path, config: FeatureConfig
-) -> tuple[str | None, int | None, int | None, dict[str, float]]:
+def _worker_run(rec: Recording, target: Path, config: FeatureConfig) -> _Result:
     return _extract_to_file(rec, target, config, _WORKER_TRACKER)
 
 
@@ -582,15 +613,15 @@ def extract_corpus(
             todo.append((rec, target))
 
     timings: dict[str, float] = {}
+    cpu_timings: dict[str, float] = {}
 
-    def finish(
-        rec: Recording, target: Path, result: tuple[str | None, int | None, int | None, dict[str, float]]
-    ) -> None:
-        error, n_video, n_mfcc, stage_times = result
+    def finish(rec: Recording, target: Path, result: _Result) -> None:
+        error, n_video, n_mfcc, wall, cpu = result
         entry = statuses[rec.id]
-        entry.seconds = sum(stage_times.values())  # work on this recording, wherever and whenever it ran
-        for k, v in stage_times.items():
-            timings[k] = timings.get(k, 0.0) + v
+        entry.seconds = sum(wall.values())  # work on this recording, wherever and whenever it ran
+        for totals, part in ((timings, wall), (cpu_timings, cpu)):
+            for k, v in part.items():
+                totals[k] = totals.get(k, 0.0) + v
         if error is None:
             entry.status, entry.video_frames, entry.mfcc_frames = "extracted", n_video, n_mfcc
         else:
@@ -602,9 +633,13 @@ def extract_corpus(
         from avlips.features.face import FaceTracker
 
         if todo:
-            with FaceTracker() as tracker:
-                for rec, target in progress(todo, desc="extract", quiet=quiet, unit="utt"):
-                    finish(rec, target, _extract_to_file(rec, target, config, tracker))
+            restore = _limit_threads()
+            try:
+                with FaceTracker() as tracker:
+                    for rec, target in progress(todo, desc="extract", quiet=quiet, unit="utt"):
+                        finish(rec, target, _extract_to_file(rec, target, config, tracker))
+            finally:
+                restore()
     else:
         # spawn, not fork: mediapipe, PyAV and tqdm hold threads that a forked child would inherit half-dead.
         with ProcessPoolExecutor(n_workers, mp_context=get_context("spawn"), initializer=_worker_init) as pool:
@@ -617,13 +652,13 @@ def extract_corpus(
                 try:
                     result = fut.result()
                 except BrokenProcessPool:
-                    result = (f"{rec.video}: the worker process died while extracting it", None, None, {})
+                    result = (f"{rec.video}: the worker process died while extracting it", None, None, {}, {})
                 finish(rec, target, result)
 
     entries = [statuses[r.id] for r in recs]
     manifest = out / MANIFEST_NAME
     _write_manifest(manifest, entries, config, corpus_dir)
-    return ExtractSummary(entries, manifest, time.perf_counter() - start, n_workers or 1, timings)
+    return ExtractSummary(entries, manifest, time.perf_counter() - start, n_workers or 1, timings, cpu_timings)
 
 
 def _write_manifest(path: Path, entries: Sequence[UtteranceStatus], config: FeatureConfig, corpus: PathLike) -> None:
