@@ -116,16 +116,19 @@ class AuClock:
         # the frames around each time and the weight of the later one (np.interp's rule, vectorised over the AUs)
         if n == 1:
             return np.repeat(self._au[:1], k, axis=0), np.full(k, self._invalid[0] == 0.0)
-        hi = np.clip(np.searchsorted(vt, times, side="right"), 1, n - 1)
+        hi = np.minimum(np.maximum(np.searchsorted(vt, times, side="right"), 1), n - 1)
         lo = hi - 1
-        x = np.clip(times, vt[0], vt[n - 1])[:, None] - vt[lo][:, None]  # held at the ends
+        x = (np.maximum(times, vt[0]) - vt[lo])[:, None]  # held before the first frame
         span = (vt[hi] - vt[lo])[:, None]
-        out = (self._au[hi] - self._au[lo]) / span * x + self._au[lo]  # np.interp's formula
-        bad = (self._invalid[hi] - self._invalid[lo])[:, None] / span * x + self._invalid[lo][:, None]
-        last = times >= vt[n - 1]
-        out[last] = self._au[n - 1]
-        bad[last, 0] = self._invalid[n - 1]
-        return out, bad[:, 0] == 0.0
+        a_lo = self._au[lo]
+        out = (self._au[hi] - a_lo) / span * x + a_lo  # np.interp's formula
+        i_lo = self._invalid[lo]
+        bad = (self._invalid[hi] - i_lo) / span[:, 0] * x[:, 0] + i_lo
+        last = times >= vt[n - 1]  # held after the last frame
+        if last.any():
+            out[last] = self._au[n - 1]
+            bad[last] = self._invalid[n - 1]
+        return out, bad == 0.0
 
     def forget(self, before: float) -> int:
         """Drop the frames no value at MFCC times ``>= before`` depends on (all but the last one before it).

@@ -53,7 +53,9 @@ class LiveReport:
         ``(n_frames,)`` seconds from each frame's time to its output (algorithmic + waiting for the chunk +
         compute; in real time, measured on the wall clock).
     compute_seconds
-        Time spent in the converter (face tracking included).
+        Wall time spent in the converter (face tracking included).
+    cpu_seconds
+        CPU time of the process over the same calls (all threads; on a busy machine the wall time is longer).
     tracking_seconds
         Of which face tracking.
     chunk_ms
@@ -70,6 +72,7 @@ class LiveReport:
     algorithmic_latency: float
     latencies: np.ndarray
     compute_seconds: float
+    cpu_seconds: float
     tracking_seconds: float
     chunk_ms: float
     realtime: bool
@@ -79,6 +82,11 @@ class LiveReport:
     def compute_per_10ms(self) -> float:
         """Milliseconds of compute per 10 ms of speech."""
         return 1000.0 * self.compute_seconds / max(self.duration, 1e-9) * 0.01
+
+    @property
+    def cpu_per_10ms(self) -> float:
+        """Milliseconds of CPU time per 10 ms of speech."""
+        return 1000.0 * self.cpu_seconds / max(self.duration, 1e-9) * 0.01
 
     @property
     def real_time_factor(self) -> float:
@@ -97,7 +105,8 @@ class LiveReport:
             f"algorithmic latency {self.algorithmic_latency * 1000:.1f} ms (look-ahead + 5 ms delta + half window)",
             f"end-to-end latency: median {self.latency_ms(50):.1f} ms, 99th percentile {self.latency_ms(99):.1f} ms, "
             f"max {self.latency_ms(100):.1f} ms" + (" (wall clock)" if self.realtime else " (simulated arrival)"),
-            f"compute {self.compute_per_10ms:.3f} ms per 10 ms of speech (real-time factor {self.real_time_factor:.3f}"
+            f"compute {self.compute_per_10ms:.3f} ms per 10 ms of speech, CPU {self.cpu_per_10ms:.3f} ms "
+            f"(real-time factor {self.real_time_factor:.3f}"
             + (f", face tracking {1000 * self.tracking_seconds / max(self.duration, 1e-9) * 0.01:.3f} ms)"
                if self.tracking_seconds else ")"),
         ]  # fmt: skip
@@ -290,7 +299,7 @@ def _play(
     lips_out: list[np.ndarray] = []
     au_out: list[np.ndarray] = []
     lat: list[np.ndarray] = []
-    compute = 0.0
+    compute = cpu = 0.0
     wall0 = time.perf_counter()
     try:
         for i in range(0, x.size, chunk):
@@ -299,25 +308,33 @@ def _play(
                 delay = wall0 + arrival - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-            c0 = time.perf_counter()
+            c0, p0 = time.perf_counter(), time.process_time()
+
+            def take() -> None:
+                # the frames out now: their latency is the time now (simulated: arrival + compute so far)
+                t, y, au, _ = conv.pull_frames()
+                now = time.perf_counter()
+                out_time = (now - wall0) if realtime else arrival + (now - c0)  # noqa: B023 - used at once
+                times_out.append(t)
+                lips_out.append(y)
+                if au is not None:
+                    au_out.append(au)
+                lat.append(out_time - t)
+
             conv.push_audio(x[i : i + chunk])
+            take()  # frames that do not wait for the video frames of this chunk go out before the face is tracked
             while frames is not None and pending is not None and pending[0] <= arrival:
                 conv.push_video_frame(pending[1], pending[0])
                 pending = next(frames, None)
-            t, y, au, _ = conv.pull_frames()
-            c1 = time.perf_counter()
-            compute += c1 - c0
-            out_time = (c1 - wall0) if realtime else arrival + (c1 - c0)
-            times_out.append(t)
-            lips_out.append(y)
-            if au is not None:
-                au_out.append(au)
-            lat.append(out_time - t)
-        c0 = time.perf_counter()
+                take()
+            compute += time.perf_counter() - c0
+            cpu += time.process_time() - p0
+        c0, p0 = time.perf_counter(), time.process_time()
         conv.flush()
         t, y, au, _ = conv.pull_frames()
         c1 = time.perf_counter()
         compute += c1 - c0
+        cpu += time.process_time() - p0
         end_time = (c1 - wall0) if realtime else x.size / rate + (c1 - c0)
         times_out.append(t)
         lips_out.append(y)
@@ -336,7 +353,7 @@ def _play(
         output=Path(output) if output is not None else None, mode=mode, n_frames=int(times.size),
         duration=x.size / rate, lookahead_ms=conv.lookahead * 1000.0 / conv.rate,
         algorithmic_latency=conv.algorithmic_latency, latencies=latencies[:n_stream], compute_seconds=compute,
-        tracking_seconds=tracking, chunk_ms=chunk * 1000.0 / rate, realtime=realtime,
+        cpu_seconds=cpu, tracking_seconds=tracking, chunk_ms=chunk * 1000.0 / rate, realtime=realtime,
     )  # fmt: skip
     if output is not None:
         traj = Trajectory(
