@@ -13,6 +13,7 @@ from avlips.errors import InputShapeError
 from avlips.features.face import (
     LEFT_EYE_OUTER,
     N_LANDMARKS,
+    N_LANDMARKS_REFINED,
     RIGHT_EYE_OUTER,
     STABLE_LANDMARKS,
     FaceTrack,
@@ -224,3 +225,16 @@ def test_a_reused_tracker_gives_the_same_track_as_a_fresh_one(s1_videos: list[Pa
     reused = track_faces(second, tracker=tracker)
     fresh = track_faces(second)
     np.testing.assert_array_equal(reused.landmarks, fresh.landmarks)
+
+
+@pytest.mark.realdata
+def test_refined_landmarks_add_the_iris_points(s1_videos: list[Path], tracker: FaceTracker) -> None:
+    frame = read_video(s1_videos[0]).frames[0]
+    plain = tracker.process(frame)
+    with FaceTracker(refine_landmarks=True) as refined_tracker:
+        refined = refined_tracker.process(frame)
+    assert plain is not None and refined is not None
+    assert plain.shape == (N_LANDMARKS, 3) and refined.shape == (N_LANDMARKS_REFINED, 3)
+    # the same face: the eye corners agree to a couple of pixels
+    corners = [LEFT_EYE_OUTER, RIGHT_EYE_OUTER]
+    assert np.abs(plain[corners, :2] - refined[corners, :2]).max() < 3.0
