@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -145,9 +146,9 @@ def test_bad_shapes_are_refused() -> None:
 
 
 @pytest.fixture(scope="module")
-def tracker() -> FaceTracker:
+def tracker() -> Iterator[FaceTracker]:
     with FaceTracker() as trk:
-        yield trk  # type: ignore[misc]
+        yield trk
 
 
 def test_landmarks_are_read_exactly_from_mediapipe_messages() -> None:
@@ -182,6 +183,9 @@ def test_process_refuses_what_is_not_an_rgb_frame(tracker: FaceTracker) -> None:
         tracker.process(np.zeros((288, 360, 3), np.float32))
     with pytest.raises(InputShapeError):
         tracker.process(np.zeros((288, 360), np.uint8))
+    frames = [np.zeros((50, 50, 3), np.uint8), np.zeros((50, 50, 3), np.float64)]
+    with pytest.raises(InputShapeError, match="clip.mp4: frame 1"):
+        track_faces(frames, source="clip.mp4", tracker=tracker)
 
 
 @pytest.mark.realdata

@@ -410,7 +410,10 @@ def track_faces(
         n = trk.n_landmarks
         points = np.full((T, n, 3), np.nan)
         for t, frame in enumerate(progress(frame_list, desc="face", quiet=quiet, unit="frame")):
-            found = trk.process(frame)
+            try:
+                found = trk.process(frame)
+            except InputShapeError as exc:
+                raise InputShapeError(f"{source or 'track_faces'}: frame {t}: {exc}") from exc
             if found is not None:
                 points[t] = found
     finally:
