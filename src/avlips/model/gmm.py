@@ -40,7 +40,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
-from scipy import linalg
+from scipy.linalg import lapack
 
 from avlips.errors import InputShapeError, ModelFormatError, TrainingError
 from avlips.streams import JointLayout
@@ -50,6 +50,8 @@ _EPS = 10.0 * np.finfo(np.float64).eps
 COVARIANCE_TYPES = ("diag", "full")
 
 Callback = Callable[[int, float], None]
+# Per weighted block: its columns, its weight, and per component (whitening matrix inv(L).T, log-determinant).
+_Factors = list[tuple[np.ndarray, float, list[tuple[np.ndarray, float]]]]
 
 
 def _as_frames(X: np.ndarray, dim: int, what: str) -> np.ndarray:
@@ -333,7 +335,7 @@ class JointGMM:
             else:
                 if p.shape != (M, d, d):
                     raise ValueError(f"precisions_init must be ({M}, {d}, {d}) for full")
-                self.covariances_ = np.array([linalg.inv(pm) for pm in p])
+                self.covariances_ = np.asarray(np.linalg.inv(p), dtype=np.float64)
 
     def _m_step_from_resp(self, X: np.ndarray, resp: np.ndarray) -> None:
         """Parameters from hard or soft responsibilities (used for the k-means start)."""
@@ -454,10 +456,10 @@ class JointGMM:
                     stats["sxx"] += s[:, :d]
                     stats["sx"] += s[:, d:]
         else:
-            blocks = self._blocks(self.layout.names, None)
+            factors = self._full_factors(self.covariances_, self._blocks(self.layout.names, None))
             for start in range(0, X.shape[0], self.chunk_size):
                 xc = X[start : start + self.chunk_size] - self._center
-                L = self._full_log_prob(xc, self.means_ - self._center, self.covariances_, blocks)
+                L = self._full_log_prob(xc, self.means_ - self._center, factors)
                 resp, lse = _logsumexp_rows(L)
                 total += float(lse.sum())
                 if need_stats:
@@ -491,26 +493,36 @@ class JointGMM:
             start += spec.dim
         return blocks
 
-    def _full_log_prob(
-        self, x: np.ndarray, means: np.ndarray, covs: np.ndarray, blocks: list[tuple[np.ndarray, float]]
-    ) -> np.ndarray:
-        """``log w_m + sum_b w_b log N(x_b; mu_mb, Sigma_mbb)`` for each frame and component, (n, M)."""
-        n = x.shape[0]
-        M = self.n_components
-        out = np.tile(np.log(self.weights_), (n, 1))
+    def _full_factors(self, covs: np.ndarray, blocks: list[tuple[np.ndarray, float]]) -> _Factors:
+        """Whitening matrices ``inv(L).T`` and log-determinants of each block of each component's covariance."""
+        factors = []
         for cols, wb in blocks:
             if wb == 0.0:
                 continue
-            xb = x[:, cols]
-            for m in range(M):
-                c = covs[m][np.ix_(cols, cols)]
+            chols = []
+            for m in range(self.n_components):
                 try:
-                    chol = linalg.cholesky(c, lower=True)
-                except linalg.LinAlgError as exc:
+                    chol = np.linalg.cholesky(covs[m][np.ix_(cols, cols)])
+                except np.linalg.LinAlgError as exc:
                     raise TrainingError(f"covariance of component {m} is not positive definite") from exc
-                y = linalg.solve_triangular(chol, (xb - means[m, cols]).T, lower=True)
-                logdet = 2.0 * np.log(np.diag(chol)).sum()
-                out[:, m] += wb * (-0.5 * (y**2).sum(axis=0) - 0.5 * (len(cols) * _LOG_2PI + logdet))
+                # y = (x - mu) @ inv(L).T has |y|^2 = Mahalanobis distance: one GEMM per block of frames. The
+                # triangular inverse by LAPACK directly (scipy's solve_triangular costs ms per call under load).
+                inv_l, info = lapack.dtrtri(chol, lower=1)
+                if info != 0:
+                    raise TrainingError(f"covariance of component {m} is singular")
+                whiten = np.tril(inv_l).T
+                chols.append((whiten, 2.0 * float(np.log(np.diag(chol)).sum())))
+            factors.append((cols, wb, chols))
+        return factors
+
+    def _full_log_prob(self, x: np.ndarray, means: np.ndarray, factors: _Factors) -> np.ndarray:
+        """``log w_m + sum_b w_b log N(x_b; mu_mb, Sigma_mbb)`` for each frame and component, (n, M)."""
+        out = np.tile(np.log(self.weights_), (x.shape[0], 1))
+        for cols, wb, chols in factors:
+            xb = x[:, cols]
+            for m, (whiten, logdet) in enumerate(chols):
+                y = (xb - means[m, cols]) @ whiten
+                out[:, m] += wb * (-0.5 * np.einsum("ij,ij->i", y, y) - 0.5 * (len(cols) * _LOG_2PI + logdet))
         return out
 
     def weighted_log_prob(
@@ -548,7 +560,7 @@ class JointGMM:
             out += const
             return out
         covs = self.covariances_[np.ix_(np.arange(self.n_components), cols, cols)]
-        return self._full_log_prob(X_sub, means, covs, self._blocks(streams, stream_weights))
+        return self._full_log_prob(X_sub, means, self._full_factors(covs, self._blocks(streams, stream_weights)))
 
     def predict_proba(
         self, X_sub: np.ndarray, streams: Sequence[str] = ("mfcc",), stream_weights: Mapping[str, float] | None = None
@@ -632,7 +644,7 @@ class JointGMM:
             c = self.covariances_[m]
             sxx = c[np.ix_(cols, cols)]
             sxy = c[np.ix_(cols, ycols)]
-            gain = linalg.solve(sxx, sxy, assume_a="pos")  # Sigma_XX^-1 Sigma_XY, (dx, dy)
+            gain = np.linalg.solve(sxx, sxy)  # Sigma_XX^-1 Sigma_XY, (dx, dy)
             E[:, m, :] = mu_y[m] + (X_sub - self.means_[m, cols]) @ gain
             dm = c[np.ix_(ycols, ycols)] - sxy.T @ gain
             D[m] = 0.5 * (dm + dm.T)
@@ -690,9 +702,8 @@ class JointGMM:
             if not np.allclose(covs, np.swapaxes(covs, 1, 2)):
                 raise ModelFormatError("GMM covariance matrices must be symmetric")
             try:
-                for c in covs:
-                    linalg.cholesky(c, lower=True)
-            except linalg.LinAlgError as exc:
+                np.linalg.cholesky(covs)
+            except np.linalg.LinAlgError as exc:
                 raise ModelFormatError("GMM covariance matrices must be positive definite") from exc
         else:
             raise ModelFormatError(f"GMM covariances must be ({M}, {d}) or ({M}, {d}, {d}), got {covs.shape}")
