@@ -289,11 +289,11 @@ def _generate_kernel(
 
 
 class _BandedFactor:
-    """Cholesky factor of ``W^T P W`` for every dimension at once (Eq. 5's system), folded by the band stride.
+    """``L D L^T`` factor of ``W^T P W`` for every dimension at once (Eq. 5's system), folded by the band stride.
 
     The ``D`` per-dimension systems are independent; with stride ``s`` each splits further into ``s`` systems.
     Frame ``j`` of dimension ``d`` becomes frame ``j // s`` of system ``(j % s) * D + d`` (``T`` padded to a
-    multiple of ``s`` with identity rows), so the compiled Cholesky runs over ``ceil(T / s)`` frames with the
+    multiple of ``s`` with identity rows), so the compiled factorisation runs over ``ceil(T / s)`` frames with the
     ``s * D`` systems in its innermost, vectorised loop. (LAPACK's ``dpbtrf`` factors one system at a time and, for a
     band this narrow, spends its time in a BLAS call per column: as slow as nnmnkwii.)
     """
@@ -342,7 +342,7 @@ def mlpg(mean_frames: np.ndarray, variance_frames: np.ndarray, windows: Sequence
     """Static trajectory from means and variances of static + dynamic features (Eq. 5, diagonal ``D``).
 
     Same signature, layout and result as ``nnmnkwii.paramgen.mlpg``; all dimensions are solved together by one
-    banded Cholesky factorisation.
+    banded square-root-free Cholesky (``L D L^T``) factorisation.
 
     Parameters
     ----------
