@@ -266,3 +266,12 @@ def test_paper_layout_shapes() -> None:
     assert post.shape == (500, 4)
     E, Dc = g.conditional(X[:, :39], ("mfcc",))
     assert E.shape == (500, 4, 40) and Dc.shape == (4, 40)
+
+
+def test_threads_do_not_change_the_result() -> None:
+    rng = np.random.default_rng(14)
+    X = _correlated_data(rng, n=9000)
+    fits = [JointGMM(4, layout=LAYOUT, max_iter=8, tol=0.0, chunk_size=1000, n_jobs=j).fit(X) for j in (1, 3)]
+    np.testing.assert_array_equal(fits[0].means_, fits[1].means_)
+    np.testing.assert_array_equal(fits[0].covariances_, fits[1].covariances_)
+    assert fits[0].log_likelihood_history_ == fits[1].log_likelihood_history_
