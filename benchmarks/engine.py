@@ -23,6 +23,7 @@ import argparse
 import os
 import platform
 import time
+import warnings
 from collections.abc import Callable
 
 import numpy as np
@@ -71,7 +72,10 @@ def random_gmm_frames(n: int, d: int, m: int, rng: np.random.Generator) -> np.nd
 
 
 def bench_em(n: int, m: int) -> list[tuple[str, str, str]]:
+    from sklearn.exceptions import ConvergenceWarning
     from sklearn.mixture import GaussianMixture
+
+    warnings.filterwarnings("ignore", category=ConvergenceWarning)  # 1 and 3 iterations on purpose
 
     layout = JointLayout(default_streams())
     d = layout.dim
