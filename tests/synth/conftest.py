@@ -9,12 +9,12 @@ import pytest
 from avlips.corpus import UtteranceFeatures, extract_corpus, load_features_dir
 from avlips.synth.corpus import SynthCorpus, write_synth_corpus
 
-N_UTTERANCES = 6
+N_UTTERANCES = 8
 
 
 @pytest.fixture(scope="session")
 def synth_corpus(tmp_path_factory: pytest.TempPathFactory) -> SynthCorpus:
-    """Six synthetic utterances (seed 0) in a temporary folder."""
+    """Eight synthetic utterances (seed 0) in a temporary folder."""
     out: Path = tmp_path_factory.mktemp("synth") / "corpus"
     return write_synth_corpus(out, n_utterances=N_UTTERANCES, seed=0, quiet=True)
 

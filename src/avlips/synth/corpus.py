@@ -34,7 +34,15 @@ import numpy as np
 from avlips.errors import FeatureError, InputShapeError
 from avlips.fileio import atomic_path, load_npz, save_npz
 from avlips.progress import progress
-from avlips.synth.articulation import AU_DRIVERS, PARAM_NAMES, au_driving_parameters, mouth_trajectory
+from avlips.synth.articulation import (
+    AU_DRIVERS,
+    CORNER,
+    PARAM_NAMES,
+    au_driving_parameters,
+    clip_parameters,
+    expression_drift,
+    mouth_trajectory,
+)
 from avlips.synth.face import FRAME_SIZE, FaceRig, face_rig, render_frame
 from avlips.synth.speech import PAUSE, Speech, random_sentence, speakable, synthesize
 
@@ -65,6 +73,9 @@ class SynthSettings:
         Scale of speaker variability in the mouth targets (see :func:`~avlips.synth.articulation.mouth_trajectory`).
     head_motion : float
         Scale of the head motion (1: up to about 2 degrees and 3 pixels).
+    expression : float
+        Largest slow smile or frown added to the lip corners over an utterance
+        (:func:`~avlips.synth.articulation.expression_drift`); 0 for none.
     """
 
     fps: float = 25.0
@@ -74,6 +85,7 @@ class SynthSettings:
     pitch_range: tuple[int, int] = (40, 60)
     variability: float = 1.0
     head_motion: float = 1.0
+    expression: float = 0.6
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -84,6 +96,7 @@ class SynthSettings:
             "pitch_range": list(self.pitch_range),
             "variability": self.variability,
             "head_motion": self.head_motion,
+            "expression": self.expression,
         }
 
 
@@ -206,6 +219,9 @@ def make_utterance(
     params = mouth_trajectory(
         speech.phonemes, speech.starts, speech.ends, times, rng=rng, variability=settings.variability
     )
+    if settings.expression > 0:
+        params[:, CORNER] += expression_drift(times, rng, amplitude=settings.expression)
+        params = clip_parameters(params)
     pose = _head_motion(times, rng, settings.head_motion)
     return SynthUtterance(utterance_id(index, words), words, speech, times, settings.fps, params, pose)
 

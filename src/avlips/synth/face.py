@@ -38,15 +38,17 @@ _UPSCALE = 1.6  # photo pixels to frame pixels: the face is about 150 px wide, a
 _CROP_CENTRE = (224.0, 122.0)  # photo pixels: between the eyes and the chin
 
 # Mouth motion, in mouth widths (W).
-_JAW_DROP = 0.42  # full jaw opening
+_JAW_DROP = 0.5  # full jaw opening
 _STRETCH = 0.17  # lateral corner motion per side at full stretch: +34 % width, the joker's smile
 _ROUND = 0.085  # inward corner motion per side at full rounding: half the stretch's, as the paper's AU2 (-0.5)
 _RAISE = 0.16  # upper lip lift, toward the nose
-_CORNER = 0.12  # corner drop at +1 (rise at -1)
+_CORNER = 0.2  # corner drop at +1
+_CORNER_RISE = 0.1  # corner rise at -1: less, the photo already smiles
 _TEETH_SHOW = 0.035  # upper teeth edge below the lips' seam
 _UPPER_TEETH = (218, 210, 194)
 _LOWER_TEETH = (196, 188, 172)
 _DROP_FALLOFF = 0.35  # the lower lip drops less toward the corners
+_CORNER_POWER = 3.0  # how far along the lips from the corners the corner motion reaches (lower: further)
 _INNER_LIFT = 0.5  # share of the upper-lip raise that the inner lip edge follows
 
 
@@ -217,11 +219,11 @@ def mesh_targets(rig: FaceRig, params: np.ndarray) -> np.ndarray:
     gap_c = float(gap[5])
     # The corners ride on the inner lips' centre line (half the jaw drop, half the inner edge's lift), plus their own
     # motion.
-    corner_dy = 0.5 * drop - 0.5 * _INNER_LIFT * lift + corner * _CORNER * W
+    corner_dy = 0.5 * drop - 0.5 * _INNER_LIFT * lift + corner * (_CORNER if corner > 0 else _CORNER_RISE) * W
     for name in ("upper_outer", "lower_outer", "upper_inner", "lower_inner"):
         idx = li[name][1:-1]
         u = (pts[idx, 0] - cx) / (0.5 * W)  # -1 at the left corner, +1 at the right
-        ends = np.abs(u) ** 3
+        ends = np.abs(u) ** _CORNER_POWER
         inner = name.endswith("inner")
         upper = name.startswith("upper")
         dx = np.zeros_like(u)
