@@ -12,10 +12,12 @@ through ``avlips.streaming.live.run_live`` (arrival of each chunk simulated at i
   median and 99th percentile over all frames, speech and speech+au (face tracked frame by frame), look-ahead 50 ms;
   goal < 80 ms;
 - compute per 10 ms of speech, without AUs (goal < 1 ms) and with AUs, face tracking included (goal < 2 ms), wall and
-  CPU; side by side with the peer, the offline conversion of ``avlips animate`` (``prepare_inputs`` +
-  ``convert_lips``: features and conversion of the whole clip at once), with the ratio streaming / offline;
+  CPU (speech+au twice: with the freshest AUs, where a lips frame may wait for a camera frame to be tracked, and
+  with AUs 40 ms older, where none waits); side by side with the peer, the offline conversion of ``avlips animate``
+  (``prepare_inputs`` + ``convert_lips``: features and conversion of the whole clip at once), with the ratio
+  streaming / offline;
 - convergence: RMS difference between the streaming and the offline trajectories, relative to the RMS of the offline
-  one, for look-aheads 0 to 400 ms (past context 250 ms, and 1000 ms for the last rows).
+  one, for look-aheads 0 to 400 ms (past context 250 ms, and longer for the last rows).
 """
 
 from __future__ import annotations
@@ -80,16 +82,26 @@ def main() -> None:
           f"{time.perf_counter() - t0:.0f} s; streaming {len(tests)} other clips in 10 ms chunks")  # fmt: skip
 
     # ---- latency and compute, with the offline peer
-    print(f"\nlook-ahead {args.lookahead_ms:g} ms            latency ms (median / p99)   compute ms per 10 ms speech "
-          "(wall / CPU)   offline peer (wall / CPU)   streaming / offline (CPU)")  # fmt: skip
+    print(
+        f"\nlook-ahead {args.lookahead_ms:g} ms           algorithmic  latency ms        compute ms per 10 ms of "
+        "speech                   offline peer      streaming /"
+    )
+    print("                                   ms   median / p99      wall / CPU                           wall / CPU"
+          "       offline (CPU)")  # fmt: skip
     with FaceTracker() as tracker:
+        # warm-up, not timed: librosa's first call compiles, the compiled MLPG kernel and mediapipe load
         for mode in ("speech", "speech+au"):
+            video = paths[0] if mode != "speech" else None
+            convert_lips(model, prepare_inputs(paths[0], cfg, video=video), mode)
+            run_live(model, paths[0], video=video, mode=mode, tracker=tracker)
+        for mode, delay in (("speech", 0.0), ("speech+au", 0.0), ("speech+au", 40.0)):
             lat, wall, cpu, track, dur = [], 0.0, 0.0, 0.0, 0.0
             off_wall = off_cpu = 0.0
             for clip in tests:
                 video = clip if mode != "speech" else None
                 tracker.reset()
-                rep = run_live(model, clip, video=video, mode=mode, lookahead_ms=args.lookahead_ms, tracker=tracker)
+                rep = run_live(model, clip, video=video, mode=mode, lookahead_ms=args.lookahead_ms, tracker=tracker,
+                               video_delay_ms=delay)  # fmt: skip
                 lat.append(rep.latencies)
                 wall, cpu, dur = wall + rep.compute_seconds, cpu + rep.cpu_seconds, dur + rep.duration
                 track += rep.tracking_seconds
@@ -99,14 +111,14 @@ def main() -> None:
                 off_cpu += time.process_time() - c0
             lats = np.concatenate(lat) * 1000.0
             per = 10.0 / (dur * 1000.0) * 1000.0  # ms per 10 ms of speech, per second of compute
+            name = mode + (f", AUs {delay:g} ms older" if delay else "")
             line = (
-                f"{mode:10s} {rep.algorithmic_latency * 1000:5.1f} ms algorithmic   "
-                f"{np.median(lats):6.1f} / {np.percentile(lats, 99):6.1f}              "
+                f"{name:28s} {rep.algorithmic_latency * 1000:5.1f}   "
+                f"{np.median(lats):6.1f} / {np.percentile(lats, 99):6.1f}      "
                 f"{wall * per:6.3f} / {cpu * per:6.3f}"
             )
-            if track:
-                line += f" (tracking {track * per:.3f} wall)"
-            line += f"      {off_wall * per:6.3f} / {off_cpu * per:6.3f}       {cpu / off_cpu:5.2f}"
+            line += f" (tracking {track * per:.3f} wall)" if track else " " * 23
+            line += f"   {off_wall * per:6.3f} / {off_cpu * per:6.3f}    {cpu / off_cpu:5.2f}"
             print(line)  # fmt: skip
 
         # ---- convergence to the offline conversion

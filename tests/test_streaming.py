@@ -323,6 +323,23 @@ def test_chunk_size_does_not_change_the_result(standin_model: SimpleNamespace, m
         np.testing.assert_allclose(other, results[0], rtol=0, atol=1e-10)
 
 
+def test_older_aus_by_a_video_delay_are_still_deterministic_and_exact_at_a_long_look_ahead(
+    standin_model: SimpleNamespace,
+) -> None:
+    x = _speech_like(1.2)
+    au = _aus(1.2)
+    ref = _offline(standin_model, x, "speech+au", au)
+    long = StreamingConverter(standin_model, "speech+au", lookahead_ms=2000, past_ms=2000, video_delay_ms=40)
+    np.testing.assert_allclose(_stream(long, x, [160], au), ref, rtol=0, atol=1e-9)
+    short = [
+        _stream(StreamingConverter(standin_model, "speech+au", lookahead_ms=30, video_delay_ms=40), x, sizes, au)
+        for sizes in ([160], [37, 1000, 5])
+    ]
+    np.testing.assert_allclose(short[1], short[0], rtol=0, atol=1e-10)
+    undelayed = _stream(StreamingConverter(standin_model, "speech+au", lookahead_ms=30), x, [160], au)
+    assert np.abs(undelayed - short[0]).max() > 1e-6  # the delay does change which AUs are used
+
+
 def test_frames_come_out_at_the_look_ahead_and_no_later(standin_model: SimpleNamespace) -> None:
     conv = StreamingConverter(standin_model, "speech", lookahead_ms=50)
     # frame t needs the audio up to t/200 s + 50 ms + 5 ms (delta) + 10 ms (half a window)

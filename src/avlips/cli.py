@@ -278,6 +278,8 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lookahead-ms", type=float, default=50.0, help="MLPG look-ahead in ms (default: 50)")
     p.add_argument("--past-ms", type=float, default=250.0, help="MLPG past context in ms (default: 250)")
     p.add_argument("--chunk-ms", type=float, default=10.0, help="audio chunk length in ms (default: 10)")
+    p.add_argument("--video-delay-ms", type=float, default=0.0, help="use AUs this much older than a frame's "
+                   "deadline, so no frame waits for face tracking (e.g. 40; default: 0)")
     p.add_argument("--realtime", action="store_true", help="play at the pace of the speech (default: as fast as "
                    "possible, with simulated arrival times)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="trajectory file: .csv, .tsv, .json or .npz")
@@ -289,7 +291,8 @@ def _run_live(args: argparse.Namespace) -> int:
     from avlips.streaming.live import run_live
 
     report = run_live(args.model, args.audio, video=args.video, mode=args.mode, lookahead_ms=args.lookahead_ms,
-                      past_ms=args.past_ms, chunk_ms=args.chunk_ms, realtime=args.realtime, output=args.output)
+                      past_ms=args.past_ms, chunk_ms=args.chunk_ms, realtime=args.realtime, output=args.output,
+                      video_delay_ms=args.video_delay_ms)
     if not args.quiet:
         print(report.summary())
         print(f"wrote {report.output}")

@@ -18,8 +18,8 @@ never on the length of the stream.
 
 Determinism: the output depends on the inputs only, never on how they are chunked. Audio may come in chunks of any
 size. The AUs used for frame ``t`` are those of the video frames whose time is at most the frame's deadline (the
-time of the last audio sample it needs), so frame ``t`` waits until the video has reached its deadline (a frame
-at or after it, by ``video_fps``) or :meth:`~StreamingConverter.end_video` was called.
+time of the last audio sample it needs, less ``video_delay_ms``), so frame ``t`` waits until the video has reached
+that time (a frame at or after it, by ``video_fps``) or :meth:`~StreamingConverter.end_video` was called.
 """
 
 from __future__ import annotations
@@ -127,6 +127,10 @@ class StreamingConverter:
         Past context of the MLPG window. Both large: the offline conversion.
     video_fps
         Frame rate of the video (or AU) frames; it tells when no frame can arrive before a given time.
+    video_delay_ms
+        Frame ``t`` uses the video frames taken up to its deadline minus this. 0: the freshest AUs, but a lips frame
+        may wait for a camera frame to be tracked; one video period (40 ms at 25 fps): the camera frame has that long
+        to be tracked, so no lips frame waits for tracking, and the AUs are that much older.
     tracker
         A face tracker for :meth:`push_video_frame` (``process(rgb) -> landmarks | None``); a
         :class:`~avlips.features.face.FaceTracker` is made on first use when None.
@@ -150,6 +154,7 @@ class StreamingConverter:
         lookahead_ms: float = 50.0,
         past_ms: float = 250.0,
         video_fps: float = 25.0,
+        video_delay_ms: float = 0.0,
         tracker: Any | None = None,
         stream_weights: Mapping[str, float] | None = None,
     ) -> None:
@@ -159,6 +164,8 @@ class StreamingConverter:
             raise InputShapeError(f"look-ahead and past must be >= 0 ms, got {lookahead_ms} and {past_ms}")
         if not (video_fps > 0 and np.isfinite(video_fps)):
             raise InputShapeError(f"video_fps must be positive, got {video_fps}")
+        if not (video_delay_ms >= 0 and np.isfinite(video_delay_ms)):
+            raise InputShapeError(f"video_delay_ms must be >= 0, got {video_delay_ms}")
         gmm = model.gmm
         if getattr(gmm, "covariance_type", "diag") != "diag":
             raise ModelFormatError(
@@ -173,6 +180,7 @@ class StreamingConverter:
         self.lookahead = int(round(lookahead_ms * self.rate / 1000.0))
         self.past = int(round(past_ms * self.rate / 1000.0))
         self.video_period = 1.0 / float(video_fps)
+        self.video_delay = float(video_delay_ms) / 1000.0
         self.stream_weights = dict(model.stream_weights if stream_weights is None else stream_weights)
         self.use_au = mode in ("au", "speech+au")
         if self.use_au and "au" not in self.layout.names:
@@ -368,13 +376,16 @@ class StreamingConverter:
         # frames wait for the video to reach their deadline; group them by what is known of the video then
         t = self._next_out
         while t < stop:
-            tau = self._deadline(t)
+            tau = self._deadline(t) - self.video_delay
             if not self._video_ended and self._video_last + self.video_period <= tau + 1e-9:
                 break  # a video frame at or before the deadline may still come
             known = self._clock.n_known(tau)
             t_end = t + 1
-            while t_end < stop and self._clock.n_known(self._deadline(t_end)) == known:
-                if not self._video_ended and self._video_last + self.video_period <= self._deadline(t_end) + 1e-9:
+            while t_end < stop:
+                tau_end = self._deadline(t_end) - self.video_delay
+                if self._clock.n_known(tau_end) != known:
+                    break
+                if not self._video_ended and self._video_last + self.video_period <= tau_end + 1e-9:
                     break
                 t_end += 1
             self._emit(t, t_end, tau)

@@ -185,6 +185,7 @@ def run_live(
     realtime: bool = False,
     output: str | os.PathLike[str] | None = None,
     tracker: Any | None = None,
+    video_delay_ms: float = 0.0,
 ) -> LiveReport:
     """Stream a recording through :class:`StreamingConverter` and report the latency.
 
@@ -208,6 +209,8 @@ def run_live(
         Where to write the trajectory (``.csv``, ``.tsv``, ``.json``, ``.npz``; :mod:`avlips.export`).
     tracker
         A face tracker to use (a :class:`~avlips.features.face.FaceTracker`); one is made when needed.
+    video_delay_ms
+        See :class:`StreamingConverter`: how much older than a frame's deadline its AUs may be.
 
     Raises
     ------
@@ -252,7 +255,8 @@ def run_live(
         tracker = own_tracker = FaceTracker()
     try:
         return _play(lips_model, mode, x, rate, frames, fps, tracker, lookahead_ms=lookahead_ms, past_ms=past_ms,
-                     chunk_ms=chunk_ms, realtime=realtime, output=output, audio=audio, video=video)  # fmt: skip
+                     chunk_ms=chunk_ms, realtime=realtime, output=output, audio=audio, video=video,
+                     video_delay_ms=video_delay_ms)  # fmt: skip
     finally:
         if own_tracker is not None:
             own_tracker.close()
@@ -287,13 +291,14 @@ def _play(
     output: str | os.PathLike[str] | None,
     audio: str | os.PathLike[str],
     video: str | os.PathLike[str] | None,
+    video_delay_ms: float,
 ) -> LiveReport:
     from avlips.export import AU_NAMES, Trajectory, write_trajectory
 
     pending = next(frames, None) if frames is not None else None
     warm_up(lips_model, mode, tracker, None if pending is None else pending[1])
     conv = StreamingConverter(lips_model, mode, lookahead_ms=lookahead_ms, past_ms=past_ms, video_fps=fps,
-                              tracker=tracker)  # fmt: skip
+                              video_delay_ms=video_delay_ms, tracker=tracker)  # fmt: skip
     chunk = max(1, int(round(chunk_ms * rate / 1000.0)))
     times_out: list[np.ndarray] = []
     lips_out: list[np.ndarray] = []
@@ -361,6 +366,7 @@ def _play(
             au_names=AU_NAMES,
             meta={"source": "avlips live", "audio": str(audio), "video": None if video is None else str(video),
                   "lookahead_ms": report.lookahead_ms, "past_ms": conv.past * 1000.0 / conv.rate,
+                  "video_delay_ms": video_delay_ms,
                   "algorithmic_latency_ms": report.algorithmic_latency * 1000.0,
                   "latency_median_ms": report.latency_ms(50), "latency_p99_ms": report.latency_ms(99)},
         )  # fmt: skip
