@@ -45,6 +45,7 @@ _RAISE = 0.16  # upper lip lift, toward the nose
 _CORNER = 0.2  # corner drop at +1
 _CORNER_RISE = 0.1  # corner rise at -1: less, the photo already smiles
 _TEETH_SHOW = 0.035  # upper teeth edge below the lips' seam
+_TONGUE = (70, 28, 34)  # in the shadow of the palate
 _UPPER_TEETH = (218, 210, 194)
 _LOWER_TEETH = (196, 188, 172)
 _DROP_FALLOFF = 0.35  # the lower lip drops less toward the corners
@@ -351,7 +352,7 @@ def _paint_mouth(rig: FaceRig, targets: np.ndarray, params: np.ndarray, canvas: 
         0.0,
         0.0,
         360.0,
-        (142, 62, 70),
+        _TONGUE,
         -1,
         cv2.LINE_AA,
         shift,
