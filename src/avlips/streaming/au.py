@@ -39,8 +39,7 @@ class AuClock:
 
     def __init__(self) -> None:
         self._t = np.zeros(256)
-        self._au = np.zeros((256, N_AU))
-        self._invalid = np.zeros(256)  # 1.0 where the frame has no face
+        self._cols = np.zeros((N_AU + 1, 256))  # the AUs, then 1.0 where the frame has no face, per frame
         self._known = np.zeros(256)
         self._n = 0
         self.ended = False
@@ -71,11 +70,14 @@ class AuClock:
         if self._n == self._t.shape[0]:
             size = 2 * self._n
             self._t = np.resize(self._t, size)
-            self._au = np.resize(self._au, (size, N_AU))
-            self._invalid = np.resize(self._invalid, size)
             self._known = np.resize(self._known, size)
+            cols = np.zeros((N_AU + 1, size))
+            cols[:, : self._n] = self._cols
+            self._cols = cols
         k = self._n
-        self._t[k], self._au[k], self._invalid[k] = t, a, 0.0 if au is not None else 1.0
+        self._t[k] = t
+        self._cols[:N_AU, k] = a
+        self._cols[N_AU, k] = 0.0 if au is not None else 1.0
         self._known[k] = t if known_at is None else float(known_at)
         self._n += 1
 
@@ -101,11 +103,11 @@ class AuClock:
     def values(self, times: np.ndarray, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """AUs ``(k, 4)`` and valid mask ``(k,)`` at MFCC ``times`` from the first ``n`` frames (all by default).
 
-        Linear interpolation between the frames around each time, held before the first frame and after the last
-        (the offline resampling does so at the ends); a time is valid where every frame with a non-zero weight has a
-        face (after the last known frame: if that frame has one). A frame without a face counts with AUs 0 (the
-        neutral face, as :func:`avlips.features.action_units.action_units` gives it). With no frame with a face
-        known, AUs are 0 and nothing is valid.
+        ``np.interp`` of the frames, as the offline resampling (:func:`avlips.streams.resample_to_times`): linear
+        between the frames around each time, held before the first and after the last; a time is valid where every
+        frame with a non-zero weight has a face (after the last known frame: if that frame has one). A frame without
+        a face counts with AUs 0 (the neutral face, as :func:`avlips.features.action_units.action_units` gives it).
+        With no frame known, AUs are 0 and nothing is valid.
         """
         times = np.asarray(times, dtype=np.float64)
         n = self._n if n is None else n
@@ -113,22 +115,10 @@ class AuClock:
         if n == 0:
             return np.zeros((k, N_AU)), np.zeros(k, dtype=bool)
         vt = self._t[:n]
-        # the frames around each time and the weight of the later one (np.interp's rule, vectorised over the AUs)
-        if n == 1:
-            return np.repeat(self._au[:1], k, axis=0), np.full(k, self._invalid[0] == 0.0)
-        hi = np.minimum(np.maximum(np.searchsorted(vt, times, side="right"), 1), n - 1)
-        lo = hi - 1
-        x = (np.maximum(times, vt[0]) - vt[lo])[:, None]  # held before the first frame
-        span = (vt[hi] - vt[lo])[:, None]
-        a_lo = self._au[lo]
-        out = (self._au[hi] - a_lo) / span * x + a_lo  # np.interp's formula
-        i_lo = self._invalid[lo]
-        bad = (self._invalid[hi] - i_lo) / span[:, 0] * x[:, 0] + i_lo
-        last = times >= vt[n - 1]  # held after the last frame
-        if last.any():
-            out[last] = self._au[n - 1]
-            bad[last] = self._invalid[n - 1]
-        return out, bad == 0.0
+        out = np.empty((k, N_AU))
+        for d in range(N_AU):
+            out[:, d] = np.interp(times, vt, self._cols[d, :n])
+        return out, np.interp(times, vt, self._cols[N_AU, :n]) == 0.0
 
     def forget(self, before: float) -> int:
         """Drop the frames no value at MFCC times ``>= before`` depends on (all but the last one before it).
@@ -138,9 +128,11 @@ class AuClock:
         i = int(np.searchsorted(self._t[: self._n], before, side="right")) - 1
         if i <= 0:
             return 0
-        for a in (self._t, self._au, self._invalid, self._known):
-            a[: self._n - i] = a[i : self._n].copy()
-        self._n -= i
+        m = self._n - i
+        self._t[:m] = self._t[i : self._n].copy()
+        self._known[:m] = self._known[i : self._n].copy()
+        self._cols[:, :m] = self._cols[:, i : self._n].copy()
+        self._n = m
         return i
 
 

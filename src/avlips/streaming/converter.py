@@ -449,7 +449,7 @@ class StreamingConverter:
         lo = np.maximum(0, -starts)
         hi = np.minimum(L, mix.shape[0] - starts)
         # positions outside [lo, hi) (before the stream's start, after its end) are padding the kernel never reads
-        y = self._mlpg.solve(mix, starts, L, lo, hi, P)
+        y = self._mlpg.solve_unchecked(mix.astype(np.int64, copy=False), starts, L, lo, hi, P)
         self._out_t.append(t / self.rate)
         self._out_y.append(y)
         if self.use_au:

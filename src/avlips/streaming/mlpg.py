@@ -66,16 +66,21 @@ class WindowedMLPG:
         e.g. before the stream's start). Returns ``(B, D)``.
         """
         starts = np.asarray(starts, dtype=np.int64)
-        B = starts.shape[0]
         lo_a = np.asarray(lo, dtype=np.int64)
         hi_a = np.asarray(hi, dtype=np.int64)
         if np.any(lo_a < 0) or np.any(hi_a > length) or np.any(lo_a > keep) or np.any(hi_a <= keep):
             raise InputShapeError("each window must hold its output frame")
         if np.any(starts + lo_a < 0) or np.any(starts + hi_a > mix.shape[0]):
             raise InputShapeError("a window reaches outside the mixture sequence")
-        out = np.zeros((B, self.dim))
+        return self.solve_unchecked(np.asarray(mix, dtype=np.int64), starts, int(length), lo_a, hi_a, int(keep))
+
+    def solve_unchecked(
+        self, mix: np.ndarray, starts: np.ndarray, length: int, lo: np.ndarray, hi: np.ndarray, keep: int
+    ) -> np.ndarray:
+        """:meth:`solve` without its checks (int64 arrays that satisfy them), for the streaming converter's loop."""
+        out = np.zeros((starts.shape[0], self.dim))
         _solve_windows(
-            np.asarray(mix, dtype=np.int64), self.prec, self.prec_mean, starts, int(length), lo_a, hi_a, int(keep),
+            mix, self.prec, self.prec_mean, starts, length, lo, hi, keep,
             self.lefts, self.widths, self.coefs, self.half, self.bandwidth, out,
         )  # fmt: skip
         return out

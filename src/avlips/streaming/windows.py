@@ -11,30 +11,36 @@ from avlips.streams import Window
 
 
 class WindowSums:
-    """:func:`avlips.streams.apply_windows` for a fixed set of windows, as one product (fast on a few frames)."""
+    """:func:`avlips.streams.apply_windows` for a fixed set of windows, cheap on a few frames."""
 
     def __init__(self, windows: Sequence[Window]) -> None:
         self.windows = tuple(windows)
         self.left = max(w[0] for w in self.windows)
         self.right = max(w[1] for w in self.windows)
-        # coefficient of frame t + o (o = -left .. right) in window i
-        self.coef = np.zeros((len(self.windows), self.left + self.right + 1))
-        for i, (lw, _rw, c) in enumerate(self.windows):
-            for k, ck in enumerate(np.asarray(c, dtype=np.float64)):
-                self.coef[i, k - lw + self.left] = ck
+        # per window, the non-zero (offset into the context, coefficient) terms, in apply_windows' order
+        self._terms = [
+            [(k - lw + self.left, float(c)) for k, c in enumerate(np.asarray(co, dtype=np.float64)) if c != 0.0]
+            for lw, _rw, co in self.windows
+        ]
 
     def inner(self, ctx: np.ndarray) -> np.ndarray:
         """Windowed features of ``ctx[left : len - right]``, from the context around them: ``(n, n_win * dim)``."""
         n = ctx.shape[0] - self.left - self.right
+        dim = ctx.shape[1]
+        out = np.zeros((max(n, 0), len(self.windows) * dim))
         if n <= 0:
-            return np.zeros((0, ctx.shape[1] * len(self.windows)))
-        stacked = np.stack([ctx[k : k + n] for k in range(self.coef.shape[1])], axis=1)  # (n, width, dim)
-        return np.einsum("nkd,ik->nid", stacked, self.coef).reshape(n, -1)
+            return out
+        for i, terms in enumerate(self._terms):
+            block = out[:, i * dim : (i + 1) * dim]
+            for k, c in terms:  # the same sums, in the same order, as apply_windows
+                block += c * ctx[k : k + n]
+        return out
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Equal to ``apply_windows(x, windows)``: zero beyond the edges."""
-        pad = np.zeros((self.left, x.shape[1])), np.zeros((self.right, x.shape[1]))
-        return self.inner(np.concatenate([pad[0], x, pad[1]]))
+        ctx = np.zeros((x.shape[0] + self.left + self.right, x.shape[1]))
+        ctx[self.left : self.left + x.shape[0]] = x
+        return self.inner(ctx)
 
 
 class StreamingWindows:
