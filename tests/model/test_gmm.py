@@ -275,3 +275,26 @@ def test_threads_do_not_change_the_result() -> None:
     np.testing.assert_array_equal(fits[0].means_, fits[1].means_)
     np.testing.assert_array_equal(fits[0].covariances_, fits[1].covariances_)
     assert fits[0].log_likelihood_history_ == fits[1].log_likelihood_history_
+
+
+def test_sparse_m_step_equals_the_dense_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    import avlips.model.gmm as gmm_module
+
+    rng = np.random.default_rng(15)
+    centres = rng.normal(scale=8.0, size=(16, D))
+    X = centres[rng.integers(0, 16, size=6000)] + rng.normal(size=(6000, D))
+    calls = []
+    kernel = gmm_module._sparse_moments
+
+    def counting(*args: np.ndarray) -> None:
+        calls.append(1)
+        kernel(*args)
+
+    monkeypatch.setattr(gmm_module, "_sparse_moments", counting)
+    sparse = JointGMM(16, layout=LAYOUT, max_iter=10, tol=0.0, random_state=1).fit(X)
+    assert calls  # the posteriors of separated components are peaked: the sparse kernel ran
+    monkeypatch.setattr(gmm_module, "_SPARSE_FRACTION", -1.0)
+    dense = JointGMM(16, layout=LAYOUT, max_iter=10, tol=0.0, random_state=1).fit(X)
+    np.testing.assert_allclose(sparse.means_, dense.means_, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(sparse.covariances_, dense.covariances_, rtol=1e-10)
+    np.testing.assert_allclose(sparse.log_likelihood_history_, dense.log_likelihood_history_, rtol=1e-12)

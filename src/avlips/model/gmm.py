@@ -24,7 +24,9 @@ Numerics
 Frames are processed in chunks (bounded memory), shifted by the training mean (less cancellation), and the diagonal
 log-density is one BLAS product per chunk: ``[x**2 | x] @ [-P/2 | mu P].T + c`` with ``P`` the (weighted) precisions.
 The same ``[x**2 | x]`` block gives the M-step statistics ``resp.T @ [x**2 | x]`` in the same pass, so one EM
-iteration reads the data once. Posteriors use log-sum-exp. Variances are floored at ``reg_covar`` times the data's
+iteration reads the data once; when a block's posteriors are peaked (at most 1/8 of them above ``RESP_SKIP`` =
+1e-12, the usual case after a few iterations) the M-step sums skip the negligible ones in a compiled loop instead of
+the dense product. Posteriors use log-sum-exp. Variances are floored at ``reg_covar`` times the data's
 variance in that dimension (a constant dimension gets ``reg_covar`` times the mean variance), so no component
 collapses and constant inputs never give NaN. The floor is a constraint, not a bias: diagonal variances are
 ``max(var, floor)`` and full covariances the constrained ML estimate ``Sigma >= diag(floor)``, so EM stays monotone
@@ -39,6 +41,7 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+import numba
 import numpy as np
 from scipy.linalg import lapack
 
@@ -72,6 +75,27 @@ def _logsumexp_rows(L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     s = L.sum(axis=1, keepdims=True)
     L /= s
     return L, (np.log(s) + mx)[:, 0]
+
+
+#: Posteriors at or below this are left out of the M-step sums when a block's posteriors are sparse (their share of
+#: any sufficient statistic is below ``M * RESP_SKIP`` per frame, far under the rounding of the sums of a corpus).
+RESP_SKIP = 1e-12
+#: A block's M-step uses the sparse kernel when at most this fraction of its posteriors exceed RESP_SKIP.
+_SPARSE_FRACTION = 0.125
+
+
+@numba.njit(cache=True)
+def _sparse_moments(resp: np.ndarray, z: np.ndarray, skip: float, nk: np.ndarray, sums: np.ndarray) -> None:
+    """``nk += resp.sum(0)`` and ``sums += resp.T @ z`` over the posteriors above ``skip`` (in frame order)."""
+    n, M = resp.shape
+    K = z.shape[1]
+    for i in range(n):
+        for m in range(M):
+            r = resp[i, m]
+            if r > skip:
+                nk[m] += r
+                for k in range(K):
+                    sums[m, k] += r * z[i, k]
 
 
 def _floor_covariances(cov: np.ndarray, floor: np.ndarray) -> np.ndarray:
@@ -444,6 +468,12 @@ class JointGMM:
                 resp, lse = _logsumexp_rows(L)
                 if not need_stats:
                     return float(lse.sum()), np.zeros(0), np.zeros(0)
+                if np.count_nonzero(resp > RESP_SKIP) <= _SPARSE_FRACTION * resp.size:
+                    # Peaked posteriors (the usual case after a few iterations): only the entries that matter.
+                    nk = np.zeros(resp.shape[1])
+                    sums = np.zeros((resp.shape[1], zb.shape[1]))
+                    _sparse_moments(resp, zb, RESP_SKIP, nk, sums)
+                    return float(lse.sum()), nk, sums
                 return float(lse.sum()), resp.sum(axis=0), resp.T @ zb
 
             starts = range(0, X.shape[0], self.chunk_size)
