@@ -154,7 +154,13 @@ def _container_start(container: Any) -> float:
 
 
 def has_audio(path: PathLike) -> bool:
-    """Whether ``path`` is a media file with at least one audio stream (nothing is decoded)."""
+    """Whether the media file ``path`` has at least one audio stream (nothing is decoded).
+
+    Raises
+    ------
+    MediaError
+        Missing, empty or not a media file.
+    """
     with _open(path) as container:
         return len(container.streams.audio) > 0
 
