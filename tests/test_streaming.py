@@ -550,3 +550,40 @@ def test_live_command_says_clearly_when_there_is_no_capture_device(
     err = capsys.readouterr().err
     assert "default" in err and ("microphone" in err or "capture device" in err)
     assert not (tmp_path / "o.csv").exists()
+
+
+@pytest.mark.realdata
+def test_live_with_a_face_video_follows_the_offline_clock(
+    grid_model: Any, grid_clip: Path, grid_inputs: Any, tmp_path: Path
+) -> None:
+    """run_live decodes the video as it plays, on the driving audio's clock: at a long look-ahead, animate's result."""
+    from avlips.animate import convert_lips
+    from avlips.export import read_trajectory
+    from avlips.streaming.live import run_live
+
+    out = tmp_path / "lips.json"
+    report = run_live(grid_model, grid_clip, video=grid_clip, lookahead_ms=3000, past_ms=3000, output=out)
+    assert report.mode == "speech+au" and report.tracking_seconds > 0
+    traj = read_trajectory(out)
+    ref = convert_lips(grid_model, grid_inputs, "speech+au")
+    np.testing.assert_allclose(traj.lips, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
+    assert traj.au is not None and traj.au.shape == (ref.shape[0], 4)
+    # the AUs exported are those of the video on the MFCC clock
+    np.testing.assert_allclose(traj.au, grid_inputs.au_on_mfcc_clock(), rtol=0, atol=1e-9)
+
+
+def test_live_in_real_time_paces_the_stream_by_the_wall_clock(standin_model: SimpleNamespace, tmp_path: Path) -> None:
+    import time
+
+    from avlips.media import write_audio
+    from avlips.streaming.live import run_live
+
+    wav = tmp_path / "speech.wav"
+    write_audio(wav, Audio(_speech_like(0.6), RATE))
+    t0 = time.perf_counter()
+    report = run_live(standin_model, wav, lookahead_ms=20, realtime=True)
+    assert time.perf_counter() - t0 >= 0.6
+    assert report.realtime and report.n_frames == 1 + int(0.6 * RATE) // CONFIG.hop_length
+    # every frame out no earlier than its algorithmic latency after its time, on the wall clock
+    assert report.latencies.min() >= report.algorithmic_latency - 1e-3
+    assert "wall clock" in report.summary()

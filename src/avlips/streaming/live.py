@@ -94,7 +94,8 @@ class LiveReport:
         return self.compute_seconds / max(self.duration, 1e-9)
 
     def latency_ms(self, q: float) -> float:
-        """The ``q``-th percentile of the per-frame latency, in milliseconds."""
+        """The ``q``-th percentile of the per-frame latency, in milliseconds (NaN when every frame waited for the end
+        of the stream, e.g. with a look-ahead longer than it)."""
         return float(np.percentile(self.latencies, q) * 1000.0) if self.latencies.size else float("nan")
 
     def summary(self) -> str:
@@ -368,10 +369,16 @@ def _play(
                   "lookahead_ms": report.lookahead_ms, "past_ms": conv.past * 1000.0 / conv.rate,
                   "video_delay_ms": video_delay_ms,
                   "algorithmic_latency_ms": report.algorithmic_latency * 1000.0,
-                  "latency_median_ms": report.latency_ms(50), "latency_p99_ms": report.latency_ms(99)},
+                  "latency_median_ms": _finite(report.latency_ms(50)),
+                  "latency_p99_ms": _finite(report.latency_ms(99))},
         )  # fmt: skip
         write_trajectory(output, traj)
     return report
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no NaN: None where there is no figure (no frame came out before the end of the stream)."""
+    return float(x) if np.isfinite(x) else None
 
 
 def _nominal_fps(video: str | os.PathLike[str]) -> float:
