@@ -167,11 +167,16 @@ def _reference_face(features: Sequence[UtteranceFeatures]) -> np.ndarray | None:
     for utt in features[:3]:
         if not utt.source:
             continue
+        frames = iter_video(utt.source)
         try:
-            for _, frame in iter_video(utt.source):
-                return np.ascontiguousarray(frame, dtype=np.uint8)
-        except (MediaError, OSError):
+            _, frame = next(frames)
+            return np.ascontiguousarray(frame, dtype=np.uint8)
+        except (MediaError, OSError, StopIteration):
             continue
+        finally:
+            close = getattr(frames, "close", None)  # a generator: close the container now, not at collection
+            if close is not None:
+                close()
     return None
 
 
