@@ -177,6 +177,7 @@ def _add_synth_corpus(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for the clips and their parameters")
     p.add_argument("--utterances", type=_positive_int, default=20, help="number of clips (default: 20)")
     p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same clips (default: 0)")
+    p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="worker processes (default: 1)")
     _common(p)
     p.set_defaults(handler=_run_synth_corpus)
 
@@ -184,7 +185,9 @@ def _add_synth_corpus(sub: argparse._SubParsersAction) -> None:
 def _run_synth_corpus(args: argparse.Namespace) -> int:
     from avlips.synth.corpus import write_synth_corpus
 
-    corpus = write_synth_corpus(args.output, n_utterances=args.utterances, seed=args.seed, quiet=args.quiet)
+    corpus = write_synth_corpus(
+        args.output, n_utterances=args.utterances, seed=args.seed, jobs=args.jobs, quiet=args.quiet
+    )
     if not args.quiet:
         print(corpus.report())
     return 0

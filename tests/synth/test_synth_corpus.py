@@ -124,11 +124,15 @@ def test_bad_ground_truth_files_are_refused(tmp_path: Path) -> None:
         load_mouth_params(other)
 
 
-def test_cli_writes_a_corpus(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_writes_the_same_files_with_two_workers(
+    synth_corpus: SynthCorpus, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "c"
-    assert main(["synth-corpus", "-o", str(out), "--utterances", "1", "--seed", "4"]) == 0
-    assert "wrote 1 synthetic utterances" in capsys.readouterr().out
-    videos = sorted(out.glob("*.mp4"))
-    assert len(videos) == 1 and videos[0].with_suffix(".mouth.npz").is_file()
+    assert main(["synth-corpus", "-o", str(out), "--utterances", "2", "--seed", "0", "--jobs", "2"]) == 0
+    assert "wrote 2 synthetic utterances" in capsys.readouterr().out
+    for uid in synth_corpus.ids[:2]:
+        for suffix in (".mp4", ".mouth.npz", ".mouth.csv", ".phonemes.tsv"):
+            mine, theirs = out / f"{uid}{suffix}", synth_corpus.directory / f"{uid}{suffix}"
+            assert mine.read_bytes() == theirs.read_bytes(), f"{uid}{suffix} differs between runs"
     with pytest.raises(SystemExit):
         main(["synth-corpus", "-o", str(out), "--utterances", "0"])

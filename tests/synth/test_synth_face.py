@@ -24,8 +24,9 @@ def test_photo_landmarks_put_the_mouth_below_the_nose_in_the_frame_centre() -> N
     # The mouth is about 70 px wide at frame scale and lies below the frame centre.
     assert 55 < rig.width < 85
     assert rig.centre[1] > rig.crop_centre[1] + 0.08 * h
-    # In the photo (512 x 512) the astronaut's mouth is centred near (223, 140): the face mesh found the real mouth.
-    np.testing.assert_allclose((rig.centre + 0.5) / 1.6 - 0.5, [223.0, 140.0], atol=4.0)
+    # In the photo (512 x 512) the astronaut's mouth is centred near (223, 140), 18 pixels below the crop centre
+    # (224, 122); frames are 1.6 times the photo's scale. So the face mesh found the real mouth.
+    np.testing.assert_allclose((rig.centre - rig.crop_centre) / 1.6, [223.0 - 224.0, 140.0 - 122.0], atol=4.0)
     assert abs(rig.centre[0] - rig.crop_centre[0]) < 0.05 * w
 
 

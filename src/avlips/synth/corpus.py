@@ -25,7 +25,9 @@ import json
 import os
 import time
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -329,12 +331,18 @@ class SynthCorpus:
         )
 
 
+def _write_one(out: Path, index: int, seed: int, settings: SynthSettings) -> tuple[str, str, Path, int]:
+    utt = make_utterance(index, seed=seed, settings=settings)
+    return utt.id, utt.sentence, write_utterance(out, utt, seed=seed), utt.n_frames
+
+
 def write_synth_corpus(
     out_dir: PathLike,
     *,
     n_utterances: int = 20,
     seed: int = 0,
     settings: SynthSettings | None = None,
+    jobs: int = 1,
     quiet: bool = False,
 ) -> SynthCorpus:
     """Generate a synthetic talking-head corpus of ``n_utterances`` clips into ``out_dir``.
@@ -352,6 +360,8 @@ def write_synth_corpus(
         Random seed.
     settings : SynthSettings, optional
         Generation settings.
+    jobs : int
+        Worker processes (the files do not depend on it).
     quiet : bool
         No progress bar.
 
@@ -366,17 +376,25 @@ def write_synth_corpus(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    face_rig()  # build the face once, before the progress bar starts
-    ids: list[str] = []
-    sentences: list[str] = []
-    videos: list[Path] = []
-    n_frames = 0
-    for i in progress(range(n_utterances), total=n_utterances, desc="synthetic clips", quiet=quiet, unit="clip"):
-        utt = make_utterance(i, seed=seed, settings=settings)
-        videos.append(write_utterance(out, utt, seed=seed))
-        ids.append(utt.id)
-        sentences.append(utt.sentence)
-        n_frames += utt.n_frames
+    written: list[tuple[str, str, Path, int]] = []
+    if jobs <= 1 or n_utterances == 1:
+        face_rig()  # build the face once, before the progress bar starts
+        for i in progress(range(n_utterances), total=n_utterances, desc="synthetic clips", quiet=quiet, unit="clip"):
+            written.append(_write_one(out, i, seed, settings))
+    else:
+        # Utterances are independent, so workers give the same files as one process.
+        context = get_context("spawn")  # a clean process: no threads of this one's libraries inherited
+        n_workers = min(jobs, n_utterances)
+        with ProcessPoolExecutor(n_workers, mp_context=context, initializer=face_rig) as pool:
+            futures = [pool.submit(_write_one, out, i, seed, settings) for i in range(n_utterances)]
+            for _ in progress(as_completed(futures), total=n_utterances, desc="synthetic clips", quiet=quiet,
+                              unit="clip"):
+                pass
+            written = [f.result() for f in futures]
+    ids = [w[0] for w in written]
+    sentences = [w[1] for w in written]
+    videos = [w[2] for w in written]
+    n_frames = sum(w[3] for w in written)
     manifest = {
         "format": "avlips-synth-corpus",
         "version": 1,

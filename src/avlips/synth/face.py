@@ -106,6 +106,14 @@ def face_rig() -> FaceRig:
     photo = _photo()
     canvas = cv2.resize(photo, None, fx=_UPSCALE, fy=_UPSCALE, interpolation=cv2.INTER_CUBIC)
     lm = (_photo_landmarks() + 0.5) * _UPSCALE - 0.5
+    crop_centre = (np.asarray(_CROP_CENTRE) + 0.5) * _UPSCALE - 0.5
+    # Keep only what a frame can show, with a margin for the head motion: less to copy and warp per frame.
+    half = np.array(FRAME_SIZE, dtype=np.float64) / 2.0 + 32.0
+    ox, oy = np.maximum(np.floor(crop_centre - half), 0).astype(int)
+    ex, ey = np.minimum(np.ceil(crop_centre + half), [canvas.shape[1], canvas.shape[0]]).astype(int)
+    canvas = np.ascontiguousarray(canvas[oy:ey, ox:ex])
+    lm = lm - [ox, oy]
+    crop_centre = crop_centre - [ox, oy]
     contours = {"upper_outer": UPPER_OUTER, "lower_outer": LOWER_OUTER, "upper_inner": UPPER_INNER}
     contours["lower_inner"] = LOWER_INNER
     lip_ids: list[int] = []
@@ -187,7 +195,7 @@ def face_rig() -> FaceRig:
         soft=soft,
         other=other,
         jaw_weight=jaw_weight,
-        crop_centre=(np.asarray(_CROP_CENTRE) + 0.5) * _UPSCALE - 0.5,
+        crop_centre=crop_centre,
         moving_triangles=np.flatnonzero((tri < len(moving)).any(axis=1)),
         grid=(xx_grid, yy_grid),
     )
