@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -70,3 +72,18 @@ def test_bad_shapes_raise() -> None:
     layout = JointLayout(default_streams())
     with pytest.raises(InputShapeError):
         layout.stack({"mfcc": np.zeros((3, 39)), "au": np.zeros((3, 12)), "lips": np.zeros((4, 40))})
+
+
+def test_atomic_files_get_ordinary_permissions(tmp_path: Path) -> None:
+    import os
+
+    from avlips.fileio import load_npz, save_npz
+
+    path = tmp_path / "x.npz"
+    save_npz(path, {"a": np.arange(3)}, {"format": "t", "version": 1})
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (os.stat(path).st_mode & 0o777) == (0o666 & ~umask)
+    arrays, meta = load_npz(path, kind="t", versions=(1,), error=ValueError)
+    np.testing.assert_array_equal(arrays["a"], np.arange(3))
+    assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
