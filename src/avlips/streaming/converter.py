@@ -211,6 +211,7 @@ class StreamingConverter:
         # still change)
         self._xm = _Frames(self._mfcc_spec.dim)
         self._mix = _Frames(1, dtype=np.int64, fill=-1)
+        self._prov = _Frames(2, dtype=np.int64, fill=-1)  # AU modes: (mixture, AU frames known) not yet settled
         self._n_feat = 0  # frames whose MFCC dynamics are known
         mean, std = model.normalization["mfcc"]
         self._m_mean, self._m_std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
@@ -297,6 +298,7 @@ class StreamingConverter:
         self._add_mfcc(cep, final=True)
         n = self._n_feat
         self._n_total = n
+        self._prov.get(self._prov.base, self._prov.end)[:, 1] = -1  # the end changes the last frames' deltas
         self._flushed = True
         self._advance()
 
@@ -356,6 +358,7 @@ class StreamingConverter:
             dyn = np.concatenate([dyn, self._mwin.flush()])
         self._xm.append(dyn)
         self._mix.append(np.full((dyn.shape[0], 1), -1, dtype=np.int64))
+        self._prov.append(np.full((dyn.shape[0], 2), -1, dtype=np.int64))
         self._n_feat += dyn.shape[0]
 
     def _deadline(self, t: int) -> float:
@@ -402,6 +405,16 @@ class StreamingConverter:
             mix[todo] = self._score_speech(xm)
             self._mix.set(start, stop, mix[:, None])
             return mix
+        # frames not settled yet, computed before from the same video frames, are still what they were
+        n_known = self._clock.n_known(tau)
+        prov = self._prov.get(start, stop)
+        again = prov[todo, 1] == n_known
+        if again.any():
+            mix[todo[again]] = prov[todo[again], 0]
+            todo = todo[~again]
+            if todo.size == 0:
+                return mix
+            xm = xm[~again]
         frames = start + todo
         au_dyn, valid, settled = self._au_features(frames, tau)
         out = np.empty(todo.size, dtype=np.int64)
@@ -413,6 +426,8 @@ class StreamingConverter:
         mix[todo] = out
         cached = self._mix.get(start, stop)
         cached[todo[settled], 0] = out[settled]
+        prov[todo, 0] = out
+        prov[todo, 1] = n_known
         return mix
 
     def _au_features(self, frames: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -465,7 +480,7 @@ class StreamingConverter:
         keep_from = max(0, self._next_out - self.past - 2)
         if keep_from - self._xm.base < 512:  # in blocks, so the copies stay cheap
             return
-        for store in (self._xm, self._mix):
+        for store in (self._xm, self._mix, self._prov):
             store.forget(keep_from)
         if self.use_au:
             before = (keep_from - self._au_reach - 1) / self.rate

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numba
 import numpy as np
 
 from avlips.errors import InputShapeError
@@ -18,22 +19,24 @@ class WindowSums:
         self.left = max(w[0] for w in self.windows)
         self.right = max(w[1] for w in self.windows)
         # per window, the non-zero (offset into the context, coefficient) terms, in apply_windows' order
-        self._terms = [
+        terms = [
             [(k - lw + self.left, float(c)) for k, c in enumerate(np.asarray(co, dtype=np.float64)) if c != 0.0]
             for lw, _rw, co in self.windows
         ]
+        width = max(1, max(len(t) for t in terms))
+        self._count = np.array([len(t) for t in terms], dtype=np.int64)
+        self._offset = np.zeros((len(terms), width), dtype=np.int64)
+        self._coef = np.zeros((len(terms), width))
+        for i, t in enumerate(terms):
+            for j, (k, c) in enumerate(t):
+                self._offset[i, j], self._coef[i, j] = k, c
 
     def inner(self, ctx: np.ndarray) -> np.ndarray:
         """Windowed features of ``ctx[left : len - right]``, from the context around them: ``(n, n_win * dim)``."""
         n = ctx.shape[0] - self.left - self.right
-        dim = ctx.shape[1]
-        out = np.zeros((max(n, 0), len(self.windows) * dim))
-        if n <= 0:
-            return out
-        for i, terms in enumerate(self._terms):
-            block = out[:, i * dim : (i + 1) * dim]
-            for k, c in terms:  # the same sums, in the same order, as apply_windows
-                block += c * ctx[k : k + n]
+        out = np.zeros((max(n, 0), len(self.windows) * ctx.shape[1]))
+        if n > 0:
+            _window_sums(np.ascontiguousarray(ctx, dtype=np.float64), self._offset, self._coef, self._count, out)
         return out
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -103,3 +106,19 @@ class StreamingWindows:
         self._hist = seen[seen.shape[0] - self.left :] if self.left else np.zeros((0, self.dim))
         self._pending = self._pending[n_ready:]
         return out
+
+
+@numba.njit(cache=True)
+def _window_sums(
+    ctx: np.ndarray, offset: np.ndarray, coef: np.ndarray, count: np.ndarray, out: np.ndarray
+) -> None:  # pragma: no cover - compiled
+    """``out[t, i*dim + d] = sum_j coef[i, j] * ctx[t + offset[i, j], d]``, summed in term order from 0 (as
+    :func:`avlips.streams.apply_windows` does, so the numbers are the same)."""
+    n, width = out.shape[0], ctx.shape[1]
+    for i in range(count.shape[0]):
+        for t in range(n):
+            for d in range(width):
+                acc = 0.0
+                for j in range(count[i]):
+                    acc += coef[i, j] * ctx[t + offset[i, j], d]
+                out[t, i * width + d] = acc
