@@ -56,3 +56,13 @@ def test_letter_a_is_said_by_name() -> None:
     assert speakable("set red at a now") == "set red at eh now"
     said = [p for p in synthesize(speakable("at a now")).phonemes if p != PAUSE]
     assert "eI" in said and "@" not in said
+
+
+def test_output_does_not_depend_on_what_was_said_before() -> None:
+    # libespeak-ng keeps state between utterances; a fresh library per call makes speech a function of its arguments.
+    first = synthesize("set white at h seven please", rate=150, pitch=45)
+    synthesize("bin blue by q nine again", rate=200, pitch=70)
+    again = synthesize("set white at h seven please", rate=150, pitch=45)
+    np.testing.assert_array_equal(first.samples, again.samples)
+    np.testing.assert_array_equal(first.starts, again.starts)
+    assert first.phonemes == again.phonemes

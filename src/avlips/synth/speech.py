@@ -123,11 +123,19 @@ class _Espeak:
         lib_path = espeakng_loader.get_library_path()
         try:
             data_path = espeakng_loader.get_data_path()
+        except RuntimeError as exc:
+            raise SpeechError(f"cannot find espeak-ng's data ({exc})") from exc
+        try:
             private = workdir / "libespeak-ng-private.so"
             shutil.copyfile(lib_path, private)
             self.lib = ctypes.CDLL(str(private))
-        except (OSError, RuntimeError) as exc:
-            raise SpeechError(f"{lib_path}: cannot load espeak-ng ({exc})") from exc
+        except OSError:
+            # A temporary folder mounted noexec: the library itself, unloaded after use, also starts fresh
+            # unless something else in the process holds it open.
+            try:
+                self.lib = ctypes.CDLL(lib_path)
+            except OSError as exc:
+                raise SpeechError(f"{lib_path}: cannot load espeak-ng ({exc})") from exc
         self._loaded = True
         lib = self.lib
         lib.espeak_Initialize.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_char_p, ctypes.c_int]
