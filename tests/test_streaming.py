@@ -206,6 +206,18 @@ def test_face_au_stage_gives_the_offline_aus_and_validity() -> None:
     np.testing.assert_allclose(out[valid], ref[valid], rtol=0, atol=1e-10)
 
 
+def test_face_au_stage_without_enough_faces_gives_no_aus() -> None:
+    pts, times = _talking(12)
+    pts[2:] = np.nan  # the face is seen twice, then never again: no neutral shape can be made
+    stage = StreamingFaceAU()
+    got: list[tuple[float, np.ndarray | None]] = []
+    for p, t in zip(pts, times, strict=True):
+        got += stage.push_landmarks(None if np.isnan(p).any() else p, t)
+    assert got == []  # held back while the canonical face could still be made
+    got += stage.end()
+    assert [t for t, _ in got] == list(times) and all(a is None for _, a in got)
+
+
 def test_au_clock_is_the_offline_resampling_of_the_frames_known() -> None:
     rng = np.random.default_rng(5)
     vt = 0.013 + np.arange(30) * 0.04
@@ -419,7 +431,12 @@ def test_grid_speech_streaming_equals_offline_animate_conversion(grid_model: Any
     out = _stream(StreamingConverter(grid_model, "speech", lookahead_ms=3000, past_ms=3000), x, [160])
     assert out.shape == ref.shape
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
-    # and it tends there as the look-ahead grows (past 500 ms)
+    # at the default look-ahead, the chunking of real speech changes nothing
+    a = _stream(StreamingConverter(grid_model, "speech"), x, [160])
+    np.testing.assert_allclose(
+        _stream(StreamingConverter(grid_model, "speech"), x, [37, 2000, 1]), a, rtol=0, atol=1e-10
+    )
+    # and it tends to the offline conversion as the look-ahead grows (past 500 ms)
     rms = [
         float(
             np.sqrt(np.mean((_stream(StreamingConverter(grid_model, "speech", lookahead_ms=la), x, [800]) - ref) ** 2))
