@@ -20,6 +20,7 @@ from avlips.synth.corpus import (
     SynthCorpus,
     load_mouth_params,
     make_utterance,
+    render_utterance,
     utterance_id,
 )
 from avlips.synth.face import FRAME_SIZE
@@ -93,6 +94,8 @@ def test_extracted_aus_follow_the_true_mouth_parameters(
 
 def test_generation_is_deterministic_and_independent_of_corpus_size(synth_corpus: SynthCorpus) -> None:
     again = make_utterance(3, seed=0)
+    frames = np.stack(list(render_utterance(again)))
+    np.testing.assert_array_equal(frames, np.stack(list(render_utterance(make_utterance(3, seed=0)))))
     arrays, meta = load_mouth_params(synth_corpus.directory / f"{synth_corpus.ids[3]}.mouth.npz")
     assert again.id == synth_corpus.ids[3] and again.sentence == meta["sentence"]
     np.testing.assert_array_equal(again.params, arrays["params"])
@@ -131,8 +134,14 @@ def test_cli_writes_the_same_files_with_two_workers(
     assert main(["synth-corpus", "-o", str(out), "--utterances", "2", "--seed", "0", "--jobs", "2"]) == 0
     assert "wrote 2 synthetic utterances" in capsys.readouterr().out
     for uid in synth_corpus.ids[:2]:
-        for suffix in (".mp4", ".mouth.npz", ".mouth.csv", ".phonemes.tsv"):
+        for suffix in (".mouth.npz", ".mouth.csv", ".phonemes.tsv"):
             mine, theirs = out / f"{uid}{suffix}", synth_corpus.directory / f"{uid}{suffix}"
             assert mine.read_bytes() == theirs.read_bytes(), f"{uid}{suffix} differs between runs"
+        # The frames are rendered identically, but the threaded H.264 encoder may round differently from run to run.
+        mine_v, theirs_v = read_video(out / f"{uid}.mp4"), read_video(synth_corpus.directory / f"{uid}.mp4")
+        assert mine_v.frames.shape == theirs_v.frames.shape
+        assert np.abs(mine_v.frames.astype(int) - theirs_v.frames.astype(int)).mean() < 1.0
+        np.testing.assert_allclose(read_audio(out / f"{uid}.mp4").samples,
+                                   read_audio(synth_corpus.directory / f"{uid}.mp4").samples, atol=1e-4)
     with pytest.raises(SystemExit):
         main(["synth-corpus", "-o", str(out), "--utterances", "0"])
