@@ -57,12 +57,12 @@ _INNER_LIFT = 0.5  # share of the upper-lip raise that the inner lip edge follow
 class FaceRig:
     """The photo at frame scale with its mouth mesh; built once by :func:`face_rig`.
 
-    Coordinates are pixels of :attr:`canvas` (the upscaled photo), with pixel centres at integers (OpenCV's
-    convention).
+    Coordinates are pixels of :attr:`canvas` (the photo upscaled to frame scale and cropped to what a frame can show),
+    with pixel centres at integers (OpenCV's convention).
     """
 
     canvas: np.ndarray  # uint8 (Hc, Wc, 3)
-    points: np.ndarray  # (N, 2) mesh vertices in the photo
+    points: np.ndarray  # (N, 2) mesh vertices at rest (the photo)
     triangles: np.ndarray  # (K, 3) vertex indices
     n_moving: int  # vertices [0, n_moving) move; the rest are fixed anchors
     lip_index: dict[str, np.ndarray]  # contour name -> vertex indices, left corner to right corner
@@ -237,7 +237,8 @@ def mesh_targets(rig: FaceRig, params: np.ndarray) -> np.ndarray:
         upper = name.startswith("upper")
         dx = np.zeros_like(u)
         if upper:
-            # The outer edge lifts fully; the inner edge less (the lip everts), so the gap stays the jaw's.
+            # The outer edge lifts fully, the inner edge by _INNER_LIFT (the lip everts): the inner gap, AU1's measure,
+            # opens less than the lip rises.
             dy = -lift * (1.0 - 0.5 * u**2) * (_INNER_LIFT if inner else 1.0)
         else:
             dy = drop * (1.0 - _DROP_FALLOFF * u**2)
