@@ -148,14 +148,13 @@ def run_demo(
     DemoResult
     """
     from avlips.corpus import Recording, extract_corpus, load_features_dir
-    from avlips.synth.corpus import write_synth_corpus
+    from avlips.synth.corpus import make_folder, write_synth_corpus
     from avlips.synth.validate import AU_LABELS, au_agreement
     from avlips.training import train_model
 
     if heldout < 1 or n_utterances < heldout + 2:
         raise TrainingError(f"the demo needs at least {heldout + 2} utterances for {heldout} held out")
-    out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_folder(output)
     result = DemoResult(out)
     started = time.perf_counter()
 

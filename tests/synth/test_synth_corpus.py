@@ -145,3 +145,13 @@ def test_cli_writes_the_same_files_with_two_workers(
                                    read_audio(synth_corpus.directory / f"{uid}.mp4").samples, atol=1e-4)
     with pytest.raises(SystemExit):
         main(["synth-corpus", "-o", str(out), "--utterances", "0"])
+
+
+def test_an_output_that_cannot_be_a_folder_is_an_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    assert main(["synth-corpus", "-o", str(blocker / "corpus"), "--utterances", "1", "-q"]) == 1
+    err = capsys.readouterr().err
+    assert f"{blocker / 'corpus'}: cannot create the folder" in err and "Traceback" not in err
+    assert main(["demo", "-o", str(blocker), "-q"]) == 1
+    assert f"{blocker}: cannot create the folder" in capsys.readouterr().err

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from avlips.errors import FeatureError, InputShapeError
+from avlips.errors import FeatureError, InputShapeError, MediaError
 from avlips.fileio import atomic_path, load_npz, save_npz
 from avlips.progress import progress
 from avlips.synth.articulation import (
@@ -138,6 +138,16 @@ class SynthUtterance:
     def au_targets(self) -> np.ndarray:
         """``(T, 4)``: the value each AU of ``AU_NAMES`` should follow (:data:`AU_DRIVERS`)."""
         return au_driving_parameters(self.params)
+
+
+def make_folder(path: PathLike) -> Path:
+    """Create the folder ``path`` (and its parents) if needed; :class:`~avlips.errors.MediaError` if impossible."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise MediaError(f"{out}: cannot create the folder ({exc.strerror or exc})") from exc
+    return out
 
 
 def utterance_rng(seed: int, index: int) -> np.random.Generator:
@@ -302,8 +312,7 @@ def write_utterance(out_dir: PathLike, utt: SynthUtterance, *, seed: int | None 
     """
     from avlips.media import Audio, write_video
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_folder(out_dir)
     video = out / f"{utt.id}.mp4"
     audio = Audio(utt.speech.samples, utt.speech.sample_rate)
     write_video(video, render_utterance(utt), utt.fps, audio=audio)
@@ -373,8 +382,7 @@ def write_synth_corpus(
     if n_utterances < 1:
         raise InputShapeError(f"n_utterances must be at least 1, got {n_utterances}")
     settings = SynthSettings() if settings is None else settings
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_folder(out_dir)
     started = time.perf_counter()
     written: list[tuple[str, str, Path, int]] = []
     if jobs <= 1 or n_utterances == 1:
