@@ -235,6 +235,40 @@ def test_missing_file(tmp_path: Path) -> None:
         read_video(tmp_path / "nothing.mpg")
 
 
+def x264_threads(path: Path) -> int:
+    """The thread count x264 wrote into its settings message in the stream."""
+    import re
+
+    found = re.search(rb"[ :]threads=(\d+)", path.read_bytes())
+    assert found is not None, "x264 settings not found in the stream"
+    return int(found.group(1))
+
+
+_WRITE_NOISE = """
+import sys
+import numpy as np
+from avlips.media import write_video
+frames = np.random.default_rng(0).integers(0, 256, (6, 288, 360, 3), dtype=np.uint8)
+write_video(sys.argv[1], frames, 25, threads=int(sys.argv[2]))
+"""
+
+
+def test_write_video_threads_give_reproducible_bytes(tmp_path: Path) -> None:
+    # Noisy frames at GRID's size: enough macroblock rows for x264 to use several threads when asked. Each file is
+    # written by a fresh process, as two runs of a program would write it.
+    import subprocess
+    import sys
+
+    paths = {name: tmp_path / f"{name}.mp4" for name in ("one_a", "one_b", "two")}
+    for name, path in paths.items():
+        threads = "2" if name == "two" else "1"
+        subprocess.run([sys.executable, "-c", _WRITE_NOISE, str(path), threads], check=True, timeout=120)
+    assert paths["one_a"].read_bytes() == paths["one_b"].read_bytes()
+    assert x264_threads(paths["one_a"]) == 1
+    assert x264_threads(paths["two"]) == 2  # the keyword reaches the encoder
+    assert read_video(paths["one_a"]).frames.shape == (6, 288, 360, 3)
+
+
 def test_write_video_rejects_bad_input_and_leaves_nothing(tmp_path: Path) -> None:
     out = tmp_path / "v.mp4"
     with pytest.raises(InputShapeError, match="no frames"):
@@ -247,6 +281,9 @@ def test_write_video_rejects_bad_input_and_leaves_nothing(tmp_path: Path) -> Non
         write_video(out, np.zeros((3, 16, 16, 3), np.uint8), 0)
     with pytest.raises(MediaError, match="suffix"):
         write_video(tmp_path / "v.gif", np.zeros((3, 16, 16, 3), np.uint8), 25)
+    for threads in (0, -1, 1.5):
+        with pytest.raises(InputShapeError, match="threads"):
+            write_video(out, np.zeros((3, 16, 16, 3), np.uint8), 25, threads=threads)  # type: ignore[arg-type]
 
     def failing() -> object:
         yield np.zeros((16, 16, 3), np.uint8)

@@ -371,6 +371,7 @@ def write_video(
     *,
     audio: Audio | None = None,
     crf: int = 18,
+    threads: int | None = None,
 ) -> None:
     """Encode frames (and audio) into a video file, atomically.
 
@@ -388,13 +389,20 @@ def write_video(
         Mono audio to mux as AAC, starting with the first frame; ``None`` writes video only.
     crf
         x264 constant rate factor (lower is better quality; 18 is visually near lossless).
+    threads
+        x264 encoder threads; None: the codec's default (one per core or so, the fastest). x264's output depends on
+        its thread count, and the default count on the machine's cores, so the bytes (and a grey level here and
+        there in the decoded frames) may differ between machines; ``threads=1`` makes the encoding independent of
+        the machine's cores, more slowly: two runs of a program write the same bytes for the same frames (tested).
+        Not yet explained: after other encoding and decoding in the same process, a single-threaded file has been
+        seen to differ a little from the next one written with the same frames.
 
     Raises
     ------
     MediaError
         An unsupported suffix or an encoder failure; nothing is left at ``path``.
     InputShapeError
-        No frames, frames of different sizes or not RGB, or a bad frame rate.
+        No frames, frames of different sizes or not RGB, a bad frame rate or thread count.
     """
     p = Path(path)
     fmt = VIDEO_CONTAINERS.get(p.suffix.lower())
@@ -402,6 +410,8 @@ def write_video(
         raise MediaError(f"{p}: cannot write video with suffix {p.suffix!r}; use one of {sorted(VIDEO_CONTAINERS)}")
     if not (isinstance(fps, int | float) and math.isfinite(fps) and fps > 0):
         raise InputShapeError(f"fps must be a positive number, got {fps!r}")
+    if threads is not None and not (isinstance(threads, int | np.integer) and threads >= 1):
+        raise InputShapeError(f"threads must be a positive integer or None, got {threads!r}")
     if audio is not None and (audio.samples.ndim != 1 or audio.sample_rate <= 0):
         raise InputShapeError(f"audio must be mono (N,) with a positive rate, got {audio.samples.shape}")
     iterator = iter(frames)
@@ -418,6 +428,8 @@ def write_video(
             vstream.width, vstream.height = even.shape[1], even.shape[0]
             vstream.pix_fmt = "yuv420p"
             vstream.options = {"crf": str(int(crf)), "preset": "veryfast"}
+            if threads is not None:
+                vstream.codec_context.thread_count = int(threads)
             astream = None
             if audio is not None:
                 astream = container.add_stream("aac", rate=int(audio.sample_rate), layout="mono")
