@@ -1,7 +1,10 @@
 from __future__ import annotations
 
+import errno
 import subprocess
 import sys
+
+import pytest
 
 from avlips import __version__
 from avlips.cli import main
@@ -16,3 +19,18 @@ def test_version_and_help() -> None:
 
 def test_no_command_is_a_usage_error() -> None:
     assert main([]) == 2
+
+
+def test_an_os_error_is_one_line_naming_the_file(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A write the API did not foresee (e.g. a model saved under a file) ends in one line, not a traceback."""
+    import avlips.demo
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device", "out/model.npz")
+
+    monkeypatch.setattr(avlips.demo, "run_demo", fail)
+    assert main(["demo", "-o", "out", "-q"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["avlips: error: out/model.npz: No space left on device"]

@@ -1,7 +1,8 @@
 """The ``avlips`` command: parses arguments, calls the Python API, prints. It holds no logic of its own.
 
 Each subcommand has a ``_add_<name>`` function that declares its arguments and a ``_run_<name>`` function that calls
-the API. Errors of :mod:`avlips.errors` become one line on stderr and exit status 1; 2 is a usage error.
+the API. Errors of :mod:`avlips.errors` and operating-system errors (a file that cannot be read or written) become
+one line on stderr and exit status 1; 2 is a usage error.
 """
 
 from __future__ import annotations
@@ -325,6 +326,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return handler(args)
     except AvlipsError as exc:
         print(f"avlips: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        # A file the API could not read or write (an output under a file, a full disk, no permission): one line
+        # naming it, as for avlips' own errors, not a traceback.
+        names = [str(n) for n in (exc.filename, exc.filename2) if n is not None]
+        where = f"{' -> '.join(names)}: " if names else ""
+        print(f"avlips: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("avlips: interrupted", file=sys.stderr)
