@@ -233,6 +233,20 @@ def test_bad_inputs_give_clear_errors(tmp_path: Path) -> None:
     assert not list(tmp_path.glob("out*")), "nothing is written when the inputs are refused"
 
 
+def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path: Path) -> None:
+    eig = Eigenlips(2).fit(np.random.default_rng(0).integers(0, 255, (8, 48, 80, 3)).astype(np.uint8))
+    model = _stand_in_model(eig)
+    (tmp_path / "afile").write_text("a file, not a folder")
+    missing_audio = tmp_path / "never-read.wav"  # refused before the audio is opened, so the slow work is not done
+    for name in ("out.mp4", "out.csv"):
+        with pytest.raises(MediaError, match=rf"afile/{name}: cannot create its folder"):
+            animate(model, audio=missing_audio, output=tmp_path / "afile" / name)
+    animate_err = main(["animate", str(tmp_path / "model.npz"), "--audio", str(missing_audio),
+                        "-o", str(tmp_path / "afile" / "out.mp4")])
+    assert animate_err == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
 @pytest.mark.realdata
 def test_a_video_without_a_face_is_refused(tmp_path: Path) -> None:
     rng = np.random.default_rng(5)

@@ -541,6 +541,25 @@ def load_model(path: str | os.PathLike[str]) -> Any:
     return LipsModel.load(path)
 
 
+def check_output_folder(output: str | os.PathLike[str]) -> None:
+    """Refuse an output whose folder cannot be made or written, before any of the (slow) work is done.
+
+    A missing folder is made, as :func:`avlips.fileio.atomic_path` would; nothing else is written.
+
+    Raises
+    ------
+    MediaError
+        The folder (or a parent) is a file, cannot be created, or is not writable; the message names the output.
+    """
+    folder = Path(output).parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise MediaError(f"{output}: cannot create its folder {str(folder)!r} ({exc.strerror or exc})") from exc
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise MediaError(f"{output}: the folder {str(folder)!r} is not writable")
+
+
 def animate(
     model: Any,
     *,
@@ -594,6 +613,7 @@ def animate(
     out = Path(output)
     if out.suffix.lower() not in VIDEO_EXTENSIONS:
         export_format(out)
+    check_output_folder(out)
     model_path = None
     if isinstance(model, str | os.PathLike):
         model_path = str(model)
@@ -640,6 +660,7 @@ __all__ = [
     "AnimationResult",
     "animate",
     "check_model",
+    "check_output_folder",
     "model_eigenlips",
     "convert_lips",
     "default_portrait",
