@@ -94,6 +94,21 @@ def test_empty_or_missing_folder(tmp_path: Path) -> None:
         find_recordings(tmp_path / "missing")
 
 
+def test_a_features_folder_that_cannot_be_made_is_one_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    corpus = tmp_path / "corpus"
+    corpus.mkdir()
+    (corpus / "clip.mpg").write_text("not a video")
+    (tmp_path / "afile").write_text("a file, not a folder")
+    with pytest.raises(MediaError, match=r"afile/features: cannot create the features folder"):
+        extract_corpus(corpus, tmp_path / "afile" / "features", config=CONFIG, quiet=True)
+    assert main(["extract", str(corpus), "-o", str(tmp_path / "afile" / "features"), "-q"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "afile/features" in err[0] and "Traceback" not in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "corpus"]
+
+
 # -- extraction ------------------------------------------------------------------------------------------------------
 
 

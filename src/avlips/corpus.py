@@ -586,6 +586,7 @@ def extract_corpus(
     ------
     MediaError
         ``corpus_dir`` does not exist or holds no recording (nothing is written then).
+        ``out_dir`` cannot be created or written.
     """
     config = config if config is not None else FeatureConfig()
     if int(jobs) != jobs or jobs < 1:
@@ -596,7 +597,12 @@ def extract_corpus(
     if len(set(ids)) != len(ids):
         raise InputShapeError(f"recordings share ids {sorted({i for i in ids if ids.count(i) > 1})[:5]}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise MediaError(f"{out}: cannot create the features folder ({exc.strerror or exc})") from exc
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise MediaError(f"{out}: the features folder is not writable")
     statuses: dict[str, UtteranceStatus] = {}
     todo: list[tuple[Recording, Path]] = []
     for rec in recs:
