@@ -34,3 +34,12 @@ def test_an_os_error_is_one_line_naming_the_file(
     assert main(["demo", "-o", "out", "-q"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["avlips: error: out/model.npz: No space left on device"]
+
+
+def test_help_lists_the_commands_in_the_order_a_new_user_runs_them(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    lines = [line.split()[0] for line in out.splitlines() if line.startswith("    ") and line.split()]
+    pipeline = [c for c in lines if c in ("extract", "train", "animate", "live")]
+    assert pipeline == ["extract", "train", "animate", "live"]

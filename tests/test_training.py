@@ -197,10 +197,11 @@ def test_cli_train(grid_features: list[UtteranceFeatures], tmp_path: Path, capsy
     for utt in grid_features:
         utt.save(feats / f"{Path(utt.id).name}.npz")
     out = tmp_path / "model.npz"
-    code = main(["train", str(feats), "-o", str(out), "--mixtures", "3", "--max-iter", "5"])
+    code = main(["train", str(feats), "-o", str(out), "--mixtures", "3", "--max-iter", "5", "--mcte-epochs", "2"])
     assert code == 0
     err = capsys.readouterr().err
-    assert "EM iteration 5: mean log-likelihood" in err and "MCTE epoch 1: trajectory loss" in err
+    assert "EM iteration 5: mean log-likelihood" in err and "MCTE epoch 2: trajectory loss" in err
+    assert "MCTE epoch 3" not in err, "--mcte-epochs bounds the MCTE epochs"
     assert f"wrote {out}" in err
     model = LipsModel.load(out)
     assert model.training.mixtures == 3 and model.training.n_utterances == 3

@@ -116,6 +116,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--criterion", choices=("ml", "mcte"), default="mcte", help="training criterion (default: mcte)")
     p.add_argument("--covariance", choices=("diag", "full"), default="diag", help="GMM covariance (default: diag)")
     p.add_argument("--max-iter", type=_positive_int, default=100, help="EM iterations at most (default: 100)")
+    p.add_argument("--mcte-epochs", type=_positive_int, default=10,
+                   help="MCTE epochs, with --criterion mcte (default: 10)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     p.add_argument(
         "--weight",
@@ -161,8 +163,9 @@ def _run_train(args: argparse.Namespace) -> int:
         stream_weights=dict(args.weight) or None,
         jobs=args.jobs,
         quiet=args.quiet,
+        mcte_options={"epochs": args.mcte_epochs},
         on_em=lambda it, ll: say(f"EM iteration {it}: mean log-likelihood {ll:.4f}"),
-        on_mcte=lambda ep, loss: say(f"MCTE epoch {ep}{' (ML)' if ep == 0 else ''}: trajectory loss {loss:.4f}"),
+        on_mcte=lambda ep, loss: say(f"MCTE epoch {ep}{' (ML)' if ep == 0 else ''}: trajectory loss {loss:.6g}"),
     )
     model.save(args.output)
     info = model.training
@@ -310,7 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"avlips {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_demo, _add_extract, _add_animate, _add_train, _add_synth_corpus, _add_evaluate, _add_live):
+    # pipeline order: what a new user runs first comes first in --help
+    for add in (_add_demo, _add_extract, _add_train, _add_animate, _add_live, _add_evaluate, _add_synth_corpus):
         add(sub)
     return parser
 
