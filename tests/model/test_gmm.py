@@ -151,6 +151,23 @@ def test_stream_weights_scale_each_streams_log_likelihood() -> None:
     np.testing.assert_allclose(g.predict_proba(Xs, streams, w0), g.predict_proba(Xs2, streams, w0), atol=1e-12)
 
 
+@pytest.mark.parametrize("streams", [("mfcc",), ("au",), ("mfcc", "au"), ("au", "mfcc")])
+def test_diag_coefficients_give_the_weighted_log_prob(streams: tuple[str, ...]) -> None:
+    rng = np.random.default_rng(12)
+    X = _correlated_data(rng)
+    g = JointGMM(3, layout=LAYOUT, stream_weights={"au": 1.5}, max_iter=10).fit(X)
+    order = tuple(n for n in LAYOUT.names if n in streams)
+    Xs = X[:60, LAYOUT.indices(order)]
+    for weights in (None, {"mfcc": 0.3, "au": 2.0}):
+        A_sq, A_lin, c = g.diag_log_prob_coefficients(streams, weights)
+        assert A_sq.shape == A_lin.shape == (Xs.shape[1], 3) and c.shape == (3,)
+        got = (Xs * Xs) @ A_sq + Xs @ A_lin + c
+        np.testing.assert_allclose(got, g.weighted_log_prob(Xs, streams, weights), rtol=1e-10, atol=1e-9)
+    full = JointGMM(2, layout=LAYOUT, covariance_type="full", max_iter=3).fit(X)
+    with pytest.raises(ModelFormatError, match="diagonal"):
+        full.diag_log_prob_coefficients(streams)
+
+
 def test_full_block_weights_use_each_streams_marginal() -> None:
     rng = np.random.default_rng(7)
     X = _correlated_data(rng)

@@ -506,6 +506,29 @@ class JointGMM:
         )
         return A, const
 
+    def diag_log_prob_coefficients(
+        self, streams: Sequence[str] = ("mfcc",), stream_weights: Mapping[str, float] | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The diagonal model's :meth:`weighted_log_prob` as a quadratic form, for callers that score few frames often.
+
+        Returns ``A_sq`` (d, M), ``A_lin`` (d, M) and ``c`` (M,) with
+        ``log w_m + sum_s w_s log N_s(x_s) = (x * x) @ A_sq + x @ A_lin + c`` for frames ``x`` (T, d) of ``streams``
+        (layout order): Eq. 4's objective without the per-call checks and centring (the streaming converter's
+        per-frame MAP mixtures). Raises :class:`~avlips.errors.ModelFormatError` for a full-covariance model.
+        """
+        self._check_fitted()
+        if self.covariance_type != "diag":
+            raise ModelFormatError(
+                f"quadratic-form coefficients need a diagonal-covariance model, not {self.covariance_type!r}"
+            )
+        streams = self._check_streams(streams)
+        cols = self.layout.indices(streams)
+        A, const = self._diag_coefficients(
+            self.means_[:, cols], self.covariances_[:, cols], self._dim_weights(streams, stream_weights)
+        )
+        d = len(cols)
+        return np.ascontiguousarray(A[:, :d].T), np.ascontiguousarray(A[:, d:].T), const
+
     def _blocks(
         self, streams: Sequence[str], stream_weights: Mapping[str, float] | None
     ) -> list[tuple[np.ndarray, float]]:

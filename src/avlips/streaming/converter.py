@@ -35,29 +35,16 @@ from avlips.streaming.mfcc import MfccParams, StreamingMFCC
 from avlips.streaming.mlpg import WindowedMLPG
 from avlips.streaming.windows import StreamingWindows, WindowSums
 
-_LOG_2PI = float(np.log(2.0 * np.pi))
-
 
 class _MapScorer:
     """``argmax_m log w_m + sum_s w_s log N_s(x_s)`` (Eq. 4) for one set of input streams of a diagonal GMM.
 
-    The same stream-weighted log-density as :meth:`avlips.model.gmm.JointGMM.weighted_log_prob`, with its
-    coefficients computed once: ``[x**2 | x] @ A.T + c``, one small product per batch of frames.
+    :meth:`avlips.model.gmm.JointGMM.weighted_log_prob` with its coefficients computed once
+    (:meth:`~avlips.model.gmm.JointGMM.diag_log_prob_coefficients`): one small product per batch of frames.
     """
 
     def __init__(self, gmm: Any, streams: tuple[str, ...], stream_weights: Mapping[str, float] | None) -> None:
-        layout = gmm.layout
-        cols = layout.indices(streams)
-        wv = gmm.stream_weight_vector(stream_weights)
-        wd = np.concatenate([np.full(s.dim, wv[i]) for i, s in enumerate(layout.streams) if s.name in streams])
-        means = np.asarray(gmm.means_)[:, cols]
-        var = np.asarray(gmm.covariances_)[:, cols]
-        P = wd / var
-        self.A_sq = np.ascontiguousarray((-0.5 * P).T)
-        self.A_lin = np.ascontiguousarray((means * P).T)
-        self.const = (
-            np.log(gmm.weights_) - 0.5 * (wd * (_LOG_2PI + np.log(var))).sum(axis=1) - 0.5 * (means**2 * P).sum(axis=1)
-        )
+        self.A_sq, self.A_lin, self.const = gmm.diag_log_prob_coefficients(streams, stream_weights)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if x.shape[0] == 0:
