@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from avlips.errors import FeatureError, InputShapeError
-from avlips.features.audio import mfcc
+from avlips.features.audio import MfccParams, mfcc
 from avlips.features.config import FeatureConfig
 from avlips.media import Audio, read_audio
 
@@ -62,6 +62,20 @@ def test_equals_librosa_mfcc(config: FeatureConfig) -> None:
     ours = mfcc(Audio(x, config.sample_rate), config)
     assert ours.shape == ref.shape
     np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-9)
+    # The exposed parameters (which the streaming MFCC is built from) are the settings that reproduce librosa here.
+    params = MfccParams.from_config(config)
+    assert (params.sample_rate, params.n_fft, params.hop_length, params.win_length) == (
+        config.sample_rate, n_fft, config.hop_length, config.win_length,
+    )  # fmt: skip
+    assert (params.n_mfcc, params.n_mels, params.fmin, params.fmax) == (
+        config.n_mfcc, config.n_mels, config.fmin, config.fmax,
+    )  # fmt: skip
+
+
+def test_streaming_uses_the_offline_parameters() -> None:
+    import avlips.streaming
+
+    assert avlips.streaming.MfccParams is MfccParams
 
 
 def test_frame_t_is_centred_at_t_over_frame_rate() -> None:

@@ -23,6 +23,7 @@ Dynamic features (delta, delta-delta) are added later, after normalisation, by :
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -38,7 +39,42 @@ POWER_FLOOR = 1e-10
 
 
 def _n_fft(win_length: int) -> int:
+    """The FFT size of a window: the next power of two."""
     return 1 << max(0, int(win_length - 1).bit_length())
+
+
+@dataclass(frozen=True)
+class MfccParams:
+    """The analysis settings of :func:`mfcc` in samples (librosa's names); :meth:`from_config` gives those it uses.
+
+    The streaming MFCC (:class:`avlips.streaming.mfcc.StreamingMFCC`) is built from these, so both analyses frame
+    and filter the signal the same way.
+    """
+
+    sample_rate: int
+    n_mfcc: int
+    n_fft: int
+    hop_length: int
+    win_length: int
+    n_mels: int
+    fmin: float
+    fmax: float | None
+    window: str = "hann"
+    power_floor: float = POWER_FLOOR
+
+    @classmethod
+    def from_config(cls, config: FeatureConfig) -> MfccParams:
+        """The parameters :func:`mfcc` uses for ``config``."""
+        return cls(
+            sample_rate=int(config.sample_rate),
+            n_mfcc=config.n_mfcc,
+            n_fft=_n_fft(config.win_length),
+            hop_length=config.hop_length,
+            win_length=config.win_length,
+            n_mels=config.n_mels,
+            fmin=config.fmin,
+            fmax=config.fmax,
+        )
 
 
 def _hz_to_mel(hz: np.ndarray) -> np.ndarray:
@@ -115,8 +151,8 @@ def mfcc(audio: Audio, config: FeatureConfig) -> np.ndarray:
         raise InputShapeError("audio holds no samples")
     if not np.all(np.isfinite(samples)):
         raise InputShapeError("audio holds NaN or infinite samples")
-    sr = int(config.sample_rate)
-    hop, win = config.hop_length, config.win_length
+    params = MfccParams.from_config(config)
+    sr, hop, win, n_fft = params.sample_rate, params.hop_length, params.win_length, params.n_fft
     if hop <= 0 or win < hop:
         raise FeatureError(f"MFCC framing: window {config.window_ms} ms and hop {config.hop_ms} ms do not fit")
     if not (0.0 <= config.fmin < config.fmax <= sr / 2.0):
@@ -125,7 +161,6 @@ def mfcc(audio: Audio, config: FeatureConfig) -> np.ndarray:
         raise FeatureError(f"MFCC: need 1 <= n_mfcc <= n_mels, got {config.n_mfcc} and {config.n_mels}")
     if audio.sample_rate != sr:
         samples = resample_audio(samples, int(audio.sample_rate), sr)
-    n_fft = _n_fft(win)
     # Centred frames: n_fft // 2 zeros on both sides, so frame t is centred on sample t * hop.
     padded = np.pad(samples.astype(np.float64), n_fft // 2)
     frames = np.lib.stride_tricks.sliding_window_view(padded, n_fft)[::hop]

@@ -11,45 +11,13 @@ which would need the whole signal), so no frame depends on the future beyond its
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import scipy.fft
 
 from avlips.errors import InputShapeError
-from avlips.features.audio import POWER_FLOOR
-from avlips.features.config import FeatureConfig
+from avlips.features.audio import MfccParams
 
-
-@dataclass(frozen=True)
-class MfccParams:
-    """The librosa settings of the MFCC analysis; :meth:`from_config` gives those of the offline features."""
-
-    sample_rate: int
-    n_mfcc: int
-    n_fft: int
-    hop_length: int
-    win_length: int
-    n_mels: int
-    fmin: float
-    fmax: float | None
-    window: str = "hann"
-    power_floor: float = POWER_FLOOR
-
-    @classmethod
-    def from_config(cls, config: FeatureConfig) -> MfccParams:
-        """The parameters :func:`avlips.features.audio.mfcc` uses for ``config``."""
-        win = config.win_length
-        return cls(
-            sample_rate=config.sample_rate,
-            n_mfcc=config.n_mfcc,
-            n_fft=1 << max(0, int(win - 1).bit_length()),  # the next power of two, as the offline analysis
-            hop_length=config.hop_length,
-            win_length=win,
-            n_mels=config.n_mels,
-            fmin=config.fmin,
-            fmax=config.fmax,
-        )
+__all__ = ["MfccParams", "StreamingMFCC"]  # MfccParams is features.audio's, re-exported for the streaming API
 
 
 class StreamingMFCC:
