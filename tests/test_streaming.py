@@ -3,6 +3,7 @@ the offline conversion as its look-ahead grows, whatever the chunking, in bounde
 
 from __future__ import annotations
 
+import dataclasses
 import tracemalloc
 from pathlib import Path
 from types import SimpleNamespace
@@ -74,6 +75,18 @@ def test_incremental_mfcc_equals_offline_frame_for_frame(sizes: list[int]) -> No
     out = np.concatenate(parts)
     assert out.shape == ref.shape == (1 + x.size // CONFIG.hop_length, CONFIG.n_mfcc)
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+
+
+def test_incremental_mfcc_follows_other_settings_and_rejects_another_window() -> None:
+    config = FeatureConfig(sample_rate=22050, window_ms=25.0, hop_ms=10.0, n_mels=26, fmin=60.0, fmax=7600.0)
+    x = _speech_like(0.7)
+    ref = mfcc(Audio(x, config.sample_rate), config)
+    s = StreamingMFCC(MfccParams.from_config(config))
+    out = np.concatenate([s.push(x[:1234]), s.push(x[1234:]), s.flush()])
+    assert out.shape == ref.shape
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+    with pytest.raises(InputShapeError, match="Hann"):
+        StreamingMFCC(dataclasses.replace(MfccParams.from_config(config), window="hamming"))
 
 
 def test_incremental_mfcc_emits_a_frame_as_soon_as_its_window_is_in() -> None:

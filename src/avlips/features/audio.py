@@ -110,6 +110,12 @@ def _mel_basis(sr: int, n_fft: int, n_mels: int, fmin: float, fmax: float) -> np
     return weights
 
 
+def mel_filters(params: MfccParams) -> np.ndarray:
+    """The mel filterbank :func:`mfcc` applies, ``(n_mels, 1 + n_fft // 2)`` float32 (read-only, cached)."""
+    fmax = params.sample_rate / 2.0 if params.fmax is None else float(params.fmax)
+    return _mel_basis(int(params.sample_rate), int(params.n_fft), int(params.n_mels), float(params.fmin), fmax)
+
+
 @lru_cache(maxsize=8)
 def _window(win_length: int, n_fft: int) -> np.ndarray:
     """Periodic Hann window of ``win_length`` samples, zero-padded on both sides to ``n_fft`` (librosa's framing)."""

@@ -265,7 +265,7 @@ def run_live(
 
 def warm_up(model: Any, mode: str, tracker: Any | None = None, frame: np.ndarray | None = None) -> None:
     """Run the converter once on a little silence (and ``frame``) so that nothing is compiled or loaded while a
-    session's first frames wait: librosa's filters, the compiled MLPG kernel, the face tracker's graph."""
+    session's first frames wait: the MFCC filters, the compiled MLPG kernel, the face tracker's graph."""
     conv = StreamingConverter(model, "speech" if frame is None else mode, lookahead_ms=0, past_ms=5, tracker=tracker)
     conv.push_audio(np.zeros(int(0.1 * model.feature_config.sample_rate), dtype=np.float32))
     if frame is not None:

@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.fft
+import scipy.signal
 
 from avlips.errors import InputShapeError
-from avlips.features.audio import MfccParams
+from avlips.features.audio import MfccParams, mel_filters
 
 __all__ = ["MfccParams", "StreamingMFCC"]  # MfccParams is features.audio's, re-exported for the streaming API
 
@@ -36,22 +37,16 @@ class StreamingMFCC:
     """
 
     def __init__(self, params: MfccParams) -> None:
-        import librosa  # imported here: it takes a while, and only streaming and features need it
-
         if params.win_length > params.n_fft or params.hop_length <= 0:
             raise InputShapeError(f"MFCC window {params.win_length} longer than n_fft {params.n_fft} or bad hop")
+        if params.window != "hann":
+            raise InputShapeError(f"the MFCC analysis uses a Hann window, not {params.window!r}")
         self.params = params
         dtype = np.dtype(np.float64)
         self._dtype = dtype
-        win = librosa.filters.get_window(params.window, params.win_length, fftbins=True).astype(dtype)
-        self._window = win
-        self._mel = librosa.filters.mel(
-            sr=params.sample_rate,
-            n_fft=params.n_fft,
-            n_mels=params.n_mels,
-            fmin=params.fmin,
-            fmax=params.fmax,
-        ).astype(dtype)  # librosa's melspectrogram builds its filterbank in float32; so do we, for the same numbers
+        self._window = scipy.signal.get_window("hann", params.win_length, fftbins=True).astype(dtype)
+        # the offline filterbank itself (float32, as librosa's), so both analyses filter alike
+        self._mel = mel_filters(params).astype(dtype)
         self._mel_t = np.ascontiguousarray(self._mel.T)
         # the orthonormal DCT-II as a matrix (n_mels, n_mfcc): a product is cheaper than a transform for a few frames
         self._dct = np.ascontiguousarray(
