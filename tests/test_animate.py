@@ -9,10 +9,12 @@ import pytest
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
 from avlips.animate import (
+    OTHER_SPEAKER_RESIDUAL,
     AnimationInputs,
     animate,
     check_model,
     default_portrait,
+    eigenlips_residual,
     load_portrait,
     model_eigenlips,
     portrait_transform,
@@ -28,6 +30,7 @@ from avlips.features.config import FeatureConfig
 from avlips.features.eigenlips import Eigenlips
 from avlips.features.mouth import crop_mouths
 from avlips.media import Audio, read_audio, read_video, write_audio, write_video
+from avlips.model.io import LipsModel
 from avlips.render import RenderSettings, feathered_mask, invert_affine, smooth_transforms
 from avlips.streams import JointLayout, default_streams, resample_to_times
 
@@ -245,6 +248,26 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path: P
                         "-o", str(tmp_path / "afile" / "out.mp4")])
     assert animate_err == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+@pytest.mark.realdata
+def test_another_speakers_video_is_noted_as_unlike_the_models_speaker(
+    tmp_path: Path, clip: Path, model_path: Path, grid_dir: Path
+) -> None:
+    """The model is speaker dependent: its mouths on another person's face are the model speaker's, and it says so."""
+    own = animate(model_path, audio=clip, video=clip, output=tmp_path / "own.csv")
+    assert not [n for n in own.notes if "unlike the model's speaker" in n], own.notes
+    other = grid_dir / "others" / "video" / "s30_bwwy5n.mpg"
+    result = animate(model_path, audio=other, video=other, output=tmp_path / "other.csv")
+    assert [n for n in result.notes if "s30_bwwy5n.mpg" in n and "unlike the model's speaker" in n], result.notes
+    # the measure itself: the model's own speaker is explained by its eigenlips far better than another face
+    eig = model_eigenlips(LipsModel.load(model_path))
+    own_crops = prepare_inputs(clip, CONFIG, video=clip).utterance
+    other_crops = prepare_inputs(other, CONFIG, video=other).utterance
+    assert own_crops is not None and other_crops is not None
+    own_r = eigenlips_residual(eig, own_crops.mouth, own_crops.face_valid)
+    other_r = eigenlips_residual(eig, other_crops.mouth, other_crops.face_valid)
+    assert own_r < OTHER_SPEAKER_RESIDUAL < other_r, (own_r, other_r)
 
 
 @pytest.mark.realdata

@@ -541,6 +541,24 @@ def load_model(path: str | os.PathLike[str]) -> Any:
     return LipsModel.load(path)
 
 
+#: RMS grey levels of a video's mouth crops left unexplained by the model's eigenlips above which the face is taken
+#: for another speaker's. Measured with a 20-clip GRID s1 model: unseen s1 clips 3-5, five other GRID speakers 10-14.
+OTHER_SPEAKER_RESIDUAL = 8.0
+
+
+def eigenlips_residual(eigenlips: Eigenlips, mouth: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """RMS difference (grey levels) between mouth crops and their projection on the eigenlips basis.
+
+    Small for the speaker the basis was fitted on (the PCA of Fig. 2 explains their mouths), large for another face:
+    the rendered mouth is then the model's speaker's, not this person's.
+    """
+    crops = mouth if valid is None else mouth[np.asarray(valid, bool)]
+    if len(crops) == 0:
+        return float("nan")
+    rebuilt = eigenlips.inverse_transform(eigenlips.transform(crops)).astype(np.float64)
+    return float(np.sqrt(np.mean((crops.astype(np.float64) - rebuilt) ** 2)))
+
+
 def check_output_folder(output: str | os.PathLike[str]) -> None:
     """Refuse an output whose folder cannot be made or written, before any of the (slow) work is done.
 
@@ -632,6 +650,12 @@ def animate(
     portrait = None
     portrait_m = None
     target_name = "video" if video is not None else "none"
+    if inputs.utterance is not None:
+        residual = eigenlips_residual(eigenlips, inputs.utterance.mouth, inputs.utterance.face_valid)
+        if residual > OTHER_SPEAKER_RESIDUAL:
+            notes.append(f"{video}: the mouth in this video is unlike the model's speaker's (eigenlips residual "
+                         f"{residual:.1f} grey levels); the rendered lips are the model speaker's, so colour and shape "
+                         "will not match this face: the model is speaker dependent")
     if video is None and out.suffix.lower() in VIDEO_EXTENSIONS:
         t0 = time.perf_counter()
         if isinstance(avatar, np.ndarray):
@@ -661,6 +685,7 @@ __all__ = [
     "animate",
     "check_model",
     "check_output_folder",
+    "eigenlips_residual",
     "model_eigenlips",
     "convert_lips",
     "default_portrait",
