@@ -32,7 +32,9 @@ def test_default_streams_match_the_paper() -> None:
 @given(T=st.integers(1, 30), D=st.integers(1, 4), seed=st.integers(0, 2**16))
 def test_apply_windows_equals_w_times_x(T: int, D: int, seed: int) -> None:
     x = np.random.default_rng(seed).standard_normal((T, D))
-    for windows in (STATIC_DELTA, STATIC_DELTA_DELTA2):
+    # The last: a window wider than short streams (it reaches past both edges at once).
+    wide = (STATIC_DELTA[0], (2, 3, np.array([0.5, -1.0, 0.0, 2.0, 0.25, -0.75])))
+    for windows in (STATIC_DELTA, STATIC_DELTA_DELTA2, wide):
         feats = apply_windows(x, windows)
         W = window_matrix(T, windows).toarray()
         n = len(windows)

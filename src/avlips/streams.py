@@ -127,6 +127,8 @@ def apply_windows(x: np.ndarray, windows: Sequence[Window]) -> np.ndarray:
             if c == 0.0:
                 continue
             shift = k - left  # this coefficient multiplies x[t + shift]
+            if abs(shift) >= T:
+                continue  # it reaches past the stream from every frame: zero (and the slices below would misfit)
             if shift >= 0:
                 block[: T - shift] += c * x[shift:]
             else:
