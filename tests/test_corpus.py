@@ -125,6 +125,9 @@ def test_summary_reports_every_failure_by_name(extracted: tuple[Path, ExtractSum
     report = summary.report()
     for uid in BAD:
         assert uid in report
+    for u in summary.failures:  # one line per failure, naming its file once
+        (line,) = [line for line in report.splitlines() if line.startswith(f"failed: {u.id}")]
+        assert line.count(Path(u.source).name) == 1, line
     assert "3 extracted" in report and "4 failed" in report
     assert summary.video_frames == 75 * 3
     assert set(summary.timings) == set(summary.cpu_timings) == {"decode", "mfcc", "tracking", "aus", "crops", "write"}

@@ -468,7 +468,9 @@ class ExtractSummary:
 
     def report(self) -> str:
         """A human-readable summary: one line per failure (by name), then the counts."""
-        lines = [f"failed: {u.id} ({u.source}): {u.error}" for u in self.failures]
+        # the error of a media file usually starts with its path already; say it once
+        lines = [f"failed: {u.id}: {u.error}" if (u.error or "").startswith(f"{u.source}:")
+                 else f"failed: {u.id} ({u.source}): {u.error}" for u in self.failures]
         rate = (
             f", {self.video_frames / self.elapsed:.0f} video frames/s" if self.elapsed > 0 and self.video_frames else ""
         )
