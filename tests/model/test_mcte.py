@@ -78,6 +78,25 @@ def test_analytic_gradients_match_finite_differences(windows) -> None:
     assert np.abs(g_mu).max() > 0 and np.abs(g_theta).max() > 0
 
 
+def test_gradient_functions_reject_bad_arrays() -> None:
+    rng = np.random.default_rng(8)
+    M, Dy, T = 3, 2, 10
+    mu = rng.standard_normal((M, 2 * Dy))
+    theta = np.zeros((M, 2 * Dy))
+    seq = rng.integers(0, M, T)
+    y = rng.standard_normal((T, Dy))
+    for fn in (trajectory_loss, mixture_gradients):
+        for bad_seq in (np.r_[seq[:-1], -1], np.r_[seq[:-1], M], seq[:-1], seq.astype(float)):
+            with pytest.raises(InputShapeError, match="mixture sequence"):
+                fn(mu, theta, bad_seq, y, STATIC_DELTA)
+        with pytest.raises(InputShapeError, match="log-precisions"):
+            fn(mu, theta[:, :-1], seq, y, STATIC_DELTA)
+        with pytest.raises(InputShapeError, match="log-precisions"):
+            fn(mu, theta, seq, y, STATIC_DELTA_DELTA2)
+        with pytest.raises(InputShapeError, match="NaN"):
+            fn(mu, np.full_like(theta, np.nan), seq, y, STATIC_DELTA)
+
+
 def _trajectory_mse(gmm: JointGMM, utts: list[dict[str, np.ndarray]]) -> float:
     conv = Converter(gmm, mode="speech")
     return float(np.mean([np.sum((conv.convert(u) - u["lips"]) ** 2) for u in utts]))

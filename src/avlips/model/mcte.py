@@ -131,8 +131,38 @@ def trajectory_loss(
         The lips windows.
     """
     wins = _check_windows(windows)
-    u = _Utt(np.asarray(sequence), np.asarray(y, dtype=np.float64), _used(len(y), wins, y.shape[1]))
-    return _forward(np.asarray(means, np.float64), np.asarray(log_precisions, np.float64), u, wins)[0]
+    mu, theta, seq, y = _check_arrays(means, log_precisions, sequence, y, wins)
+    u = _Utt(seq, y, _used(len(y), wins, y.shape[1]))
+    return _forward(mu, theta, u, wins)[0]
+
+
+def _check_arrays(
+    means: np.ndarray, log_precisions: np.ndarray, sequence: np.ndarray, y: np.ndarray, windows: Sequence[Window]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The arguments of :func:`trajectory_loss` as arrays, or :class:`InputShapeError` (a negative or too large
+    component would otherwise index another mixture silently)."""
+    mu = np.asarray(means, np.float64)
+    theta = np.asarray(log_precisions, np.float64)
+    seq = np.asarray(sequence)
+    y = np.asarray(y, dtype=np.float64)
+    if y.ndim != 2 or y.shape[0] == 0:
+        raise InputShapeError(f"the true trajectory must be (T, Dy) with T >= 1, got {y.shape}")
+    width = y.shape[1] * len(windows)
+    if mu.ndim != 2 or mu.shape[1] != width or theta.shape != mu.shape:
+        raise InputShapeError(
+            f"means and log-precisions must both be (M, {width}) for {y.shape[1]} dimensions and {len(windows)} "
+            f"windows, got {mu.shape} and {theta.shape}"
+        )
+    if seq.shape != (y.shape[0],) or not np.issubdtype(seq.dtype, np.integer):
+        raise InputShapeError(f"the mixture sequence must be ({y.shape[0]},) integers, got {seq.shape} {seq.dtype}")
+    if seq.min() < 0 or seq.max() >= mu.shape[0]:
+        raise InputShapeError(
+            f"the mixture sequence must index the {mu.shape[0]} mixtures, got {seq.min()}..{seq.max()}"
+        )
+    for name, a in (("means", mu), ("log-precisions", theta), ("true trajectory", y)):
+        if not np.all(np.isfinite(a)):
+            raise InputShapeError(f"the {name} hold NaN or infinite values")
+    return mu, theta, seq, y
 
 
 def mixture_gradients(
@@ -144,10 +174,8 @@ def mixture_gradients(
     dD/dlog_precisions (M, n_win * Dy))``; mixtures not in ``sequence`` get zero.
     """
     wins = _check_windows(windows)
-    mu = np.asarray(means, np.float64)
-    theta = np.asarray(log_precisions, np.float64)
-    y = np.asarray(y, dtype=np.float64)
-    u = _Utt(np.asarray(sequence), y, _used(len(y), wins, y.shape[1]))
+    mu, theta, seq, y = _check_arrays(means, log_precisions, sequence, y, wins)
+    u = _Utt(seq, y, _used(len(y), wins, y.shape[1]))
     loss, r, factor, E, P, y_hat = _forward(mu, theta, u, wins)
     g_E, g_theta = _frame_gradients(r, factor, E, P, y_hat, u.used, wins)
     S = _gather_matrix(u.seq, mu.shape[0])
