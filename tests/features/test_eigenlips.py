@@ -93,6 +93,9 @@ def test_misuse_raises_clear_errors() -> None:
         Eigenlips(3).transform(crops)
     with pytest.raises(TrainingError, match="at least 21"):
         Eigenlips(20).fit(crops[:10])
+    with pytest.raises(InputShapeError, match="max_samples"):
+        Eigenlips(3, max_samples=3)
+    assert Eigenlips(3, max_samples=4).fit(crops).components_.shape[0] == 3  # the smallest sample that works
     model = Eigenlips(3).fit(crops)
     with pytest.raises(InputShapeError, match="basis is for"):
         model.transform(np.zeros((2, 5, 8, 3)))

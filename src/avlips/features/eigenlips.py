@@ -50,6 +50,11 @@ class Eigenlips:
     def __init__(self, n_components: int = 20, *, random_state: int | None = 0, max_samples: int | None = None) -> None:
         if n_components < 1:
             raise InputShapeError(f"n_components must be >= 1, got {n_components}")
+        if max_samples is not None and max_samples < n_components + 1:
+            # fewer crops than that leave PCA nothing to fit (sklearn would fail deep inside fit)
+            raise InputShapeError(
+                f"max_samples must be at least n_components + 1 = {n_components + 1}, got {max_samples}"
+            )
         self.n_components = int(n_components)
         self.random_state = random_state
         self.max_samples = max_samples
