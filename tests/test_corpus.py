@@ -267,7 +267,7 @@ def test_load_features_dir_refuses_bad_folders(tmp_path: Path, extracted: tuple[
         load_features_dir(tmp_path)
     (tmp_path / "nomouth.npz").unlink()
     save_npz(tmp_path / "model.npz", {"w": np.ones(3)}, {"format": "avlips-model", "version": 1})
-    with pytest.raises(FeatureError, match=r"model\.npz: not an avlips avlips-features file"):
+    with pytest.raises(FeatureError, match=r"model\.npz: not an avlips-features file \(its format is .avlips-model.\)"):
         load_features_dir(tmp_path)
 
 

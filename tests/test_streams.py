@@ -89,3 +89,14 @@ def test_atomic_files_get_ordinary_permissions(tmp_path: Path) -> None:
     arrays, meta = load_npz(path, kind="t", versions=(1,), error=ValueError)
     np.testing.assert_array_equal(arrays["a"], np.arange(3))
     assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+
+def test_a_file_that_is_not_npz_gets_a_plain_message(tmp_path: Path) -> None:
+    from avlips.errors import ModelFormatError
+    from avlips.fileio import load_npz
+
+    text = tmp_path / "notes.npz"
+    text.write_text("hello")
+    with pytest.raises(ModelFormatError, match=r"notes\.npz: not an avlips-model file \(not an \.npz archive") as info:
+        load_npz(text, kind="avlips-model", versions=(1,), error=ModelFormatError)
+    assert "pickle" not in str(info.value)

@@ -74,19 +74,27 @@ def load_npz(
     p = Path(path)
     if not p.is_file():
         raise error(f"{p}: no such file")
+    # Check the zip signature first: numpy treats any other file as a pickle and says so, which misleads users.
+    try:
+        with open(p, "rb") as fh:
+            signature = fh.read(4)
+    except OSError as exc:
+        raise error(f"{p}: cannot be read ({exc.strerror})") from exc
+    if signature != b"PK\x03\x04":
+        raise error(f"{p}: not an {kind} file (not an .npz archive; empty, truncated, or another kind of file)")
     try:
         with np.load(p, allow_pickle=False) as data:
             if META_KEY not in data.files:
-                raise error(f"{p}: not an avlips {kind} file (no metadata entry)")
+                raise error(f"{p}: not an {kind} file (an .npz archive without avlips metadata)")
             meta = json.loads(str(data[META_KEY][()]))
             arrays = {k: data[k] for k in data.files if k != META_KEY}
     except error:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError, json.JSONDecodeError) as exc:
-        raise error(f"{p}: not a readable avlips {kind} file ({type(exc).__name__}: {exc})") from exc
+        raise error(f"{p}: not a readable {kind} file, damaged or truncated ({type(exc).__name__}: {exc})") from exc
     if not isinstance(meta, dict) or meta.get("format") != kind:
         found = meta.get("format") if isinstance(meta, dict) else None
-        raise error(f"{p}: not an avlips {kind} file (format {found!r})")
+        raise error(f"{p}: not an {kind} file (its format is {found!r})" if found else f"{p}: not an {kind} file")
     if meta.get("version") not in versions:
         raise error(f"{p}: {kind} format version {meta.get('version')!r} is not supported (supported: {versions})")
     return arrays, meta
