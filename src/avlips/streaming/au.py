@@ -212,7 +212,7 @@ class StreamingFaceAU:
             n_detected = sum(p is not None for _, p in self._warm)
             if n_detected < self.canonical_frames:
                 return []
-            return self._start([])
+            return self._start()
         self._times.append(float(t))
         self._points.append(points)
         return self._drain(final=False)
@@ -220,7 +220,7 @@ class StreamingFaceAU:
     def end(self) -> list[tuple[float, np.ndarray | None]]:
         """The video has ended: settle every frame held back."""
         if self._canonical is None:
-            return self._start([], final=True) if any(p is not None for _, p in self._warm) else self._no_face()
+            return self._start(final=True) if any(p is not None for _, p in self._warm) else self._no_face()
         return self._drain(final=True)
 
     def _no_face(self) -> list[tuple[float, np.ndarray | None]]:
@@ -228,7 +228,7 @@ class StreamingFaceAU:
         self._warm = []
         return out
 
-    def _start(self, _: list[Any], *, final: bool = False) -> list[tuple[float, np.ndarray | None]]:
+    def _start(self, *, final: bool = False) -> list[tuple[float, np.ndarray | None]]:
         """The warm-up is complete: fix the canonical face and the neutral shape, then emit the frames so far."""
         from avlips.features.face import canonical_face, track_from_landmarks
 
