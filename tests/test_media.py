@@ -279,6 +279,18 @@ def test_write_video_rejects_bad_input_and_leaves_nothing(tmp_path: Path) -> Non
         write_video(out, np.zeros((3, 16, 16), np.uint8), 25)
     with pytest.raises(InputShapeError, match="fps"):
         write_video(out, np.zeros((3, 16, 16, 3), np.uint8), 0)
+    # each message names the file being written
+    for frames, fps, kw in (
+        ([np.zeros((16, 16, 3), np.uint8), np.zeros((16, 18, 3), np.uint8)], 25, {}),
+        (np.zeros((3, 16, 16), np.uint8), 25, {}),
+        (np.full((3, 16, 16, 3), np.nan), 25, {}),
+        (np.zeros((3, 16, 16, 3), np.uint8), 0, {}),
+        (np.zeros((3, 16, 16, 3), np.uint8), 25, {"threads": 0}),
+        (np.zeros((3, 16, 16, 3), np.uint8), 25, {"audio": Audio(np.zeros((2, 5), np.float32), 16000)}),
+    ):
+        with pytest.raises(InputShapeError) as info:
+            write_video(out, frames, fps, **kw)  # type: ignore[arg-type]
+        assert str(out) in str(info.value)
     with pytest.raises(MediaError, match="suffix"):
         write_video(tmp_path / "v.gif", np.zeros((3, 16, 16, 3), np.uint8), 25)
     for threads in (0, -1, 1.5):

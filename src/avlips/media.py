@@ -351,15 +351,15 @@ def _even(frame: np.ndarray) -> np.ndarray:
     return np.pad(frame, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
 
 
-def _check_frame(frame: np.ndarray, index: int, shape: tuple[int, ...] | None) -> np.ndarray:
+def _check_frame(frame: np.ndarray, index: int, shape: tuple[int, ...] | None, path: Path) -> np.ndarray:
     f = np.asarray(frame)
     if f.ndim != 3 or f.shape[2] != 3:
-        raise InputShapeError(f"frame {index} must be (H, W, 3) RGB, got shape {f.shape}")
+        raise InputShapeError(f"{path}: frame {index} must be (H, W, 3) RGB, got shape {f.shape}")
     if shape is not None and f.shape != shape:
-        raise InputShapeError(f"frame {index} has shape {f.shape}, the first frame {shape}; all must match")
+        raise InputShapeError(f"{path}: frame {index} has shape {f.shape}, the first frame {shape}; all must match")
     if f.dtype != np.uint8:
         if not np.issubdtype(f.dtype, np.number) or not np.all(np.isfinite(f)):
-            raise InputShapeError(f"frame {index} must be uint8 (or finite numbers in [0, 255]), got {f.dtype}")
+            raise InputShapeError(f"{path}: frame {index} must be uint8 (or finite numbers in [0, 255]), got {f.dtype}")
         f = np.clip(np.rint(f), 0, 255).astype(np.uint8)
     return np.ascontiguousarray(f)
 
@@ -409,14 +409,14 @@ def write_video(
     if fmt is None:
         raise MediaError(f"{p}: cannot write video with suffix {p.suffix!r}; use one of {sorted(VIDEO_CONTAINERS)}")
     if not (isinstance(fps, int | float) and math.isfinite(fps) and fps > 0):
-        raise InputShapeError(f"fps must be a positive number, got {fps!r}")
+        raise InputShapeError(f"{p}: fps must be a positive number, got {fps!r}")
     if threads is not None and not (isinstance(threads, int | np.integer) and threads >= 1):
-        raise InputShapeError(f"threads must be a positive integer or None, got {threads!r}")
+        raise InputShapeError(f"{p}: threads must be a positive integer or None, got {threads!r}")
     if audio is not None and (audio.samples.ndim != 1 or audio.sample_rate <= 0):
-        raise InputShapeError(f"audio must be mono (N,) with a positive rate, got {audio.samples.shape}")
+        raise InputShapeError(f"{p}: audio must be mono (N,) with a positive rate, got {audio.samples.shape}")
     iterator = iter(frames)
     try:
-        first = _check_frame(next(iterator), 0, None)
+        first = _check_frame(next(iterator), 0, None, p)
     except StopIteration:
         raise InputShapeError(f"{p}: no frames to write") from None
     shape = first.shape
@@ -441,7 +441,7 @@ def write_video(
                 container.mux(vstream.encode(vf))
                 index += 1
                 try:
-                    frame = _check_frame(next(iterator), index, shape)
+                    frame = _check_frame(next(iterator), index, shape, p)
                 except StopIteration:
                     frame = None
             container.mux(vstream.encode(None))
