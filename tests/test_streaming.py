@@ -594,6 +594,7 @@ def test_live_with_a_face_video_follows_the_offline_clock(
     out = tmp_path / "lips.json"
     report = run_live(grid_model, grid_clip, video=grid_clip, lookahead_ms=3000, past_ms=3000, output=out)
     assert report.mode == "speech+au" and report.tracking_seconds > 0
+    assert report.notes == []  # the face is found in every frame of a GRID clip
     traj = read_trajectory(out)
     ref = convert_lips(grid_model, grid_inputs, "speech+au")
     np.testing.assert_allclose(traj.lips, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
@@ -617,3 +618,14 @@ def test_live_in_real_time_paces_the_stream_by_the_wall_clock(standin_model: Sim
     # every frame out no earlier than its algorithmic latency after its time, on the wall clock
     assert report.latencies.min() >= report.algorithmic_latency - 1e-3
     assert "wall clock" in report.summary()
+
+
+def test_live_says_when_the_video_shows_no_face(grid_model: Any, grid_clip: Path, tmp_path: Path) -> None:
+    """A video in which no face is ever found runs on speech alone and says so (it used to succeed silently)."""
+    from avlips.media import read_audio, write_video
+    from avlips.streaming.live import run_live
+
+    black = tmp_path / "black.mp4"
+    write_video(black, np.zeros((50, 96, 128, 3), np.uint8), 25.0, audio=read_audio(grid_clip))
+    report = run_live(grid_model, grid_clip, video=black, lookahead_ms=50)
+    assert len(report.notes) == 1 and "black.mp4: no face was found in any of its 50 frames" in report.notes[0]

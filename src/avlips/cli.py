@@ -300,6 +300,8 @@ def _run_live(args: argparse.Namespace) -> int:
     report = run_live(args.model, args.audio, video=args.video, mode=args.mode, lookahead_ms=args.lookahead_ms,
                       past_ms=args.past_ms, chunk_ms=args.chunk_ms, realtime=args.realtime, output=args.output,
                       video_delay_ms=args.video_delay_ms)
+    for note in report.notes:
+        print(f"avlips: note: {note}", file=sys.stderr)
     if not args.quiet:
         print(report.summary())
         print(f"wrote {report.output}")

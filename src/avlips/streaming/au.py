@@ -177,6 +177,8 @@ class StreamingFaceAU:
         self._warm: list[tuple[float, np.ndarray | None]] = []  # frames of the warm-up, all kept
         self._long_gap = False  # inside a run of frames without a face longer than max_gap
         self.seconds_tracking = 0.0
+        self.n_frames = 0  # video frames seen, and those in which the tracker found the face
+        self.n_detected = 0
 
     def close(self) -> None:
         """Close the tracker if this object made it."""
@@ -207,6 +209,8 @@ class StreamingFaceAU:
         """As :meth:`push`, from landmarks already tracked (``None``, or any NaN, for no face)."""
         if points is not None and not np.all(np.isfinite(points)):
             points = None
+        self.n_frames += 1
+        self.n_detected += points is not None
         if self._canonical is None:
             self._warm.append((float(t), points))
             n_detected = sum(p is not None for _, p in self._warm)

@@ -361,6 +361,15 @@ def _play(
         algorithmic_latency=conv.algorithmic_latency, latencies=latencies[:n_stream], compute_seconds=compute,
         cpu_seconds=cpu, tracking_seconds=tracking, chunk_ms=chunk * 1000.0 / rate, realtime=realtime,
     )  # fmt: skip
+    face = conv._face
+    if face is not None and face.n_frames and face.n_detected < face.n_frames:
+        share = face.n_detected / face.n_frames
+        report.notes.append(
+            f"{video}: no face was found in any of its {face.n_frames} frames; the lips followed speech alone"
+            if face.n_detected == 0
+            else f"{video}: the face was found in {100 * share:.0f}% of its {face.n_frames} frames; the others "
+            "fell back on speech"
+        )
     if output is not None:
         traj = Trajectory(
             times=times, lips=lips, fps=conv.rate, mode=mode, au=np.concatenate(au_out) if au_out else None,
