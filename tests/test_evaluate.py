@@ -548,3 +548,23 @@ def test_noisy_mfccs_come_from_the_same_pipeline_as_the_features(small_grid_feat
     engine = GMMEngine()
     clean = engine.mfcc(utt, engine.audio(utt))
     np.testing.assert_allclose(clean, utt.mfcc, atol=1e-6)
+
+
+def test_a_missing_other_speaker_is_refused_before_any_fold_runs(tmp_path: Path) -> None:
+    from avlips.errors import FeatureError
+    from avlips.evaluate import evaluate
+    from avlips.features.config import FeatureConfig
+
+    for uid in "ab":
+        _features(uid, FeatureConfig()).save(tmp_path / "feats" / f"{uid}.npz")
+    engine = SpyEngine()
+    with pytest.raises(FeatureError, match="--other"):
+        evaluate(
+            tmp_path / "feats",
+            tmp_path / "report",
+            settings=EvalSettings(protocols=("closed",)),
+            engine=engine,
+            other=tmp_path / "nowhere.mpg",
+            quiet=True,
+        )
+    assert engine.calls == [] and not (tmp_path / "report").exists()

@@ -216,6 +216,8 @@ def evaluate(
     where = os.fspath(features_dir)
     utterances = load_features_dir(features_dir)
     check_features(utterances, settings, where=where)
+    if other is not None and not Path(other).exists():
+        raise FeatureError(f"{other}: no such file or folder (--other)")
     by_id = {u.id: u for u in utterances}
     outcomes = run_folds(by_id, settings, engine, jobs=jobs, features_dir=features_dir, quiet=quiet, log=log)
     seconds = time.perf_counter() - t0
@@ -236,10 +238,11 @@ def evaluate(
     summary = summarise(outcomes, settings, extra={"info": info, "notes": []})
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "report.json", summary)  # the figures first, so that a failing figure loses nothing
     drawn: list[str] = []
     if figures:
         drawn = _figures(out, summary, utterances, other, log)
-    write_json(out / "report.json", summary)
+        write_json(out / "report.json", summary)  # with the figures' notes
     write_text(out / "report.md", render_markdown(summary, figures=drawn))
     return summary
 
@@ -253,7 +256,13 @@ def _figures(
     speakers = {
         _speaker_label(utterances): np.concatenate([np.asarray(u.au)[np.asarray(u.face_valid)] for u in utterances])
     }
-    found = other_speaker_aus(other, utterances)
+    try:
+        found = other_speaker_aus(other, utterances)
+    except AvlipsError as exc:
+        if other is not None:
+            raise  # asked for by name: say what is wrong with it
+        summary["notes"].append(f"Fig. 6: the other speaker found could not be read ({exc}).")
+        found = None
     if found is None:
         summary["notes"].append("Fig. 6: no other speaker found (give --other); it shows the corpus' speaker only.")
     else:

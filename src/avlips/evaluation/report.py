@@ -253,6 +253,7 @@ def render_markdown(summary: Mapping[str, Any], *, figures: Sequence[str] = ()) 
                 row.append(_fmt(e["mse"] if e else None))
             lines.append("| " + " | ".join(row) + " |")
         means = [(p, _find(results, protocol=p, criterion="mean")) for p in protocols]
+        lines.append("")
         lines.append(
             "Baseline without input, the training mean trajectory: "
             + ", ".join(f"{p} {_fmt(e['mse'] if e else None)}" for p, e in means)
