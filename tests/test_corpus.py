@@ -209,12 +209,16 @@ def test_other_settings_are_extracted_again_and_not_mixed(
 
 
 @pytest.mark.slow
-def test_two_jobs_give_the_same_features(extracted: tuple[Path, ExtractSummary], corpus: Path, tmp_path: Path) -> None:
+def test_two_jobs_give_the_same_features(
+    extracted: tuple[Path, ExtractSummary], corpus: Path, tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
     out, _ = extracted
     recs = [r for r in find_recordings(corpus) if r.id in GOOD[:2]] + [
         Recording("bad/notmedia", corpus / "bad" / "notmedia.mp4")
     ]
     summary = extract_corpus(corpus, tmp_path, config=CONFIG, jobs=2, quiet=True, recordings=recs)
+    # the workers' native logging (mediapipe) does not reach the user's terminal
+    assert "inference_feedback_manager" not in capfd.readouterr().err
     assert summary.jobs == 2 and summary.count("extracted") == 2
     assert [u.id for u in summary.failures] == ["bad/notmedia"]
     for uid in GOOD[:2]:

@@ -527,6 +527,11 @@ def _worker_init() -> None:
     global _WORKER_TRACKER
     from avlips.features.face import FaceTracker
 
+    # A worker reports everything through its return value; what reaches its stderr is mediapipe's native logging
+    # (XNNPACK, feedback tensors), a few lines per clip that would bury the progress bar and the summary.
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    os.close(devnull)
     _limit_threads()  # this process only extracts: the limits stay for its lifetime
     _WORKER_TRACKER = FaceTracker()
 
