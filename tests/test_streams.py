@@ -100,3 +100,17 @@ def test_a_file_that_is_not_npz_gets_a_plain_message(tmp_path: Path) -> None:
     with pytest.raises(ModelFormatError, match=r"notes\.npz: not an avlips-model file \(not an \.npz archive") as info:
         load_npz(text, kind="avlips-model", versions=(1,), error=ModelFormatError)
     assert "pickle" not in str(info.value)
+
+
+def test_a_damaged_archive_is_the_callers_error_for_every_kind(tmp_path: Path) -> None:
+    from avlips.errors import FeatureError
+    from avlips.fileio import load_npz, save_npz
+
+    path = tmp_path / "feats.npz"
+    save_npz(path, {"a": np.random.default_rng(0).standard_normal(5000)}, {"format": "t", "version": 1}, compress=True)
+    raw = bytearray(path.read_bytes())
+    for i in range(200, 2200, 7):  # inside the first member's deflate stream
+        raw[i] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    with pytest.raises(FeatureError, match=r"feats\.npz: "):
+        load_npz(path, kind="t", versions=(1,), error=FeatureError)

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -90,7 +92,12 @@ def load_npz(
             arrays = {k: data[k] for k in data.files if k != META_KEY}
     except error:
         raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError, json.JSONDecodeError) as exc:
+    # A damaged archive can fail anywhere below np.load (its zip directory, a member's deflate stream, its .npy
+    # header): every such failure is just a bad file, for every kind of file.
+    except (
+        OSError, ValueError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, KeyError, json.JSONDecodeError,
+        struct.error, zlib.error, UnicodeDecodeError, NotImplementedError, RuntimeError, TypeError,
+    ) as exc:  # fmt: skip
         raise error(f"{p}: not a readable {kind} file, damaged or truncated ({type(exc).__name__}: {exc})") from exc
     if not isinstance(meta, dict) or meta.get("format") != kind:
         found = meta.get("format") if isinstance(meta, dict) else None

@@ -22,9 +22,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import struct
-import zipfile
-import zlib
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -301,15 +298,7 @@ class LipsModel:
             not fit its layout and settings. The message names the file.
         """
         src = str(Path(path))
-        try:
-            arrays, meta = load_npz(path, kind=FORMAT, versions=(VERSION,), error=ModelFormatError)
-        except ModelFormatError:
-            raise
-        except (struct.error, zlib.error, UnicodeDecodeError, NotImplementedError, RuntimeError, TypeError) as exc:
-            # A damaged zip can fail below the checks of load_npz; it is still just a bad file.
-            raise ModelFormatError(f"{src}: not a readable avlips model file ({type(exc).__name__}: {exc})") from exc
-        except zipfile.LargeZipFile as exc:  # pragma: no cover - defensive
-            raise ModelFormatError(f"{src}: not a readable avlips model file ({exc})") from exc
+        arrays, meta = load_npz(path, kind=FORMAT, versions=(VERSION,), error=ModelFormatError)
         try:
             return cls._from_parts(arrays, meta, src)
         except ModelFormatError as exc:
