@@ -40,7 +40,14 @@ from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelForma
 from avlips.export import AU_NAMES, Trajectory, export_format, write_trajectory
 from avlips.features.config import FeatureConfig
 from avlips.media import Audio, iter_video, read_audio, read_video, resample_audio, write_video
-from avlips.render import InverseTransformer, RenderSettings, RenderTarget, avatar_target, render_frames
+from avlips.render import (
+    InverseTransformer,
+    RenderSettings,
+    RenderTarget,
+    avatar_target,
+    render_frames,
+    resample_trajectory,
+)
 from avlips.streams import frame_times, resample_to_times
 
 if TYPE_CHECKING:
@@ -409,8 +416,7 @@ def _trajectory(
     inputs: AnimationInputs, lips: np.ndarray, mode: Mode, times: np.ndarray, fps: float, meta: dict[str, Any]
 ) -> Trajectory:
     rate = inputs.config.frame_rate
-    lips_t = resample_to_times(lips, frame_times(lips.shape[0], rate), times) if lips.shape[0] > 1 else \
-        np.repeat(lips, len(times), axis=0)
+    lips_t = resample_trajectory(lips, rate, times)
     au = None
     if mode != "speech" and inputs.au is not None and inputs.video is not None:
         assert inputs.video_times is not None

@@ -478,8 +478,9 @@ def render_frames(
     if not target.still:
         transforms = smooth_transforms(transforms, sigma_frames=s.transform_sigma_s * target.fps, valid=target.valid)
     valid = target.valid if target.valid is not None else np.ones(target.n_frames, dtype=bool)
-    mouths = mouth_images(eigenlips, coefs)
-    first = next(iter(mouth_images(eigenlips, coefs[:1])))
+    mouths = iter(mouth_images(eigenlips, coefs))
+    first = next(mouths)  # its size sets the masks; it is still the first mouth rendered
+    mouths = itertools.chain([first], mouths)
     h, w = first.shape[:2]
     mask = feathered_mask(h, w, inner=s.mask_inner, outer=s.mask_outer)
     colour: ColourMatch | None = None
