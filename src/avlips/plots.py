@@ -14,7 +14,6 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from avlips.errors import InputShapeError
-from avlips.evaluation.report import readable
 from avlips.fileio import atomic_path
 
 #: Labels of the four lip AUs (the paper's Fig. 5 names and numbers).
@@ -26,7 +25,6 @@ def _save(fig: Figure, path: str | os.PathLike[str]) -> None:
     FigureCanvasAgg(fig)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
-        readable(tmp)
 
 
 def au_histograms(

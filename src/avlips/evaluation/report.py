@@ -184,25 +184,16 @@ def _gain(
 # ------------------------------------------------------------------------------------------------------ writing
 
 
-def readable(tmp: Path) -> None:
-    """Give a report file the usual permissions (the temporary file of an atomic write is private to its owner)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-
-
 def write_json(path: str | os.PathLike[str], data: Mapping[str, Any]) -> None:
     """Write ``data`` as JSON atomically (NaN is not JSON: callers give None)."""
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n", encoding="utf-8")
-        readable(tmp)
 
 
 def write_text(path: str | os.PathLike[str], text: str) -> None:
     """Write ``text`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
-        readable(tmp)
 
 
 def _fmt(x: float | None, kind: str = "mse") -> str:
