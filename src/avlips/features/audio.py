@@ -171,7 +171,7 @@ def mfcc(audio: Audio, config: FeatureConfig) -> np.ndarray:
     padded = np.pad(samples.astype(np.float64), n_fft // 2)
     frames = np.lib.stride_tricks.sliding_window_view(padded, n_fft)[::hop]
     power = np.abs(np.fft.rfft(frames * _window(win, n_fft), axis=1)) ** 2  # (T, 1 + n_fft // 2)
-    mel = power @ _mel_basis(sr, n_fft, config.n_mels, float(config.fmin), float(config.fmax)).T.astype(np.float64)
+    mel = power @ mel_filters(params).T.astype(np.float64)  # the filterbank the streaming MFCC uses too
     log_mel = 10.0 * np.log10(np.maximum(mel, POWER_FLOOR))
     cep = scipy.fft.dct(log_mel, type=2, axis=1, norm="ortho")[:, : config.n_mfcc]
     return np.ascontiguousarray(cep, dtype=np.float64)
