@@ -770,8 +770,7 @@ def _fill_invalid(values: np.ndarray, times: np.ndarray, valid: np.ndarray) -> n
     if valid.all() or not valid.any():
         return values
     out = values.copy()
-    for d in range(values.shape[1]):
-        out[~valid, d] = np.interp(times[~valid], times[valid], values[valid, d])
+    out[~valid] = resample_to_times(values[valid], times[valid], times[~valid])
     return out
 
 
