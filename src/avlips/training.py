@@ -32,6 +32,7 @@ from avlips.corpus import AlignedStreams, UtteranceFeatures, aligned_streams
 from avlips.errors import InputShapeError, MediaError, TrainingError
 from avlips.features.config import FeatureConfig
 from avlips.features.eigenlips import Eigenlips
+from avlips.model.convert import global_variance
 from avlips.model.gmm import JointGMM
 from avlips.model.io import TARGET_STREAM, LipsModel, TrainingInfo
 from avlips.progress import progress
@@ -334,11 +335,12 @@ def train_model(
                 close()
         lap("em")
 
+        eigen_arrays = eigen.to_arrays()
         model = LipsModel(
             feature_config=config,
             layout=layout,
             normalization=normalization,
-            eigenlips_arrays=eigen.to_arrays(),
+            eigenlips_arrays=eigen_arrays,
             gmm=gmm,
             stream_weights={k: float(v) for k, v in (stream_weights or {}).items()},
             training=TrainingInfo(
@@ -357,7 +359,7 @@ def train_model(
                     "eigenlips_samples": int(
                         min(eigenlips_max_samples, sum(int(np.sum(u.face_valid)) for u in features))
                     ),
-                    "eigenlips_explained_variance_ratio": float(np.sum(eigen.to_arrays()["explained_variance_ratio"])),
+                    "eigenlips_explained_variance_ratio": float(np.sum(eigen_arrays["explained_variance_ratio"])),
                     "em_iterations": int(gmm.n_iter_),
                     "em_converged": bool(gmm.converged_),
                     "seconds": seconds,
@@ -374,7 +376,7 @@ def train_model(
     # Global variance of the true lips trajectories (Toda et al. 2007), for the optional GV correction.
     lips = [p.lips for p in prepared if len(p.lips) >= 2]
     if lips:
-        model.gv = np.mean([y.var(axis=0) for y in lips], axis=0)
+        model.gv = global_variance(lips)
     model.validate("trained model")
     return model
 
