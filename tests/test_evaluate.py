@@ -255,8 +255,21 @@ def test_ridge_falls_back_on_lost_face_frames() -> None:
     both = ridge.predict(test, "speech+au", lost)
     np.testing.assert_allclose(both[lost], ridge.predict(test, "speech")[lost])
     assert not np.allclose(both[~lost], ridge.predict(test, "speech")[~lost])
-    au = ridge.predict(test, "au", lost)
-    np.testing.assert_allclose(au[lost], np.tile(ridge.lips_mean_, (30, 1)))
+    au = ridge.predict(test, "au", lost)  # the one fallback rule: frames without AUs use speech alone, in every mode
+    np.testing.assert_allclose(au[lost], ridge.predict(test, "speech")[lost])
+    assert not np.allclose(au[~lost], ridge.predict(test, "speech")[~lost])
+
+
+def test_ridge_fallback_needs_the_speech_model() -> None:
+    rng = np.random.default_rng(7)
+    train, test = _toy_streams(rng, 4), _toy_streams(rng, 1)[0]
+    ridge = RidgeBaseline(("au", "speech+au"), context=8, stride=2).fit(train)
+    lost = np.zeros(len(test["lips"]), bool)
+    lost[10:20] = True
+    ridge.predict(test, "au")  # nothing lost: no fallback needed
+    for mode in ("au", "speech+au"):
+        with pytest.raises(InputShapeError, match="fit mode 'speech'"):
+            ridge.predict(test, mode, lost)
 
 
 # ------------------------------------------------------------------ the protocol with a stand-in engine (no data)

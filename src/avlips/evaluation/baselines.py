@@ -12,6 +12,7 @@ import numpy as np
 from sklearn.linear_model import Ridge
 
 from avlips.errors import InputShapeError, TrainingError
+from avlips.model.context import context_offsets, stack_context
 
 #: Which input streams each conversion mode reads.
 MODE_STREAMS: dict[str, tuple[str, ...]] = {"speech": ("mfcc",), "au": ("au",), "speech+au": ("mfcc", "au")}
@@ -33,21 +34,6 @@ class MeanBaseline:
     def predict(self, n_frames: int) -> np.ndarray:
         """``(n_frames, D)`` copies of the training mean."""
         return np.tile(self.mean_, (n_frames, 1))
-
-
-def context_offsets(context: int, stride: int) -> np.ndarray:
-    """Frame offsets ``-context, ..., 0, ..., +context`` in steps of ``stride`` (0 always included)."""
-    if context < 0 or stride < 1:
-        raise InputShapeError(f"context {context} must be >= 0 and stride {stride} >= 1")
-    right = np.arange(0, context + 1, stride)
-    return np.concatenate([-right[:0:-1], right])
-
-
-def stack_context(x: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Frames ``x[t + o]`` for every offset side by side, ``(T, D * len(offsets))``; edge frames are repeated."""
-    T = x.shape[0]
-    idx = np.clip(np.arange(T)[:, None] + offsets[None, :], 0, T - 1)
-    return x[idx].reshape(T, -1)
 
 
 class RidgeBaseline:
@@ -119,17 +105,16 @@ class RidgeBaseline:
     def predict(self, utt: Streams, mode: str, au_missing: np.ndarray | None = None) -> np.ndarray:
         """Lips statics ``(T, D)`` of one utterance in ``mode``.
 
-        Where ``au_missing`` is True (face lost), speech+au uses the speech model for that frame, and au mode, having
-        no input left, predicts the training mean.
+        Where ``au_missing`` is True (face lost), both AU modes use the speech model for that frame: the project's one
+        fallback rule, "frames without AUs use speech alone", as the GMM's. So ``au_missing`` in mode ``"au"`` or
+        ``"speech+au"`` needs mode ``"speech"`` fitted and the ``mfcc`` stream in ``utt``. In the AU model's own
+        context window a lost frame reads as the training mean of the AUs.
         """
         if mode not in self.models_:
             raise InputShapeError(f"mode {mode!r} was not fitted; fitted modes are {list(self.models_)}")
         out = self.models_[mode].predict(self._regressors(utt, mode, au_missing))
-        if au_missing is not None and np.any(au_missing):
-            if mode == "speech+au":
-                if "speech" not in self.models_:
-                    raise InputShapeError("speech+au falls back to speech on lost frames: fit mode 'speech' too")
-                out[au_missing] = self.models_["speech"].predict(self._regressors(utt, "speech"))[au_missing]
-            elif mode == "au":
-                out[au_missing] = self.lips_mean_
+        if au_missing is not None and np.any(au_missing) and mode != "speech":
+            if "speech" not in self.models_:
+                raise InputShapeError(f"{mode} falls back to speech on frames without AUs: fit mode 'speech' too")
+            out[au_missing] = self.models_["speech"].predict(self._regressors(utt, "speech"))[au_missing]
         return np.asarray(out, dtype=np.float64)
