@@ -114,3 +114,43 @@ def test_a_damaged_archive_is_the_callers_error_for_every_kind(tmp_path: Path) -
     path.write_bytes(bytes(raw))
     with pytest.raises(FeatureError, match=r"feats\.npz: "):
         load_npz(path, kind="t", versions=(1,), error=FeatureError)
+
+
+def test_check_windows_is_the_one_bound_on_windows() -> None:
+    from avlips.model.mlpg import mlpg
+    from avlips.streaming.windows import StreamingWindows
+    from avlips.streams import MAX_WINDOW_REACH, MAX_WINDOWS, check_windows
+
+    wins = check_windows([(1, 1, [-0.5, 0, 0.5])])
+    assert wins[0][:2] == (1, 1) and wins[0][2].dtype == np.float64
+    edge = (MAX_WINDOW_REACH, MAX_WINDOW_REACH, np.ones(2 * MAX_WINDOW_REACH + 1))
+    assert len(check_windows([STATIC_DELTA[0], edge])) == 2
+    # The crafted window that used to hang MLPG: 200,001 coefficients.
+    huge = (100_000, 100_000, np.ones(200_001))
+    bad: list[tuple[list, str]] = [
+        ([], "at least one window"),
+        ([STATIC_DELTA[0]] * (MAX_WINDOWS + 1), "at most"),
+        ([huge], "from 0 to"),
+        ([(MAX_WINDOW_REACH + 1, 0, np.ones(MAX_WINDOW_REACH + 2))], "from 0 to"),
+        ([(-1, 1, np.ones(1))], "from 0 to"),
+        ([(0.5, 0, np.ones(1))], "whole numbers"),
+        ([(float("nan"), 0, np.ones(1))], "left, right, coefficients"),
+        ([(1, 1, np.ones(2))], "coefficients"),
+        ([(1, 1, [0.0, np.nan, 1.0])], "NaN"),
+        ([(1, 1, ["a", "b", "c"])], "not numbers"),
+        ([(1, 1)], "left, right, coefficients"),
+    ]
+    for windows, match in bad:
+        with pytest.raises(InputShapeError, match=match) as info:
+            check_windows(windows, what="lips windows")
+        assert str(info.value).startswith("lips windows: ")
+    # Every user of windows goes through it, so each refuses the crafted window at once.
+    x = np.zeros((4, 2))
+    for call in (
+        lambda: apply_windows(x, [huge]),
+        lambda: window_matrix(4, [huge]),
+        lambda: mlpg(np.zeros((4, 2)), np.ones((4, 2)), (STATIC_DELTA[0], huge)),
+        lambda: StreamingWindows((STATIC_DELTA[0], huge), 2),
+    ):
+        with pytest.raises(InputShapeError, match="from 0 to"):
+            call()

@@ -102,12 +102,55 @@ class JointLayout:
         return np.concatenate(arrays, axis=1)
 
 
-def _check_windows(windows: Sequence[Window]) -> None:
-    if len(windows) == 0:
-        raise ValueError("at least one window is needed")
-    for left, right, coef in windows:
-        if left < 0 or right < 0 or len(coef) != left + right + 1:
-            raise ValueError(f"window ({left}, {right}, {coef}) must have left + right + 1 coefficients")
+#: The furthest a window may reach on either side, in frames (at 200 frames per second, a quarter of a second). The
+#: paper's windows reach 1; MLPG's work grows with the square of the reach, so a model file asking for more is refused
+#: before anything is allocated or solved.
+MAX_WINDOW_REACH = 50
+#: The most windows a stream may have (static, delta, delta-delta... ; the paper uses 2 or 3).
+MAX_WINDOWS = 8
+
+
+def check_windows(windows: Sequence[Window], *, what: str = "windows") -> tuple[Window, ...]:
+    """The windows as ``(int, int, float64 coefficients)`` triples, or :class:`InputShapeError` naming ``what``.
+
+    A window is valid when ``0 <= left, right <= MAX_WINDOW_REACH``, its coefficients are ``left + right + 1``
+    finite numbers, and there are between 1 and :data:`MAX_WINDOWS` windows. Every user of windows (the dynamic
+    features, ``W``, MLPG, MCTE, streaming, the model file's layout) checks them here.
+    """
+    try:
+        n = len(windows)
+    except TypeError as exc:
+        raise InputShapeError(f"{what}: expected a sequence of (left, right, coefficients) windows") from exc
+    if n == 0:
+        raise InputShapeError(f"{what}: at least one window is needed")
+    if n > MAX_WINDOWS:
+        raise InputShapeError(f"{what}: {n} windows; at most {MAX_WINDOWS} are supported")
+    out = []
+    for w in windows:
+        try:
+            left_raw, right_raw, coef_raw = w
+            left, right = int(left_raw), int(right_raw)
+            integral = left == left_raw and right == right_raw
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise InputShapeError(f"{what}: a window must be (left, right, coefficients), got {w!r:.80}") from exc
+        if not integral or not (0 <= left <= MAX_WINDOW_REACH and 0 <= right <= MAX_WINDOW_REACH):
+            raise InputShapeError(
+                f"{what}: window reach ({left_raw!r:.20}, {right_raw!r:.20}) must be whole numbers of frames from 0 "
+                f"to {MAX_WINDOW_REACH}"
+            )
+        try:
+            coef = np.array(coef_raw, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InputShapeError(f"{what}: window ({left}, {right}) coefficients are not numbers") from exc
+        if coef.shape != (left + right + 1,):
+            raise InputShapeError(
+                f"{what}: window ({left}, {right}, {np.shape(coef)} coefficients) must have left + right + 1 "
+                "coefficients"
+            )
+        if not np.all(np.isfinite(coef)):
+            raise InputShapeError(f"{what}: window ({left}, {right}) coefficients hold NaN or infinite values")
+        out.append((left, right, coef))
+    return tuple(out)
 
 
 def apply_windows(x: np.ndarray, windows: Sequence[Window]) -> np.ndarray:
@@ -118,7 +161,7 @@ def apply_windows(x: np.ndarray, windows: Sequence[Window]) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 2:
         raise InputShapeError(f"expected a (T, D) array, got shape {x.shape}")
-    _check_windows(windows)
+    windows = check_windows(windows)
     T, D = x.shape
     out = np.zeros((T, D * len(windows)))
     for i, (left, _right, coef) in enumerate(windows):
@@ -138,7 +181,7 @@ def apply_windows(x: np.ndarray, windows: Sequence[Window]) -> np.ndarray:
 
 def window_matrix(T: int, windows: Sequence[Window]) -> sp.csr_matrix:
     """The paper's W for one dimension: ``(T * n_windows, T)``, rows frame-major (frame t, window i at t*n + i)."""
-    _check_windows(windows)
+    windows = check_windows(windows)
     n = len(windows)
     rows: list[int] = []
     cols: list[int] = []

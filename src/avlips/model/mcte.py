@@ -44,9 +44,9 @@ import scipy.sparse as sp
 
 from avlips.errors import InputShapeError, TrainingError
 from avlips.model.convert import TARGET, Converter
-from avlips.model.mlpg import _check_windows, _mlpg_precision, edge_mask
+from avlips.model.mlpg import _mlpg_precision, edge_mask
 from avlips.progress import progress
-from avlips.streams import Window, apply_windows
+from avlips.streams import Window, apply_windows, check_windows
 
 __all__ = ["MCTEResult", "train_mcte", "trajectory_loss", "mixture_gradients"]
 
@@ -130,7 +130,7 @@ def trajectory_loss(
     windows
         The lips windows.
     """
-    wins = _check_windows(windows)
+    wins = check_windows(windows, what="lips windows")
     mu, theta, seq, y = _check_arrays(means, log_precisions, sequence, y, wins)
     u = _Utt(seq, y, _used(len(y), wins, y.shape[1]))
     return _forward(mu, theta, u, wins)[0]
@@ -173,7 +173,7 @@ def mixture_gradients(
     Same arguments as :func:`trajectory_loss`. Returns ``(loss, dD/dmeans (M, n_win * Dy),
     dD/dlog_precisions (M, n_win * Dy))``; mixtures not in ``sequence`` get zero.
     """
-    wins = _check_windows(windows)
+    wins = check_windows(windows, what="lips windows")
     mu, theta, seq, y = _check_arrays(means, log_precisions, sequence, y, wins)
     u = _Utt(seq, y, _used(len(y), wins, y.shape[1]))
     loss, r, factor, E, P, y_hat = _forward(mu, theta, u, wins)
@@ -333,7 +333,7 @@ def train_mcte(
         if mode is None:
             raise TrainingError(f"the model has no mfcc or au input stream (streams {model.layout.names})")
     conv = Converter(model, mode=mode, stream_weights=stream_weights)
-    windows = _check_windows(conv.windows)
+    windows = check_windows(conv.windows, what="lips windows")
     Dy = model.layout.spec(TARGET).static_dim
     train = _prepare(conv, utterances, "training", windows, Dy)
     held = _prepare(conv, heldout, "held-out", windows, Dy) if heldout else []

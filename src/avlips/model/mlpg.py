@@ -38,21 +38,9 @@ import numpy as np
 from scipy.linalg import cho_solve_banded, cholesky_banded
 
 from avlips.errors import InputShapeError
-from avlips.streams import Window
+from avlips.streams import Window, check_windows
 
 __all__ = ["mlpg", "mlpg_full", "edge_mask"]
-
-
-def _check_windows(windows: Sequence[Window]) -> list[tuple[int, int, np.ndarray]]:
-    if len(windows) == 0:
-        raise InputShapeError("MLPG needs at least one window")
-    out = []
-    for w in windows:
-        left, right, coef = int(w[0]), int(w[1]), np.asarray(w[2], dtype=np.float64)
-        if left < 0 or right < 0 or coef.shape != (left + right + 1,):
-            raise InputShapeError(f"window ({w[0]}, {w[1]}, {w[2]}) must have left + right + 1 coefficients")
-        out.append((left, right, coef))
-    return out
 
 
 def _max_half(windows: Sequence[tuple[int, int, np.ndarray]]) -> int:
@@ -65,7 +53,7 @@ def edge_mask(T: int, windows: Sequence[Window]) -> np.ndarray:
     The static window (index 0) is always used; every other window is dropped in the first and last
     ``max_window_half`` frames, as ``nnmnkwii.paramgen.mlpg`` does.
     """
-    wins = _check_windows(windows)
+    wins = check_windows(windows, what="MLPG windows")
     half = _max_half(wins)
     mask = np.ones((T, len(wins)), dtype=bool)
     if half > 0:
@@ -363,7 +351,7 @@ def mlpg(mean_frames: np.ndarray, variance_frames: np.ndarray, windows: Sequence
     InputShapeError
         Wrong shapes, NaN or infinite values, variances that are zero or negative, malformed windows.
     """
-    wins = _check_windows(windows)
+    wins = check_windows(windows, what="MLPG windows")
     mean, var = _check_frames(mean_frames, variance_frames, len(wins))
     try:
         return _BandedFactor(np.ascontiguousarray(mean), np.ascontiguousarray(var), wins, invert=True).y
@@ -416,7 +404,7 @@ def mlpg_full(mean_frames: np.ndarray, covariance_frames: np.ndarray, windows: S
     In the first and last ``max_window_half`` frames the dynamic components are marginalised out (the precision is
     the inverse of the static block), which for diagonal covariances gives exactly :func:`mlpg`.
     """
-    wins = _check_windows(windows)
+    wins = check_windows(windows, what="MLPG windows")
     n_win = len(wins)
     mean = np.asarray(mean_frames, dtype=np.float64)
     cov = np.asarray(covariance_frames, dtype=np.float64)

@@ -8,14 +8,14 @@ import numba
 import numpy as np
 
 from avlips.errors import InputShapeError
-from avlips.streams import Window
+from avlips.streams import Window, check_windows
 
 
 class WindowSums:
     """:func:`avlips.streams.apply_windows` for a fixed set of windows, cheap on a few frames."""
 
     def __init__(self, windows: Sequence[Window]) -> None:
-        self.windows = tuple(windows)
+        self.windows = check_windows(windows, what="streaming windows")
         self.left = max(w[0] for w in self.windows)
         self.right = max(w[1] for w in self.windows)
         # per window, the non-zero (offset into the context, coefficient) terms, in apply_windows' order
@@ -63,7 +63,7 @@ class StreamingWindows:
     """
 
     def __init__(self, windows: Sequence[Window], dim: int) -> None:
-        self.windows = tuple(windows)
+        self.windows = check_windows(windows, what="streaming windows")
         self.dim = int(dim)
         self.left = max(w[0] for w in self.windows)
         self.right = max(w[1] for w in self.windows)
