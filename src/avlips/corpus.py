@@ -49,7 +49,7 @@ import numpy as np
 
 from avlips.errors import AvlipsError, FaceNotFoundError, FeatureError, InputShapeError, MediaError
 from avlips.features.config import FeatureConfig
-from avlips.fileio import META_KEY, atomic_path, load_npz, save_npz
+from avlips.fileio import META_KEY, ArrayHeader, atomic_path, load_npz, save_npz
 from avlips.progress import progress
 from avlips.streams import resample_to_times
 
@@ -210,7 +210,13 @@ class UtteranceFeatures:
     @classmethod
     def load(cls, path: PathLike) -> UtteranceFeatures:
         """Read a file written by :meth:`save`; :class:`FeatureError` naming the file if it is not one."""
-        arrays, meta = load_npz(path, kind=FEATURES_FORMAT, versions=(FEATURES_VERSION,), error=FeatureError)
+        arrays, meta = load_npz(
+            path,
+            kind=FEATURES_FORMAT,
+            versions=(FEATURES_VERSION,),
+            error=FeatureError,
+            check=lambda headers, meta: cls._check_headers(headers, meta, str(path)),
+        )
         missing = [k for k in ("mfcc", "au", "face_valid", "mouth", "video_times") if k not in arrays]
         if missing:
             raise FeatureError(f"{path}: feature file lacks the streams {missing}; extract it again")
@@ -236,6 +242,32 @@ class UtteranceFeatures:
             raise FeatureError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from exc
         except (KeyError, TypeError, ValueError) as exc:
             raise FeatureError(f"{path}: malformed feature file metadata ({type(exc).__name__}: {exc})") from exc
+
+    @staticmethod
+    def _check_headers(headers: Mapping[str, ArrayHeader], meta: dict[str, Any], source: str) -> None:
+        """Before any array is read: the shapes the arrays' headers declare must be those the metadata implies.
+
+        So a crafted file cannot make the loader allocate more than the frame counts and crop size it states (the
+        total is bounded by :func:`avlips.fileio.load_npz` too); a file without the counts is checked after loading.
+        """
+        config_data, tv, ta = meta.get("config"), meta.get("video_frames"), meta.get("mfcc_frames")
+        if not (isinstance(config_data, dict) and isinstance(tv, int) and isinstance(ta, int)):
+            return
+        cfg = FeatureConfig.from_dict(config_data, source=source)
+        expected = {
+            "mfcc": (ta, cfg.n_mfcc),
+            "au": (tv, 4),
+            "face_valid": (tv,),
+            "mouth": (tv, cfg.mouth_height, cfg.mouth_width, 3),
+            "video_times": (tv,),
+            "mouth_transforms": (tv, 2, 3),
+        }
+        for name, header in headers.items():
+            if name in expected and header.shape != expected[name]:
+                raise FeatureError(
+                    f"{source}: array {name!r} declares shape {header.shape}, the metadata implies {expected[name]} "
+                    "(a damaged or crafted file)"
+                )
 
 
 def _read_meta(path: Path) -> dict[str, Any] | None:

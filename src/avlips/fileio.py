@@ -7,28 +7,105 @@ Loading never allows pickles and checks the kind and version before anything els
 
 from __future__ import annotations
 
+import io
 import json
+import math
 import os
+import re
+import socket
 import struct
 import tempfile
+import time
 import zipfile
 import zlib
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 
 META_KEY = "__meta__"
 
 
+#: A temporary file of a dead writer on another machine (a shared folder) is removed once it is this old.
+STALE_TEMP_SECONDS = 24 * 3600
+
+
+def _host_tag() -> str:
+    """Eight hex digits naming this machine, so that a writer's process id is only judged on its own machine."""
+    return f"{zlib.crc32(socket.gethostname().encode()):08x}"
+
+
+def _temp_prefix(target: Path) -> str:
+    return f".{target.name}.{os.getpid()}-{_host_tag()}."
+
+
+def _alive(pid: int) -> bool:
+    if pid <= 0 or os.name != "posix":
+        return True  # cannot tell: keep the file
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # e.g. another user's process
+        return True
+    return True
+
+
+_TEMP_TAIL = r"\.(\d+)-([0-9a-f]{8})\.[A-Za-z0-9_]+\.tmp"
+
+
+def remove_stale_temporaries(path: str | os.PathLike[str], *, every_target: bool = False) -> list[Path]:
+    """Remove the temporary files that writers of ``path`` killed before they finished (``kill -9``, power loss) left.
+
+    A temporary file of :func:`atomic_path` is ``.<name>.<pid>-<host>.<random>.tmp`` beside the target. It is stale
+    when its writer's process is gone (on this machine), or, written on another machine, when it is older than
+    :data:`STALE_TEMP_SECONDS`. Live writers' files, other targets' files and any other file are left alone.
+    :func:`atomic_path` calls this before every write; with ``every_target``, ``path`` is a folder and the stale
+    temporary files of every target in it are removed (a command can call it on its output folder).
+    Returns the files removed.
+    """
+    target = Path(path)
+    if every_target:
+        folder, start, pattern = target, ".", re.compile(r"\..+" + _TEMP_TAIL)
+    else:
+        folder, start = target.parent, f".{target.name}."
+        pattern = re.compile(re.escape(start[:-1]) + _TEMP_TAIL)
+    here = _host_tag()
+    removed = []
+    try:
+        candidates = [p for p in folder.iterdir() if p.name.startswith(start) and p.name.endswith(".tmp")]
+    except OSError:
+        return []
+    for p in candidates:
+        m = pattern.fullmatch(p.name)
+        if m is None:
+            continue
+        try:
+            if m.group(2) == here:
+                stale = not _alive(int(m.group(1)))
+            else:
+                stale = time.time() - p.stat().st_mtime > STALE_TEMP_SECONDS
+            if stale and p.is_file():
+                p.unlink()
+                removed.append(p)
+        except OSError:  # gone already, or not ours to remove
+            continue
+    return removed
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success rename it over ``path``, on failure remove it."""
+    """Yield a temporary path beside ``path``; on success rename it over ``path``, on failure remove it.
+
+    The temporary file's name carries the writer's process id, so that the temporary files of writers killed before
+    they finished are removed by the next write to the same target (:func:`remove_stale_temporaries`).
+    """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    remove_stale_temporaries(target)
+    fd, tmp_name = tempfile.mkstemp(prefix=_temp_prefix(target), suffix=".tmp", dir=target.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     # mkstemp creates the file 0600; give the result the permissions any new file of the user would have.
@@ -66,12 +143,133 @@ def save_npz(
                 np.savez(fh, allow_pickle=False, **payload)
 
 
+class ArrayHeader(NamedTuple):
+    """What an ``.npy`` member's header declares, read before any of its data."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype[Any]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the array takes once loaded (exact, in Python integers: no overflow for absurd shapes)."""
+        return math.prod(self.shape) * self.dtype.itemsize
+
+
+#: Default for :func:`load_npz`'s ``max_bytes``: the most bytes a file's arrays may take once loaded (the feature
+#: kinds; models have their own, smaller cap).
+DEFAULT_MAX_BYTES = 2 * 2**30
+#: The most members an archive may have, and the most bytes its zip directory may take.
+MAX_MEMBERS = 1024
+MAX_DIRECTORY_BYTES = 4 * 2**20
+#: The most bytes the JSON metadata may take once loaded (as numpy's 4-byte unicode).
+MAX_META_BYTES = 16 * 2**20
+#: The longest ``.npy`` header accepted (numpy's own default limit for untrusted files).
+MAX_HEADER_BYTES = 10000
+#: What a member's array may hold: booleans, numbers, text; never objects, records or sub-arrays.
+_DTYPE_KINDS = "biufcUS"
+
+HeaderCheck = Callable[[Mapping[str, ArrayHeader], dict[str, Any]], None]
+
+
+def _mb(n: int) -> str:
+    return f"{n / 2**20:.1f} MB" if n < 2**40 else f"{n:.3g} bytes"
+
+
+def _directory_size(fh: BinaryIO, size: int) -> tuple[int, int] | None:
+    """``(entries, bytes)`` of the zip directory from its end record (zip64 too), or None where there is none.
+
+    Read before :class:`zipfile.ZipFile` parses the directory, which it holds in memory whole.
+    """
+    tail_len = min(size, 22 + 0xFFFF)  # the end record and the longest comment
+    fh.seek(size - tail_len)
+    tail = fh.read(tail_len)
+    i = tail.rfind(b"PK\x05\x06")
+    if i < 0 or len(tail) - i < 22:
+        return None  # not a zip archive: zipfile says so
+    entries, cd_bytes, cd_offset = struct.unpack("<2xHLL", tail[i + 8 : i + 20])
+    if entries == 0xFFFF or cd_bytes == 0xFFFFFFFF or cd_offset == 0xFFFFFFFF:
+        # zip64: the locator sits just before the end record and gives the offset of the zip64 end record.
+        if i < 20 or tail[i - 20 : i - 16] != b"PK\x06\x07":
+            return None
+        (record_offset,) = struct.unpack("<Q", tail[i - 12 : i - 4])
+        fh.seek(record_offset)
+        record = fh.read(56)
+        if len(record) < 56 or record[:4] != b"PK\x06\x06":
+            return None
+        entries, cd_bytes = struct.unpack("<QQ", record[32:48])
+    return entries, cd_bytes
+
+
+def _read_header(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> tuple[ArrayHeader, int]:
+    """The header of an ``.npy`` member and its length, reading only the header's bytes.
+
+    numpy's own reader would read a header of any declared length (up to 4 GB) before checking it; here the length is
+    checked first, and numpy's parser is given only those bytes.
+    """
+    with zf.open(info) as fh:
+        preamble = fh.read(10)
+        if len(preamble) < 10 or preamble[:6] != b"\x93NUMPY":
+            raise ValueError(f"member {info.filename!r} is not an .npy array")
+        major = preamble[6]
+        if major == 1:
+            (length,) = struct.unpack("<H", preamble[8:10])
+            start = 10
+        elif major in (2, 3):
+            preamble += fh.read(2)
+            (length,) = struct.unpack("<I", preamble[8:12])
+            start = 12
+        else:
+            raise ValueError(f"member {info.filename!r} has an unsupported .npy version {major}")
+        if length > MAX_HEADER_BYTES:
+            raise ValueError(f"member {info.filename!r} has an .npy header of {length} bytes")
+        header = fh.read(length)
+    buf = io.BytesIO(preamble[:start] + header)
+    version = np.lib.format.read_magic(buf)
+    if version == (3, 0):
+        # numpy has no public reader of 3.0 headers (2.0 with UTF-8 field names, which avlips never writes)
+        raise ValueError(f"member {info.filename!r} has an unsupported .npy version 3.0")
+    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, _fortran, dtype = read(buf, max_header_size=MAX_HEADER_BYTES)
+    if any(d < 0 for d in shape):
+        raise ValueError(f"member {info.filename!r} declares a negative shape {shape}")
+    return ArrayHeader(tuple(int(d) for d in shape), dtype), start + length
+
+
 def load_npz(
-    path: str | os.PathLike[str], *, kind: str, versions: tuple[int, ...], error: type[Exception]
+    path: str | os.PathLike[str],
+    *,
+    kind: str,
+    versions: tuple[int, ...],
+    error: type[Exception],
+    max_bytes: int = DEFAULT_MAX_BYTES,
+    check: HeaderCheck | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Read a file written by :func:`save_npz`; raise ``error`` naming the file if it is not a ``kind`` file.
 
-    Returns the arrays (fully read into memory) and the metadata.
+    Every size is bounded before anything is allocated: the zip directory (at most :data:`MAX_MEMBERS` members), each
+    member's ``.npy`` header (no objects, no records, a shape the member's declared size can hold), the metadata (at
+    most :data:`MAX_META_BYTES`) and the arrays together (at most ``max_bytes`` once loaded). So a crafted file, such
+    as a small archive whose members would decompress to gigabytes, is refused without using that memory.
+
+    Parameters
+    ----------
+    path
+        The file.
+    kind, versions
+        The ``format`` the metadata must name and the versions accepted.
+    error
+        The exception class raised (``ModelFormatError``, ``FeatureError``...), its message naming the file.
+    max_bytes
+        The most bytes the arrays may take once loaded, for this kind of file.
+    check
+        Called with the arrays' headers (``{name: ArrayHeader}``, the metadata left out) and the metadata, after the
+        kind and version are checked and before any array is read: a kind's own bounds (shapes that must agree
+        with its metadata). It raises ``error``; a message that does not name the file gets its name in front.
+
+    Returns
+    -------
+    arrays, meta
+        The arrays (fully read into memory) and the metadata.
     """
     p = Path(path)
     if not p.is_file():
@@ -80,28 +278,98 @@ def load_npz(
     try:
         with open(p, "rb") as fh:
             signature = fh.read(4)
+            directory = _directory_size(fh, os.fstat(fh.fileno()).st_size) if signature == b"PK\x03\x04" else None
     except OSError as exc:
         raise error(f"{p}: cannot be read ({exc.strerror})") from exc
     if signature != b"PK\x03\x04":
         raise error(f"{p}: not an {kind} file (not an .npz archive; empty, truncated, or another kind of file)")
+    if directory is not None and (directory[0] > MAX_MEMBERS or directory[1] > MAX_DIRECTORY_BYTES):
+        raise error(
+            f"{p}: not an {kind} file (its zip directory lists {directory[0]} members in {_mb(directory[1])}; "
+            f"at most {MAX_MEMBERS} are allowed)"
+        )
     try:
-        with np.load(p, allow_pickle=False) as data:
-            if META_KEY not in data.files:
-                raise error(f"{p}: not an {kind} file (an .npz archive without avlips metadata)")
-            meta = json.loads(str(data[META_KEY][()]))
-            arrays = {k: data[k] for k in data.files if k != META_KEY}
+        with zipfile.ZipFile(p) as zf:
+            arrays, meta = _read_members(zf, p, kind=kind, versions=versions, error=error, max_bytes=max_bytes,
+                                         check=check)  # fmt: skip
     except error:
         raise
-    # A damaged archive can fail anywhere below np.load (its zip directory, a member's deflate stream, its .npy
-    # header): every such failure is just a bad file, for every kind of file.
+    # A damaged archive can fail anywhere below (its zip directory, a member's deflate stream, its .npy header):
+    # every such failure is just a bad file, for every kind of file.
     except (
         OSError, ValueError, zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, KeyError, json.JSONDecodeError,
-        struct.error, zlib.error, UnicodeDecodeError, NotImplementedError, RuntimeError, TypeError,
+        struct.error, zlib.error, UnicodeDecodeError, NotImplementedError, RuntimeError, TypeError, SyntaxError,
+        OverflowError,
     ) as exc:  # fmt: skip
         raise error(f"{p}: not a readable {kind} file, damaged or truncated ({type(exc).__name__}: {exc})") from exc
+    return arrays, meta
+
+
+def _read_members(
+    zf: zipfile.ZipFile,
+    p: Path,
+    *,
+    kind: str,
+    versions: tuple[int, ...],
+    error: type[Exception],
+    max_bytes: int,
+    check: HeaderCheck | None,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    infos = zf.infolist()
+    if len(infos) > MAX_MEMBERS:
+        raise error(f"{p}: not an {kind} file ({len(infos)} members; at most {MAX_MEMBERS} are allowed)")
+    names = [i.filename for i in infos]
+    if f"{META_KEY}.npy" not in names:
+        raise error(f"{p}: not an {kind} file (an .npz archive without avlips metadata)")
+    members: dict[str, zipfile.ZipInfo] = {}
+    for info in infos:
+        name = info.filename.removesuffix(".npy")
+        if not info.filename.endswith(".npy") or name in members:
+            raise error(f"{p}: not an {kind} file (unexpected or repeated member {info.filename!r})")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise error(f"{p}: not an {kind} file (member {info.filename!r} uses another compression method)")
+        members[name] = info
+    headers: dict[str, tuple[ArrayHeader, int]] = {name: _read_header(zf, info) for name, info in members.items()}
+    for name, (header, offset) in headers.items():
+        if header.dtype.hasobject or header.dtype.kind not in _DTYPE_KINDS or header.dtype.subdtype is not None:
+            raise error(f"{p}: array {name!r} has dtype {header.dtype}, which avlips never writes")
+        held = members[name].file_size - offset
+        if header.nbytes > held:
+            raise error(
+                f"{p}: array {name!r} declares shape {header.shape} ({_mb(header.nbytes)}) but its member holds "
+                f"{_mb(max(held, 0))}; the file is damaged or crafted"
+            )
+    meta_header = headers[META_KEY][0]
+    if meta_header.dtype.kind != "U" or meta_header.shape != () or meta_header.nbytes > MAX_META_BYTES:
+        raise error(
+            f"{p}: not an {kind} file (its metadata is {meta_header.dtype} {meta_header.shape}, "
+            f"{_mb(meta_header.nbytes)}; at most {_mb(MAX_META_BYTES)} of text is allowed)"
+        )
+    total = sum(h.nbytes for name, (h, _) in headers.items() if name != META_KEY)
+    if total > max_bytes:
+        raise error(
+            f"{p}: its arrays would take {_mb(total)} once loaded; an {kind} file may take at most {_mb(max_bytes)} "
+            "(a damaged or crafted file?)"
+        )
+    meta = json.loads(str(_read_array(zf, members[META_KEY])[()]))
     if not isinstance(meta, dict) or meta.get("format") != kind:
         found = meta.get("format") if isinstance(meta, dict) else None
         raise error(f"{p}: not an {kind} file (its format is {found!r})" if found else f"{p}: not an {kind} file")
     if meta.get("version") not in versions:
         raise error(f"{p}: {kind} format version {meta.get('version')!r} is not supported (supported: {versions})")
+    if check is not None:
+        try:
+            check({name: h for name, (h, _) in headers.items() if name != META_KEY}, meta)
+        except error as exc:
+            msg = str(exc)
+            if msg.startswith(str(p)):
+                raise
+            raise error(f"{p}: {msg}") from exc
+    arrays = {name: _read_array(zf, info) for name, info in members.items() if name != META_KEY}
     return arrays, meta
+
+
+def _read_array(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:
+    """Read a member whose header was checked (its shape and dtype bounded) with numpy's reader, never a pickle."""
+    with zf.open(info) as fh:
+        return np.lib.format.read_array(fh, allow_pickle=False, max_header_size=MAX_HEADER_BYTES)

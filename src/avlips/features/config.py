@@ -60,13 +60,65 @@ class FeatureConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def validate(self, source: str = "feature settings") -> None:
+        """Check every setting against :data:`BOUNDS` (and ``fmin < fmax``, ``n_mfcc <= n_mels``, enough crop
+        pixels for the eigenlips); raise :class:`FeatureError` naming ``source`` and the setting.
+
+        The bounds keep a crafted file from asking for absurd work (a sample rate of 10^12 Hz, a 1 h window, a NaN
+        hop) before any audio is resampled or any buffer is sized from the settings.
+        """
+        for name, (lo, hi) in BOUNDS.items():
+            value = getattr(self, name)
+            # written so that NaN fails too
+            if not (isinstance(value, int | float) and lo <= value <= hi):
+                raise FeatureError(f"{source}: feature setting {name} = {value!r} is outside {lo} to {hi}")
+        if not self.fmin < self.fmax:
+            raise FeatureError(f"{source}: feature settings fmin = {self.fmin}, fmax = {self.fmax}: need fmin < fmax")
+        if self.n_mfcc > self.n_mels:
+            raise FeatureError(f"{source}: feature settings ask for {self.n_mfcc} MFCC from {self.n_mels} mel bands")
+        pixels = self.mouth_height * self.mouth_width * 3
+        if self.n_lips_components > pixels:
+            raise FeatureError(
+                f"{source}: feature settings ask for {self.n_lips_components} eigenlips from crops of {pixels} values"
+            )
+
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, source: str = "feature settings") -> FeatureConfig:
+        """The settings of a file's metadata, checked (:meth:`validate`); :class:`FeatureError` naming ``source``."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - names
         if unknown:
             raise FeatureError(f"{source}: unknown feature settings {sorted(unknown)}; written by another version?")
-        try:
-            return cls(**{k: type(getattr(cls(), k))(v) for k, v in data.items()})
-        except (TypeError, ValueError) as exc:
-            raise FeatureError(f"{source}: invalid feature settings: {exc}") from exc
+        defaults = cls()
+        values: dict[str, Any] = {}
+        for k, v in data.items():
+            kind = type(getattr(defaults, k))
+            if isinstance(v, bool) or not isinstance(v, int | float | str):
+                raise FeatureError(f"{source}: invalid feature setting {k} = {v!r:.40}: not a number")
+            try:
+                number = float(v)
+                values[k] = int(number) if kind is int else number
+            except (TypeError, ValueError, OverflowError) as exc:
+                raise FeatureError(f"{source}: invalid feature setting {k} = {v!r:.40}: {exc}") from exc
+            if kind is int and values[k] != number:
+                raise FeatureError(f"{source}: invalid feature setting {k} = {v!r:.40}: not a whole number")
+        config = cls(**values)
+        config.validate(source)
+        return config
+
+
+#: The accepted range of every setting (inclusive). Generous: ten times and a tenth of the paper's values and more.
+BOUNDS: dict[str, tuple[float, float]] = {
+    "sample_rate": (4000, 192000),
+    "window_ms": (1.0, 200.0),
+    "hop_ms": (0.5, 100.0),
+    "n_mfcc": (1, 128),
+    "n_mels": (1, 512),
+    "fmin": (0.0, 96000.0),
+    "fmax": (1.0, 96000.0),
+    "mouth_height": (1, 1024),
+    "mouth_width": (1, 1024),
+    "n_lips_components": (1, 1024),
+    "neutral_frames": (1, 10000),
+    "max_gap": (0, 10000),
+}
