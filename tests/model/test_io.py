@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import io
 import json
+import math
+import struct
+import tracemalloc
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -13,8 +18,8 @@ from avlips.errors import ModelFormatError
 from avlips.features.config import FeatureConfig
 from avlips.fileio import load_npz, save_npz
 from avlips.model.gmm import JointGMM
-from avlips.model.io import FORMAT, LipsModel, TrainingInfo
-from avlips.streams import STATIC_DELTA, STATIC_DELTA_DELTA2, JointLayout, StreamSpec
+from avlips.model.io import FORMAT, MAX_MODEL_BYTES, LipsModel, TrainingInfo, layout_to_dict
+from avlips.streams import MAX_WINDOW_REACH, STATIC_DELTA, STATIC_DELTA_DELTA2, JointLayout, StreamSpec
 
 CONFIG = FeatureConfig(n_mfcc=3, n_lips_components=2, mouth_height=4, mouth_width=5)
 LAYOUT = JointLayout(
@@ -205,3 +210,104 @@ def test_metadata_is_plain_json(saved: Path) -> None:
     assert meta["format"] == "avlips-model" and meta["version"] == 1
     assert meta["training"]["mixtures"] == 3 and meta["gmm"]["covariance_type"] == "diag"
     assert [s["name"] for s in meta["layout"]] == ["mfcc", "au", "lips"]
+
+
+# ------------------------------------------------------------------------- crafted files: bounded before allocating
+
+
+def _with_member(
+    src: Path, dst: Path, name: str, shape: tuple[int, ...], descr: str = "|u1", *, declare: bool = True
+) -> Path:
+    """``src`` with member ``name`` replaced by one whose .npy header declares ``shape`` (and, with ``declare``, its
+    zip directory entry the matching size), though it holds only a few bytes: a zip bomb before it is inflated."""
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, {"descr": descr, "fortran_order": False, "shape": shape})
+    declared = len(head.getvalue()) + math.prod(shape) * np.dtype(descr).itemsize
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
+        for info in zin.infolist():
+            if info.filename != name:
+                zout.writestr(info.filename, zin.read(info))
+        zout.writestr(name, head.getvalue() + bytes(4096))
+    if not declare:
+        return dst
+    raw = bytearray(dst.read_bytes())
+    entry = raw.rfind(b"PK\x01\x02")
+    assert raw[entry + 46 : entry + 46 + len(name)] == name.encode()  # the last directory entry is the new member
+    raw[entry + 24 : entry + 28] = struct.pack("<L", declared)
+    dst.write_bytes(bytes(raw))
+    return dst
+
+
+def test_a_zip_bomb_model_is_refused_before_allocating(saved: Path, tmp_path: Path) -> None:
+    # A 40000 x 35000 RGB reference face: 4.2 GB once inflated, in a file of a few kB.
+    bomb = _with_member(saved, tmp_path / "bomb.npz", "reference_face.npy", (40000, 35000, 3))
+    assert bomb.stat().st_size < 100_000
+    tracemalloc.start()
+    try:
+        with pytest.raises(ModelFormatError, match=r"bomb\.npz: its arrays would take 4005\.\d MB") as info:
+            LipsModel.load(bomb)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 16 * 2**20
+    assert f"at most {MAX_MODEL_BYTES / 2**20:.1f} MB" in str(info.value)
+
+
+def test_an_array_header_declaring_a_huge_shape_is_refused(saved: Path, tmp_path: Path) -> None:
+    # The header says 2^62 float64 (the product overflows int64), the member holds a few bytes: no MemoryError.
+    bad = _with_member(saved, tmp_path / "huge.npz", "gmm.means.npy", (2**31, 2**31), "<f8", declare=False)
+    with pytest.raises(ModelFormatError, match=r"huge\.npz: .*gmm\.means"):
+        LipsModel.load(bad)
+
+
+@pytest.mark.parametrize(
+    ("settings", "match"),
+    [
+        ({"sample_rate": 0}, "sample_rate = 0"),
+        ({"sample_rate": 10**12}, "sample_rate"),
+        ({"hop_ms": float("nan")}, "hop_ms = nan"),
+        ({"window_ms": 3.6e6}, "window_ms"),
+        ({"hop_ms": -5.0}, "hop_ms"),
+        ({"n_mels": 10**9}, "n_mels"),
+        ({"mouth_height": 10**6}, "mouth_height"),
+        ({"n_mfcc": 50, "n_mels": 40}, "50 MFCC from 40 mel bands"),
+        ({"fmin": 9000.0}, "fmin"),
+        ({"max_gap": 2.5}, "whole number"),
+        ({"sample_rate": float("inf")}, "sample_rate"),
+        ({"neutral_frames": "many"}, "neutral_frames"),
+    ],
+)
+def test_absurd_feature_settings_are_refused(saved: Path, tmp_path: Path, settings: dict, match: str) -> None:
+    bad = tmp_path / "settings.npz"
+    _rewrite(saved, bad, meta={"feature_config": {**CONFIG.to_dict(), **settings}})
+    with pytest.raises(ModelFormatError, match=match) as info:
+        LipsModel.load(bad)
+    assert str(info.value).startswith(f"{bad}: ") and str(bad) not in str(info.value)[len(str(bad)) :]
+
+
+def test_a_window_of_200001_coefficients_is_refused_at_once(saved: Path, tmp_path: Path) -> None:
+    layout = layout_to_dict(LAYOUT)
+    layout[2]["windows"][1] = [100_000, 100_000, [0.0] * 100_000 + [1.0] + [0.0] * 100_000]
+    bad = tmp_path / "window.npz"
+    _rewrite(saved, bad, meta={"layout": layout})
+    with pytest.raises(ModelFormatError, match=rf"window\.npz: .*'lips'.*from 0 to {MAX_WINDOW_REACH}"):
+        LipsModel.load(bad)
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (lambda lay: lay[0].update(static_dim=10**12), "dimensions"),
+        (lambda lay: lay[0].update(windows=[[0, 0, [1.0]]] * 100), "at most"),
+        (lambda lay: lay[0].update(windows=[[1.5, 1, [0.0, 1.0, 0.0]]]), "whole numbers"),
+        (lambda lay: lay.extend({**lay[0], "name": f"s{i}"} for i in range(20)), "at most 16"),
+    ],
+)
+def test_absurd_layouts_are_refused(saved: Path, tmp_path: Path, change: Callable[[list], None], match: str) -> None:
+    layout = layout_to_dict(LAYOUT)
+    change(layout)
+    bad = tmp_path / "layout.npz"
+    _rewrite(saved, bad, meta={"layout": layout})
+    with pytest.raises(ModelFormatError, match=match) as info:
+        LipsModel.load(bad)
+    assert str(bad) in str(info.value)

@@ -34,7 +34,7 @@ from avlips.errors import AvlipsError, ModelFormatError
 from avlips.features.config import FeatureConfig
 from avlips.fileio import load_npz, save_npz
 from avlips.model.gmm import JointGMM
-from avlips.streams import JointLayout, StreamSpec
+from avlips.streams import JointLayout, StreamSpec, check_windows
 
 if TYPE_CHECKING:
     from avlips.features.eigenlips import Eigenlips
@@ -43,6 +43,14 @@ FORMAT = "avlips-model"
 VERSION = 1
 TARGET_STREAM = "lips"
 _GMM_KEYS = ("weights", "means", "covariances", "stream_weights", "log_likelihood_history")
+#: The most bytes a model file's arrays may hold once loaded, checked on the archive's directory and the arrays'
+#: headers before anything is read. A model of the paper's size holds about 2 MB (the eigenlips basis, the GMM and a
+#: reference frame); 256 MiB leaves room for thousands of full-covariance mixtures and a 4K reference face.
+MAX_MODEL_BYTES = 256 * 2**20
+#: The widest static stream a layout may declare (the settings allow at most 128 MFCC and 1024 eigenlips).
+MAX_STATIC_DIM = 1024
+#: The most streams a layout may name (the paper's has 3).
+MAX_STREAMS = 16
 
 
 @dataclass
@@ -126,17 +134,17 @@ def layout_from_dict(data: Any, *, source: str) -> JointLayout:
     try:
         streams = []
         for item in data:
-            windows = tuple((int(lf), int(rt), np.asarray(co, dtype=np.float64)) for lf, rt, co in item["windows"])
-            for lf, rt, co in windows:
-                if lf < 0 or rt < 0 or co.shape != (lf + rt + 1,) or not np.all(np.isfinite(co)):
-                    raise ValueError(f"bad window ({lf}, {rt}, {co.tolist()})")
-            spec = StreamSpec(str(item["name"]), int(item["static_dim"]), windows)
-            if spec.static_dim < 1 or not windows:
-                raise ValueError(f"stream {spec.name!r} has no dimensions or no windows")
+            name = str(item["name"])
+            windows = check_windows(item["windows"], what=f"stream {name!r}")
+            spec = StreamSpec(name, int(item["static_dim"]), windows)
+            if not 1 <= spec.static_dim <= MAX_STATIC_DIM:
+                raise ValueError(f"stream {spec.name!r} has {spec.static_dim} dimensions (1 to {MAX_STATIC_DIM})")
             streams.append(spec)
     except (TypeError, ValueError, KeyError) as exc:
         raise ModelFormatError(f"{source}: malformed stream layout: {exc}") from exc
     names = [s.name for s in streams]
+    if len(names) > MAX_STREAMS:
+        raise ModelFormatError(f"{source}: the layout names {len(names)} streams; at most {MAX_STREAMS} are supported")
     if len(set(names)) != len(names) or TARGET_STREAM not in names or len(names) < 2:
         raise ModelFormatError(f"{source}: the layout must name distinct streams including {TARGET_STREAM!r}: {names}")
     return JointLayout(tuple(streams))
@@ -298,14 +306,14 @@ class LipsModel:
             not fit its layout and settings. The message names the file.
         """
         src = str(Path(path))
-        arrays, meta = load_npz(path, kind=FORMAT, versions=(VERSION,), error=ModelFormatError)
+        arrays, meta = load_npz(
+            path, kind=FORMAT, versions=(VERSION,), error=ModelFormatError, max_bytes=MAX_MODEL_BYTES
+        )
         try:
             return cls._from_parts(arrays, meta, src)
-        except ModelFormatError as exc:
+        except AvlipsError as exc:  # e.g. a FeatureError of the feature settings: the model file is at fault
             msg = str(exc)
             raise ModelFormatError(msg if msg.startswith(src) else f"{src}: {msg}") from exc
-        except AvlipsError as exc:
-            raise ModelFormatError(f"{src}: {exc}") from exc
 
     @classmethod
     def _from_parts(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any], src: str) -> LipsModel:
