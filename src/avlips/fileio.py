@@ -373,3 +373,138 @@ def _read_array(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:
     """Read a member whose header was checked (its shape and dtype bounded) with numpy's reader, never a pickle."""
     with zf.open(info) as fh:
         return np.lib.format.read_array(fh, allow_pickle=False, max_header_size=MAX_HEADER_BYTES)
+
+
+# ------------------------------------------------------------------------------------- outputs, JSON files, ids
+
+
+def _error_class(error: type[Exception] | None) -> type[Exception]:
+    from avlips.errors import MediaError
+
+    return MediaError if error is None else error
+
+
+def writable_folder(
+    folder: str | os.PathLike[str],
+    *,
+    name: str | os.PathLike[str] | None = None,
+    what: str = "the folder",
+    error: type[Exception] | None = None,
+) -> Path:
+    """Make ``folder`` (and its parents) if missing and check that files can be created in it, before any work.
+
+    Parameters
+    ----------
+    folder
+        The folder.
+    name
+        What the message names first: the path the user gave (an output in this folder); default ``folder``.
+    what
+        How the message calls the folder, e.g. ``"the features folder"``.
+    error
+        The exception raised; :class:`avlips.errors.MediaError` by default.
+
+    Returns
+    -------
+    Path
+        ``folder``.
+
+    Raises
+    ------
+    error
+        A file stands where the folder (or a parent) should be, it cannot be created, or it is not writable.
+    """
+    err = _error_class(error)
+    out = Path(folder)
+    label = os.fspath(name) if name is not None else os.fspath(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise err(f"{label}: cannot create {what} ({exc.strerror or exc})") from exc
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise err(f"{label}: {what} is not writable")
+    return out
+
+
+def _same_file(a: str, b: str) -> bool:
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:  # a hard link, or another spelling of the name on a case-insensitive file system
+        return os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_output(
+    path: str | os.PathLike[str],
+    *,
+    inputs: Mapping[str, Any] | None = None,
+    outside: Mapping[str, Any] | None = None,
+    what: str = "output",
+    error: type[Exception] | None = None,
+) -> Path:
+    """Refuse an output file that cannot or must not be written, before any of the (slow) work is done.
+
+    The output's folder is made if missing (as :func:`atomic_path` would); nothing else is written.
+
+    Parameters
+    ----------
+    path
+        The output file, as the user gave it (messages name it).
+    inputs
+        ``{description: path}`` of what the command reads (None values, arrays and capture-device names that are no
+        file are skipped). An output that is one of them (the same path once resolved, through a symlink, a hard link
+        or another spelling: ``os.path.samefile``) is refused, so that no write destroys an input.
+    outside
+        ``{description: folder}`` of folders the output must not be written into (e.g. a features folder, where
+        every ``.npz`` is read as a feature file).
+    what
+        How messages call the output (``"model file"``, ``"trajectory"``).
+    error
+        The exception raised; :class:`avlips.errors.MediaError` by default.
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    error
+        The output is a folder, is an input, lies in a folder it must not, or its folder cannot be made or written.
+    """
+    err = _error_class(error)
+    out, name = Path(path), os.fspath(path)  # messages name the output as the user gave it
+    if out.is_dir():
+        raise err(f"{name}: is a folder; give a file name for the {what}")
+    for desc, source in (inputs or {}).items():
+        if isinstance(source, str | os.PathLike) and os.path.exists(source) and _same_file(os.fspath(out),
+                                                                                          os.fspath(source)):
+            raise err(f"{name}: the {what} would overwrite the {desc} {os.fspath(source)!r} it is made from; "
+                      "give another output name")
+    for desc, folder in (outside or {}).items():
+        if isinstance(folder, str | os.PathLike) and os.path.isdir(folder):
+            inside = Path(os.path.realpath(out)).is_relative_to(os.path.realpath(folder))
+            if inside:
+                raise err(f"{name}: the {what} may not go into the {desc} {os.fspath(folder)!r} (everything in it "
+                          "is read as input); give a path outside it")
+    writable_folder(out.parent, name=name, what=f"its folder {str(out.parent)!r}", error=err)
+    return out
+
+
+def write_json(path: str | os.PathLike[str], obj: Any, *, indent: int | None = 1, allow_nan: bool = False) -> None:
+    """Write ``obj`` as JSON (one trailing newline) atomically.
+
+    ``allow_nan=False`` (the default) refuses NaN and infinities, which are not JSON (give None instead), with a
+    ValueError before anything is written.
+    """
+    text = json.dumps(obj, indent=indent, allow_nan=allow_nan) + "\n"
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def find_duplicates(ids: list[str] | tuple[str, ...]) -> list[str]:
+    """The ids that occur more than once in ``ids``, sorted (empty when all are distinct)."""
+    from collections import Counter
+
+    return sorted(k for k, n in Counter(ids).items() if n > 1)

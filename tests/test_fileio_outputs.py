@@ -1,0 +1,68 @@
+"""The output checks of :mod:`avlips.fileio` (made before any work) and its atomic JSON writes."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avlips.errors import FeatureError, MediaError
+from avlips.fileio import check_output, find_duplicates, writable_folder, write_json
+
+
+def test_an_output_that_is_an_input_is_refused_under_any_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = tmp_path / "model.npz"
+    model.write_bytes(b"the model")
+    (tmp_path / "link.npz").symlink_to(model)
+    os.link(model, tmp_path / "hard.npz")
+    (tmp_path / "sub").mkdir()
+    monkeypatch.chdir(tmp_path)
+    for name in ("model.npz", str(model), "./sub/../model.npz", "link.npz", "hard.npz"):
+        with pytest.raises(MediaError, match=rf"{re.escape(name)}: the output would overwrite the model .model.npz."):
+            check_output(name, inputs={"model": "model.npz"})
+    assert model.read_bytes() == b"the model"
+    # another name is fine; what is no file (None, an array, a capture device's name) is no input to protect
+    assert check_output("out.npz", inputs={"model": "model.npz", "avatar": np.zeros(3), "audio": "default",
+                                           "video": None}) == Path("out.npz")
+
+
+def test_an_output_that_cannot_be_written_is_refused_naming_it(tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("not a folder")
+    with pytest.raises(MediaError, match=r"afile/m\.npz: cannot create its folder .*afile"):
+        check_output(tmp_path / "afile" / "m.npz")
+    with pytest.raises(MediaError, match=r"is a folder; give a file name for the model file"):
+        check_output(tmp_path, what="model file")
+    with pytest.raises(FeatureError, match="afile/rep: cannot create the report folder"):
+        writable_folder(tmp_path / "afile" / "rep", what="the report folder", error=FeatureError)
+    # a missing folder is made (as the atomic write would), and nothing else is written
+    assert check_output(tmp_path / "new" / "deep" / "m.npz") == tmp_path / "new" / "deep" / "m.npz"
+    assert (tmp_path / "new" / "deep").is_dir() and not any((tmp_path / "new" / "deep").iterdir())
+
+
+def test_an_output_inside_a_folder_that_is_read_whole_is_refused(tmp_path: Path) -> None:
+    feats = tmp_path / "feats"
+    feats.mkdir()
+    with pytest.raises(MediaError, match=r"may not go into the features folder"):
+        check_output(feats / "sub" / ".." / "model.npz", outside={"features folder": feats})
+    check_output(tmp_path / "model.npz", outside={"features folder": feats})
+
+
+def test_write_json_is_atomic_and_refuses_nan_before_writing(tmp_path: Path) -> None:
+    path = tmp_path / "r.json"
+    write_json(path, {"a": [1, 2.5, None]})
+    assert json.loads(path.read_text()) == {"a": [1, 2.5, None]} and path.read_text().endswith("\n")
+    with pytest.raises(ValueError):
+        write_json(path, {"a": float("nan")})
+    assert json.loads(path.read_text()) == {"a": [1, 2.5, None]}, "the old file is kept whole"
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"], "no temporary file is left"
+    write_json(path, {"a": float("nan")}, allow_nan=True, indent=None)
+    assert path.read_text() == '{"a": NaN}\n'
+
+
+def test_find_duplicates() -> None:
+    assert find_duplicates(["a", "b", "a", "c", "b", "a"]) == ["a", "b"]
+    assert find_duplicates([]) == [] and find_duplicates(("x", "y")) == []
