@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from avlips.errors import InputShapeError
-from avlips.progress import progress
+from avlips.progress import NATIVE_LOGS, progress
 
 #: Number of landmarks of the face mesh without (468) and with (478, iris points added) ``refine_landmarks``.
 N_LANDMARKS = 468
@@ -150,17 +150,25 @@ class FaceTracker:
         min_tracking_confidence: float = 0.5,
         static_image_mode: bool = False,
     ) -> None:
-        import mediapipe as mp  # slow import (~1 s): only when a tracker is made
-
         self.refine_landmarks = refine_landmarks
         self.n_landmarks = N_LANDMARKS_REFINED if refine_landmarks else N_LANDMARKS
-        self._mesh: Any = mp.solutions.face_mesh.FaceMesh(
-            static_image_mode=static_image_mode,
-            max_num_faces=1,
-            refine_landmarks=refine_landmarks,
-            min_detection_confidence=min_detection_confidence,
-            min_tracking_confidence=min_tracking_confidence,
-        )
+        self._mesh: Any = None
+        # mediapipe's native code logs to fd 2 at creation and from its threads for the graph's whole life (TFLite
+        # and absl lines no setting silences): the filter drops those lines until close().
+        NATIVE_LOGS.acquire(on_exit=self.close)
+        try:
+            import mediapipe as mp  # slow import (~1 s): only when a tracker is made
+
+            self._mesh = mp.solutions.face_mesh.FaceMesh(
+                static_image_mode=static_image_mode,
+                max_num_faces=1,
+                refine_landmarks=refine_landmarks,
+                min_detection_confidence=min_detection_confidence,
+                min_tracking_confidence=min_tracking_confidence,
+            )
+        except BaseException:
+            NATIVE_LOGS.release()
+            raise
 
     def process(self, rgb: np.ndarray) -> np.ndarray | None:
         """Track the face in one RGB frame.
@@ -205,8 +213,11 @@ class FaceTracker:
     def close(self) -> None:
         """Release mediapipe's graph; safe to call twice."""
         if self._mesh is not None:
-            self._mesh.close()
-            self._mesh = None
+            try:
+                self._mesh.close()
+            finally:
+                self._mesh = None
+                NATIVE_LOGS.release()
 
     def __enter__(self) -> FaceTracker:
         return self
