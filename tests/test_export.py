@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -10,7 +11,16 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from avlips.errors import AvlipsError, FeatureError, InputShapeError
-from avlips.export import AU_NAMES, Trajectory, export_format, read_trajectory, write_trajectory
+from avlips.export import (
+    AU_NAMES,
+    MAX_FPS,
+    MIN_FPS,
+    Trajectory,
+    check_fps,
+    export_format,
+    read_trajectory,
+    write_trajectory,
+)
 
 
 def _trajectory(rng: np.random.Generator, n: int = 30, k: int = 20, with_au: bool = True) -> Trajectory:
@@ -110,3 +120,22 @@ def test_bad_inputs_give_clear_errors(tmp_path: Path) -> None:
 def test_au_names_match_the_features_module() -> None:
     action_units = pytest.importorskip("avlips.features.action_units")
     assert tuple(action_units.AU_NAMES) == AU_NAMES
+
+
+def test_unknown_extension_message_lists_every_supported_one(tmp_path: Path) -> None:
+    with pytest.raises(AvlipsError, match=r"t\.avi: unknown trajectory format '\.avi'; use one of \.csv, \.tsv, "
+                                          r"\.json, \.npz, or \.mp4 for a rendered video"):
+        export_format(tmp_path / "t.avi", video=(".mp4",))
+    with pytest.raises(AvlipsError, match=r"noext: no extension.*\.csv, \.tsv, \.json, \.npz$"):
+        export_format(tmp_path / "noext")
+
+
+@pytest.mark.parametrize("fps", [float("inf"), float("nan"), 0.0, -25.0, 0.5, 1e9, "x"])
+def test_frame_rates_outside_the_range_are_refused(fps: Any) -> None:
+    with pytest.raises(AvlipsError, match="frame rate"):
+        check_fps(fps)
+
+
+def test_frame_rates_in_the_range_are_floats() -> None:
+    assert check_fps(25) == 25.0 and check_fps(MIN_FPS) == MIN_FPS and check_fps(200.0) == 200.0
+    assert check_fps(MAX_FPS) == MAX_FPS

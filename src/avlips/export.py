@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from avlips.errors import AvlipsError, FeatureError, InputShapeError
-from avlips.fileio import atomic_path, load_npz, save_npz
+from avlips.fileio import atomic_path, load_npz, save_npz, write_json
 from avlips.streams import check_finite
 
 FORMAT = "avlips-trajectory"
@@ -37,6 +38,9 @@ VERSION = 1
 AU_NAMES: tuple[str, ...] = ("upper_lip_raiser", "jaw_lowerer", "lip_stretcher", "lip_corner_depressor")
 EXTENSIONS: dict[str, str] = {".csv": "csv", ".tsv": "tsv", ".json": "json", ".npz": "npz"}
 _RESERVED = {"times", "lips", "au"}
+#: Frame rates an output (a rendered video or a trajectory file) may have; 200, the feature rate, is within.
+MIN_FPS = 1.0
+MAX_FPS = 240.0
 
 
 @dataclass
@@ -98,12 +102,35 @@ class Trajectory:
         return ["frame", "time", *self.pca_columns, *(self.au_names if self.au is not None else ())]
 
 
-def export_format(path: str | os.PathLike[str]) -> str:
-    """``"csv"``, ``"tsv"``, ``"json"`` or ``"npz"`` from ``path``'s extension; AvlipsError for any other."""
+def export_format(path: str | os.PathLike[str], *, video: Sequence[str] = ()) -> str:
+    """``"csv"``, ``"tsv"``, ``"json"`` or ``"npz"`` from ``path``'s extension; AvlipsError for any other.
+
+    ``video``: the video extensions the caller also accepts (``animate``'s ``.mp4``), listed in the message too.
+    """
     ext = Path(path).suffix.lower()
     if ext not in EXTENSIONS:
-        raise AvlipsError(f"{path}: unknown trajectory format {ext!r}; use one of {', '.join(EXTENSIONS)}")
+        known = ", ".join(EXTENSIONS)
+        use = f"{known}, or {' or '.join(video)} for a rendered video" if video else known
+        what = f"unknown trajectory format {ext!r}" if ext else "no extension, so unknown trajectory format"
+        raise AvlipsError(f"{path}: {what}; use one of {use}")
     return EXTENSIONS[ext]
+
+
+def check_fps(fps: float) -> float:
+    """``fps`` as a float if an output can have that frame rate (finite, :data:`MIN_FPS` to :data:`MAX_FPS`).
+
+    Raises
+    ------
+    AvlipsError
+        Anything else (NaN, infinities, 0, 1e9, not a number).
+    """
+    try:
+        value = float(fps)
+    except (TypeError, ValueError):
+        raise AvlipsError(f"the frame rate must be a number, got {fps!r}") from None
+    if not MIN_FPS <= value <= MAX_FPS:  # False for NaN too
+        raise AvlipsError(f"the frame rate must lie between {MIN_FPS:g} and {MAX_FPS:g} fps, got {fps!r}")
+    return value
 
 
 def _header_meta(traj: Trajectory) -> dict[str, Any]:
@@ -135,26 +162,25 @@ def write_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None:
         meta["extra"] = sorted(traj.extra)
         save_npz(path, arrays, meta, compress=True)
         return
+    if fmt == "json":
+        doc = _header_meta(traj)
+        frames = []
+        for i in range(traj.times.shape[0]):
+            row: dict[str, Any] = {"frame": i, "time": float(traj.times[i]), "pca": traj.lips[i].tolist()}
+            if traj.au is not None:
+                row["au"] = traj.au[i].tolist()
+            frames.append(row)
+        doc["frames"] = frames
+        write_json(path, doc, indent=None)
+        return
     with atomic_path(path) as tmp:
         with open(tmp, "w", encoding="utf-8", newline="") as fh:
-            if fmt == "json":
-                doc = _header_meta(traj)
-                frames = []
-                for i in range(traj.times.shape[0]):
-                    row: dict[str, Any] = {"frame": i, "time": float(traj.times[i]), "pca": traj.lips[i].tolist()}
-                    if traj.au is not None:
-                        row["au"] = traj.au[i].tolist()
-                    frames.append(row)
-                doc["frames"] = frames
-                json.dump(doc, fh, allow_nan=False)
-                fh.write("\n")
-            else:
-                sep = "," if fmt == "csv" else "\t"
-                fh.write(sep.join(traj.columns) + "\n")
-                values = traj.lips if traj.au is None else np.concatenate([traj.lips, traj.au], axis=1)
-                for i, (t, row_values) in enumerate(zip(traj.times.tolist(), values.tolist(), strict=True)):
-                    # repr of a float is its shortest exact representation: the file parses back bit for bit.
-                    fh.write(sep.join([str(i), repr(t), *map(repr, row_values)]) + "\n")
+            sep = "," if fmt == "csv" else "\t"
+            fh.write(sep.join(traj.columns) + "\n")
+            values = traj.lips if traj.au is None else np.concatenate([traj.lips, traj.au], axis=1)
+            for i, (t, row_values) in enumerate(zip(traj.times.tolist(), values.tolist(), strict=True)):
+                # repr of a float is its shortest exact representation: the file parses back bit for bit.
+                fh.write(sep.join([str(i), repr(t), *map(repr, row_values)]) + "\n")
 
 
 def _fps_from_times(times: np.ndarray) -> float:
