@@ -38,9 +38,13 @@ def test_an_output_that_cannot_be_written_is_refused_naming_it(tmp_path: Path) -
         check_output(tmp_path, what="model file")
     with pytest.raises(FeatureError, match="afile/rep: cannot create the report folder"):
         writable_folder(tmp_path / "afile" / "rep", what="the report folder", error=FeatureError)
-    # a missing folder is made (as the atomic write would), and nothing else is written
+    with pytest.raises(MediaError, match=r"afile/deep/m\.npz: cannot create its folder .*afile' is a file"):
+        check_output(tmp_path / "afile" / "deep" / "m.npz")
+    # a missing folder that can be made is fine, and nothing is written (the atomic write makes it)
     assert check_output(tmp_path / "new" / "deep" / "m.npz") == tmp_path / "new" / "deep" / "m.npz"
-    assert (tmp_path / "new" / "deep").is_dir() and not any((tmp_path / "new" / "deep").iterdir())
+    assert not (tmp_path / "new").exists()
+    assert writable_folder(tmp_path / "made" / "here") == tmp_path / "made" / "here"
+    assert (tmp_path / "made" / "here").is_dir()
 
 
 def test_an_output_inside_a_folder_that_is_read_whole_is_refused(tmp_path: Path) -> None:

@@ -20,7 +20,6 @@ Steps of :func:`run_demo` (each prints what it did; long steps show a progress b
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
@@ -31,8 +30,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from avlips.errors import TrainingError
-from avlips.fileio import atomic_path
+from avlips.errors import AvlipsError, TrainingError
+from avlips.fileio import writable_folder, write_json
 from avlips.progress import progress
 
 if TYPE_CHECKING:
@@ -148,13 +147,15 @@ def run_demo(
     DemoResult
     """
     from avlips.corpus import Recording, extract_corpus, load_features_dir
-    from avlips.synth.corpus import make_folder, write_synth_corpus
+    from avlips.synth.corpus import write_synth_corpus
     from avlips.synth.validate import AU_LABELS, au_agreement
     from avlips.training import train_model
 
     if heldout < 1 or n_utterances < heldout + 2:
         raise TrainingError(f"the demo needs at least {heldout + 2} utterances for {heldout} held out")
-    out = make_folder(output)
+    if not (isinstance(seed, int) and 0 <= seed < 2**32):
+        raise AvlipsError(f"--seed must be an integer from 0 to {2**32 - 1}, got {seed!r}")
+    out = writable_folder(output, what="the demo's folder")
     result = DemoResult(out)
     started = time.perf_counter()
 
@@ -220,8 +221,7 @@ def run_demo(
         t = step("rendering", t)
     result.timings["total"] = round(time.perf_counter() - started, 2)
     result.files["results"] = out / "results.json"
-    with atomic_path(out / "results.json") as tmp:
-        tmp.write_text(json.dumps(result.to_dict(), indent=1) + "\n", encoding="utf-8")
+    write_json(out / "results.json", result.to_dict(), allow_nan=True)
     _say(quiet, f"done in {result.timings['total']:.0f} s. Files:")
     result.files["corpus"] = corpus.directory
     result.files["features"] = out / "features"

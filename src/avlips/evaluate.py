@@ -44,7 +44,8 @@ from avlips.evaluation.protocol import (
     run_fold,
     run_folds,
 )
-from avlips.evaluation.report import PAPER_TABLE1, render_markdown, summarise, write_json, write_text
+from avlips.evaluation.report import PAPER_TABLE1, render_markdown, summarise, write_text
+from avlips.fileio import check_output, writable_folder, write_json
 
 __all__ = [
     "CRITERIA",
@@ -58,6 +59,7 @@ __all__ = [
     "Metrics",
     "UtteranceScore",
     "check_features",
+    "check_report_dir",
     "closed_fold",
     "evaluate",
     "leave_k_out_folds",
@@ -208,6 +210,12 @@ def evaluate(
     settings = settings or EvalSettings()
     if jobs < 1:
         raise AvlipsError(f"--jobs must be at least 1, got {jobs}")
+    if not (isinstance(settings.seed, int) and 0 <= settings.seed < 2**32):
+        raise AvlipsError(f"--seed must be an integer from 0 to {2**32 - 1}, got {settings.seed!r}")
+    # Everything that can be refused cheaply is, before the folds (minutes to hours): --other, the report's files.
+    if other is not None and not Path(other).exists():
+        raise FeatureError(f"{other}: no such file or folder (--other)")
+    check_report_dir(report_dir, other=other)
     if engine is None:
         from avlips.evaluation.engine import GMMEngine
 
@@ -216,8 +224,6 @@ def evaluate(
     where = os.fspath(features_dir)
     utterances = load_features_dir(features_dir)
     check_features(utterances, settings, where=where)
-    if other is not None and not Path(other).exists():
-        raise FeatureError(f"{other}: no such file or folder (--other)")
     by_id = {u.id: u for u in utterances}
     outcomes = run_folds(by_id, settings, engine, jobs=jobs, features_dir=features_dir, quiet=quiet, log=log)
     seconds = time.perf_counter() - t0
@@ -237,7 +243,6 @@ def evaluate(
     }
     summary = summarise(outcomes, settings, extra={"info": info, "notes": []})
     out = Path(report_dir)
-    out.mkdir(parents=True, exist_ok=True)
     write_json(out / "report.json", summary)  # the figures first, so that a failing figure loses nothing
     drawn: list[str] = []
     if figures:
@@ -245,6 +250,21 @@ def evaluate(
         write_json(out / "report.json", summary)  # with the figures' notes
     write_text(out / "report.md", render_markdown(summary, figures=drawn))
     return summary
+
+
+def check_report_dir(report_dir: str | os.PathLike[str], *, other: str | os.PathLike[str] | None = None) -> Path:
+    """Refuse a report folder whose files cannot be written, before any work (nothing is written or made).
+
+    Raises
+    ------
+    MediaError
+        The folder cannot be made or written, a report file's name is taken by a folder, or ``other`` (the
+        ``--other`` speaker) is one of the report's files.
+    """
+    out = writable_folder(report_dir, what="the report folder", create=False)
+    for name in REPORT_FILES:
+        check_output(out / name, what="report file", inputs={"--other speaker": other})
+    return out
 
 
 def _figures(

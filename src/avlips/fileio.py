@@ -390,8 +390,9 @@ def writable_folder(
     name: str | os.PathLike[str] | None = None,
     what: str = "the folder",
     error: type[Exception] | None = None,
+    create: bool = True,
 ) -> Path:
-    """Make ``folder`` (and its parents) if missing and check that files can be created in it, before any work.
+    """Check that files can be created in ``folder`` (made, with its parents, if missing), before any work.
 
     Parameters
     ----------
@@ -403,6 +404,9 @@ def writable_folder(
         How the message calls the folder, e.g. ``"the features folder"``.
     error
         The exception raised; :class:`avlips.errors.MediaError` by default.
+    create
+        Make a missing folder now; with False only check that it could be made (nothing is written, so a command
+        refused later for another reason leaves no empty folder behind).
 
     Returns
     -------
@@ -417,12 +421,22 @@ def writable_folder(
     err = _error_class(error)
     out = Path(folder)
     label = os.fspath(name) if name is not None else os.fspath(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise err(f"{label}: cannot create {what} ({exc.strerror or exc})") from exc
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise err(f"{label}: {what} is not writable")
+    if create:
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise err(f"{label}: cannot create {what} ({exc.strerror or exc})") from exc
+    if out.is_dir():
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise err(f"{label}: {what} is not writable")
+        return out
+    existing = out
+    while not existing.exists() and existing != existing.parent:  # the part of the path that is there
+        existing = existing.parent
+    if not existing.is_dir():
+        raise err(f"{label}: cannot create {what} ({str(existing)!r} is a file, not a folder)")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise err(f"{label}: cannot create {what} ({str(existing)!r} is not writable)")
     return out
 
 
@@ -445,7 +459,7 @@ def check_output(
 ) -> Path:
     """Refuse an output file that cannot or must not be written, before any of the (slow) work is done.
 
-    The output's folder is made if missing (as :func:`atomic_path` would); nothing else is written.
+    Nothing is written: a missing folder is only checked to be makeable (the atomic write makes it).
 
     Parameters
     ----------
@@ -488,7 +502,7 @@ def check_output(
             if inside:
                 raise err(f"{name}: the {what} may not go into the {desc} {os.fspath(folder)!r} (everything in it "
                           "is read as input); give a path outside it")
-    writable_folder(out.parent, name=name, what=f"its folder {str(out.parent)!r}", error=err)
+    writable_folder(out.parent, name=name, what=f"its folder {str(out.parent)!r}", error=err, create=False)
     return out
 
 

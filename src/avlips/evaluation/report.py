@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -182,12 +181,6 @@ def _gain(
 
 
 # ------------------------------------------------------------------------------------------------------ writing
-
-
-def write_json(path: str | os.PathLike[str], data: Mapping[str, Any]) -> None:
-    """Write ``data`` as JSON atomically (NaN is not JSON: callers give None)."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n", encoding="utf-8")
 
 
 def write_text(path: str | os.PathLike[str], text: str) -> None:
