@@ -29,7 +29,7 @@ from avlips.animate import animate
 from avlips.corpus import extract_recording
 from avlips.features.config import FeatureConfig
 from avlips.media import Audio, read_audio, write_audio
-from avlips.training import train_model
+from avlips.training import TrainSettings, train_model
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid" / "s1" / "video"
 REAL_TIME_FPS = 25.0
@@ -62,7 +62,7 @@ def main() -> None:
         tmp = Path(tmp_dir)
         t0 = time.perf_counter()
         features = [extract_recording(p, config=config) for p in paths[: args.train_clips]]
-        model = train_model(features, mixtures=args.mixtures, criterion="ml", quiet=True, max_iter=30)
+        model = train_model(features, TrainSettings(mixtures=args.mixtures, criterion="ml", max_iter=30), quiet=True)
         model.save(tmp / "model.npz")
         trained = time.perf_counter() - t0
         print(f"model: {args.mixtures} mixtures on {args.train_clips} clips, trained in {trained:.1f} s (not timed)")

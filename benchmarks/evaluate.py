@@ -27,6 +27,7 @@ import numpy as np
 
 from avlips.evaluate import EvalSettings, evaluate
 from avlips.evaluation.engine import GMMEngine
+from avlips.training import MCTESettings, TrainSettings
 
 GOAL_S = 15 * 60.0
 
@@ -44,7 +45,7 @@ def main() -> int:
         print(f"no features at {args.features_dir}; extract them first (see the docstring)", file=sys.stderr)
         return 2
     settings = EvalSettings(protocols=("open",), holdout=args.holdout, mixtures=(args.mixtures,), robustness=False)
-    engine = GMMEngine(max_iter=args.max_iter, mcte_options={"epochs": args.mcte_epochs})
+    engine = GMMEngine(TrainSettings(max_iter=args.max_iter, mcte=MCTESettings(epochs=args.mcte_epochs)))
     print(
         f"open protocol, leave-{args.holdout}-out, {args.mixtures} mixtures, ML + MCTE, 3 modes, {args.jobs} jobs; "
         f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, Python {platform.python_version()}, "

@@ -36,7 +36,7 @@ from avlips.features.face import FaceTracker
 from avlips.media import read_audio, read_video
 from avlips.streaming import StreamingConverter
 from avlips.streaming.live import run_live
-from avlips.training import train_model
+from avlips.training import TrainSettings, train_model
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "grid" / "s1" / "video"
 LOOKAHEADS = (0, 25, 50, 100, 200, 400)
@@ -76,7 +76,7 @@ def main() -> None:
     cfg = FeatureConfig()
     t0 = time.perf_counter()
     feats = [extract_recording(p, config=cfg) for p in paths[: args.train_clips]]
-    model = train_model(feats, mixtures=args.mixtures, criterion="ml", max_iter=30, quiet=True)
+    model = train_model(feats, TrainSettings(mixtures=args.mixtures, criterion="ml", max_iter=30), quiet=True)
     tests = paths[args.train_clips : args.train_clips + args.test_clips]
     print(f"model: {args.mixtures} mixtures (ML) on {args.train_clips} s1 clips, trained in "
           f"{time.perf_counter() - t0:.0f} s; streaming {len(tests)} other clips in 10 ms chunks")  # fmt: skip

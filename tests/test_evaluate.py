@@ -306,11 +306,17 @@ class SpyEngine:
         offset = float(np.mean([u.streams["lips"].mean() for u in train]))  # stands in for the eigenlips basis
         X = np.concatenate([self._x(u.streams) for u in train])
         Y = np.concatenate([u.streams["lips"] - offset for u in train])
-        return {"coef": np.linalg.lstsq(X, Y, rcond=None)[0], "refined": False, "k": n_components, "offset": offset}
+        coef = np.linalg.lstsq(X, Y, rcond=None)[0]
+        return {"coef": coef, "refined": False, "k": n_components, "offset": offset, "ids": [u.id for u in train]}
 
     def refine(self, model: Any, train: Sequence[dict[str, np.ndarray]], *, mode: str, random_state: int) -> Any:
-        self._saw("refine", [str(s["_id"][0]) for s in train])
-        return {**model, "refined": True}
+        ids = [str(s["id"]) for s in train]
+        self._saw("refine", ids)
+        return {**model, "refined": True, "mcte_ids": ids}
+
+    @staticmethod
+    def fitted_ids(model: Any, piece: str = "ml") -> list[str]:
+        return list(model["mcte_ids"] if piece == "mcte" else model["ids"])
 
     @staticmethod
     def _x(s: dict[str, np.ndarray]) -> np.ndarray:
@@ -319,7 +325,7 @@ class SpyEngine:
     def streams(self, model: Any, utt: FakeUtt) -> dict[str, np.ndarray]:
         s = dict(utt.streams)
         s["lips"] = s["lips"] - model["offset"]
-        s["_id"] = np.array([utt.id])
+        s["id"] = np.array(utt.id)
         return s
 
     def convert(self, model: Any, streams: dict[str, np.ndarray], mode: str, au_missing: np.ndarray | None) -> Any:
@@ -349,6 +355,26 @@ def _fake_corpus(n: int, seed: int = 0) -> dict[str, FakeUtt]:
         uid = f"u{k:02d}"
         out[uid] = FakeUtt(uid, s, rng.normal(size=400), np.arange(10) / 25.0, config=_Cfg())
     return out
+
+
+@dataclass
+class LeakyEngine(SpyEngine):
+    """A buggy engine that also fits on utterances it was not given (it reaches into the whole corpus)."""
+
+    corpus: dict[str, FakeUtt] = field(default_factory=dict)
+
+    def fit(self, train: Sequence[FakeUtt], *, n_components: int, random_state: int) -> Any:
+        return super().fit(list(self.corpus.values()), n_components=n_components, random_state=random_state)
+
+
+def test_the_fit_record_shows_a_leak_the_engine_made() -> None:
+    utts = _fake_corpus(6)
+    cfg = EvalSettings(protocols=("open",), holdout=3, mixtures=(2,), robustness=False)
+    outcomes = run_folds(utts, cfg, LeakyEngine(corpus=utts), quiet=True)
+    for o in outcomes:
+        leaked = o.record.leaked(o.fold.test_ids)
+        assert set(leaked) == {"eigenlips", "normalisation", "gmm"}
+        assert leaked["gmm"] == sorted(o.fold.test_ids)
 
 
 def test_open_protocol_with_a_spy_engine_tests_everything_once_and_never_leaks(tmp_path: Path) -> None:

@@ -18,6 +18,7 @@ from avlips.features.config import FeatureConfig
 from avlips.media import Audio
 from avlips.model.convert import Converter
 from avlips.model.gmm import JointGMM
+from avlips.model.inputs import Preparation, model_input_streams
 from avlips.model.mlpg import mlpg
 from avlips.streaming import (
     AuClock,
@@ -267,29 +268,35 @@ def standin_model() -> SimpleNamespace:
         "lips": np.concatenate([z @ rng.standard_normal((3, 20)), 0.05 * rng.standard_normal((n, 20))], axis=1),
     }
     gmm = JointGMM(8, layout=layout, max_iter=10, random_state=0).fit(layout.stack(blocks))
+    normalization = {"mfcc": (np.full(13, -20.0), np.full(13, 40.0)), "au": (np.zeros(4), np.full(4, 0.5))}
+
+    def normalize(stream: str, x: np.ndarray) -> np.ndarray:
+        mean, std = normalization[stream]
+        return (np.asarray(x, dtype=np.float64) - mean) / std
+
     return SimpleNamespace(
         feature_config=CONFIG,
         layout=layout,
         gmm=gmm,
         stream_weights={},
-        normalization={"mfcc": (np.full(13, -20.0), np.full(13, 40.0)), "au": (np.zeros(4), np.full(4, 0.5))},
+        normalization=normalization,
+        normalize=normalize,
+        preparation=Preparation(),
     )
 
 
 def _offline(model: Any, x: np.ndarray, mode: str = "speech", au: Any = None) -> np.ndarray:
     """The offline conversion of animate.convert_lips: MFCC, AUs on its clock, model_input_streams, Converter."""
     cep = mfcc(Audio(x, RATE), CONFIG)
-    mean, std = model.normalization["mfcc"]
-    inputs = {"mfcc": apply_windows((cep - mean) / std, model.layout.spec("mfcc").windows)}
+    statics = {"mfcc": cep}
     missing = None
     if au is not None:
         vt, values, valid = au
         times = np.arange(cep.shape[0]) / CONFIG.frame_rate
-        mean, std = model.normalization["au"]
-        au_t = resample_to_times(np.where(valid[:, None], values, 0.0), vt, times)
-        inputs["au"] = apply_windows((au_t - mean) / std, model.layout.spec("au").windows)
+        kind = model.preparation.interpolation
+        statics["au"] = resample_to_times(np.where(valid[:, None], values, 0.0), vt, times, kind=kind, valid=valid)
         missing = np.interp(times, vt, (~valid).astype(float)) > 0
-    return Converter(model, mode=mode).convert(inputs, au_missing=missing)
+    return Converter(model, mode=mode).convert(model_input_streams(model, statics, au_missing=missing), missing)
 
 
 def _stream(conv: StreamingConverter, x: np.ndarray, sizes: list[int], au: Any = None) -> np.ndarray:
@@ -411,10 +418,10 @@ def test_converter_refuses_bad_settings(standin_model: SimpleNamespace) -> None:
 def grid_model(s1_videos: list[Path]) -> Any:
     """A tiny real model (ML, 8 mixtures) trained on three s1 clips."""
     from avlips.corpus import extract_recording
-    from avlips.training import train_model
+    from avlips.training import TrainSettings, train_model
 
     feats = [extract_recording(p, config=CONFIG) for p in s1_videos[:3]]
-    return train_model(feats, mixtures=8, criterion="ml", max_iter=15, quiet=True)
+    return train_model(feats, TrainSettings(mixtures=8, criterion="ml", max_iter=15), quiet=True)
 
 
 @pytest.fixture(scope="module")
@@ -452,7 +459,8 @@ def test_grid_speech_streaming_equals_offline_animate_conversion(grid_model: Any
     # and it tends to the offline conversion as the look-ahead grows (past 500 ms)
     rms = [
         float(
-            np.sqrt(np.mean((_stream(StreamingConverter(grid_model, "speech", lookahead_ms=la), x, [800]) - ref) ** 2))
+            np.sqrt(np.mean((_stream(StreamingConverter(grid_model, "speech", lookahead_ms=la, past_ms=1000), x, [800])
+                             - ref) ** 2))
         )
         for la in (0, 50, 200, 800)
     ]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,8 @@ from avlips.errors import InputShapeError, TrainingError
 from avlips.features.config import FeatureConfig
 from avlips.model.io import LipsModel
 from avlips.streams import STATIC_DELTA, STATIC_DELTA_DELTA2, apply_windows
-from avlips.training import model_input_streams, prepare_utterance, train_model
+from avlips.model.inputs import Preparation, utterance_streams
+from avlips.training import MCTESettings, TrainSettings, model_input_streams, prepare_utterance, train_model
 
 SMALL = FeatureConfig(mouth_height=12, mouth_width=16, n_lips_components=4)
 
@@ -54,7 +56,7 @@ def synthetic() -> list[UtteranceFeatures]:
 
 @pytest.fixture(scope="module")
 def synthetic_model(synthetic: list[UtteranceFeatures]) -> LipsModel:
-    return train_model(synthetic, mixtures=3, criterion="ml", quiet=True, max_iter=30)
+    return train_model(synthetic, TrainSettings(mixtures=3, criterion="ml", max_iter=30), quiet=True)
 
 
 def test_training_pipeline_on_synthetic_features(
@@ -70,12 +72,14 @@ def test_training_pipeline_on_synthetic_features(
     assert model.training.criterion == "ml" and model.training.mcte_loss == []
     assert set(model.training.settings["seconds"]) == {"eigenlips", "prepare", "em"}
     assert model.training.settings["em_iterations"] == len(hist)
-    lips = [aligned_streams(u, model.eigenlips)["lips"] for u in synthetic]
+    assert model.preparation == Preparation(edges="replicate", interpolation="cubic")
+    lips = [utterance_streams(u, model)["lips"] for u in synthetic]
     assert model.gv is not None
     np.testing.assert_allclose(model.gv, np.mean([y.var(axis=0) for y in lips], axis=0))
-    # Frames: every aligned frame with a valid face, nothing else.
-    n_valid = sum(int(aligned_streams(u).face_valid.sum()) for u in synthetic)
+    # Frames: every aligned frame with a valid face, but the first and last (their lips delta reaches beyond).
+    n_valid = sum(int(aligned_streams(u).face_valid[1:-1].sum()) for u in synthetic)
     assert model.training.n_frames == n_valid < sum(len(aligned_streams(u).times) for u in synthetic)
+    assert model.training.settings["utterance_ids"] == [u.id for u in synthetic]
     # Normalisation is that of the training frames: the prepared statics are standardised.
     prepared = [prepare_utterance(u, model) for u in synthetic]
     for name, dim in (("mfcc", 13), ("au", 4)):
@@ -89,15 +93,24 @@ def test_training_pipeline_on_synthetic_features(
 
 def test_model_input_streams(synthetic: list[UtteranceFeatures], synthetic_model: LipsModel) -> None:
     model = synthetic_model
-    aligned = aligned_streams(synthetic[1], model.eigenlips)
-    streams = model_input_streams(model, aligned)
+    aligned = utterance_streams(synthetic[1], model)
+    lost = ~aligned.face_valid
+    assert lost.any()
+    streams = model_input_streams(model, aligned, au_missing=lost)
     assert set(streams) == {"mfcc", "au"}
     mean, std = model.normalization["mfcc"]
-    np.testing.assert_allclose(streams["mfcc"], apply_windows((aligned["mfcc"] - mean) / std, STATIC_DELTA_DELTA2))
+    # Beyond the ends the edge frames repeat: the first frame's delta is half the step to the second.
+    x = (aligned["mfcc"] - mean) / std
+    padded = np.concatenate([x[:1], x, x[-1:]])
+    np.testing.assert_allclose(streams["mfcc"], apply_windows(padded, STATIC_DELTA_DELTA2)[1:-1])
+    np.testing.assert_allclose(streams["mfcc"][0, 13:26], 0.5 * (x[1] - x[0]))
     assert streams["au"].shape == (len(aligned.times), 12)
+    # AUs of frames without a face read as the normalised mean, before their neighbours' deltas are taken.
+    np.testing.assert_array_equal(streams["au"][lost, :4], 0.0)
     # The same preparation as training's.
     prepared = prepare_utterance(synthetic[1], model)
     np.testing.assert_array_equal(prepared.inputs["au"], streams["au"])
+    np.testing.assert_array_equal(prepared.valid, ~lost)
     np.testing.assert_allclose(prepared.lips_dynamic, apply_windows(aligned["lips"], STATIC_DELTA))
     # Speech only: just the mfcc stream.
     assert set(model_input_streams(model, {"mfcc": aligned["mfcc"]})) == {"mfcc"}
@@ -118,33 +131,36 @@ def test_model_input_streams(synthetic: list[UtteranceFeatures], synthetic_model
 
 
 def test_speech_only_model_and_stream_weights(synthetic: list[UtteranceFeatures]) -> None:
-    model = train_model(
-        synthetic, mixtures=2, criterion="ml", input_streams=("mfcc",), quiet=True, max_iter=5, reference_face=False
-    )
+    speech_only = TrainSettings(mixtures=2, criterion="ml", input_streams=("mfcc",), max_iter=5)
+    model = train_model(synthetic, speech_only, quiet=True, reference_face=False)
     assert model.layout.names == ("mfcc", "lips") and set(model.normalization) == {"mfcc"}
-    weighted = train_model(synthetic, mixtures=2, criterion="ml", stream_weights={"mfcc": 0.0}, quiet=True, max_iter=5)
+    weighted = train_model(
+        synthetic, TrainSettings(mixtures=2, criterion="ml", stream_weights={"mfcc": 0.0}, max_iter=5), quiet=True
+    )
     np.testing.assert_array_equal(weighted.gmm.stream_weight_vector(), [0.0, 1.0, 1.0])
     assert weighted.stream_weights == {"mfcc": 0.0}
 
 
 def test_training_errors(synthetic: list[UtteranceFeatures]) -> None:
     with pytest.raises(TrainingError, match="no training utterances"):
-        train_model([], criterion="ml")
+        train_model([], TrainSettings(criterion="ml"))
     with pytest.raises(TrainingError, match="criterion"):
-        train_model(synthetic, criterion="map")
+        TrainSettings(criterion="map")
+    with pytest.raises(TrainingError, match="seed"):
+        TrainSettings(random_state=-1)
     other = _synthetic_utterance(np.random.default_rng(1), "x", FeatureConfig(mouth_height=12, mouth_width=16))
     with pytest.raises(TrainingError, match="other feature settings"):
-        train_model([*synthetic, other], criterion="ml")
+        train_model([*synthetic, other], TrainSettings(criterion="ml"))
     with pytest.raises(TrainingError, match="fewer than the 5000 mixture"):
-        train_model(synthetic, mixtures=5000, criterion="ml", quiet=True)
+        train_model(synthetic, TrainSettings(mixtures=5000, criterion="ml"), quiet=True)
     with pytest.raises(TrainingError, match="bad stream weight nose"):
-        train_model(synthetic, criterion="ml", stream_weights={"nose": 1.0})
+        TrainSettings(criterion="ml", stream_weights={"nose": 1.0})
     with pytest.raises(TrainingError, match="bad stream weight au"):
-        train_model(synthetic, criterion="ml", stream_weights={"au": -1.0})
+        TrainSettings(criterion="ml", stream_weights={"au": -1.0})
     blind = [_synthetic_utterance(np.random.default_rng(2), "b")]
     blind[0].face_valid[:] = False
     with pytest.raises(TrainingError, match="tracked face"):
-        train_model(blind, criterion="ml", quiet=True)
+        train_model(blind, TrainSettings(criterion="ml"), quiet=True)
 
 
 def test_model_file_round_trip_keeps_conversion_inputs(
@@ -171,7 +187,7 @@ def grid_features(s1_videos: list[Path]) -> list[UtteranceFeatures]:
 def test_train_on_real_grid_clips(grid_features: list[UtteranceFeatures], tmp_path: Path) -> None:
     ems: list[tuple[int, float]] = []
     model = train_model(
-        grid_features[:2], mixtures=4, criterion="ml", quiet=True, on_em=lambda i, x: ems.append((i, x))
+        grid_features[:2], TrainSettings(mixtures=4, criterion="ml"), quiet=True, on_em=lambda i, x: ems.append((i, x))
     )
     assert [i for i, _ in ems] == list(range(1, len(ems) + 1))
     assert model.training.ml_log_likelihood == [x for _, x in ems]
@@ -200,8 +216,9 @@ def test_cli_train(grid_features: list[UtteranceFeatures], tmp_path: Path, capsy
     code = main(["train", str(feats), "-o", str(out), "--mixtures", "3", "--max-iter", "5", "--mcte-epochs", "2"])
     assert code == 0
     err = capsys.readouterr().err
-    assert "EM iteration 5: mean log-likelihood" in err and "MCTE epoch 2: trajectory loss" in err
-    assert "MCTE epoch 3" not in err, "--mcte-epochs bounds the MCTE epochs"
+    assert "EM iteration 5: mean log-likelihood" in err and "MCTE speech+au epoch 2: trajectory loss" in err
+    assert "MCTE speech epoch 2: trajectory loss" in err and "MCTE au epoch 2: trajectory loss" in err
+    assert "epoch 3" not in err, "--mcte-epochs bounds the MCTE epochs"
     assert f"wrote {out}" in err
     model = LipsModel.load(out)
     assert model.training.mixtures == 3 and model.training.n_utterances == 3
@@ -223,21 +240,25 @@ def test_cli_train(grid_features: list[UtteranceFeatures], tmp_path: Path, capsy
 
 
 def test_mcte_refines_only_the_lips_and_lowers_the_trajectory_loss(synthetic: list[UtteranceFeatures]) -> None:
-    epochs: list[tuple[int, float]] = []
-    common = {"mixtures": 3, "quiet": True, "max_iter": 30, "reference_face": False}
+    epochs: list[tuple[str, int, float]] = []
+    base = TrainSettings(mixtures=3, max_iter=30, criterion="mcte", mcte=MCTESettings(epochs=3))
     model = train_model(
-        synthetic[:3],
-        criterion="mcte",
-        mcte_options={"epochs": 3},
-        on_mcte=lambda e, loss: epochs.append((e, loss)),
-        **common,
+        synthetic[:3], base, quiet=True, reference_face=False, on_mcte=lambda m, e, loss: epochs.append((m, e, loss))
     )
-    ml = train_model(synthetic[:3], criterion="ml", **common)
+    ml = train_model(synthetic[:3], dataclasses.replace(base, criterion="ml"), quiet=True, reference_face=False)
     info = model.training
-    assert info.criterion == "mcte" and [e for e, _ in epochs] == [0, 1, 2, 3]
-    assert info.mcte_loss == [loss for _, loss in epochs]
+    assert info.criterion == "mcte"
+    assert [(m, e) for m, e, _ in epochs] == [(m, e) for m in ("speech", "au", "speech+au") for e in range(4)]
+    assert info.mcte_loss == [loss for m, _, loss in epochs if m == "speech+au"]
     assert min(info.mcte_loss[1:]) < info.mcte_loss[0]  # below the ML model's trajectory error
-    assert info.settings["mcte"]["best_epoch"] == int(np.argmin(info.mcte_loss)) > 0
+    by_mode = info.settings["mcte_by_mode"]
+    assert by_mode["speech+au"]["best_epoch"] == int(np.argmin(info.mcte_loss)) > 0
+    # every mode keeps its own refined lips parameters, refined on its own MAP sequence
+    assert set(model.mode_lips) == {"speech", "au"}
+    for mode in ("speech", "au"):
+        assert min(by_mode[mode]["loss"][1:]) < by_mode[mode]["loss"][0]
+        assert not np.allclose(model.gmm_for(mode).means_, model.gmm.means_)
+    np.testing.assert_array_equal(model.gmm_for("speech+au").means_, model.gmm.means_)
     lips = model.layout.indices(("lips",))
     inputs = model.layout.indices(("mfcc", "au"))
     np.testing.assert_array_equal(model.gmm.means_[:, inputs], ml.gmm.means_[:, inputs])
@@ -245,11 +266,10 @@ def test_mcte_refines_only_the_lips_and_lowers_the_trajectory_loss(synthetic: li
     assert not np.allclose(model.gmm.means_[:, lips], ml.gmm.means_[:, lips])
     assert info.ml_log_likelihood == ml.training.ml_log_likelihood
     # With held-out utterances the kept epoch is the one with the lowest held-out loss.
-    held = train_model(
-        synthetic[:3], criterion="mcte", heldout=synthetic[3:], mcte_options={"epochs": 2, "patience": 5}, **common
-    )
+    held_settings = dataclasses.replace(base, mcte=MCTESettings(epochs=2, patience=5))
+    held = train_model(synthetic[:3], held_settings, heldout=synthetic[3:], quiet=True, reference_face=False)
     hl = held.training.mcte_heldout_loss
     assert len(hl) == len(held.training.mcte_loss) == 3
-    assert held.training.settings["mcte"]["best_epoch"] == int(np.argmin(hl))
+    assert held.training.settings["mcte_by_mode"]["speech+au"]["best_epoch"] == int(np.argmin(hl))
     with pytest.raises(TrainingError, match="diagonal"):
-        train_model(synthetic, criterion="mcte", covariance_type="full", quiet=True)
+        TrainSettings(criterion="mcte", covariance_type="full")

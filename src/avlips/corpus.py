@@ -806,7 +806,13 @@ def _fill_invalid(values: np.ndarray, times: np.ndarray, valid: np.ndarray) -> n
     return out
 
 
-def aligned_streams(utt: UtteranceFeatures, eigenlips: _Transform | None = None) -> AlignedStreams:
+def aligned_streams(
+    utt: UtteranceFeatures,
+    eigenlips: _Transform | None = None,
+    *,
+    interpolation: str = "linear",
+    trim: bool = True,
+) -> AlignedStreams:
     """Put MFCC, AU and eigenlips statics on one clock, the MFCC frames, trimmed to a common length.
 
     AU and eigenlips coefficients (``eigenlips.transform(utt.mouth)``) are interpolated linearly from the video frame
@@ -822,6 +828,13 @@ def aligned_streams(utt: UtteranceFeatures, eigenlips: _Transform | None = None)
     eigenlips
         A fitted :class:`avlips.features.eigenlips.Eigenlips` (anything with ``transform(crops) -> (Tv, K)``);
         None leaves out the ``"lips"`` stream (conversion input needs only ``"mfcc"`` and ``"au"``).
+    interpolation
+        ``"linear"`` (the paper's) or ``"cubic"``: the interpolant of :func:`avlips.streams.resample_to_times` (a
+        model records which it was trained with, :class:`avlips.model.inputs.Preparation`).
+    trim
+        Keep only the MFCC frames within the video's span (training: no extrapolated truth). ``False`` keeps every
+        MFCC frame (animation: the output covers the whole audio), the values held beyond the video's ends (valid
+        where the edge frame is, as the streaming clock holds them).
 
     Returns
     -------
@@ -837,8 +850,9 @@ def aligned_streams(utt: UtteranceFeatures, eigenlips: _Transform | None = None)
     t_all = np.arange(len(utt.mfcc), dtype=np.float64) / rate
     vt = np.asarray(utt.video_times, dtype=np.float64)
     eps = 1e-9
-    keep = np.flatnonzero((t_all >= vt[0] - eps) & (t_all <= vt[-1] + eps))
-    if keep.size == 0:
+    inside = (t_all >= vt[0] - eps) & (t_all <= vt[-1] + eps)
+    keep = np.flatnonzero(inside) if trim else np.arange(len(t_all))
+    if not inside.any():
         raise FeatureError(
             f"{utt.source or utt.id}: audio (0..{t_all[-1]:.3f} s) and video ({vt[0]:.3f}..{vt[-1]:.3f} s) do not "
             "overlap"
@@ -853,7 +867,8 @@ def aligned_streams(utt: UtteranceFeatures, eigenlips: _Transform | None = None)
     for name, values in video_streams.items():
         if values.ndim != 2 or values.shape[0] != len(vt):
             raise FeatureError(f"{utt.source or utt.id}: {name} must have one row per video frame, got {values.shape}")
-        streams[name] = resample_to_times(_fill_invalid(values, vt, valid_v), vt, times)
-    # A frame is valid when every video frame with a non-zero interpolation weight is valid.
+        filled = _fill_invalid(values, vt, valid_v)
+        streams[name] = resample_to_times(filled, vt, times, kind=interpolation, valid=valid_v)
+    # A frame is valid when both video frames around it are (a cubic's outer neighbours count only when valid).
     invalid = np.interp(times, vt, (~valid_v).astype(np.float64))
     return AlignedStreams(streams, face_valid=invalid == 0.0, times=times, first_frame=first)

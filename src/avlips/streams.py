@@ -204,23 +204,72 @@ def check_finite(name: str, x: np.ndarray) -> None:
         raise InputShapeError(f"{name} holds {bad} NaN or infinite values")
 
 
-def resample_to_times(values: np.ndarray, times: np.ndarray, target_times: np.ndarray) -> np.ndarray:
-    """Linear interpolation of ``(T, D)`` frames taken at ``times`` onto ``target_times`` (held at the ends).
+def hermite_tangents(values: np.ndarray, times: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """Tangents of the local cubic interpolant at each frame, ``(T, D)``: a frame's central difference.
 
-    This is how AUs and eigenlips (25 fps video) are put on the MFCC clock (200 fps), as the paper does.
+    ``(x[i+1] - x[i-1]) / (t[i+1] - t[i-1])`` (Catmull-Rom's), one-sided where a neighbour is missing (the ends) or
+    not ``valid`` (a frame without a face: its value is a filler), 0 where both are. So a tangent depends only on
+    the valid frames next to it, and a streaming interpolant with one more frame of look-ahead gives the same numbers.
+    """
+    T = values.shape[0]
+    ok = np.ones(T, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+    prev_ok = np.zeros(T, dtype=bool)
+    next_ok = np.zeros(T, dtype=bool)
+    prev_ok[1:] = ok[:-1]
+    next_ok[:-1] = ok[1:]
+    lo = np.where(prev_ok, np.arange(T) - 1, np.arange(T))
+    hi = np.where(next_ok, np.arange(T) + 1, np.arange(T))
+    span = times[hi] - times[lo]
+    out = np.zeros_like(values)
+    has = span > 0
+    out[has] = (values[hi[has]] - values[lo[has]]) / span[has, None]
+    return out
+
+
+def resample_to_times(
+    values: np.ndarray,
+    times: np.ndarray,
+    target_times: np.ndarray,
+    *,
+    kind: str = "linear",
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
+    """Interpolation of ``(T, D)`` frames taken at ``times`` onto ``target_times`` (held at the ends).
+
+    This is how AUs and eigenlips (25 fps video) are put on the MFCC clock (200 fps). ``kind="linear"`` is the
+    paper's (``np.interp``); its delta is then constant between video frames and its delta-delta a train of spikes
+    at them. ``kind="cubic"`` is the cubic Hermite interpolant with :func:`hermite_tangents` (``valid`` marks the
+    frames whose values are real): continuous with its first derivative, local (a value depends on the two frames
+    around it and their neighbours), and equal to the linear one on straight lines.
     """
     values = np.asarray(values, dtype=np.float64)
     times = np.asarray(times, dtype=np.float64)
+    target_times = np.asarray(target_times, dtype=np.float64)
     if values.ndim != 2 or times.shape != (values.shape[0],):
         raise InputShapeError(f"values {values.shape} and times {times.shape} do not match")
     if values.shape[0] == 0:
         raise InputShapeError("cannot resample an empty stream")
     if np.any(np.diff(times) <= 0):
         raise InputShapeError("frame times must increase strictly")
-    out = np.empty((len(target_times), values.shape[1]))
-    for d in range(values.shape[1]):
-        out[:, d] = np.interp(target_times, times, values[:, d])
-    return out
+    if kind == "linear" or values.shape[0] == 1:
+        out = np.empty((len(target_times), values.shape[1]))
+        for d in range(values.shape[1]):
+            out[:, d] = np.interp(target_times, times, values[:, d])
+        return out
+    if kind != "cubic":
+        raise InputShapeError(f"unknown interpolation {kind!r}; use 'linear' or 'cubic'")
+    m = hermite_tangents(values, times, valid)
+    t = np.clip(target_times, times[0], times[-1])  # held at the ends
+    i = np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2)
+    h = times[i + 1] - times[i]
+    s = ((t - times[i]) / h)[:, None]
+    s2, s3 = s * s, s * s * s
+    return (
+        (2 * s3 - 3 * s2 + 1) * values[i]
+        + (s3 - 2 * s2 + s) * h[:, None] * m[i]
+        + (-2 * s3 + 3 * s2) * values[i + 1]
+        + (s3 - s2) * h[:, None] * m[i + 1]
+    )
 
 
 def frame_times(n_frames: int, rate: float, offset: float = 0.0) -> np.ndarray:

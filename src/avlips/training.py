@@ -5,25 +5,27 @@ Pipeline of :func:`train_model`:
 1. The eigenlips basis (PCA, :class:`~avlips.features.eigenlips.Eigenlips`) is fitted on mouth crops of the
    training utterances (frames with a valid face; at most ``eigenlips_max_samples`` of them, drawn at random).
 2. Every utterance's streams are put on the MFCC clock (:func:`avlips.corpus.aligned_streams`: AUs and eigenlips
-   interpolated to 200 fps, trimmed to the span of the video).
-3. The statics of each input stream (``mfcc``, ``au``) are normalised with the mean and standard deviation of the
-   training frames (kept in the model, so conversion does exactly the same); the lips coefficients are not
-   normalised (MLPG generates them in the eigenlips' own units).
-4. Dynamic features are taken per utterance (:func:`avlips.streams.apply_windows`, the paper's Δ and ΔΔ), then frames
-   without a valid face are dropped and all frames are stacked into the joint ``[mfcc | au | lips]`` vectors.
-5. :class:`~avlips.model.gmm.JointGMM` is fitted by EM (ML), then refined by MCTE (Eq. 11-15,
-   :func:`avlips.model.mcte.train_mcte`) unless ``criterion="ml"``.
+   interpolated to 200 fps by the settings' interpolant, cubic by default, trimmed to the span of the video).
+3. Inputs are prepared by the model layer's one path (:mod:`avlips.model.inputs`): the statics of each input stream
+   (``mfcc``, ``au``) are normalised with the mean and standard deviation of the training frames (kept in the model,
+   so conversion does exactly the same), AUs of frames without a face set to the normalised mean, and the dynamic
+   features taken per utterance (the paper's Δ and ΔΔ, the edge frames repeated beyond the ends). The lips
+   coefficients are not normalised (MLPG generates them in the eigenlips' own units).
+4. Frames without a valid face, and the two edge frames whose lips Δ reaches beyond the utterance, are dropped, and
+   the rest stacked into the joint ``[mfcc | au | lips]`` vectors.
+5. :class:`~avlips.model.gmm.JointGMM` is fitted by EM (ML), then, unless ``criterion="ml"``, refined by MCTE
+   (Eq. 11-15, :func:`avlips.model.mcte.train_mcte`) once per mode, each mode on its own MAP mixture sequence.
 
-:func:`model_input_streams` is step 3-4 for one utterance at conversion time; conversion, evaluation and MCTE all go
-through it, so inputs are prepared one way only.
+Everything is set by one typed :class:`TrainSettings`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -34,110 +36,162 @@ from avlips.features.config import FeatureConfig
 from avlips.features.eigenlips import Eigenlips
 from avlips.model.convert import global_variance
 from avlips.model.gmm import JointGMM
+from avlips.model.inputs import (
+    Preparation,
+    PreparedUtterance,
+    model_input_streams,
+    prepare_aligned,
+    prepare_utterance,
+    utterance_streams,
+)
 from avlips.model.io import TARGET_STREAM, LipsModel, TrainingInfo
+from avlips.modes import MODES, mode_of_streams, mode_streams
 from avlips.progress import progress
-from avlips.streams import INPUT_STREAMS, JointLayout, apply_windows, default_streams
+from avlips.streams import (
+    INPUT_STREAMS,
+    STATIC_DELTA,
+    STATIC_DELTA_DELTA2,
+    JointLayout,
+    StreamSpec,
+    Window,
+    default_streams,
+)
+
+# The preparation of inputs lives in the model layer (avlips.model.inputs); these names stay importable from here.
+__all__ = [
+    "CRITERIA",
+    "MCTESettings",
+    "PreparedUtterance",
+    "TrainSettings",
+    "model_input_streams",
+    "prepare_utterance",
+    "train_model",
+    "utterance_streams",
+]
 
 CRITERIA = ("ml", "mcte")
+#: The lips stream's windows by name.
+LIPS_WINDOWS: dict[str, tuple[Window, ...]] = {"delta": STATIC_DELTA, "delta-delta": STATIC_DELTA_DELTA2}
 
 #: Input standard deviations below this are treated as 1 (a constant stream carries no information to scale).
 MIN_STD = 1e-8
 
 
-@dataclass
-class PreparedUtterance:
-    """One training utterance ready for the GMM and MCTE.
+@dataclass(frozen=True)
+class MCTESettings:
+    """Settings of the MCTE refinement (:func:`avlips.model.mcte.train_mcte`; see there for their meaning)."""
+
+    epochs: int = 10
+    learning_rate: float = 0.1
+    precision_learning_rate: float | None = None
+    decay_updates: int | None = None
+    update: tuple[str, ...] = ("means", "precisions")
+    patience: int = 2
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**dataclasses.asdict(self), "update": list(self.update)}
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Everything :func:`train_model` fits by, in one typed, checked object (recorded in the model file).
 
     Attributes
     ----------
-    id
-        The utterance id.
-    inputs
-        ``{input stream: (T, dim)}``: normalised statics with their dynamic features.
-    lips
-        ``(T, K)`` eigenlips statics (the trajectory ``y`` of Eq. 11).
-    lips_dynamic
-        ``(T, K * n_windows)``: the lips with their dynamic features (``Y = W y``).
-    valid
-        ``(T,)`` bool: frames where the face was tracked (the GMM is trained on these only).
+    mixtures
+        GMM components.
+    criterion
+        ``"mcte"`` (ML, then minimum converted trajectory error, the paper's best) or ``"ml"``.
+    covariance_type
+        ``"diag"`` (the paper's, Eq. 10) or ``"full"`` (Eq. 8-9).
+    stream_weights
+        ``{stream: weight}`` of the GMM's log-likelihood in training and, by default, at conversion.
+    input_streams
+        Input streams of the model (``("mfcc", "au")`` by default; ``("mfcc",)`` for a speech-only model).
+    random_state
+        Seed of everything random (eigenlips subsample and SVD, k-means, MCTE order).
+    max_iter, tol, reg_covar
+        EM settings (:class:`~avlips.model.gmm.JointGMM`).
+    eigenlips_max_samples
+        Mouth crops the PCA is fitted on, at most.
+    mcte
+        The MCTE settings.
+    mcte_modes
+        Modes MCTE refines the lips parameters for, each on its own MAP sequence (kept per mode in the model);
+        by default every mode the input streams allow.
+    preparation
+        How inputs are prepared (edge rule, interpolant of the video streams): :class:`avlips.model.inputs.Preparation`.
+    lips_windows
+        The lips' dynamic features: ``"delta"`` (the paper's static + Δ) or ``"delta-delta"`` (static + Δ + ΔΔ: the
+        ΔΔ term of MLPG penalises the 2-frame zigzag that the central Δ window cannot see).
     """
 
-    id: str
-    inputs: dict[str, np.ndarray]
-    lips: np.ndarray
-    lips_dynamic: np.ndarray
-    valid: np.ndarray
+    mixtures: int = 32
+    criterion: str = "mcte"
+    covariance_type: str = "diag"
+    stream_weights: Mapping[str, float] = field(default_factory=dict)
+    input_streams: tuple[str, ...] = INPUT_STREAMS
+    random_state: int = 0
+    max_iter: int = 100
+    tol: float = 1e-4
+    reg_covar: float = 1e-3
+    eigenlips_max_samples: int = 6000
+    mcte: MCTESettings = field(default_factory=MCTESettings)
+    mcte_modes: tuple[str, ...] | None = None
+    preparation: Preparation = field(default_factory=Preparation)
+    lips_windows: str = "delta"
 
-    def joint_frames(self, layout: JointLayout) -> np.ndarray:
-        """The valid joint frames ``(n_valid, D)`` in layout order."""
-        return layout.stack({**self.inputs, TARGET_STREAM: self.lips_dynamic})[self.valid]
+    def __post_init__(self) -> None:
+        if self.lips_windows not in LIPS_WINDOWS:
+            raise TrainingError(f"unknown lips windows {self.lips_windows!r}; use one of {tuple(LIPS_WINDOWS)}")
+        if self.criterion not in CRITERIA:
+            raise TrainingError(f"unknown training criterion {self.criterion!r}; use one of {CRITERIA}")
+        if not (isinstance(self.mixtures, int) and self.mixtures >= 1):
+            raise TrainingError(f"mixtures must be a positive integer, got {self.mixtures!r}")
+        if not (isinstance(self.random_state, int) and self.random_state >= 0):
+            raise TrainingError(f"the seed must be an integer >= 0, got {self.random_state!r}")
+        unknown = [s for s in self.input_streams if s not in INPUT_STREAMS]
+        if unknown or not self.input_streams:
+            raise TrainingError(
+                f"input streams must be a non-empty subset of {INPUT_STREAMS}, got {tuple(self.input_streams)}"
+            )
+        if self.criterion == "mcte" and self.covariance_type != "diag":
+            raise TrainingError("MCTE refines diagonal-covariance GMMs only (the paper's case); use criterion='ml'")
+        names = (*self.input_streams, TARGET_STREAM)
+        for name, w in self.stream_weights.items():
+            if name not in names or not (np.isfinite(w) and w >= 0):
+                raise TrainingError(f"bad stream weight {name}={w!r}: streams are {names}, weights finite and >= 0")
+        for mode in self.mcte_modes or ():
+            if mode not in MODES or not set(mode_streams(mode)) <= set(self.input_streams):
+                raise TrainingError(f"MCTE mode {mode!r} needs input streams the model lacks ({self.input_streams})")
+        if self.mcte.epochs < 0:
+            raise TrainingError(f"MCTE epochs must be >= 0, got {self.mcte.epochs}")
 
+    @property
+    def modes(self) -> tuple[str, ...]:
+        """The modes MCTE refines (``mcte_modes``, or every mode the input streams allow)."""
+        if self.mcte_modes is not None:
+            return tuple(self.mcte_modes)
+        return tuple(m for m in MODES if set(mode_streams(m)) <= set(self.input_streams))
 
-def model_input_streams(model: LipsModel, statics: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The model's input streams from the statics of one utterance: normalised, with dynamic features.
-
-    Parameters
-    ----------
-    model
-        A trained model (its layout and normalisation statistics are used).
-    statics
-        ``{stream: (T, static_dim)}`` on the MFCC clock for some or all of the model's input streams (a stream that is
-        absent, e.g. ``au`` without a video, is left out of the result; other keys such as ``lips`` are ignored).
-
-    Returns
-    -------
-    dict
-        ``{stream: (T, static_dim * n_windows)}`` in the layout's ``[static | Δ | ΔΔ]`` order.
-
-    Raises
-    ------
-    InputShapeError
-        A stream has the wrong width, holds NaN or inf, or the streams have different lengths.
-    """
-    out: dict[str, np.ndarray] = {}
-    lengths = set()
-    for name in model.input_streams:
-        if name not in statics:
-            continue
-        spec = model.layout.spec(name)
-        x = np.asarray(statics[name], dtype=np.float64)
-        if x.ndim != 2 or x.shape[1] != spec.static_dim:
-            raise InputShapeError(f"input stream {name!r} must be (T, {spec.static_dim}), got {x.shape}")
-        if not np.all(np.isfinite(x)):
-            raise InputShapeError(f"input stream {name!r} holds NaN or infinite values")
-        lengths.add(x.shape[0])
-        out[name] = apply_windows(model.normalize(name, x), spec.windows)
-    if len(lengths) > 1:
-        raise InputShapeError(f"input streams have different lengths {sorted(lengths)}")
-    return out
-
-
-def utterance_streams(utt: UtteranceFeatures, model: LipsModel) -> AlignedStreams:
-    """The statics of one utterance on the MFCC clock with the model's eigenlips (``mfcc``, ``au``, ``lips``)."""
-    return aligned_streams(utt, model.eigenlips)
-
-
-def prepare_utterance(utt: UtteranceFeatures, model: LipsModel) -> PreparedUtterance:
-    """An utterance as training, MCTE and evaluation see it: normalised inputs with deltas, lips, valid mask."""
-    aligned = utterance_streams(utt, model)
-    return _prepare(utt.id, aligned, model.layout, model.normalization)
-
-
-def _prepare(
-    uid: str,
-    aligned: AlignedStreams,
-    layout: JointLayout,
-    normalization: Mapping[str, tuple[np.ndarray, np.ndarray]],
-) -> PreparedUtterance:
-    inputs = {}
-    for spec in layout.streams:
-        if spec.name == TARGET_STREAM:
-            continue
-        mean, std = normalization[spec.name]
-        inputs[spec.name] = apply_windows((aligned[spec.name] - mean) / std, spec.windows)
-    lips = np.asarray(aligned[TARGET_STREAM], dtype=np.float64)
-    lips_dyn = apply_windows(lips, layout.spec(TARGET_STREAM).windows)
-    return PreparedUtterance(uid, inputs, lips, lips_dyn, np.asarray(aligned.face_valid, dtype=bool))
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as JSON-able values."""
+        return {
+            "mixtures": self.mixtures,
+            "criterion": self.criterion,
+            "covariance_type": self.covariance_type,
+            "stream_weights": dict(self.stream_weights),
+            "input_streams": list(self.input_streams),
+            "random_state": self.random_state,
+            "max_iter": self.max_iter,
+            "tol": self.tol,
+            "reg_covar": self.reg_covar,
+            "eigenlips_max_samples": self.eigenlips_max_samples,
+            "mcte": self.mcte.to_dict(),
+            "mcte_modes": list(self.modes),
+            "preparation": self.preparation.to_dict(),
+            "lips_windows": self.lips_windows,
+        }
 
 
 def _check_features(features: Sequence[UtteranceFeatures]) -> FeatureConfig:
@@ -194,24 +248,14 @@ def _normalization(aligned: Sequence[AlignedStreams], names: Sequence[str]) -> d
 
 def train_model(
     features: Sequence[UtteranceFeatures],
+    settings: TrainSettings | None = None,
     *,
-    mixtures: int = 32,
-    criterion: str = "mcte",
-    covariance_type: str = "diag",
-    stream_weights: Mapping[str, float] | None = None,
-    input_streams: Sequence[str] = INPUT_STREAMS,
-    random_state: int = 0,
     jobs: int = 1,
     quiet: bool = False,
-    max_iter: int = 100,
-    tol: float = 1e-4,
-    reg_covar: float = 1e-3,
-    eigenlips_max_samples: int = 6000,
-    mcte_options: Mapping[str, Any] | None = None,
     heldout: Sequence[UtteranceFeatures] = (),
     reference_face: bool = True,
     on_em: Callable[[int, float], None] | None = None,
-    on_mcte: Callable[[int, float], None] | None = None,
+    on_mcte: Callable[[str, int, float], None] | None = None,
 ) -> LipsModel:
     """Train a lips model on extracted features (see the module docstring for the steps).
 
@@ -219,35 +263,19 @@ def train_model(
     ----------
     features
         Training utterances (one feature configuration).
-    mixtures
-        GMM components.
-    criterion
-        ``"mcte"`` (ML, then minimum converted trajectory error, the paper's best) or ``"ml"``.
-    covariance_type
-        ``"diag"`` (the paper's, Eq. 10) or ``"full"`` (Eq. 8-9).
-    stream_weights
-        ``{stream: weight}`` of the GMM's log-likelihood in training and, by default, at conversion.
-    input_streams
-        Input streams of the model (``("mfcc", "au")`` by default; ``("mfcc",)`` for a speech-only model).
-    random_state
-        Seed of everything random (eigenlips subsample and SVD, k-means, MCTE order).
+    settings
+        What to fit and how (:class:`TrainSettings`; its defaults are the paper's method with MCTE per mode).
     jobs
         Threads for the preparation of utterances and the BLAS of EM and MCTE.
     quiet
         No progress bars.
-    max_iter, tol, reg_covar
-        EM settings (:class:`~avlips.model.gmm.JointGMM`).
-    eigenlips_max_samples
-        Mouth crops the PCA is fitted on, at most.
-    mcte_options
-        Keyword arguments for :func:`avlips.model.mcte.train_mcte` (``epochs``, ``learning_rate``, ``patience``...).
     heldout
         Utterances for MCTE's early stopping (never used for anything else).
     reference_face
         Keep the first frame of the first training video in the model (the default avatar of animation).
     on_em, on_mcte
         Called after each EM iteration with ``(iteration, mean log-likelihood)`` and after each MCTE epoch with
-        ``(epoch, loss of Eq. 12)`` (epoch 0: the loss of the ML model).
+        ``(mode, epoch, loss of Eq. 12)`` (epoch 0: the loss of the ML model).
 
     Returns
     -------
@@ -256,24 +284,19 @@ def train_model(
     Raises
     ------
     TrainingError
-        No utterances, mixed feature settings, no valid frames, fewer frames than mixtures, an unknown criterion.
+        No utterances, mixed feature settings, no valid frames, fewer frames than mixtures.
     """
-    if criterion not in CRITERIA:
-        raise TrainingError(f"unknown training criterion {criterion!r}; use one of {CRITERIA}")
+    settings = settings or TrainSettings()
     if jobs < 1:
         raise TrainingError(f"jobs must be at least 1, got {jobs}")
-    unknown = [s for s in input_streams if s not in INPUT_STREAMS]
-    if unknown or not input_streams:
-        raise TrainingError(f"input streams must be a non-empty subset of {INPUT_STREAMS}, got {tuple(input_streams)}")
-    if criterion == "mcte" and covariance_type != "diag":
-        raise TrainingError("MCTE refines diagonal-covariance GMMs only (the paper's case); use criterion='ml'")
     config = _check_features(features)
-    rng = np.random.default_rng(random_state)
+    rng = np.random.default_rng(settings.random_state)
     specs = {s.name: s for s in default_streams(n_mfcc=config.n_mfcc, n_lips=config.n_lips_components)}
-    layout = JointLayout(tuple(specs[n] for n in (*INPUT_STREAMS, TARGET_STREAM) if n in (*input_streams, "lips")))
-    for name, w in (stream_weights or {}).items():
-        if name not in layout.names or not (np.isfinite(w) and w >= 0):
-            raise TrainingError(f"bad stream weight {name}={w!r}: streams are {layout.names}, weights finite and >= 0")
+    specs[TARGET_STREAM] = StreamSpec(TARGET_STREAM, config.n_lips_components, LIPS_WINDOWS[settings.lips_windows])
+    layout = JointLayout(
+        tuple(specs[n] for n in (*INPUT_STREAMS, TARGET_STREAM) if n in (*settings.input_streams, TARGET_STREAM))
+    )
+    stream_weights = dict(settings.stream_weights)
     from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
 
     seconds: dict[str, float] = {}
@@ -286,12 +309,12 @@ def train_model(
         clock = now
 
     with threadpool_limits(limits=jobs):
-        eigen = Eigenlips(config.n_lips_components, random_state=random_state)
-        eigen.fit(_eigenlips_crops(features, eigenlips_max_samples, rng))
+        eigen = Eigenlips(config.n_lips_components, random_state=settings.random_state)
+        eigen.fit(_eigenlips_crops(features, settings.eigenlips_max_samples, rng))
         lap("eigenlips")
 
         def align(utt: UtteranceFeatures) -> AlignedStreams:
-            return aligned_streams(utt, eigen)
+            return aligned_streams(utt, eigen, interpolation=settings.preparation.interpolation)
 
         with ThreadPoolExecutor(max_workers=jobs) as pool:
             aligned = list(
@@ -301,22 +324,25 @@ def train_model(
         if not any(a.face_valid.any() for a in aligned):
             raise TrainingError("no frame of the training utterances has a tracked face")
         normalization = _normalization(aligned, names)
-        prepared = [_prepare(u.id, a, layout, normalization) for u, a in zip(features, aligned, strict=True)]
+        prepared = [
+            prepare_aligned(u.id, a, layout, normalization, settings.preparation)
+            for u, a in zip(features, aligned, strict=True)
+        ]
         frames = np.concatenate([p.joint_frames(layout) for p in prepared])
         lap("prepare")
 
         gmm = JointGMM(
-            mixtures,
+            settings.mixtures,
             layout=layout,
-            covariance_type=covariance_type,
-            stream_weights=stream_weights,
-            reg_covar=reg_covar,
-            max_iter=max_iter,
-            tol=tol,
-            random_state=random_state,
+            covariance_type=settings.covariance_type,
+            stream_weights=stream_weights or None,
+            reg_covar=settings.reg_covar,
+            max_iter=settings.max_iter,
+            tol=settings.tol,
+            random_state=settings.random_state,
             n_jobs=jobs,
         )
-        bar = progress(range(max_iter), desc="EM", quiet=quiet, unit="it")
+        bar = progress(range(settings.max_iter), desc="EM", quiet=quiet, unit="it")
 
         def em_step(it: int, ll: float) -> None:
             next(bar, None)
@@ -342,34 +368,32 @@ def train_model(
             normalization=normalization,
             eigenlips_arrays=eigen_arrays,
             gmm=gmm,
-            stream_weights={k: float(v) for k, v in (stream_weights or {}).items()},
+            stream_weights={k: float(v) for k, v in stream_weights.items()},
+            preparation=settings.preparation,
             training=TrainingInfo(
-                criterion=criterion,
-                mixtures=mixtures,
+                criterion=settings.criterion,
+                mixtures=settings.mixtures,
                 ml_log_likelihood=list(gmm.log_likelihood_history_),
                 n_utterances=len(features),
                 n_frames=int(frames.shape[0]),
                 settings={
-                    "covariance_type": covariance_type,
-                    "random_state": random_state,
-                    "max_iter": max_iter,
-                    "tol": tol,
-                    "reg_covar": reg_covar,
-                    "stream_weights": dict(stream_weights or {}),
+                    **settings.to_dict(),
                     "eigenlips_samples": int(
-                        min(eigenlips_max_samples, sum(int(np.sum(u.face_valid)) for u in features))
+                        min(settings.eigenlips_max_samples, sum(int(np.sum(u.face_valid)) for u in features))
                     ),
                     "eigenlips_explained_variance_ratio": float(np.sum(eigen_arrays["explained_variance_ratio"])),
                     "em_iterations": int(gmm.n_iter_),
                     "em_converged": bool(gmm.converged_),
                     "seconds": seconds,
+                    # what was actually fitted on, so an evaluation can check that no test utterance leaked in
+                    "utterance_ids": [u.id for u in features],
                 },
             ),
         )
         del frames
-        if criterion == "mcte":
+        if settings.criterion == "mcte":
             held = [prepare_utterance(u, model) for u in heldout]
-            _run_mcte(model, prepared, held, dict(mcte_options or {}), random_state, quiet, on_mcte)
+            refine_by_mode(model, prepared, held, settings, quiet=quiet, on_mcte=on_mcte)
             lap("mcte")
     if reference_face:
         model.reference_face = _reference_face(features)
@@ -381,30 +405,55 @@ def train_model(
     return model
 
 
-def _run_mcte(
+def refine_by_mode(
     model: LipsModel,
-    train: list[PreparedUtterance],
-    held: list[PreparedUtterance],
-    options: dict[str, Any],
-    random_state: int,
-    quiet: bool,
-    on_mcte: Callable[[int, float], None] | None,
+    train: Sequence[PreparedUtterance],
+    held: Sequence[PreparedUtterance],
+    settings: TrainSettings,
+    *,
+    quiet: bool = True,
+    on_mcte: Callable[[str, int, float], None] | None = None,
 ) -> None:
-    """MCTE refinement of the lips means and precisions (Eq. 11-15); keeps the refined GMM and the loss histories."""
+    """MCTE refinement of the lips means and precisions (Eq. 11-15), once per mode, on the model in place.
+
+    MCTE holds the MAP mixture sequence (Eq. 4) fixed, and that sequence comes from the mode's inputs, so each mode
+    gets its own refined lips parameters (:attr:`LipsModel.mode_lips`); :attr:`LipsModel.gmm` keeps those of the
+    mode reading every input stream (the paper's speech+au), so a reader that knows nothing of modes gets the
+    paper's model. All start from the same ML model.
+    """
     from avlips.model.mcte import train_mcte
 
-    result = train_mcte(
-        model.gmm,
-        train,
-        heldout=held or None,
-        stream_weights=model.stream_weights or None,
-        random_state=random_state,
-        callback=on_mcte,
-        quiet=quiet,
-        **options,
-    )
-    model.gmm = result.gmm
-    model.training.mcte_loss = [float(v) for v in result.loss_history]
-    model.training.mcte_heldout_loss = [float(v) for v in result.heldout_loss_history]
-    settings = {k: v for k, v in options.items() if isinstance(v, int | float | str | bool)}
-    model.training.settings["mcte"] = {**settings, "best_epoch": int(result.best_epoch)}
+    ml = model.gmm
+    full_mode = mode_of_streams(model.input_streams)
+    options = dataclasses.asdict(settings.mcte)
+    cols = model.layout.indices((TARGET_STREAM,))
+    record: dict[str, Any] = {}
+    for mode in settings.modes:
+        callback = None if on_mcte is None else (lambda ep, loss, m=mode: on_mcte(m, ep, loss))
+        result = train_mcte(
+            ml,
+            list(train),
+            mode=mode,
+            heldout=list(held) or None,
+            stream_weights=model.stream_weights or None,
+            random_state=settings.random_state,
+            callback=callback,
+            quiet=quiet,
+            **options,
+        )
+        refined = result.gmm
+        if mode == full_mode:
+            model.gmm = refined
+            model.training.mcte_loss = [float(v) for v in result.loss_history]
+            model.training.mcte_heldout_loss = [float(v) for v in result.heldout_loss_history]
+        else:
+            model.mode_lips[mode] = (
+                np.array(refined.means_[:, cols], dtype=np.float64),
+                np.array(refined.covariances_[:, cols], dtype=np.float64),
+            )
+        record[mode] = {
+            "best_epoch": int(result.best_epoch),
+            "loss": [float(v) for v in result.loss_history],
+            "heldout_loss": [float(v) for v in result.heldout_loss_history],
+        }
+    model.training.settings["mcte_by_mode"] = record

@@ -14,7 +14,7 @@ from avlips.evaluation.metrics import pool, score_utterance
 from avlips.media import read_video
 from avlips.model.convert import Converter
 from avlips.synth.corpus import SynthCorpus
-from avlips.training import prepare_utterance, train_model
+from avlips.training import TrainSettings, prepare_utterance, train_model
 
 
 @pytest.mark.slow
@@ -22,7 +22,7 @@ def test_converted_lips_beat_the_mean_trajectory(
     synth_corpus: SynthCorpus, synth_features: list[UtteranceFeatures]
 ) -> None:
     train, test = synth_features[:-2], synth_features[-2:]
-    model = train_model(train, mixtures=8, criterion="ml", quiet=True, max_iter=40)
+    model = train_model(train, TrainSettings(mixtures=8, criterion="ml", max_iter=40), quiet=True)
     prepared_train = [prepare_utterance(u, model) for u in train]
     mean = np.concatenate([p.lips[p.valid] for p in prepared_train]).mean(axis=0)
     prepared = [prepare_utterance(u, model) for u in test]

@@ -1,16 +1,18 @@
 """The real engine of the evaluation: avlips' own training (:func:`avlips.training.train_model`) and conversion.
 
-A fold's ML model is ``train_model(train, criterion="ml")``: the eigenlips basis, the input normalisation and the
-joint GMM, all fitted on the fold's training utterances. Its MCTE models are copies of it refined by
-:func:`avlips.model.mcte.train_mcte`, one per mode (MCTE holds the MAP mixture sequence of Eq. 4 fixed, and that
-sequence comes from the mode's inputs), so MCTE starts from the fold's ML model and EM is not run again.
-Conversion is :class:`avlips.model.convert.Converter` on the model's normalised input statics (the converter takes the
-dynamic features itself, after blanking frames without AUs, so a lost face leaks nothing through the deltas).
+A fold's ML model is ``train_model(train, settings)`` with ``criterion="ml"``: the eigenlips basis, the input
+normalisation and the joint GMM, all fitted on the fold's training utterances. Its MCTE models are copies of it
+refined by :func:`avlips.model.mcte.train_mcte`, one per mode (MCTE holds the MAP mixture sequence of Eq. 4 fixed,
+and that sequence comes from the mode's inputs), so MCTE starts from the fold's ML model and EM is not run again.
+Inputs go through the model layer's one preparation (:func:`avlips.model.inputs.model_input_streams`), the AUs of
+frames without a face blanked, exactly as ``avlips train`` and ``avlips animate`` prepare them; MCTE's loss leaves out
+the frames without a face, as ``avlips train``'s does.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -19,6 +21,7 @@ import numpy as np
 
 from avlips.corpus import UtteranceFeatures
 from avlips.errors import FeatureError
+from avlips.training import TrainSettings
 
 
 @dataclass
@@ -27,36 +30,22 @@ class GMMEngine:
 
     Parameters
     ----------
-    covariance_type
-        ``"diag"``, the paper's (Eq. 10).
-    max_iter, tol, reg_covar
-        EM settings passed to :func:`avlips.training.train_model`.
-    eigenlips_max_samples
-        Mouth crops the fold's PCA is fitted on, at most (drawn from the fold's training utterances).
-    mcte_options
-        Keyword arguments of :func:`avlips.model.mcte.train_mcte` (epochs, step size, ...).
+    settings
+        The training settings of every fold (:class:`avlips.training.TrainSettings`); the criterion is forced to
+        ``"ml"`` for the fold's fit (MCTE runs per mode in :meth:`refine`), and the mixtures and seed come from the
+        protocol.
     sequence
         Mixture sequence of conversion: ``"map"`` (Eq. 4, the paper) or ``"soft"``.
     """
 
-    covariance_type: str = "diag"
-    max_iter: int = 100
-    tol: float = 1e-4
-    reg_covar: float = 1e-3
-    eigenlips_max_samples: int = 6000
-    mcte_options: Mapping[str, Any] = field(default_factory=dict)
+    settings: TrainSettings = field(default_factory=lambda: TrainSettings(eigenlips_max_samples=6000))
     sequence: str = "map"
 
     def describe(self) -> dict[str, Any]:
         """The engine's settings, for the report."""
         return {
             "engine": "avlips.training.train_model + avlips.model.convert.Converter",
-            "covariance_type": self.covariance_type,
-            "max_iter": self.max_iter,
-            "tol": self.tol,
-            "reg_covar": self.reg_covar,
-            "eigenlips_max_samples": self.eigenlips_max_samples,
-            "mcte_options": dict(self.mcte_options),
+            "training": self.settings.to_dict(),
             "sequence": self.sequence,
             "stream_weights": "equal (1) in training; each mode's posteriors use only its own streams",
         }
@@ -64,41 +53,44 @@ class GMMEngine:
     def fit(self, train: Sequence[UtteranceFeatures], *, n_components: int, random_state: int) -> Any:
         from avlips.training import train_model
 
-        return train_model(
-            train,
-            mixtures=n_components,
-            criterion="ml",
-            covariance_type=self.covariance_type,
-            random_state=random_state,
-            jobs=1,
-            quiet=True,
-            max_iter=self.max_iter,
-            tol=self.tol,
-            reg_covar=self.reg_covar,
-            eigenlips_max_samples=self.eigenlips_max_samples,
-            reference_face=False,
-        )
+        settings = dataclasses.replace(self.settings, criterion="ml", mixtures=n_components, random_state=random_state)
+        return train_model(train, settings, jobs=1, quiet=True, reference_face=False)
+
+    @staticmethod
+    def fitted_ids(model: Any, piece: str = "ml") -> list[str]:
+        """The utterance ids a model's ``piece`` (``"ml"``: basis, normalisation, GMM; ``"mcte"``) was fitted on,
+        as recorded by the code that fitted it."""
+        key = "mcte_utterance_ids" if piece == "mcte" else "utterance_ids"
+        return [str(i) for i in model.training.settings.get(key, [])]
 
     def refine(self, model: Any, train: Sequence[Mapping[str, np.ndarray]], *, mode: str, random_state: int) -> Any:
         from avlips.model.mcte import train_mcte
 
-        utts = [{**self._inputs(model, s, mode, None), "lips": s["lips"]} for s in train]
-        result = train_mcte(model, utts, mode=mode, random_state=random_state, quiet=True, **dict(self.mcte_options))
+        utts = [
+            {**self._inputs(model, s, mode, ~np.asarray(s["au_valid"], dtype=bool)), "lips": s["lips"],
+             "valid": np.asarray(s["au_valid"], dtype=bool)}
+            for s in train
+        ]
+        options = dataclasses.asdict(self.settings.mcte)
+        result = train_mcte(model.gmm, utts, mode=mode, random_state=random_state, quiet=True, **options)
         refined = copy.copy(model)  # shares the basis and normalisation; only the GMM differs
         refined.gmm = result.gmm
+        refined.mode_lips = {}
         refined.training = copy.deepcopy(model.training)
         refined.training.criterion = "mcte"
         refined.training.mcte_loss = [float(x) for x in result.loss_history]
+        refined.training.settings["mcte_utterance_ids"] = [str(s["id"]) for s in train if "id" in s]
         return refined
 
     def streams(self, model: Any, utt: UtteranceFeatures) -> dict[str, np.ndarray]:
-        from avlips.training import utterance_streams
+        from avlips.model.inputs import utterance_streams
 
         aligned = utterance_streams(utt, model)
         out = {k: np.asarray(v, dtype=np.float64) for k, v in aligned.items()}
         out["au_valid"] = np.asarray(aligned.face_valid, dtype=bool)
         out["times"] = np.asarray(aligned.times, dtype=np.float64)
         out["first_frame"] = np.array(aligned.first_frame)
+        out["id"] = np.array(utt.id)
         return out
 
     def convert(
@@ -114,11 +106,13 @@ class GMMEngine:
     def _inputs(
         model: Any, streams: Mapping[str, np.ndarray], mode: str, au_missing: np.ndarray | None
     ) -> dict[str, np.ndarray]:
-        """The mode's input statics, normalised as in training (the converter adds the dynamic features)."""
-        from avlips.model.convert import MODES
+        """The mode's input streams (and speech, the fallback where AUs miss), prepared as training prepared them."""
+        from avlips.model.inputs import model_input_streams
+        from avlips.modes import FALLBACK_STREAM, mode_streams
 
-        needed = set(MODES[mode]) | ({"mfcc"} if au_missing is not None else set())
-        return {n: model.normalize(n, streams[n]) for n in model.input_streams if n in needed}
+        needed = set(mode_streams(mode)) | ({FALLBACK_STREAM} if au_missing is not None else set())
+        statics = {n: streams[n] for n in model.input_streams if n in needed}
+        return model_input_streams(model, statics, au_missing=au_missing if "au" in statics else None)
 
     def audio(self, utt: UtteranceFeatures) -> np.ndarray:
         from avlips.media import read_audio

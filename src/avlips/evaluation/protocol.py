@@ -23,7 +23,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from avlips.errors import AvlipsError, FeatureError
-from avlips.evaluation.baselines import MODE_STREAMS, MeanBaseline, RidgeBaseline
+from avlips.evaluation.baselines import MeanBaseline, RidgeBaseline
 from avlips.evaluation.folds import FitRecord, Fold, closed_fold, leave_k_out_folds
 from avlips.evaluation.metrics import UtteranceScore, score_utterance
 from avlips.evaluation.robustness import (
@@ -36,9 +36,9 @@ from avlips.evaluation.robustness import (
     mix_at_snr,
     white_noise,
 )
+from avlips.modes import MODE_STREAMS, MODES
 from avlips.progress import progress
 
-MODES: tuple[str, ...] = ("speech", "au", "speech+au")
 CRITERIA: tuple[str, ...] = ("ml", "mcte")
 PROTOCOLS: tuple[str, ...] = ("closed", "open")
 BASELINES: tuple[str, ...] = ("mean", "ridge")
@@ -50,9 +50,13 @@ Log = Callable[[str], None]
 class Engine(Protocol):
     """What a fold needs from the feature and model code; :class:`avlips.evaluation.engine.GMMEngine` is the real one.
 
-    Every method sees only what it is given, so the fold's record of the ids it passes is a record of what fed each
-    fit.
+    The fold's record of what fed each fit comes from the engine's own account (:meth:`fitted_ids`) and from the
+    ``id`` of each stream it passes on, never from the fold's list, so a leak would show.
     """
+
+    def fitted_ids(self, model: Any, piece: str = "ml") -> list[str]:
+        """The utterance ids that fed ``model``'s ``piece`` (``"ml"``: basis, normalisation, GMM; ``"mcte"``)."""
+        ...
 
     def fit(self, train: Sequence[Any], *, n_components: int, random_state: int) -> Any:
         """Fit the eigenlips basis, the normalisation and the joint GMM (ML) on the training utterances."""
@@ -65,7 +69,8 @@ class Engine(Protocol):
 
     def streams(self, model: Any, utt: Any) -> Streams:
         """Statics ``mfcc``, ``au``, ``lips`` (crops on the model's basis) on the MFCC clock, with ``au_valid (T,)``,
-        ``times (T,)`` (seconds) and ``first_frame`` (index of the first kept MFCC frame, a 0-d array)."""
+        ``times (T,)`` (seconds), ``first_frame`` (index of the first kept MFCC frame, a 0-d array) and ``id`` (the
+        utterance id, a 0-d string array)."""
         ...
 
     def convert(self, model: Any, streams: Streams, mode: str, au_missing: np.ndarray | None) -> np.ndarray:
@@ -280,7 +285,7 @@ def run_fold(
     for k, n_comp in enumerate(settings.mixtures):
         ml = engine.fit(train_utts, n_components=n_comp, random_state=settings.seed)
         for piece in ("eigenlips", "normalisation", "gmm"):
-            record.add(piece, fold.train_ids)
+            record.add(piece, engine.fitted_ids(ml))
         tic = out.tick("ml", tic)
         models: dict[str, dict[str, Any]] = {"ml": {mode: ml for mode in settings.modes}}
         train_streams = [engine.streams(ml, u) for u in train_utts]
@@ -289,7 +294,8 @@ def run_fold(
             models["mcte"] = {
                 mode: engine.refine(ml, train_streams, mode=mode, random_state=settings.seed) for mode in settings.modes
             }
-            record.add("mcte", fold.train_ids)
+            for m in models["mcte"].values():
+                record.add("mcte", engine.fitted_ids(m, "mcte"))
             tic = out.tick("mcte", tic)
         out.training[str(n_comp)] = {
             "ml": engine.training_info(ml),
@@ -311,12 +317,12 @@ def run_fold(
     train_streams = headline_train
     truth = {i: s["lips"] for i, s in headline_streams.items()}
     mean = MeanBaseline().fit(train_streams)
-    record.add("mean", fold.train_ids)
+    record.add("mean", [str(s["id"]) for s in train_streams])
     ridge_modes = tuple(dict.fromkeys([*settings.modes, "speech"]))  # speech+au falls back to speech
     ridge = RidgeBaseline(
         ridge_modes, context=settings.ridge_context, stride=settings.ridge_stride, alpha=settings.ridge_alpha
     ).fit(train_streams)
-    record.add("ridge", fold.train_ids)
+    record.add("ridge", [str(s["id"]) for s in train_streams])
     del train_streams, headline_train
     for i, s in headline_streams.items():
         out.add(("none", "mean", None, CLEAN), score_utterance(i, mean.predict(len(truth[i])), truth[i]))

@@ -41,27 +41,29 @@ neighbours stay finite.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from avlips.errors import InputShapeError, ModelFormatError
+from avlips.model.inputs import windows_with_edges
 from avlips.model.mlpg import mlpg, mlpg_full
-from avlips.streams import JointLayout, apply_windows
+from avlips.modes import MODE_STREAMS, Mode, check_mode
+from avlips.streams import JointLayout
 
-Mode = Literal["speech", "au", "speech+au"]
-MODES: dict[str, tuple[str, ...]] = {"speech": ("mfcc",), "au": ("au",), "speech+au": ("mfcc", "au")}
 SEQUENCES = ("map", "soft")
 TARGET = "lips"
 
-__all__ = ["MODES", "Converter", "global_variance", "apply_gv", "stream_frames"]
+__all__ = ["Converter", "Mode", "global_variance", "apply_gv", "stream_frames"]
 
 
-def stream_frames(layout: JointLayout, name: str, x: np.ndarray, *, what: str = "") -> np.ndarray:
+def stream_frames(
+    layout: JointLayout, name: str, x: np.ndarray, *, what: str = "", edges: str = "zero"
+) -> np.ndarray:
     """One stream with its dynamic features, ``(T, spec.dim)``.
 
-    ``x`` may hold the statics only (``(T, static_dim)``: the layout's windows are applied) or already the full
-    ``[static | delta | ...]`` block (``(T, dim)``).
+    ``x`` may hold the statics only (``(T, static_dim)``: the layout's windows are applied with the edge rule
+    ``edges``, see :mod:`avlips.model.inputs`) or already the full ``[static | delta | ...]`` block (``(T, dim)``).
     """
     spec = layout.spec(name)
     x = np.asarray(x, dtype=np.float64)
@@ -69,7 +71,7 @@ def stream_frames(layout: JointLayout, name: str, x: np.ndarray, *, what: str = 
     if x.ndim == 2 and x.shape[1] == spec.dim:
         return x
     if x.ndim == 2 and x.shape[1] == spec.static_dim:
-        return apply_windows(x, spec.windows)
+        return windows_with_edges(x, spec.windows, edges)
     raise InputShapeError(
         f"{label} must be (T, {spec.static_dim}) statics or (T, {spec.dim}) with dynamics, got {x.shape}"
     )
@@ -146,15 +148,15 @@ class Converter:
         stream_weights: Mapping[str, float] | None = None,
         target: str = TARGET,
     ) -> None:
-        gmm = getattr(model, "gmm", model)
+        check_mode(mode)
+        # A LipsModel converts each mode with that mode's own MCTE-refined lips parameters, where it has them.
+        gmm = model.gmm_for(mode) if hasattr(model, "gmm_for") else getattr(model, "gmm", model)
         if not hasattr(gmm, "predict_proba") or not isinstance(getattr(gmm, "layout", None), JointLayout):
             raise ModelFormatError(f"a JointGMM (or a LipsModel holding one) is needed, got {type(model).__name__}")
-        if mode not in MODES:
-            raise InputShapeError(f"unknown mode {mode!r}; modes are {sorted(MODES)}")
         if sequence not in SEQUENCES:
             raise InputShapeError(f"unknown sequence {sequence!r}; use one of {SEQUENCES}")
         layout: JointLayout = gmm.layout
-        missing = [s for s in (*MODES[mode], target) if s not in layout.names]
+        missing = [s for s in (*MODE_STREAMS[mode], target) if s not in layout.names]
         if missing:
             raise ModelFormatError(
                 f"the model has no {', '.join(missing)} stream, so it cannot convert in mode {mode!r}"
@@ -166,7 +168,9 @@ class Converter:
         self.mode = mode
         self.sequence = sequence
         self.target = target
-        self.streams: tuple[str, ...] = tuple(n for n in layout.names if n in MODES[mode])
+        self.streams: tuple[str, ...] = tuple(n for n in layout.names if n in MODE_STREAMS[mode])
+        # statics given to convert() get the dynamic features by the model's own edge rule (zero for a bare GMM)
+        self.edges: str = getattr(getattr(model, "preparation", None), "edges", "zero")
         if stream_weights is None:
             stream_weights = getattr(model, "stream_weights", None) or None
         self.stream_weights = dict(stream_weights) if stream_weights else None
@@ -208,7 +212,7 @@ class Converter:
                 lost = np.asarray(au_missing, dtype=bool)
                 if lost.shape == (x.shape[0],):
                     x = np.where(lost[:, None], 0.0, x)
-            frames[name] = stream_frames(self.layout, name, x)
+            frames[name] = stream_frames(self.layout, name, x, edges=self.edges)
         absent = [s for s in self.streams if s not in frames]
         if absent:
             raise InputShapeError(f"mode {self.mode!r} needs the input stream(s) {absent}; got {sorted(inputs)}")

@@ -8,9 +8,11 @@ A file of format ``"avlips-model"``, version 1 (written through :mod:`avlips.fil
   on the training data only;
 - ``eigenlips.<key>``: the eigenlips basis, as :meth:`avlips.features.eigenlips.Eigenlips.to_arrays` gives it;
 - optionally ``reference_face``: one RGB frame of the training speaker, and ``gv``: the lips' global variance;
+- optionally ``mode.<mode>.lips_means`` / ``lips_covariances``: the lips columns refined by MCTE for each mode;
 - JSON metadata: the format and version, the feature settings, the layout (streams, dimensions, windows), the GMM's
   settings, the conversion stream weights and the training record (criterion, mixtures, ML log-likelihood and MCTE
-  loss histories, software version, date).
+  loss histories, software version, date), the input preparation (edge rule, interpolant) and the modes with
+  their own lips parameters.
 
 Loading checks every array (presence, shape, dtype, finiteness, positive variances and standard deviations, weights
 summing to 1) against the layout and the feature settings, and raises :class:`~avlips.errors.ModelFormatError`
@@ -19,6 +21,7 @@ naming the file for anything truncated, corrupted, foreign or inconsistent.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import os
@@ -34,6 +37,8 @@ from avlips.errors import AvlipsError, ModelFormatError
 from avlips.features.config import FeatureConfig
 from avlips.fileio import load_npz, save_npz
 from avlips.model.gmm import JointGMM
+from avlips.model.inputs import LEGACY_PREPARATION, Preparation
+from avlips.modes import MODES, check_mode
 from avlips.streams import JointLayout, StreamSpec, check_windows
 
 if TYPE_CHECKING:
@@ -176,6 +181,13 @@ class LipsModel:
     gv
         Optionally, the training global variance of the lips statics ``(K,)``: the mean over training utterances of
         each coefficient's variance over the utterance (for the optional GV correction at conversion).
+    preparation
+        How inputs are prepared (:class:`avlips.model.inputs.Preparation`: edge rule, interpolant); files written
+        before it was recorded load with :data:`~avlips.model.inputs.LEGACY_PREPARATION`.
+    mode_lips
+        ``{mode: (means (M, Dy), covariances (M, Dy))}``: the lips columns of the GMM refined by MCTE on that mode's
+        own MAP mixture sequence (MCTE fixes the sequence, which depends on the mode's inputs), so each mode
+        converts with its own; a mode not listed uses :attr:`gmm`'s.
     """
 
     feature_config: FeatureConfig
@@ -187,6 +199,21 @@ class LipsModel:
     training: TrainingInfo = field(default_factory=TrainingInfo)
     reference_face: np.ndarray | None = None
     gv: np.ndarray | None = None
+    preparation: Preparation = field(default_factory=Preparation)
+    mode_lips: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    def gmm_for(self, mode: str) -> JointGMM:
+        """The GMM that converts in ``mode``: :attr:`gmm` with the mode's MCTE-refined lips columns, if any."""
+        if mode not in self.mode_lips:
+            return self.gmm
+        means, covs = self.mode_lips[mode]
+        out = copy.copy(self.gmm)
+        cols = self.layout.indices((TARGET_STREAM,))
+        out.means_ = np.array(self.gmm.means_, dtype=np.float64)
+        out.covariances_ = np.array(self.gmm.covariances_, dtype=np.float64)
+        out.means_[:, cols] = means
+        out.covariances_[:, cols] = covs
+        return out
 
     @property
     def config(self) -> FeatureConfig:
@@ -262,6 +289,17 @@ class LipsModel:
                 raise ModelFormatError(f"{source}: global variance must be ({k},) finite, >= 0, got {gv.shape}")
         if layout_to_dict(self.gmm.layout) != layout_to_dict(layout):
             raise ModelFormatError(f"{source}: the GMM's layout differs from the model's")
+        if self.mode_lips and self.gmm.covariance_type != "diag":
+            raise ModelFormatError(f"{source}: per-mode lips parameters need a diagonal-covariance GMM")
+        lips_shape = (self.gmm.n_components, layout.spec(TARGET_STREAM).dim)
+        for mode, (means, covs) in self.mode_lips.items():
+            check_mode(mode)
+            means, covs = np.asarray(means), np.asarray(covs)
+            if means.shape != lips_shape or covs.shape != lips_shape or means.dtype != np.float64 \
+                    or covs.dtype != np.float64:
+                raise ModelFormatError(f"{source}: lips parameters of mode {mode!r} must be {lips_shape} float64")
+            if not (np.all(np.isfinite(means)) and np.all(np.isfinite(covs)) and np.all(covs > 0)):
+                raise ModelFormatError(f"{source}: lips parameters of mode {mode!r} must be finite, variances > 0")
         for name, w in self.stream_weights.items():
             if name not in names or not (np.isfinite(w) and w >= 0):
                 raise ModelFormatError(f"{source}: bad stream weight {name!r}: {w!r}")
@@ -280,6 +318,9 @@ class LipsModel:
             arrays["reference_face"] = np.asarray(self.reference_face)
         if self.gv is not None:
             arrays["gv"] = np.asarray(self.gv, dtype=np.float64)
+        for mode, (means, covs) in self.mode_lips.items():
+            arrays[f"mode.{mode}.lips_means"] = np.asarray(means, dtype=np.float64)
+            arrays[f"mode.{mode}.lips_covariances"] = np.asarray(covs, dtype=np.float64)
         meta = {
             "format": FORMAT,
             "version": VERSION,
@@ -292,6 +333,8 @@ class LipsModel:
             "gv": self.gv is not None,
             "stream_weights": {k: float(v) for k, v in self.stream_weights.items()},
             "training": self.training.to_dict(),
+            "preparation": self.preparation.to_dict(),
+            "mode_lips": sorted(self.mode_lips),
         }
         save_npz(path, arrays, meta)
 
@@ -334,6 +377,10 @@ class LipsModel:
         for optional in ("reference_face", "gv"):
             if meta.get(optional, False):
                 expected.add(optional)
+        mode_names = meta.get("mode_lips", [])
+        if not isinstance(mode_names, list) or not all(isinstance(m, str) and m in MODES for m in mode_names):
+            raise ModelFormatError(f"{src}: malformed list of per-mode lips parameters {mode_names!r}")
+        expected |= {f"mode.{m}.lips_{w}" for m in mode_names for w in ("means", "covariances")}
         missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
         if missing:
             raise ModelFormatError(f"{src}: arrays {missing} are missing (truncated or damaged file?)")
@@ -369,6 +416,11 @@ class LipsModel:
             training=TrainingInfo.from_dict(meta["training"], source=src),
             reference_face=arrays.get("reference_face"),
             gv=arrays.get("gv"),
+            preparation=(
+                Preparation.from_dict(meta["preparation"], source=src) if "preparation" in meta
+                else LEGACY_PREPARATION
+            ),
+            mode_lips={m: (arrays[f"mode.{m}.lips_means"], arrays[f"mode.{m}.lips_covariances"]) for m in mode_names},
         )
         model.validate(src)
         if "components" in eigen:

@@ -45,6 +45,7 @@ import scipy.sparse as sp
 from avlips.errors import InputShapeError, TrainingError
 from avlips.model.convert import TARGET, Converter
 from avlips.model.mlpg import _mlpg_precision, edge_mask
+from avlips.modes import mode_of_streams
 from avlips.progress import progress
 from avlips.streams import Window, apply_windows, check_windows
 
@@ -328,8 +329,7 @@ def train_mcte(
     if stream_weights is None:
         stream_weights = getattr(gmm, "stream_weights", None) or None
     if mode is None:  # every input stream the model has
-        present = tuple(s for s in ("mfcc", "au") if s in model.layout.names)
-        mode = {("mfcc",): "speech", ("au",): "au", ("mfcc", "au"): "speech+au"}.get(present)
+        mode = mode_of_streams(model.layout.names)
         if mode is None:
             raise TrainingError(f"the model has no mfcc or au input stream (streams {model.layout.names})")
     conv = Converter(model, mode=mode, stream_weights=stream_weights)

@@ -6,8 +6,9 @@ frame), :class:`StreamingWindows` (Δ and ΔΔ), :class:`WindowedMLPG` (Eq. 5 ov
 :class:`StreamingFaceAU` and :class:`AuClock` (lip AUs from a camera, on the MFCC clock).
 """
 
+from avlips.modes import MODES
 from avlips.streaming.au import AuClock, StreamingFaceAU
-from avlips.streaming.converter import MODES, StreamingConverter
+from avlips.streaming.converter import StreamingConverter
 from avlips.streaming.mfcc import MfccParams, StreamingMFCC
 from avlips.streaming.mlpg import WindowedMLPG, mlpg_windows
 from avlips.streaming.windows import StreamingWindows, WindowSums

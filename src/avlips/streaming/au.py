@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from avlips.errors import InputShapeError
+from avlips.streams import resample_to_times
 
 N_AU = 4
 
@@ -37,7 +38,12 @@ class AuClock:
     :meth:`forget` was last called.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, interpolation: str = "linear") -> None:
+        if interpolation not in ("linear", "cubic"):
+            raise InputShapeError(f"unknown interpolation {interpolation!r}; use 'linear' or 'cubic'")
+        self.interpolation = interpolation
+        # a value depends on the frames around it and, for the cubic's tangents, on one more on either side
+        self._reach = 2 if interpolation == "cubic" else 1
         self._t = np.zeros(256)
         self._cols = np.zeros((N_AU + 1, 256))  # the AUs, then 1.0 where the frame has no face, per frame
         self._known = np.zeros(256)
@@ -92,22 +98,24 @@ class AuClock:
     def settled_time(self, n: int | None = None) -> float:
         """Values at MFCC times up to this one are final, from the first ``n`` frames (all by default).
 
-        A value and its mask depend only on the two frames around it, so everything up to the latest frame is settled
-        (everything, once the video has ended and all its frames are counted).
+        A linear value and its mask depend only on the two frames around it, so everything up to the latest frame is
+        settled; a cubic value also on the tangent at the next frame, which needs the one after it, so everything up
+        to the frame before the latest (everything, once the video has ended and all its frames are counted).
         """
         n = self._n if n is None else n
         if self.ended and n == self._n:
             return np.inf
-        return float(self._t[n - 1]) if n else -np.inf
+        k = n - self._reach
+        return float(self._t[k]) if k >= 0 else -np.inf
 
     def values(self, times: np.ndarray, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """AUs ``(k, 4)`` and valid mask ``(k,)`` at MFCC ``times`` from the first ``n`` frames (all by default).
 
-        ``np.interp`` of the frames, as the offline resampling (:func:`avlips.streams.resample_to_times`): linear
-        between the frames around each time, held before the first and after the last; a time is valid where every
-        frame with a non-zero weight has a face (after the last known frame: if that frame has one). A frame without
-        a face counts with AUs 0 (the neutral face, as :func:`avlips.features.action_units.action_units` gives it).
-        With no frame known, AUs are 0 and nothing is valid.
+        The offline resampling (:func:`avlips.streams.resample_to_times` with this clock's interpolant): between
+        the frames around each time, held before the first and after the last; a time is valid where both frames
+        around it have a face (after the last known frame: if that frame has one). A frame without a face counts
+        with AUs 0 (the neutral face, as :func:`avlips.features.action_units.action_units` gives it); the cubic's
+        tangents leave such frames out, as offline. With no frame known, AUs are 0 and nothing is valid.
         """
         times = np.asarray(times, dtype=np.float64)
         n = self._n if n is None else n
@@ -115,17 +123,16 @@ class AuClock:
         if n == 0:
             return np.zeros((k, N_AU)), np.zeros(k, dtype=bool)
         vt = self._t[:n]
-        out = np.empty((k, N_AU))
-        for d in range(N_AU):
-            out[:, d] = np.interp(times, vt, self._cols[d, :n])
-        return out, np.interp(times, vt, self._cols[N_AU, :n]) == 0.0
+        lost = self._cols[N_AU, :n]
+        out = resample_to_times(self._cols[:N_AU, :n].T, vt, times, kind=self.interpolation, valid=lost == 0.0)
+        return out, np.interp(times, vt, lost) == 0.0
 
     def forget(self, before: float) -> int:
-        """Drop the frames no value at MFCC times ``>= before`` depends on (all but the last one before it).
+        """Drop the frames no value at MFCC times ``>= before`` depends on (all but the last one or, cubic, two).
 
         Returns how many were dropped.
         """
-        i = int(np.searchsorted(self._t[: self._n], before, side="right")) - 1
+        i = int(np.searchsorted(self._t[: self._n], before, side="right")) - self._reach
         if i <= 0:
             return 0
         m = self._n - i

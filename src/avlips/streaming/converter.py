@@ -30,6 +30,8 @@ from typing import Any
 import numpy as np
 
 from avlips.errors import InputShapeError, ModelFormatError
+from avlips.model.inputs import LEGACY_PREPARATION
+from avlips.modes import FALLBACK_STREAM, check_mode, check_model_mode, mode_streams, uses_au
 from avlips.streaming.au import AuClock, StreamingFaceAU
 from avlips.streaming.mfcc import MfccParams, StreamingMFCC
 from avlips.streaming.mlpg import WindowedMLPG
@@ -94,9 +96,6 @@ class _Frames:
         self.base += drop
 
 
-MODES = ("speech", "au", "speech+au")
-
-
 class StreamingConverter:
     """Speech (and lip AUs) to a lips PCA trajectory, frame by frame, with a fixed look-ahead.
 
@@ -145,15 +144,15 @@ class StreamingConverter:
         tracker: Any | None = None,
         stream_weights: Mapping[str, float] | None = None,
     ) -> None:
-        if mode not in MODES:
-            raise InputShapeError(f"mode must be one of {MODES}, got {mode!r}")
+        check_mode(mode)
         if not (lookahead_ms >= 0 and past_ms >= 0 and np.isfinite(lookahead_ms) and np.isfinite(past_ms)):
             raise InputShapeError(f"look-ahead and past must be >= 0 ms, got {lookahead_ms} and {past_ms}")
         if not (video_fps > 0 and np.isfinite(video_fps)):
             raise InputShapeError(f"video_fps must be positive, got {video_fps}")
         if not (video_delay_ms >= 0 and np.isfinite(video_delay_ms)):
             raise InputShapeError(f"video_delay_ms must be >= 0, got {video_delay_ms}")
-        gmm = model.gmm
+        # the mode's own MCTE-refined lips parameters, where the model has them (as the offline Converter)
+        gmm = model.gmm_for(mode) if hasattr(model, "gmm_for") else model.gmm
         if getattr(gmm, "covariance_type", "diag") != "diag":
             raise ModelFormatError(
                 "streaming conversion needs a diagonal-covariance model (the paper's Eq. 10); this one is "
@@ -169,19 +168,18 @@ class StreamingConverter:
         self.video_period = 1.0 / float(video_fps)
         self.video_delay = float(video_delay_ms) / 1000.0
         self.stream_weights = dict(model.stream_weights if stream_weights is None else stream_weights)
-        self.use_au = mode in ("au", "speech+au")
-        if self.use_au and "au" not in self.layout.names:
-            raise ModelFormatError(f"mode {mode!r} needs a model with an 'au' stream; it has {self.layout.names}")
+        self.use_au = uses_au(mode)
+        check_model_mode(self.layout.names, mode)
+        preparation = getattr(model, "preparation", LEGACY_PREPARATION)
+        self._edges = preparation.edges
         self._mfcc_spec = self.layout.spec("mfcc")
         self._lips_spec = self.layout.spec("lips")
         lips_cols = self.layout.indices(("lips",))
         self._mlpg = WindowedMLPG(
             self._lips_spec.windows, np.asarray(gmm.means_)[:, lips_cols], np.asarray(gmm.covariances_)[:, lips_cols]
         )
-        self._streams_full: tuple[str, ...] = (
-            ("mfcc", "au") if mode == "speech+au" else ("au",) if mode == "au" else ("mfcc",)
-        )
-        self._score_speech = _MapScorer(gmm, ("mfcc",), self.stream_weights or None)
+        self._streams_full: tuple[str, ...] = mode_streams(mode)
+        self._score_speech = _MapScorer(gmm, (FALLBACK_STREAM,), self.stream_weights or None)
         self._score_full = (
             _MapScorer(gmm, self._streams_full, self.stream_weights or None) if self.use_au else self._score_speech
         )
@@ -190,7 +188,7 @@ class StreamingConverter:
         self._au_sums = WindowSums(self._au_spec.windows) if self._au_spec else None
 
         self._mfcc = StreamingMFCC(MfccParams.from_config(self.config))
-        self._mwin = StreamingWindows(self._mfcc_spec.windows, self._mfcc_spec.static_dim)
+        self._mwin = StreamingWindows(self._mfcc_spec.windows, self._mfcc_spec.static_dim, edges=self._edges)
         self._delta_right = self._mwin.right
         self._sr = float(self.config.sample_rate)
         self._hop = int(self.config.hop_length)
@@ -200,11 +198,6 @@ class StreamingConverter:
         self._mix = _Frames(1, dtype=np.int64, fill=-1)
         self._prov = _Frames(2, dtype=np.int64, fill=-1)  # AU modes: (mixture, AU frames known) not yet settled
         self._n_feat = 0  # frames whose MFCC dynamics are known
-        mean, std = model.normalization["mfcc"]
-        self._m_mean, self._m_std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
-        if self.use_au:
-            mean, std = model.normalization["au"]
-            self._a_mean, self._a_std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
         self._next_out = 0
         self._n_total: int | None = None  # known at flush
         self._flushed = False
@@ -213,7 +206,7 @@ class StreamingConverter:
         self._out_au: list[np.ndarray] = []
         self._out_valid: list[np.ndarray] = []
         # AUs
-        self._clock = AuClock()
+        self._clock = AuClock(preparation.interpolation)
         self._face: StreamingFaceAU | None = None
         self._tracker = tracker
         self._video_last = -np.inf  # time of the latest video/AU frame pushed
@@ -339,7 +332,7 @@ class StreamingConverter:
             self._clock.push(t, au, known_at=pushed_time)
 
     def _add_mfcc(self, cep: np.ndarray, *, final: bool = False) -> None:
-        stat = (cep - self._m_mean) / self._m_std
+        stat = self.model.normalize("mfcc", cep)
         dyn = self._mwin.push(stat)
         if final:
             dyn = np.concatenate([dyn, self._mwin.flush()])
@@ -424,13 +417,17 @@ class StreamingConverter:
         lo, hi = int(frames[0]) - r, int(frames[-1]) + r + 1
         idx = np.arange(lo, hi)
         n_known = self._clock.n_known(tau)
-        au, valid = self._clock.values(idx / self.rate, n_known)
-        stat = (au - self._a_mean) / self._a_std
-        # zero beyond the stream's edges (apply_windows' convention); frames without a face keep the interpolated
-        # AUs (the tracker's neutral 0 for a lost frame), as the offline conversion of animate does: they only
-        # reach the deltas of their neighbours, their own posteriors use speech alone
         end = self._n_total if self._n_total is not None else np.inf
-        stat[(idx < 0) | (idx >= end)] = 0.0
+        outside = (idx < 0) | (idx >= end)
+        # beyond the stream's edges: the edge frame repeated, or zero (the model's rule, as offline)
+        at = np.clip(idx, 0, end - 1) if self._edges == "replicate" else idx
+        au, valid = self._clock.values(at / self.rate, n_known)
+        stat = self.model.normalize("au", au)
+        # frames without a face read as the normalised mean, as the offline preparation blanks them
+        # (avlips.model.inputs): they carry nothing into their neighbours' deltas; their own posteriors use speech
+        stat[~valid] = 0.0
+        if self._edges == "zero":
+            stat[outside] = 0.0
         dyn = self._au_sums(stat)
         sel = frames - lo
         settled_t = self._clock.settled_time(n_known)

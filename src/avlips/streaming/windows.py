@@ -50,9 +50,10 @@ class StreamingWindows:
     """``[w_0 x | w_1 x | ...]`` of a stream pushed a few frames at a time.
 
     A frame's windowed features come out once its right context (the widest window's ``right`` frames) is in; before
-    the first frame and, after :meth:`flush`, beyond the last, frames are zero, the edge convention of
-    :func:`avlips.streams.apply_windows` and of the MLPG matrix ``W``. So the concatenated output of a whole stream
-    equals ``apply_windows`` on it, whatever the chunking. Memory: ``left + right`` frames.
+    the first frame and, after :meth:`flush`, beyond the last, frames are zero (``edges="zero"``, the edge convention
+    of :func:`avlips.streams.apply_windows` and of the MLPG matrix ``W``) or the edge frame repeated
+    (``"replicate"``, :func:`avlips.model.inputs.windows_with_edges`). So the concatenated output of a whole stream
+    equals the offline features, whatever the chunking. Memory: ``left + right`` frames.
 
     Parameters
     ----------
@@ -60,9 +61,15 @@ class StreamingWindows:
         ``(left, right, coefficients)`` triples, nnmnkwii's convention.
     dim
         Static dimension of the stream.
+    edges
+        ``"zero"`` or ``"replicate"``: the frames beyond the stream's ends.
     """
 
-    def __init__(self, windows: Sequence[Window], dim: int) -> None:
+    def __init__(self, windows: Sequence[Window], dim: int, *, edges: str = "zero") -> None:
+        if edges not in ("zero", "replicate"):
+            raise InputShapeError(f"unknown edge rule {edges!r}; use 'zero' or 'replicate'")
+        self.edges = edges
+        self._started = False
         self.windows = check_windows(windows, what="streaming windows")
         self.dim = int(dim)
         self.left = max(w[0] for w in self.windows)
@@ -84,6 +91,10 @@ class StreamingWindows:
             raise InputShapeError(f"expected (k, {self.dim}) frames, got shape {x.shape}")
         if self._flushed:
             raise InputShapeError("the stream was flushed; start a new one")
+        if not self._started and x.shape[0]:
+            self._started = True
+            if self.edges == "replicate":  # the frames before the stream are its first frame
+                self._hist = np.repeat(x[:1], self.left, axis=0)
         self._pending = np.concatenate([self._pending, x])
         n_ready = self._pending.shape[0] - self.right
         if n_ready <= 0:
@@ -91,14 +102,18 @@ class StreamingWindows:
         return self._emit(n_ready, self._pending)
 
     def flush(self) -> np.ndarray:
-        """Windowed features of the frames still waiting, with zeros beyond the end."""
+        """Windowed features of the frames still waiting, with the edge rule beyond the end."""
         if self._flushed:
             return np.zeros((0, self.width))
         self._flushed = True
         n_ready = self._pending.shape[0]
         if n_ready == 0:
             return np.zeros((0, self.width))
-        return self._emit(n_ready, np.concatenate([self._pending, np.zeros((self.right, self.dim))]))
+        beyond = (
+            np.repeat(self._pending[-1:], self.right, axis=0) if self.edges == "replicate"
+            else np.zeros((self.right, self.dim))
+        )
+        return self._emit(n_ready, np.concatenate([self._pending, beyond]))
 
     def _emit(self, n_ready: int, ahead: np.ndarray) -> np.ndarray:
         out = self._sums.inner(np.concatenate([self._hist, ahead[: n_ready + self.right]]))
