@@ -23,6 +23,7 @@ Dynamic features (delta, delta-delta) are added later, after normalisation, by :
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -127,6 +128,55 @@ def _window(win_length: int, n_fft: int) -> np.ndarray:
     return out
 
 
+#: Frames analysed at once: the FFT of a frame takes ``n_fft`` complex numbers, so a long signal is analysed a few
+#: seconds at a time (about 2 MB per 1000 frames of 512 points) rather than all at once (2.5 MB per second of audio).
+FRAMES_PER_BATCH = 1024
+
+
+def _checked_params(config: FeatureConfig) -> MfccParams:
+    """The analysis settings of ``config``, refused when they cannot work (:class:`FeatureError`)."""
+    params = MfccParams.from_config(config)
+    sr, hop, win = params.sample_rate, params.hop_length, params.win_length
+    if hop <= 0 or win < hop:
+        raise FeatureError(f"MFCC framing: window {config.window_ms} ms and hop {config.hop_ms} ms do not fit")
+    if not (0.0 <= config.fmin < config.fmax <= sr / 2.0):
+        raise FeatureError(f"MFCC bands: need 0 <= fmin < fmax <= {sr / 2:g} Hz, got {config.fmin}..{config.fmax}")
+    if not (1 <= config.n_mfcc <= config.n_mels):
+        raise FeatureError(f"MFCC: need 1 <= n_mfcc <= n_mels, got {config.n_mfcc} and {config.n_mels}")
+    return params
+
+
+def _checked_samples(samples: np.ndarray, what: str = "audio") -> np.ndarray:
+    x = np.asarray(samples, dtype=np.float32)
+    if x.ndim != 1:
+        raise InputShapeError(f"{what} must be mono (N,), got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise InputShapeError(f"{what} holds NaN or infinite samples")
+    return x
+
+
+def _cepstra(padded: np.ndarray, params: MfccParams, out: np.ndarray) -> None:
+    """The MFCC of every frame of ``padded`` (frame ``j`` its samples ``[j * hop, j * hop + n_fft)``) into ``out``.
+
+    Frame by frame the same arithmetic whatever the batch, so a signal analysed in pieces gives the frames of the
+    whole one (the FFT and the DCT are per row; only the filterbank product's rounding may differ, ~1e-13).
+    """
+    hop, n_fft = params.hop_length, params.n_fft
+    frames = np.lib.stride_tricks.sliding_window_view(padded, n_fft)[::hop]
+    window = _window(params.win_length, n_fft)
+    mel_t = mel_filters(params).T.astype(np.float64)  # the filterbank the streaming MFCC uses too
+    for b in range(0, frames.shape[0], FRAMES_PER_BATCH):
+        power = np.abs(np.fft.rfft(frames[b : b + FRAMES_PER_BATCH] * window, axis=1)) ** 2  # (n, 1 + n_fft // 2)
+        log_mel = 10.0 * np.log10(np.maximum(power @ mel_t, POWER_FLOOR))
+        out[b : b + FRAMES_PER_BATCH] = scipy.fft.dct(log_mel, type=2, axis=1, norm="ortho")[:, : params.n_mfcc]
+
+
+def n_frames(n_samples: int, params: MfccParams) -> int:
+    """Frames of the centred framing of ``n_samples`` samples: ``1 + n_samples // hop_length`` for an even FFT."""
+    half = params.n_fft // 2
+    return (n_samples + 2 * half - params.n_fft) // params.hop_length + 1
+
+
 def mfcc(audio: Audio, config: FeatureConfig) -> np.ndarray:
     """Mel-frequency cepstral coefficients of ``audio`` at ``config.frame_rate`` frames per second.
 
@@ -150,28 +200,71 @@ def mfcc(audio: Audio, config: FeatureConfig) -> np.ndarray:
     FeatureError
         Settings that cannot work (``fmax`` above the Nyquist frequency, a window shorter than the hop, ...).
     """
-    samples = np.asarray(audio.samples, dtype=np.float32)
-    if samples.ndim != 1:
-        raise InputShapeError(f"audio must be mono (N,), got shape {samples.shape}")
+    samples = _checked_samples(audio.samples)
     if samples.size == 0:
         raise InputShapeError("audio holds no samples")
-    if not np.all(np.isfinite(samples)):
-        raise InputShapeError("audio holds NaN or infinite samples")
-    params = MfccParams.from_config(config)
-    sr, hop, win, n_fft = params.sample_rate, params.hop_length, params.win_length, params.n_fft
-    if hop <= 0 or win < hop:
-        raise FeatureError(f"MFCC framing: window {config.window_ms} ms and hop {config.hop_ms} ms do not fit")
-    if not (0.0 <= config.fmin < config.fmax <= sr / 2.0):
-        raise FeatureError(f"MFCC bands: need 0 <= fmin < fmax <= {sr / 2:g} Hz, got {config.fmin}..{config.fmax}")
-    if not (1 <= config.n_mfcc <= config.n_mels):
-        raise FeatureError(f"MFCC: need 1 <= n_mfcc <= n_mels, got {config.n_mfcc} and {config.n_mels}")
-    if audio.sample_rate != sr:
-        samples = resample_audio(samples, int(audio.sample_rate), sr)
+    params = _checked_params(config)
+    if audio.sample_rate != params.sample_rate:
+        samples = resample_audio(samples, int(audio.sample_rate), params.sample_rate)
     # Centred frames: n_fft // 2 zeros on both sides, so frame t is centred on sample t * hop.
-    padded = np.pad(samples.astype(np.float64), n_fft // 2)
-    frames = np.lib.stride_tricks.sliding_window_view(padded, n_fft)[::hop]
-    power = np.abs(np.fft.rfft(frames * _window(win, n_fft), axis=1)) ** 2  # (T, 1 + n_fft // 2)
-    mel = power @ mel_filters(params).T.astype(np.float64)  # the filterbank the streaming MFCC uses too
-    log_mel = 10.0 * np.log10(np.maximum(mel, POWER_FLOOR))
-    cep = scipy.fft.dct(log_mel, type=2, axis=1, norm="ortho")[:, : config.n_mfcc]
-    return np.ascontiguousarray(cep, dtype=np.float64)
+    padded = np.pad(samples.astype(np.float64), params.n_fft // 2)
+    out = np.empty((n_frames(samples.size, params), params.n_mfcc), dtype=np.float64)
+    _cepstra(padded, params, out)
+    return out
+
+
+def iter_mfcc(blocks: Iterable[np.ndarray], config: FeatureConfig) -> Iterator[np.ndarray]:
+    """:func:`mfcc` of a signal given in blocks: its frames, a few at a time, as soon as their windows are in.
+
+    Parameters
+    ----------
+    blocks
+        Mono samples at ``config.sample_rate`` (e.g. :func:`avlips.media.iter_audio`'s), in blocks of any size.
+    config
+        The feature settings.
+
+    Yields
+    ------
+    np.ndarray
+        ``(k, n_mfcc)`` float64 frames, in order; together the frames of ``mfcc`` of the joined blocks (to
+        rounding, ~1e-13), ``1 + N // hop_length`` of them for ``N`` samples. Only a window's worth of samples is
+        kept between blocks, so memory does not grow with the signal.
+
+    Raises
+    ------
+    InputShapeError
+        A block that is not mono or holds NaN or infinite samples; no samples at all (at the end).
+    FeatureError
+        Settings that cannot work (before the first block is read).
+    """
+    params = _checked_params(config)
+    hop, n_fft = params.hop_length, params.n_fft
+    half = n_fft // 2
+    buffer = np.zeros(half, dtype=np.float64)  # the zeros before the signal, as mfcc's padding
+    first = -half  # signal index of buffer[0]
+    n_samples = next_frame = 0
+    for block in blocks:
+        x = _checked_samples(block, "an audio block")
+        n_samples += x.size
+        buffer = np.concatenate([buffer, x.astype(np.float64)])
+        # frame t spans signal samples [t * hop - half, t * hop - half + n_fft)
+        stop = (first + buffer.size + half - n_fft) // hop + 1
+        if stop > next_frame:
+            yield _frames(buffer, first, next_frame, stop, params)
+            keep = stop * hop - half - first
+            buffer, first, next_frame = buffer[keep:], first + keep, stop
+    if n_samples == 0:
+        raise InputShapeError("audio holds no samples")
+    total = n_frames(n_samples, params)
+    if total > next_frame:
+        buffer = np.concatenate([buffer, np.zeros(n_fft, dtype=np.float64)])  # the zeros after the signal
+        yield _frames(buffer, first, next_frame, total, params)
+
+
+def _frames(buffer: np.ndarray, first: int, start: int, stop: int, params: MfccParams) -> np.ndarray:
+    """Frames ``start..stop-1`` of the signal whose samples from index ``first`` on are in ``buffer``."""
+    lo = start * params.hop_length - params.n_fft // 2 - first
+    hi = lo + (stop - start - 1) * params.hop_length + params.n_fft
+    out = np.empty((stop - start, params.n_mfcc), dtype=np.float64)
+    _cepstra(buffer[lo:hi], params, out)
+    return out
