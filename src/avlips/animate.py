@@ -37,8 +37,9 @@ from typing import TYPE_CHECKING, Any, Literal, cast
 import numpy as np
 
 from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError
-from avlips.export import AU_NAMES, Trajectory, export_format, write_trajectory
+from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_trajectory
 from avlips.features.config import FeatureConfig
+from avlips.fileio import check_output, writable_folder
 from avlips.media import Audio, iter_video, read_audio, read_video, resample_audio, write_video
 from avlips.render import (
     InverseTransformer,
@@ -503,9 +504,9 @@ def write_outputs(
     out = Path(output)
     is_video = out.suffix.lower() in VIDEO_EXTENSIONS
     if not is_video:
-        export_format(out)  # refuses unknown extensions before any work
-    if fps is not None and not fps > 0:
-        raise AvlipsError(f"the frame rate must be positive, got {fps}")
+        export_format(out, video=VIDEO_EXTENSIONS)  # refuses unknown extensions before any work
+    fps = None if fps is None else check_fps(fps)
+    check_output(out, inputs=inputs.sources, error=MediaError)  # never over the media it is made from
     times, rate, idx = _output_times(inputs, fps)
     traj = _trajectory(inputs, lips, mode, times, rate, {**(meta or {}), "target": target_name, "review": review})
     if not is_video:
@@ -576,12 +577,7 @@ def check_output_folder(output: str | os.PathLike[str]) -> None:
         The folder (or a parent) is a file, cannot be created, or is not writable; the message names the output.
     """
     folder = Path(output).parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise MediaError(f"{output}: cannot create its folder {str(folder)!r} ({exc.strerror or exc})") from exc
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise MediaError(f"{output}: the folder {str(folder)!r} is not writable")
+    writable_folder(folder, name=output, what=f"its folder {str(folder)!r}", error=MediaError)
 
 
 def animate(
@@ -636,8 +632,10 @@ def animate(
     timings: dict[str, float] = {}
     out = Path(output)
     if out.suffix.lower() not in VIDEO_EXTENSIONS:
-        export_format(out)
-    check_output_folder(out)
+        export_format(out, video=VIDEO_EXTENSIONS)
+    fps = None if fps is None else check_fps(fps)
+    # Before any work: an output it cannot write, or one that is an input (it would destroy the model or the media).
+    check_output(out, error=MediaError, inputs={"model": model, "audio": audio, "video": video, "avatar": avatar})
     model_path = None
     if isinstance(model, str | os.PathLike):
         model_path = str(model)
@@ -653,6 +651,11 @@ def animate(
     lips = convert_lips(model, inputs, resolved)
     timings["conversion"] = time.perf_counter() - t0
     notes: list[str] = []
+    if inputs.audio.sample_rate < config.sample_rate:
+        notes.append(f"{audio}: the audio is sampled at {inputs.audio.sample_rate} Hz and was upsampled to the "
+                     f"{config.sample_rate} Hz the model's features were made at; it holds nothing above "
+                     f"{inputs.audio.sample_rate / 2000:g} kHz (band-limited speech), so the lips may follow it "
+                     "less well")
     portrait = None
     portrait_m = None
     target_name = "video" if video is not None else "none"

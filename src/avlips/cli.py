@@ -2,12 +2,18 @@
 
 Each subcommand has a ``_add_<name>`` function that declares its arguments and a ``_run_<name>`` function that calls
 the API. Errors of :mod:`avlips.errors` and operating-system errors (a file that cannot be read or written) become
-one line on stderr and exit status 1; 2 is a usage error.
+one line on stderr and exit status 1; 2 is a usage error (a bad argument: argparse's message).
+
+Every command takes ``-q`` (errors only: no progress, notes, summaries or warnings) and ``--progress`` (``auto``:
+a bar on a terminal, else a plain line every 10 % or 5 s; ``json``: one JSON object per line on stderr, ending with
+``{"type": "done"}`` or ``{"type": "failure", "reason": ...}``; ``none``); see :mod:`avlips.progress`.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 import warnings
 from collections.abc import Callable, Sequence
@@ -19,13 +25,79 @@ Handler = Callable[[argparse.Namespace], int]
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars or progress messages")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="print errors only: no progress, notes, warnings or summaries")
+    p.add_argument("--progress", choices=("auto", "json", "none"), default="auto",
+                   help="progress on stderr: auto (a bar on a terminal, else a line every 10%% or 5 s), json (one "
+                   "JSON object per line, for programs: progress, log, done or failure), none (default: auto)")
+
+
+#: Seeds numpy and scikit-learn accept (``random_state`` is a 32-bit unsigned integer there).
+SEED_MAX = 2**32 - 1
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"must be an integer from 0 to {SEED_MAX}, got {text!r}")
+    return value
+
+
+def _fps(text: str) -> float:
+    from avlips.export import MAX_FPS, MIN_FPS, check_fps
+
+    try:
+        return check_fps(float(text))
+    except (ValueError, AvlipsError):
+        raise argparse.ArgumentTypeError(f"must be a frame rate from {MIN_FPS:g} to {MAX_FPS:g}, got {text!r}") \
+            from None
+
+
+def _milliseconds(name: str) -> Callable[[str], float]:
+    """An argparse type for the live setting ``name``: a finite number of ms in ``streaming.live.LIMITS_MS``."""
+
+    def parse(text: str) -> float:
+        from avlips.streaming.live import setting_error
+
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        problem = setting_error(name, value)
+        if problem is not None:
+            raise argparse.ArgumentTypeError(f"{problem}, got {text!r}")
+        return value
+
+    parse.__name__ = "milliseconds"  # what argparse names in "invalid milliseconds value"
+    return parse
+
+
+def _say(args: argparse.Namespace, text: str) -> None:
+    """A progress message on stderr (not with -q): it does not break a progress bar, and is a log event in json."""
+    if not args.quiet:
+        from avlips.progress import message
+
+        message(text)
+
+
+def _note(args: argparse.Namespace, text: str) -> None:
+    """A note for the user on stderr (not with -q)."""
+    if not args.quiet:
+        from avlips.progress import emit, message, style
+
+        if style() == "json":
+            emit("log", level="note", message=text)
+        else:
+            message(f"avlips: note: {text}")
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the built-in demo on generated data (no data of your own needed)")
     p.add_argument("-o", "--output", default="demo-out", help="folder for the demo's files (default: demo-out)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed, 0 to 2**32-1 (default: 0)")
     _common(p)
     p.set_defaults(handler=_run_demo)
 
@@ -87,8 +159,9 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=("speech", "au", "speech+au"),
                    help="input streams (default: speech+au with --video, speech without)")
     p.add_argument("--side-by-side", action="store_true", help="video: original | converted, for review")
-    p.add_argument("--fps", type=float, help="output frame rate (default: the video's, else 25)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT", help="output: .mp4, .csv, .tsv, .json or .npz")
+    p.add_argument("--fps", type=_fps, help="output frame rate, 1 to 240 (default: the video's, else 25)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT", help="output: .mp4, .csv, .tsv, .json or .npz "
+                   "(never one of the inputs)")
     _common(p)
     p.set_defaults(handler=_run_animate)
 
@@ -99,7 +172,7 @@ def _run_animate(args: argparse.Namespace) -> int:
     result = animate(args.model, audio=args.audio, output=args.output, video=args.video, avatar=args.avatar,
                      mode=args.mode, fps=args.fps, review=args.side_by_side, quiet=args.quiet)
     for note in result.notes:
-        print(f"avlips: note: {note}", file=sys.stderr)
+        _note(args, note)
     if not args.quiet:
         print(f"wrote {result.output}: {result.n_frames} frames at {result.fps:g} fps, mode {result.mode}, "
               f"target {result.target}")
@@ -119,7 +192,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-iter", type=_positive_int, default=100, help="EM iterations at most (default: 100)")
     p.add_argument("--mcte-epochs", type=_positive_int, default=10,
                    help="MCTE epochs, with --criterion mcte (default: 10)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed, 0 to 2**32-1 (default: 0)")
     p.add_argument(
         "--weight",
         action="append",
@@ -146,12 +219,14 @@ def _stream_weight(text: str) -> tuple[str, float]:
 
 def _run_train(args: argparse.Namespace) -> int:
     from avlips.corpus import load_features_dir
+    from avlips.fileio import check_output
     from avlips.training import train_model
 
     def say(text: str) -> None:
-        if not args.quiet:
-            print(text, file=sys.stderr, flush=True)
+        _say(args, text)  # EM and MCTE lines above the progress bar, not through it
 
+    # Before the work: a model file that cannot be written, or one in the features folder (read as a feature file).
+    check_output(args.output, what="model file", outside={"features folder": args.features_dir})
     features = load_features_dir(args.features_dir)
     say(f"training on {len(features)} utterances ({args.mixtures} mixtures, {args.criterion})")
     model = train_model(
@@ -181,7 +256,8 @@ def _add_synth_corpus(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for the clips and their parameters")
     p.add_argument("--utterances", type=_positive_int, default=20, help="number of clips (default: 20)")
-    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same clips (default: 0)")
+    p.add_argument("--seed", type=_seed, default=0,
+                   help="random seed, 0 to 2**32-1; the same seed gives the same clips (default: 0)")
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="worker processes (default: 1)")
     _common(p)
     p.set_defaults(handler=_run_synth_corpus)
@@ -232,7 +308,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--other", metavar="FEATURES_OR_VIDEO",
                    help="another speaker for Fig. 6: a feature file or folder, or a video (default: GRID others/)")
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="folds run in parallel processes (default: 1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of folds, EM, MCTE and noise (default: 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of folds, EM, MCTE and noise, 0 to 2**32-1 "
+                   "(default: 0)")
     _common(p)
     p.set_defaults(handler=_run_evaluate)
 
@@ -253,8 +330,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     engine = GMMEngine(max_iter=args.max_iter, mcte_options={"epochs": args.mcte_epochs})
 
     def say(text: str) -> None:
-        if not args.quiet:
-            print(text, file=sys.stderr, flush=True)
+        _say(args, text)
 
     summary = evaluate(args.features_dir, args.output, settings=settings, engine=engine, jobs=args.jobs,
                        other=args.other, quiet=args.quiet, log=say)
@@ -283,11 +359,15 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
                    "speech: speech+au by default)")
     p.add_argument("--mode", choices=("speech", "au", "speech+au"),
                    help="input streams (default: speech+au with --video, speech without)")
-    p.add_argument("--lookahead-ms", type=float, default=50.0, help="MLPG look-ahead in ms (default: 50)")
-    p.add_argument("--past-ms", type=float, default=250.0, help="MLPG past context in ms (default: 250)")
-    p.add_argument("--chunk-ms", type=float, default=10.0, help="audio chunk length in ms (default: 10)")
-    p.add_argument("--video-delay-ms", type=float, default=0.0, help="use AUs this much older than a frame's "
-                   "deadline, so no frame waits for face tracking (e.g. 40; default: 0)")
+    p.add_argument("--lookahead-ms", type=_milliseconds("lookahead_ms"), default=50.0,
+                   help="MLPG look-ahead in ms, 0 to 5000 (default: 50)")
+    p.add_argument("--past-ms", type=_milliseconds("past_ms"), default=250.0,
+                   help="MLPG past context in ms, 0 to 5000 (default: 250)")
+    p.add_argument("--chunk-ms", type=_milliseconds("chunk_ms"), default=10.0,
+                   help="audio chunk length in ms, above 0 and at most 1000 (default: 10)")
+    p.add_argument("--video-delay-ms", type=_milliseconds("video_delay_ms"), default=0.0,
+                   help="use AUs this much older than a frame's deadline, so no frame waits for face tracking "
+                   "(0 to 1000, e.g. 40; default: 0)")
     p.add_argument("--realtime", action="store_true", help="play at the pace of the speech (default: as fast as "
                    "possible, with simulated arrival times)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="trajectory file: .csv, .tsv, .json or .npz")
@@ -302,7 +382,7 @@ def _run_live(args: argparse.Namespace) -> int:
                       past_ms=args.past_ms, chunk_ms=args.chunk_ms, realtime=args.realtime, output=args.output,
                       video_delay_ms=args.video_delay_ms)
     for note in report.notes:
-        print(f"avlips: note: {note}", file=sys.stderr)
+        _note(args, note)
     if not args.quiet:
         print(report.summary())
         print(f"wrote {report.output}")
@@ -325,27 +405,76 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     # mediapipe 0.10.14 calls a protobuf API that protobuf 4.25 deprecates: a warning no user can act on
     warnings.filterwarnings("ignore", message=r".*GetPrototype\(\) is deprecated", category=UserWarning)
+    # OpenCV logs on its own (a failed camera or image open, per backend) what avlips then says once, as an error;
+    # the level is read when cv2 is first imported, which the commands do later.
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
     parser = build_parser()
     args = parser.parse_args(argv)
     handler: Handler | None = getattr(args, "handler", None)
     if handler is None:
         parser.print_help(sys.stderr)
         return 2
+    from avlips import progress
+
+    before = os.environ.get(progress.ENV)
+    progress.set_style(args.progress)  # in the environment: worker processes follow it
+    progress.emit("start", command=args.command, version=__version__)
     try:
-        return handler(args)
+        with warnings.catch_warnings():
+            if args.quiet:
+                warnings.simplefilter("ignore")  # errors only
+            else:
+                warnings.showwarning = _show_warning
+            status = handler(args)
+        if status == 0:
+            progress.emit("done")
+        else:
+            progress.emit("failure", reason=f"exit status {status}")
+        return status
     except AvlipsError as exc:
-        print(f"avlips: error: {exc}", file=sys.stderr)
-        return 1
+        return _fail(f"{exc}")
     except OSError as exc:
         # A file the API could not read or write (an output under a file, a full disk, no permission): one line
         # naming it, as for avlips' own errors, not a traceback.
         names = [str(n) for n in (exc.filename, exc.filename2) if n is not None]
         where = f"{' -> '.join(names)}: " if names else ""
-        print(f"avlips: error: {where}{exc.strerror or exc}", file=sys.stderr)
-        return 1
+        return _fail(f"{where}{exc.strerror or exc}")
     except KeyboardInterrupt:
-        print("avlips: interrupted", file=sys.stderr)
+        if progress.style() == "json":
+            progress.emit("failure", reason="interrupted")
+        else:
+            print("avlips: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if before is None:
+            os.environ.pop(progress.ENV, None)
+        else:
+            os.environ[progress.ENV] = before
+
+
+def _fail(reason: str) -> int:
+    """Say why the command failed: one line on stderr (a failure event with --progress json); exit status 1."""
+    from avlips import progress
+
+    if progress.style() == "json":
+        progress.emit("failure", reason=reason)
+    else:
+        print(f"avlips: error: {reason}", file=sys.stderr)
+    return 1
+
+
+def _show_warning(
+    message: Warning | str, category: type[Warning], filename: str, lineno: int, file: object = None,
+    line: str | None = None,
+) -> None:
+    """A Python warning as one line that does not break a progress bar (a log event with --progress json)."""
+    from avlips import progress
+
+    text = f"{category.__name__}: {message}"
+    if progress.style() == "json":
+        progress.emit("log", level="warning", message=text)
+    else:
+        progress.message(f"avlips: warning: {text}")
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ import numpy as np
 
 from avlips.errors import AvlipsError, FaceNotFoundError, FeatureError, InputShapeError, MediaError
 from avlips.features.config import FeatureConfig
-from avlips.fileio import META_KEY, ArrayHeader, atomic_path, load_npz, save_npz
+from avlips.fileio import META_KEY, ArrayHeader, load_npz, save_npz, write_json
 from avlips.progress import progress
 from avlips.streams import resample_to_times
 
@@ -715,8 +715,7 @@ def _write_manifest(path: Path, entries: Sequence[UtteranceStatus], config: Feat
         "counts": {s: sum(1 for e in entries if e.status == s) for s in ("extracted", "cached", "failed")},
         "utterances": [e.to_dict() for e in entries],
     }
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    write_json(path, doc, allow_nan=True)
 
 
 def read_manifest(features_dir: PathLike) -> dict[str, Any]:

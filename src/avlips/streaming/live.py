@@ -13,6 +13,7 @@ Sources are files; a capture device (``--audio default`` or ``--audio device:N``
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import time
@@ -25,6 +26,15 @@ import numpy as np
 
 from avlips.errors import AvlipsError, MediaError
 from avlips.streaming.converter import StreamingConverter
+
+#: Accepted ranges (ms) of the session's settings: beyond them a window would take seconds per frame, or a chunk
+#: most of a clip, while nothing is gained (the converter's output converges within 250 ms of look-ahead).
+LIMITS_MS: dict[str, tuple[float, float]] = {
+    "lookahead_ms": (0.0, 5000.0),
+    "past_ms": (0.0, 5000.0),
+    "chunk_ms": (0.0, 1000.0),
+    "video_delay_ms": (0.0, 1000.0),
+}
 
 #: Names that mean "a capture device" rather than a file.
 _AUDIO_DEVICE = re.compile(r"^(default|mic|microphone|device(:\d+)?)$")
@@ -152,9 +162,15 @@ def _check_video_device(source: str) -> None:
     index = int(source.rsplit(":", 1)[1]) if ":" in source else 0
     if source.startswith("/dev/video"):
         index = int(source[len("/dev/video") :])
-    cap = cv2.VideoCapture(index)
-    opened = bool(cap.isOpened())
-    cap.release()
+    # OpenCV logs a failed open (several lines, one per capture backend) on its own: our message says it once
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        cap = cv2.VideoCapture(index)
+        opened = bool(cap.isOpened())
+        cap.release()
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if not opened:
         raise MediaError(f"{source}: no camera can be opened on this machine; give a video file instead (--video FILE)")
     raise MediaError(  # pragma: no cover - only where a camera exists
@@ -172,6 +188,34 @@ def _video_frames(path: str | os.PathLike[str], start: float) -> Iterator[tuple[
             continue  # no timestamp, or not increasing: a frame the offline extraction would not time either
         last = t - start
         yield last, frame
+
+
+def setting_error(name: str, value: object) -> str | None:
+    """Why ``value`` is no value of the setting ``name`` of :data:`LIMITS_MS` (``"must be ..."``), or None."""
+    low, high = LIMITS_MS[name]
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        number = math.nan
+    strict = name == "chunk_ms"  # a chunk of 0 ms would never end
+    if (low < number if strict else low <= number) and number <= high:
+        return None
+    span = f"above {low:g} and at most {high:g}" if strict else f"from {low:g} to {high:g}"
+    return f"must be a number of milliseconds {span}"
+
+
+def check_settings(**settings_ms: float) -> None:
+    """Refuse a setting of :data:`LIMITS_MS` (by name) that is not a finite number in its range.
+
+    Raises
+    ------
+    AvlipsError
+        Naming the setting, its range and the value given.
+    """
+    for name, value in settings_ms.items():
+        problem = setting_error(name, value)
+        if problem is not None:
+            raise AvlipsError(f"--{name.replace('_', '-')} {problem}, got {value!r}")
 
 
 def run_live(
@@ -221,25 +265,32 @@ def run_live(
         A model file that cannot be read or a model the mode cannot use.
     """
     from avlips.export import export_format
-    from avlips.media import read_audio
+    from avlips.fileio import check_output
+    from avlips.media import read_audio, resample_audio
     from avlips.model.io import LipsModel
 
+    check_settings(lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, video_delay_ms=video_delay_ms)
     if output is not None:
-        export_format(output)  # refuse an unknown extension before any work
+        export_format(output)  # refuse an unknown extension, an unwritable folder or an input before any work
+        check_output(output, what="trajectory", inputs={
+            "model": model if isinstance(model, str | os.PathLike) else None, "audio": audio, "video": video})
     if is_audio_device(str(audio)):
         _check_audio_device(str(audio))
     if video is not None and is_video_device(str(video)):
         _check_video_device(str(video))
-    if not (chunk_ms > 0 and np.isfinite(chunk_ms)):
-        raise AvlipsError(f"chunk length must be positive, got {chunk_ms} ms")
     lips_model = model if not isinstance(model, str | os.PathLike) else LipsModel.load(model)
     if mode is None:
         mode = "speech+au" if video is not None else "speech"
     if mode != "speech" and video is None:
         raise AvlipsError(f"mode {mode!r} needs the lip AUs of a face video: give --video")
     cfg = lips_model.feature_config
-    sound = read_audio(audio, sample_rate=cfg.sample_rate)
-    x = np.asarray(sound.samples)
+    sound = read_audio(audio)  # at its own rate first, to tell the user when it is below the model's
+    notes: list[str] = []
+    if sound.sample_rate < cfg.sample_rate:
+        notes.append(f"{audio}: the audio is sampled at {sound.sample_rate} Hz and was upsampled to the "
+                     f"{cfg.sample_rate} Hz the model's features were made at; it holds nothing above "
+                     f"{sound.sample_rate / 2000:g} kHz (band-limited speech), so the lips may follow it less well")
+    x = np.asarray(resample_audio(sound.samples, sound.sample_rate, cfg.sample_rate))
     if x.size == 0:
         raise MediaError(f"{audio}: the audio track is empty")
     rate = cfg.sample_rate
@@ -255,9 +306,11 @@ def run_live(
 
         tracker = own_tracker = FaceTracker()
     try:
-        return _play(lips_model, mode, x, rate, frames, fps, tracker, lookahead_ms=lookahead_ms, past_ms=past_ms,
-                     chunk_ms=chunk_ms, realtime=realtime, output=output, audio=audio, video=video,
-                     video_delay_ms=video_delay_ms)  # fmt: skip
+        report = _play(lips_model, mode, x, rate, frames, fps, tracker, lookahead_ms=lookahead_ms, past_ms=past_ms,
+                       chunk_ms=chunk_ms, realtime=realtime, output=output, audio=audio, video=video,
+                       video_delay_ms=video_delay_ms)  # fmt: skip
+        report.notes[:0] = notes
+        return report
     finally:
         if own_tracker is not None:
             own_tracker.close()
