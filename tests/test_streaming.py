@@ -329,6 +329,47 @@ def _aus(seconds: float, seed: int = 7) -> tuple[np.ndarray, np.ndarray, np.ndar
     return vt, values, valid
 
 
+@pytest.fixture(scope="module")
+def context_model(standin_model: SimpleNamespace) -> SimpleNamespace:
+    """The stand-in with a speech context: MFCC frames at -40..+40 ms stacked and projected onto 6 dimensions."""
+    from avlips.model.context import SpeechContext
+    from avlips.streams import STATIC_WINDOW, StreamSpec
+
+    rng = np.random.default_rng(8)
+    ctx = SpeechContext((-8, 0, 8), rng.standard_normal((13 * 3, 6)) / 6)
+    streams = (StreamSpec("mfcc", 6, (STATIC_WINDOW,)), *standin_model.layout.streams[1:])
+    layout = JointLayout(streams)
+    n = 2000
+    z = rng.standard_normal((n, 3))
+    blocks = {
+        "mfcc": np.tanh(z @ rng.standard_normal((3, 6))) + 0.3 * rng.standard_normal((n, 6)),
+        "au": z @ rng.standard_normal((3, 12)) + 0.3 * rng.standard_normal((n, 12)),
+        "lips": np.concatenate([z @ rng.standard_normal((3, 20)), 0.05 * rng.standard_normal((n, 20))], axis=1),
+    }
+    gmm = JointGMM(8, layout=layout, max_iter=10, random_state=0).fit(layout.stack(blocks))
+    return SimpleNamespace(**{**vars(standin_model), "layout": layout, "gmm": gmm, "context": {"mfcc": ctx}})
+
+
+@pytest.mark.parametrize("mode", ["speech", "speech+au"])
+def test_streaming_with_a_speech_context_equals_offline_and_waits_for_it(
+    context_model: SimpleNamespace, mode: str
+) -> None:
+    x = _speech_like(1.5)
+    au = _aus(1.5) if mode != "speech" else None
+    conv = StreamingConverter(context_model, mode, lookahead_ms=2000, past_ms=2000)
+    out = _stream(conv, x, [160, 37], au)
+    np.testing.assert_allclose(out, _offline(context_model, x, mode, au), rtol=0, atol=1e-9)
+    # the context's 40 ms of future come on top of the look-ahead
+    plain = StreamingConverter(_without_context(context_model), "speech", lookahead_ms=50)
+    assert StreamingConverter(context_model, "speech", lookahead_ms=50).algorithmic_latency == pytest.approx(
+        plain.algorithmic_latency + 0.040
+    )
+
+
+def _without_context(model: SimpleNamespace) -> SimpleNamespace:
+    return SimpleNamespace(**{k: v for k, v in vars(model).items() if k != "context"})
+
+
 def test_streaming_equals_offline_with_a_look_ahead_over_the_whole_stream(standin_model: SimpleNamespace) -> None:
     x = _speech_like(1.5)
     conv = StreamingConverter(standin_model, "speech", lookahead_ms=2000, past_ms=2000)

@@ -273,3 +273,34 @@ def test_mcte_refines_only_the_lips_and_lowers_the_trajectory_loss(synthetic: li
     assert held.training.settings["mcte_by_mode"]["speech+au"]["best_epoch"] == int(np.argmin(hl))
     with pytest.raises(TrainingError, match="diagonal"):
         TrainSettings(criterion="mcte", covariance_type="full")
+
+
+def test_a_speech_context_widens_the_mfcc_stream_and_survives_the_model_file(
+    synthetic: list[UtteranceFeatures], tmp_path: Path
+) -> None:
+    settings = TrainSettings(
+        mixtures=2, criterion="ml", max_iter=5, context_ms=40, context_stride_ms=20, context_dims=6,
+        lips_windows="delta-delta",
+    )
+    model = train_model(synthetic, settings, quiet=True, reference_face=False)
+    ctx = model.context["mfcc"]
+    assert ctx.offsets == (-8, -4, 0, 4, 8) and ctx.projection.shape == (13 * 5, 6)
+    assert model.layout.spec("mfcc").static_dim == 6 and model.layout.spec("mfcc").dim == 6
+    assert model.layout.spec("lips").dim == 4 * 3  # static, delta and delta-delta
+    # the projection is a whitened PCA of the training frames: unit variance, uncorrelated
+    aligned = [utterance_streams(u, model) for u in synthetic]
+    mean, std = model.normalization["mfcc"]
+    projected = np.concatenate([ctx.apply((a["mfcc"] - mean) / std) for a in aligned])
+    np.testing.assert_allclose(np.cov(projected.T), np.eye(6), atol=0.05)
+    # conversion inputs are the projection, raw MFCC statics in
+    streams = model_input_streams(model, aligned[0])
+    np.testing.assert_allclose(streams["mfcc"], ctx.apply((aligned[0]["mfcc"] - mean) / std))
+    path = tmp_path / "ctx.npz"
+    model.save(path)
+    back = LipsModel.load(path)
+    assert back.context["mfcc"].offsets == ctx.offsets
+    np.testing.assert_array_equal(back.context["mfcc"].projection, ctx.projection)
+    for name, a in model_input_streams(back, aligned[0]).items():
+        np.testing.assert_array_equal(a, streams[name])
+    with pytest.raises(TrainingError, match="speech context"):
+        TrainSettings(context_ms=1000)

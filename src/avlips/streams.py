@@ -106,8 +106,9 @@ class JointLayout:
 #: paper's windows reach 1; MLPG's work grows with the square of the reach, so a model file asking for more is refused
 #: before anything is allocated or solved.
 MAX_WINDOW_REACH = 50
-#: The most windows a stream may have (static, delta, delta-delta... ; the paper uses 2 or 3).
-MAX_WINDOWS = 8
+#: The most windows a stream may have (static, delta, delta-delta... ; the paper uses 2 or 3; the speech context of
+#: :class:`avlips.model.context.SpeechContext` is one shift window per stacked frame).
+MAX_WINDOWS = 32
 
 
 def check_windows(windows: Sequence[Window], *, what: str = "windows") -> tuple[Window, ...]:

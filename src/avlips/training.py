@@ -34,6 +34,7 @@ from avlips.corpus import AlignedStreams, UtteranceFeatures, aligned_streams
 from avlips.errors import InputShapeError, MediaError, TrainingError
 from avlips.features.config import FeatureConfig
 from avlips.features.eigenlips import Eigenlips
+from avlips.model.context import SpeechContext, context_offsets
 from avlips.model.convert import global_variance
 from avlips.model.gmm import JointGMM
 from avlips.model.inputs import (
@@ -51,6 +52,7 @@ from avlips.streams import (
     INPUT_STREAMS,
     STATIC_DELTA,
     STATIC_DELTA_DELTA2,
+    STATIC_WINDOW,
     JointLayout,
     StreamSpec,
     Window,
@@ -121,6 +123,11 @@ class TrainSettings:
         by default every mode the input streams allow.
     preparation
         How inputs are prepared (edge rule, interpolant of the video streams): :class:`avlips.model.inputs.Preparation`.
+    context_ms, context_stride_ms, context_dims
+        Speech context (:class:`avlips.model.context.SpeechContext`): the normalised MFCC frames within
+        ``+-context_ms`` in steps of ``context_stride_ms``, projected by a whitened PCA onto ``context_dims``
+        dimensions, replace the MFCC statics and their Δ/ΔΔ (the stacked frames carry the dynamics); 0 ms: the
+        paper's one frame with Δ and ΔΔ. Streaming pays the right half of the context in look-ahead.
     lips_windows
         The lips' dynamic features: ``"delta"`` (the paper's static + Δ) or ``"delta-delta"`` (static + Δ + ΔΔ: the
         ΔΔ term of MLPG penalises the 2-frame zigzag that the central Δ window cannot see).
@@ -140,8 +147,16 @@ class TrainSettings:
     mcte_modes: tuple[str, ...] | None = None
     preparation: Preparation = field(default_factory=Preparation)
     lips_windows: str = "delta"
+    context_ms: float = 0.0
+    context_stride_ms: float = 40.0
+    context_dims: int = 24
 
     def __post_init__(self) -> None:
+        if not (0 <= self.context_ms <= 250 and 5 <= self.context_stride_ms <= 250 and 1 <= self.context_dims <= 128):
+            raise TrainingError(
+                f"speech context must be 0 to 250 ms in steps of 5 to 250 ms onto 1 to 128 dimensions, got "
+                f"{self.context_ms} ms, {self.context_stride_ms} ms, {self.context_dims}"
+            )
         if self.lips_windows not in LIPS_WINDOWS:
             raise TrainingError(f"unknown lips windows {self.lips_windows!r}; use one of {tuple(LIPS_WINDOWS)}")
         if self.criterion not in CRITERIA:
@@ -191,6 +206,9 @@ class TrainSettings:
             "mcte_modes": list(self.modes),
             "preparation": self.preparation.to_dict(),
             "lips_windows": self.lips_windows,
+            "context_ms": self.context_ms,
+            "context_stride_ms": self.context_stride_ms,
+            "context_dims": self.context_dims,
         }
 
 
@@ -246,6 +264,35 @@ def _normalization(aligned: Sequence[AlignedStreams], names: Sequence[str]) -> d
     return out
 
 
+def _speech_context(
+    aligned: Sequence[AlignedStreams],
+    normalization: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    settings: TrainSettings,
+    config: FeatureConfig,
+    rng: np.random.Generator,
+) -> dict[str, SpeechContext]:
+    """The MFCC stream's speech context fitted on the training frames with a face (none at ``context_ms=0``)."""
+    if settings.context_ms <= 0 or "mfcc" not in settings.input_streams:
+        return {}
+    reach = int(round(settings.context_ms * config.frame_rate / 1000.0))
+    stride = max(int(round(settings.context_stride_ms * config.frame_rate / 1000.0)), 1)
+    mean, std = normalization["mfcc"]
+    frames = [((a["mfcc"] - mean) / std) for a in aligned]
+    offsets = [int(o) for o in context_offsets(reach, stride)]
+    ctx = SpeechContext.fit(frames, offsets, settings.context_dims, rng=rng)
+    return {"mfcc": ctx}
+
+
+def _layout(config: FeatureConfig, settings: TrainSettings, context: Mapping[str, SpeechContext]) -> JointLayout:
+    """The joint layout: the paper's streams, the lips' windows of the settings, a projected MFCC with a context."""
+    specs = {s.name: s for s in default_streams(n_mfcc=config.n_mfcc, n_lips=config.n_lips_components)}
+    specs[TARGET_STREAM] = StreamSpec(TARGET_STREAM, config.n_lips_components, LIPS_WINDOWS[settings.lips_windows])
+    if "mfcc" in context:  # the stacked frames carry the dynamics: statics only
+        specs["mfcc"] = StreamSpec("mfcc", context["mfcc"].dim, (STATIC_WINDOW,))
+    names = (*settings.input_streams, TARGET_STREAM)
+    return JointLayout(tuple(specs[n] for n in (*INPUT_STREAMS, TARGET_STREAM) if n in names))
+
+
 def train_model(
     features: Sequence[UtteranceFeatures],
     settings: TrainSettings | None = None,
@@ -291,11 +338,6 @@ def train_model(
         raise TrainingError(f"jobs must be at least 1, got {jobs}")
     config = _check_features(features)
     rng = np.random.default_rng(settings.random_state)
-    specs = {s.name: s for s in default_streams(n_mfcc=config.n_mfcc, n_lips=config.n_lips_components)}
-    specs[TARGET_STREAM] = StreamSpec(TARGET_STREAM, config.n_lips_components, LIPS_WINDOWS[settings.lips_windows])
-    layout = JointLayout(
-        tuple(specs[n] for n in (*INPUT_STREAMS, TARGET_STREAM) if n in (*settings.input_streams, TARGET_STREAM))
-    )
     stream_weights = dict(settings.stream_weights)
     from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
 
@@ -320,12 +362,14 @@ def train_model(
             aligned = list(
                 progress(pool.map(align, features), total=len(features), desc="aligning", quiet=quiet, unit="utt")
             )
-        names = [n for n in layout.names if n != TARGET_STREAM]
+        names = [n for n in INPUT_STREAMS if n in settings.input_streams]
         if not any(a.face_valid.any() for a in aligned):
             raise TrainingError("no frame of the training utterances has a tracked face")
         normalization = _normalization(aligned, names)
+        context = _speech_context(aligned, normalization, settings, config, rng)
+        layout = _layout(config, settings, context)
         prepared = [
-            prepare_aligned(u.id, a, layout, normalization, settings.preparation)
+            prepare_aligned(u.id, a, layout, normalization, settings.preparation, context)
             for u, a in zip(features, aligned, strict=True)
         ]
         frames = np.concatenate([p.joint_frames(layout) for p in prepared])
@@ -370,6 +414,7 @@ def train_model(
             gmm=gmm,
             stream_weights={k: float(v) for k, v in stream_weights.items()},
             preparation=settings.preparation,
+            context=context,
             training=TrainingInfo(
                 criterion=settings.criterion,
                 mixtures=settings.mixtures,

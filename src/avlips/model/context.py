@@ -8,11 +8,15 @@ one 25 fps video frame.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import numpy as np
 
-from avlips.errors import InputShapeError
+from avlips.errors import InputShapeError, ModelFormatError, TrainingError
+from avlips.streams import Window, check_windows
 
-__all__ = ["context_offsets", "stack_context"]
+__all__ = ["SpeechContext", "context_offsets", "shift_windows", "stack_context"]
 
 
 def context_offsets(context: int, stride: int) -> np.ndarray:
@@ -47,3 +51,101 @@ def stack_context(x: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     T = x.shape[0]
     idx = np.clip(np.arange(T)[:, None] + offsets[None, :], 0, T - 1)
     return x[idx].reshape(T, -1)
+
+
+def shift_windows(offsets: Sequence[int]) -> tuple[Window, ...]:
+    """One window per offset, each picking ``x[t + o]``: :func:`stack_context` as windows (for streaming)."""
+    out = []
+    for o in offsets:
+        o = int(o)
+        coef = np.zeros(abs(o) + 1)
+        coef[-1 if o >= 0 else 0] = 1.0
+        out.append((max(-o, 0), max(o, 0), coef))
+    return check_windows(out, what="context offsets")
+
+
+#: Most frames a speech context may stack, and most dimensions it may project onto (bounds for model files).
+MAX_CONTEXT_FRAMES = 32
+MAX_CONTEXT_DIMS = 128
+
+
+@dataclass(frozen=True)
+class SpeechContext:
+    """The speech a frame's lips depend on: normalised MFCC frames stacked at offsets, then projected.
+
+    Lips move up to 100-200 ms ahead of the sound, and the paper's converter sees one MFCC frame with its Δ/ΔΔ
+    (+-10 ms). This widens the joint GMM's speech stream to the frames at ``offsets`` (edge frames repeated) and
+    reduces them to ``projection.shape[1]`` dimensions by a whitened PCA fitted on the training frames, so the
+    diagonal GMM sees decorrelated, unit-variance inputs. The same projection serves training, conversion and
+    streaming (where the right-most offset adds to the look-ahead).
+
+    Attributes
+    ----------
+    offsets
+        Frame offsets, increasing, 0 included.
+    projection
+        ``(static_dim * len(offsets), P)``: stacked frames (offset-major, as :func:`stack_context`) to the stream.
+    """
+
+    offsets: tuple[int, ...]
+    projection: np.ndarray
+
+    def __post_init__(self) -> None:
+        offs = tuple(int(o) for o in self.offsets)
+        object.__setattr__(self, "offsets", offs)
+        w = np.asarray(self.projection)
+        if not (1 <= len(offs) <= MAX_CONTEXT_FRAMES) or 0 not in offs or list(offs) != sorted(set(offs)):
+            raise ModelFormatError(
+                f"context offsets must be 1 to {MAX_CONTEXT_FRAMES} increasing frames, 0 included: {offs}"
+            )
+        shift_windows(offs)  # every offset within the windows' reach
+        if w.ndim != 2 or w.shape[0] % len(offs) or not 1 <= w.shape[1] <= MAX_CONTEXT_DIMS:
+            raise ModelFormatError(
+                f"context projection must be (D * {len(offs)}, P <= {MAX_CONTEXT_DIMS}), got {w.shape}"
+            )
+        if w.dtype != np.float64 or not np.all(np.isfinite(w)):
+            raise ModelFormatError("context projection must be finite float64")
+
+    @property
+    def input_dim(self) -> int:
+        """Static dimension of the stacked stream (13 MFCCs)."""
+        return int(self.projection.shape[0] // len(self.offsets))
+
+    @property
+    def dim(self) -> int:
+        """Dimension of the projected stream."""
+        return int(self.projection.shape[1])
+
+    @property
+    def right(self) -> int:
+        """Frames of look-ahead the context needs."""
+        return max(self.offsets[-1], 0)
+
+    def windows(self) -> tuple[Window, ...]:
+        return shift_windows(self.offsets)
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """``(T, input_dim)`` normalised statics -> ``(T, dim)``."""
+        return np.asarray(stack_context(np.asarray(x, dtype=np.float64), np.asarray(self.offsets)) @ self.projection)
+
+    @classmethod
+    def fit(
+        cls, frames: Sequence[np.ndarray], offsets: Sequence[int], dims: int, *, max_frames: int = 50_000,
+        rng: np.random.Generator | None = None,
+    ) -> SpeechContext:
+        """Whitened PCA of the stacked frames of training utterances (each ``(T_i, D)`` normalised statics)."""
+        offs = np.asarray(sorted(set(int(o) for o in offsets)))
+        stacked = np.concatenate([stack_context(np.asarray(x, dtype=np.float64), offs) for x in frames if len(x)])
+        if stacked.shape[0] <= dims:
+            raise TrainingError(f"the speech context needs more than {dims} training frames, got {stacked.shape[0]}")
+        if stacked.shape[0] > max_frames:
+            rng = rng or np.random.default_rng(0)
+            stacked = stacked[np.sort(rng.choice(stacked.shape[0], max_frames, replace=False))]
+        if not 1 <= dims <= min(stacked.shape[1], MAX_CONTEXT_DIMS):
+            top = min(stacked.shape[1], MAX_CONTEXT_DIMS)
+            raise TrainingError(f"context dimensions must be 1 to {top}, got {dims}")
+        centred = stacked - stacked.mean(axis=0)
+        _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+        var = sv[:dims] ** 2 / max(centred.shape[0] - 1, 1)
+        proj = vt[:dims].T / np.sqrt(np.maximum(var, 1e-12))
+        return cls(tuple(int(o) for o in offs), np.ascontiguousarray(proj, dtype=np.float64))

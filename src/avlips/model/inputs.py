@@ -6,7 +6,9 @@ From the statics of an utterance on the MFCC clock to what the joint GMM sees:
    (:meth:`avlips.model.io.LipsModel.normalize`);
 2. AU frames without a face (``au_missing``) are set to 0, the normalised mean, so that they carry nothing into the
    dynamic features of their neighbours (their posteriors use speech alone, :mod:`avlips.modes`);
-3. the dynamic features are taken with the stream's windows (:func:`avlips.streams.apply_windows`), the frames
+3. a stream with a speech context (:class:`avlips.model.context.SpeechContext`: the MFCC frames around each frame,
+   stacked and projected) is replaced by its projection;
+4. the dynamic features are taken with the stream's windows (:func:`avlips.streams.apply_windows`), the frames
    beyond the utterance's ends being the edge frames repeated (``edges="replicate"``, models from this version on)
    or zero (``"zero"``, the first models' rule; zero is the mean, but the edge frames' deltas then measure the jump
    from the mean to the first frame, an outlier EM spent a mixture on).
@@ -32,6 +34,7 @@ from avlips.streams import JointLayout, Window, apply_windows
 
 if TYPE_CHECKING:
     from avlips.corpus import AlignedStreams, UtteranceFeatures
+    from avlips.model.context import SpeechContext
     from avlips.model.io import LipsModel
 
 TARGET_STREAM = "lips"
@@ -102,6 +105,7 @@ def input_streams(
     *,
     au_missing: np.ndarray | None = None,
     edges: str = "replicate",
+    context: Mapping[str, SpeechContext] | None = None,
 ) -> dict[str, np.ndarray]:
     """Normalised input streams with their dynamic features, ``{stream: (T, static_dim * n_windows)}``.
 
@@ -116,6 +120,8 @@ def input_streams(
         ``(T,)`` bool: frames without AUs (their values may be NaN; they become the normalised mean).
     edges
         The edge rule of the input streams' dynamic features (see the module docstring).
+    context
+        ``{stream: SpeechContext}``: streams whose statics are stacked over neighbouring frames and projected.
 
     Raises
     ------
@@ -128,8 +134,10 @@ def input_streams(
         if spec.name == TARGET_STREAM or spec.name not in statics:
             continue
         x = np.asarray(statics[spec.name], dtype=np.float64)
-        if x.ndim != 2 or x.shape[1] != spec.static_dim:
-            raise InputShapeError(f"input stream {spec.name!r} must be (T, {spec.static_dim}), got {x.shape}")
+        ctx = (context or {}).get(spec.name)
+        width = spec.static_dim if ctx is None else ctx.input_dim
+        if x.ndim != 2 or x.shape[1] != width:
+            raise InputShapeError(f"input stream {spec.name!r} must be (T, {width}), got {x.shape}")
         lengths.add(x.shape[0])
         mean, std = normalization[spec.name]
         x = (x - mean) / std
@@ -140,6 +148,8 @@ def input_streams(
             x = np.where(lost[:, None], 0.0, x)
         if not np.all(np.isfinite(x)):
             raise InputShapeError(f"input stream {spec.name!r} holds NaN or infinite values")
+        if ctx is not None:
+            x = ctx.apply(x)
         out[spec.name] = windows_with_edges(x, spec.windows, edges)
     if len(lengths) > 1:
         raise InputShapeError(f"input streams have different lengths {sorted(lengths)}")
@@ -151,7 +161,12 @@ def model_input_streams(
 ) -> dict[str, np.ndarray]:
     """:func:`input_streams` with the model's layout, normalisation and edge rule: what conversion takes."""
     return input_streams(
-        model.layout, model.normalization, statics, au_missing=au_missing, edges=model.preparation.edges
+        model.layout,
+        model.normalization,
+        statics,
+        au_missing=au_missing,
+        edges=model.preparation.edges,
+        context=model.context,
     )
 
 
@@ -202,10 +217,13 @@ def prepare_aligned(
     layout: JointLayout,
     normalization: Mapping[str, tuple[np.ndarray, np.ndarray]],
     preparation: Preparation,
+    context: Mapping[str, SpeechContext] | None = None,
 ) -> PreparedUtterance:
     """:class:`PreparedUtterance` from an utterance's statics on the MFCC clock (training's own statistics)."""
     valid = np.asarray(aligned.face_valid, dtype=bool)
-    inputs = input_streams(layout, normalization, aligned, au_missing=~valid, edges=preparation.edges)
+    inputs = input_streams(
+        layout, normalization, aligned, au_missing=~valid, edges=preparation.edges, context=context
+    )
     lips = np.asarray(aligned[TARGET_STREAM], dtype=np.float64)
     windows = layout.spec(TARGET_STREAM).windows
     lips_dyn = apply_windows(lips, windows)
@@ -222,4 +240,6 @@ def utterance_streams(utt: UtteranceFeatures, model: LipsModel) -> AlignedStream
 
 def prepare_utterance(utt: UtteranceFeatures, model: LipsModel) -> PreparedUtterance:
     """An utterance prepared with a trained model's basis, statistics and rules (held-out MCTE, evaluation)."""
-    return prepare_aligned(utt.id, utterance_streams(utt, model), model.layout, model.normalization, model.preparation)
+    return prepare_aligned(
+        utt.id, utterance_streams(utt, model), model.layout, model.normalization, model.preparation, model.context
+    )

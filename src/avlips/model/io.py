@@ -36,6 +36,7 @@ from avlips import __version__
 from avlips.errors import AvlipsError, ModelFormatError
 from avlips.features.config import FeatureConfig
 from avlips.fileio import load_npz, save_npz
+from avlips.model.context import SpeechContext
 from avlips.model.gmm import JointGMM
 from avlips.model.inputs import LEGACY_PREPARATION, Preparation
 from avlips.modes import MODES, check_mode
@@ -188,6 +189,9 @@ class LipsModel:
         ``{mode: (means (M, Dy), covariances (M, Dy))}``: the lips columns of the GMM refined by MCTE on that mode's
         own MAP mixture sequence (MCTE fixes the sequence, which depends on the mode's inputs), so each mode
         converts with its own; a mode not listed uses :attr:`gmm`'s.
+    context
+        ``{input stream: SpeechContext}``: streams read over neighbouring frames, stacked and projected
+        (:class:`avlips.model.context.SpeechContext`); the layout's stream is the projection.
     """
 
     feature_config: FeatureConfig
@@ -201,6 +205,7 @@ class LipsModel:
     gv: np.ndarray | None = None
     preparation: Preparation = field(default_factory=Preparation)
     mode_lips: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    context: dict[str, SpeechContext] = field(default_factory=dict)
 
     def gmm_for(self, mode: str) -> JointGMM:
         """The GMM that converts in ``mode``: :attr:`gmm` with the mode's MCTE-refined lips columns, if any."""
@@ -246,7 +251,9 @@ class LipsModel:
             raise ModelFormatError(f"{source}: the layout has no {TARGET_STREAM!r} stream")
         expected = {"mfcc": cfg.n_mfcc, TARGET_STREAM: cfg.n_lips_components}
         for name, dim in expected.items():
-            if name in names and layout.spec(name).static_dim != dim:
+            # a stream read through a speech context has its raw width before the projection
+            actual = self.context[name].input_dim if name in self.context else None
+            if name in names and (actual if actual is not None else layout.spec(name).static_dim) != dim:
                 raise ModelFormatError(
                     f"{source}: stream {name!r} has {layout.spec(name).static_dim} statics, feature settings say {dim}"
                 )
@@ -255,7 +262,7 @@ class LipsModel:
                 f"{source}: normalisation covers {sorted(self.normalization)}, inputs are {list(self.input_streams)}"
             )
         for name, (mean, std) in self.normalization.items():
-            dim = layout.spec(name).static_dim
+            dim = self.context[name].input_dim if name in self.context else layout.spec(name).static_dim
             for what, a in (("mean", mean), ("std", std)):
                 a = np.asarray(a)
                 if a.shape != (dim,) or a.dtype != np.float64 or not np.all(np.isfinite(a)):
@@ -291,6 +298,11 @@ class LipsModel:
             raise ModelFormatError(f"{source}: the GMM's layout differs from the model's")
         if self.mode_lips and self.gmm.covariance_type != "diag":
             raise ModelFormatError(f"{source}: per-mode lips parameters need a diagonal-covariance GMM")
+        for name, ctx in self.context.items():
+            if name not in self.input_streams or layout.spec(name).static_dim != ctx.dim:
+                raise ModelFormatError(f"{source}: the {name!r} context does not fit the layout")
+            if np.asarray(self.normalization[name][0]).shape != (ctx.input_dim,):
+                raise ModelFormatError(f"{source}: the {name!r} context does not fit its normalisation")
         lips_shape = (self.gmm.n_components, layout.spec(TARGET_STREAM).dim)
         for mode, (means, covs) in self.mode_lips.items():
             check_mode(mode)
@@ -318,6 +330,8 @@ class LipsModel:
             arrays["reference_face"] = np.asarray(self.reference_face)
         if self.gv is not None:
             arrays["gv"] = np.asarray(self.gv, dtype=np.float64)
+        for name, ctx in self.context.items():
+            arrays[f"context.{name}.projection"] = np.asarray(ctx.projection, dtype=np.float64)
         for mode, (means, covs) in self.mode_lips.items():
             arrays[f"mode.{mode}.lips_means"] = np.asarray(means, dtype=np.float64)
             arrays[f"mode.{mode}.lips_covariances"] = np.asarray(covs, dtype=np.float64)
@@ -335,6 +349,7 @@ class LipsModel:
             "training": self.training.to_dict(),
             "preparation": self.preparation.to_dict(),
             "mode_lips": sorted(self.mode_lips),
+            "context": {name: list(ctx.offsets) for name, ctx in self.context.items()},
         }
         save_npz(path, arrays, meta)
 
@@ -381,6 +396,13 @@ class LipsModel:
         if not isinstance(mode_names, list) or not all(isinstance(m, str) and m in MODES for m in mode_names):
             raise ModelFormatError(f"{src}: malformed list of per-mode lips parameters {mode_names!r}")
         expected |= {f"mode.{m}.lips_{w}" for m in mode_names for w in ("means", "covariances")}
+        context_meta = meta.get("context", {})
+        if not isinstance(context_meta, dict) or not all(
+            k in norm_streams and isinstance(v, list) and all(isinstance(o, int) for o in v)
+            for k, v in context_meta.items()
+        ):
+            raise ModelFormatError(f"{src}: malformed speech context {context_meta!r:.200}")
+        expected |= {f"context.{k}.projection" for k in context_meta}
         missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
         if missing:
             raise ModelFormatError(f"{src}: arrays {missing} are missing (truncated or damaged file?)")
@@ -421,6 +443,7 @@ class LipsModel:
                 else LEGACY_PREPARATION
             ),
             mode_lips={m: (arrays[f"mode.{m}.lips_means"], arrays[f"mode.{m}.lips_covariances"]) for m in mode_names},
+            context={k: SpeechContext(tuple(v), arrays[f"context.{k}.projection"]) for k, v in context_meta.items()},
         )
         model.validate(src)
         if "components" in eigen:

@@ -189,7 +189,13 @@ class StreamingConverter:
 
         self._mfcc = StreamingMFCC(MfccParams.from_config(self.config))
         self._mwin = StreamingWindows(self._mfcc_spec.windows, self._mfcc_spec.static_dim, edges=self._edges)
-        self._delta_right = self._mwin.right
+        # a speech context stacks the MFCC frames around each frame before its projection: more look-ahead
+        self._context = getattr(model, "context", {}).get("mfcc")
+        self._mctx = (
+            StreamingWindows(self._context.windows(), self._context.input_dim, edges="replicate")
+            if self._context is not None else None
+        )
+        self._delta_right = self._mwin.right + (self._mctx.right if self._mctx is not None else 0)
         self._sr = float(self.config.sample_rate)
         self._hop = int(self.config.hop_length)
         # per-frame stores: normalised MFCC with dynamics, and the MAP mixture of each frame (-1 while it may
@@ -333,6 +339,11 @@ class StreamingConverter:
 
     def _add_mfcc(self, cep: np.ndarray, *, final: bool = False) -> None:
         stat = self.model.normalize("mfcc", cep)
+        if self._mctx is not None and self._context is not None:
+            stacked = self._mctx.push(stat)
+            if final:
+                stacked = np.concatenate([stacked, self._mctx.flush()])
+            stat = stacked @ self._context.projection
         dyn = self._mwin.push(stat)
         if final:
             dyn = np.concatenate([dyn, self._mwin.flush()])
