@@ -203,6 +203,107 @@ def test_truncated_video_is_reported(tmp_path: Path, clip: Path) -> None:
         read_video(cut)
 
 
+@pytest.mark.parametrize("fraction", [0.05, 0.31, 0.5, 0.9, 0.99])
+def test_truncated_clip_is_refused_as_audio_too(tmp_path: Path, clip: Path, fraction: float) -> None:
+    # The audio of a GRID clip cut short decoded without a decoder error: only the demuxer's short read shows it.
+    data = clip.read_bytes()
+    cut = tmp_path / "cut.mpg"
+    cut.write_bytes(data[: int(len(data) * fraction)])
+    for read in (read_audio, read_video, lambda p: read_video(p, strict=False)):
+        with pytest.raises(MediaError, match=r"cut\.mpg: the file is truncated"):
+            read(cut)
+
+
+def test_truncated_wav_is_refused_every_time(tmp_path: Path) -> None:
+    path = tmp_path / "speech.wav"
+    write_audio(path, tone(1.0, 16000))
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # an even cut: whole samples, no decoder error, only a short read
+    for _ in range(2):  # the same message again is not folded away as a repeat of the last one
+        with pytest.raises(MediaError, match=r"speech\.wav: the file is truncated"):
+            read_audio(path)
+
+
+def damage(data: bytes, offset: int, n: int, seed: int = 0) -> bytes:
+    """``data`` with ``n`` random bytes from ``offset`` on."""
+    out = bytearray(data)
+    out[offset : offset + n] = np.random.default_rng(seed).integers(0, 256, n, dtype=np.uint8).tobytes()
+    return bytes(out)
+
+
+def test_damaged_frames_of_a_grid_clip_are_marked(tmp_path: Path, clip: Path) -> None:
+    # 16 random bytes 40% into the file: the decoder conceals damaged macroblocks of one P frame, whose errors every
+    # later frame of its group of pictures (12 frames, I then P) inherits.
+    data = clip.read_bytes()
+    bad = tmp_path / "damaged.mpg"
+    bad.write_bytes(damage(data, int(0.4 * len(data)), 16, seed=1))
+    with pytest.raises(MediaError, match=r"damaged\.mpg: the file is corrupt.*decoder reports 'mpeg1video: "):
+        read_video(bad)
+    video = read_video(bad, strict=False)
+    good = read_video(clip)
+    assert video.n_frames == 75 and not good.damaged.any() and good.damage == ()
+    np.testing.assert_array_equal(np.flatnonzero(video.damaged), np.arange(30, 36))  # up to the I frame at 36
+    assert video.n_damaged == 6 and video.damage and video.damage[0].startswith("mpeg1video: ")
+    changed = np.flatnonzero(np.any(video.frames != good.frames, axis=(1, 2, 3)))
+    assert changed.size and set(changed) <= set(np.flatnonzero(video.damaged))  # every changed frame is marked
+    np.testing.assert_array_equal(video.times, good.times)
+    # The audio of the clip is intact and reads as before.
+    np.testing.assert_array_equal(read_audio(bad).samples, read_audio(clip).samples)
+
+
+def test_lost_frames_and_damage_at_the_end(tmp_path: Path, clip: Path) -> None:
+    import re
+
+    data = bytearray(clip.read_bytes())
+    pictures = [m.start() for m in re.finditer(re.escape(b"\x00\x00\x01\x00"), data)]  # MPEG-1 picture start codes
+    assert len(pictures) == 75
+    data[pictures[20] : pictures[20] + 4] = b"\xff" * 4  # picture 20 runs into picture 19: lost, 19 damaged
+    lost = tmp_path / "lost.mpg"
+    lost.write_bytes(bytes(data))
+    video = read_video(lost, strict=False)
+    assert video.n_frames == 74
+    np.testing.assert_allclose(video.times, np.delete(np.arange(75), 20) / 25, atol=1e-9)  # a gap at 0.8 s
+    np.testing.assert_array_equal(np.flatnonzero(video.damaged), [19, 20, 21, 22])  # up to the I frame (frame 24)
+    data = clip.read_bytes()
+    end = tmp_path / "end.mpg"  # the last frame's data damaged: as good as truncated
+    end.write_bytes(damage(data, len(data) - 3000, 64, seed=2))
+    with pytest.raises(MediaError, match=r"end\.mpg: the file is (truncated|corrupt)"):
+        read_video(end, strict=False)
+
+
+def textured_frames(n: int) -> np.ndarray:
+    """A random texture moving 1 px down and 2 px right per frame: H.264 P and B frames with real residuals."""
+    tex = np.random.default_rng(0).integers(0, 256, (96 + n, 128 + 2 * n, 3), dtype=np.uint8)
+    return np.stack([tex[i : i + 96, 2 * i : 2 * i + 128] for i in range(n)])
+
+
+def test_damaged_h264_frames_are_marked(tmp_path: Path) -> None:
+    # Which damage H.264 notices depends on the bytes x264 wrote: damage the second half of one frame's packet after
+    # another until the decoder reports it, then every frame that decodes differently must be marked.
+    src = tmp_path / "clip.mp4"
+    write_video(src, textured_frames(40), 25, threads=1)
+    good = read_video(src)
+    with av.open(str(src)) as container:
+        packets = sorted((p.pts, p.pos, p.size) for p in container.demux(container.streams.video[0]) if p.size)
+    data = src.read_bytes()
+    bad = tmp_path / "damaged.mp4"
+    for _, pos, size in packets[20:36]:
+        bad.write_bytes(damage(data, pos + size // 2, size // 2))
+        try:
+            video = read_video(bad, strict=False)
+        except MediaError:
+            continue  # damage the decoder reports but cannot place, or at the end: refused
+        if video.n_damaged:
+            break
+    else:
+        pytest.fail("no damaged packet was reported by the decoder")
+    assert video.n_frames == 40 and 0 < video.n_damaged < 40 and not video.damaged[0]
+    changed = np.flatnonzero(np.any(video.frames != good.frames, axis=(1, 2, 3)))
+    assert set(changed) <= set(np.flatnonzero(video.damaged))
+    with pytest.raises(MediaError, match=r"damaged\.mp4: the file is corrupt"):
+        read_video(bad)
+
+
 def test_video_without_audio(tmp_path: Path) -> None:
     path = tmp_path / "silent.mp4"
     write_video(path, gradient_frames(5, 32, 32), 25)

@@ -15,9 +15,15 @@ The clock
     increase), from the frame index and the frame rate.
 
 Errors
-    A file that is missing, empty, not media, of an unsupported codec, has no stream of the kind needed, or whose
-    decoder reports damage (a truncated or corrupt file: FFmpeg's error-level messages while decoding are collected)
-    raises :class:`~avlips.errors.MediaError` naming the file and the problem.
+    A file that is missing, empty, not media, of an unsupported codec, or has no stream of the kind needed raises
+    :class:`~avlips.errors.MediaError` naming the file and the problem. So does damage: FFmpeg conceals it and goes
+    on, so while a file is opened and decoded its log is collected (the demuxer's warnings and everyone's errors) and
+    the frames' corrupt flags are read. A truncated file (the demuxer reads a packet short, or the container ends
+    early) is always refused. A file whose decoder reports errors is refused by :func:`read_audio` and, by default, by
+    :func:`read_video`; ``read_video(path, strict=False)`` accepts damage it can place in frames (a few damaged
+    macroblocks, a lost frame) and marks those frames, and the frames predicted from them up to the next key frame,
+    in ``Video.damaged``. Damage at the end (the last frame corrupt, frames lost) or that cannot be placed in frames
+    is refused there too.
 
 Writing
     :func:`write_video` encodes H.264 (yuv420p) video, with AAC audio when given, into ``.mp4`` (or ``.mov``,
@@ -31,7 +37,7 @@ import math
 import os
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -63,15 +69,33 @@ class Video:
         ``(T,)`` float64 presentation time of each frame in seconds, on the file's clock (see the module docstring).
     fps
         The stream's nominal frame rate (frames per second).
+    damaged
+        ``(T,) bool``: the frame has decode errors, follows lost frames, or is predicted from such a frame (up to the
+        next key frame). All False unless read with ``strict=False``.
+    damage
+        What the decoder reported about the damage (``"codec: message"``), for messages.
     """
 
     frames: np.ndarray
     times: np.ndarray
     fps: float
+    damaged: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    damage: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if np.shape(self.damaged) != (self.n_frames,):
+            if np.size(self.damaged):
+                raise InputShapeError(f"damaged must be ({self.n_frames},), got {np.shape(self.damaged)}")
+            object.__setattr__(self, "damaged", np.zeros(self.n_frames, dtype=bool))
 
     @property
     def n_frames(self) -> int:
         return int(self.frames.shape[0])
+
+    @property
+    def n_damaged(self) -> int:
+        """How many frames are marked ``damaged``."""
+        return int(np.count_nonzero(self.damaged))
 
     @property
     def size(self) -> tuple[int, int]:
@@ -111,41 +135,96 @@ class Audio:
 # --------------------------------------------------------------------------------------------------------- reading
 
 
-@contextmanager
-def _ffmpeg_errors() -> Iterator[list[str]]:
-    """Collect FFmpeg's error-level log messages (decoder damage reports) while decoding.
+@dataclass
+class _DecodeLog:
+    """What FFmpeg said while a file was opened and decoded, and what the decoder refused or flagged.
 
-    FFmpeg conceals damage (a truncated last picture, a corrupt slice) and goes on; its log is the only place where
-    the damage shows, so the messages are captured and turned into a :class:`MediaError` by the caller. The log level
-    is process-wide in FFmpeg; it is restored afterwards.
+    ``entries`` are ``(level, name, message)`` as PyAV captures them: the demuxer's (named like its format, e.g.
+    ``mpeg``, ``wav``) and the decoders' (``mpeg1video``, ``h264``, ``mp2``).
     """
-    previous = av.logging.get_level()
-    av.logging.set_level(av.logging.ERROR)
-    messages: list[str] = []
+
+    entries: list[tuple[int, str, str]] = field(default_factory=list)
+    demuxer: str = ""
+    opened: int = 0  # entries[:opened] came while opening (probing decodes a few frames of every stream)
+    failures: list[str] = field(default_factory=list)  # packets the decoder refused (lenient video decoding)
+    corrupt_frames: int = 0  # decoded frames FFmpeg flags as corrupt
+
+    def errors(self) -> list[str]:
+        """Error-level messages while decoding (``"name: message"``), then the refused packets."""
+        found = [
+            f"{name}: {text.strip()}" for level, name, text in self.entries[self.opened :] if level <= av.logging.ERROR
+        ]
+        return found + self.failures
+
+    def truncation(self) -> list[str]:
+        """The demuxer's complaints: a packet read short ("Packet corrupt": the file ends inside it) or its errors
+        (matroska's "File ended prematurely", mov's "partial file"). Damage here cannot be placed in frames."""
+        return [
+            f"{name}: {text.strip()}"
+            for level, name, text in self.entries
+            if name == self.demuxer != "" and (level <= av.logging.ERROR or text.startswith("Packet corrupt"))
+        ]
+
+
+@contextmanager
+def _ffmpeg_log() -> Iterator[_DecodeLog]:
+    """Collect FFmpeg's warnings and errors (damage reports) while a file is opened and decoded.
+
+    FFmpeg conceals damage (a truncated last picture, a corrupt slice) and goes on; its log and the frames' flags are
+    the only places where the damage shows, so the messages are captured and judged by the caller. Opening is
+    inside: probing may read a short file to its end. The log level and PyAV's folding of repeated lines (which
+    would hide a message identical to the last one of the previous file) are process-wide; both are restored.
+    """
+    previous, repeated = av.logging.get_level(), av.logging.get_skip_repeated()
+    av.logging.set_level(av.logging.WARNING)
+    av.logging.set_skip_repeated(False)
+    log = _DecodeLog()
     try:
         with av.logging.Capture(local=False) as logs:
-            yield messages
+            log.entries = logs
+            yield log
     finally:
         av.logging.set_level(previous)
-    messages.extend(f"{name}: {text.strip()}" for level, name, text in logs if level <= av.logging.ERROR)
+        av.logging.set_skip_repeated(repeated)
+        log.entries = list(log.entries)
 
 
-def _open(path: PathLike) -> Any:
+def _open(path: PathLike, log: _DecodeLog | None = None) -> Any:
     p = Path(path)
     if not p.is_file():
         raise MediaError(f"{p}: no such file")
     if p.stat().st_size == 0:
         raise MediaError(f"{p}: the file is empty")
     try:
-        return av.open(str(p), mode="r")
+        container = av.open(str(p), mode="r")
     except av.FFmpegError as exc:
         raise MediaError(f"{p}: not a media file FFmpeg can read ({exc.strerror or exc})") from exc
+    if log is not None:
+        log.demuxer, log.opened = str(container.format.name), len(log.entries)
+    return container
 
 
-def _check_damage(path: PathLike, messages: list[str]) -> None:
-    if messages:
-        more = f" (and {len(messages) - 1} more)" if len(messages) > 1 else ""
-        raise MediaError(f"{Path(path)}: the file is corrupt or truncated: the decoder reports {messages[0]!r}{more}")
+def _more(items: list[str]) -> str:
+    return f" (and {len(items) - 1} more)" if len(items) > 1 else ""
+
+
+def _check_truncation(path: PathLike, log: _DecodeLog) -> None:
+    found = log.truncation()
+    if found:
+        raise MediaError(
+            f"{Path(path)}: the file is truncated or its container is damaged: the demuxer reports {found[0]!r}"
+            f"{_more(found)}"
+        )
+
+
+def _check_damage(path: PathLike, log: _DecodeLog) -> None:
+    """Refuse any damage: truncation, decoder errors, frames flagged corrupt."""
+    _check_truncation(path, log)
+    p, errors = Path(path), log.errors()
+    if errors:
+        raise MediaError(f"{p}: the file is corrupt or truncated: the decoder reports {errors[0]!r}{_more(errors)}")
+    if log.corrupt_frames:
+        raise MediaError(f"{p}: the file is corrupt: the decoder flags {log.corrupt_frames} frame(s) as damaged")
 
 
 def _container_start(container: Any) -> float:
@@ -183,12 +262,32 @@ def _nominal_fps(stream: Any) -> float | None:
     return None
 
 
-def _decode_frames(container: Any, stream: Any, path: PathLike) -> Iterator[tuple[float, np.ndarray]]:
+@dataclass(frozen=True, eq=False)
+class _Frame:
+    time: float  # raw, from the timestamps (NaN where there is none)
+    rgb: np.ndarray
+    corrupt: bool  # FFmpeg flags it: decoded with errors, concealed
+    key: bool
+    bidirectional: bool  # a B picture: it may be predicted from the next anchor too
+
+
+def _decode_frames(container: Any, stream: Any, path: PathLike, log: _DecodeLog, *, lenient: bool) -> Iterator[_Frame]:
+    """Decode ``stream``; ``lenient`` skips packets the decoder refuses (recorded in ``log.failures``)."""
     origin = _container_start(container)
     try:
-        for frame in container.decode(stream):
-            t = float(frame.pts * frame.time_base) - origin if frame.pts is not None else math.nan
-            yield t, frame.to_ndarray(format="rgb24")
+        for packet in container.demux(stream):
+            try:
+                frames = packet.decode()
+            except av.FFmpegError as exc:
+                if not lenient:
+                    raise
+                log.failures.append(f"{stream.codec_context.name}: {exc.strerror or exc}")
+                continue
+            for frame in frames:
+                t = float(frame.pts * frame.time_base) - origin if frame.pts is not None else math.nan
+                corrupt = bool(frame.is_corrupt)
+                log.corrupt_frames += corrupt
+                yield _Frame(t, frame.to_ndarray(format="rgb24"), corrupt, bool(frame.key_frame), frame.pict_type == 3)
     except av.FFmpegError as exc:
         raise MediaError(f"{Path(path)}: cannot decode the video ({exc.strerror or exc})") from exc
 
@@ -205,59 +304,112 @@ def iter_video(path: PathLike) -> Iterator[tuple[float, np.ndarray]]:
     Raises
     ------
     MediaError
-        The file cannot be opened, has no video stream, or the decoder reports damage (raised after the last frame).
+        The file cannot be opened, has no video stream, or is damaged in any way (raised after the last frame).
     """
-    container = _open(path)
-    with container, _ffmpeg_errors() as messages:
-        yield from _decode_frames(container, _video_stream(container, path), path)
-    _check_damage(path, messages)
+    with _ffmpeg_log() as log:
+        container = _open(path, log)
+        with container:
+            for frame in _decode_frames(container, _video_stream(container, path), path, log, lenient=False):
+                yield frame.time, frame.rgb
+    _check_damage(path, log)
 
 
-def read_video(path: PathLike) -> Video:
+def _damaged_frames(frames: list[_Frame], times: np.ndarray, fps: float, lost: bool) -> np.ndarray:
+    """Frames with decode errors, and after lost frames (a gap in the timestamps, when ``lost``), with the frames
+    predicted from them: on to the next key frame, and back over the B pictures just before (which may refer to
+    a damaged anchor or, in a B pyramid, to a damaged B picture)."""
+    n = len(frames)
+    start = np.array([f.corrupt for f in frames], dtype=bool)
+    if lost and n > 1 and np.all(np.isfinite(times)) and np.all(np.diff(times) > 0):
+        start[1:] |= np.diff(times) > 1.5 / fps
+    damaged = np.zeros(n, dtype=bool)
+    for i in np.flatnonzero(start):
+        j = i
+        while j < n and (j == i or not frames[j].key):
+            damaged[j] = True
+            j += 1
+        k = i - 1
+        while k >= 0 and frames[k].bidirectional:
+            damaged[k] = True
+            k -= 1
+    return damaged
+
+
+def _stream_end(container: Any, stream: Any) -> float | None:
+    """Where the container says the stream ends (seconds on the file's clock), or None."""
+    if stream.duration is None or stream.time_base is None:
+        return None
+    start = stream.start_time or 0
+    return float((start + stream.duration) * stream.time_base) - _container_start(container)
+
+
+def read_video(path: PathLike, *, strict: bool = True) -> Video:
     """Decode every frame of the first video stream of ``path``.
 
     Parameters
     ----------
     path
         Any container FFmpeg reads (``.mpg``, ``.mp4``, ``.mov``, ``.avi``, ``.mkv``, ...).
+    strict
+        Refuse any damage (the default). ``False`` accepts a damaged but decodable file and marks its damaged
+        frames in ``Video.damaged`` (see the module docstring); truncated files are refused either way.
 
     Returns
     -------
     Video
         RGB frames, their presentation times in seconds (from the stream's timestamps, or index / fps where the
-        file has none or they do not increase) and the nominal frame rate.
+        file has none or they do not increase), the nominal frame rate, and the damaged frames.
 
     Raises
     ------
     MediaError
         Missing, empty, not media, no video stream, no frames, or damaged (truncated / corrupt).
     """
-    times: list[float] = []
-    frames: list[np.ndarray] = []
-    container = _open(path)
-    with container, _ffmpeg_errors() as messages:
-        stream = _video_stream(container, path)
-        fps = _nominal_fps(stream)
-        for t, frame in _decode_frames(container, stream, path):
-            times.append(t)
-            frames.append(frame)
-    _check_damage(path, messages)
-    if not frames:
-        raise MediaError(f"{Path(path)}: the video stream holds no decodable frames")
-    shapes = {f.shape for f in frames}
+    decoded: list[_Frame] = []
+    p = Path(path)
+    with _ffmpeg_log() as log:
+        container = _open(p, log)
+        with container:
+            stream = _video_stream(container, p)
+            fps = _nominal_fps(stream)
+            decoded.extend(_decode_frames(container, stream, p, log, lenient=not strict))
+            end = _stream_end(container, stream)
+    if strict:
+        _check_damage(p, log)
+    else:
+        _check_truncation(p, log)
+    if not decoded:
+        raise MediaError(f"{p}: the video stream holds no decodable frames")
+    shapes = {f.rgb.shape for f in decoded}
     if len(shapes) != 1:
-        raise MediaError(f"{Path(path)}: the frame size changes within the video ({sorted(shapes)}); not supported")
-    t_arr = np.asarray(times, dtype=np.float64)
+        raise MediaError(f"{p}: the frame size changes within the video ({sorted(shapes)}); not supported")
+    raw = np.asarray([f.time for f in decoded], dtype=np.float64)
     if fps is None:
-        steps = np.diff(t_arr[np.isfinite(t_arr)])
+        steps = np.diff(raw[np.isfinite(raw)])
         steps = steps[steps > 0]
         if steps.size == 0:
-            raise MediaError(f"{Path(path)}: the video has no frame rate and its frames no usable timestamps")
+            raise MediaError(f"{p}: the video has no frame rate and its frames no usable timestamps")
         fps = 1.0 / float(np.median(steps))
+    t_arr = raw
     if not np.all(np.isfinite(t_arr)) or np.any(np.diff(t_arr) <= 0):
         first = float(t_arr[0]) if math.isfinite(float(t_arr[0])) else 0.0
-        t_arr = first + np.arange(len(frames), dtype=np.float64) / fps
-    return Video(frames=np.stack(frames), times=t_arr, fps=float(fps))
+        t_arr = first + np.arange(len(decoded), dtype=np.float64) / fps
+    damaged = np.zeros(len(decoded), dtype=bool)
+    errors = log.errors()
+    if not strict and (errors or log.corrupt_frames):
+        damaged = _damaged_frames(decoded, raw, fps, lost=bool(errors))
+        said = errors or [f"{log.corrupt_frames} frame(s) flagged corrupt"]
+        if decoded[-1].corrupt:
+            raise MediaError(f"{p}: the file is truncated or damaged at its end: its last frame does not decode "
+                             f"cleanly (the decoder reports {said[0]!r}{_more(said)})")  # fmt: skip
+        if not damaged.any():
+            raise MediaError(f"{p}: the file is corrupt: the decoder reports {said[0]!r}{_more(said)}, in no frame "
+                             "it can tell")  # fmt: skip
+        if end is not None and np.isfinite(raw[-1]) and raw[-1] + 1.0 / fps < end - 1.5 / fps:
+            raise MediaError(f"{p}: the file is truncated or damaged at its end: its frames end at "
+                             f"{raw[-1] + 1 / fps:.2f} s, its stream at {end:.2f} s")  # fmt: skip
+        return Video(np.stack([f.rgb for f in decoded]), t_arr, float(fps), damaged=damaged, damage=tuple(said))
+    return Video(frames=np.stack([f.rgb for f in decoded]), times=t_arr, fps=float(fps))
 
 
 def read_audio(path: PathLike, *, sample_rate: int | None = None) -> Audio:
@@ -286,8 +438,7 @@ def read_audio(path: PathLike, *, sample_rate: int | None = None) -> Audio:
         raise InputShapeError(f"sample_rate must be a positive integer, got {sample_rate!r}")
     p = Path(path)
     chunks: list[np.ndarray] = []
-    container = _open(p)
-    with container, _ffmpeg_errors() as messages:
+    with _ffmpeg_log() as log, _open(p, log) as container:
         if not container.streams.audio:
             kinds = sorted({s.type for s in container.streams}) or ["none"]
             raise MediaError(f"{p}: no audio track in the file (streams: {', '.join(kinds)}); give an audio file")
@@ -314,7 +465,7 @@ def read_audio(path: PathLike, *, sample_rate: int | None = None) -> Audio:
                 chunks.append(out.to_ndarray().mean(axis=0, dtype=np.float32))
         except av.FFmpegError as exc:
             raise MediaError(f"{p}: cannot decode the audio ({exc.strerror or exc})") from exc
-    _check_damage(p, messages)
+    _check_damage(p, log)
     samples = np.concatenate(chunks) if chunks else np.zeros(0, dtype=np.float32)
     if start is not None and end is not None and end > start:
         # AAC pads its last frame to 1024 samples; mp4 / mov record the true length in the last packet's duration.
