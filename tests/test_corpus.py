@@ -1,4 +1,4 @@
-"""Corpus extraction on real GRID clips: the feature cache, failures, the manifest, loading and the common clock."""
+"""Corpus extraction: the cache, failures, damaged media, worker processes, the manifest, loading and the clock."""
 
 from __future__ import annotations
 
@@ -6,6 +6,12 @@ import dataclasses
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -85,8 +91,9 @@ def test_find_recordings_keeps_ids_unique(tmp_path: Path) -> None:
 def test_empty_or_missing_folder(tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("no videos here")
     (tmp_path / "speech.wav").write_bytes(b"")
-    with pytest.raises(MediaError, match=rf"{tmp_path}: no recordings found"):
+    with pytest.raises(MediaError, match=rf"{tmp_path}: no recordings found") as found:
         find_recordings(tmp_path)
+    assert ".mp4" in str(found.value) and "only files with the suffixes .txt, .wav" in str(found.value)
     with pytest.raises(MediaError, match="no recordings found"):
         extract_corpus(tmp_path, tmp_path / "out", config=CONFIG, quiet=True)
     assert not (tmp_path / "out").exists()
@@ -372,3 +379,286 @@ def test_frames_without_a_face_are_marked_not_filled(s1_videos: list[Path], tmp_
     invalid = np.flatnonzero(~s.face_valid)
     assert (invalid[0], invalid[-1], len(invalid)) == (233, 319, 87)
     assert np.all(np.isfinite(s["au"])) and np.all(np.isfinite(s["lips"]))
+
+
+# -- the cache's key, the jobs ------------------------------------------------------------------------------------
+
+
+def test_the_cache_is_keyed_by_the_resolved_path(
+    extracted: tuple[Path, ExtractSummary], corpus: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out, _ = extracted
+    good = [r for r in find_recordings(corpus) if r.id in GOOD]
+    link = tmp_path / "link"
+    link.symlink_to(corpus, target_is_directory=True)
+    monkeypatch.chdir(corpus.parent)
+    for name in (link, Path(corpus.name), Path(".") / corpus.name / ".." / corpus.name):
+        recs = [r for r in find_recordings(name) if r.id in GOOD]
+        assert [r.video for r in recs] != [r.video for r in good]  # other names of the same files
+        summary = extract_corpus(name, out, config=CONFIG, quiet=True, recordings=recs)
+        assert [u.status for u in summary.utterances] == ["cached"] * len(GOOD), name
+
+
+def test_jobs_are_capped_at_the_core_count(corpus: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    recs = [Recording("bad/notmedia", corpus / "bad" / "notmedia.mp4")]
+    summary = extract_corpus(corpus, tmp_path / "out", config=CONFIG, jobs=cores + 3, quiet=True, recordings=recs)
+    assert summary.notes == [f"{cores + 3} jobs asked for, but this machine has {cores} core(s): using {cores}"]
+    assert summary.jobs == 1  # one recording: no more workers than recordings either
+    one = tmp_path / "one"
+    one.mkdir()
+    shutil.copy(corpus / "bad" / "notmedia.mp4", one / "notmedia.mp4")
+    assert main(["extract", str(one), "-o", str(tmp_path / "out"), "-j", str(cores + 1)]) == 1
+    assert f"avlips: note: {cores + 1} jobs asked for" in capsys.readouterr().err
+
+
+# -- damaged media -------------------------------------------------------------------------------------------------
+
+
+def damage(data: bytes, offset: int, n: int, seed: int = 0) -> bytes:
+    """``data`` with ``n`` random bytes from ``offset`` on."""
+    out = bytearray(data)
+    out[offset : offset + n] = np.random.default_rng(seed).integers(0, 256, n, dtype=np.uint8).tobytes()
+    return bytes(out)
+
+
+def test_cli_extract_leaves_out_damaged_frames_and_strict_refuses_them(
+    s1_videos: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # 16 random bytes 40% into a GRID clip: damaged macroblocks in frame 30, inherited up to the I frame at 36.
+    clip = next(p for p in s1_videos if p.stem == "bbaf2n")
+    corpus, out = tmp_path / "corpus", tmp_path / "out"
+    corpus.mkdir()
+    data = clip.read_bytes()
+    (corpus / "dam.mpg").write_bytes(damage(data, int(0.4 * len(data)), 16, seed=1))
+    assert main(["extract", str(corpus), "-o", str(out)]) == 0
+    captured = capsys.readouterr()
+    (line,) = captured.err.splitlines()
+    assert line.startswith("avlips: warning: dam: ") and str(corpus / "dam.mpg") in line
+    assert "6 of 75 frames damaged (the decoder reports 'mpeg1video: " in line and "never trained on" in line
+    assert "1 extracted" in captured.out
+    utt = UtteranceFeatures.load(out / "dam.npz")
+    expected = np.ones(75, bool)
+    expected[30:36] = False
+    np.testing.assert_array_equal(utt.face_valid, expected)  # the face is tracked in every other frame of s1
+    assert np.all(np.isfinite(utt.au)) and not aligned_streams(utt).face_valid[30 * 8 - 7 : 35 * 8 + 8].any()
+    entry = read_manifest(out)["utterances"][0]
+    assert entry["status"] == "extracted" and "6 of 75 frames damaged" in entry["warning"]
+    # Up to date on the next run, and still reported; --strict extracts it again, to refuse it.
+    assert main(["extract", str(corpus), "-o", str(out)]) == 0
+    assert "6 of 75 frames damaged" in capsys.readouterr().err
+    assert read_manifest(out)["utterances"][0]["status"] == "cached"
+    assert main(["extract", str(corpus), "-o", str(out), "--strict", "-q"]) == 1
+    line, counts = capsys.readouterr().err.splitlines()
+    assert "1 failed" in counts and line.startswith("avlips: failed: dam: ")
+    assert "6 of 75 frames damaged" in line and "refused (strict" in line
+    assert not (out / "dam.npz").exists()
+    # Cut short instead, the clip is refused either way.
+    (corpus / "dam.mpg").write_bytes(data[: len(data) * 3 // 4])
+    with pytest.raises(MediaError, match=r"dam\.mpg: the file is truncated"):
+        extract_recording(corpus / "dam.mpg", config=CONFIG)
+
+
+# -- synthetic recordings and worker processes --------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def synth_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One synthetic talking-head clip (H.264 mp4 with speech, 3 s) from :mod:`avlips.synth`."""
+    from avlips.synth.corpus import make_utterance, write_utterance
+
+    return write_utterance(tmp_path_factory.mktemp("synth"), make_utterance(0, seed=0))
+
+
+def copies(clip: Path, folder: Path, n: int) -> Path:
+    folder.mkdir()
+    for i in range(n):
+        shutil.copy(clip, folder / f"c{i:02d}{clip.suffix}")
+    return folder
+
+
+def test_a_damaged_synthetic_clip_is_used_without_its_damaged_frames(synth_clip: Path, tmp_path: Path) -> None:
+    import av
+
+    from avlips.media import read_video
+
+    with av.open(str(synth_clip)) as container:
+        packets = sorted((p.pts, p.pos, p.size) for p in container.demux(container.streams.video[0]) if p.size)
+    data = synth_clip.read_bytes()
+    corpus = tmp_path / "corpus"
+    corpus.mkdir()
+    bad = corpus / "dam.mp4"
+    # Which damage H.264 notices depends on the bytes x264 wrote: damage one late frame after another until the
+    # decoder reports it (x264 makes one key frame, so the damage runs on to the end).
+    for _, pos, size in packets[len(packets) * 3 // 4 :]:
+        bad.write_bytes(damage(data, pos + size // 2, size // 2))
+        try:
+            damaged = read_video(bad, strict=False).damaged
+        except MediaError:
+            continue
+        if damaged.any():
+            break
+    else:
+        pytest.fail("no damaged packet was reported by the decoder")
+    notes: list[str] = []
+    utt = extract_recording(bad, config=CONFIG, notes=notes)
+    assert not utt.face_valid[damaged].any() and utt.face_valid[~damaged].mean() > 0.9
+    (note,) = notes
+    assert note.startswith(f"{bad}: {damaged.sum()} of {len(damaged)} frames damaged")
+    summary = extract_corpus(corpus, tmp_path / "out", config=CONFIG, quiet=True, strict=True)
+    assert [u.id for u in summary.failures] == ["dam"] and "refused (strict" in (summary.failures[0].error or "")
+
+
+def _children(pid: int) -> dict[int, str]:
+    """The live (not zombie) processes whose parent is ``pid``, with their command lines (from /proc)."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            state, ppid = (entry / "stat").read_text().rsplit(")", 1)[1].split()[:2]
+            command = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, ValueError):
+            continue
+        if int(ppid) == pid and state != "Z":
+            found[int(entry.name)] = command
+    return found
+
+
+def _workers(pid: int) -> list[int]:
+    """The extraction workers of ``pid`` (multiprocessing's resource tracker is a child too)."""
+    return sorted(p for p, command in _children(pid).items() if "spawn_main" in command)
+
+
+def _running(pid: int) -> bool:
+    try:
+        return (Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]) != "Z"
+    except OSError:
+        return False
+
+
+def _cpu_ticks(pid: int) -> int:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0
+    return int(fields[11]) + int(fields[12])  # utime + stime
+
+
+def _wait_for(condition: Callable[[], bool], seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return condition()
+
+
+needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="finds the worker processes in /proc")
+needs_two_cores = pytest.mark.skipif(
+    len(os.sched_getaffinity(0)) < 2 if hasattr(os, "sched_getaffinity") else True,
+    reason="two worker processes need two cores (jobs are capped at the core count)",
+)
+
+
+def _extract_command(corpus: Path, out: Path) -> subprocess.Popen[str]:
+    """``avlips extract CORPUS -o OUT -j 2`` in its own process group (as a terminal runs it), progress as lines."""
+    env = {**os.environ, "AVLIPS_PROGRESS": "auto"}
+    return subprocess.Popen(
+        [sys.executable, "-m", "avlips.cli", "extract", str(corpus), "-o", str(out), "-j", "2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True, env=env,
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+@needs_proc
+@needs_two_cores
+def test_a_dead_worker_fails_only_its_recording(synth_clip: Path, tmp_path: Path) -> None:
+    corpus, out = copies(synth_clip, tmp_path / "corpus", 6), tmp_path / "out"
+    killed: list[int] = []
+
+    def kill_a_busy_worker() -> None:  # as the out-of-memory killer would, once both workers are at work
+        if _wait_for(lambda: any(out.glob("*.npz")), 120):
+            before = {p: _cpu_ticks(p) for p in _workers(os.getpid())}
+            time.sleep(0.3)
+            busy = max(before, key=lambda p: _cpu_ticks(p) - before[p])
+            os.kill(busy, signal.SIGKILL)
+            killed.append(busy)
+
+    killer = threading.Thread(target=kill_a_busy_worker)
+    killer.start()
+    try:
+        summary = extract_corpus(corpus, out, config=CONFIG, jobs=2, quiet=True)
+    finally:
+        killer.join()
+    assert killed and summary.jobs == 2
+    (failed,) = summary.failures
+    assert failed.error is not None and failed.error.startswith(f"{failed.source}: the worker process died")
+    assert "killed by SIGKILL" in failed.error
+    assert summary.count("extracted") == 5  # the others, one of them by the worker that replaced the dead one
+    done = sorted(f"{u.id}.npz" for u in summary.utterances if u.status == "extracted")
+    assert sorted(p.name for p in out.iterdir()) == [*done, "manifest.json"]  # no temporary file left behind
+    assert _workers(os.getpid()) == []
+
+
+@pytest.mark.slow
+@needs_proc
+@needs_two_cores
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
+def test_an_interrupted_extraction_stops_at_once_and_goes_on_later(synth_clip: Path, tmp_path: Path, how: str) -> None:
+    corpus, out = copies(synth_clip, tmp_path / "corpus", 10), tmp_path / "out"
+    proc = _extract_command(corpus, out)
+    try:
+        assert _wait_for(lambda: any(out.glob("*.npz")), 120), proc.stderr
+        workers = _workers(proc.pid)
+        assert len(workers) == 2
+        sent = time.monotonic()
+        if how == "ctrl-c":
+            os.killpg(proc.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole process group, workers included
+        else:
+            proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert took < 5 and "Traceback" not in err
+    assert err.splitlines()[-1].startswith("avlips: interrupted; the manifest lists the recordings done")
+    assert _wait_for(lambda: not any(_running(p) for p in workers), 5)
+    manifest = read_manifest(out)
+    listed = {e["id"] for e in manifest["utterances"]}
+    files = {p.stem for p in out.glob("*.npz")}
+    assert manifest["interrupted"] is True and manifest["counts"]["extracted"] == len(listed)
+    assert {e["status"] for e in manifest["utterances"]} == {"extracted"}
+    assert 1 <= len(listed) and listed <= files and len(files) < 10  # stopped, not run to the end
+    assert len(files - listed) <= 2  # at most the two in hand, finished as they were stopped
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []  # no temporary file left behind
+    if how == "ctrl-c":  # running again goes on where it stopped
+        again = extract_corpus(corpus, out, config=CONFIG, jobs=2, quiet=True)
+        assert again.ok and again.count("cached") == len(files) and again.count("extracted") == 10 - len(files)
+        assert read_manifest(out)["interrupted"] is False
+
+
+@pytest.mark.slow
+@needs_proc
+@needs_two_cores
+def test_workers_die_with_their_parent(synth_clip: Path, tmp_path: Path) -> None:
+    corpus, out = copies(synth_clip, tmp_path / "corpus", 10), tmp_path / "out"
+    proc = _extract_command(corpus, out)
+    workers: list[int] = []
+    try:
+        assert _wait_for(lambda: any(out.glob("*.npz")), 120), proc.stderr
+        workers = _workers(proc.pid)
+        assert len(workers) == 2 and all(_running(p) for p in workers)
+        proc.kill()  # kill -9: no handler runs in the parent
+        proc.wait()
+        assert _wait_for(lambda: not any(_running(p) for p in workers), 10)
+    finally:
+        for pid in workers:
+            if _running(pid):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -126,20 +126,38 @@ def _add_extract(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("corpus_dir", metavar="CORPUS_DIR", help="folder searched recursively for videos (+ .wav/.flac)")
     p.add_argument("-o", "--output", required=True, metavar="FEATURES_DIR", help="folder for the feature files")
-    p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="worker processes (default: 1)")
+    p.add_argument(
+        "-j", "--jobs", type=_positive_int, default=1, help="worker processes (default: 1; at most one per core)"
+    )
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="fail a recording whose video has damaged frames (by default they are left out, with a warning)",
+    )
     _common(p)
     p.set_defaults(handler=_run_extract)
 
 
 def _run_extract(args: argparse.Namespace) -> int:
-    from avlips.corpus import extract_corpus
+    from avlips.corpus import ExtractInterrupted, ExtractSummary, extract_corpus
 
-    summary = extract_corpus(args.corpus_dir, args.output, jobs=args.jobs, quiet=args.quiet)
-    *failures, counts = summary.report().splitlines()
-    for line in failures:
-        print(f"avlips: {line}", file=sys.stderr)
-    if not args.quiet or not summary.ok:
-        print(counts, file=sys.stderr if not summary.ok else sys.stdout)
+    def show(summary: ExtractSummary) -> None:
+        # failures always; warnings (damaged frames left out) and notes unless quiet; then the counts
+        *lines, counts = summary.report().splitlines()
+        for line in lines:
+            if line.startswith("failed:") or not args.quiet:
+                print(f"avlips: {line}", file=sys.stderr)
+        if not args.quiet or not summary.ok:
+            print(counts, file=sys.stderr if not summary.ok else sys.stdout)
+
+    try:
+        summary = extract_corpus(args.corpus_dir, args.output, jobs=args.jobs, quiet=args.quiet, strict=args.strict)
+    except ExtractInterrupted as stop:
+        show(stop.summary)
+        print("avlips: interrupted; the manifest lists the recordings done: run the same command to go on",
+              file=sys.stderr)  # fmt: skip
+        return 130
+    show(summary)
     return 0 if summary.ok else 1
 
 

@@ -13,6 +13,13 @@ Extraction (:func:`extract_recording`)
     A recording where the face is tracked in fewer than :data:`MIN_VALID_FRACTION` of the frames raises
     :class:`~avlips.errors.FaceNotFoundError`.
 
+Damaged media
+    A truncated or undecodable file is refused (:class:`~avlips.errors.MediaError`), as is damaged audio. A video
+    with a few damaged but decodable frames (damaged macroblocks, a lost frame) is used: its damaged frames, and the
+    frames predicted from them up to the next key frame (:func:`avlips.media.read_video` with ``strict=False``), are
+    marked ``face_valid`` False, so they are never trained on, and a warning naming the file and the count goes to
+    the summary and the manifest. ``strict=True`` refuses such a video instead.
+
 The clock
     Every stored time is in seconds on the MFCC clock: 0 is the first audio sample, and MFCC frame ``t`` is centred at
     ``t / config.frame_rate``. Video frame times come from the stream's timestamps, shifted by the audio track's start
@@ -28,20 +35,35 @@ The cache (:func:`extract_corpus`)
     compressed; its metadata hold the feature configuration and the size and modification time of every source file,
     and it is skipped when all of them still match. A ``manifest.json`` lists every utterance with its status
     (``extracted``, ``cached``, ``failed``) and error message. A failing recording is reported by name, leaves no
-    feature file behind (a stale one from an earlier run is removed) and does not stop the others.
+    feature file behind (a stale one from an earlier run is removed) and does not stop the others. Source files are
+    known by their resolved paths, so ``./corpus`` and ``/abs/corpus``, or a link and its target, share the cache.
+
+Workers (``jobs`` > 1, at most one per core)
+    Each worker process holds its own face tracker and extracts one recording at a time. A worker that dies (the
+    out-of-memory killer, a crash in native code) fails only the recording it held, by name, and a new worker takes
+    its place. Workers die with the process that started them, ``kill -9`` included (Linux: ``PR_SET_PDEATHSIG``;
+    elsewhere a thread watching the parent). Ctrl-C (SIGINT) or SIGTERM stops the extraction at once: the workers are
+    ended, the manifest lists the recordings finished so far (the others are absent, so running again goes on where
+    it stopped) and :class:`ExtractInterrupted` is raised.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import glob
 import json
 import os
+import signal
+import sys
+import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from multiprocessing import get_context
+from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -90,8 +112,10 @@ class SourceStamp:
 
     @classmethod
     def of(cls, path: PathLike) -> SourceStamp:
-        st = Path(path).stat()
-        return cls(str(path), int(st.st_size), int(st.st_mtime_ns))
+        """The file as it is now, under its resolved path: the cache's key, whichever way the file was named."""
+        resolved = Path(path).resolve()
+        st = resolved.stat()
+        return cls(str(resolved), int(st.st_size), int(st.st_mtime_ns))
 
     def to_dict(self) -> dict[str, Any]:
         return {"path": self.path, "size": self.size, "mtime_ns": self.mtime_ns}
@@ -308,14 +332,21 @@ def find_recordings(corpus_dir: PathLike) -> list[Recording]:
     if not root.is_dir():
         raise MediaError(f"{root}: no such folder")
     videos: list[Path] = []
+    others: set[str] = set()
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
         for name in sorted(filenames):
-            if not name.startswith(".") and Path(name).suffix.lower() in VIDEO_SUFFIXES:
+            if name.startswith("."):
+                continue
+            if Path(name).suffix.lower() in VIDEO_SUFFIXES:
                 videos.append(Path(dirpath) / name)
+            else:
+                others.add(Path(name).suffix.lower() or "(none)")
     if not videos:
+        seen = f"; it holds only files with the suffixes {', '.join(sorted(others))}" if others else ""
         raise MediaError(
-            f"{root}: no recordings found (looked for video files {', '.join(VIDEO_SUFFIXES)} in it and its subfolders)"
+            f"{root}: no recordings found (looked for video files {', '.join(VIDEO_SUFFIXES)} in it and its subfolders"
+            f"{seen})"
         )
     stems: dict[str, int] = {}
     for v in videos:
@@ -353,6 +384,32 @@ def _timed(timings: dict[str, float] | None, cpu_timings: dict[str, float] | Non
             cpu_timings[stage] = cpu_timings.get(stage, 0.0) + time.process_time() - cpu_start
 
 
+def _damage_text(video: Any) -> str:
+    """``"12 of 75 frames damaged (the decoder reports '...')"`` for a :class:`avlips.media.Video`."""
+    said = list(video.damage)
+    more = f" and {len(said) - 1} more" if len(said) > 1 else ""
+    reports = f" (the decoder reports {said[0]!r}{more})" if said else ""
+    return f"{video.n_damaged} of {video.n_frames} frames damaged{reports}"
+
+
+def _without_frames(track: Any, drop: np.ndarray, max_gap: int) -> Any:
+    """``track`` as if the face had not been found in the ``drop`` frames: they stay invalid (never filled over) and
+    the reference face and the pose fit are made without them."""
+    from avlips.features.face import track_from_landmarks
+
+    keep = np.asarray(track.detected, dtype=bool) & ~drop
+    points = np.where(keep[:, None, None], track.landmarks, np.nan)
+    rebuilt = track_from_landmarks(points, times=track.times, max_gap=max_gap, source=track.source)
+    valid = rebuilt.valid & ~drop
+    landmarks, rotation = rebuilt.landmarks.copy(), rebuilt.rotation.copy()
+    translation, scale = rebuilt.translation.copy(), rebuilt.scale.copy()
+    for values in (landmarks, rotation, translation, scale):
+        values[~valid] = np.nan
+    return dataclasses.replace(
+        rebuilt, valid=valid, landmarks=landmarks, rotation=rotation, translation=translation, scale=scale
+    )
+
+
 def extract_recording(
     video_path: PathLike,
     *,
@@ -362,6 +419,8 @@ def extract_recording(
     tracker: FaceTracker | None = None,
     timings: dict[str, float] | None = None,
     cpu_timings: dict[str, float] | None = None,
+    strict: bool = False,
+    notes: list[str] | None = None,
 ) -> UtteranceFeatures:
     """Extract the MFCC, AU and mouth-crop streams of one recording (also used on a single clip for conversion).
 
@@ -380,6 +439,11 @@ def extract_recording(
     timings, cpu_timings
         If given, the wall-clock / CPU seconds (this process, all its threads) spent per stage (:data:`STAGES`) are
         added to them.
+    strict
+        Refuse a video with damaged frames. By default its damaged frames (and those predicted from them) are kept
+        out: ``face_valid`` False, as if the face had not been found there.
+    notes
+        If given, a warning naming the file and the count of damaged frames is appended when there are any.
 
     Returns
     -------
@@ -389,7 +453,8 @@ def extract_recording(
     Raises
     ------
     MediaError
-        The video or audio cannot be decoded, or there is no audio.
+        The video or audio cannot be decoded, is truncated, the audio is damaged, or there is no audio; with
+        ``strict``, the video has damaged frames.
     FaceNotFoundError
         The face is tracked in fewer than :data:`MIN_VALID_FRACTION` of the frames (or fewer than
         ``config.neutral_frames``).
@@ -406,7 +471,10 @@ def extract_recording(
     if audio_file is not None and audio_file.is_file():
         stamps += (SourceStamp.of(audio_file),)
     with _timed(timings, cpu_timings, "decode"):
-        video = media.read_video(video_path)
+        video = media.read_video(video_path, strict=False)  # damage is judged here, below
+        if strict and video.n_damaged:
+            raise MediaError(f"{video_path}: {_damage_text(video)}; refused (strict; without it those frames would be "
+                             "left out)")  # fmt: skip
         audio = media.read_audio(audio_file or video_path, sample_rate=config.sample_rate)
     with _timed(timings, cpu_timings, "mfcc"):
         cep = mfcc(audio, config)
@@ -414,12 +482,17 @@ def extract_recording(
         track = track_faces(
             video.frames, times=video.times, max_gap=config.max_gap, source=str(video_path), tracker=tracker
         )
+        if video.n_damaged:
+            track = _without_frames(track, video.damaged, config.max_gap)
     n_valid = int(np.count_nonzero(track.valid))
     if n_valid < max(config.neutral_frames, MIN_VALID_FRACTION * video.n_frames):
+        left_out = f", {video.n_damaged} damaged frames left out" if video.n_damaged else ""
         raise FaceNotFoundError(
             f"{video_path}: the face was tracked in only {n_valid} of {video.n_frames} frames (at least "
-            f"{MIN_VALID_FRACTION:.0%} are needed); is the face visible, lit and frontal?"
+            f"{MIN_VALID_FRACTION:.0%} are needed{left_out}); is the face visible, lit and frontal?"
         )
+    if video.n_damaged and notes is not None:
+        notes.append(f"{video_path}: {_damage_text(video)}; marked invalid, never trained on")
     with _timed(timings, cpu_timings, "aus"):
         au = action_units(track, neutral_shape(track, config.neutral_frames))
     with _timed(timings, cpu_timings, "crops"):
@@ -452,17 +525,18 @@ class UtteranceStatus:
     source: str
     audio: str | None
     file: str
-    status: str  # "extracted", "cached" or "failed"
+    status: str  # "extracted", "cached" or "failed"; "" while not done
     error: str | None = None
     video_frames: int | None = None
     mfcc_frames: int | None = None
     seconds: float = 0.0
+    warning: str | None = None  # the recording was used, with damaged frames left out
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "id": self.id, "source": self.source, "audio": self.audio, "file": self.file, "status": self.status,
-            "error": self.error, "video_frames": self.video_frames, "mfcc_frames": self.mfcc_frames,
-            "seconds": round(self.seconds, 4),
+            "error": self.error, "warning": self.warning, "video_frames": self.video_frames,
+            "mfcc_frames": self.mfcc_frames, "seconds": round(self.seconds, 4),
         }  # fmt: skip
 
 
@@ -471,7 +545,8 @@ class ExtractSummary:
     """What :func:`extract_corpus` did: one :class:`UtteranceStatus` per recording, the manifest, time per stage.
 
     ``timings`` and ``cpu_timings`` are wall-clock and CPU seconds per stage (:data:`STAGES`), summed over the
-    recordings extracted in this run (over all workers).
+    recordings extracted in this run (over all workers). ``notes`` say what was adjusted (jobs capped at the core
+    count). After an interruption ``utterances`` holds only the recordings done, ``pending`` counts the others.
     """
 
     utterances: list[UtteranceStatus]
@@ -480,6 +555,9 @@ class ExtractSummary:
     jobs: int
     timings: dict[str, float] = field(default_factory=dict)
     cpu_timings: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    interrupted: bool = False
+    pending: int = 0
 
     def count(self, status: str) -> int:
         return sum(1 for u in self.utterances if u.status == status)
@@ -487,11 +565,16 @@ class ExtractSummary:
     @property
     def ok(self) -> bool:
         """Whether every recording was extracted or was already up to date."""
-        return self.count("failed") == 0
+        return self.count("failed") == 0 and not self.interrupted
 
     @property
     def failures(self) -> list[UtteranceStatus]:
         return [u for u in self.utterances if u.status == "failed"]
+
+    @property
+    def warnings(self) -> list[UtteranceStatus]:
+        """The recordings used with damaged frames left out."""
+        return [u for u in self.utterances if u.warning and u.status != "failed"]
 
     @property
     def video_frames(self) -> int:
@@ -499,19 +582,36 @@ class ExtractSummary:
         return sum(u.video_frames or 0 for u in self.utterances if u.status == "extracted")
 
     def report(self) -> str:
-        """A human-readable summary: one line per failure (by name), then the counts."""
-        # the error of a media file usually starts with its path already; say it once
-        lines = [f"failed: {u.id}: {u.error}" if (u.error or "").startswith(f"{u.source}:")
-                 else f"failed: {u.id} ({u.source}): {u.error}" for u in self.failures]
+        """A human-readable summary: a line per failure and per warning (by name), the notes, then the counts."""
+
+        def named(u: UtteranceStatus, text: str) -> str:
+            # the message of a media file usually starts with its path already; say it once
+            return f"{u.id}: {text}" if text.startswith(f"{u.source}:") else f"{u.id} ({u.source}): {text}"
+
+        lines = [f"failed: {named(u, u.error or '')}" for u in self.failures]
+        lines += [f"warning: {named(u, u.warning or '')}" for u in self.warnings]
+        lines += [f"note: {n}" for n in self.notes]
         rate = (
             f", {self.video_frames / self.elapsed:.0f} video frames/s" if self.elapsed > 0 and self.video_frames else ""
         )
+        stopped = f", {self.pending} not done (interrupted)" if self.interrupted else ""
         lines.append(
-            f"{len(self.utterances)} recordings: {self.count('extracted')} extracted, {self.count('cached')} up to "
-            f"date, {self.count('failed')} failed in {self.elapsed:.1f} s with {self.jobs} job(s){rate}; "
-            f"manifest {self.manifest}"
+            f"{len(self.utterances) + self.pending} recordings: {self.count('extracted')} extracted, "
+            f"{self.count('cached')} up to date, {self.count('failed')} failed{stopped} in {self.elapsed:.1f} s with "
+            f"{self.jobs} job(s){rate}; manifest {self.manifest}"
         )
         return "\n".join(lines)
+
+
+class ExtractInterrupted(KeyboardInterrupt):
+    """:func:`extract_corpus` was stopped (Ctrl-C, SIGTERM); ``summary`` is what was done, as the manifest lists it.
+
+    A :class:`KeyboardInterrupt`, so code that stops on Ctrl-C stops on it too.
+    """
+
+    def __init__(self, summary: ExtractSummary) -> None:
+        super().__init__(f"extraction interrupted; the manifest {summary.manifest} lists the recordings done")
+        self.summary = summary
 
 
 def _is_up_to_date(target: Path, rec: Recording, config: FeatureConfig) -> bool:
@@ -527,10 +627,36 @@ def _is_up_to_date(target: Path, rec: Recording, config: FeatureConfig) -> bool:
     return bool(meta.get("sources") == now)
 
 
-#: What a worker returns: error message or None, video frames, MFCC frames, wall and CPU seconds per stage.
-_Result = tuple[str | None, int | None, int | None, dict[str, float], dict[str, float]]
+def _previous_warnings(manifest: Path) -> dict[str, str]:
+    """The damaged-frame warnings of the recordings an earlier manifest lists as done: a cached file keeps its
+    warning, and ``strict`` extracts it again (to refuse it)."""
+    try:
+        doc = json.loads(manifest.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(doc, dict) or doc.get("format") != MANIFEST_FORMAT or not isinstance(doc.get("utterances"), list):
+        return {}
+    return {
+        e["id"]: e["warning"]
+        for e in doc["utterances"]
+        if isinstance(e, dict) and isinstance(e.get("id"), str) and isinstance(e.get("warning"), str)
+        and e.get("status") in ("extracted", "cached")
+    }  # fmt: skip
 
-# The worker's tracker: one per process, made by the pool initializer, because mediapipe's graph must be created in
+
+@dataclass
+class _Outcome:
+    """What extracting one recording gave: an error or the frame counts, wall and CPU seconds per stage, a warning."""
+
+    error: str | None = None
+    video_frames: int | None = None
+    mfcc_frames: int | None = None
+    wall: dict[str, float] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)
+    warning: str | None = None
+
+
+# The worker's tracker: one per process, made when the worker starts, because mediapipe's graph must be created in
 # the process that uses it and costs about a second to make; it is reset before every clip.
 _WORKER_TRACKER: FaceTracker | None = None
 
@@ -555,39 +681,260 @@ def _limit_threads() -> Callable[[], None]:
     return restore
 
 
-def _worker_init() -> None:
+def _extract_to_file(
+    rec: Recording, target: Path, config: FeatureConfig, tracker: FaceTracker | None, strict: bool
+) -> _Outcome:
+    """Extract one recording into ``target``; every failure becomes the outcome's error."""
+    wall: dict[str, float] = {}
+    cpu: dict[str, float] = {}
+    notes: list[str] = []
+    try:
+        feats = extract_recording(
+            rec.video, audio_path=rec.audio, config=config, utt_id=rec.id, tracker=tracker, timings=wall,
+            cpu_timings=cpu, strict=strict, notes=notes,
+        )  # fmt: skip
+        with _timed(wall, cpu, "write"):
+            feats.save(target)
+        return _Outcome(None, feats.n_video_frames, len(feats.mfcc), wall, cpu, "; ".join(notes) or None)
+    except AvlipsError as exc:
+        return _Outcome(str(exc), wall=wall, cpu=cpu)
+    except Exception as exc:  # a bug or a library failure on one file must not stop the corpus; it is reported
+        return _Outcome(f"{rec.video}: unexpected {type(exc).__name__}: {exc}", wall=wall, cpu=cpu)
+
+
+# -- worker processes
+
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """End this worker when the process that started it ends, however it ends (``kill -9`` included).
+
+    On Linux the kernel sends SIGKILL when the parent goes (``prctl(PR_SET_PDEATHSIG)``); everywhere, a thread also
+    checks once a second that the parent is still there (while a worker waits for its next recording, the closed
+    pipe ends it too).
+    """
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl: the watching thread below still ends the worker
+            pass
+    if os.getppid() != parent_pid:  # the parent went before the request took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="avlips-watch-parent", daemon=True).start()
+
+
+def _worker_main(conn: Connection, parent_pid: int, config: FeatureConfig, strict: bool) -> None:
+    """A worker process: set up once, say "ready", then extract each recording the parent sends, until None."""
     global _WORKER_TRACKER
+    # Ctrl-C reaches the whole process group; the parent decides, and ends the workers itself. (SIGINT is ignored
+    # from the start already, see _sigint_ignored; this holds where the worker was started from another thread.)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent(parent_pid)
     from avlips.features.face import FaceTracker
 
-    # A worker reports everything through its return value; what reaches its stderr is mediapipe's native logging
-    # (XNNPACK, feedback tensors), a few lines per clip that would bury the progress bar and the summary.
+    # A worker reports everything through the pipe; what reaches its stderr is mediapipe's native logging (XNNPACK,
+    # feedback tensors), a few lines per clip that would bury the progress bar and the summary.
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 2)
     os.close(devnull)
     _limit_threads()  # this process only extracts: the limits stay for its lifetime
     _WORKER_TRACKER = FaceTracker()
+    conn.send("ready")
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
+        if task is None:
+            return
+        rec, target = task
+        conn.send(_extract_to_file(rec, target, config, _WORKER_TRACKER, strict))
 
 
-def _extract_to_file(rec: Recording, target: Path, config: FeatureConfig, tracker: FaceTracker | None) -> _Result:
-    """Extract one recording into ``target``; returns (error or None, video frames, mfcc frames, wall and CPU times)."""
-    wall: dict[str, float] = {}
-    cpu: dict[str, float] = {}
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """Ignore SIGINT in this process while a worker starts: the worker inherits that through exec, and Python then
+    keeps it (it installs its Ctrl-C handler only over the default), so a Ctrl-C in the worker's first second does
+    not print a traceback from its imports. A Ctrl-C within the few milliseconds of a start is lost here too (a
+    blocked one would not be: but a signal mask is not inherited by the worker). Only the main thread sets handlers.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        feats = extract_recording(
-            rec.video, audio_path=rec.audio, config=config, utt_id=rec.id, tracker=tracker, timings=wall,
-            cpu_timings=cpu,
-        )  # fmt: skip
-        with _timed(wall, cpu, "write"):
-            feats.save(target)
-        return None, feats.n_video_frames, len(feats.mfcc), wall, cpu
-    except AvlipsError as exc:
-        return str(exc), None, None, wall, cpu
-    except Exception as exc:  # a bug or a library failure on one file must not stop the corpus; it is reported
-        return f"{rec.video}: unexpected {type(exc).__name__}: {exc}", None, None, wall, cpu
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
-def _worker_run(rec: Recording, target: Path, config: FeatureConfig) -> _Result:
-    return _extract_to_file(rec, target, config, _WORKER_TRACKER)
+def _death(rec: Recording, exitcode: int | None) -> str:
+    """The error of a recording whose worker died."""
+    if exitcode is not None and exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        hint = {"SIGKILL": ", as the out-of-memory killer does", "SIGSEGV": ", a crash in native code"}.get(name, "")
+        how = f"killed by {name}{hint}"
+    else:
+        how = f"exit status {exitcode}"
+    return f"{rec.video}: the worker process died while extracting it ({how}); the other recordings went on"
+
+
+@dataclass
+class _Worker:
+    process: BaseProcess
+    conn: Connection
+    ready: bool = False
+    task: tuple[Recording, Path] | None = None
+
+
+class _Workers:
+    """The worker processes of one :func:`extract_corpus` run, each on its own pipe, one recording at a time.
+
+    Unlike a ``ProcessPoolExecutor``, whose one dead worker breaks the pool and fails every pending recording, a
+    dead worker here fails only the recording it held, and a new worker takes its place.
+    """
+
+    #: Workers that die before they are ready, in a row, before the run gives up.
+    START_FAILURES = 3
+
+    def __init__(self, n_workers: int, config: FeatureConfig, strict: bool) -> None:
+        # spawn, not fork: mediapipe, PyAV and tqdm hold threads that a forked child would inherit half-dead.
+        self._context = get_context("spawn")
+        self._args = (os.getpid(), config, strict)
+        self._n = n_workers
+        self._workers: list[_Worker] = []
+
+    def _start(self) -> _Worker:
+        parent_end, child_end = self._context.Pipe()
+        process = self._context.Process(
+            target=_worker_main, args=(child_end, *self._args), name="avlips-extract", daemon=True
+        )
+        with _sigint_ignored():
+            process.start()
+        child_end.close()
+        return _Worker(process, parent_end)
+
+    def run(self, todo: Sequence[tuple[Recording, Path]]) -> Iterator[tuple[Recording, Path, _Outcome]]:
+        """Extract ``todo``, yielding each recording with its outcome as it finishes (in no fixed order)."""
+        queue = deque(todo)
+        self._workers = workers = [self._start() for _ in range(min(self._n, len(queue)))]
+        start_failures = 0
+        while queue or any(w.task is not None for w in workers):
+            wait([w.conn for w in workers] + [w.process.sentinel for w in workers])
+            for i, w in enumerate(workers):
+                message: Any = None
+                try:
+                    if w.conn.poll():
+                        message = w.conn.recv()
+                except (EOFError, OSError):  # it died while writing
+                    message = None
+                if message == "ready":
+                    w.ready, start_failures = True, 0
+                elif isinstance(message, _Outcome) and w.task is not None:
+                    rec, target = w.task
+                    w.task = None
+                    yield rec, target, message
+                elif message is None and not w.process.is_alive():
+                    w.process.join()
+                    w.conn.close()
+                    if w.task is not None:
+                        rec, target = w.task
+                        _remove_temporary(target)
+                        yield rec, target, _Outcome(_death(rec, w.process.exitcode))
+                    elif not w.ready:
+                        start_failures += 1
+                        if start_failures >= self.START_FAILURES:
+                            raise AvlipsError(
+                                f"the extraction worker processes die while starting (exit status "
+                                f"{w.process.exitcode}); run with one job to see why"
+                            )
+                    workers[i] = w = self._start()
+                if w.ready and w.task is None and queue:
+                    w.task = queue.popleft()
+                    try:
+                        w.conn.send(w.task)
+                    except OSError:  # it just died: the recording goes back, the death is seen next round
+                        queue.appendleft(w.task)
+                        w.task = None
+
+    def stop(self) -> list[tuple[Recording, Path, _Outcome]]:
+        """End every worker: idle ones are asked to exit, busy ones (an interruption) are terminated at once.
+
+        Returns the recordings whose outcome was already on its way, so that the manifest can list them.
+        """
+        late = []
+        for w in self._workers:
+            try:
+                message = w.conn.recv() if w.task is not None and w.conn.poll() else None
+            except (EOFError, OSError):
+                message = None
+            if isinstance(message, _Outcome) and w.task is not None:
+                late.append((*w.task, message))
+                w.task = None
+        for w in self._workers:
+            if w.process.is_alive() and w.task is None:
+                try:
+                    w.conn.send(None)
+                except OSError:
+                    pass
+            elif w.process.is_alive():
+                w.process.terminate()
+        deadline = time.monotonic() + 2.0
+        for w in self._workers:
+            w.process.join(max(0.0, deadline - time.monotonic()))
+            if w.process.is_alive():
+                w.process.kill()
+                w.process.join()
+            w.conn.close()
+            if w.task is not None:  # ended in the middle of a recording: its temporary file stays behind
+                _remove_temporary(w.task[1])
+        self._workers = []
+        return late
+
+
+def _remove_temporary(target: Path) -> None:
+    """Remove what a worker ended while writing ``target`` left: ``fileio.atomic_path``'s hidden temporary file."""
+    for tmp in target.parent.glob(f".{glob.escape(target.name)}.*.tmp"):
+        tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def _sigterm_stops() -> Iterator[None]:
+    """SIGTERM stops the extraction as Ctrl-C does (the manifest is written), unless the program handles it itself;
+    only the main thread can set a handler."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
+        yield
+        return
+
+    def stop(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def extract_corpus(
@@ -598,6 +945,7 @@ def extract_corpus(
     jobs: int = 1,
     quiet: bool = False,
     recordings: Sequence[Recording] | None = None,
+    strict: bool = False,
 ) -> ExtractSummary:
     """Extract every recording of ``corpus_dir`` into a cached feature file in ``out_dir``, with a manifest.
 
@@ -610,11 +958,15 @@ def extract_corpus(
     config
         Feature settings (default :class:`FeatureConfig()`); a cached file made with other settings is redone.
     jobs
-        Worker processes (each with its own face tracker); 1 runs in this process.
+        Worker processes (each with its own face tracker), at most the number of cores (a note says so when more
+        are asked for); 1 runs in this process.
     quiet
         No progress bar.
     recordings
         Extract these instead of searching ``corpus_dir`` (ids and paths as :func:`find_recordings` gives them).
+    strict
+        Refuse (fail) a recording whose video has damaged frames; by default it is used with those frames left out
+        and a warning (see the module docstring).
 
     Returns
     -------
@@ -626,6 +978,9 @@ def extract_corpus(
     MediaError
         ``corpus_dir`` does not exist or holds no recording (nothing is written then).
         ``out_dir`` cannot be created or written.
+    ExtractInterrupted
+        Ctrl-C or SIGTERM: the workers are ended and the manifest lists the recordings done (its ``interrupted``
+        is true); running again goes on from there.
     """
     config = config if config is not None else FeatureConfig()
     if int(jobs) != jobs or jobs < 1:
@@ -642,6 +997,13 @@ def extract_corpus(
         raise MediaError(f"{out}: cannot create the features folder ({exc.strerror or exc})") from exc
     if not os.access(out, os.W_OK | os.X_OK):
         raise MediaError(f"{out}: the features folder is not writable")
+    notes: list[str] = []
+    cores = _cores()
+    if jobs > cores:
+        notes.append(f"{jobs} jobs asked for, but this machine has {cores} core(s): using {cores}")
+        jobs = cores
+    manifest = out / MANIFEST_NAME
+    warned = _previous_warnings(manifest)
     statuses: dict[str, UtteranceStatus] = {}
     todo: list[tuple[Recording, Path]] = []
     for rec in recs:
@@ -650,9 +1012,9 @@ def extract_corpus(
             rec.id, str(rec.video), str(rec.audio) if rec.audio else None, target.relative_to(out).as_posix(), ""
         )
         statuses[rec.id] = entry
-        if _is_up_to_date(target, rec, config):
+        if _is_up_to_date(target, rec, config) and not (strict and rec.id in warned):
             meta = _read_meta(target) or {}
-            entry.status = "cached"
+            entry.status, entry.warning = "cached", warned.get(rec.id)
             entry.video_frames, entry.mfcc_frames = meta.get("video_frames"), meta.get("mfcc_frames")
         else:
             todo.append((rec, target))
@@ -660,58 +1022,76 @@ def extract_corpus(
     timings: dict[str, float] = {}
     cpu_timings: dict[str, float] = {}
 
-    def finish(rec: Recording, target: Path, result: _Result) -> None:
-        error, n_video, n_mfcc, wall, cpu = result
+    def finish(rec: Recording, target: Path, outcome: _Outcome) -> None:
         entry = statuses[rec.id]
-        entry.seconds = sum(wall.values())  # work on this recording, wherever and whenever it ran
-        for totals, part in ((timings, wall), (cpu_timings, cpu)):
+        entry.seconds = sum(outcome.wall.values())  # work on this recording, wherever and whenever it ran
+        for totals, part in ((timings, outcome.wall), (cpu_timings, outcome.cpu)):
             for k, v in part.items():
                 totals[k] = totals.get(k, 0.0) + v
-        if error is None:
-            entry.status, entry.video_frames, entry.mfcc_frames = "extracted", n_video, n_mfcc
+        if outcome.error is None:
+            entry.video_frames, entry.mfcc_frames = outcome.video_frames, outcome.mfcc_frames
+            entry.warning, entry.status = outcome.warning, "extracted"
         else:
-            entry.status, entry.error = "failed", error
             target.unlink(missing_ok=True)  # a stale file from an earlier run no longer matches its source
+            entry.error, entry.status = outcome.error, "failed"
 
     n_workers = min(int(jobs), len(todo))
-    if n_workers <= 1:
-        from avlips.features.face import FaceTracker
+    interrupted = False
+    try:
+        with _sigterm_stops():
+            if n_workers <= 1 and todo:
+                from avlips.features.face import FaceTracker
 
-        if todo:
-            restore = _limit_threads()
-            try:
-                with FaceTracker() as tracker:
-                    for rec, target in progress(todo, desc="extract", quiet=quiet, unit="utt"):
-                        finish(rec, target, _extract_to_file(rec, target, config, tracker))
-            finally:
-                restore()
-    else:
-        # spawn, not fork: mediapipe, PyAV and tqdm hold threads that a forked child would inherit half-dead.
-        with ProcessPoolExecutor(n_workers, mp_context=get_context("spawn"), initializer=_worker_init) as pool:
-            submitted: dict[Future[Any], tuple[Recording, Path]] = {}
-            for rec, target in todo:
-                submitted[pool.submit(_worker_run, rec, target, config)] = (rec, target)
-            done = as_completed(submitted)
-            for fut in progress(done, total=len(submitted), desc="extract", quiet=quiet, unit="utt"):
-                rec, target = submitted[fut]
+                restore = _limit_threads()
                 try:
-                    result = fut.result()
-                except BrokenProcessPool:
-                    result = (f"{rec.video}: the worker process died while extracting it", None, None, {}, {})
-                finish(rec, target, result)
+                    with FaceTracker() as tracker:
+                        for rec, target in progress(todo, desc="extract", quiet=quiet, unit="utt"):
+                            finish(rec, target, _extract_to_file(rec, target, config, tracker, strict))
+                finally:
+                    restore()
+            elif todo:
+                pool = _Workers(n_workers, config, strict)
+                try:
+                    for rec, target, outcome in progress(
+                        pool.run(todo), total=len(todo), desc="extract", quiet=quiet, unit="utt"
+                    ):
+                        finish(rec, target, outcome)
+                finally:
+                    for rec, target, outcome in pool.stop():  # finished as the run was stopped
+                        finish(rec, target, outcome)
+    except BaseException as exc:
+        # Ctrl-C, SIGTERM, or workers that cannot start: the manifest still lists what was done, and only that.
+        entries = [statuses[r.id] for r in recs if statuses[r.id].status]
+        _write_manifest(manifest, entries, config, corpus_dir, interrupted=True)
+        if not isinstance(exc, KeyboardInterrupt):
+            raise
+        interrupted = True
+    else:
+        entries = [statuses[r.id] for r in recs]
+        _write_manifest(manifest, entries, config, corpus_dir)
+    summary = ExtractSummary(
+        entries, manifest, time.perf_counter() - start, n_workers or 1, timings, cpu_timings, notes, interrupted,
+        len(recs) - len(entries),
+    )  # fmt: skip
+    if interrupted:
+        raise ExtractInterrupted(summary)
+    return summary
 
-    entries = [statuses[r.id] for r in recs]
-    manifest = out / MANIFEST_NAME
-    _write_manifest(manifest, entries, config, corpus_dir)
-    return ExtractSummary(entries, manifest, time.perf_counter() - start, n_workers or 1, timings, cpu_timings)
 
-
-def _write_manifest(path: Path, entries: Sequence[UtteranceStatus], config: FeatureConfig, corpus: PathLike) -> None:
+def _write_manifest(
+    path: Path,
+    entries: Sequence[UtteranceStatus],
+    config: FeatureConfig,
+    corpus: PathLike,
+    *,
+    interrupted: bool = False,
+) -> None:
     doc = {
         "format": MANIFEST_FORMAT,
         "version": 1,
         "corpus": str(corpus),
         "config": config.to_dict(),
+        "interrupted": interrupted,
         "counts": {s: sum(1 for e in entries if e.status == s) for s in ("extracted", "cached", "failed")},
         "utterances": [e.to_dict() for e in entries],
     }
