@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -622,3 +622,187 @@ def write_audio(path: PathLike, audio: Audio) -> None:
         raise InputShapeError(f"{p}: audio holds NaN or infinite samples")
     with atomic_path(p) as tmp:
         soundfile.write(str(tmp), np.clip(samples, -1.0, 1.0), int(audio.sample_rate), format=fmt, subtype="PCM_16")
+
+
+# ------------------------------------------------------------------------------------------------- reading in blocks
+
+#: Native samples held back while the packets' ends may still cut them (AAC's padding of its last frame, at most
+#: one frame of 1024 or 2048 samples), when a file's packets give no end yet.
+_HOLD_SAMPLES = 1 << 15
+
+
+class AudioStream:
+    """The first audio track of a file, decoded and resampled a block at a time: :func:`iter_audio`'s iterator.
+
+    Iterating gives ``float32`` mono blocks whose concatenation is ``read_audio(path, sample_rate=...).samples``
+    exactly (soxr's streaming resampler gives the same samples as its one-shot one). What the file says is filled in
+    as it is read: ``native_rate`` once the first block is out, ``start`` (the first sample's time on the file's
+    clock), and ``n_native`` / ``n_samples``, the native and output samples so far (the totals once exhausted).
+    Memory is a block or two, whatever the file's length.
+    """
+
+    def __init__(self, path: PathLike, *, sample_rate: int | None = None, block_seconds: float = 10.0) -> None:
+        if sample_rate is not None and (int(sample_rate) != sample_rate or sample_rate <= 0):
+            raise InputShapeError(f"sample_rate must be a positive integer, got {sample_rate!r}")
+        if not (math.isfinite(block_seconds) and block_seconds > 0):
+            raise InputShapeError(f"block_seconds must be a positive number, got {block_seconds!r}")
+        self.path = Path(path)
+        self.sample_rate = None if sample_rate is None else int(sample_rate)
+        self.block_seconds = float(block_seconds)
+        self.native_rate = 0
+        self.start = 0.0
+        self.n_native = 0
+        self.n_samples = 0
+        self._blocks = self._generate()
+
+    def __iter__(self) -> AudioStream:
+        return self
+
+    def __next__(self) -> np.ndarray:
+        return next(self._blocks)
+
+    def close(self) -> None:
+        """Stop reading (the file is closed); further iteration ends at once."""
+        self._blocks.close()
+
+    @property
+    def duration(self) -> float:
+        """Seconds read so far at the native rate (the track's length once exhausted, as ``read_audio``'s)."""
+        return self.n_native / self.native_rate if self.native_rate else 0.0
+
+    def _generate(self) -> Generator[np.ndarray, None, None]:
+        # FFmpeg's log is captured only while this generator decodes, never across a yield: captures are a stack
+        # (the innermost gets the messages), and the caller may decode another file between two blocks (live reads
+        # a video beside the audio), so holding one open would take that file's messages.
+        p = self.path
+        log = _DecodeLog()
+        with _ffmpeg_log() as part:
+            container = _open(p, part)
+        log.entries, log.demuxer, log.opened = list(part.entries), part.demuxer, part.opened
+        with container:
+            if not container.streams.audio:
+                kinds = sorted({s.type for s in container.streams}) or ["none"]
+                raise MediaError(f"{p}: no audio track in the file (streams: {', '.join(kinds)}); give an audio file")
+            stream = container.streams.audio[0]
+            origin = _container_start(container)
+            rate = int(stream.rate or stream.codec_context.sample_rate or 0)
+            if rate <= 0:
+                raise MediaError(f"{p}: the audio track has no sample rate")
+            self.native_rate = rate
+            out_rate = self.sample_rate or rate
+            block = max(1, int(round(self.block_seconds * rate)))
+            # The same decoding as read_audio's: planar float at the native rate, the plain mean of the channels.
+            resampler = av.AudioResampler(format="fltp", rate=rate)
+            soxr_stream = None
+            if out_rate != rate:
+                import soxr  # a dependency of librosa
+
+                soxr_stream = soxr.ResampleStream(rate, out_rate, 1, dtype="float32", quality="HQ")
+            packets = container.demux(stream)
+            pending: list[np.ndarray] = []
+            n_pending = 0
+            start: float | None = None
+            end: float | None = None  # the end of the last packet: where encoder padding of the last frame begins
+            done = False
+
+            def releasable() -> int:
+                # Samples before the last packet's end so far are kept whatever comes later (read_audio cuts the
+                # rest); without packet ends, all but a margin for the encoder's padding.
+                if start is None or end is None or end <= start:
+                    return n_pending - _HOLD_SAMPLES
+                return min(n_pending, max(1, int(round((end - start) * rate))) - self.n_native)
+
+            while not done:
+                with _ffmpeg_log() as part:
+                    try:
+                        while not done and releasable() < block:
+                            packet = next(packets, None)
+                            done = packet is None
+                            frames = resampler.resample(None) if done else []
+                            if packet is not None:
+                                if packet.pts is not None and packet.duration and packet.time_base is not None:
+                                    packet_end = float((packet.pts + packet.duration) * packet.time_base) - origin
+                                    end = packet_end if end is None else max(end, packet_end)
+                                for frame in packet.decode():
+                                    if start is None and frame.pts is not None:
+                                        start = float(frame.pts * frame.time_base) - origin
+                                    frames.extend(resampler.resample(frame))
+                            for out in frames:
+                                chunk = out.to_ndarray().mean(axis=0, dtype=np.float32)
+                                pending.append(chunk)
+                                n_pending += chunk.size
+                    except av.FFmpegError as exc:
+                        raise MediaError(f"{p}: cannot decode the audio ({exc.strerror or exc})") from exc
+                log.entries.extend(part.entries)
+                self.start = start or 0.0
+                if done:
+                    _check_damage(p, log)  # before the last block: a damaged file never reads through
+                    release = n_pending if start is None or end is None or end <= start else releasable()
+                else:
+                    release = block
+                joined = pending[0] if len(pending) == 1 else np.concatenate([np.zeros(0, np.float32), *pending])
+                x = joined[: max(release, 0)]
+                pending = [joined[x.size :]] if not done and x.size < joined.size else []
+                n_pending = 0 if done else joined.size - x.size
+                np.clip(x, -1.0, 1.0, out=x)
+                self.n_native += x.size
+                if done and self.n_native == 0:
+                    raise MediaError(f"{p}: the audio track holds no samples")
+                if soxr_stream is not None:
+                    x = np.asarray(soxr_stream.resample_chunk(x, last=done), dtype=np.float32)
+                if x.size:
+                    self.n_samples += x.size
+                    yield x
+
+
+def iter_audio(path: PathLike, *, sample_rate: int | None = None, block_seconds: float = 10.0) -> AudioStream:
+    """Decode the first audio track of ``path`` in blocks of about ``block_seconds``, resampled to ``sample_rate``.
+
+    The blocks join into exactly what :func:`read_audio` gives (mono ``float32`` in [-1, 1], soxr high quality),
+    but only a block or two is ever held, so a long recording is read in bounded memory.
+
+    Raises
+    ------
+    MediaError
+        As :func:`read_audio`, while iterating: at the first block for a file that cannot be opened or has no audio
+        track, before the last block for damage or an empty track.
+    InputShapeError
+        A bad ``sample_rate`` or ``block_seconds`` (at once).
+    """
+    return AudioStream(path, sample_rate=sample_rate, block_seconds=block_seconds)
+
+
+class AudioFile(Audio):
+    """The audio of a file known by its rate, length and start, its samples decoded only when asked for.
+
+    ``samples`` decodes the file again (:func:`read_audio`) on every access and keeps nothing, so an
+    :class:`Audio` that is needed whole only at the very end (the sound muxed into a rendered video) costs no memory
+    until then. Made from an exhausted :class:`AudioStream` (:meth:`from_stream`).
+    """
+
+    path: Path
+    n_samples: int
+
+    def __init__(self, path: PathLike, *, sample_rate: int, n_samples: int, start: float = 0.0) -> None:
+        # Audio is a frozen dataclass: its fields are set as its own __init__ would, without the samples.
+        object.__setattr__(self, "path", Path(path))
+        object.__setattr__(self, "sample_rate", int(sample_rate))
+        object.__setattr__(self, "start", float(start))
+        object.__setattr__(self, "n_samples", int(n_samples))
+
+    @classmethod
+    def from_stream(cls, stream: AudioStream) -> AudioFile:
+        """The audio an exhausted :class:`AudioStream` read, at its native rate."""
+        return cls(stream.path, sample_rate=stream.native_rate, n_samples=stream.n_native, start=stream.start)
+
+    @property
+    def samples(self) -> np.ndarray:
+        """The file's samples at its native rate (decoded now)."""
+        return read_audio(self.path).samples
+
+    @property
+    def duration(self) -> float:
+        return self.n_samples / self.sample_rate
+
+    def __repr__(self) -> str:
+        return f"AudioFile({str(self.path)!r}, sample_rate={self.sample_rate}, n_samples={self.n_samples})"
