@@ -21,7 +21,14 @@ from hypothesis import strategies as st
 from avlips.errors import AvlipsError, InputShapeError
 from avlips.evaluation.baselines import MeanBaseline, RidgeBaseline, context_offsets, stack_context
 from avlips.evaluation.folds import FitRecord, closed_fold, leave_k_out_folds
-from avlips.evaluation.metrics import average_folds, mean_correlation, pool, relative_improvement, score_utterance
+from avlips.evaluation.metrics import (
+    articulation_ratio,
+    average_folds,
+    mean_correlation,
+    pool,
+    relative_improvement,
+    score_utterance,
+)
 from avlips.evaluation.protocol import EvalSettings, run_folds
 from avlips.evaluation.report import PAPER_TABLE1, render_markdown, summarise
 from avlips.evaluation.robustness import (
@@ -104,6 +111,23 @@ def test_nmse_of_predicting_the_mean_is_one_and_correlation_of_an_affine_copy_is
     assert np.isnan(m.corr)  # a constant prediction has no correlation
     assert mean_correlation(3 * y + 1, y) == pytest.approx(1.0)
     assert mean_correlation(-y, y) == pytest.approx(-1.0)
+
+
+def test_articulation_is_the_ratio_of_converted_to_true_motion_on_the_first_coefficients() -> None:
+    rng = np.random.default_rng(3)
+    y = rng.normal(size=(200, 5)) * [4.0, 3.0, 2.0, 1.0, 1.0]
+    half = 0.5 * (y - y.mean(axis=0)) + y.mean(axis=0)
+    s = score_utterance("a", half, y)
+    assert s.articulation == pytest.approx(0.5)
+    assert articulation_ratio(y[:, :3] * 2, y[:, :3]) == pytest.approx(2.0)
+    # the 4th and later coefficients do not count
+    wild = y.copy()
+    wild[:, 3:] *= 10
+    assert articulation_ratio(wild, y) == pytest.approx(1.0)
+    # pooled: the mean over utterances; a constant truth has no ratio
+    flat = score_utterance("b", y[:10], np.zeros((10, 5)))
+    assert np.isnan(flat.articulation)
+    assert pool([s, score_utterance("c", y, y), flat]).articulation == pytest.approx(0.75)
 
 
 def test_average_folds_is_unweighted_and_relative_improvement() -> None:

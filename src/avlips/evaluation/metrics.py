@@ -9,6 +9,10 @@ What we compute, since the paper's Eq. 16 writes a norm where its figures (about
   pooled over the same frames: 1 is the error of predicting the (unknown) mean of the test frames at every frame.
 - ``corr``: Pearson's correlation between the converted and the true trajectory, per utterance and PCA dimension,
   averaged over dimensions and then utterances (dimensions where either is constant are left out of the mean).
+- ``articulation``: how far the mouth moves against the truth: per utterance the ratio of the converted to the
+  true standard deviation over time of the first :data:`ARTICULATION_DIMS` PCA coefficients (the mouth's largest
+  motions: opening first), averaged over those dimensions and then utterances. 1 is the truth's range; a converter
+  that mumbles stays well below it, whatever its MSE.
 """
 
 from __future__ import annotations
@@ -20,6 +24,9 @@ import numpy as np
 
 from avlips.errors import InputShapeError
 from avlips.streams import check_finite
+
+#: PCA coefficients the articulation ratio is measured on.
+ARTICULATION_DIMS = 3
 
 
 @dataclass(frozen=True)
@@ -40,6 +47,9 @@ class UtteranceScore:
         Sum over frames and dimensions of the squared true trajectory.
     corr
         Mean over dimensions of the per-dimension correlation, NaN when no dimension has variance in both.
+    articulation
+        Mean over the first :data:`ARTICULATION_DIMS` dimensions of ``std(predicted) / std(true)`` (NaN where the
+        truth does not move).
     """
 
     id: str
@@ -48,6 +58,7 @@ class UtteranceScore:
     sum_true: np.ndarray
     sumsq_true: float
     corr: float
+    articulation: float = float("nan")
 
     @property
     def mse(self) -> float:
@@ -83,7 +94,17 @@ def score_utterance(utt_id: str, predicted: np.ndarray, true: np.ndarray) -> Utt
         sum_true=true.sum(axis=0),
         sumsq_true=float(np.sum(true * true)),
         corr=mean_correlation(predicted, true),
+        articulation=articulation_ratio(predicted, true),
     )
+
+
+def articulation_ratio(predicted: np.ndarray, true: np.ndarray) -> float:
+    """Mean over the first :data:`ARTICULATION_DIMS` dimensions of ``std(predicted) / std(true)`` over time."""
+    k = min(ARTICULATION_DIMS, true.shape[1])
+    sd_true = np.asarray(true, dtype=np.float64)[:, :k].std(axis=0)
+    sd_pred = np.asarray(predicted, dtype=np.float64)[:, :k].std(axis=0)
+    ok = sd_true > 1e-12
+    return float(np.mean(sd_pred[ok] / sd_true[ok])) if np.any(ok) else float("nan")
 
 
 def mean_correlation(predicted: np.ndarray, true: np.ndarray) -> float:
@@ -112,12 +133,14 @@ class Metrics:
     corr: float
     n_frames: int
     n_utterances: int
+    articulation: float = float("nan")
 
     def to_dict(self) -> dict[str, float | int | None]:
         return {
             "mse": _num(self.mse),
             "nmse": _num(self.nmse),
             "corr": _num(self.corr),
+            "articulation": _num(self.articulation),
             "n_frames": self.n_frames,
             "n_utterances": self.n_utterances,
         }
@@ -137,15 +160,20 @@ def pool(scores: Sequence[UtteranceScore]) -> Metrics:
     total = np.sum([s.sum_true for s in scores], axis=0)
     sumsq = sum(s.sumsq_true for s in scores)
     ss_tot = sumsq - float(total @ total) / n
-    corrs = np.array([s.corr for s in scores])
-    corr = float(np.mean(corrs[np.isfinite(corrs)])) if np.any(np.isfinite(corrs)) else float("nan")
     return Metrics(
         mse=sse / n,
         nmse=sse / ss_tot if ss_tot > 0 else float("nan"),
-        corr=corr,
+        corr=_finite_mean([s.corr for s in scores]),
         n_frames=n,
         n_utterances=len(scores),
+        articulation=_finite_mean([s.articulation for s in scores]),
     )
+
+
+def _finite_mean(values: Sequence[float]) -> float:
+    arr = np.asarray(values, dtype=np.float64)
+    arr = arr[np.isfinite(arr)]
+    return float(arr.mean()) if arr.size else float("nan")
 
 
 def average_folds(per_fold: Sequence[Metrics]) -> Metrics:
@@ -153,17 +181,13 @@ def average_folds(per_fold: Sequence[Metrics]) -> Metrics:
     if not per_fold:
         raise InputShapeError("no folds to average")
 
-    def mean(values: list[float]) -> float:
-        arr = np.array(values, dtype=np.float64)
-        arr = arr[np.isfinite(arr)]
-        return float(arr.mean()) if arr.size else float("nan")
-
     return Metrics(
-        mse=mean([m.mse for m in per_fold]),
-        nmse=mean([m.nmse for m in per_fold]),
-        corr=mean([m.corr for m in per_fold]),
+        mse=_finite_mean([m.mse for m in per_fold]),
+        nmse=_finite_mean([m.nmse for m in per_fold]),
+        corr=_finite_mean([m.corr for m in per_fold]),
         n_frames=sum(m.n_frames for m in per_fold),
         n_utterances=sum(m.n_utterances for m in per_fold),
+        articulation=_finite_mean([m.articulation for m in per_fold]),
     )
 
 

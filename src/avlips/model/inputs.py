@@ -98,6 +98,54 @@ def windows_with_edges(x: np.ndarray, windows: Sequence[Window], edges: str) -> 
     return apply_windows(padded, windows)[reach : reach + x.shape[0]]
 
 
+def normalized_statics(
+    normalization: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    statics: Mapping[str, np.ndarray],
+    *,
+    au_missing: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """Steps 1 and 2: the input statics standardised, AUs of frames without a face at the normalised mean.
+
+    What the neural converter reads (it stacks its own context); :func:`input_streams` goes on from here.
+
+    Parameters
+    ----------
+    normalization
+        ``{stream: (mean, std)}`` of the training frames; only these streams are read from ``statics``.
+    statics
+        ``{stream: (T, static_dim)}`` on the MFCC clock (absent streams are left out, other keys ignored).
+    au_missing
+        ``(T,)`` bool: frames without AUs (their values may be NaN).
+
+    Raises
+    ------
+    InputShapeError
+        A stream of the wrong width, NaN or inf (outside ``au_missing``), streams of different lengths.
+    """
+    out: dict[str, np.ndarray] = {}
+    lengths = set()
+    for name, (mean, std) in normalization.items():
+        if name not in statics:
+            continue
+        x = np.asarray(statics[name], dtype=np.float64)
+        width = np.asarray(mean).shape[0]
+        if x.ndim != 2 or x.shape[1] != width:
+            raise InputShapeError(f"input stream {name!r} must be (T, {width}), got {x.shape}")
+        lengths.add(x.shape[0])
+        x = (x - mean) / std
+        if name == "au" and au_missing is not None:
+            lost = np.asarray(au_missing, dtype=bool)
+            if lost.shape != (x.shape[0],):
+                raise InputShapeError(f"au_missing must be ({x.shape[0]},) bool, got {lost.shape}")
+            x = np.where(lost[:, None], 0.0, x)
+        if not np.all(np.isfinite(x)):
+            raise InputShapeError(f"input stream {name!r} holds NaN or infinite values")
+        out[name] = x
+    if len(lengths) > 1:
+        raise InputShapeError(f"input streams have different lengths {sorted(lengths)}")
+    return out
+
+
 def input_streams(
     layout: JointLayout,
     normalization: Mapping[str, tuple[np.ndarray, np.ndarray]],
@@ -113,11 +161,8 @@ def input_streams(
     ----------
     layout, normalization
         The model's stream layout and ``{stream: (mean, std)}`` of the training frames.
-    statics
-        ``{stream: (T, static_dim)}`` on the MFCC clock, for some or all of the layout's input streams (an absent
-        stream is left out; other keys, e.g. ``lips``, are ignored).
-    au_missing
-        ``(T,)`` bool: frames without AUs (their values may be NaN; they become the normalised mean).
+    statics, au_missing
+        As :func:`normalized_statics` (only the layout's input streams are read).
     edges
         The edge rule of the input streams' dynamic features (see the module docstring).
     context
@@ -126,33 +171,16 @@ def input_streams(
     Raises
     ------
     InputShapeError
-        A stream of the wrong width, NaN or inf (outside ``au_missing``), streams of different lengths.
+        As :func:`normalized_statics`.
     """
+    names = [s.name for s in layout.streams if s.name != TARGET_STREAM]
+    norm = normalized_statics({n: normalization[n] for n in names}, statics, au_missing=au_missing)
     out: dict[str, np.ndarray] = {}
-    lengths = set()
-    for spec in layout.streams:
-        if spec.name == TARGET_STREAM or spec.name not in statics:
-            continue
-        x = np.asarray(statics[spec.name], dtype=np.float64)
-        ctx = (context or {}).get(spec.name)
-        width = spec.static_dim if ctx is None else ctx.input_dim
-        if x.ndim != 2 or x.shape[1] != width:
-            raise InputShapeError(f"input stream {spec.name!r} must be (T, {width}), got {x.shape}")
-        lengths.add(x.shape[0])
-        mean, std = normalization[spec.name]
-        x = (x - mean) / std
-        if spec.name == "au" and au_missing is not None:
-            lost = np.asarray(au_missing, dtype=bool)
-            if lost.shape != (x.shape[0],):
-                raise InputShapeError(f"au_missing must be ({x.shape[0]},) bool, got {lost.shape}")
-            x = np.where(lost[:, None], 0.0, x)
-        if not np.all(np.isfinite(x)):
-            raise InputShapeError(f"input stream {spec.name!r} holds NaN or infinite values")
+    for name, x in norm.items():
+        ctx = (context or {}).get(name)
         if ctx is not None:
             x = ctx.apply(x)
-        out[spec.name] = windows_with_edges(x, spec.windows, edges)
-    if len(lengths) > 1:
-        raise InputShapeError(f"input streams have different lengths {sorted(lengths)}")
+        out[name] = windows_with_edges(x, layout.spec(name).windows, edges)
     return out
 
 
