@@ -15,7 +15,9 @@ from avlips import progress as prog
 
 @pytest.fixture(autouse=True)
 def _style(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(prog.ENV, raising=False)
+    """Each test starts in the default style, and what set_style puts in the environment is undone after it."""
+    monkeypatch.setenv(prog.ENV, "auto")
+    monkeypatch.delenv(prog.ENV)
 
 
 def test_plain_lines_every_tenth_when_stderr_is_no_terminal(
@@ -143,3 +145,25 @@ def test_a_face_tracker_says_nothing_on_stderr(capfd: pytest.CaptureFixture[str]
     assert "kept\n" in err
     assert "TensorFlow Lite" not in err and "inference_feedback_manager" not in err and "absl" not in err, err
     assert not prog.NATIVE_LOGS.active
+
+
+def test_python_writes_to_stderr_stay_in_order_with_stdout_while_the_filter_is_held() -> None:
+    """sys.stderr bypasses the filter's pipe (only native writes take it): a bar never lands after the summary."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys\n"
+        "from avlips.progress import NATIVE_LOGS\n"
+        "NATIVE_LOGS.acquire()\n"
+        "for i in range(50):\n"
+        "    print(f'out {i}', flush=True)\n"
+        "    sys.stderr.write(f'err {i}\\n')\n"
+        "    os.write(2, b'W0000 00:00:1797322110.386930    4791 x.cc:1] native noise\\n')\n"
+        "NATIVE_LOGS.release()\n"
+        "print('end', flush=True)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         timeout=60)
+    expected = [line for i in range(50) for line in (f"out {i}", f"err {i}")] + ["end"]
+    assert run.stdout.splitlines() == expected

@@ -437,6 +437,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     before = os.environ.get(progress.ENV)
     progress.set_style(args.progress)  # in the environment: worker processes follow it
     progress.emit("start", command=args.command, version=__version__)
+    # Native libraries' log lines (mediapipe's, wherever it is used: the tracker, the synthetic face's rig) are
+    # dropped for the whole command; everything else on stderr passes.
+    progress.NATIVE_LOGS.acquire()
     try:
         with warnings.catch_warnings():
             if args.quiet:
@@ -464,6 +467,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("avlips: interrupted", file=sys.stderr)
         return 130
     finally:
+        progress.NATIVE_LOGS.release()
         if before is None:
             os.environ.pop(progress.ENV, None)
         else:

@@ -23,6 +23,7 @@ it is held (by every :class:`avlips.features.face.FaceTracker`), passing everyth
 from __future__ import annotations
 
 import atexit
+import io
 import json
 import os
 import re
@@ -74,8 +75,10 @@ class NativeLogFilter:
     to fd 2 when a face mesh is made and, from its own threads, after a reset and at close; no environment variable
     silences them (``GLOG_minloglevel``, ``TF_CPP_MIN_LOG_LEVEL`` and absl's flags were tried; absl reads its flags
     from a command line that mediapipe never gives it). So the filter replaces fd 2 with a pipe for as long as it is
-    held and a thread copies to the real stderr everything but those lines: Python's own messages, tracebacks and
-    progress bars still appear, in order. Holds nest (a count); the last release restores fd 2, as does the exit.
+    held and a thread copies to the real stderr everything but those lines. Python's own writes (messages, warnings,
+    tracebacks, progress bars) do not take that detour: ``sys.stderr`` is swapped for :class:`DirectStderr`, which
+    writes straight to the real stderr, so they stay in order with stdout. Holds nest (a count); the last release
+    restores fd 2 and ``sys.stderr``, as does the exit.
     """
 
     #: Lines dropped: TFLite's INFO lines, absl's pre-initialisation notice, absl/glog INFO and WARNING lines.
@@ -90,13 +93,27 @@ class NativeLogFilter:
     HOLD_SECONDS = 0.2
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._holders = 0
         self._saved: int | None = None
         self._pump: threading.Thread | None = None
         self.terminal = False
         self._exit_hook = False
         self._at_exit: list[weakref.WeakMethod[Callable[[], object]]] = []
+        self._python_stderr: Any = None  # the sys.stderr replaced by a DirectStderr, restored at the last release
+
+    def write_direct(self, data: bytes) -> None:
+        """Write ``data`` to the real stderr: the saved descriptor while held, fd 2 otherwise."""
+        with self._lock:
+            fd = self._saved if self._saved is not None else 2
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
+
+    def direct_fileno(self) -> int:
+        """The descriptor of the real stderr now (for a terminal's size, or isatty)."""
+        saved = self._saved
+        return saved if saved is not None else 2
 
     @property
     def active(self) -> bool:
@@ -129,6 +146,8 @@ class NativeLogFilter:
             self._pump = threading.Thread(target=self._copy, args=(read_end, os.dup(saved)), daemon=True,
                                           name="avlips-native-log-filter")
             self._pump.start()
+            if _writes_fd2(sys.stderr):  # not when it is replaced already (captured): then it has no fd 2 to bypass
+                self._python_stderr, sys.stderr = sys.stderr, DirectStderr(self, sys.stderr)
             if not self._exit_hook:
                 atexit.register(self.release_all)
                 self._exit_hook = True
@@ -142,6 +161,10 @@ class NativeLogFilter:
             if self._holders or self._saved is None:
                 return
             _flush_stderr()
+            if self._python_stderr is not None:
+                if isinstance(sys.stderr, DirectStderr):
+                    sys.stderr = self._python_stderr
+                self._python_stderr = None
             os.dup2(self._saved, 2)  # closes the pipe's write end here: the copying thread reads to its end
             os.close(self._saved)
             self._saved, pump = None, self._pump
@@ -196,6 +219,45 @@ class NativeLogFilter:
             os.close(out)
 
 
+class DirectStderr(io.TextIOBase):
+    """``sys.stderr`` while :data:`NATIVE_LOGS` is held: text written straight to the real stderr, not the pipe.
+
+    Objects that keep it (a progress bar made meanwhile) go on working after the release: it then writes to fd 2.
+    """
+
+    def __init__(self, native: NativeLogFilter, original: Any) -> None:
+        super().__init__()
+        self._native = native
+        self._encoding = getattr(original, "encoding", None) or "utf-8"
+
+    @property
+    def encoding(self) -> str:  # type: ignore[override]
+        return self._encoding
+
+    def write(self, text: str) -> int:
+        self._native.write_direct(text.encode(self._encoding, "backslashreplace"))
+        return len(text)
+
+    def writable(self) -> bool:
+        return True
+
+    def fileno(self) -> int:
+        return self._native.direct_fileno()
+
+    def isatty(self) -> bool:
+        try:
+            return os.isatty(self.fileno())
+        except OSError:
+            return False
+
+
+def _writes_fd2(stream: Any) -> bool:
+    try:
+        return bool(stream.fileno() == 2)
+    except (AttributeError, OSError, ValueError):
+        return False
+
+
 def _flush_stderr() -> None:
     try:
         sys.stderr.flush()
@@ -210,9 +272,9 @@ NATIVE_LOGS = NativeLogFilter()
 def stderr_is_terminal() -> bool:
     """Whether stderr shows on a terminal (true also while :data:`NATIVE_LOGS` holds fd 2 of a terminal)."""
     try:
-        if NATIVE_LOGS.active and sys.stderr.fileno() == 2:
+        if NATIVE_LOGS.active and _writes_fd2(sys.stderr):  # the pipe: tell by the real stderr
             return NATIVE_LOGS.terminal
-        return sys.stderr.isatty()
+        return bool(sys.stderr.isatty())
     except (AttributeError, OSError, ValueError):  # replaced (captured) or closed
         return False
 
