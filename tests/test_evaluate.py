@@ -340,7 +340,12 @@ class SpyEngine:
 
     @staticmethod
     def fitted_ids(model: Any, piece: str = "ml") -> list[str]:
-        return list(model["mcte_ids"] if piece == "mcte" else model["ids"])
+        return list(model[{"mcte": "mcte_ids", "neural": "neural_ids"}.get(piece, "ids")])
+
+    def fit_neural(self, model: Any, train: Sequence[dict[str, np.ndarray]], *, modes: Any, random_state: int) -> Any:
+        ids = [str(s["id"]) for s in train]
+        self._saw("neural", ids)
+        return {**model, "refined": True, "neural_ids": ids}
 
     @staticmethod
     def _x(s: dict[str, np.ndarray]) -> np.ndarray:
@@ -411,11 +416,11 @@ def test_open_protocol_with_a_spy_engine_tests_everything_once_and_never_leaks(t
     assert sorted(i for o in open_ for i in o.fold.test_ids) == sorted(utts)
     for o in open_:
         assert o.record.leaked(o.fold.test_ids) == {}
-        assert set(o.record.pieces) >= {"eigenlips", "normalisation", "gmm", "mcte", "mean", "ridge", "babble"}
+        assert set(o.record.pieces) >= {"eigenlips", "normalisation", "gmm", "mcte", "mean", "ridge", "neural", "babble"}
         assert set(o.record.pieces["babble"]) <= set(o.fold.train_ids)
     # what the engine really received, call by call (folds run in order: closed, then open 0, 1, 2), is exactly
     # each fold's training set: one ML fit (basis, normalisation, GMM) per number of mixtures, and an MCTE per mode
-    for piece, per_fold in (("fit", 2), ("refine", 2 * 3)):
+    for piece, per_fold in (("fit", 2), ("refine", 2 * 3), ("neural", 1)):
         got = [ids for p, ids in engine.calls if p == piece]
         want = [frozenset(o.fold.train_ids) for o in outcomes for _ in range(per_fold)]
         assert got == want
@@ -424,7 +429,7 @@ def test_open_protocol_with_a_spy_engine_tests_everything_once_and_never_leaks(t
     keys = {"protocol", "mode", "criterion", "mse", "nmse", "corr"}
     assert all(keys <= set(e) for e in summary["results"])
     crits = {e["criterion"] for e in summary["results"]}
-    assert crits == {"ml", "mcte", "mean", "ridge"}
+    assert crits == {"ml", "mcte", "mean", "ridge", "neural"}
     per = {(e["protocol"], e["mode"], e["criterion"], e["mixtures"]) for e in summary["results"]}
     assert ("open", "speech+au", "mcte", 4) in per and ("closed", "au", "ml", 2) in per
     # the spy's MCTE scales by 0.95, the AUs carry information: both must show in the figures

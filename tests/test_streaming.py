@@ -649,7 +649,9 @@ def test_live_with_a_face_video_follows_the_offline_clock(
     np.testing.assert_allclose(traj.lips, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
     assert traj.au is not None and traj.au.shape == (ref.shape[0], 4)
     # the AUs exported are those of the video on the MFCC clock
-    np.testing.assert_allclose(traj.au, grid_inputs.au_on_mfcc_clock(), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        traj.au, grid_inputs.au_on_mfcc_clock(grid_model.preparation.interpolation), rtol=0, atol=1e-9
+    )
 
 
 def test_live_in_real_time_paces_the_stream_by_the_wall_clock(standin_model: SimpleNamespace, tmp_path: Path) -> None:

@@ -304,3 +304,32 @@ def test_a_speech_context_widens_the_mfcc_stream_and_survives_the_model_file(
         np.testing.assert_array_equal(a, streams[name])
     with pytest.raises(TrainingError, match="speech context"):
         TrainSettings(context_ms=1000)
+
+
+def test_a_neural_model_converts_by_default_and_keeps_the_gmm_one_choice_away(
+    synthetic: list[UtteranceFeatures], tmp_path: Path
+) -> None:
+    from avlips.model.convert import convert_statics
+    from avlips.model.neural import NeuralSettings
+
+    small = NeuralSettings(context=10, stride=5, hidden=(16,), epochs=3, max_frames=500, validation_fraction=0.25)
+    settings = TrainSettings(mixtures=2, criterion="ml", max_iter=5, converter="neural", neural=small)
+    model = train_model(synthetic, settings, quiet=True, reference_face=False)
+    assert model.converter == "neural" and model.neural is not None
+    assert model.neural.modes == ("speech", "au", "speech+au")
+    aligned = utterance_streams(synthetic[0], model)
+    lost = ~aligned.face_valid
+    statics = {"mfcc": aligned["mfcc"], "au": aligned["au"]}
+    by_default = convert_statics(model, statics, "speech+au", au_missing=lost)
+    gmm = convert_statics(model, statics, "speech+au", au_missing=lost, converter="gmm")
+    assert by_default.shape == gmm.shape == aligned["lips"].shape and not np.allclose(by_default, gmm)
+    path = tmp_path / "neural.npz"
+    model.save(path)
+    back = LipsModel.load(path)
+    assert back.converter == "neural"
+    np.testing.assert_array_equal(convert_statics(back, statics, "speech+au", au_missing=lost), by_default)
+    np.testing.assert_array_equal(convert_statics(back, statics, "speech+au", au_missing=lost, converter="gmm"), gmm)
+    with pytest.raises(InputShapeError, match="neural converter has no mixture sequence"):
+        convert_statics(model, statics, "speech", sequence="soft")
+    with pytest.raises(TrainingError, match="converter"):
+        TrainSettings(converter="lstm")

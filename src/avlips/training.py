@@ -41,11 +41,13 @@ from avlips.model.inputs import (
     Preparation,
     PreparedUtterance,
     model_input_streams,
+    normalized_statics,
     prepare_aligned,
     prepare_utterance,
     utterance_streams,
 )
-from avlips.model.io import TARGET_STREAM, LipsModel, TrainingInfo
+from avlips.model.io import CONVERTERS, TARGET_STREAM, LipsModel, TrainingInfo
+from avlips.model.neural import NeuralConverter, NeuralSettings
 from avlips.modes import MODES, mode_of_streams, mode_streams
 from avlips.progress import progress
 from avlips.streams import (
@@ -128,6 +130,12 @@ class TrainSettings:
         ``+-context_ms`` in steps of ``context_stride_ms``, projected by a whitened PCA onto ``context_dims``
         dimensions, replace the MFCC statics and their Δ/ΔΔ (the stacked frames carry the dynamics); 0 ms: the
         paper's one frame with Δ and ΔΔ. Streaming pays the right half of the context in look-ahead.
+    converter
+        The model's default converter: ``"gmm"`` (the paper's joint GMM only) or ``"neural"`` (the neural converter
+        of :mod:`avlips.model.neural` too, on the same basis and normalisation; the GMM stays in the model, one
+        ``--converter gmm`` away).
+    neural
+        The neural converter's settings (:class:`avlips.model.neural.NeuralSettings`).
     lips_windows
         The lips' dynamic features: ``"delta"`` (the paper's static + Δ) or ``"delta-delta"`` (static + Δ + ΔΔ: the
         ΔΔ term of MLPG penalises the 2-frame zigzag that the central Δ window cannot see).
@@ -147,6 +155,8 @@ class TrainSettings:
     mcte_modes: tuple[str, ...] | None = None
     preparation: Preparation = field(default_factory=Preparation)
     lips_windows: str = "delta"
+    converter: str = "gmm"
+    neural: NeuralSettings = field(default_factory=NeuralSettings)
     context_ms: float = 0.0
     context_stride_ms: float = 40.0
     context_dims: int = 24
@@ -157,6 +167,8 @@ class TrainSettings:
                 f"speech context must be 0 to 250 ms in steps of 5 to 250 ms onto 1 to 128 dimensions, got "
                 f"{self.context_ms} ms, {self.context_stride_ms} ms, {self.context_dims}"
             )
+        if self.converter not in CONVERTERS:
+            raise TrainingError(f"unknown converter {self.converter!r}; use one of {CONVERTERS}")
         if self.lips_windows not in LIPS_WINDOWS:
             raise TrainingError(f"unknown lips windows {self.lips_windows!r}; use one of {tuple(LIPS_WINDOWS)}")
         if self.criterion not in CRITERIA:
@@ -206,6 +218,8 @@ class TrainSettings:
             "mcte_modes": list(self.modes),
             "preparation": self.preparation.to_dict(),
             "lips_windows": self.lips_windows,
+            "converter": self.converter,
+            "neural": self.neural.to_dict() if self.converter == "neural" else None,
             "context_ms": self.context_ms,
             "context_stride_ms": self.context_stride_ms,
             "context_dims": self.context_dims,
@@ -440,6 +454,10 @@ def train_model(
             held = [prepare_utterance(u, model) for u in heldout]
             refine_by_mode(model, prepared, held, settings, quiet=quiet, on_mcte=on_mcte)
             lap("mcte")
+        if settings.converter == "neural":
+            model.neural = fit_neural(model, aligned, settings.neural, quiet=quiet)
+            model.converter = "neural"
+            lap("neural")
     if reference_face:
         model.reference_face = _reference_face(features)
     # Global variance of the true lips trajectories (Toda et al. 2007), for the optional GV correction.
@@ -448,6 +466,22 @@ def train_model(
         model.gv = global_variance(lips)
     model.validate("trained model")
     return model
+
+
+def fit_neural(
+    model: LipsModel, aligned: Sequence[AlignedStreams], settings: NeuralSettings, *, quiet: bool = True
+) -> NeuralConverter:
+    """The neural converter of every mode the model's inputs allow, on the model's basis and normalisation."""
+    utts = []
+    for a in aligned:
+        valid = np.asarray(a.face_valid, dtype=bool)
+        norm = normalized_statics(model.normalization, a, au_missing=~valid)
+        utts.append({**norm, TARGET_STREAM: np.asarray(a[TARGET_STREAM], dtype=np.float64), "valid": valid})
+    modes = [m for m in MODES if set(mode_streams(m)) <= set(model.input_streams)]
+    try:
+        return NeuralConverter(model.raw_layout(), settings).fit(utts, modes=modes)
+    except InputShapeError as exc:
+        raise TrainingError(f"training the neural converter: {exc}") from exc
 
 
 def refine_by_mode(

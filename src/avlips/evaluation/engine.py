@@ -60,7 +60,7 @@ class GMMEngine:
     def fitted_ids(model: Any, piece: str = "ml") -> list[str]:
         """The utterance ids a model's ``piece`` (``"ml"``: basis, normalisation, GMM; ``"mcte"``) was fitted on,
         as recorded by the code that fitted it."""
-        key = "mcte_utterance_ids" if piece == "mcte" else "utterance_ids"
+        key = {"mcte": "mcte_utterance_ids", "neural": "neural_utterance_ids"}.get(piece, "utterance_ids")
         return [str(i) for i in model.training.settings.get(key, [])]
 
     def refine(self, model: Any, train: Sequence[Mapping[str, np.ndarray]], *, mode: str, random_state: int) -> Any:
@@ -93,14 +93,37 @@ class GMMEngine:
         out["id"] = np.array(utt.id)
         return out
 
+    def fit_neural(
+        self, model: Any, train: Sequence[Mapping[str, np.ndarray]], *, modes: Sequence[str], random_state: int
+    ) -> Any:
+        from avlips.model.inputs import normalized_statics
+        from avlips.model.neural import NeuralConverter
+
+        utts = []
+        for s in train:
+            valid = np.asarray(s["au_valid"], dtype=bool)
+            norm = normalized_statics(model.normalization, s, au_missing=~valid)
+            utts.append({**norm, "lips": s["lips"], "valid": valid})
+        settings = dataclasses.replace(self.settings.neural, random_state=random_state)
+        net = NeuralConverter(model.raw_layout(), settings).fit(utts, modes=list(modes))
+        out = copy.copy(model)  # shares the basis and normalisation
+        out.neural, out.converter = net, "neural"
+        out.training = copy.deepcopy(model.training)
+        out.training.settings["neural_utterance_ids"] = [str(s["id"]) for s in train]
+        out.training.settings["neural_fit"] = net.fit_info
+        return out
+
     def convert(
         self, model: Any, streams: Mapping[str, np.ndarray], mode: str, au_missing: np.ndarray | None
     ) -> np.ndarray:
-        from avlips.model.convert import Converter
+        from avlips.model.convert import convert_statics
+        from avlips.modes import FALLBACK_STREAM, mode_streams
 
-        inputs = self._inputs(model, streams, mode, au_missing)
-        y = Converter(model, mode=mode, sequence=self.sequence).convert(inputs, au_missing)
-        return np.asarray(y, dtype=np.float64)
+        needed = set(mode_streams(mode)) | ({FALLBACK_STREAM} if au_missing is not None else set())
+        statics = {n: streams[n] for n in model.input_streams if n in needed}
+        missing = au_missing if "au" in statics else None
+        sequence = self.sequence if model.converter == "gmm" else "map"
+        return convert_statics(model, statics, mode, au_missing=missing, sequence=sequence)
 
     @staticmethod
     def _inputs(
@@ -140,4 +163,5 @@ class GMMEngine:
             "mcte_loss": [float(x) for x in t.mcte_loss],
             "n_frames": t.n_frames,
             "eigenlips_explained_variance": t.settings.get("eigenlips_explained_variance_ratio"),
+            **({"neural": t.settings["neural_fit"]} if model.converter == "neural" else {}),
         }

@@ -58,6 +58,10 @@ class Engine(Protocol):
         """The utterance ids that fed ``model``'s ``piece`` (``"ml"``: basis, normalisation, GMM; ``"mcte"``)."""
         ...
 
+    def fit_neural(self, model: Any, train: Sequence[Streams], *, modes: Sequence[str], random_state: int) -> Any:
+        """A copy of the fitted ``model`` with a neural converter trained on the training streams, converting."""
+        ...
+
     def fit(self, train: Sequence[Any], *, n_components: int, random_state: int) -> Any:
         """Fit the eigenlips basis, the normalisation and the joint GMM (ML) on the training utterances."""
         ...
@@ -115,6 +119,9 @@ class EvalSettings:
         Voices overlapping in babble, and how many of the fold's training utterances are read to draw them from.
     mean_burst
         Mean length in video frames of a burst of face loss.
+    neural
+        Also train and score the neural converter (:mod:`avlips.model.neural`) on every fold, on the headline
+        model's basis and normalisation, beside the GMM and the baselines.
     ridge_context, ridge_stride, ridge_alpha
         The ridge baseline's window (feature frames) and penalty.
     trajectory_id
@@ -134,6 +141,7 @@ class EvalSettings:
     babble_talkers: int = 6
     babble_sources: int = 12
     mean_burst: float = 8.0
+    neural: bool = True
     ridge_context: int = 40
     ridge_stride: int = 8
     ridge_alpha: float = 1.0
@@ -310,7 +318,7 @@ def run_fold(
                     out.add((mode, crit, n_comp, CLEAN), score_utterance(i, pred, s["lips"]))
         if k == 0:
             headline, headline_streams = models, test_streams
-            headline_train = train_streams
+            headline_train, headline_ml = train_streams, ml
         tic = out.tick("convert", tic)
 
     # baselines on the same folds and features (the headline model's basis)
@@ -323,17 +331,29 @@ def run_fold(
         ridge_modes, context=settings.ridge_context, stride=settings.ridge_stride, alpha=settings.ridge_alpha
     ).fit(train_streams)
     record.add("ridge", [str(s["id"]) for s in train_streams])
+    tic = out.tick("baselines", tic)
+    # the neural converter, on the headline model's basis and normalisation (the same inputs as every system)
+    neural = None
+    if settings.neural:
+        neural = engine.fit_neural(headline_ml, train_streams, modes=ridge_modes, random_state=settings.seed)
+        record.add("neural", engine.fitted_ids(neural, "neural"))
+        out.training["neural"] = engine.training_info(neural)
+        tic = out.tick("neural", tic)
     del train_streams, headline_train
     for i, s in headline_streams.items():
         out.add(("none", "mean", None, CLEAN), score_utterance(i, mean.predict(len(truth[i])), truth[i]))
         for mode in settings.modes:
-            pred = ridge.predict(s, mode, _missing_on_clock(s) if mode != "speech" else None)
+            missing = _missing_on_clock(s) if mode != "speech" else None
+            pred = ridge.predict(s, mode, missing)
             out.add((mode, "ridge", None, CLEAN), score_utterance(i, pred, truth[i]))
+            if neural is not None:
+                out.add((mode, "neural", None, CLEAN), score_utterance(i, engine.convert(neural, s, mode, missing),
+                                                                       truth[i]))
 
     wanted = settings.trajectory_id or min(utterances)
     if wanted in headline_streams:
         out.trajectory = _trajectory(wanted, headline_streams[wanted], headline, engine)
-    tic = out.tick("baselines", tic)
+    tic = out.tick("trajectory", tic)
 
     if protocol == "open" and settings.robustness:
         _robustness(out, headline, ridge, train_utts, test_utts, headline_streams, truth, settings, engine)

@@ -54,7 +54,7 @@ from avlips.streams import JointLayout
 SEQUENCES = ("map", "soft")
 TARGET = "lips"
 
-__all__ = ["Converter", "Mode", "global_variance", "apply_gv", "stream_frames"]
+__all__ = ["Converter", "Mode", "apply_gv", "convert_statics", "global_variance", "stream_frames"]
 
 
 def stream_frames(
@@ -369,3 +369,53 @@ class Converter:
         if self.gv is not None and T > 1:
             y = apply_gv(y, self.gv)
         return y
+
+
+def convert_statics(
+    model: Any,
+    statics: Mapping[str, np.ndarray],
+    mode: str,
+    *,
+    au_missing: np.ndarray | None = None,
+    converter: str | None = None,
+    sequence: str = "map",
+    gv: bool | np.ndarray = False,
+) -> np.ndarray:
+    """The one conversion of an utterance by a :class:`~avlips.model.io.LipsModel`, whichever converter serves it.
+
+    Parameters
+    ----------
+    model
+        A trained model.
+    statics
+        ``{stream: (T, static_dim)}`` raw input statics on the MFCC clock (``mfcc``, and ``au`` for the AU modes).
+    mode
+        ``"speech"``, ``"au"`` or ``"speech+au"``.
+    au_missing
+        ``(T,)`` bool: frames without AUs (they use speech alone, :mod:`avlips.modes`).
+    converter
+        ``"gmm"`` (the paper's: MAP mixture sequence and MLPG) or ``"neural"``; the model's default when None.
+    sequence, gv
+        The GMM's generation (:class:`Converter`); the neural converter generates by MLPG from its own means and
+        variances, so they must be left at their defaults for it.
+
+    Returns
+    -------
+    (T, K) array
+        The lips PCA trajectory at the feature rate.
+    """
+    from avlips.model.inputs import model_input_streams, normalized_statics
+
+    which = converter or getattr(model, "converter", "gmm")
+    if which == "neural":
+        net = getattr(model, "neural", None)
+        if net is None:
+            raise ModelFormatError("the model holds no neural converter; train it with --converter neural")
+        if sequence != "map" or (not isinstance(gv, bool | np.bool_) or gv):
+            raise InputShapeError("the neural converter has no mixture sequence or GV post-filter to choose")
+        norm = normalized_statics(model.normalization, statics, au_missing=au_missing)
+        return np.asarray(net.convert(norm, mode, au_missing), dtype=np.float64)
+    if which != "gmm":
+        raise InputShapeError(f"unknown converter {which!r}; use 'gmm' or 'neural'")
+    prepared = model_input_streams(model, statics, au_missing=au_missing)
+    return np.asarray(Converter(model, mode, sequence, gv).convert(prepared, au_missing), dtype=np.float64)

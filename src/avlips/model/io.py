@@ -39,6 +39,7 @@ from avlips.fileio import load_npz, save_npz
 from avlips.model.context import SpeechContext
 from avlips.model.gmm import JointGMM
 from avlips.model.inputs import LEGACY_PREPARATION, Preparation
+from avlips.model.neural import NeuralConverter, NeuralSettings
 from avlips.modes import MODES, check_mode
 from avlips.streams import JointLayout, StreamSpec, check_windows
 
@@ -48,6 +49,8 @@ if TYPE_CHECKING:
 FORMAT = "avlips-model"
 VERSION = 1
 TARGET_STREAM = "lips"
+#: The converters a model may hold: the paper's joint GMM and the neural converter.
+CONVERTERS = ("gmm", "neural")
 _GMM_KEYS = ("weights", "means", "covariances", "stream_weights", "log_likelihood_history")
 #: The most bytes a model file's arrays may hold once loaded, checked on the archive's directory and the arrays'
 #: headers before anything is read. A model of the paper's size holds about 2 MB (the eigenlips basis, the GMM and a
@@ -192,6 +195,11 @@ class LipsModel:
     context
         ``{input stream: SpeechContext}``: streams read over neighbouring frames, stacked and projected
         (:class:`avlips.model.context.SpeechContext`); the layout's stream is the projection.
+    neural
+        Optionally, the neural converter (:class:`avlips.model.neural.NeuralConverter`) trained on the same basis
+        and normalisation.
+    converter
+        The converter of this model by default: ``"gmm"`` (the paper's) or ``"neural"`` (needs :attr:`neural`).
     """
 
     feature_config: FeatureConfig
@@ -206,6 +214,19 @@ class LipsModel:
     preparation: Preparation = field(default_factory=Preparation)
     mode_lips: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     context: dict[str, SpeechContext] = field(default_factory=dict)
+    neural: NeuralConverter | None = None
+    converter: str = "gmm"
+
+    def raw_layout(self) -> JointLayout:
+        """The layout with every input stream at its raw static width (what the neural converter reads)."""
+        if not self.context:
+            return self.layout
+        streams = []
+        for spec in self.layout.streams:
+            if spec.name in self.context:
+                spec = StreamSpec(spec.name, self.context[spec.name].input_dim, spec.windows)
+            streams.append(spec)
+        return JointLayout(tuple(streams))
 
     def gmm_for(self, mode: str) -> JointGMM:
         """The GMM that converts in ``mode``: :attr:`gmm` with the mode's MCTE-refined lips columns, if any."""
@@ -303,6 +324,12 @@ class LipsModel:
                 raise ModelFormatError(f"{source}: the {name!r} context does not fit the layout")
             if np.asarray(self.normalization[name][0]).shape != (ctx.input_dim,):
                 raise ModelFormatError(f"{source}: the {name!r} context does not fit its normalisation")
+        if self.converter not in CONVERTERS:
+            raise ModelFormatError(f"{source}: unknown converter {self.converter!r}; use one of {CONVERTERS}")
+        if self.converter == "neural" and self.neural is None:
+            raise ModelFormatError(f"{source}: the default converter is neural but the model holds no neural one")
+        if self.neural is not None and self.neural.n_lips != layout.spec(TARGET_STREAM).static_dim:
+            raise ModelFormatError(f"{source}: the neural converter's lips do not fit the layout")
         lips_shape = (self.gmm.n_components, layout.spec(TARGET_STREAM).dim)
         for mode, (means, covs) in self.mode_lips.items():
             check_mode(mode)
@@ -332,6 +359,9 @@ class LipsModel:
             arrays["gv"] = np.asarray(self.gv, dtype=np.float64)
         for name, ctx in self.context.items():
             arrays[f"context.{name}.projection"] = np.asarray(ctx.projection, dtype=np.float64)
+        neural_arrays = self.neural.to_arrays() if self.neural is not None else {}
+        for key, a in neural_arrays.items():
+            arrays[f"neural.{key}"] = a
         for mode, (means, covs) in self.mode_lips.items():
             arrays[f"mode.{mode}.lips_means"] = np.asarray(means, dtype=np.float64)
             arrays[f"mode.{mode}.lips_covariances"] = np.asarray(covs, dtype=np.float64)
@@ -350,6 +380,11 @@ class LipsModel:
             "preparation": self.preparation.to_dict(),
             "mode_lips": sorted(self.mode_lips),
             "context": {name: list(ctx.offsets) for name, ctx in self.context.items()},
+            "converter": self.converter,
+            "neural": (
+                None if self.neural is None
+                else {"settings": self.neural.settings.to_dict(), "arrays": sorted(neural_arrays)}
+            ),
         }
         save_npz(path, arrays, meta)
 
@@ -403,6 +438,12 @@ class LipsModel:
         ):
             raise ModelFormatError(f"{src}: malformed speech context {context_meta!r:.200}")
         expected |= {f"context.{k}.projection" for k in context_meta}
+        neural_meta = meta.get("neural")
+        if neural_meta is not None:
+            keys = neural_meta.get("arrays") if isinstance(neural_meta, dict) else None
+            if not (isinstance(keys, list) and all(isinstance(k, str) for k in keys) and len(keys) <= 256):
+                raise ModelFormatError(f"{src}: malformed neural converter metadata")
+            expected |= {f"neural.{k}" for k in keys}
         missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
         if missing:
             raise ModelFormatError(f"{src}: arrays {missing} are missing (truncated or damaged file?)")
@@ -444,7 +485,15 @@ class LipsModel:
             ),
             mode_lips={m: (arrays[f"mode.{m}.lips_means"], arrays[f"mode.{m}.lips_covariances"]) for m in mode_names},
             context={k: SpeechContext(tuple(v), arrays[f"context.{k}.projection"]) for k, v in context_meta.items()},
+            converter=str(meta.get("converter", "gmm")),
         )
+        if neural_meta is not None:
+            model.neural = NeuralConverter.from_arrays(
+                {k: arrays[f"neural.{k}"] for k in neural_meta["arrays"]},
+                model.raw_layout(),
+                NeuralSettings.from_dict(neural_meta.get("settings"), source=src),
+                source=src,
+            )
         model.validate(src)
         if "components" in eigen:
             from avlips.features.eigenlips import Eigenlips
