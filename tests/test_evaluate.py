@@ -636,3 +636,29 @@ def test_a_missing_other_speaker_is_refused_before_any_fold_runs(tmp_path: Path)
             quiet=True,
         )
     assert engine.calls == [] and not (tmp_path / "report").exists()
+
+
+def test_the_mean_and_spread_over_seeds_and_the_ratio_to_ridge() -> None:
+    from avlips.evaluation.report import summarise_seeds
+
+    utts = _fake_corpus(6)
+    summaries = []
+    for seed in (0, 1, 2):
+        cfg = EvalSettings(protocols=("open",), holdout=3, mixtures=(2,), seed=seed, robustness=False)
+        summaries.append(summarise(run_folds(utts, cfg, SpyEngine(), quiet=True), cfg))
+    agg = summarise_seeds(summaries, (0, 1, 2))
+    assert agg["seeds"] == [0, 1, 2]
+
+    def mse(summary: dict[str, Any], crit: str, mode: str = "speech") -> float:
+        e = next(e for e in summary["results"] if (e["criterion"], e["mode"]) == (crit, mode))
+        return float(e["mse"])
+
+    e = next(e for e in agg["results"] if (e["criterion"], e["mode"]) == ("mcte", "speech"))
+    per_seed = [mse(s, "mcte") for s in summaries]
+    assert e["n_seeds"] == 3 and e["mse_seeds"] == per_seed
+    assert e["mse_mean"] == pytest.approx(np.mean(per_seed)) and e["mse_std"] == pytest.approx(np.std(per_seed))
+    ratios = [mse(s, "mcte") / mse(s, "ridge") for s in summaries]
+    assert e["ratio_to_ridge_mean"] == pytest.approx(np.mean(ratios))
+    assert len(set(per_seed)) > 1, "each seed draws its own folds"
+    text = render_markdown({**summaries[0], "seeds": agg})
+    assert "Over 3 seeds (0, 1, 2)" in text and "MSE over ridge's" in text and "| neural open" in text

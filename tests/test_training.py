@@ -65,8 +65,8 @@ def test_training_pipeline_on_synthetic_features(
     model = synthetic_model
     model.validate()
     assert model.layout.names == ("mfcc", "au", "lips")
-    assert model.layout.dim == 39 + 12 + 8
-    assert model.gmm.means_.shape == (3, 59)
+    assert model.layout.dim == 39 + 12 + 12  # lips: static, delta and delta-delta (the default)
+    assert model.gmm.means_.shape == (3, 63)
     hist = np.array(model.training.ml_log_likelihood)
     assert len(hist) >= 2 and np.all(np.diff(hist) >= -1e-9 * np.abs(hist[1:]))
     assert model.training.criterion == "ml" and model.training.mcte_loss == []
@@ -111,7 +111,7 @@ def test_model_input_streams(synthetic: list[UtteranceFeatures], synthetic_model
     prepared = prepare_utterance(synthetic[1], model)
     np.testing.assert_array_equal(prepared.inputs["au"], streams["au"])
     np.testing.assert_array_equal(prepared.valid, ~lost)
-    np.testing.assert_allclose(prepared.lips_dynamic, apply_windows(aligned["lips"], STATIC_DELTA))
+    np.testing.assert_allclose(prepared.lips_dynamic, apply_windows(aligned["lips"], STATIC_DELTA_DELTA2))
     # Speech only: just the mfcc stream.
     assert set(model_input_streams(model, {"mfcc": aligned["mfcc"]})) == {"mfcc"}
     with pytest.raises(InputShapeError, match="mfcc"):

@@ -17,11 +17,15 @@ import os
 import sys
 import warnings
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from avlips import __version__
 from avlips.errors import AvlipsError
 
 Handler = Callable[[argparse.Namespace], int]
+
+#: The converter ``avlips train`` gives a model unless told otherwise (the winner of the open protocol, README).
+DEFAULT_CONVERTER = "neural"
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -219,6 +223,16 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         metavar="STREAM=W",
         help="stream weight of the GMM likelihood, e.g. mfcc=0 (the paper's AU mode); repeatable (default: all 1)",
     )
+    p.add_argument("--converter", choices=("gmm", "neural"),
+                   help="the model's converter: neural (a network on +-200 ms of speech, the GMM kept beside it) or "
+                   f"gmm (the paper's joint GMM only) (default: {DEFAULT_CONVERTER}; gmm with --recipe paper)")
+    p.add_argument("--recipe", choices=("default", "paper"), default="default",
+                   help="paper: the paper's own configuration (linear interpolation, zero edges, lips static + delta, "
+                   "the GMM only); default: the measured improvements (README, Evaluation)")
+    p.add_argument("--context-ms", type=float, default=0.0, metavar="MS",
+                   help="the GMM's speech context: MFCC frames within +-MS, projected (0 to 250; default 0: off)")
+    p.add_argument("--heldout", type=_positive_int, metavar="K",
+                   help="hold out K utterances (drawn with --seed), train on the rest and print their scores")
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="threads (default: 1)")
     _common(p)
     p.set_defaults(handler=_run_train)
@@ -236,9 +250,9 @@ def _stream_weight(text: str) -> tuple[str, float]:
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    from avlips.corpus import load_features_dir
+    from avlips.corpus import UtteranceFeatures, load_features_dir
     from avlips.fileio import check_output
-    from avlips.training import train_model
+    from avlips.training import MCTESettings, TrainSettings, train_model
 
     def say(text: str) -> None:
         _say(args, text)  # EM and MCTE lines above the progress bar, not through it
@@ -246,24 +260,88 @@ def _run_train(args: argparse.Namespace) -> int:
     # Before the work: a model file that cannot be written, or one in the features folder (read as a feature file).
     check_output(args.output, what="model file", outside={"features folder": args.features_dir})
     features = load_features_dir(args.features_dir)
-    say(f"training on {len(features)} utterances ({args.mixtures} mixtures, {args.criterion})")
-    model = train_model(
-        features,
+    chosen = dict(
         mixtures=args.mixtures,
         criterion=args.criterion,
         covariance_type=args.covariance,
         max_iter=args.max_iter,
         random_state=args.seed,
-        stream_weights=dict(args.weight) or None,
+        stream_weights=dict(args.weight),
+        mcte=MCTESettings(epochs=args.mcte_epochs),
+        context_ms=args.context_ms,
+    )
+    if args.recipe == "paper":
+        if args.converter == "neural":
+            raise AvlipsError("--recipe paper is the paper's joint GMM: it takes no --converter neural")
+        settings = TrainSettings.paper(**chosen)
+    else:
+        settings = TrainSettings(converter=args.converter or DEFAULT_CONVERTER, **chosen)
+    heldout: list[UtteranceFeatures] = []
+    if args.heldout:
+        import numpy as np
+
+        if args.heldout >= len(features):
+            raise AvlipsError(f"--heldout {args.heldout} leaves nothing to train on ({len(features)} utterances)")
+        pick = set(np.random.default_rng(args.seed).choice(len(features), args.heldout, replace=False).tolist())
+        heldout = [u for i, u in enumerate(features) if i in pick]
+        features = [u for i, u in enumerate(features) if i not in pick]
+        say(f"holding out {len(heldout)} utterances: {', '.join(u.id for u in heldout)}")
+    say(f"training on {len(features)} utterances ({args.mixtures} mixtures, {args.criterion}, "
+        f"converter {settings.converter})")
+
+    def mcte_epoch(mode: str, epoch: int, loss: float) -> None:
+        say(f"MCTE {mode} epoch {epoch}{' (ML)' if epoch == 0 else ''}: trajectory loss {loss:.6g}")
+
+    model = train_model(
+        features,
+        settings,
         jobs=args.jobs,
         quiet=args.quiet,
-        mcte_options={"epochs": args.mcte_epochs},
         on_em=lambda it, ll: say(f"EM iteration {it}: mean log-likelihood {ll:.4f}"),
-        on_mcte=lambda ep, loss: say(f"MCTE epoch {ep}{' (ML)' if ep == 0 else ''}: trajectory loss {loss:.6g}"),
+        on_mcte=mcte_epoch,
     )
     model.save(args.output)
     info = model.training
     say(f"wrote {args.output}: {info.mixtures} mixtures, {info.n_frames} frames of {info.n_utterances} utterances")
+    if heldout:
+        from avlips.evaluation.score import score_model
+
+        for e in score_model(model, heldout):
+            _print_score(e)
+    return 0
+
+
+def _print_score(e: dict[str, Any]) -> None:
+    nmse = "—" if e["nmse"] is None else f"{e['nmse']:.3f}"
+    art = "—" if e["articulation"] is None else f"{e['articulation']:.2f}"
+    print(f"{e['mode']:9s} {e['converter']:6s} mse {e['mse']:.4g} nmse {nmse} articulation {art} "
+          f"({e['n_utterances']} utterances)")
+
+
+def _add_score(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "score",
+        help="score a trained model on new recordings of its speaker (MSE, NMSE, correlation, articulation per mode)",
+    )
+    p.add_argument("model", help="trained model file (.npz)")
+    p.add_argument("features_dir", metavar="FEATURES_DIR", help="feature files of recordings the model did not see")
+    p.add_argument("-o", "--output", required=True, metavar="REPORT_DIR", help="folder for report.json and report.md")
+    p.add_argument("--modes", type=_csv, help="modes, comma-separated (default: every mode the model allows)")
+    p.add_argument("--converter", choices=("gmm", "neural"), action="append",
+                   help="converter to score; repeatable (default: every converter the model holds)")
+    _common(p)
+    p.set_defaults(handler=_run_score)
+
+
+def _run_score(args: argparse.Namespace) -> int:
+    from avlips.evaluation.score import score
+
+    report = score(args.model, args.features_dir, args.output, modes=args.modes, converters=args.converter,
+                   log=lambda text: _say(args, text))
+    if not args.quiet:
+        for e in report["results"]:
+            _print_score(e)
+        print(f"wrote {args.output}/report.md and report.json")
     return 0
 
 
@@ -328,6 +406,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="folds run in parallel processes (default: 1)")
     p.add_argument("--seed", type=_seed, default=0, help="seed of folds, EM, MCTE and noise, 0 to 2**32-1 "
                    "(default: 0)")
+    p.add_argument("--seeds", type=_csv_ints, metavar="S1,S2,...",
+                   help="run everything once per seed and report the mean and spread (e.g. 0,1,2; overrides --seed)")
+    p.add_argument("--no-neural", action="store_true", help="leave out the neural converter")
     _common(p)
     p.set_defaults(handler=_run_evaluate)
 
@@ -335,6 +416,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 def _run_evaluate(args: argparse.Namespace) -> int:
     from avlips.evaluate import EvalSettings, evaluate
     from avlips.evaluation.engine import GMMEngine
+    from avlips.training import MCTESettings, TrainSettings
 
     settings = EvalSettings(
         protocols=("closed", "open") if args.protocol == "both" else (args.protocol,),
@@ -344,19 +426,20 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         mixtures=args.mixtures,
         seed=args.seed,
         robustness=not args.no_robustness,
+        neural=not args.no_neural,
     )
-    engine = GMMEngine(max_iter=args.max_iter, mcte_options={"epochs": args.mcte_epochs})
+    engine = GMMEngine(TrainSettings(max_iter=args.max_iter, mcte=MCTESettings(epochs=args.mcte_epochs)))
 
     def say(text: str) -> None:
         _say(args, text)
 
     summary = evaluate(args.features_dir, args.output, settings=settings, engine=engine, jobs=args.jobs,
-                       other=args.other, quiet=args.quiet, log=say)
+                       other=args.other, quiet=args.quiet, log=say, seeds=args.seeds)
     if not args.quiet:
         for e in summary["results"]:
             if e["mixtures"] in (None, settings.mixtures[0]):
                 nmse = "—" if e["nmse"] is None else f"{e['nmse']:.3f}"
-                print(f"{e['protocol']:6s} {e['mode']:9s} {e['criterion']:5s} mse {e['mse']:.4g} nmse {nmse}")
+                print(f"{e['protocol']:6s} {e['mode']:9s} {e['criterion']:6s} mse {e['mse']:.4g} nmse {nmse}")
         print(f"wrote {args.output}/report.md and report.json in {summary['info']['seconds']:.0f} s")
     return 0
 
@@ -415,7 +498,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"avlips {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     # pipeline order: what a new user runs first comes first in --help
-    for add in (_add_demo, _add_extract, _add_train, _add_animate, _add_live, _add_evaluate, _add_synth_corpus):
+    for add in (
+        _add_demo, _add_extract, _add_train, _add_score, _add_animate, _add_live, _add_evaluate, _add_synth_corpus
+    ):
         add(sub)
     return parser
 

@@ -149,7 +149,7 @@ def run_demo(
     from avlips.corpus import Recording, extract_corpus, load_features_dir
     from avlips.synth.corpus import write_synth_corpus
     from avlips.synth.validate import AU_LABELS, au_agreement
-    from avlips.training import train_model
+    from avlips.training import TrainSettings, train_model
 
     if heldout < 1 or n_utterances < heldout + 2:
         raise TrainingError(f"the demo needs at least {heldout + 2} utterances for {heldout} held out")
@@ -188,7 +188,8 @@ def run_demo(
     _say(quiet, f"[3/5] training on {len(train)} utterances ({mixtures} mixtures): ML (EM), then MCTE")
     models: dict[str, LipsModel] = {}
     for criterion in progress(CRITERIA, total=len(CRITERIA), desc="training", quiet=quiet, unit="model"):
-        model = train_model(train, mixtures=mixtures, criterion=criterion, random_state=seed, quiet=quiet)
+        settings = TrainSettings(mixtures=mixtures, criterion=criterion, random_state=seed)
+        model = train_model(train, settings, quiet=quiet)
         path = out / f"model-{criterion}.npz"
         model.save(path)
         models[criterion] = model

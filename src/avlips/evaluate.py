@@ -17,6 +17,7 @@ Every file is written atomically.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import re
@@ -44,7 +45,7 @@ from avlips.evaluation.protocol import (
     run_fold,
     run_folds,
 )
-from avlips.evaluation.report import PAPER_TABLE1, render_markdown, summarise, write_text
+from avlips.evaluation.report import PAPER_TABLE1, render_markdown, summarise, summarise_seeds, write_text
 from avlips.fileio import check_output, writable_folder, write_json
 
 __all__ = [
@@ -171,6 +172,7 @@ def evaluate(
     figures: bool = True,
     quiet: bool = False,
     log: Log | None = None,
+    seeds: Sequence[int] | None = None,
 ) -> dict[str, Any]:
     """Run the evaluation of extracted features and write the report (see the module docstring).
 
@@ -194,6 +196,10 @@ def evaluate(
         No progress bars.
     log
         Called with one line per finished fold and per step.
+    seeds
+        Run the whole evaluation once per seed (folds, initialisation, MCTE order, neural draws); ``results`` and
+        the figures are the first seed's, ``seeds`` in the report the mean and spread over all of them. Default:
+        ``settings.seed`` alone.
 
     Returns
     -------
@@ -210,8 +216,10 @@ def evaluate(
     settings = settings or EvalSettings()
     if jobs < 1:
         raise AvlipsError(f"--jobs must be at least 1, got {jobs}")
-    if not (isinstance(settings.seed, int) and 0 <= settings.seed < 2**32):
-        raise AvlipsError(f"--seed must be an integer from 0 to {2**32 - 1}, got {settings.seed!r}")
+    runs = list(dict.fromkeys(seeds)) if seeds else [settings.seed]
+    for seed in runs:
+        if not (isinstance(seed, int) and 0 <= seed < 2**32):
+            raise AvlipsError(f"--seed must be an integer from 0 to {2**32 - 1}, got {seed!r}")
     # Everything that can be refused cheaply is, before the folds (minutes to hours): --other, the report's files.
     if other is not None and not Path(other).exists():
         raise FeatureError(f"{other}: no such file or folder (--other)")
@@ -225,7 +233,14 @@ def evaluate(
     utterances = load_features_dir(features_dir)
     check_features(utterances, settings, where=where)
     by_id = {u.id: u for u in utterances}
-    outcomes = run_folds(by_id, settings, engine, jobs=jobs, features_dir=features_dir, quiet=quiet, log=log)
+    per_seed = []
+    for seed in runs:
+        if log is not None and len(runs) > 1:
+            log(f"seed {seed}")
+        run = dataclasses.replace(settings, seed=seed)
+        outcomes = run_folds(by_id, run, engine, jobs=jobs, features_dir=features_dir, quiet=quiet, log=log)
+        per_seed.append((run, outcomes))
+    settings, outcomes = per_seed[0]
     seconds = time.perf_counter() - t0
     describe = getattr(engine, "describe", None)
     info = {
@@ -242,6 +257,8 @@ def evaluate(
         "feature_config": utterances[0].config.to_dict(),
     }
     summary = summarise(outcomes, settings, extra={"info": info, "notes": []})
+    if len(per_seed) > 1:
+        summary["seeds"] = summarise_seeds([summarise(o, s) for s, o in per_seed], runs)
     out = Path(report_dir)
     write_json(out / "report.json", summary)  # the figures first, so that a failing figure loses nothing
     drawn: list[str] = []

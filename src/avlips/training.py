@@ -38,6 +38,7 @@ from avlips.model.context import SpeechContext, context_offsets
 from avlips.model.convert import global_variance
 from avlips.model.gmm import JointGMM
 from avlips.model.inputs import (
+    LEGACY_PREPARATION,
     Preparation,
     PreparedUtterance,
     model_input_streams,
@@ -154,7 +155,7 @@ class TrainSettings:
     mcte: MCTESettings = field(default_factory=MCTESettings)
     mcte_modes: tuple[str, ...] | None = None
     preparation: Preparation = field(default_factory=Preparation)
-    lips_windows: str = "delta"
+    lips_windows: str = "delta-delta"
     converter: str = "gmm"
     neural: NeuralSettings = field(default_factory=NeuralSettings)
     context_ms: float = 0.0
@@ -193,6 +194,22 @@ class TrainSettings:
                 raise TrainingError(f"MCTE mode {mode!r} needs input streams the model lacks ({self.input_streams})")
         if self.mcte.epochs < 0:
             raise TrainingError(f"MCTE epochs must be >= 0, got {self.mcte.epochs}")
+
+    @classmethod
+    def paper(cls, **changes: Any) -> TrainSettings:
+        """The paper's own configuration: linear interpolation, zero beyond the edges, lips static + Δ, the GMM.
+
+        ``changes`` override fields (e.g. ``mixtures``). The defaults differ from it where measurements on GRID
+        said so (README, "Evaluation").
+        """
+        return cls(
+            **{
+                "preparation": LEGACY_PREPARATION,
+                "lips_windows": "delta",
+                "converter": "gmm",
+                **changes,
+            }
+        )
 
     @property
     def modes(self) -> tuple[str, ...]:

@@ -96,9 +96,9 @@ def summarise(
     improvements = []
     for protocol in settings.protocols:
         for n_comp in settings.mixtures:
-            for crit in (*settings.criteria, "ridge"):
-                nc = None if crit == "ridge" else n_comp
-                if crit == "ridge" and n_comp != settings.mixtures[0]:
+            for crit in (*settings.criteria, *SYSTEMS):
+                nc = None if crit in SYSTEMS else n_comp
+                if crit in SYSTEMS and n_comp != settings.mixtures[0]:
                     continue
                 if "speech" in settings.modes and "speech+au" in settings.modes:
                     ours = relative_improvement(mse(protocol, "speech", crit, nc), mse(protocol, "speech+au", crit, nc))
@@ -151,7 +151,7 @@ def _sort_key(key: tuple[Any, ...]) -> tuple[Any, ...]:
     return (
         rank(protocol, ("closed", "open")),
         rank(mode, ("speech", "au", "speech+au", "none")),
-        rank(crit, ("ml", "mcte", "ridge", "mean")),
+        rank(crit, ("ml", "mcte", "neural", "ridge", "mean")),
         n_comp or 0,
         rank(cond.kind, ("clean", "noise", "face_lost")),
         rank(cond.noise, ("white", "babble")),
@@ -199,6 +199,77 @@ def _fmt(x: float | None, kind: str = "mse") -> str:
     return f"{x:.3f}"
 
 
+#: Systems fitted once per fold beside the GMM criteria, reported with ``mixtures`` None.
+SYSTEMS = ("neural", "ridge")
+
+
+def _ratio_table(
+    results: Sequence[Mapping[str, Any]], protocols: Sequence[str], modes: Sequence[str], criteria: Sequence[str],
+    n_comp: int,
+) -> list[str]:
+    """MSE over ridge's on the same folds and inputs: the strongest simple baseline, per mode."""
+    systems = [(c, n_comp) for c in criteria] + [(c, None) for c in SYSTEMS if c != "ridge"]
+    lines = ["MSE over ridge's (same folds, same inputs; below 1 beats it):", ""]
+    lines += ["| Mode | " + " | ".join(f"{c} {p}" for p in protocols for c, _ in systems) + " |",
+              "|" + " --- |" * (len(systems) * len(protocols) + 1)]
+    for mode in modes:
+        row = [MODE_LABELS[mode]]
+        for p in protocols:
+            ridge = _find(results, protocol=p, mode=mode, criterion="ridge")
+            for c, n in systems:
+                e = _find(results, protocol=p, mode=mode, criterion=c, mixtures=n)
+                ok = e and ridge and e["mse"] is not None and ridge["mse"]
+                row.append(_fmt(e["mse"] / ridge["mse"], "r") if ok and e and ridge else "—")
+        lines.append("| " + " | ".join(row) + " |")
+    return [*lines, ""]
+
+
+def summarise_seeds(summaries: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -> dict[str, Any]:
+    """Mean and spread over seeds of every clean result, and of its ratio to ridge's on the same seed.
+
+    Each seed is a whole evaluation (its own folds, initialisation, MCTE order and neural draws); the spread is the
+    standard deviation over seeds (``ddof=0``).
+    """
+    keyed: dict[tuple[Any, ...], list[tuple[float, float | None, float | None]]] = {}
+    for summary in summaries:
+        results = summary["results"]
+        for e in results:
+            if e["mse"] is None:
+                continue
+            ridge = _find(results, protocol=e["protocol"], mode=e["mode"], criterion="ridge")
+            ratio = e["mse"] / ridge["mse"] if ridge and ridge["mse"] else None
+            key = (e["protocol"], e["mode"], e["criterion"], e["mixtures"])
+            keyed.setdefault(key, []).append((float(e["mse"]), ratio, e.get("articulation")))
+    out = []
+    for (protocol, mode, crit, n), vals in keyed.items():
+        mses = np.array([v[0] for v in vals])
+        ratios = np.array([v[1] for v in vals if v[1] is not None])
+        arts = np.array([v[2] for v in vals if v[2] is not None])
+        out.append({
+            "protocol": protocol, "mode": mode, "criterion": crit, "mixtures": n, "n_seeds": len(vals),
+            "mse_mean": float(mses.mean()), "mse_std": float(mses.std()), "mse_seeds": mses.tolist(),
+            "ratio_to_ridge_mean": float(ratios.mean()) if ratios.size else None,
+            "ratio_to_ridge_std": float(ratios.std()) if ratios.size else None,
+            "articulation_mean": float(arts.mean()) if arts.size else None,
+        })
+    return {"seeds": list(seeds), "results": out}
+
+
+def _seed_table(seeds: Mapping[str, Any]) -> list[str]:
+    lines = [f"## Over {len(seeds['seeds'])} seeds ({', '.join(map(str, seeds['seeds']))}): mean ± std", ""]
+    lines += ["| protocol | mode | criterion | mixtures | mse | over ridge | articulation |", "|" + " --- |" * 7]
+    for e in seeds["results"]:
+        if e["criterion"] == "mean":
+            continue
+        ratio = (f"{e['ratio_to_ridge_mean']:.3f} ± {e['ratio_to_ridge_std']:.3f}"
+                 if e["ratio_to_ridge_mean"] is not None else "—")
+        lines.append(
+            f"| {e['protocol']} | {e['mode']} | {e['criterion']} | {e['mixtures'] or '—'} | "
+            f"{e['mse_mean']:.4g} ± {e['mse_std']:.2g} | {ratio} | {_fmt(e['articulation_mean'], 'r')} |"
+        )
+    return [*lines, ""]
+
+
 def _find(entries: Sequence[Mapping[str, Any]], **want: Any) -> Mapping[str, Any] | None:
     for e in entries:
         if all(e.get(k) == v for k, v in want.items()):
@@ -227,15 +298,17 @@ def render_markdown(summary: Mapping[str, Any], *, figures: Sequence[str] = ()) 
 
     for n_comp in s["mixtures"]:
         lines += [f"## Table 1: MSE of the converted lips trajectory, {n_comp} mixtures", ""]
-        cols = [(c, p) for p in protocols for c in criteria] + [("ridge", p) for p in protocols]
-        head = "| Mode | " + " | ".join(f"{c.upper() if c != 'ridge' else 'ridge'} {p}" for c, p in cols) + " |"
+        systems = [c for c in SYSTEMS if _find(results, criterion=c)]
+        cols = [(c, p) for p in protocols for c in criteria] + [(c, p) for p in protocols for c in systems]
+        head = "| Mode | " + " | ".join(f"{c.upper() if c in criteria else c} {p}" for c, p in cols) + " |"
         lines += [head, "|" + " --- |" * (len(cols) + 1)]
         for mode in modes:
             row = [MODE_LABELS[mode]]
             for c, p in cols:
-                e = _find(results, protocol=p, mode=mode, criterion=c, mixtures=None if c == "ridge" else n_comp)
+                e = _find(results, protocol=p, mode=mode, criterion=c, mixtures=None if c in SYSTEMS else n_comp)
                 row.append(_fmt(e["mse"] if e else None))
             lines.append("| " + " | ".join(row) + " |")
+        lines += [""] + _ratio_table(results, protocols, modes, criteria, n_comp)
         means = [(p, _find(results, protocol=p, criterion="mean")) for p in protocols]
         lines.append("")
         lines.append(
@@ -267,14 +340,27 @@ def render_markdown(summary: Mapping[str, Any], *, figures: Sequence[str] = ()) 
             )
         lines.append("")
 
-    lines += ["## Normalised MSE and correlation", ""]
-    lines += ["| protocol | mode | criterion | mixtures | mse | nmse | corr | mse fold std |", "|" + " --- |" * 8]
+    seeds = summary.get("seeds")
+    if seeds:
+        lines += _seed_table(seeds)
+
+    lines += ["## Normalised MSE, correlation and articulation", ""]
+    lines += [
+        "| protocol | mode | criterion | mixtures | mse | nmse | corr | articulation | mse fold std |",
+        "|" + " --- |" * 9,
+    ]
     for e in results:
         lines.append(
             f"| {e['protocol']} | {e['mode']} | {e['criterion']} | {e['mixtures'] or '—'} | {_fmt(e['mse'])} | "
-            f"{_fmt(e['nmse'], 'r')} | {_fmt(e['corr'], 'r')} | {_fmt(e['mse_fold_std'])} |"
+            f"{_fmt(e['nmse'], 'r')} | {_fmt(e['corr'], 'r')} | {_fmt(e.get('articulation'), 'r')} | "
+            f"{_fmt(e['mse_fold_std'])} |"
         )
-    lines.append("")
+    lines += [
+        "",
+        "articulation: the converted over the true standard deviation of the first 3 PCA coefficients per utterance "
+        "(1: the mouth moves as much as the truth; a converter that mumbles stays well below).",
+        "",
+    ]
 
     rob = summary["robustness"]
     if rob:

@@ -1,0 +1,174 @@
+"""Scoring a trained model on new recordings of its speaker: ``avlips score`` and ``avlips train --heldout K``.
+
+The evaluation (:mod:`avlips.evaluate`) trains on folds of a corpus; scoring takes one model as a user has it and
+measures it on recordings it never saw, the way the evaluation's open protocol does: each utterance's truth is its
+mouth crops projected on the model's own eigenlips basis, on the MFCC clock (:func:`avlips.model.inputs.
+utterance_streams`), and each mode converts it through :func:`avlips.model.convert.convert_statics`, frames without
+a face falling back on speech. Figures: the paper's MSE (Eq. 16, squared norm), NMSE, correlation and the
+articulation ratio (:mod:`avlips.evaluation.metrics`). The ``results`` list of ``report.json`` has the shape of
+``avlips evaluate``'s (``protocol`` is ``"score"``).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from avlips.corpus import UtteranceFeatures
+from avlips.errors import AvlipsError
+from avlips.evaluation.metrics import Metrics, pool, score_utterance
+from avlips.fileio import atomic_path, check_output, write_json
+from avlips.model.convert import convert_statics
+from avlips.model.inputs import utterance_streams
+from avlips.model.io import CONVERTERS, LipsModel
+from avlips.modes import MODES, mode_streams, uses_au
+
+FORMAT = "avlips-score"
+VERSION = 1
+
+
+def model_modes(model: LipsModel) -> tuple[str, ...]:
+    """The modes a model's input streams allow."""
+    return tuple(m for m in MODES if set(mode_streams(m)) <= set(model.input_streams))
+
+
+def score_model(
+    model: LipsModel,
+    utterances: Sequence[UtteranceFeatures],
+    *,
+    modes: Sequence[str] | None = None,
+    converters: Sequence[str] | None = None,
+) -> list[dict[str, Any]]:
+    """Score ``model`` on ``utterances`` in each mode and with each converter it holds.
+
+    Parameters
+    ----------
+    model
+        A trained model.
+    utterances
+        Feature files of recordings of the model's speaker (from ``avlips extract``), not trained on.
+    modes
+        Modes to score (default: every mode the model's inputs allow).
+    converters
+        ``"gmm"`` and/or ``"neural"`` (default: every converter the model holds, its default first).
+
+    Returns
+    -------
+    list of dict
+        One entry per (mode, converter): ``protocol`` "score", ``mode``, ``criterion`` (the model's training
+        criterion for the GMM, "neural" for the neural converter), ``converter``, ``mse``, ``nmse``, ``corr``,
+        ``articulation``, ``n_frames``, ``n_utterances``, ``per_utterance`` (id, mse, articulation).
+    """
+    if not utterances:
+        raise AvlipsError("no utterances to score")
+    modes = tuple(modes or model_modes(model))
+    held = [model.converter] + [c for c in CONVERTERS if c != model.converter]
+    converters = tuple(converters or [c for c in held if c == "gmm" or model.neural is not None])
+    for c in converters:
+        if c not in CONVERTERS or (c == "neural" and model.neural is None):
+            have = "gmm and neural" if model.neural is not None else "gmm"
+            raise AvlipsError(f"the model holds no {c!r} converter; it has {have}")
+    streams = [(u.id, utterance_streams(u, model)) for u in utterances]
+    out = []
+    for mode in modes:
+        for conv in converters:
+            scores = []
+            for uid, a in streams:
+                statics = {n: a[n] for n in model.input_streams if n in a}
+                missing = ~np.asarray(a.face_valid, dtype=bool) if uses_au(mode) else None
+                pred = convert_statics(model, statics, mode, au_missing=missing, converter=conv)
+                scores.append(score_utterance(uid, pred, a["lips"]))
+            m: Metrics = pool(scores)
+            out.append(
+                {
+                    "protocol": "score",
+                    "mode": mode,
+                    "criterion": "neural" if conv == "neural" else model.training.criterion,
+                    "converter": conv,
+                    "mixtures": model.training.mixtures if conv == "gmm" else None,
+                    "condition": "clean",
+                    **m.to_dict(),
+                    "per_utterance": [
+                        {"id": s.id, "mse": s.mse, "articulation": None if not np.isfinite(s.articulation)
+                         else s.articulation}
+                        for s in scores
+                    ],
+                }
+            )
+    return out
+
+
+def render_score_markdown(report: Mapping[str, Any]) -> str:
+    """``report.md`` of a score: one table of every mode and converter."""
+    info = report["info"]
+    lines = [
+        "# avlips score",
+        "",
+        f"Model `{info['model']}` on {info['n_utterances']} utterances of `{info['features_dir']}` "
+        f"(avlips {info['version']}, {info['seconds']:.1f} s).",
+        "",
+        "| mode | converter | criterion | mse | nmse | corr | articulation |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for e in report["results"]:
+        def f(x: Any, spec: str) -> str:
+            return "—" if x is None else format(x, spec)
+
+        lines.append(
+            f"| {e['mode']} | {e['converter']} | {e['criterion']} | {f(e['mse'], '.4g')} | {f(e['nmse'], '.3f')} | "
+            f"{f(e['corr'], '.3f')} | {f(e['articulation'], '.2f')} |"
+        )
+    lines += ["", "MSE: Eq. 16 with a squared norm, in the model's eigenlips units, pooled over frames; "
+              "articulation: converted over true standard deviation of the first 3 PCA coefficients.", ""]
+    return "\n".join(lines)
+
+
+def score(
+    model: str | os.PathLike[str] | LipsModel,
+    features_dir: str | os.PathLike[str],
+    output: str | os.PathLike[str],
+    *,
+    modes: Sequence[str] | None = None,
+    converters: Sequence[str] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """``avlips score``: score a model file on a folder of feature files, write ``report.json`` and ``report.md``.
+
+    Outputs are checked before any work (a folder that cannot be written, or that is an input, is refused).
+    """
+    from avlips import __version__
+    from avlips.corpus import load_features_dir
+
+    t0 = time.perf_counter()
+    out = Path(output)
+    inputs = {} if isinstance(model, LipsModel) else {"model": model}
+    for name in ("report.json", "report.md"):
+        check_output(out / name, what="score report", inputs=inputs, outside={"features folder": features_dir})
+    lips_model = model if isinstance(model, LipsModel) else LipsModel.load(model)
+    utterances = load_features_dir(features_dir)
+    if log:
+        log(f"scoring on {len(utterances)} utterances")
+    results = score_model(lips_model, utterances, modes=modes, converters=converters)
+    report = {
+        "format": FORMAT,
+        "version": VERSION,
+        "info": {
+            "model": str(model) if not isinstance(model, LipsModel) else "(in memory)",
+            "features_dir": str(features_dir),
+            "n_utterances": len(utterances),
+            "utterance_ids": [u.id for u in utterances],
+            "version": __version__,
+            "seconds": round(time.perf_counter() - t0, 3),
+        },
+        "results": results,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "report.json", report)
+    with atomic_path(out / "report.md") as tmp:
+        tmp.write_text(render_score_markdown(report), encoding="utf-8")
+    return report
