@@ -333,3 +333,12 @@ def test_a_neural_model_converts_by_default_and_keeps_the_gmm_one_choice_away(
         convert_statics(model, statics, "speech", sequence="soft")
     with pytest.raises(TrainingError, match="converter"):
         TrainSettings(converter="lstm")
+
+
+def test_the_paper_recipe_is_the_papers_configuration() -> None:
+    paper = TrainSettings.paper(mixtures=16)
+    assert paper.preparation == Preparation(edges="zero", interpolation="linear")
+    assert paper.lips_windows == "delta" and paper.converter == "gmm" and paper.context_ms == 0
+    assert paper.mixtures == 16 and paper.criterion == "mcte"
+    default = TrainSettings()
+    assert default.preparation == Preparation() and default.lips_windows == "delta-delta"

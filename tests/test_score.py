@@ -1,0 +1,90 @@
+"""``avlips score`` and ``avlips train --heldout``: a trained model measured on recordings it never saw (real GRID)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avlips.cli import main
+from avlips.corpus import UtteranceFeatures, extract_recording
+from avlips.errors import AvlipsError
+from avlips.evaluation.score import score, score_model
+from avlips.features.config import FeatureConfig
+from avlips.model.io import LipsModel
+from avlips.model.neural import NeuralSettings
+from avlips.training import TrainSettings, train_model
+
+pytestmark = pytest.mark.realdata
+
+
+@pytest.fixture(scope="module")
+def features(s1_videos: list[Path]) -> list[UtteranceFeatures]:
+    return [extract_recording(v, config=FeatureConfig()) for v in s1_videos[:6]]
+
+
+@pytest.fixture(scope="module")
+def model(features: list[UtteranceFeatures]) -> LipsModel:
+    small = NeuralSettings(hidden=(32,), epochs=3, max_frames=2000)
+    settings = TrainSettings(mixtures=4, max_iter=10, converter="neural", neural=small)
+    return train_model(features[:4], settings, quiet=True, reference_face=False)
+
+
+def test_score_reports_every_mode_and_converter_in_the_shape_of_evaluate(
+    model: LipsModel, features: list[UtteranceFeatures], tmp_path: Path
+) -> None:
+    feats = tmp_path / "unseen"
+    for utt in features[4:]:
+        utt.save(feats / f"{utt.id}.npz")
+    model_path = tmp_path / "m.npz"
+    model.save(model_path)
+    report = score(model_path, feats, tmp_path / "report")
+    on_disk = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert on_disk["results"] == report["results"]
+    assert "| speech+au | neural |" in (tmp_path / "report" / "report.md").read_text()
+    got = {(e["mode"], e["converter"]) for e in report["results"]}
+    assert got == {(m, c) for m in ("speech", "au", "speech+au") for c in ("neural", "gmm")}
+    for e in report["results"]:
+        assert e["protocol"] == "score" and e["n_utterances"] == 2 and e["mse"] > 0
+        assert {"mode", "criterion", "mse", "nmse", "corr", "articulation"} <= set(e)
+        assert e["criterion"] == ("neural" if e["converter"] == "neural" else "mcte")
+    # the figures are those of the per-utterance conversion, pooled over frames
+    speech = next(e for e in report["results"] if (e["mode"], e["converter"]) == ("speech", "gmm"))
+    per = score_model(model, features[4:], modes=["speech"], converters=["gmm"])[0]
+    assert per["mse"] == pytest.approx(speech["mse"])
+    assert np.mean([u["articulation"] for u in per["per_utterance"]]) == pytest.approx(speech["articulation"])
+    with pytest.raises(AvlipsError, match="no 'neural' converter"):
+        score_model(train_model(features[:4], TrainSettings(mixtures=2, max_iter=3, criterion="ml"), quiet=True,
+                                reference_face=False), features[4:], converters=["neural"])
+
+
+def test_score_refuses_a_report_over_its_model_before_the_work(model: LipsModel, tmp_path: Path) -> None:
+    path = tmp_path / "report.json"
+    model.save(path)
+    before = path.read_bytes()
+    with pytest.raises(AvlipsError, match="report.json"):
+        score(path, tmp_path / "nothing-here", tmp_path)
+    assert path.read_bytes() == before
+
+
+def test_cli_train_heldout_prints_the_held_out_scores(
+    features: list[UtteranceFeatures], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    feats = tmp_path / "features"
+    for utt in features[:5]:
+        utt.save(feats / f"{utt.id}.npz")
+    out = tmp_path / "m.npz"
+    args = ["train", str(feats), "-o", str(out), "--mixtures", "2", "--max-iter", "3", "--mcte-epochs", "1",
+            "--converter", "gmm", "--heldout", "2"]
+    assert main(args) == 0
+    cap = capsys.readouterr()
+    assert "holding out 2 utterances" in cap.err
+    lines = [line for line in cap.out.splitlines() if " mse " in line]
+    assert len(lines) == 3 and all("(2 utterances)" in line for line in lines)
+    assert LipsModel.load(out).training.n_utterances == 3
+    assert main([*args[:-1], "5"]) == 1
+    assert "leaves nothing to train on" in capsys.readouterr().err
+    assert main(["train", str(feats), "-o", str(out), "--recipe", "paper", "--converter", "neural", "-q"]) == 1
+    assert "paper" in capsys.readouterr().err
