@@ -13,11 +13,12 @@ Sources are files; a capture device (``--audio default`` or ``--audio device:N``
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import re
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -266,7 +267,7 @@ def run_live(
     """
     from avlips.export import export_format
     from avlips.fileio import check_output
-    from avlips.media import read_audio, resample_audio
+    from avlips.media import iter_audio
     from avlips.model.io import LipsModel
 
     check_settings(lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, video_delay_ms=video_delay_ms)
@@ -284,15 +285,18 @@ def run_live(
     if mode != "speech" and video is None:
         raise AvlipsError(f"mode {mode!r} needs the lip AUs of a face video: give --video")
     cfg = lips_model.feature_config
-    sound = read_audio(audio)  # at its own rate first, to tell the user when it is below the model's
-    notes: list[str] = []
-    if sound.sample_rate < cfg.sample_rate:
-        notes.append(f"{audio}: the audio is sampled at {sound.sample_rate} Hz and was upsampled to the "
-                     f"{cfg.sample_rate} Hz the model's features were made at; it holds nothing above "
-                     f"{sound.sample_rate / 2000:g} kHz (band-limited speech), so the lips may follow it less well")
-    x = np.asarray(resample_audio(sound.samples, sound.sample_rate, cfg.sample_rate))
-    if x.size == 0:
+    # The file is read a block at a time as it is played, never whole: memory does not grow with its length. The
+    # first block opens it (an unreadable file fails here, before any work) and tells its rate and start.
+    sound = iter_audio(audio, sample_rate=cfg.sample_rate, block_seconds=READ_BLOCK_S)
+    first = next(sound, None)
+    if first is None:
         raise MediaError(f"{audio}: the audio track is empty")
+    blocks = itertools.chain([first], sound)
+    notes: list[str] = []
+    if sound.native_rate < cfg.sample_rate:
+        notes.append(f"{audio}: the audio is sampled at {sound.native_rate} Hz and was upsampled to the "
+                     f"{cfg.sample_rate} Hz the model's features were made at; it holds nothing above "
+                     f"{sound.native_rate / 2000:g} kHz (band-limited speech), so the lips may follow it less well")
     rate = cfg.sample_rate
     fps = 25.0
     frames: Iterator[tuple[float, np.ndarray]] | None = None
@@ -306,12 +310,13 @@ def run_live(
 
         tracker = own_tracker = FaceTracker()
     try:
-        report = _play(lips_model, mode, x, rate, frames, fps, tracker, lookahead_ms=lookahead_ms, past_ms=past_ms,
-                       chunk_ms=chunk_ms, realtime=realtime, output=output, audio=audio, video=video,
-                       video_delay_ms=video_delay_ms)  # fmt: skip
+        report = _play(lips_model, mode, blocks, rate, sound.expected_duration, frames, fps, tracker,
+                       lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, realtime=realtime, output=output,
+                       audio=audio, video=video, video_delay_ms=video_delay_ms)  # fmt: skip
         report.notes[:0] = notes
         return report
     finally:
+        sound.close()
         if own_tracker is not None:
             own_tracker.close()
 
@@ -332,8 +337,9 @@ def warm_up(model: Any, mode: str, tracker: Any | None = None, frame: np.ndarray
 def _play(
     lips_model: Any,
     mode: str,
-    x: np.ndarray,
+    blocks: Iterable[np.ndarray],
     rate: int,
+    expected_duration: float | None,
     frames: Iterator[tuple[float, np.ndarray]] | None,
     fps: float,
     tracker: Any | None,
@@ -354,15 +360,18 @@ def _play(
     conv = StreamingConverter(lips_model, mode, lookahead_ms=lookahead_ms, past_ms=past_ms, video_fps=fps,
                               video_delay_ms=video_delay_ms, tracker=tracker)  # fmt: skip
     chunk = max(1, int(round(chunk_ms * rate / 1000.0)))
-    times_out: list[np.ndarray] = []
-    lips_out: list[np.ndarray] = []
-    au_out: list[np.ndarray] = []
-    lat: list[np.ndarray] = []
+    # one array per output, not a list of small arrays per chunk (four every 10 ms, ~100 bytes each), sized for
+    # the frames the container's declared length makes (one per MFCC hop; at most an hour's set aside at once)
+    hop = lips_model.feature_config.hop_length
+    expected = 1 + int(min(expected_duration or 0.0, 3600.0) * rate) // hop
+    times_out, lips_out, au_out, lat = _Rows(expected), _Rows(expected), _Rows(expected), _Rows(expected)
     compute = cpu = 0.0
+    n_in = 0
     wall0 = time.perf_counter()
     try:
-        for i in range(0, x.size, chunk):
-            arrival = min(i + chunk, x.size) / rate  # stream time at which the chunk is complete
+        for samples in _chunks(blocks, chunk):
+            n_in += samples.size
+            arrival = n_in / rate  # stream time at which the chunk is complete
             if realtime:
                 delay = wall0 + arrival - time.perf_counter()
                 if delay > 0:
@@ -380,7 +389,7 @@ def _play(
                     au_out.append(au)
                 lat.append(out_time - t)
 
-            conv.push_audio(x[i : i + chunk])
+            conv.push_audio(samples)
             take()  # frames that do not wait for the video frames of this chunk go out before the face is tracked
             while frames is not None and pending is not None and pending[0] <= arrival:
                 conv.push_video_frame(pending[1], pending[0])
@@ -394,7 +403,7 @@ def _play(
         c1 = time.perf_counter()
         compute += c1 - c0
         cpu += time.process_time() - p0
-        end_time = (c1 - wall0) if realtime else x.size / rate + (c1 - c0)
+        end_time = (c1 - wall0) if realtime else n_in / rate + (c1 - c0)
         times_out.append(t)
         lips_out.append(y)
         if au is not None:
@@ -404,13 +413,11 @@ def _play(
     finally:
         conv.close()
     tracking = conv._face.seconds_tracking if conv._face is not None else 0.0
-    times = np.concatenate(times_out)
-    lips = np.concatenate(lips_out)
-    latencies = np.concatenate(lat)
+    times, lips, latencies = times_out.array(), lips_out.array(), lat.array()
     n_stream = max(0, times.size - conv.lookahead - 3)  # frames that did not wait for the end of the stream
     report = LiveReport(
         output=Path(output) if output is not None else None, mode=mode, n_frames=int(times.size),
-        duration=x.size / rate, lookahead_ms=conv.lookahead * 1000.0 / conv.rate,
+        duration=n_in / rate, lookahead_ms=conv.lookahead * 1000.0 / conv.rate,
         algorithmic_latency=conv.algorithmic_latency, latencies=latencies[:n_stream], compute_seconds=compute,
         cpu_seconds=cpu, tracking_seconds=tracking, chunk_ms=chunk * 1000.0 / rate, realtime=realtime,
     )  # fmt: skip
@@ -425,7 +432,7 @@ def _play(
         )
     if output is not None:
         traj = Trajectory(
-            times=times, lips=lips, fps=conv.rate, mode=mode, au=np.concatenate(au_out) if au_out else None,
+            times=times, lips=lips, fps=conv.rate, mode=mode, au=au_out.array() if au_out.n else None,
             au_names=AU_NAMES,
             meta={"source": "avlips live", "audio": str(audio), "video": None if video is None else str(video),
                   "lookahead_ms": report.lookahead_ms, "past_ms": conv.past * 1000.0 / conv.rate,
@@ -455,3 +462,54 @@ def _nominal_fps(video: str | os.PathLike[str]) -> float:
     d = np.diff(np.asarray(times, dtype=np.float64))
     d = d[np.isfinite(d) & (d > 0)]
     return float(1.0 / np.median(d)) if d.size else 25.0
+
+
+#: Seconds of audio decoded at a time from a file (short, so that decoding never holds up a real-time chunk long).
+READ_BLOCK_S = 0.5
+
+
+def _chunks(blocks: Iterable[np.ndarray], size: int) -> Iterator[np.ndarray]:
+    """The samples of ``blocks`` in chunks of ``size`` (the last one shorter), whatever the blocks' sizes."""
+    carry = np.zeros(0, dtype=np.float32)
+    for block in blocks:
+        x = np.concatenate([carry, block]) if carry.size else np.asarray(block)
+        whole = x.size - x.size % size
+        for i in range(0, whole, size):
+            yield x[i : i + size]
+        carry = x[whole:]
+    if carry.size:
+        yield carry
+
+
+class _Rows:
+    """Frames appended a few at a time into one array, so a long session's outputs take what their numbers take.
+
+    ``capacity`` (the frames expected) sets the array's length at the first rows; beyond it the array grows by half
+    (``ndarray.resize``), and it is trimmed to the rows there are at the end.
+    """
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self._data: np.ndarray | None = None
+        self._capacity = max(int(capacity), 1)
+        self.n = 0
+
+    def append(self, rows: np.ndarray) -> None:
+        rows = np.asarray(rows, dtype=np.float64)
+        k = rows.shape[0]
+        if k == 0:
+            return
+        if self._data is None:
+            self._data = np.empty((max(k, self._capacity), *rows.shape[1:]), dtype=np.float64)
+        elif self.n + k > self._data.shape[0]:
+            # no view of the buffer exists until array() (the last call), so it may move
+            self._data.resize((max(self.n + k, self._data.shape[0] * 3 // 2), *self._data.shape[1:]), refcheck=False)
+        self._data[self.n : self.n + k] = rows
+        self.n += k
+
+    def array(self) -> np.ndarray:
+        """The rows appended, as one array (nothing may be appended after)."""
+        if self._data is None:
+            return np.zeros((0,))
+        self._data.resize((self.n, *self._data.shape[1:]), refcheck=False)  # give back the spare rows
+        data, self._data = self._data, None
+        return data
