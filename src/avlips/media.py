@@ -636,9 +636,10 @@ class AudioStream:
 
     Iterating gives ``float32`` mono blocks whose concatenation is ``read_audio(path, sample_rate=...).samples``
     exactly (soxr's streaming resampler gives the same samples as its one-shot one). What the file says is filled in
-    as it is read: ``native_rate`` once the first block is out, ``start`` (the first sample's time on the file's
-    clock), and ``n_native`` / ``n_samples``, the native and output samples so far (the totals once exhausted).
-    Memory is a block or two, whatever the file's length.
+    as it is read: ``native_rate`` and ``expected_duration`` (what the container declares, None if nothing; an
+    estimate, e.g. for the space to set aside) once the first block is out, ``start`` (the first sample's time on
+    the file's clock), and ``n_native`` / ``n_samples``, the native and output samples so far (the totals once
+    exhausted). Memory is a block or two, whatever the file's length.
     """
 
     def __init__(self, path: PathLike, *, sample_rate: int | None = None, block_seconds: float = 10.0) -> None:
@@ -650,6 +651,7 @@ class AudioStream:
         self.sample_rate = None if sample_rate is None else int(sample_rate)
         self.block_seconds = float(block_seconds)
         self.native_rate = 0
+        self.expected_duration: float | None = None
         self.start = 0.0
         self.n_native = 0
         self.n_samples = 0
@@ -689,6 +691,10 @@ class AudioStream:
             if rate <= 0:
                 raise MediaError(f"{p}: the audio track has no sample rate")
             self.native_rate = rate
+            if stream.duration is not None and stream.time_base is not None:
+                self.expected_duration = float(stream.duration * stream.time_base)
+            elif container.duration is not None:
+                self.expected_duration = float(container.duration) / av.time_base
             out_rate = self.sample_rate or rate
             block = max(1, int(round(self.block_seconds * rate)))
             # The same decoding as read_audio's: planar float at the native rate, the plain mean of the channels.
