@@ -268,3 +268,32 @@ def _frames(buffer: np.ndarray, first: int, start: int, stop: int, params: MfccP
     out = np.empty((stop - start, params.n_mfcc), dtype=np.float64)
     _cepstra(buffer[lo:hi], params, out)
     return out
+
+
+#: The longest signal :func:`mfcc_of_blocks` sets space aside for at once, in seconds (beyond, it grows).
+MAX_EXPECTED_S = 3600
+
+
+def mfcc_of_blocks(
+    blocks: Iterable[np.ndarray], config: FeatureConfig, *, expected_samples: int | None = None
+) -> np.ndarray:
+    """All the frames of :func:`iter_mfcc` as one ``(T, n_mfcc)`` array: :func:`mfcc` of the joined blocks.
+
+    The frames are written into one array as they come, not gathered in a list and joined (which holds them
+    twice). ``expected_samples``, an estimate of the signal's length (e.g. what its container declares), sets its
+    size at once; beyond it the array grows, and it is trimmed to the frames there are at the end.
+    """
+    params = _checked_params(config)
+    # a container may declare anything: the estimate sets aside at most an hour's frames
+    expected = min(max(int(expected_samples or 0), 0), MAX_EXPECTED_S * params.sample_rate)
+    guess = n_frames(expected, params) + 64 if expected else 4096
+    out = np.empty((guess, config.n_mfcc), dtype=np.float64)
+    n = 0
+    for frames in iter_mfcc(blocks, config):
+        if n + frames.shape[0] > out.shape[0]:
+            # out owns its data and no view of it exists, so it may move
+            out.resize((max(n + frames.shape[0], out.shape[0] * 3 // 2), config.n_mfcc), refcheck=False)
+        out[n : n + frames.shape[0]] = frames
+        n += frames.shape[0]
+    out.resize((n, config.n_mfcc), refcheck=False)
+    return out
