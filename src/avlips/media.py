@@ -781,7 +781,7 @@ def iter_audio(path: PathLike, *, sample_rate: int | None = None, block_seconds:
 class AudioFile(Audio):
     """The audio of a file known by its rate, length and start, its samples decoded only when asked for.
 
-    ``samples`` decodes the file again (:func:`read_audio`) on every access and keeps nothing, so an
+    ``samples`` decodes the file again (as :func:`read_audio`) on every access and keeps nothing, so an
     :class:`Audio` that is needed whole only at the very end (the sound muxed into a rendered video) costs no memory
     until then. Made from an exhausted :class:`AudioStream` (:meth:`from_stream`).
     """
@@ -803,8 +803,23 @@ class AudioFile(Audio):
 
     @property
     def samples(self) -> np.ndarray:
-        """The file's samples at its native rate (decoded now)."""
-        return read_audio(self.path).samples
+        """The file's samples at its native rate, decoded now (into one array of the known length: held once).
+
+        Raises
+        ------
+        MediaError
+            The file cannot be read any more, or has changed length since.
+        """
+        out = np.empty(self.n_samples, dtype=np.float32)
+        n = 0
+        for block in iter_audio(self.path):
+            if n + block.size > out.size:
+                raise MediaError(f"{self.path}: the file has changed since it was read (it is longer now)")
+            out[n : n + block.size] = block
+            n += block.size
+        if n != out.size:
+            raise MediaError(f"{self.path}: the file has changed since it was read (it is shorter now)")
+        return out
 
     @property
     def duration(self) -> float:
