@@ -128,9 +128,9 @@ def _window(win_length: int, n_fft: int) -> np.ndarray:
     return out
 
 
-#: Frames analysed at once: the FFT of a frame takes ``n_fft`` complex numbers, so a long signal is analysed a few
-#: seconds at a time (about 2 MB per 1000 frames of 512 points) rather than all at once (2.5 MB per second of audio).
-FRAMES_PER_BATCH = 1024
+#: Frames analysed at once: a frame's FFT takes ``n_fft`` numbers several times over (about 12 KB for 512 points),
+#: so a signal is analysed 1.3 s at a time (3 MB) rather than all at once (2.5 MB per second of audio).
+FRAMES_PER_BATCH = 256
 
 
 def _checked_params(config: FeatureConfig) -> MfccParams:
