@@ -193,8 +193,9 @@ def model_input_streams(
         model.normalization,
         statics,
         au_missing=au_missing,
-        edges=model.preparation.edges,
-        context=model.context,
+        # a model-like object without these (a bare stand-in) prepares as the first models did
+        edges=getattr(model, "preparation", LEGACY_PREPARATION).edges,
+        context=getattr(model, "context", None),
     )
 
 
