@@ -409,6 +409,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=_csv_ints, metavar="S1,S2,...",
                    help="run everything once per seed and report the mean and spread (e.g. 0,1,2; overrides --seed)")
     p.add_argument("--no-neural", action="store_true", help="leave out the neural converter")
+    p.add_argument("--recipe", choices=("default", "paper"), default="default",
+                   help="the GMM's configuration: default (the measured improvements) or paper (as avlips train)")
     _common(p)
     p.set_defaults(handler=_run_evaluate)
 
@@ -428,7 +430,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         robustness=not args.no_robustness,
         neural=not args.no_neural,
     )
-    engine = GMMEngine(TrainSettings(max_iter=args.max_iter, mcte=MCTESettings(epochs=args.mcte_epochs)))
+    chosen = dict(max_iter=args.max_iter, mcte=MCTESettings(epochs=args.mcte_epochs))
+    engine = GMMEngine(TrainSettings.paper(**chosen) if args.recipe == "paper" else TrainSettings(**chosen))
 
     def say(text: str) -> None:
         _say(args, text)
