@@ -1,0 +1,776 @@
+"""A neural converter beside the joint GMM: a feed-forward network on a context window of input frames, then MLPG.
+
+The successor of the GMM method in speech synthesis (Zen, Senior & Schuster 2013): per mode a multilayer perceptron
+maps the input frames around frame ``t`` to the lips statics **and** their dynamic features at ``t``; MLPG (Eq. 5,
+:func:`avlips.model.mlpg.mlpg`) then turns those means, with per-dimension variances estimated on held-out residuals,
+into a smooth static trajectory.
+
+Inputs and targets
+------------------
+The network of a mode reads the mode's input statics (``mfcc``, ``au`` or both, concatenated in that order, each
+already normalised to zero mean and unit deviation on the training frames, as :meth:`LipsModel.normalize` gives) at
+the frame offsets :func:`avlips.model.context.context_offsets` ``(context, stride)`` around each frame, edge frames
+repeated (:func:`avlips.model.context.stack_context`; columns offset-major, ``[mfcc | au]`` within an offset). It
+predicts ``[static | delta | ...]`` of the lips (the layout's lips windows, :func:`avlips.streams.apply_windows`;
+the edges are replicated before the windows are applied, so the edge frames' deltas are not the outliers that zero
+padding makes), standardised with the training frames' mean and deviation. Frames without a valid face are not
+trained on (their lips are interpolated), and their AUs read as 0 (the normalised mean), as at conversion.
+
+Training
+--------
+Plain numpy: ReLU hidden layers, a linear output, squared error, an L2 penalty ``alpha`` (scikit-learn
+``MLPRegressor``'s convention: the gradient of a batch of ``B`` frames is ``(X^T delta + alpha W) / B``), Adam, in
+float32. Each epoch draws ``max_frames`` frames at random from the training frames (neighbouring 5 ms frames are
+nearly equal, so a fresh draw per epoch sees more of the corpus than a fixed subset at the same cost). A share
+``validation_fraction`` of the utterances is held out (the same utterances for every mode): the epoch with the
+lowest validation error is kept (early stopping after ``patience`` epochs without improvement), and the held-out
+residuals give MLPG's variances of the statics and deltas, per dimension.
+
+Conversion
+----------
+:meth:`NeuralConverter.convert` is a numpy forward pass and one MLPG solve per utterance. Frames without AUs
+(``au_missing``) use the speech network in every mode, the project's one fallback rule ("frames without AUs use speech
+alone", as the GMM's): the speech network's means and variances replace the mode's on those frames before MLPG, so
+the trajectory stays smooth across the switch. Mode ``"au"`` therefore needs ``mfcc`` given too for the fallback;
+without it the lost frames get the training mean (with the training variance).
+
+Streaming
+---------
+The network at frame ``t`` reads input frames up to ``t + lookahead_frames``. A streaming converter keeps a buffer of
+normalised input statics, stacks it with :meth:`NeuralConverter.stack_inputs` (or
+:func:`~avlips.model.context.stack_context` with :attr:`NeuralConverter.offsets`), feeds the rows whose right context
+has arrived to :meth:`NeuralConverter.predict_frames`, and runs windowed MLPG on the means with
+:meth:`NeuralConverter.variances`; the whole latency is ``lookahead_frames`` plus the MLPG window's own look-ahead.
+
+The model file
+--------------
+:meth:`NeuralConverter.to_arrays` gives plain arrays (no pickles) and :meth:`NeuralSettings.to_dict` the JSON
+settings; :meth:`NeuralConverter.from_arrays` checks every shape, dtype, value and size against the layout and the
+settings and raises :class:`~avlips.errors.ModelFormatError` naming the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]  # a dependency of scikit-learn
+
+from avlips.errors import InputShapeError, ModelFormatError, TrainingError
+from avlips.model.context import context_offsets, stack_context
+from avlips.model.mlpg import mlpg
+from avlips.modes import MODE_STREAMS as MODES
+from avlips.streams import JointLayout, apply_windows
+
+__all__ = ["NeuralSettings", "NeuralConverter", "lips_targets"]
+
+TARGET = "lips"
+
+#: Bounds on the sizes a settings object (and so a model file) may ask for: far above any useful value, far below
+#: what would exhaust memory when a crafted file is loaded.
+MAX_CONTEXT = 1000  # frames (5 s at 200 fps)
+MAX_LAYERS = 8
+MAX_WIDTH = 4096
+MAX_INPUT = 65536
+MAX_ENSEMBLE = 16
+
+_VAR_FLOOR = 1e-6  # relative to the target variance: MLPG needs positive, finite variances
+
+
+# ------------------------------------------------------------------------------------------------------ settings
+
+
+@dataclass(frozen=True)
+class NeuralSettings:
+    """Settings of the neural converter (all of it goes into the model file's metadata).
+
+    Parameters
+    ----------
+    context, stride
+        Half-width of the input window and the step between its frames, in feature frames (200 fps: 60 and 6 are
+        +-300 ms in steps of 30 ms, 21 frames).
+    hidden
+        Widths of the hidden layers (ReLU).
+    epochs
+        Epochs at most (early stopping may end sooner).
+    max_frames
+        Training frames drawn at random for each epoch (all when there are fewer).
+    alpha
+        L2 penalty on the weights (scikit-learn ``MLPRegressor``'s ``alpha``).
+    learning_rate
+        Adam's step size.
+    batch_size
+        Frames per Adam step.
+    validation_fraction
+        Share of the training utterances held out for early stopping and MLPG's variances (0: none; then every
+        epoch runs and the variances come from the training residuals).
+    patience
+        Epochs without a lower validation error before training stops.
+    lr_decay
+        Factor on the learning rate after each epoch without a lower validation error (1: constant).
+    ensemble
+        Networks trained per mode, each from its own initial weights and frame draws; their outputs are averaged.
+    mlpg
+        Generate the trajectory by MLPG from the predicted statics and deltas (True), or take the predicted statics
+        as they are (False).
+    random_state
+        Seed of the initial weights, the validation split and the frame draws.
+    """
+
+    context: int = 60
+    stride: int = 6
+    hidden: tuple[int, ...] = (256, 256)
+    epochs: int = 30
+    max_frames: int = 40_000
+    alpha: float = 1.0
+    learning_rate: float = 1e-3
+    batch_size: int = 256
+    validation_fraction: float = 0.1
+    patience: int = 5
+    lr_decay: float = 0.5
+    ensemble: int = 1
+    mlpg: bool = True
+    random_state: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        problems = []
+
+        def integer(name: str, lo: int, hi: int) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or not lo <= v <= hi:
+                problems.append(f"{name} must be an integer in [{lo}, {hi}], got {v!r}")
+
+        def real(name: str, lo: float, hi: float, *, open_lo: bool = False) -> None:
+            v = getattr(self, name)
+            ok = isinstance(v, int | float | np.floating) and not isinstance(v, bool) and math.isfinite(v)
+            if not ok or v < lo or v > hi or (open_lo and v == lo):
+                problems.append(f"{name} must be a number in {'(' if open_lo else '['}{lo}, {hi}], got {v!r}")
+
+        integer("context", 0, MAX_CONTEXT)
+        integer("stride", 1, MAX_CONTEXT)
+        integer("epochs", 1, 100_000)
+        integer("max_frames", 1, 100_000_000)
+        integer("batch_size", 1, 65_536)
+        integer("patience", 1, 100_000)
+        integer("random_state", 0, 2**32 - 1)
+        real("alpha", 0.0, 1e6)
+        real("learning_rate", 0.0, 1.0, open_lo=True)
+        real("validation_fraction", 0.0, 0.5)
+        integer("ensemble", 1, MAX_ENSEMBLE)
+        real("lr_decay", 0.0, 1.0, open_lo=True)
+        if self.validation_fraction == 0.5:
+            problems.append("validation_fraction must be below 0.5")
+        if not isinstance(self.mlpg, bool):
+            problems.append(f"mlpg must be true or false, got {self.mlpg!r}")
+        if not 1 <= len(self.hidden) <= MAX_LAYERS or not all(
+            isinstance(h, int | np.integer) and not isinstance(h, bool) and 1 <= h <= MAX_WIDTH for h in self.hidden
+        ):
+            problems.append(f"hidden must be 1 to {MAX_LAYERS} layer widths in [1, {MAX_WIDTH}], got {self.hidden!r}")
+        if problems:
+            raise InputShapeError("neural converter settings: " + "; ".join(problems))
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """The input window's frame offsets, :func:`~avlips.model.context.context_offsets` ``(context, stride)``."""
+        return context_offsets(self.context, self.stride)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready settings (``hidden`` as a list)."""
+        d = dataclasses.asdict(self)
+        d["hidden"] = [int(h) for h in self.hidden]
+        return d
+
+    @classmethod
+    def from_dict(cls, data: Any, *, source: str = "neural settings") -> NeuralSettings:
+        """Inverse of :meth:`to_dict`; :class:`ModelFormatError` naming ``source`` for unknown or invalid fields.
+
+        Missing fields take their defaults (a file written before a field existed).
+        """
+        if not isinstance(data, Mapping):
+            raise ModelFormatError(f"{source}: neural converter settings are not an object")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ModelFormatError(f"{source}: unknown neural converter settings {unknown}")
+        values = dict(data)
+        if "hidden" in values:
+            h = values["hidden"]
+            if not isinstance(h, list | tuple):
+                raise ModelFormatError(f"{source}: neural converter settings: hidden must be a list, got {h!r}")
+            values["hidden"] = tuple(h)
+        try:
+            return cls(**values)
+        except InputShapeError as exc:
+            raise ModelFormatError(f"{source}: {exc}") from exc
+
+
+# ------------------------------------------------------------------------------------------------------- helpers
+
+
+def lips_targets(lips: np.ndarray, windows: Sequence[Any]) -> np.ndarray:
+    """``[static | delta | ...]`` of a ``(T, D)`` lips trajectory with its edge frames replicated.
+
+    :func:`avlips.streams.apply_windows` counts frames beyond the ends as zero, which makes the edge frames' deltas
+    outliers (the lips are not mean-normalised); replicating the edges gives the deltas a stationary trajectory has.
+    """
+    half = max(max(int(w[0]), int(w[1])) for w in windows)
+    T = lips.shape[0]
+    padded = np.concatenate([np.repeat(lips[:1], half, axis=0), lips, np.repeat(lips[-1:], half, axis=0)])
+    return apply_windows(padded, windows)[half : half + T]
+
+
+Member = tuple[list[np.ndarray], list[np.ndarray]]  # one network's weights and biases, float32, layer by layer
+
+
+def _forward(member: Member, x: np.ndarray) -> np.ndarray:
+    """Standardised outputs ``(N, n_out)`` float32 of one network on stacked inputs ``(N, n_in)``."""
+    weights, biases = member
+    h = np.asarray(x, dtype=np.float32)
+    last = len(weights) - 1
+    for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+        h = h @ w
+        h += b
+        if i < last:
+            np.maximum(h, 0.0, out=h)
+    return h
+
+
+@dataclass
+class _Net:
+    """One mode's networks (an ensemble, averaged), the targets' standardisation and MLPG's variances."""
+
+    members: list[Member]
+    target_mean: np.ndarray  # (n_out,) float64
+    target_scale: np.ndarray  # (n_out,) float64
+    variance: np.ndarray  # (n_out,) float64, in lips units
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        """Standardised outputs ``(N, n_out)`` float32: the mean of the members' outputs."""
+        out = _forward(self.members[0], x)
+        for member in self.members[1:]:
+            out += _forward(member, x)
+        if len(self.members) > 1:
+            out /= np.float32(len(self.members))
+        return out
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """Means ``(N, n_out)`` float64 in lips units."""
+        return self.forward(x).astype(np.float64) * self.target_scale + self.target_mean
+
+
+@dataclass
+class _Data:
+    """The training frames of one mode: inputs of every frame, with which frames are targets and each one's bounds."""
+
+    x: np.ndarray  # (N, d_in) float32, every frame of every utterance
+    y: np.ndarray  # (N, n_out) float32, standardised targets
+    start: np.ndarray  # (N,) int64: first frame of the frame's utterance
+    stop: np.ndarray  # (N,) int64: one past its last frame
+    train: np.ndarray  # indices of the training target frames
+    val: np.ndarray  # indices of the validation target frames
+
+    def batch(self, idx: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """Stacked inputs ``(len(idx), n_off * d_in)`` of frames ``idx``, edges repeated within each utterance."""
+        cols = np.clip(idx[:, None] + offsets[None, :], self.start[idx, None], self.stop[idx, None] - 1)
+        return self.x[cols].reshape(len(idx), -1)
+
+
+# ----------------------------------------------------------------------------------------------------- converter
+
+
+class NeuralConverter:
+    """Per-mode feed-forward networks from a context window of input frames to lips statics and deltas, then MLPG.
+
+    See the module docstring for the inputs, training, conversion and streaming.
+
+    Parameters
+    ----------
+    layout
+        The joint layout; the input streams' static dimensions and the lips' static dimension and windows come
+        from it.
+    settings
+        :class:`NeuralSettings` (the defaults when None).
+
+    Attributes
+    ----------
+    modes
+        The fitted modes, in :data:`avlips.modes.MODES` order (empty before :meth:`fit`).
+    fit_info
+        Per fitted mode: epochs run, the best epoch, its validation and training errors (standardised units) and
+        the seconds it took; ``"seconds"``: the whole fit.
+    """
+
+    def __init__(self, layout: JointLayout, settings: NeuralSettings | None = None) -> None:
+        if not isinstance(layout, JointLayout) or TARGET not in layout.names:
+            raise InputShapeError("the neural converter needs a JointLayout with a lips stream")
+        self.layout = layout
+        self.settings = settings if settings is not None else NeuralSettings()
+        self.windows = layout.spec(TARGET).windows
+        self.n_lips = layout.spec(TARGET).static_dim
+        self._nets: dict[str, _Net] = {}
+        self.fit_info: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------------------------------------ sizes
+    @property
+    def modes(self) -> tuple[str, ...]:
+        return tuple(m for m in MODES if m in self._nets)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """The input window's frame offsets (see :func:`~avlips.model.context.context_offsets`)."""
+        return self.settings.offsets
+
+    @property
+    def lookahead_frames(self) -> int:
+        """Input frames after frame ``t`` that the network reads to convert frame ``t`` (the window's right reach)."""
+        return int(self.offsets.max())
+
+    @property
+    def n_outputs(self) -> int:
+        """Width of the predicted ``[static | delta | ...]`` lips frame."""
+        return self.n_lips * len(self.windows)
+
+    def input_streams(self, mode: str) -> tuple[str, ...]:
+        """The input streams of ``mode`` in the order they are concatenated."""
+        self._check_mode(mode)
+        return MODES[mode]
+
+    def input_dim(self, mode: str) -> int:
+        """Width of one stacked input row of ``mode``: ``len(offsets) * sum of the streams' static dimensions``."""
+        return len(self.offsets) * sum(self.layout.spec(n).static_dim for n in self.input_streams(mode))
+
+    @staticmethod
+    def _check_mode(mode: str) -> None:
+        if mode not in MODES:
+            raise InputShapeError(f"unknown mode {mode!r}; modes are {', '.join(MODES)}")
+
+    def _net(self, mode: str) -> _Net:
+        self._check_mode(mode)
+        if mode not in self._nets:
+            raise InputShapeError(f"mode {mode!r} was not fitted; fitted modes are {list(self.modes)}")
+        return self._nets[mode]
+
+    # ------------------------------------------------------------------------------------------------ inputs
+    def _statics(
+        self, inputs: Mapping[str, np.ndarray], names: Sequence[str], au_missing: np.ndarray | None, what: str
+    ) -> np.ndarray:
+        """The named input statics side by side ``(T, d)`` float32, lost AU frames set to 0, checked."""
+        parts = []
+        for name in names:
+            if name not in inputs:
+                raise InputShapeError(f"{what}needs the input stream {name!r}; got {sorted(inputs)}")
+            x = np.asarray(inputs[name], dtype=np.float64)
+            dim = self.layout.spec(name).static_dim
+            if x.ndim != 2 or x.shape[1] != dim:
+                raise InputShapeError(f"{what}input stream {name!r} must be (T, {dim}), got {x.shape}")
+            if name == "au" and au_missing is not None:
+                if au_missing.shape != (x.shape[0],):
+                    raise InputShapeError(f"{what}au_missing must be ({x.shape[0]},) bool, got {au_missing.shape}")
+                x = np.where(au_missing[:, None], 0.0, x)  # lost frames hold no AUs (maybe NaN): the normalised mean
+            if not np.all(np.isfinite(x)):
+                bad = int(x.size - np.count_nonzero(np.isfinite(x)))
+                raise InputShapeError(f"{what}input stream {name!r} holds {bad} NaN or infinite values")
+            parts.append(x)
+        lengths = {p.shape[0] for p in parts}
+        if len(lengths) != 1:
+            raise InputShapeError(f"{what}input streams have different lengths {sorted(lengths)}")
+        return np.concatenate(parts, axis=1).astype(np.float32)
+
+    def stack_inputs(
+        self, inputs: Mapping[str, np.ndarray], mode: str, au_missing: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The stacked context rows ``(T, input_dim(mode))`` of an utterance's normalised input statics.
+
+        Frames where ``au_missing`` is True read as 0 (the normalised mean) in the AU stream. Edge frames are
+        repeated (:func:`~avlips.model.context.stack_context`).
+        """
+        names = self.input_streams(mode)
+        missing = None if au_missing is None else np.asarray(au_missing, dtype=bool)
+        x = self._statics(inputs, names, missing, "")
+        if x.shape[0] == 0:
+            raise InputShapeError("the utterance is empty (0 frames)")
+        return stack_context(x, self.offsets)
+
+    def predict_frames(self, stacked: np.ndarray, mode: str) -> np.ndarray:
+        """Predicted lips ``[static | delta | ...]`` means ``(N, n_outputs)`` in eigenlips units, before MLPG.
+
+        Parameters
+        ----------
+        stacked
+            Stacked input rows ``(N, input_dim(mode))`` (from :meth:`stack_inputs`, or a streaming buffer stacked
+            with :attr:`offsets`).
+        mode
+            A fitted mode.
+        """
+        net = self._net(mode)
+        x = np.asarray(stacked)
+        if x.ndim != 2 or x.shape[1] != self.input_dim(mode):
+            raise InputShapeError(f"stacked inputs of mode {mode!r} must be (N, {self.input_dim(mode)}), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise InputShapeError("stacked inputs hold NaN or infinite values")
+        return net.predict(x)
+
+    def variances(self, mode: str) -> np.ndarray:
+        """MLPG's variances ``(n_outputs,)`` of the predicted statics and deltas of ``mode`` (held-out residuals)."""
+        return self._net(mode).variance.copy()
+
+    # ------------------------------------------------------------------------------------------------ convert
+    def convert(
+        self,
+        inputs: Mapping[str, np.ndarray],
+        mode: str,
+        au_missing: np.ndarray | None = None,
+        *,
+        use_mlpg: bool | None = None,
+    ) -> np.ndarray:
+        """The lips statics ``(T, n_lips)`` of one utterance, in eigenlips units.
+
+        Parameters
+        ----------
+        inputs
+            Normalised input statics by stream name (``mfcc (T, 13)``, ``au (T, 4)``); the mode's streams, plus
+            ``mfcc`` where AU modes should fall back on speech.
+        mode
+            ``"speech"``, ``"au"`` or ``"speech+au"`` (fitted).
+        au_missing
+            ``(T,)`` bool, frames without AUs: they use the speech network (or, in mode ``"au"`` without ``mfcc``,
+            the training mean). Ignored in mode ``"speech"``. AU values there may be NaN.
+        use_mlpg
+            Override :attr:`NeuralSettings.mlpg`.
+
+        Raises
+        ------
+        InputShapeError
+            An unknown or unfitted mode, a missing stream, wrong shapes, NaN or inf.
+        """
+        net = self._net(mode)
+        missing = None
+        if au_missing is not None and mode != "speech":
+            missing = np.asarray(au_missing, dtype=bool)
+            if missing.ndim != 1:
+                raise InputShapeError(f"au_missing must be (T,) bool, got {missing.shape}")
+            if not missing.any():
+                missing = None
+        means = net.predict(self.stack_inputs(inputs, mode, missing))
+        var = np.broadcast_to(net.variance, means.shape)
+        if missing is not None:
+            var = var.copy()
+            if "mfcc" in inputs:
+                speech = self._net("speech") if "speech" in self._nets else None
+                if speech is None:
+                    raise InputShapeError(f"{mode} falls back to speech on frames without AUs: fit mode 'speech' too")
+                means[missing] = speech.predict(self.stack_inputs(inputs, "speech")[missing])
+                var[missing] = speech.variance
+            else:  # no input at all on those frames: the training mean, with the training variance
+                means[missing] = net.target_mean
+                var[missing] = net.target_scale**2
+        if not (self.settings.mlpg if use_mlpg is None else use_mlpg):
+            return np.ascontiguousarray(means[:, : self.n_lips])
+        return mlpg(means, var, self.windows)
+
+    # ---------------------------------------------------------------------------------------------------- fit
+    def fit(
+        self, utterances: Sequence[Mapping[str, np.ndarray]], modes: Sequence[str] = ("speech", "au", "speech+au")
+    ) -> NeuralConverter:
+        """Train one network per mode on the utterances (see the module docstring).
+
+        Parameters
+        ----------
+        utterances
+            Each ``{"mfcc": (T, 13), "au": (T, 4), "lips": (T, n_lips), "valid": (T,) bool}``: input statics
+            normalised on the training frames, lips statics in eigenlips units, ``valid`` the frames with a tracked
+            face (all frames when absent). ``au`` is needed only by the AU modes.
+        modes
+            The modes to train.
+
+        Raises
+        ------
+        TrainingError
+            No utterances, no valid frame, too few utterances to hold some out.
+        InputShapeError
+            Unknown modes, missing streams, wrong shapes, NaN or inf.
+        """
+        tic = time.perf_counter()
+        modes = tuple(dict.fromkeys(modes))
+        if not modes:
+            raise InputShapeError("no modes to fit")
+        for m in modes:
+            self._check_mode(m)
+        if not utterances:
+            raise TrainingError("the neural converter needs training utterances")
+        s = self.settings
+        rng = np.random.default_rng(s.random_state)
+        lips, valid = [], []
+        for k, u in enumerate(utterances):
+            y = np.asarray(u[TARGET] if TARGET in u else np.empty((0, 0)), dtype=np.float64)
+            if y.ndim != 2 or y.shape[1] != self.n_lips or y.shape[0] == 0:
+                raise InputShapeError(f"training utterance {k}: lips must be (T, {self.n_lips}), got {y.shape}")
+            if not np.all(np.isfinite(y)):
+                raise InputShapeError(f"training utterance {k}: lips hold NaN or infinite values")
+            v = np.asarray(u["valid"], dtype=bool) if "valid" in u else np.ones(len(y), dtype=bool)
+            if v.shape != (len(y),):
+                raise InputShapeError(f"training utterance {k}: valid must be ({len(y)},) bool, got {v.shape}")
+            lips.append(lips_targets(y, self.windows))
+            valid.append(v)
+        n_utt = len(utterances)
+        n_val = int(round(s.validation_fraction * n_utt)) if s.validation_fraction > 0 else 0
+        if s.validation_fraction > 0:
+            n_val = max(n_val, 1)
+            if n_val >= n_utt:
+                raise TrainingError(
+                    f"validation_fraction {s.validation_fraction} holds out all {n_utt} utterances; give more "
+                    "utterances or set it to 0"
+                )
+        val_utts = set(rng.permutation(n_utt)[:n_val].tolist())
+        lengths = np.array([len(y) for y in lips])
+        ends = np.cumsum(lengths)
+        starts = ends - lengths
+        start = np.repeat(starts, lengths)
+        stop = np.repeat(ends, lengths)
+        is_val = np.repeat([k in val_utts for k in range(n_utt)], lengths)
+        ok = np.concatenate(valid)
+        train_idx, val_idx = np.flatnonzero(ok & ~is_val), np.flatnonzero(ok & is_val)
+        if train_idx.size == 0:
+            raise TrainingError("no training frame has a valid face")
+        y_all = np.concatenate(lips)
+        t_mean = y_all[train_idx].mean(axis=0)
+        t_scale = y_all[train_idx].std(axis=0)
+        t_scale = np.where(t_scale > 1e-12 * (1.0 + np.abs(t_mean)), t_scale, 1.0)
+        y_std = ((y_all - t_mean) / t_scale).astype(np.float32)
+        seeds = rng.integers(0, 2**32, size=len(MODES))
+        nets: dict[str, _Net] = {}
+        info: dict[str, Any] = {}
+        for mode in modes:
+            parts = []
+            for k, (u, v) in enumerate(zip(utterances, valid, strict=True)):
+                what = f"training utterance {k}: "
+                xk = self._statics(u, MODES[mode], ~v if "au" in MODES[mode] else None, what)
+                if xk.shape[0] != len(v):
+                    raise InputShapeError(f"{what}input streams have {xk.shape[0]} frames, lips {len(v)}")
+                parts.append(xk)
+            x = np.concatenate(parts)
+            data = _Data(x, y_std, start, stop, train_idx, val_idx)
+            t0 = time.perf_counter()
+            # one BLAS thread: these products are small, and threaded BLAS on a busy machine only spins (a fit took
+            # 6x longer with two threads than with one at a load of 6 on 2 cores)
+            member_rng = np.random.default_rng(seeds[list(MODES).index(mode)])
+            members, runs = [], []
+            with threadpool_limits(limits=1):
+                for _ in range(s.ensemble):
+                    member, run = self._train(data, member_rng)
+                    members.append(member)
+                    runs.append(run)
+            net = _Net(members, t_mean.copy(), t_scale.copy(), np.zeros(0))
+            net.variance = self._residual_variance(net, data)
+            mode_info: dict[str, Any] = runs[0] if len(runs) == 1 else {"members": runs}
+            mode_info["seconds"] = round(time.perf_counter() - t0, 3)
+            nets[mode], info[mode] = net, mode_info
+        self._nets.update(nets)
+        self.fit_info = {**info, "seconds": round(time.perf_counter() - tic, 3), "n_validation_utterances": n_val}
+        return self
+
+    def _train(self, data: _Data, rng: np.random.Generator) -> tuple[Member, dict[str, Any]]:
+        """One network: Adam on the standardised squared error; the weights of the best validation epoch."""
+        s = self.settings
+        offsets = self.offsets
+        sizes = [len(offsets) * data.x.shape[1], *s.hidden, data.y.shape[1]]
+        weights, biases = [], []
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+            bound = math.sqrt(6.0 / (fan_in + fan_out))  # Glorot, as MLPRegressor
+            weights.append(rng.uniform(-bound, bound, size=(fan_in, fan_out)).astype(np.float32))
+            biases.append(rng.uniform(-bound, bound, size=fan_out).astype(np.float32))
+        params = [*weights, *biases]
+        m1 = [np.zeros_like(p) for p in params]
+        m2 = [np.zeros_like(p) for p in params]
+        beta1, beta2, eps = 0.9, 0.999, 1e-8
+        n_layers = len(weights)
+        # early stopping on at most 20,000 evenly spaced validation frames: enough to rank epochs, cheap to run
+        val = data.val[np.linspace(0, len(data.val) - 1, min(len(data.val), 20_000)).astype(int)]
+        x_val = data.batch(val, offsets) if val.size else None
+        best = (np.inf, 0, [p.copy() for p in params])
+        history: list[float] = []
+        train_hist: list[float] = []
+        step = 0
+        alpha = np.float32(s.alpha)
+        rate = s.learning_rate
+        for epoch in range(s.epochs):
+            n = min(s.max_frames, data.train.size)
+            pool = data.train
+            order = rng.choice(pool, size=n, replace=False) if n < pool.size else rng.permutation(pool)
+            sse = 0.0
+            for b0 in range(0, n, s.batch_size):
+                idx = order[b0 : b0 + s.batch_size]
+                B = len(idx)
+                acts = [data.batch(idx, offsets)]
+                for i in range(n_layers):
+                    h = acts[-1] @ weights[i]
+                    h += biases[i]
+                    if i < n_layers - 1:
+                        np.maximum(h, 0.0, out=h)
+                    acts.append(h)
+                delta = acts[-1] - data.y[idx]
+                sse += float(np.einsum("ij,ij->", delta, delta))
+                grads_w: list[np.ndarray] = [np.empty(0)] * n_layers
+                grads_b: list[np.ndarray] = [np.empty(0)] * n_layers
+                for i in range(n_layers - 1, -1, -1):
+                    gw = acts[i].T @ delta
+                    gw += alpha * weights[i]
+                    gw /= B
+                    grads_w[i] = gw
+                    grads_b[i] = delta.mean(axis=0)
+                    if i > 0:
+                        delta = delta @ weights[i].T
+                        delta *= acts[i] > 0
+                step += 1
+                lr = rate * math.sqrt(1 - beta2**step) / (1 - beta1**step)
+                for p, g, a, v in zip(params, [*grads_w, *grads_b], m1, m2, strict=True):
+                    a *= beta1
+                    a += (1 - beta1) * g
+                    v *= beta2
+                    v += (1 - beta2) * (g * g)
+                    p -= lr * a / (np.sqrt(v) + eps)
+            train_hist.append(sse / (n * data.y.shape[1]))
+            if x_val is not None:
+                err = _forward((weights, biases), x_val) - data.y[val]
+                loss = float(np.mean(err * err))
+            else:
+                loss = train_hist[-1]
+            history.append(loss)
+            if loss < best[0]:
+                best = (loss, epoch, [p.copy() for p in params])
+            elif epoch - best[1] >= s.patience:
+                break
+            else:
+                rate *= s.lr_decay  # a plateau: smaller steps settle into the minimum the larger ones circle
+        kept = best[2]
+        return (kept[:n_layers], kept[n_layers:]), {
+            "epochs": len(history),
+            "best_epoch": best[1] + 1,
+            "validation_mse": [round(v, 6) for v in history] if x_val is not None else [],
+            "train_mse": [round(v, 6) for v in train_hist],
+        }
+
+    def _residual_variance(self, net: _Net, data: _Data) -> np.ndarray:
+        """Per-dimension residual variance (lips units) on the validation frames, or the training frames if none."""
+        idx = data.val if data.val.size else data.train
+        idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), 50_000)).astype(int)]
+        parts = []
+        for b0 in range(0, len(idx), 8192):
+            chunk = idx[b0 : b0 + 8192]
+            parts.append(net.forward(data.batch(chunk, self.offsets)).astype(np.float64) - data.y[chunk])
+        res = np.concatenate(parts) * net.target_scale
+        var = np.mean(res * res, axis=0)
+        floor = _VAR_FLOOR * net.target_scale**2
+        return np.maximum(var, floor)
+
+    # ------------------------------------------------------------------------------------------ model file
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The fitted networks as plain arrays (for :func:`avlips.fileio.save_npz`; store the settings beside).
+
+        Keys: ``"offsets"`` (int64) and per fitted mode ``"<mode>.net<k>.w<i>"``, ``"<mode>.net<k>.b<i>"`` (float32,
+        network ``k`` of the ensemble, layer ``i``), ``"<mode>.target_mean"``, ``"<mode>.target_scale"``,
+        ``"<mode>.variance"`` (float64, ``(n_outputs,)``).
+        """
+        if not self._nets:
+            raise InputShapeError("the neural converter is not fitted")
+        out: dict[str, np.ndarray] = {"offsets": self.offsets.astype(np.int64)}
+        for mode in self.modes:
+            net = self._nets[mode]
+            for k, (weights, biases) in enumerate(net.members):
+                for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+                    out[f"{mode}.net{k}.w{i}"] = w.copy()
+                    out[f"{mode}.net{k}.b{i}"] = b.copy()
+            out[f"{mode}.target_mean"] = net.target_mean.copy()
+            out[f"{mode}.target_scale"] = net.target_scale.copy()
+            out[f"{mode}.variance"] = net.variance.copy()
+        return out
+
+    @classmethod
+    def from_arrays(
+        cls,
+        arrays: Mapping[str, np.ndarray],
+        layout: JointLayout,
+        settings: NeuralSettings,
+        *,
+        source: str = "neural converter",
+    ) -> NeuralConverter:
+        """Rebuild a fitted converter from :meth:`to_arrays` output, checking everything against layout and settings.
+
+        Raises
+        ------
+        ModelFormatError
+            Naming ``source``: a missing or unknown array, a wrong shape or dtype (weights float32, the rest float64,
+            offsets int64), non-finite values, scales or variances that are not positive, offsets that do not match
+            the settings, or sizes beyond the bounds of :class:`NeuralSettings`.
+        """
+        try:
+            conv = cls(layout, settings)
+        except InputShapeError as exc:
+            raise ModelFormatError(f"{source}: {exc}") from exc
+        n_layers = len(settings.hidden) + 1
+        n_out = conv.n_outputs
+        if "offsets" not in arrays:
+            raise ModelFormatError(f"{source}: neural converter array 'offsets' is missing")
+        off = np.asarray(arrays["offsets"])
+        if off.dtype != np.int64 or off.shape != conv.offsets.shape or not np.array_equal(off, conv.offsets):
+            raise ModelFormatError(
+                f"{source}: neural converter offsets {off.shape} {off.dtype} do not match its settings "
+                f"(context {settings.context}, stride {settings.stride})"
+            )
+        modes = [m for m in MODES if f"{m}.net0.w0" in arrays]
+        if not modes:
+            raise ModelFormatError(f"{source}: the neural converter holds no network")
+        expected = {"offsets"}
+        for mode in modes:
+            nets = range(settings.ensemble)
+            keys = [f"{mode}.net{k}.{p}{i}" for k in nets for i in range(n_layers) for p in ("w", "b")]
+            keys += [f"{mode}.target_mean", f"{mode}.target_scale", f"{mode}.variance"]
+            expected.update(keys)
+            missing = [k for k in keys if k not in arrays]
+            if missing:
+                raise ModelFormatError(f"{source}: neural converter arrays {missing} are missing")
+            if any(n not in layout.names for n in MODES[mode]):
+                raise ModelFormatError(f"{source}: the layout lacks the input streams of neural mode {mode!r}")
+            sizes = [conv.input_dim(mode), *settings.hidden, n_out]
+            if sizes[0] > MAX_INPUT:
+                raise ModelFormatError(f"{source}: neural mode {mode!r} input width {sizes[0]} exceeds {MAX_INPUT}")
+            members: list[Member] = []
+            for k in nets:
+                weights: list[np.ndarray] = []
+                biases: list[np.ndarray] = []
+                for i in range(n_layers):
+                    for p, shape, into in (("w", (sizes[i], sizes[i + 1]), weights), ("b", (sizes[i + 1],), biases)):
+                        name = f"{mode}.net{k}.{p}{i}"
+                        a = np.asarray(arrays[name])
+                        if a.dtype != np.float32 or a.shape != shape:
+                            raise ModelFormatError(
+                                f"{source}: neural array {name} must be float32 {shape}, got {a.dtype} {a.shape}"
+                            )
+                        if not np.all(np.isfinite(a)):
+                            raise ModelFormatError(f"{source}: neural array {name} holds NaN or infinite values")
+                        into.append(a.copy())
+                members.append((weights, biases))
+            vecs: dict[str, np.ndarray] = {}
+            for key in ("target_mean", "target_scale", "variance"):
+                name = f"{mode}.{key}"
+                a = np.asarray(arrays[name])
+                if a.dtype != np.float64 or a.shape != (n_out,):
+                    raise ModelFormatError(
+                        f"{source}: neural array {name} must be float64 ({n_out},), got {a.dtype} {a.shape}"
+                    )
+                if not np.all(np.isfinite(a)):
+                    raise ModelFormatError(f"{source}: neural array {name} holds NaN or infinite values")
+                if key != "target_mean" and not np.all(a > 0):
+                    raise ModelFormatError(f"{source}: neural array {name} must be positive")
+                vecs[key] = a.copy()
+            conv._nets[mode] = _Net(members, vecs["target_mean"], vecs["target_scale"], vecs["variance"])
+        unknown = sorted(set(arrays) - expected)
+        if unknown:
+            raise ModelFormatError(f"{source}: unknown neural converter arrays {unknown[:5]}")
+        return conv
