@@ -13,9 +13,9 @@ from sklearn.linear_model import Ridge
 
 from avlips.errors import InputShapeError, TrainingError
 from avlips.model.context import context_offsets, stack_context
+from avlips.modes import MODE_STREAMS
 
-#: Which input streams each conversion mode reads.
-MODE_STREAMS: dict[str, tuple[str, ...]] = {"speech": ("mfcc",), "au": ("au",), "speech+au": ("mfcc", "au")}
+__all__ = ["MeanBaseline", "RidgeBaseline", "context_offsets", "stack_context"]
 
 Streams = Mapping[str, np.ndarray]
 
@@ -45,7 +45,7 @@ class RidgeBaseline:
     Parameters
     ----------
     modes
-        Conversion modes to fit (keys of :data:`MODE_STREAMS`).
+        Conversion modes to fit (keys of :data:`avlips.modes.MODE_STREAMS`).
     context, stride
         Half-width of the window and the step between its frames, in feature frames (at 200 fps, 40 and 8 are
         +-200 ms in steps of one 25 fps video frame).
