@@ -123,18 +123,18 @@ def main() -> None:
               f"{rate} Hz) joined and repeated")
 
         runs = {"csv": ("animate", "out.csv"), "mp4": ("animate", "out.mp4"), "live": ("live", "live.csv")}
-        results: dict[tuple[str, float], tuple[float, float] | None] = {}
+        peaks: dict[tuple[str, float], float] = {}  # (command, seconds) -> MB; absent: skipped
         for seconds in args.lengths:
             wav = tmp / "speech.wav"
             duration = write_long_wav(wav, samples, rate, seconds)
             for name in args.commands:
                 if name == "mp4" and seconds > args.no_mp4_above:
-                    results[name, seconds] = None
+                    print(f"  {duration:7.1f} s  {name:4s}  skipped (--no-mp4-above {args.no_mp4_above:g})")
                     continue
                 verb, out = runs[name]
                 cmd = [*avlips, verb, str(model_path), "--audio", str(wav), "-o", str(tmp / out)]
-                results[name, seconds] = peak_rss_mb(cmd, tmp / "log.txt")
-                mb, wall = results[name, seconds]  # type: ignore[misc]
+                mb, wall = peak_rss_mb(cmd, tmp / "log.txt")
+                peaks[name, seconds] = mb
                 print(f"  {duration:7.1f} s  {name:4s}  peak RSS {mb:7.1f} MB  ({wall:6.1f} s)", flush=True)
             wav.unlink()
 
@@ -143,23 +143,16 @@ def main() -> None:
     print()
     print("| peak RSS (MB) | " + " | ".join(heads) + " | growth |")
     print("| --- | " + " | ".join("---" for _ in heads) + " | --- |")
+    growths: list[float] = []
     for name in args.commands:
-        cells = []
-        for s in args.lengths:
-            r = results[name, s]
-            cells.append("skipped" if r is None else f"{r[0]:.0f}")
-        got = [results[name, s] for s in args.lengths if results[name, s] is not None]
-        growth = f"{got[-1][0] - got[0][0]:+.0f}" if len(got) > 1 else "-"  # type: ignore[index]
-        print(f"| {labels[name]} | " + " | ".join(cells) + f" | {growth} |")
-    worst = max((results[n, s][0] for n in args.commands for s in args.lengths if results[n, s] is not None),
-                default=0.0)  # type: ignore[index]
-    growths = []
-    for name in args.commands:
-        got = [results[name, s][0] for s in args.lengths if results[name, s] is not None]  # type: ignore[index]
+        got = [peaks[name, s] for s in args.lengths if (name, s) in peaks]
+        cells = [f"{peaks[name, s]:.0f}" if (name, s) in peaks else "skipped" for s in args.lengths]
         if len(got) > 1:
             growths.append(got[-1] - got[0])
-    print(f"\nlargest growth {max(growths, default=0.0):+.0f} MB (goal at most {GOAL_MB:.0f} MB); largest peak "
-          f"{worst:.0f} MB")
+        growth = f"{got[-1] - got[0]:+.0f}" if len(got) > 1 else "-"
+        print(f"| {labels[name]} | " + " | ".join(cells) + f" | {growth} |")
+    print(f"\nlargest growth {max(growths, default=0.0):+.0f} MB from the shortest to the longest (goal at most "
+          f"{GOAL_MB:.0f} MB); largest peak {max(peaks.values(), default=0.0):.0f} MB")
 
 
 if __name__ == "__main__":
