@@ -42,6 +42,15 @@ normalised input statics, stacks it with :meth:`NeuralConverter.stack_inputs` (o
 has arrived to :meth:`NeuralConverter.predict_frames`, and runs windowed MLPG on the means with
 :meth:`NeuralConverter.variances`; the whole latency is ``lookahead_frames`` plus the MLPG window's own look-ahead.
 
+Defaults
+--------
+Chosen on two inner leave-20-out folds of the training utterances of the open protocol's first fold (never on its
+test utterances; ``benchmarks/neural_trial.py --inner 2 --try ...``): +-300 ms in steps of 30 ms beat +-150 and
++-200 ms (speech 0.78 of ridge's error against 0.79-0.81), ``alpha`` 1 beat 1e-4 and 10, halving the step on a
+plateau beat a constant one, and MLPG beat the raw statics in every mode (0.78 against 0.85 for speech). Dropout, a
+smaller step, 128- or 512-wide layers and two-network ensembles gained nothing that paid for their time. One fit of
+the three modes on 340 GRID utterances (200,000 frames) takes about 30-35 s on one core.
+
 The model file
 --------------
 :meth:`NeuralConverter.to_arrays` gives plain arrays (no pickles) and :meth:`NeuralSettings.to_dict` the JSON
