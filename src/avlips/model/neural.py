@@ -45,11 +45,13 @@ has arrived to :meth:`NeuralConverter.predict_frames`, and runs windowed MLPG on
 Defaults
 --------
 Chosen on two inner leave-20-out folds of the training utterances of the open protocol's first fold (never on its
-test utterances; ``benchmarks/neural_trial.py --inner 2 --try ...``): +-300 ms in steps of 30 ms beat +-150 and
-+-200 ms (speech 0.78 of ridge's error against 0.79-0.81), ``alpha`` 1 beat 1e-4 and 10, halving the step on a
-plateau beat a constant one, and MLPG beat the raw statics in every mode (0.78 against 0.85 for speech). Dropout, a
-smaller step, 128- or 512-wide layers and two-network ensembles gained nothing that paid for their time. One fit of
-the three modes on 340 GRID utterances (200,000 frames) takes about 30-35 s on one core.
+test utterances; ``benchmarks/neural_trial.py --inner 2 --try ...``). Speech error as a share of ridge's: +-300 ms
+in steps of 30 ms 0.78 against 0.79 for +-200 ms in steps of 25 ms (+-150 ms had equalled +-200 ms, 0.815 and 0.813,
+in an earlier round); ``alpha`` 1 0.81 against 0.81 for 1e-4 and 0.85 for 10; halving the step on a plateau 0.79
+against 0.81 for a constant one; MLPG 0.78 against 0.85 for the raw statics (and better in every mode). Dropout (0.83
+and 0.86), a smaller step (0.81), 128-wide layers (0.82) were worse; 512-wide layers (0.805) and two-network ensembles
+(0.80) gained little for 2-4 times the time. One fit of the three modes on 340 GRID utterances (200,000 frames)
+takes about 30-35 s on one core.
 
 The model file
 --------------
