@@ -416,7 +416,8 @@ def test_open_protocol_with_a_spy_engine_tests_everything_once_and_never_leaks(t
     assert sorted(i for o in open_ for i in o.fold.test_ids) == sorted(utts)
     for o in open_:
         assert o.record.leaked(o.fold.test_ids) == {}
-        assert set(o.record.pieces) >= {"eigenlips", "normalisation", "gmm", "mcte", "mean", "ridge", "neural", "babble"}
+        fitted = {"eigenlips", "normalisation", "gmm", "mcte", "mean", "ridge", "neural", "babble"}
+        assert set(o.record.pieces) >= fitted
         assert set(o.record.pieces["babble"]) <= set(o.fold.train_ids)
     # what the engine really received, call by call (folds run in order: closed, then open 0, 1, 2), is exactly
     # each fold's training set: one ML fit (basis, normalisation, GMM) per number of mixtures, and an MCTE per mode

@@ -326,7 +326,7 @@ def run_fold(
     truth = {i: s["lips"] for i, s in headline_streams.items()}
     mean = MeanBaseline().fit(train_streams)
     record.add("mean", [str(s["id"]) for s in train_streams])
-    ridge_modes = tuple(dict.fromkeys([*settings.modes, "speech"]))  # speech+au falls back to speech
+    ridge_modes = tuple(dict.fromkeys([*settings.modes, "speech"]))  # the AU modes fall back to speech
     ridge = RidgeBaseline(
         ridge_modes, context=settings.ridge_context, stride=settings.ridge_stride, alpha=settings.ridge_alpha
     ).fit(train_streams)

@@ -382,8 +382,8 @@ def render_markdown(summary: Mapping[str, Any], *, figures: Sequence[str] = ()) 
             "Noise is added to the test utterances only, at the SNR over the whole utterance, and MFCCs are extracted "
             "again from the noisy audio; babble is the sum of "
             f"{s['babble_talkers']} training utterances of the fold. Face loss marks bursts of video frames "
-            f"(mean {s['mean_burst']:g} frames) as untracked; speech+au falls back to speech on them, AU mode to the "
-            "model's prior (the ridge baseline: its speech model, and the training mean)."
+            f"(mean {s['mean_burst']:g} frames) as untracked; on them every system (GMM, neural, ridge) uses speech "
+            "alone, in AU mode too (avlips.modes: the one fallback rule)."
         )
         lines.append("")
 
