@@ -680,3 +680,284 @@ def test_live_says_when_the_video_shows_no_face(grid_model: Any, grid_clip: Path
     write_video(black, np.zeros((50, 96, 128, 3), np.uint8), 25.0, audio=read_audio(grid_clip))
     report = run_live(grid_model, grid_clip, video=black, lookahead_ms=50)
     assert len(report.notes) == 1 and "black.mp4: no face was found in any of its 50 frames" in report.notes[0]
+
+
+# ------------------------------------------------------------------------------------- the neural converter
+
+
+def _neural_utterances(seed: int = 9) -> list[dict[str, np.ndarray]]:
+    """Training utterances where the lips follow the speech 15 ms ahead and the AUs (normalised statics)."""
+    rng = np.random.default_rng(seed)
+    to_lips_m, to_lips_a = rng.standard_normal((13, 20)), rng.standard_normal((4, 20))
+    utts = []
+    for _ in range(6):
+        T = 300
+        z = np.cumsum(rng.standard_normal((T, 3)), axis=0) * 0.2
+        m = np.tanh(z @ rng.standard_normal((3, 13))) + 0.3 * rng.standard_normal((T, 13))
+        a = z @ rng.standard_normal((3, 4)) + 0.2 * rng.standard_normal((T, 4))
+        lips = 0.3 * np.roll(m, -3, axis=0) @ to_lips_m + 0.3 * a @ to_lips_a
+        utts.append({"mfcc": m, "au": a, "lips": lips, "valid": np.ones(T, dtype=bool)})
+    return utts
+
+
+def _with_neural(model: SimpleNamespace, settings: Any, modes: tuple[str, ...] = ("speech", "au", "speech+au")) -> Any:
+    from avlips.model.neural import NeuralConverter
+
+    net = NeuralConverter(model.layout, settings).fit(_neural_utterances(), modes)
+    return SimpleNamespace(**{**vars(model), "neural": net, "converter": "neural"})
+
+
+@pytest.fixture(scope="module")
+def neural_model(standin_model: SimpleNamespace) -> SimpleNamespace:
+    """The stand-in with a small fitted neural converter (inputs at -50..+50 ms) as its default converter."""
+    from avlips.model.neural import NeuralSettings
+
+    return _with_neural(standin_model, NeuralSettings(context=10, stride=5, hidden=(16,), epochs=2, max_frames=500))
+
+
+def _offline_neural(model: Any, x: np.ndarray, mode: str = "speech", au: Any = None) -> np.ndarray:
+    """The offline neural conversion (convert_statics) of the audio and AU frames that _stream plays."""
+    from avlips.model.convert import convert_statics
+
+    cep = mfcc(Audio(x, RATE), CONFIG)
+    statics = {"mfcc": cep}
+    missing = None
+    if au is not None:
+        vt, values, valid = au
+        times = np.arange(cep.shape[0]) / CONFIG.frame_rate
+        kind = model.preparation.interpolation
+        statics["au"] = resample_to_times(np.where(valid[:, None], values, 0.0), vt, times, kind=kind, valid=valid)
+        missing = np.interp(times, vt, (~valid).astype(float)) > 0
+    return convert_statics(model, statics, mode, au_missing=missing, converter="neural")
+
+
+@pytest.mark.parametrize("mode", ["speech", "au", "speech+au"])
+def test_neural_streaming_equals_offline_with_a_long_look_ahead(neural_model: SimpleNamespace, mode: str) -> None:
+    x = _speech_like(1.5)
+    au = _aus(1.5) if mode != "speech" else None  # with the face lost twice: speech network there
+    conv = StreamingConverter(neural_model, mode, lookahead_ms=2000, past_ms=2000)
+    assert conv.converter == "neural"  # the model's default
+    ref = _offline_neural(neural_model, x, mode, au)
+    out = _stream(conv, x, [160, 37], au)
+    assert out.shape == ref.shape
+    np.testing.assert_allclose(out, ref, rtol=0, atol=(1e-9 if mode == "speech" else 1e-6) * np.abs(ref).max())
+    # and a short look-ahead is not the offline trajectory (the test can fail)
+    short = _stream(StreamingConverter(neural_model, mode, lookahead_ms=0, past_ms=100), x, [160], au)
+    assert np.abs(short - ref).max() > 1e-3 * np.abs(ref).max()
+
+
+@pytest.mark.parametrize("mode", ["speech", "speech+au"])
+def test_neural_chunk_size_does_not_change_the_result(neural_model: SimpleNamespace, mode: str) -> None:
+    x = _speech_like(1.2)
+    au = _aus(1.2) if mode != "speech" else None
+    results = [
+        _stream(StreamingConverter(neural_model, mode, lookahead_ms=30, past_ms=100), x, sizes, au)
+        for sizes in ([160], [37, 1000, 5], [x.size])
+    ]
+    for other in results[1:]:
+        np.testing.assert_allclose(other, results[0], rtol=0, atol=1e-10)
+
+
+def test_neural_frames_come_out_after_the_network_reach(neural_model: SimpleNamespace) -> None:
+    conv = StreamingConverter(neural_model, "speech", lookahead_ms=50)
+    # frame t needs the audio up to t/200 s + 50 ms (MLPG) + 50 ms (the network's inputs) + 10 ms (half a window)
+    assert neural_model.neural.lookahead_frames == 10
+    assert conv.algorithmic_latency == pytest.approx(0.110)
+    assert StreamingConverter(neural_model, "speech", converter="gmm").algorithmic_latency == pytest.approx(0.065)
+    x = _speech_like(0.5)
+    n_in = int(round((0.2 + conv.algorithmic_latency) * RATE))
+    conv.push_audio(x[: n_in - 1])
+    t, _ = conv.pull()
+    assert t.size == 40  # frames 0..39 (up to 0.195 s)
+    conv.push_audio(x[n_in - 1 : n_in])
+    t, _ = conv.pull()
+    assert t.tolist() == [0.2]
+
+
+def test_converter_choice_keeps_the_gmm_numbers_and_refuses_what_a_model_lacks(
+    standin_model: SimpleNamespace, neural_model: SimpleNamespace
+) -> None:
+    from avlips.model.neural import NeuralSettings
+
+    x = _speech_like(0.8)
+    au = _aus(0.8)
+    for mode in ("speech", "speech+au"):
+        a = au if mode != "speech" else None
+        gmm = _stream(StreamingConverter(standin_model, mode, lookahead_ms=30), x, [160], a)
+        chosen = _stream(StreamingConverter(neural_model, mode, lookahead_ms=30, converter="gmm"), x, [160], a)
+        np.testing.assert_array_equal(chosen, gmm)
+        neural = _stream(StreamingConverter(neural_model, mode, lookahead_ms=30), x, [160], a)
+        assert np.abs(neural - gmm).max() > 1e-3
+    with pytest.raises(ModelFormatError, match="no neural converter"):
+        StreamingConverter(standin_model, "speech", converter="neural")
+    with pytest.raises(InputShapeError, match="unknown converter"):
+        StreamingConverter(neural_model, "speech", converter="ridge")
+    speechless = _with_neural(standin_model, NeuralSettings(context=5, stride=5, hidden=(4,), epochs=1,
+                                                            max_frames=100), modes=("au",))  # fmt: skip
+    with pytest.raises(ModelFormatError, match="no 'speech' network"):
+        StreamingConverter(speechless, "au")
+    with pytest.raises(ModelFormatError, match="no 'speech\\+au' network"):
+        StreamingConverter(speechless, "speech+au")
+
+
+def test_neural_without_mlpg_streams_the_predicted_statics(standin_model: SimpleNamespace) -> None:
+    from avlips.model.neural import NeuralSettings
+
+    model = _with_neural(standin_model, NeuralSettings(context=10, stride=5, hidden=(8,), epochs=1, max_frames=300,
+                                                       mlpg=False), modes=("speech",))  # fmt: skip
+    x = _speech_like(0.6)
+    conv = StreamingConverter(model, "speech", lookahead_ms=50, past_ms=250)
+    assert conv.window_frames == 1 and conv.algorithmic_latency == pytest.approx(0.060)
+    np.testing.assert_allclose(_stream(conv, x, [160]), _offline_neural(model, x), rtol=0, atol=1e-12)
+
+
+class _CountingNet:
+    """A neural converter that counts the rows it predicts: all of them, and the distinct ones of each call (the
+    padding of a block repeats a row)."""
+
+    def __init__(self, net: Any) -> None:
+        self.net, self.rows, self.distinct = net, 0, 0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.net, name)
+
+    def predict_frames(self, stacked: np.ndarray, mode: str) -> np.ndarray:
+        self.rows += stacked.shape[0]
+        self.distinct += np.unique(stacked, axis=0).shape[0]
+        return self.net.predict_frames(stacked, mode)
+
+
+@pytest.mark.parametrize("mode", ["speech", "speech+au"])
+def test_neural_work_and_memory_per_frame_stay_bounded(neural_model: SimpleNamespace, mode: str) -> None:
+    """Each frame is predicted a bounded number of times, and tracemalloc's peak does not grow with the stream."""
+
+    def run(seconds: float) -> tuple[int, int, _CountingNet]:
+        counting = _CountingNet(neural_model.neural)
+        model = SimpleNamespace(**{**vars(neural_model), "neural": counting})
+        conv = StreamingConverter(model, mode, lookahead_ms=50, past_ms=250)
+        x = _speech_like(seconds, seed=3)
+        vt = np.arange(0.0, seconds, 0.04)
+        au = np.sin(vt[:, None] * np.arange(1, 5)) * 0.3
+        frames, k = 0, 0
+        tracemalloc.start()
+        for i in range(0, x.size, 160):
+            conv.push_audio(x[i : i + 160])
+            while mode != "speech" and k < vt.size and vt[k] <= (i + 160) / RATE:
+                conv.push_au(au[k] if k % 50 else None, vt[k])  # a frame without a face every 2 s
+                k += 1
+            frames += conv.pull()[0].size
+        conv.flush()
+        frames += conv.pull()[0].size
+        _, top = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        return top, frames, counting
+
+    run(1.0)
+    short, n_short, c_short = run(2.0)
+    long, n_long, c_long = run(8.0)
+    assert (n_short, n_long) == (1 + 2 * 200, 1 + 8 * 200)
+    if mode == "speech":  # every frame once, in blocks of 8 rows (2 new frames per 10 ms chunk: 4 rows each)
+        assert 0.95 * n_long <= c_long.distinct <= n_long
+        assert c_long.rows <= 4 * n_long + 8
+    else:  # the frames whose input window reaches past the settled AUs are made again as video frames come
+        assert c_long.distinct <= 4 * n_long and c_long.rows <= 8 * n_long
+    assert c_long.rows / n_long <= 1.05 * c_short.rows / n_short
+    assert long <= 1.05 * short + 64 * 1024, (short, long)
+
+
+def test_windowed_mlpg_with_per_frame_tables_is_the_component_form() -> None:
+    rng = np.random.default_rng(10)
+    M, T, D = 5, 60, 3
+    means = rng.standard_normal((M, 2 * D))
+    var = rng.uniform(0.05, 1.0, (M, 2 * D))
+    mix = rng.integers(0, M, T)
+    t = np.arange(10, 50)
+    L, P = 21, 10
+    args = (t - P, L, np.zeros(t.size, np.int64), np.full(t.size, L, np.int64), P)
+    ref = WindowedMLPG(STATIC_DELTA, means, var).solve(mix, *args)
+    per_frame = WindowedMLPG.for_frames(STATIC_DELTA, D)
+    got = per_frame.solve_frames(1.0 / var[mix], means[mix] * (1.0 / var[mix]), *args)
+    np.testing.assert_array_equal(got, ref)
+    with pytest.raises(InputShapeError):
+        per_frame.solve_frames(np.ones((T, D)), np.ones((T, D)), *args)
+
+
+@pytest.fixture(scope="module")
+def grid_neural_model(s1_videos: list[Path]) -> Any:
+    """A tiny real model whose default converter is neural (inputs at -100..+100 ms), trained on three s1 clips."""
+    from avlips.corpus import extract_recording
+    from avlips.model.neural import NeuralSettings
+    from avlips.training import TrainSettings, train_model
+
+    feats = [extract_recording(p, config=CONFIG) for p in s1_videos[:3]]
+    neural = NeuralSettings(context=20, stride=5, hidden=(32,), epochs=3, max_frames=2000)
+    return train_model(
+        feats, TrainSettings(mixtures=4, max_iter=10, criterion="ml", converter="neural", neural=neural), quiet=True
+    )
+
+
+@pytest.mark.realdata
+def test_grid_neural_streaming_equals_offline_conversion(
+    grid_neural_model: Any, grid_clip: Path, grid_inputs: Any
+) -> None:
+    """Speech, and speech+au with the face tracked frame by frame: at a long look-ahead, convert_statics."""
+    from avlips.media import read_audio, read_video
+    from avlips.model.convert import convert_statics
+
+    model = grid_neural_model
+    assert model.converter == "neural"
+    ref = convert_statics(model, {"mfcc": grid_inputs.mfcc}, "speech", converter="neural")
+    x = _grid_audio(grid_clip)
+    out = _stream(StreamingConverter(model, "speech", lookahead_ms=3000, past_ms=3000), x, [160])
+    assert out.shape == ref.shape
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+    a = _stream(StreamingConverter(model, "speech"), x, [160])
+    np.testing.assert_allclose(_stream(StreamingConverter(model, "speech"), x, [37, 2000, 1]), a, rtol=0, atol=1e-10)
+
+    interp = model.preparation.interpolation
+    statics = {"mfcc": grid_inputs.mfcc, "au": grid_inputs.au_on_mfcc_clock(interp)}
+    missing = grid_inputs.au_missing_on_mfcc_clock(interp)
+    ref_av = convert_statics(model, statics, "speech+au", au_missing=missing, converter="neural")
+    sound = read_audio(grid_clip, sample_rate=RATE)
+    video = read_video(grid_clip)
+    vt = video.times - sound.start
+    conv = StreamingConverter(model, "speech+au", lookahead_ms=3000, past_ms=3000, video_fps=video.fps)
+    samples, ys, k = np.asarray(sound.samples), [], 0
+    for i in range(0, samples.size, 640):
+        conv.push_audio(samples[i : i + 640])
+        while k < vt.size and vt[k] <= (i + 640) / RATE:
+            conv.push_video_frame(video.frames[k], vt[k])
+            k += 1
+        ys.append(conv.pull()[1])
+    conv.flush()
+    ys.append(conv.pull()[1])
+    conv.close()
+    out_av = np.concatenate(ys)
+    assert out_av.shape == ref_av.shape
+    np.testing.assert_allclose(out_av, ref_av, rtol=0, atol=1e-6 * np.abs(ref_av).max())
+    assert np.abs(out_av - out).max() > 1e-3 * np.abs(ref).max()  # the AUs do drive it
+
+
+@pytest.mark.realdata
+def test_live_command_streams_with_the_chosen_converter(
+    grid_neural_model: Any, grid_clip: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from avlips.cli import main
+    from avlips.export import read_trajectory
+
+    model_path = tmp_path / "model.npz"
+    grid_neural_model.save(model_path)
+    x = _grid_audio(grid_clip)
+    # the model's default, neural: 50 ms + the network's 100 ms + 10 ms
+    out = tmp_path / "neural.csv"
+    assert main(["live", str(model_path), "--audio", str(grid_clip), "--lookahead-ms", "50", "-o", str(out)]) == 0
+    assert "algorithmic latency 160.0 ms" in capsys.readouterr().out
+    expected = _stream(StreamingConverter(grid_neural_model, "speech", lookahead_ms=50), x, [160])
+    np.testing.assert_array_equal(read_trajectory(out).lips, expected)
+    # one flag away: the GMM of the same model
+    out = tmp_path / "gmm.csv"
+    argv = ["live", str(model_path), "--audio", str(grid_clip), "--lookahead-ms", "50", "--converter", "gmm"]
+    assert main([*argv, "-o", str(out)]) == 0
+    assert "algorithmic latency 65.0 ms" in capsys.readouterr().out
+    expected = _stream(StreamingConverter(grid_neural_model, "speech", lookahead_ms=50, converter="gmm"), x, [160])
+    np.testing.assert_array_equal(read_trajectory(out).lips, expected)

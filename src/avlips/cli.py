@@ -472,6 +472,9 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--video-delay-ms", type=_milliseconds("video_delay_ms"), default=0.0,
                    help="use AUs this much older than a frame's deadline, so no frame waits for face tracking "
                    "(0 to 1000, e.g. 40; default: 0)")
+    p.add_argument("--converter", choices=("gmm", "neural"),
+                   help="the joint GMM or the neural converter (default: the model's); the neural one's input "
+                   "window adds its right half to the latency")
     p.add_argument("--realtime", action="store_true", help="play at the pace of the speech (default: as fast as "
                    "possible, with simulated arrival times)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="trajectory file: .csv, .tsv, .json or .npz")
@@ -484,7 +487,7 @@ def _run_live(args: argparse.Namespace) -> int:
 
     report = run_live(args.model, args.audio, video=args.video, mode=args.mode, lookahead_ms=args.lookahead_ms,
                       past_ms=args.past_ms, chunk_ms=args.chunk_ms, realtime=args.realtime, output=args.output,
-                      video_delay_ms=args.video_delay_ms)
+                      video_delay_ms=args.video_delay_ms, converter=args.converter)
     for note in report.notes:
         _note(args, note)
     if not args.quiet:

@@ -16,6 +16,16 @@ audio up to ``t / 200 + lookahead + 5 ms (the Δ window) + 10 ms (half an analys
 algorithmic latency (:attr:`StreamingConverter.algorithmic_latency`). Memory and time per frame depend on the window,
 never on the length of the stream.
 
+The neural converter (``converter="neural"``, :class:`~avlips.model.neural.NeuralConverter`) replaces steps 2-4:
+the normalised input statics (MFCC; with AUs, those of step 3 without their dynamics, frames without a face at 0,
+the normalised mean) are stacked at the network's frame offsets (the frame index clamped into the stream: edges
+repeated, as offline), the mode's network predicts each frame's lips ``[static | delta | ...]`` means (the speech
+network where the frame has no AUs), and step 5 solves MLPG on those means with the network's variances. The network
+reads ``lookahead_frames`` input frames ahead (its input window's right half, e.g. 300 ms), so frame ``t`` is output
+once the audio up to ``t / 200 + lookahead + that reach + 10 ms`` is in. A frame's prediction is kept once its inputs
+are settled (speech: as soon as it is made; with AUs: once the AUs of its whole input window are), and until then
+with the number of AU frames it was made from, so each frame is predicted a bounded number of times.
+
 Determinism: the output depends on the inputs only, never on how they are chunked. Audio may come in chunks of any
 size. The AUs used for frame ``t`` are those of the video frames whose time is at most the frame's deadline (the
 time of the last audio sample it needs, less ``video_delay_ms``), so frame ``t`` waits until the video has reached
@@ -31,11 +41,34 @@ import numpy as np
 
 from avlips.errors import InputShapeError, ModelFormatError
 from avlips.model.inputs import LEGACY_PREPARATION
+from avlips.model.io import CONVERTERS
 from avlips.modes import FALLBACK_STREAM, check_mode, check_model_mode, mode_streams, uses_au
 from avlips.streaming.au import AuClock, StreamingFaceAU
 from avlips.streaming.mfcc import MfccParams, StreamingMFCC
 from avlips.streaming.mlpg import WindowedMLPG
 from avlips.streaming.windows import StreamingWindows, WindowSums
+
+#: Rows per call of the network (:meth:`StreamingConverter._predict`): a fixed shape, so the same rounding.
+_BLOCK = 8
+#: Status of a frame whose prediction can no longer change.
+_SETTLED = -2
+
+_blas: Any = None
+
+
+def _blas_controller() -> Any:
+    """threadpoolctl's controller of the loaded BLAS, made once (it inspects the loaded libraries: milliseconds)."""
+    global _blas
+    if _blas is None:
+        from threadpoolctl import ThreadpoolController  # type: ignore[import-untyped]  # a dependency of scikit-learn
+
+        _blas = ThreadpoolController()
+    return _blas
+
+
+def _one_blas_thread() -> Any:
+    """A context in which BLAS runs one thread: these products are a few rows, and threads only spin on them."""
+    return _blas_controller().limit(limits=1, user_api="blas")
 
 
 class _MapScorer:
@@ -103,7 +136,9 @@ class StreamingConverter:
     ----------
     model
         A :class:`avlips.model.io.LipsModel` (anything with ``feature_config``, ``layout``, ``gmm``,
-        ``normalize(stream, statics)`` and ``stream_weights``), with a diagonal-covariance GMM (the paper's, Eq. 10).
+        ``normalize(stream, statics)`` and ``stream_weights``), with a diagonal-covariance GMM (the paper's, Eq. 10);
+        for the neural converter, with ``neural`` (a fitted :class:`~avlips.model.neural.NeuralConverter`) instead
+        of ``gmm`` and ``stream_weights``.
     mode
         ``"speech"``, ``"au"`` or ``"speech+au"``: the input streams of the posteriors. With AUs, frames that have
         none use speech alone. Audio is always needed: it is the clock.
@@ -121,7 +156,13 @@ class StreamingConverter:
         A face tracker for :meth:`push_video_frame` (``process(rgb) -> landmarks | None``); a
         :class:`~avlips.features.face.FaceTracker` is made on first use when None.
     stream_weights
-        Stream weights of the posteriors; the model's by default.
+        Stream weights of the posteriors; the model's by default (GMM only).
+    converter
+        ``"gmm"`` (the paper's joint GMM: MAP mixtures, MLPG) or ``"neural"`` (the network's means, MLPG); the
+        model's default (``model.converter``, ``"gmm"`` where it has none) when None. The neural converter's input
+        window adds its right half to the latency (:attr:`algorithmic_latency`); a network trained without MLPG
+        (``NeuralSettings.mlpg`` false) outputs its predicted statics, so it has no MLPG window (look-ahead and past
+        are 0).
 
     Examples
     --------
@@ -143,6 +184,7 @@ class StreamingConverter:
         video_delay_ms: float = 0.0,
         tracker: Any | None = None,
         stream_weights: Mapping[str, float] | None = None,
+        converter: str | None = None,
     ) -> None:
         check_mode(mode)
         if not (lookahead_ms >= 0 and past_ms >= 0 and np.isfinite(lookahead_ms) and np.isfinite(past_ms)):
@@ -151,13 +193,10 @@ class StreamingConverter:
             raise InputShapeError(f"video_fps must be positive, got {video_fps}")
         if not (video_delay_ms >= 0 and np.isfinite(video_delay_ms)):
             raise InputShapeError(f"video_delay_ms must be >= 0, got {video_delay_ms}")
-        # the mode's own MCTE-refined lips parameters, where the model has them (as the offline Converter)
-        gmm = model.gmm_for(mode) if hasattr(model, "gmm_for") else model.gmm
-        if getattr(gmm, "covariance_type", "diag") != "diag":
-            raise ModelFormatError(
-                "streaming conversion needs a diagonal-covariance model (the paper's Eq. 10); this one is "
-                f"{gmm.covariance_type!r}"
-            )
+        which = getattr(model, "converter", "gmm") if converter is None else converter
+        if which not in CONVERTERS:
+            raise InputShapeError(f"unknown converter {which!r}; use one of {', '.join(CONVERTERS)}")
+        self.converter = which
         self.model = model
         self.mode = mode
         self.config = model.feature_config
@@ -167,43 +206,19 @@ class StreamingConverter:
         self.past = int(round(past_ms * self.rate / 1000.0))
         self.video_period = 1.0 / float(video_fps)
         self.video_delay = float(video_delay_ms) / 1000.0
-        self.stream_weights = dict(model.stream_weights if stream_weights is None else stream_weights)
         self.use_au = uses_au(mode)
         check_model_mode(self.layout.names, mode)
         preparation = getattr(model, "preparation", LEGACY_PREPARATION)
         self._edges = preparation.edges
-        self._mfcc_spec = self.layout.spec("mfcc")
         self._lips_spec = self.layout.spec("lips")
-        lips_cols = self.layout.indices(("lips",))
-        self._mlpg = WindowedMLPG(
-            self._lips_spec.windows, np.asarray(gmm.means_)[:, lips_cols], np.asarray(gmm.covariances_)[:, lips_cols]
-        )
-        self._streams_full: tuple[str, ...] = mode_streams(mode)
-        self._score_speech = _MapScorer(gmm, (FALLBACK_STREAM,), self.stream_weights or None)
-        self._score_full = (
-            _MapScorer(gmm, self._streams_full, self.stream_weights or None) if self.use_au else self._score_speech
-        )
-        self._au_spec = self.layout.spec("au") if self.use_au else None
-        self._au_reach = max(max(w[0], w[1]) for w in self._au_spec.windows) if self._au_spec else 0
-        self._au_sums = WindowSums(self._au_spec.windows) if self._au_spec else None
-
         self._mfcc = StreamingMFCC(MfccParams.from_config(self.config))
-        self._mwin = StreamingWindows(self._mfcc_spec.windows, self._mfcc_spec.static_dim, edges=self._edges)
-        # a speech context stacks the MFCC frames around each frame before its projection: more look-ahead
-        self._context = getattr(model, "context", {}).get("mfcc")
-        self._mctx = (
-            StreamingWindows(self._context.windows(), self._context.input_dim, edges="replicate")
-            if self._context is not None else None
-        )
-        self._delta_right = self._mwin.right + (self._mctx.right if self._mctx is not None else 0)
         self._sr = float(self.config.sample_rate)
         self._hop = int(self.config.hop_length)
-        # per-frame stores: normalised MFCC with dynamics, and the MAP mixture of each frame (-1 while it may
-        # still change)
-        self._xm = _Frames(self._mfcc_spec.dim)
-        self._mix = _Frames(1, dtype=np.int64, fill=-1)
-        self._prov = _Frames(2, dtype=np.int64, fill=-1)  # AU modes: (mixture, AU frames known) not yet settled
-        self._n_feat = 0  # frames whose MFCC dynamics are known
+        if which == "gmm":
+            self._init_gmm(model, mode, stream_weights)
+        else:
+            self._init_neural(model, mode)
+        self._n_feat = 0  # frames whose inputs are known (GMM: with their dynamics; neural: the MFCC statics)
         self._next_out = 0
         self._n_total: int | None = None  # known at flush
         self._flushed = False
@@ -217,13 +232,94 @@ class StreamingConverter:
         self._tracker = tracker
         self._video_last = -np.inf  # time of the latest video/AU frame pushed
         self._video_ended = not self.use_au
+        self._au_dropped = 0  # AU frames the clock has forgotten
         self.frames_out = 0
+
+    def _init_gmm(self, model: Any, mode: str, stream_weights: Mapping[str, float] | None) -> None:
+        """The joint GMM's stages: MAP mixtures from the inputs with their dynamics, MLPG on the mixtures' tables."""
+        # the mode's own MCTE-refined lips parameters, where the model has them (as the offline Converter)
+        gmm = model.gmm_for(mode) if hasattr(model, "gmm_for") else model.gmm
+        if getattr(gmm, "covariance_type", "diag") != "diag":
+            raise ModelFormatError(
+                "streaming conversion needs a diagonal-covariance model (the paper's Eq. 10); this one is "
+                f"{gmm.covariance_type!r}"
+            )
+        self.stream_weights = dict(model.stream_weights if stream_weights is None else stream_weights)
+        self._mfcc_spec = self.layout.spec("mfcc")
+        lips_cols = self.layout.indices(("lips",))
+        self._mlpg = WindowedMLPG(
+            self._lips_spec.windows, np.asarray(gmm.means_)[:, lips_cols], np.asarray(gmm.covariances_)[:, lips_cols]
+        )
+        self._streams_full: tuple[str, ...] = mode_streams(mode)
+        self._score_speech = _MapScorer(gmm, (FALLBACK_STREAM,), self.stream_weights or None)
+        self._score_full = (
+            _MapScorer(gmm, self._streams_full, self.stream_weights or None) if self.use_au else self._score_speech
+        )
+        self._au_spec = self.layout.spec("au") if self.use_au else None
+        self._au_reach = max(max(w[0], w[1]) for w in self._au_spec.windows) if self._au_spec else 0
+        self._au_sums = WindowSums(self._au_spec.windows) if self._au_spec else None
+
+        self._mwin = StreamingWindows(self._mfcc_spec.windows, self._mfcc_spec.static_dim, edges=self._edges)
+        # a speech context stacks the MFCC frames around each frame before its projection: more look-ahead
+        self._context = getattr(model, "context", {}).get("mfcc")
+        self._mctx = (
+            StreamingWindows(self._context.windows(), self._context.input_dim, edges="replicate")
+            if self._context is not None else None
+        )
+        self._delta_right = self._mwin.right + (self._mctx.right if self._mctx is not None else 0)
+        self._right = self._delta_right  # input frames after a frame's own that its features need
+        self._lag = 0  # frames _n_feat counts already include them
+        # per-frame stores: normalised MFCC with dynamics, and the MAP mixture of each frame (-1 while it may
+        # still change)
+        self._xm = _Frames(self._mfcc_spec.dim)
+        self._mix = _Frames(1, dtype=np.int64, fill=-1)
+        self._prov = _Frames(2, dtype=np.int64, fill=-1)  # AU modes: (mixture, AU frames known) not yet settled
+
+    def _init_neural(self, model: Any, mode: str) -> None:
+        """The neural converter's stages: the network's means of each frame from its stacked input statics, MLPG
+        on those means with the network's variances (:class:`avlips.model.neural.NeuralConverter`)."""
+        net = getattr(model, "neural", None)
+        if net is None:
+            raise ModelFormatError("the model holds no neural converter; train it with --converter neural")
+        fitted = tuple(net.modes)
+        if mode not in fitted:
+            raise ModelFormatError(f"the neural converter has no {mode!r} network (it has {list(fitted)})")
+        if self.use_au and "speech" not in fitted:
+            raise ModelFormatError(
+                f"streaming in mode {mode!r} falls back on speech where the AUs are missing (the first 0.4 s at "
+                "least, while the face is fixed), but the neural converter has no 'speech' network"
+            )
+        self.stream_weights = {}
+        self._net = net
+        self._offsets = np.asarray(net.offsets, dtype=np.int64)
+        self._net_left = max(0, -int(self._offsets.min()))
+        self._right = max(0, int(self._offsets.max()))  # the network reads this many frames ahead
+        self._lag = self._right  # _n_feat counts the MFCC statics, without them
+        self._use_mlpg = bool(net.settings.mlpg)
+        if not self._use_mlpg:  # the network's statics are the output: no MLPG window
+            self.lookahead = self.past = 0
+        windows = net.windows
+        self._n_out = int(net.n_outputs)
+        n_lips = self._n_out // len(windows)
+        # MLPG's precisions per frame: row 0 the mode's network, row 1 the speech network (frames without AUs)
+        var_mode = np.asarray(net.variances(mode), dtype=np.float64)
+        var_speech = np.asarray(net.variances("speech"), dtype=np.float64) if "speech" in fitted else var_mode
+        self._prec_of = 1.0 / np.stack([var_mode, var_speech])
+        self._mlpg = WindowedMLPG.for_frames(windows, n_lips)
+        # per-frame stores: normalised MFCC statics; each frame's predicted means and (network, status): status
+        # _SETTLED, or the number of AU frames known when a provisional prediction was made, or -1 (none yet)
+        self._xs = _Frames(int(self.config.n_mfcc))
+        self._mean = _Frames(self._n_out)
+        self._state = _Frames(2, dtype=np.int64, fill=-1)
+        self._au_reach = self._net_left  # AU frames before a frame that its prediction reads (for _forget)
+        _blas_controller()  # now, not while the first frames wait
 
     # ------------------------------------------------------------------------------------------------ properties
     @property
     def algorithmic_latency(self) -> float:
-        """Seconds from a frame's centre to the last audio sample its output needs (look-ahead, Δ, half window)."""
-        return ((self.lookahead + self._delta_right) * self._hop + self._mfcc.lookahead_samples) / self._sr
+        """Seconds from a frame's centre to the last audio sample its output needs: look-ahead, the inputs' right
+        reach (GMM: Δ and a speech context; neural: the network's input window) and half an analysis window."""
+        return ((self.lookahead + self._right) * self._hop + self._mfcc.lookahead_samples) / self._sr
 
     @property
     def window_frames(self) -> int:
@@ -284,7 +380,8 @@ class StreamingConverter:
         self._add_mfcc(cep, final=True)
         n = self._n_feat
         self._n_total = n
-        self._prov.get(self._prov.base, self._prov.end)[:, 1] = -1  # the end changes the last frames' deltas
+        if self.converter == "gmm":  # the end changes the last frames' deltas
+            self._prov.get(self._prov.base, self._prov.end)[:, 1] = -1
         self._flushed = True
         self._advance()
 
@@ -339,6 +436,13 @@ class StreamingConverter:
 
     def _add_mfcc(self, cep: np.ndarray, *, final: bool = False) -> None:
         stat = self.model.normalize("mfcc", cep)
+        if self.converter == "neural":  # the network stacks the statics itself
+            n = stat.shape[0]
+            self._xs.append(stat)
+            self._mean.append(np.zeros((n, self._n_out)))
+            self._state.append(np.full((n, 2), -1, dtype=np.int64))
+            self._n_feat += n
+            return
         if self._mctx is not None and self._context is not None:
             stacked = self._mctx.push(stat)
             if final:
@@ -354,14 +458,14 @@ class StreamingConverter:
 
     def _deadline(self, t: int) -> float:
         """Time of the last audio sample frame ``t``'s output needs (the video must have reached it too)."""
-        return ((t + self.lookahead + self._delta_right) * self._hop + self._mfcc.lookahead_samples) / self._sr
+        return ((t + self.lookahead + self._right) * self._hop + self._mfcc.lookahead_samples) / self._sr
 
     def _advance(self) -> None:
         """Output every frame whose inputs are complete."""
         if self._n_total is not None:
             stop = self._n_total
         else:
-            stop = self._n_feat - self.lookahead  # frame t needs features up to t + lookahead
+            stop = self._n_feat - self.lookahead - self._lag  # frame t needs features up to t + lookahead
         if stop <= self._next_out:
             return
         if not self.use_au:
@@ -453,13 +557,21 @@ class StreamingConverter:
         L = P + 1 + F
         end = self._n_total if self._n_total is not None else self._n_feat
         lo_f, hi_f = max(0, start - P), min(end, stop + F)  # the frames the windows touch
-        mix = self._mixtures(lo_f, hi_f, tau)
         t = np.arange(start, stop)
         starts = t - P - lo_f  # window position 0 of output t, as an index into mix (negative: before the stream)
         lo = np.maximum(0, -starts)
-        hi = np.minimum(L, mix.shape[0] - starts)
+        hi = np.minimum(L, hi_f - lo_f - starts)
         # positions outside [lo, hi) (before the stream's start, after its end) are padding the kernel never reads
-        y = self._mlpg.solve_unchecked(mix.astype(np.int64, copy=False), starts, L, lo, hi, P)
+        if self.converter == "neural":
+            mean, net = self._predictions(lo_f, hi_f, tau)
+            if self._use_mlpg:
+                prec = self._prec_of[net]
+                y = self._mlpg.solve_frames(prec, prec * mean, starts, L, lo, hi, P)
+            else:
+                y = mean[t - lo_f, : self._lips_spec.static_dim].copy()
+        else:
+            mix = self._mixtures(lo_f, hi_f, tau)
+            y = self._mlpg.solve_unchecked(mix.astype(np.int64, copy=False), starts, L, lo, hi, P)
         self._out_t.append(t / self.rate)
         self._out_y.append(y)
         if self.use_au:
@@ -470,13 +582,100 @@ class StreamingConverter:
         self.frames_out = stop
         self._forget()
 
+    # ---------------------------------------------------------------------------------- the neural converter
+    def _predictions(self, start: int, stop: int, tau: float) -> tuple[np.ndarray, np.ndarray]:
+        """The network's means ``(n, n_outputs)`` of frames ``[start, stop)`` from what is known at ``tau``, and
+        which network made each (0: the mode's, 1: speech, where the frame has no AUs); settled ones are cached.
+
+        A speech frame's prediction is settled once it is made (its inputs up to ``t + reach`` are in before it is
+        needed). With AUs it is settled once the AUs of its whole input window are (:meth:`AuClock.settled_time`);
+        until then it is kept with the number of AU frames it was made from, and remade when more are known.
+        """
+        mean = self._mean.get(start, stop)
+        state = self._state.get(start, stop)
+        if not self.use_au:
+            todo = np.flatnonzero(state[:, 1] != _SETTLED)
+            if todo.size:
+                frames = start + todo
+                lo, hi = self._input_span(frames)
+                x = self._xs.get(lo, hi).astype(np.float32)
+                mean[todo] = self._predict(self._stack(x, frames, lo), "speech")
+                state[todo, 0] = 0
+                state[todo, 1] = _SETTLED
+            return mean, state[:, 0]
+        n_known = self._clock.n_known(tau)
+        key = n_known + self._au_dropped  # AU frames known, counted from the stream's start (forget drops some)
+        todo = np.flatnonzero((state[:, 1] != _SETTLED) & (state[:, 1] != key))
+        if todo.size:
+            frames = start + todo
+            lo, hi = self._input_span(frames)
+            au, valid = self._clock.values(np.arange(lo, hi) / self.rate, n_known)
+            au_stat = self.model.normalize("au", au)
+            # frames without a face read as the normalised mean, as the offline preparation blanks them
+            au_stat[~valid] = 0.0
+            xm = self._xs.get(lo, hi)
+            # the network's column order: the mode's streams side by side within each offset (mfcc, then au)
+            x_mode = (np.concatenate([xm, au_stat], axis=1) if self.mode == "speech+au" else au_stat).astype(np.float32)
+            own = valid[frames - lo]
+            net = np.where(own, 0, 1)
+            if own.any():
+                mean[todo[own]] = self._predict(self._stack(x_mode, frames[own], lo), self.mode)
+            if (~own).any():  # no AUs: the speech network (in AU mode too; the audio is always there)
+                x_speech = xm.astype(np.float32)
+                mean[todo[~own]] = self._predict(self._stack(x_speech, frames[~own], lo), "speech")
+            last = np.minimum(frames + self._right, self._end() - 1)
+            settled = last / self.rate <= self._clock.settled_time(n_known) + 1e-9
+            state[todo, 0] = net
+            state[todo, 1] = np.where(settled, _SETTLED, key)
+        return mean, state[:, 0]
+
+    def _end(self) -> int:
+        """One past the last frame whose statics exist: the stream's length once flushed."""
+        return self._n_total if self._n_total is not None else self._n_feat
+
+    def _input_span(self, frames: np.ndarray) -> tuple[int, int]:
+        """The frames ``[lo, hi)`` the input windows of ``frames`` (sorted) read, edges clamped into the stream."""
+        end = self._end()
+        lo = max(0, int(frames[0]) - self._net_left)
+        hi = min(end, int(frames[-1]) + self._right + 1)
+        return lo, hi
+
+    def _stack(self, x: np.ndarray, frames: np.ndarray, lo: int) -> np.ndarray:
+        """The network's input rows of ``frames``: ``x`` (frames ``lo, lo + 1, ...``) at each offset, the frame
+        index clamped into ``[0, T - 1]`` (edges replicated, as :func:`~avlips.model.context.stack_context`)."""
+        idx = np.clip(frames[:, None] + self._offsets[None, :], 0, self._end() - 1) - lo
+        return x[idx].reshape(frames.size, -1)
+
+    def _predict(self, rows: np.ndarray, mode: str) -> np.ndarray:
+        """:meth:`NeuralConverter.predict_frames` in blocks of :data:`_BLOCK` rows (the last padded), one BLAS thread.
+
+        A float32 product's rounding depends on the shape it is computed in (BLAS picks its kernels by shape), so
+        every row goes through the same shape wherever it falls: the output does not depend on the chunking.
+        """
+        n = rows.shape[0]
+        pad = (-n) % _BLOCK
+        if pad:
+            rows = np.concatenate([rows, np.repeat(rows[-1:], pad, axis=0)])
+        out = np.empty((n + pad, self._n_out))
+        with _one_blas_thread():
+            for b in range(0, n + pad, _BLOCK):
+                out[b : b + _BLOCK] = self._net.predict_frames(rows[b : b + _BLOCK], mode)
+        return out[:n]
+
     def _forget(self) -> None:
         """Drop per-frame state no later output can use (bounded memory)."""
         keep_from = max(0, self._next_out - self.past - 2)
-        if keep_from - self._xm.base < 512:  # in blocks, so the copies stay cheap
-            return
-        for store in (self._xm, self._mix, self._prov):
-            store.forget(keep_from)
+        if self.converter == "neural":
+            if keep_from - self._mean.base < 512:  # in blocks, so the copies stay cheap
+                return
+            self._mean.forget(keep_from)
+            self._state.forget(keep_from)
+            self._xs.forget(keep_from - self._net_left)  # the inputs of frames not settled yet
+        else:
+            if keep_from - self._xm.base < 512:
+                return
+            for store in (self._xm, self._mix, self._prov):
+                store.forget(keep_from)
         if self.use_au:
             before = (keep_from - self._au_reach - 1) / self.rate
-            self._clock.forget(before)
+            self._au_dropped += self._clock.forget(before)

@@ -232,6 +232,7 @@ def run_live(
     output: str | os.PathLike[str] | None = None,
     tracker: Any | None = None,
     video_delay_ms: float = 0.0,
+    converter: str | None = None,
 ) -> LiveReport:
     """Stream a recording through :class:`StreamingConverter` and report the latency.
 
@@ -257,6 +258,8 @@ def run_live(
         A face tracker to use (a :class:`~avlips.features.face.FaceTracker`); one is made when needed.
     video_delay_ms
         See :class:`StreamingConverter`: how much older than a frame's deadline its AUs may be.
+    converter
+        ``"gmm"`` or ``"neural"``; the model's default when None (see :class:`StreamingConverter`).
 
     Raises
     ------
@@ -312,7 +315,7 @@ def run_live(
     try:
         report = _play(lips_model, mode, blocks, rate, sound.expected_duration, frames, fps, tracker,
                        lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, realtime=realtime, output=output,
-                       audio=audio, video=video, video_delay_ms=video_delay_ms)  # fmt: skip
+                       audio=audio, video=video, video_delay_ms=video_delay_ms, converter=converter)  # fmt: skip
         report.notes[:0] = notes
         return report
     finally:
@@ -321,10 +324,13 @@ def run_live(
             own_tracker.close()
 
 
-def warm_up(model: Any, mode: str, tracker: Any | None = None, frame: np.ndarray | None = None) -> None:
+def warm_up(
+    model: Any, mode: str, tracker: Any | None = None, frame: np.ndarray | None = None, converter: str | None = None
+) -> None:
     """Run the converter once on a little silence (and ``frame``) so that nothing is compiled or loaded while a
     session's first frames wait: the MFCC filters, the compiled MLPG kernel, the face tracker's graph."""
-    conv = StreamingConverter(model, "speech" if frame is None else mode, lookahead_ms=0, past_ms=5, tracker=tracker)
+    conv = StreamingConverter(model, "speech" if frame is None else mode, lookahead_ms=0, past_ms=5, tracker=tracker,
+                              converter=converter)
     conv.push_audio(np.zeros(int(0.1 * model.feature_config.sample_rate), dtype=np.float32))
     if frame is not None:
         conv.push_video_frame(frame, 0.0)
@@ -352,13 +358,14 @@ def _play(
     audio: str | os.PathLike[str],
     video: str | os.PathLike[str] | None,
     video_delay_ms: float,
+    converter: str | None = None,
 ) -> LiveReport:
     from avlips.export import AU_NAMES, Trajectory, write_trajectory
 
     pending = next(frames, None) if frames is not None else None
-    warm_up(lips_model, mode, tracker, None if pending is None else pending[1])
+    warm_up(lips_model, mode, tracker, None if pending is None else pending[1], converter=converter)
     conv = StreamingConverter(lips_model, mode, lookahead_ms=lookahead_ms, past_ms=past_ms, video_fps=fps,
-                              video_delay_ms=video_delay_ms, tracker=tracker)  # fmt: skip
+                              video_delay_ms=video_delay_ms, tracker=tracker, converter=converter)  # fmt: skip
     chunk = max(1, int(round(chunk_ms * rate / 1000.0)))
     # one array per output, not a list of small arrays per chunk (four every 10 ms, ~100 bytes each), sized for
     # the frames the container's declared length makes (one per MFCC hop; at most an hour's set aside at once)

@@ -85,6 +85,42 @@ class WindowedMLPG:
         )  # fmt: skip
         return out
 
+    @classmethod
+    def for_frames(cls, windows: Sequence[Window], dim: int) -> WindowedMLPG:
+        """A solver without component tables, for :meth:`solve_frames` (per-frame means and variances, e.g. a
+        network's predictions)."""
+        n_win = len(windows)
+        return cls(windows, np.zeros((0, dim * n_win)), np.ones((0, dim * n_win)))
+
+    def solve_frames(
+        self,
+        prec: np.ndarray,
+        prec_mean: np.ndarray,
+        starts: np.ndarray,
+        length: int,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        keep: int,
+    ) -> np.ndarray:
+        """As :meth:`solve_unchecked`, with per-frame tables: row ``j`` of ``prec`` (``1 / variance``) and
+        ``prec_mean`` (``mean / variance``), ``(n, D * n_windows)`` window-major, is frame ``j`` of the sequence.
+
+        The same kernel, the frame index in place of the component index (``mix = arange(n)``); the windows must lie
+        inside ``[0, n)`` as for :meth:`solve`.
+        """
+        prec = np.ascontiguousarray(prec, dtype=np.float64)
+        prec_mean = np.ascontiguousarray(prec_mean, dtype=np.float64)
+        if prec.shape != prec_mean.shape or prec.ndim != 2 or prec.shape[1] != self.dim * len(self.windows):
+            raise InputShapeError(
+                f"per-frame tables {prec.shape} and {prec_mean.shape} must be (n, {self.dim * len(self.windows)})"
+            )
+        out = np.zeros((starts.shape[0], self.dim))
+        _solve_windows(
+            np.arange(prec.shape[0], dtype=np.int64), prec, prec_mean, starts, length, lo, hi, keep,
+            self.lefts, self.widths, self.coefs, self.half, self.bandwidth, out,
+        )  # fmt: skip
+        return out
+
 
 def mlpg_windows(
     mean_frames: np.ndarray,
