@@ -63,10 +63,10 @@ def eigenlips(train_features: list[UtteranceFeatures], inputs: AnimationInputs) 
 @pytest.fixture(scope="module")
 def model_path(train_features: list[UtteranceFeatures], tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small real model (ML, 4 mixtures) trained on two s1 clips."""
-    from avlips.training import train_model
+    from avlips.training import TrainSettings, train_model
 
     path = tmp_path_factory.mktemp("model") / "model.npz"
-    train_model(train_features, mixtures=4, criterion="ml", max_iter=10, quiet=True).save(path)
+    train_model(train_features, TrainSettings(mixtures=4, criterion="ml", max_iter=10), quiet=True).save(path)
     return path
 
 
@@ -340,3 +340,38 @@ def test_a_model_without_its_speakers_face_uses_the_default_portrait_and_says_so
     assert result.target == "default portrait" and any("--avatar" in n for n in result.notes)
     video = read_video(tmp_path / "astronaut.mp4")
     assert video.frames.shape[1:] == default_portrait().shape and video.n_frames == 30
+
+
+@pytest.mark.realdata
+def test_animate_converts_with_the_models_converter_or_the_one_asked_for(
+    train_features: list[UtteranceFeatures], clip: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from avlips.model.neural import NeuralSettings
+    from avlips.training import TrainSettings, train_model
+
+    small = NeuralSettings(hidden=(16,), epochs=2, max_frames=1000)
+    settings = TrainSettings(mixtures=2, criterion="ml", max_iter=5, converter="neural", neural=small)
+    path = tmp_path / "neural.npz"
+    train_model(train_features, settings, quiet=True).save(path)
+    by_default = animate(path, audio=clip, output=tmp_path / "a.csv")
+    gmm = animate(path, audio=clip, output=tmp_path / "b.csv", converter="gmm")
+    assert by_default.trajectory.meta["converter"] == "neural" and gmm.trajectory.meta["converter"] == "gmm"
+    assert by_default.lips.shape == gmm.lips.shape and not np.allclose(by_default.lips, gmm.lips)
+    assert main(["animate", str(path), "--audio", str(clip), "--converter", "gmm", "-o", str(tmp_path / "c.csv")]) == 0
+    np.testing.assert_allclose(read_trajectory(tmp_path / "c.csv").lips, read_trajectory(tmp_path / "b.csv").lips)
+    gmm_only = tmp_path / "gmm.npz"
+    train_model(train_features, TrainSettings(mixtures=2, criterion="ml", max_iter=5), quiet=True).save(gmm_only)
+    with pytest.raises(ModelFormatError, match="no neural converter"):
+        animate(gmm_only, audio=clip, output=tmp_path / "d.csv", converter="neural")
+
+
+def test_the_muxed_audio_is_cut_and_padded_a_block_at_a_time() -> None:
+    from avlips.animate import _muxed_audio
+
+    x = np.arange(1000, dtype=np.float32) / 1000
+    audio = Audio(x, 100)
+    joined = np.concatenate(list(_muxed_audio(audio, 0.25, 7.5).blocks(1.0)))
+    np.testing.assert_array_equal(joined, x[25:750])
+    padded = np.concatenate(list(_muxed_audio(audio, -0.5).blocks(3.0)))
+    np.testing.assert_array_equal(padded, np.concatenate([np.zeros(50, np.float32), x]))
+    assert all(b.size <= 300 for b in _muxed_audio(audio, 0.0).blocks(3.0))

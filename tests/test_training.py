@@ -12,9 +12,9 @@ from avlips.cli import main
 from avlips.corpus import UtteranceFeatures, aligned_streams, extract_recording
 from avlips.errors import InputShapeError, TrainingError
 from avlips.features.config import FeatureConfig
-from avlips.model.io import LipsModel
-from avlips.streams import STATIC_DELTA, STATIC_DELTA_DELTA2, apply_windows
 from avlips.model.inputs import Preparation, utterance_streams
+from avlips.model.io import LipsModel
+from avlips.streams import STATIC_DELTA_DELTA2, apply_windows
 from avlips.training import MCTESettings, TrainSettings, model_input_streams, prepare_utterance, train_model
 
 SMALL = FeatureConfig(mouth_height=12, mouth_width=16, n_lips_components=4)

@@ -27,12 +27,13 @@ Modes
 
 from __future__ import annotations
 
+import itertools
 import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -40,7 +41,8 @@ from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelForma
 from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_trajectory
 from avlips.features.config import FeatureConfig
 from avlips.fileio import check_output, writable_folder
-from avlips.media import Audio, iter_video, read_audio, read_video, resample_audio, write_video
+from avlips.media import Audio, AudioFile, iter_audio, iter_video, read_video, write_video
+from avlips.modes import Mode, check_model_mode, resolve_mode, uses_au
 from avlips.render import (
     InverseTransformer,
     RenderSettings,
@@ -52,17 +54,20 @@ from avlips.render import (
 from avlips.streams import frame_times, resample_to_times
 
 if TYPE_CHECKING:
-    from avlips.corpus import UtteranceFeatures
+    from avlips.corpus import AlignedStreams, UtteranceFeatures
     from avlips.features.eigenlips import Eigenlips
 
-Mode = Literal["speech", "au", "speech+au"]
-MODES: tuple[str, ...] = ("speech", "au", "speech+au")
 #: Output extensions: a rendered video, or trajectories (see :mod:`avlips.export`).
 VIDEO_EXTENSIONS = (".mp4",)
 #: Shortest driving audio accepted, in seconds: below this there is nothing to animate.
 MIN_AUDIO_S = 0.1
 #: Frame rate of avatar videos and trajectory exports when neither ``fps`` nor a video sets one.
 DEFAULT_FPS = 25.0
+#: Seconds of driving audio decoded (and analysed) at a time: memory does not grow with the audio's length.
+AUDIO_BLOCK_S = 10.0
+#: Offline conversion in pieces of this many seconds, each with this much more on both sides (then dropped).
+CONVERT_BLOCK_S = 20.0
+CONVERT_CONTEXT_S = 5.0
 #: Image files accepted as a portrait (anything else is read as a video and its first frame taken).
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -76,7 +81,9 @@ class AnimationInputs:
     Attributes
     ----------
     audio
-        The driving audio at its own rate (muxed into the output as it is).
+        The driving audio at its own rate (muxed into the output as it is). From :func:`prepare_inputs`, an
+        :class:`~avlips.media.AudioFile`: its length and rate, the samples decoded again only when asked for (to mux
+        them), so a long recording is not held.
     mfcc
         ``(Ta, n_mfcc)`` MFCC statics at ``config.frame_rate``; frame t at ``t / frame_rate`` seconds.
     config
@@ -146,19 +153,22 @@ class AnimationInputs:
         """Times in seconds of the MFCC frames."""
         return frame_times(self.mfcc.shape[0], self.config.frame_rate)
 
-    def au_on_mfcc_clock(self) -> np.ndarray | None:
-        """The AUs interpolated to the MFCC frames (held at the ends), as the paper aligns its streams."""
-        if self.au is None or self.video_times is None:
-            return None
-        return resample_to_times(self.au, self.video_times, self.mfcc_times)
+    def au_on_mfcc_clock(self, interpolation: str = "linear") -> np.ndarray | None:
+        """The AUs on every MFCC frame (held beyond the video's ends), aligned as training aligns them."""
+        aligned = self._aligned(interpolation)
+        return None if aligned is None else np.asarray(aligned["au"], dtype=np.float64)
 
-    def au_missing_on_mfcc_clock(self) -> np.ndarray | None:
-        """``(Ta,)`` bool: MFCC frames to which a video frame without a face contributes (their AUs are not real)."""
-        if self.face_valid is None or self.video_times is None:
+    def au_missing_on_mfcc_clock(self, interpolation: str = "linear") -> np.ndarray | None:
+        """``(Ta,)`` bool: MFCC frames without real AUs (a video frame around them has no face, or none is there)."""
+        aligned = self._aligned(interpolation)
+        return None if aligned is None else ~np.asarray(aligned.face_valid, dtype=bool)
+
+    def _aligned(self, interpolation: str) -> AlignedStreams | None:
+        if self.utterance is None:
             return None
-        invalid = np.interp(self.mfcc_times, self.video_times, (~self.face_valid).astype(np.float64))
-        missing: np.ndarray = invalid > 0.0
-        return missing
+        from avlips.corpus import aligned_streams
+
+        return aligned_streams(self.utterance, interpolation=interpolation, trim=False)
 
 
 @dataclass
@@ -207,17 +217,6 @@ class AnimationResult:
 # ------------------------------------------------------------------------------------------------------ step 1
 
 
-def resolve_mode(mode: str | None, *, has_video: bool) -> Mode:
-    """The conversion mode: ``mode`` checked against the inputs, or the default (speech+au with a video)."""
-    if mode is None:
-        return "speech+au" if has_video else "speech"
-    if mode not in MODES:
-        raise AvlipsError(f"unknown mode {mode!r}; use one of {', '.join(MODES)}")
-    if mode in ("au", "speech+au") and not has_video:
-        raise AvlipsError(f"mode {mode!r} needs the lip AUs of a face video: give --video, or use --mode speech")
-    return cast(Mode, mode)
-
-
 def _check_audio(audio: Audio, source: str) -> None:
     if audio.duration < MIN_AUDIO_S:
         raise MediaError(f"{source}: the audio lasts {audio.duration:.3f} s, too short to animate "
@@ -255,20 +254,36 @@ def prepare_inputs(
     FaceNotFoundError
         No face (or too few frames with one) in the video.
     """
-    from avlips.features.audio import mfcc as compute_mfcc
+    from avlips.features.audio import mfcc_of_blocks
 
     t = timings if timings is not None else {}
     t0 = time.perf_counter()
-    sound = read_audio(audio)
-    _check_audio(sound, str(audio))
     sources = {"audio": str(audio)}
+    # The audio is read a block at a time and never held: what is kept of it is its length and rate, its samples
+    # are decoded again only to be muxed into a video (AudioFile).
+    stream = iter_audio(audio, sample_rate=config.sample_rate if video is None else None, block_seconds=AUDIO_BLOCK_S)
     if video is None:
-        # The same samples read_audio(audio, sample_rate=config.sample_rate) gives, which is what extraction uses.
-        t1 = time.perf_counter()
-        feats = compute_mfcc(Audio(resample_audio(sound.samples, sound.sample_rate, config.sample_rate),
-                                   config.sample_rate), config)
-        t.update(decode=t.get("decode", 0.0) + t1 - t0, features=t.get("features", 0.0) + time.perf_counter() - t1)
+        # The samples of read_audio(audio, sample_rate=config.sample_rate), what extraction uses, and their MFCC
+        # frames as mfcc() gives them, block by block.
+        decode: dict[str, float] = {"decode": 0.0}
+        blocks = _timed(stream, decode, "decode")
+        first = next(blocks, None)  # opens the file: its declared length sets the size of the MFCC array
+        if first is None:  # a few native samples that resample to none
+            _check_audio(AudioFile.from_stream(stream), str(audio))
+        expected = None if stream.expected_duration is None else int(stream.expected_duration * config.sample_rate)
+        feats = mfcc_of_blocks(itertools.chain([] if first is None else [first], blocks), config,
+                               expected_samples=expected)  # fmt: skip
+        sound = AudioFile.from_stream(stream)
+        _check_audio(sound, str(audio))
+        total = time.perf_counter() - t0
+        t.update(decode=t.get("decode", 0.0) + decode["decode"], features=t.get("features", 0.0) + total
+                 - decode["decode"])  # fmt: skip
         return AnimationInputs(audio=sound, mfcc=feats, config=config, sources=sources)
+
+    for _ in stream:  # its length and rate (extraction decodes it again, with the video)
+        pass
+    sound = AudioFile.from_stream(stream)
+    _check_audio(sound, str(audio))
 
     from avlips.corpus import extract_recording
 
@@ -313,42 +328,84 @@ def model_eigenlips(model: Any) -> Eigenlips:
 def check_model(model: Any, mode: Mode) -> None:
     """Raise :class:`ModelFormatError` when the model cannot serve ``mode``."""
     _model_config(model)
-    names = tuple(getattr(getattr(model, "layout", None), "names", ()))
-    if "lips" not in names:
-        raise ModelFormatError("the model has no lips stream; was it written by avlips?")
-    need = {"speech": ("mfcc",), "au": ("au",), "speech+au": ("mfcc", "au")}[mode]
-    missing = [n for n in need if n not in names]
-    if missing:
-        raise ModelFormatError(f"the model was trained without the {', '.join(missing)} stream, so it cannot "
-                               f"convert in mode {mode!r}")
+    check_model_mode(getattr(getattr(model, "layout", None), "names", ()), mode)
 
 
-def convert_lips(model: Any, inputs: AnimationInputs, mode: Mode) -> np.ndarray:
+def convert_lips(
+    model: Any,
+    inputs: AnimationInputs,
+    mode: Mode,
+    *,
+    block_s: float = CONVERT_BLOCK_S,
+    context_s: float = CONVERT_CONTEXT_S,
+    converter: str | None = None,
+) -> np.ndarray:
     """The lips PCA trajectory ``(T, K)`` at the feature rate, from the input streams of ``mode`` (Eq. 4-5).
 
-    The AUs are put on the MFCC clock first (linear interpolation, as the paper does), every input is prepared as
-    in training (:func:`model_input_streams`) and the model's :class:`~avlips.model.convert.Converter` gives the
-    MAP mixture sequence (Eq. 4) and the MLPG trajectory (Eq. 5). Frame t is at ``t / frame_rate`` seconds.
+    The AUs are put on the MFCC clock as training put them (:func:`avlips.corpus.aligned_streams` with the model's
+    interpolant, every MFCC frame kept) and converted by :func:`avlips.model.convert.convert_statics`, the one
+    conversion: the model layer's one preparation of inputs, then the ``converter`` (the model's default when None):
+    the neural converter, or the GMM's MAP mixture sequence (Eq. 4) and MLPG trajectory (Eq. 5). Frame t is at
+    ``t / frame_rate`` seconds; frames without AUs (no face, or beyond the video) use speech alone.
+
+    Long inputs are converted in pieces, so memory does not grow with their length: each ``block_s`` seconds are
+    converted with ``context_s`` seconds more on each side, which are then dropped. MLPG couples all the frames
+    through the dynamic features, but a frame's influence dies away exponentially (the streaming convergence table in
+    the README): on 60 s of joined GRID s1 speech, the largest difference from the whole-utterance trajectory, over
+    its RMS, was 2e-2 with 1 s of context, 1.5e-7 with 3 s, 3e-10 with the default 5 s (8 mixtures; 0 with 32),
+    checked in ``tests/test_memory.py``. An input no longer than ``block_s + 2 context_s`` is converted whole.
     """
-    from avlips.model.convert import Converter
-    from avlips.training import model_input_streams
 
     check_model(model, mode)
+    if not (block_s > 0 and context_s >= 0):
+        raise AvlipsError(f"conversion blocks of {block_s} s with {context_s} s of context: need block_s > 0, "
+                          "context_s >= 0")
     # Speech is always given: where the face is lost (no AUs), the converter falls back on it.
     statics: dict[str, np.ndarray] = {"mfcc": inputs.mfcc}
     au_missing = None
-    if mode in ("au", "speech+au"):
-        au = inputs.au_on_mfcc_clock()
-        if au is None:
+    if uses_au(mode):
+        aligned = inputs._aligned(model.preparation.interpolation)
+        if aligned is None:
             raise AvlipsError(f"mode {mode!r} needs the lip AUs of a face video")
-        statics["au"] = au
-        au_missing = inputs.au_missing_on_mfcc_clock()
-    converter = Converter(model, mode=mode)
-    lips = np.asarray(converter.convert(model_input_streams(model, statics), au_missing=au_missing), dtype=np.float64)
-    if lips.ndim != 2 or lips.shape[0] != inputs.mfcc.shape[0] or not np.all(np.isfinite(lips)):
-        raise ModelFormatError(f"the model's conversion gave an unusable trajectory of shape {lips.shape} for "
-                               f"{inputs.mfcc.shape[0]} input frames")
+        statics["au"] = np.asarray(aligned["au"], dtype=np.float64)
+        au_missing = ~np.asarray(aligned.face_valid, dtype=bool)
+    which: str = converter or str(getattr(model, "converter", "gmm"))
+    T = inputs.mfcc.shape[0]
+    rate = inputs.config.frame_rate
+    block, context = max(int(round(block_s * rate)), 1), int(round(context_s * rate))
+    if T <= block + 2 * context:
+        block = T
+    lips: np.ndarray | None = None
+    for start in range(0, T, block):
+        stop = min(start + block, T)
+        lo, hi = max(start - context, 0), min(stop + context, T)
+        piece = _convert_piece(model, which, mode, statics, au_missing, lo, hi)
+        if piece.ndim != 2 or piece.shape[0] != hi - lo or not np.all(np.isfinite(piece)):
+            raise ModelFormatError(f"the model's conversion gave an unusable trajectory of shape {piece.shape} for "
+                                   f"{hi - lo} input frames")
+        if lips is None:
+            lips = piece if (lo, hi) == (0, T) else np.empty((T, piece.shape[1]), dtype=np.float64)
+        if lips is not piece:
+            lips[start:stop] = piece[start - lo : stop - lo]
+    assert lips is not None
     return lips
+
+
+def _convert_piece(
+    model: Any,
+    converter: str,
+    mode: Mode,
+    statics: dict[str, np.ndarray],
+    au_missing: np.ndarray | None,
+    lo: int,
+    hi: int,
+) -> np.ndarray:
+    """The trajectory of frames ``lo..hi-1`` converted on their own, by the one conversion (as any input)."""
+    from avlips.model.convert import convert_statics
+
+    missing = None if au_missing is None else au_missing[lo:hi]
+    piece = {name: x[lo:hi] for name, x in statics.items()}
+    return convert_statics(model, piece, mode, au_missing=missing, converter=converter)
 
 
 # ------------------------------------------------------------------------------------------------------ step 3
@@ -423,8 +480,8 @@ def _trajectory(
         assert inputs.video_times is not None
         au = resample_to_times(inputs.au, inputs.video_times, times)
     extra: dict[str, np.ndarray] = {"lips_native": lips, "mfcc_native": inputs.mfcc}
-    au_native = inputs.au_on_mfcc_clock()
-    if au_native is not None and mode != "speech":
+    au_native = inputs.au_on_mfcc_clock() if mode != "speech" else None
+    if au_native is not None:
         extra["au_native"] = au_native[: lips.shape[0]]
     if inputs.transforms is not None:
         extra["video_transforms"] = inputs.transforms
@@ -445,17 +502,40 @@ def _timed(frames: Iterator[np.ndarray], timings: dict[str, float], key: str) ->
         yield frame
 
 
-def _muxed_audio(audio: Audio, first_time: float, end_time: float | None = None) -> Audio:
+@dataclass(frozen=True)
+class _MuxedAudio:
+    """The driving audio from the first output frame (``shift`` samples in) to ``stop``, a block at a time.
+
+    What :func:`avlips.media.write_video` muxes; a long recording is never held whole (an :class:`AudioFile` is
+    decoded again block by block). A negative shift pads the start with silence.
+    """
+
+    audio: Audio
+    shift: int
+    stop: int | None
+
+    @property
+    def sample_rate(self) -> int:
+        return int(self.audio.sample_rate)
+
+    def blocks(self, seconds: float = 10.0) -> Iterator[np.ndarray]:
+        if self.shift < 0:
+            yield np.zeros(-self.shift, dtype=np.float32)
+        pos = 0
+        for block in self.audio.blocks(seconds):
+            lo = max(self.shift - pos, 0)
+            hi = block.size if self.stop is None else min(block.size, self.stop - pos)
+            if hi > lo:
+                yield np.asarray(block[lo:hi], dtype=np.float32)
+            pos += block.size
+            if self.stop is not None and pos >= self.stop:
+                break
+
+
+def _muxed_audio(audio: Audio, first_time: float, end_time: float | None = None) -> _MuxedAudio:
     """The driving audio from the first output frame (``first_time`` s after its first sample) to ``end_time``."""
-    shift = int(round(first_time * audio.sample_rate))
-    samples = audio.samples
-    if end_time is not None:
-        samples = samples[: max(int(round(end_time * audio.sample_rate)), 0)]
-    if shift > 0:
-        samples = samples[shift:]
-    elif shift < 0:
-        samples = np.concatenate([np.zeros(-shift, dtype=np.float32), samples])
-    return Audio(samples=np.ascontiguousarray(samples, dtype=np.float32), sample_rate=audio.sample_rate)
+    stop = None if end_time is None else max(int(round(end_time * audio.sample_rate)), 0)
+    return _MuxedAudio(audio, int(round(first_time * audio.sample_rate)), stop)
 
 
 def write_outputs(
@@ -592,6 +672,7 @@ def animate(
     review: bool = False,
     settings: RenderSettings | None = None,
     quiet: bool = True,
+    converter: str | None = None,
 ) -> AnimationResult:
     """Animate lips from speech (and the lip AUs of a face video): the conversion stage of the paper's Fig. 2.
 
@@ -619,6 +700,8 @@ def animate(
         Rendering settings.
     quiet
         No progress bars.
+    converter
+        ``"neural"`` or ``"gmm"`` (the paper's); default: the model's (``LipsModel.converter``).
 
     Returns
     -------
@@ -645,10 +728,14 @@ def animate(
         raise AvlipsError("give either --video (a face video as the target) or --avatar (a portrait), not both")
     config = _model_config(model)
     check_model(model, resolved)
+    if converter is not None and converter not in ("gmm", "neural"):
+        raise AvlipsError(f"unknown converter {converter!r}; use gmm or neural")
+    if converter == "neural" and getattr(model, "neural", None) is None:
+        raise ModelFormatError("the model holds no neural converter; train it with --converter neural, or use gmm")
     eigenlips = model_eigenlips(model)
     inputs = prepare_inputs(audio, config, video=video, quiet=quiet, timings=timings)
     t0 = time.perf_counter()
-    lips = convert_lips(model, inputs, resolved)
+    lips = convert_lips(model, inputs, resolved, converter=converter)
     timings["conversion"] = time.perf_counter() - t0
     notes: list[str] = []
     if inputs.audio.sample_rate < config.sample_rate:
@@ -680,7 +767,7 @@ def animate(
                          "(skimage's astronaut, another person); pass --avatar PORTRAIT for the speaker's own face")
         portrait_m = portrait_transform(portrait, config, source=source)
         timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
-    meta = {"model": model_path or "", "mode": resolved}
+    meta = {"model": model_path or "", "mode": resolved, "converter": converter or getattr(model, "converter", "gmm")}
     traj = write_outputs(out, inputs, lips, resolved, eigenlips=eigenlips, avatar=portrait,
                          avatar_transform=portrait_m, target_name=target_name, fps=fps, review=review,
                          settings=settings, quiet=quiet, meta=meta, timings=timings)

@@ -21,6 +21,7 @@ from typing import Any
 
 from avlips import __version__
 from avlips.errors import AvlipsError
+from avlips.modes import MODES
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -178,8 +179,10 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
                    "(speech+au by default) and its frames are the target")
     p.add_argument("--avatar", metavar="PORTRAIT", help="without --video: a portrait image to animate (default: the "
                    "model's face of its speaker, else a built-in portrait)")
-    p.add_argument("--mode", choices=("speech", "au", "speech+au"),
+    p.add_argument("--mode", choices=MODES,
                    help="input streams (default: speech+au with --video, speech without)")
+    p.add_argument("--converter", choices=("neural", "gmm"),
+                   help="the converter: neural or gmm (the paper's joint GMM); default: the model's")
     p.add_argument("--side-by-side", action="store_true", help="video: original | converted, for review")
     p.add_argument("--fps", type=_fps, help="output frame rate, 1 to 240 (default: the video's, else 25)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="output: .mp4, .csv, .tsv, .json or .npz "
@@ -192,7 +195,8 @@ def _run_animate(args: argparse.Namespace) -> int:
     from avlips.animate import animate
 
     result = animate(args.model, audio=args.audio, output=args.output, video=args.video, avatar=args.avatar,
-                     mode=args.mode, fps=args.fps, review=args.side_by_side, quiet=args.quiet)
+                     mode=args.mode, fps=args.fps, review=args.side_by_side, quiet=args.quiet,
+                     converter=args.converter)
     for note in result.notes:
         _note(args, note)
     if not args.quiet:
@@ -392,7 +396,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol", choices=("closed", "open", "both"), default="both",
                    help="closed: train and convert all; open: leave-K-out cross-validation (default: both)")
     p.add_argument("--holdout", type=_positive_int, default=20, help="K of leave-K-out (default: 20)")
-    p.add_argument("--modes", type=_csv, default=("speech", "au", "speech+au"),
+    p.add_argument("--modes", type=_csv, default=MODES,
                    help="conversion modes, comma-separated (default: speech,au,speech+au)")
     p.add_argument("--criteria", type=_csv, default=("ml", "mcte"), help="training criteria (default: ml,mcte)")
     p.add_argument("--mixtures", type=_csv_ints, default=(32,),
@@ -461,7 +465,7 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
                    "track, or a capture device")
     p.add_argument("--video", metavar="FILE_OR_DEVICE", help="the speaker's face video (its lip AUs join the "
                    "speech: speech+au by default)")
-    p.add_argument("--mode", choices=("speech", "au", "speech+au"),
+    p.add_argument("--mode", choices=MODES,
                    help="input streams (default: speech+au with --video, speech without)")
     p.add_argument("--lookahead-ms", type=_milliseconds("lookahead_ms"), default=50.0,
                    help="MLPG look-ahead in ms, 0 to 5000 (default: 50)")

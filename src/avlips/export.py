@@ -177,10 +177,17 @@ def write_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None:
         with open(tmp, "w", encoding="utf-8", newline="") as fh:
             sep = "," if fmt == "csv" else "\t"
             fh.write(sep.join(traj.columns) + "\n")
-            values = traj.lips if traj.au is None else np.concatenate([traj.lips, traj.au], axis=1)
-            for i, (t, row_values) in enumerate(zip(traj.times.tolist(), values.tolist(), strict=True)):
-                # repr of a float is its shortest exact representation: the file parses back bit for bit.
-                fh.write(sep.join([str(i), repr(t), *map(repr, row_values)]) + "\n")
+            n = traj.times.shape[0]
+            for lo in range(0, n, ROWS_PER_WRITE):  # Python floats take 4 times an array's bytes: a block at a time
+                hi = min(lo + ROWS_PER_WRITE, n)
+                values = traj.lips[lo:hi] if traj.au is None else np.concatenate([traj.lips[lo:hi], traj.au[lo:hi]], 1)
+                for i, (t, row_values) in enumerate(zip(traj.times[lo:hi].tolist(), values.tolist(), strict=True), lo):
+                    # repr of a float is its shortest exact representation: the file parses back bit for bit.
+                    fh.write(sep.join([str(i), repr(t), *map(repr, row_values)]) + "\n")
+
+
+#: Rows of a .csv / .tsv trajectory turned into text at a time (memory does not grow with the length).
+ROWS_PER_WRITE = 4096
 
 
 def _fps_from_times(times: np.ndarray) -> float:

@@ -40,7 +40,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import av
 import av.logging
@@ -130,6 +130,13 @@ class Audio:
     def duration(self) -> float:
         """Length in seconds."""
         return len(self.samples) / self.sample_rate
+
+    def blocks(self, seconds: float = 10.0) -> Iterator[np.ndarray]:
+        """The samples in consecutive blocks of about ``seconds`` (:func:`write_video` muxes a block at a time)."""
+        step = max(int(seconds * self.sample_rate), 1)
+        samples = self.samples
+        for i in range(0, len(samples), step):
+            yield samples[i : i + step]
 
 
 # --------------------------------------------------------------------------------------------------------- reading
@@ -520,7 +527,7 @@ def write_video(
     frames: Iterable[np.ndarray] | np.ndarray,
     fps: float,
     *,
-    audio: Audio | None = None,
+    audio: AudioBlocks | None = None,
     crf: int = 18,
     threads: int | None = None,
 ) -> None:
@@ -537,7 +544,9 @@ def write_video(
     fps
         Frame rate; frame ``i`` is shown at ``i / fps`` seconds.
     audio
-        Mono audio to mux as AAC, starting with the first frame; ``None`` writes video only.
+        Mono audio to mux as AAC, starting with the first frame: an :class:`Audio` (or anything with
+        ``sample_rate`` and ``blocks()``, e.g. an :class:`AudioFile` decoded again block by block), encoded a block at
+        a time; ``None`` writes video only.
     crf
         x264 constant rate factor (lower is better quality; 18 is visually near lossless).
     threads
@@ -563,8 +572,8 @@ def write_video(
         raise InputShapeError(f"{p}: fps must be a positive number, got {fps!r}")
     if threads is not None and not (isinstance(threads, int | np.integer) and threads >= 1):
         raise InputShapeError(f"{p}: threads must be a positive integer or None, got {threads!r}")
-    if audio is not None and (audio.samples.ndim != 1 or audio.sample_rate <= 0):
-        raise InputShapeError(f"{p}: audio must be mono (N,) with a positive rate, got {audio.samples.shape}")
+    if audio is not None and not (isinstance(audio.sample_rate, int | np.integer) and audio.sample_rate > 0):
+        raise InputShapeError(f"{p}: audio must have a positive integer sample rate, got {audio.sample_rate!r}")
     iterator = iter(frames)
     try:
         first = _check_frame(next(iterator), 0, None, p)
@@ -596,15 +605,37 @@ def write_video(
                 except StopIteration:
                     frame = None
             container.mux(vstream.encode(None))
-            if astream is not None and audio is not None and audio.samples.size:
-                samples = np.clip(np.asarray(audio.samples, dtype=np.float32), -1.0, 1.0)
-                af = av.AudioFrame.from_ndarray(np.ascontiguousarray(samples[None, :]), format="fltp", layout="mono")
-                af.sample_rate = int(audio.sample_rate)
-                af.pts = 0
-                container.mux(astream.encode(af))  # the encoder cuts it into AAC frames itself
-                container.mux(astream.encode(None))
+            if astream is not None and audio is not None:
+                _mux_audio(container, astream, audio, p)
     except av.FFmpegError as exc:
         raise MediaError(f"{p}: cannot encode the video ({exc.strerror or exc})") from exc
+
+
+class AudioBlocks(Protocol):
+    """Audio given a block at a time (:meth:`Audio.blocks`): what :func:`write_video` muxes."""
+
+    @property
+    def sample_rate(self) -> int: ...
+
+    def blocks(self, seconds: float = ...) -> Iterator[np.ndarray]: ...
+
+
+def _mux_audio(container: Any, astream: Any, audio: AudioBlocks, path: Path) -> None:
+    """Encode ``audio`` a block at a time (the AAC encoder cuts the blocks into its frames): bounded memory."""
+    pts = 0
+    for block in audio.blocks():
+        samples = np.asarray(block, dtype=np.float32)
+        if samples.ndim != 1:
+            raise InputShapeError(f"{path}: audio must be mono (N,) blocks, got {samples.shape}")
+        if not samples.size:
+            continue
+        samples = np.clip(samples, -1.0, 1.0)
+        af = av.AudioFrame.from_ndarray(np.ascontiguousarray(samples[None, :]), format="fltp", layout="mono")
+        af.sample_rate = int(audio.sample_rate)
+        af.pts = pts
+        pts += samples.size
+        container.mux(astream.encode(af))
+    container.mux(astream.encode(None))
 
 
 def write_audio(path: PathLike, audio: Audio) -> None:
@@ -820,6 +851,23 @@ class AudioFile(Audio):
         if n != out.size:
             raise MediaError(f"{self.path}: the file has changed since it was read (it is shorter now)")
         return out
+
+    def blocks(self, seconds: float = 10.0) -> Iterator[np.ndarray]:
+        """The file's samples decoded again a block at a time (a block or two held, whatever the length).
+
+        Raises
+        ------
+        MediaError
+            The file cannot be read any more, or has changed length since.
+        """
+        n = 0
+        for block in iter_audio(self.path, block_seconds=seconds):
+            n += block.size
+            if n > self.n_samples:
+                raise MediaError(f"{self.path}: the file has changed since it was read (it is longer now)")
+            yield block
+        if n != self.n_samples:
+            raise MediaError(f"{self.path}: the file has changed since it was read (it is shorter now)")
 
     @property
     def duration(self) -> float:
