@@ -44,6 +44,11 @@ def test_iter_audio_gives_read_audios_samples_exactly(tmp_path: Path, block_seco
     write_audio(wav, Audio(_tones_and_noise(7.3, 44100), 44100))
     mp4 = tmp_path / "a.mp4"  # AAC: the padding of its last frame is cut by the packets' end
     write_video(mp4, [np.zeros((16, 16, 3), np.uint8)] * 20, 25.0, audio=Audio(_tones_and_noise(0.8, 44100), 44100))
+    # read_audio is iter_audio's blocks joined: anchor both on an independent reader of the 16-bit wav
+    import soundfile
+
+    pcm, _ = soundfile.read(wav, dtype="float32")
+    np.testing.assert_allclose(read_audio(wav).samples, pcm, rtol=0, atol=1e-6)
     for path in (wav, mp4):
         for rate in (None, 16000):
             ref = read_audio(path, sample_rate=rate)

@@ -441,49 +441,11 @@ def read_audio(path: PathLike, *, sample_rate: int | None = None) -> Audio:
     MediaError
         Missing, empty, not media, no audio stream, an empty audio track, or damaged.
     """
-    if sample_rate is not None and (int(sample_rate) != sample_rate or sample_rate <= 0):
-        raise InputShapeError(f"sample_rate must be a positive integer, got {sample_rate!r}")
-    p = Path(path)
-    chunks: list[np.ndarray] = []
-    with _ffmpeg_log() as log, _open(p, log) as container:
-        if not container.streams.audio:
-            kinds = sorted({s.type for s in container.streams}) or ["none"]
-            raise MediaError(f"{p}: no audio track in the file (streams: {', '.join(kinds)}); give an audio file")
-        stream = container.streams.audio[0]
-        origin = _container_start(container)
-        rate = int(stream.rate or stream.codec_context.sample_rate or 0)
-        if rate <= 0:
-            raise MediaError(f"{p}: the audio track has no sample rate")
-        # Planar float at the native rate and layout; channels are averaged below (a plain mean, no weighting).
-        resampler = av.AudioResampler(format="fltp", rate=rate)
-        start: float | None = None
-        end: float | None = None  # the end of the last packet: where encoder padding of the last frame begins
-        try:
-            for packet in container.demux(stream):
-                if packet.pts is not None and packet.duration and packet.time_base is not None:
-                    packet_end = float((packet.pts + packet.duration) * packet.time_base) - origin
-                    end = packet_end if end is None else max(end, packet_end)
-                for frame in packet.decode():
-                    if start is None and frame.pts is not None:
-                        start = float(frame.pts * frame.time_base) - origin
-                    for out in resampler.resample(frame):
-                        chunks.append(out.to_ndarray().mean(axis=0, dtype=np.float32))
-            for out in resampler.resample(None):
-                chunks.append(out.to_ndarray().mean(axis=0, dtype=np.float32))
-        except av.FFmpegError as exc:
-            raise MediaError(f"{p}: cannot decode the audio ({exc.strerror or exc})") from exc
-    _check_damage(p, log)
-    samples = np.concatenate(chunks) if chunks else np.zeros(0, dtype=np.float32)
-    if start is not None and end is not None and end > start:
-        # AAC pads its last frame to 1024 samples; mp4 / mov record the true length in the last packet's duration.
-        samples = samples[: max(1, int(round((end - start) * rate)))]
-    if samples.size == 0:
-        raise MediaError(f"{p}: the audio track holds no samples")
-    np.clip(samples, -1.0, 1.0, out=samples)
-    if sample_rate is not None and sample_rate != rate:
-        samples = resample_audio(samples, rate, int(sample_rate))
-        rate = int(sample_rate)
-    return Audio(samples=samples.astype(np.float32, copy=False), sample_rate=rate, start=start or 0.0)
+    # One decoder for both: the blocks of iter_audio joined (a long file is held once, as the result).
+    stream = iter_audio(path, sample_rate=sample_rate, block_seconds=60.0)
+    blocks = list(stream)
+    samples = blocks[0] if len(blocks) == 1 else np.concatenate([np.zeros(0, np.float32), *blocks])
+    return Audio(samples=samples, sample_rate=stream.sample_rate or stream.native_rate, start=stream.start)
 
 
 def resample_audio(samples: np.ndarray, rate: int, target_rate: int) -> np.ndarray:
