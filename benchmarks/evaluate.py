@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from avlips.evaluate import EvalSettings, evaluate
 from avlips.evaluation.engine import GMMEngine
+from avlips.evaluation.run import EvalSettings, evaluate
 from avlips.training import MCTESettings, TrainSettings
 
 GOAL_S = 15 * 60.0

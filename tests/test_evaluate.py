@@ -490,7 +490,7 @@ def _features(uid: str, config: Any, *, n_video: int = 10) -> Any:
 
 def test_an_empty_features_folder_is_a_clear_error(tmp_path: Path) -> None:
     from avlips.errors import FeatureError
-    from avlips.evaluate import evaluate
+    from avlips.evaluation.run import evaluate
 
     (tmp_path / "feats").mkdir()
     with pytest.raises(FeatureError, match="no feature files"):
@@ -527,7 +527,7 @@ def test_missing_streams_are_a_clear_error(tmp_path: Path, capsys: pytest.Captur
 
 def test_too_few_utterances_for_the_holdout_is_a_clear_error(tmp_path: Path) -> None:
     from avlips.errors import FeatureError
-    from avlips.evaluate import check_features
+    from avlips.evaluation.run import check_features
     from avlips.features.config import FeatureConfig
 
     utts = [_features(i, FeatureConfig()) for i in "abc"]
@@ -621,7 +621,7 @@ def test_noisy_mfccs_come_from_the_same_pipeline_as_the_features(small_grid_feat
 
 def test_a_missing_other_speaker_is_refused_before_any_fold_runs(tmp_path: Path) -> None:
     from avlips.errors import FeatureError
-    from avlips.evaluate import evaluate
+    from avlips.evaluation.run import evaluate
     from avlips.features.config import FeatureConfig
 
     for uid in "ab":

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from avlips import plots
 from avlips.errors import InputShapeError
+from avlips.evaluation import plots
 
 
 def _png(path: Path) -> np.ndarray:

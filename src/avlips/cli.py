@@ -420,8 +420,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
-    from avlips.evaluate import EvalSettings, evaluate
     from avlips.evaluation.engine import GMMEngine
+    from avlips.evaluation.run import EvalSettings, evaluate
     from avlips.training import MCTESettings, TrainSettings
 
     settings = EvalSettings(

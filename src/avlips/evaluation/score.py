@@ -1,6 +1,6 @@
 """Scoring a trained model on new recordings of its speaker: ``avlips score`` and ``avlips train --heldout K``.
 
-The evaluation (:mod:`avlips.evaluate`) trains on folds of a corpus; scoring takes one model as a user has it and
+The evaluation (:mod:`avlips.evaluation.run`) trains on folds of a corpus; scoring takes one model as a user has it and
 measures it on recordings it never saw, the way the evaluation's open protocol does: each utterance's truth is its
 mouth crops projected on the model's own eigenlips basis, on the MFCC clock (:func:`avlips.model.inputs.
 utterance_streams`), and each mode converts it through :func:`avlips.model.convert.convert_statics`, frames without

@@ -287,7 +287,7 @@ def check_report_dir(report_dir: str | os.PathLike[str], *, other: str | os.Path
 def _figures(
     out: Path, summary: dict[str, Any], utterances: Sequence[Any], other: str | os.PathLike[str] | None, log: Log | None
 ) -> list[str]:
-    from avlips import plots
+    from avlips.evaluation import plots
 
     drawn = []
     speakers = {
