@@ -71,7 +71,7 @@ import numpy as np
 
 from avlips.errors import AvlipsError, FaceNotFoundError, FeatureError, InputShapeError, MediaError
 from avlips.features.config import FeatureConfig
-from avlips.fileio import META_KEY, ArrayHeader, load_npz, save_npz, write_json
+from avlips.fileio import META_KEY, ArrayHeader, find_duplicates, load_npz, save_npz, write_json
 from avlips.progress import progress
 from avlips.streams import resample_to_times
 
@@ -987,9 +987,9 @@ def extract_corpus(
         raise InputShapeError(f"jobs must be a positive integer, got {jobs!r}")
     start = time.perf_counter()
     recs = list(recordings) if recordings is not None else find_recordings(corpus_dir)
-    ids = [r.id for r in recs]
-    if len(set(ids)) != len(ids):
-        raise InputShapeError(f"recordings share ids {sorted({i for i in ids if ids.count(i) > 1})[:5]}")
+    dup = find_duplicates([r.id for r in recs])
+    if dup:
+        raise InputShapeError(f"recordings share ids {dup[:5]}")
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -1140,9 +1140,8 @@ def load_features_dir(features_dir: PathLike) -> list[UtteranceFeatures]:
                 f"{f}: made with other feature settings than {files[0]} ({diff}); extract the corpus again with one "
                 "configuration"
             )
-    ids = [u.id for u in utts]
-    if len(set(ids)) != len(ids):
-        dup = sorted({i for i in ids if ids.count(i) > 1})
+    dup = find_duplicates([u.id for u in utts])
+    if dup:
         raise FeatureError(f"{root}: several feature files hold the same utterance ids {dup[:5]}")
     return sorted(utts, key=lambda u: u.id)
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from avlips.errors import AvlipsError
+from avlips.fileio import find_duplicates
 
 
 @dataclass(frozen=True)
@@ -88,10 +89,10 @@ def leave_k_out_folds(ids: Sequence[str], holdout: int = 20, *, seed: int = 0) -
     AvlipsError
         When ids repeat, ``holdout`` is not positive, or fewer than two folds would result (nothing left to train on).
     """
-    unique = sorted(set(ids))
-    if len(unique) != len(ids):
-        dup = sorted({i for i in ids if list(ids).count(i) > 1})
+    dup = find_duplicates(list(ids))
+    if dup:
         raise AvlipsError(f"utterance ids repeat: {dup[:5]}")
+    unique = sorted(ids)
     if holdout < 1:
         raise AvlipsError(f"--holdout must be at least 1, got {holdout}")
     n_folds = math.ceil(len(unique) / holdout)
