@@ -39,6 +39,7 @@ import numpy as np
 
 from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError
 from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_trajectory
+from avlips.features.audio import low_rate_note
 from avlips.features.config import FeatureConfig
 from avlips.fileio import check_output, writable_folder
 from avlips.media import Audio, AudioFile, iter_audio, iter_video, read_video, write_video
@@ -738,11 +739,9 @@ def animate(
     lips = convert_lips(model, inputs, resolved, converter=converter)
     timings["conversion"] = time.perf_counter() - t0
     notes: list[str] = []
-    if inputs.audio.sample_rate < config.sample_rate:
-        notes.append(f"{audio}: the audio is sampled at {inputs.audio.sample_rate} Hz and was upsampled to the "
-                     f"{config.sample_rate} Hz the model's features were made at; it holds nothing above "
-                     f"{inputs.audio.sample_rate / 2000:g} kHz (band-limited speech), so the lips may follow it "
-                     "less well")
+    note = low_rate_note(audio, inputs.audio.sample_rate, config.sample_rate)
+    if note:
+        notes.append(note)
     portrait = None
     portrait_m = None
     target_name = "video" if video is not None else "none"

@@ -44,7 +44,7 @@ import scipy.sparse as sp
 
 from avlips.errors import InputShapeError, TrainingError
 from avlips.model.convert import TARGET, Converter
-from avlips.model.mlpg import _mlpg_precision, edge_mask
+from avlips.model.mlpg import edge_mask, mlpg_precision
 from avlips.modes import mode_of_streams
 from avlips.progress import progress
 from avlips.streams import Window, apply_windows, check_windows
@@ -94,7 +94,7 @@ def _forward(
 ) -> tuple[float, np.ndarray, Any, np.ndarray, np.ndarray, np.ndarray]:
     E = mu[u.seq]
     P = np.exp(theta)[u.seq]  # exp of the M mixtures, then gathered: cheaper than exp of every frame
-    y_hat, factor = _mlpg_precision(E, P, windows)
+    y_hat, factor = mlpg_precision(E, P, windows)
     r = u.y - y_hat
     if u.valid is not None:
         r *= u.valid

@@ -276,7 +276,7 @@ def _generate_kernel(
     return cb, y, 0
 
 
-class _BandedFactor:
+class BandedFactor:
     """``L D L^T`` factor of ``W^T P W`` for every dimension at once (Eq. 5's system), folded by the band stride.
 
     The ``D`` per-dimension systems are independent; with stride ``s`` each splits further into ``s`` systems.
@@ -314,15 +314,15 @@ class _BandedFactor:
         return self._unfold(y)
 
 
-def _mlpg_precision(
+def mlpg_precision(
     mean: np.ndarray, prec: np.ndarray, windows: Sequence[tuple[int, int, np.ndarray]]
-) -> tuple[np.ndarray, _BandedFactor]:
+) -> tuple[np.ndarray, BandedFactor]:
     """MLPG from checked ``(T, n_win * D)`` means and precisions (the edge rule is applied here).
 
     Returns the static trajectory ``(T, D)`` and the factor of ``W^T P W``, so that callers (MCTE's adjoint) can
     solve again with it.
     """
-    factor = _BandedFactor(np.ascontiguousarray(mean), np.ascontiguousarray(prec), windows, invert=False)
+    factor = BandedFactor(np.ascontiguousarray(mean), np.ascontiguousarray(prec), windows, invert=False)
     return factor.y, factor
 
 
@@ -354,7 +354,7 @@ def mlpg(mean_frames: np.ndarray, variance_frames: np.ndarray, windows: Sequence
     wins = check_windows(windows, what="MLPG windows")
     mean, var = _check_frames(mean_frames, variance_frames, len(wins))
     try:
-        return _BandedFactor(np.ascontiguousarray(mean), np.ascontiguousarray(var), wins, invert=True).y
+        return BandedFactor(np.ascontiguousarray(mean), np.ascontiguousarray(var), wins, invert=True).y
     except InputShapeError:
         _check_values(mean, var)  # the precise message, when the values are at fault
         raise

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from avlips.errors import AvlipsError, MediaError
+from avlips.features.audio import low_rate_note
 from avlips.streaming.converter import StreamingConverter
 
 #: Accepted ranges (ms) of the session's settings: beyond them a window would take seconds per frame, or a chunk
@@ -296,10 +297,9 @@ def run_live(
         raise MediaError(f"{audio}: the audio track is empty")
     blocks = itertools.chain([first], sound)
     notes: list[str] = []
-    if sound.native_rate < cfg.sample_rate:
-        notes.append(f"{audio}: the audio is sampled at {sound.native_rate} Hz and was upsampled to the "
-                     f"{cfg.sample_rate} Hz the model's features were made at; it holds nothing above "
-                     f"{sound.native_rate / 2000:g} kHz (band-limited speech), so the lips may follow it less well")
+    note = low_rate_note(audio, sound.native_rate, cfg.sample_rate)
+    if note:
+        notes.append(note)
     rate = cfg.sample_rate
     fps = 25.0
     frames: Iterator[tuple[float, np.ndarray]] | None = None
