@@ -375,3 +375,18 @@ def test_the_muxed_audio_is_cut_and_padded_a_block_at_a_time() -> None:
     padded = np.concatenate(list(_muxed_audio(audio, -0.5).blocks(3.0)))
     np.testing.assert_array_equal(padded, np.concatenate([np.zeros(50, np.float32), x]))
     assert all(b.size <= 300 for b in _muxed_audio(audio, 0.0).blocks(3.0))
+
+
+@pytest.mark.realdata
+def test_animate_offers_the_gmms_generation_choices(model_path: Path, clip: Path, tmp_path: Path) -> None:
+    from avlips.model.convert import Converter
+    from avlips.model.inputs import model_input_streams
+
+    model = LipsModel.load(model_path)
+    soft = animate(model, audio=clip, output=tmp_path / "s.csv", sequence="soft", gv=True)
+    inputs = prepare_inputs(clip, CONFIG)
+    want = Converter(model, "speech", "soft", gv=True).convert(model_input_streams(model, {"mfcc": inputs.mfcc}))
+    np.testing.assert_allclose(soft.lips, want, rtol=1e-9, atol=1e-9)
+    assert main(["animate", str(model_path), "--audio", str(clip), "--sequence", "soft", "--gv", "-o",
+                 str(tmp_path / "c.csv")]) == 0
+    np.testing.assert_allclose(read_trajectory(tmp_path / "c.csv").lips, soft.trajectory.lips)

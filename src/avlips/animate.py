@@ -340,14 +340,17 @@ def convert_lips(
     block_s: float = CONVERT_BLOCK_S,
     context_s: float = CONVERT_CONTEXT_S,
     converter: str | None = None,
+    sequence: str = "map",
+    gv: bool = False,
 ) -> np.ndarray:
     """The lips PCA trajectory ``(T, K)`` at the feature rate, from the input streams of ``mode`` (Eq. 4-5).
 
     The AUs are put on the MFCC clock as training put them (:func:`avlips.corpus.aligned_streams` with the model's
     interpolant, every MFCC frame kept) and converted by :func:`avlips.model.convert.convert_statics`, the one
     conversion: the model layer's one preparation of inputs, then the ``converter`` (the model's default when None):
-    the neural converter, or the GMM's MAP mixture sequence (Eq. 4) and MLPG trajectory (Eq. 5). Frame t is at
-    ``t / frame_rate`` seconds; frames without AUs (no face, or beyond the video) use speech alone.
+    the neural converter, or the GMM's MAP mixture sequence (Eq. 4, or ``sequence="soft"``) and MLPG trajectory
+    (Eq. 5, with the GV post-filter when ``gv``). Frame t is at ``t / frame_rate`` seconds; frames without AUs (no
+    face, or beyond the video) use speech alone.
 
     Long inputs are converted in pieces, so memory does not grow with their length: each ``block_s`` seconds are
     converted with ``context_s`` seconds more on each side, which are then dropped. MLPG couples all the frames
@@ -380,7 +383,7 @@ def convert_lips(
     for start in range(0, T, block):
         stop = min(start + block, T)
         lo, hi = max(start - context, 0), min(stop + context, T)
-        piece = _convert_piece(model, which, mode, statics, au_missing, lo, hi)
+        piece = _convert_piece(model, which, mode, statics, au_missing, lo, hi, sequence, gv)
         if piece.ndim != 2 or piece.shape[0] != hi - lo or not np.all(np.isfinite(piece)):
             raise ModelFormatError(f"the model's conversion gave an unusable trajectory of shape {piece.shape} for "
                                    f"{hi - lo} input frames")
@@ -400,13 +403,15 @@ def _convert_piece(
     au_missing: np.ndarray | None,
     lo: int,
     hi: int,
+    sequence: str = "map",
+    gv: bool = False,
 ) -> np.ndarray:
     """The trajectory of frames ``lo..hi-1`` converted on their own, by the one conversion (as any input)."""
     from avlips.model.convert import convert_statics
 
     missing = None if au_missing is None else au_missing[lo:hi]
     piece = {name: x[lo:hi] for name, x in statics.items()}
-    return convert_statics(model, piece, mode, au_missing=missing, converter=converter)
+    return convert_statics(model, piece, mode, au_missing=missing, converter=converter, sequence=sequence, gv=gv)
 
 
 # ------------------------------------------------------------------------------------------------------ step 3
@@ -674,6 +679,8 @@ def animate(
     settings: RenderSettings | None = None,
     quiet: bool = True,
     converter: str | None = None,
+    sequence: str = "map",
+    gv: bool = False,
 ) -> AnimationResult:
     """Animate lips from speech (and the lip AUs of a face video): the conversion stage of the paper's Fig. 2.
 
@@ -703,6 +710,10 @@ def animate(
         No progress bars.
     converter
         ``"neural"`` or ``"gmm"`` (the paper's); default: the model's (``LipsModel.converter``).
+    sequence, gv
+        The GMM's generation: the ``"map"`` mixture sequence (Eq. 4, the paper's) or ``"soft"`` (posterior-weighted,
+        Toda et al. 2007), and the global-variance post-filter (the model's training GV). Not for the neural
+        converter, which generates by MLPG from its own means and variances.
 
     Returns
     -------
@@ -733,10 +744,14 @@ def animate(
         raise AvlipsError(f"unknown converter {converter!r}; use gmm or neural")
     if converter == "neural" and getattr(model, "neural", None) is None:
         raise ModelFormatError("the model holds no neural converter; train it with --converter neural, or use gmm")
+    if (sequence != "map" or gv) and (converter or getattr(model, "converter", "gmm")) != "gmm":
+        raise AvlipsError("--sequence and --gv choose the GMM's generation: add --converter gmm")
+    if gv and getattr(model, "gv", None) is None:
+        raise ModelFormatError("the model keeps no training global variance for --gv")
     eigenlips = model_eigenlips(model)
     inputs = prepare_inputs(audio, config, video=video, quiet=quiet, timings=timings)
     t0 = time.perf_counter()
-    lips = convert_lips(model, inputs, resolved, converter=converter)
+    lips = convert_lips(model, inputs, resolved, converter=converter, sequence=sequence, gv=gv)
     timings["conversion"] = time.perf_counter() - t0
     notes: list[str] = []
     note = low_rate_note(audio, inputs.audio.sample_rate, config.sample_rate)

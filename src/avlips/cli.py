@@ -183,6 +183,9 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
                    help="input streams (default: speech+au with --video, speech without)")
     p.add_argument("--converter", choices=("neural", "gmm"),
                    help="the converter: neural or gmm (the paper's joint GMM); default: the model's")
+    p.add_argument("--sequence", choices=("map", "soft"), default="map",
+                   help="the GMM's mixture sequence: map (Eq. 4, the paper's) or soft (posterior-weighted)")
+    p.add_argument("--gv", action="store_true", help="the GMM's global-variance post-filter (the model's training GV)")
     p.add_argument("--side-by-side", action="store_true", help="video: original | converted, for review")
     p.add_argument("--fps", type=_fps, help="output frame rate, 1 to 240 (default: the video's, else 25)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="output: .mp4, .csv, .tsv, .json or .npz "
@@ -196,7 +199,7 @@ def _run_animate(args: argparse.Namespace) -> int:
 
     result = animate(args.model, audio=args.audio, output=args.output, video=args.video, avatar=args.avatar,
                      mode=args.mode, fps=args.fps, review=args.side_by_side, quiet=args.quiet,
-                     converter=args.converter)
+                     converter=args.converter, sequence=args.sequence, gv=args.gv)
     for note in result.notes:
         _note(args, note)
     if not args.quiet:
