@@ -115,7 +115,8 @@ class LiveReport:
         lines = [
             f"streamed {self.duration:.2f} s of speech in {self.chunk_ms:g} ms chunks, mode {self.mode}, "
             f"look-ahead {self.lookahead_ms:g} ms: {self.n_frames} lips frames",
-            f"algorithmic latency {self.algorithmic_latency * 1000:.1f} ms (look-ahead + 5 ms delta + half window)",
+            f"algorithmic latency {self.algorithmic_latency * 1000:.1f} ms (look-ahead + the converter's input reach "
+            "+ half window)",
             f"end-to-end latency: median {self.latency_ms(50):.1f} ms, 99th percentile {self.latency_ms(99):.1f} ms, "
             f"max {self.latency_ms(100):.1f} ms" + (" (wall clock)" if self.realtime else " (simulated arrival)"),
             f"compute {self.compute_per_10ms:.3f} ms per 10 ms of speech, CPU {self.cpu_per_10ms:.3f} ms "
