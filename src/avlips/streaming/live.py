@@ -429,6 +429,13 @@ def _play(
         algorithmic_latency=conv.algorithmic_latency, latencies=latencies[:n_stream], compute_seconds=compute,
         cpu_seconds=cpu, tracking_seconds=tracking, chunk_ms=chunk * 1000.0 / rate, realtime=realtime,
     )  # fmt: skip
+    if conv.converter == "neural" and getattr(lips_model, "gmm", None) is not None:
+        gmm_latency = StreamingConverter(lips_model, mode, lookahead_ms=lookahead_ms, converter="gmm")
+        report.notes.append(
+            f"the neural converter reads {conv.algorithmic_latency * 1000:.0f} ms of speech beyond each frame (its "
+            f"input window and the look-ahead); --converter gmm streams at "
+            f"{gmm_latency.algorithmic_latency * 1000:.0f} ms, with a larger error"
+        )
     face = conv._face
     if face is not None and face.n_frames and face.n_detected < face.n_frames:
         share = face.n_detected / face.n_frames
