@@ -236,14 +236,21 @@ def test_rendered_mp4_has_duration_rate_and_audio(s1_videos: list[Path], tmp_pat
     path = tmp_path / "out.mp4"
     write_video(path, frames, video.fps, audio=audio)
     with av.open(str(path)) as c:
-        vs, aus = c.streams.video[0], c.streams.audio[0]
+        assert len(c.streams.audio) == 1 and c.streams.audio[0].codec_context.name == "aac"
+        vs = c.streams.video[0]
         assert float(vs.average_rate) == pytest.approx(25.0)
         assert vs.width == 720 and vs.height == 288
         n = sum(1 for _ in c.decode(video=0))
     assert n == video.n_frames
     back = read_audio(path)
     assert back.duration == pytest.approx(audio.duration, abs=0.05)
-    assert aus is not None
+    # the sound muxed is the driving sound (AAC: up to the encoder's delay and loss)
+    mid = audio.samples.size // 2  # speech, not the silence before it
+    ref = audio.samples[mid : mid + 4000]
+    found = np.correlate(back.samples[mid - 4000 : mid + 8000], ref, mode="valid")
+    lag = int(np.argmax(found)) - 4000
+    assert abs(lag) <= 3000
+    assert np.corrcoef(back.samples[mid + lag : mid + lag + 4000], ref)[0, 1] > 0.9
 
 
 def test_a_still_target_with_a_constant_trajectory_gives_identical_frames() -> None:

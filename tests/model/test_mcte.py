@@ -142,8 +142,8 @@ def test_heldout_early_stopping_keeps_the_best_epoch() -> None:
     assert len(res.heldout_loss_history) == len(res.loss_history)
     assert res.best_epoch == int(np.argmin(res.heldout_loss_history))
     assert _trajectory_mse(res.gmm, held) == pytest.approx(min(res.heldout_loss_history), rel=1e-10)
-    if len(res.heldout_loss_history) < 7:  # it stopped early: the last epoch did not improve on the best
-        assert res.heldout_loss_history[-1] >= min(res.heldout_loss_history)
+    if len(res.heldout_loss_history) < 7:  # it stopped early: exactly `patience` epochs after its best one
+        assert len(res.heldout_loss_history) - 1 == res.best_epoch + 1
 
 
 def test_same_seed_same_result() -> None:
