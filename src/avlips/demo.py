@@ -32,13 +32,13 @@ import numpy as np
 
 from avlips.errors import AvlipsError, TrainingError
 from avlips.fileio import writable_folder, write_json
+from avlips.modes import MODES
 from avlips.progress import progress
 
 if TYPE_CHECKING:
     from avlips.corpus import UtteranceFeatures
     from avlips.model.io import LipsModel
 
-MODES = ("speech", "au", "speech+au")
 CRITERIA = ("ml", "mcte")
 
 

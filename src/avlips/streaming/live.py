@@ -27,6 +27,7 @@ import numpy as np
 
 from avlips.errors import AvlipsError, MediaError
 from avlips.features.audio import low_rate_note
+from avlips.modes import check_model_mode, resolve_mode
 from avlips.streaming.converter import StreamingConverter
 
 #: Accepted ranges (ms) of the session's settings: beyond them a window would take seconds per frame, or a chunk
@@ -285,10 +286,8 @@ def run_live(
     if video is not None and is_video_device(str(video)):
         _check_video_device(str(video))
     lips_model = model if not isinstance(model, str | os.PathLike) else LipsModel.load(model)
-    if mode is None:
-        mode = "speech+au" if video is not None else "speech"
-    if mode != "speech" and video is None:
-        raise AvlipsError(f"mode {mode!r} needs the lip AUs of a face video: give --video")
+    mode = resolve_mode(mode, has_video=video is not None)
+    check_model_mode(lips_model.layout.names, mode)
     cfg = lips_model.feature_config
     # The file is read a block at a time as it is played, never whole: memory does not grow with its length. The
     # first block opens it (an unreadable file fails here, before any work) and tells its rate and start.
