@@ -1149,6 +1149,28 @@ def load_features_dir(features_dir: PathLike) -> list[UtteranceFeatures]:
 # ----------------------------------------------------------------------------------------------------- alignment
 
 
+def common_config(
+    utterances: Sequence[UtteranceFeatures], *, error: type[AvlipsError] = FeatureError
+) -> FeatureConfig:
+    """The feature settings every utterance was extracted with; ``error`` naming the first that differs.
+
+    The one check of feature-setting consistency (training, the evaluation and feature folders use it): a model
+    trained on mixed settings would convert none of them correctly.
+    """
+    if not utterances:
+        raise error("no utterances")
+    config = utterances[0].config
+    for utt in utterances[1:]:
+        if utt.config != config:
+            ref, cur = config.to_dict(), utt.config.to_dict()
+            diff = {k: (ref[k], cur[k]) for k in ref if ref[k] != cur[k]}
+            raise error(
+                f"{utt.source or utt.id}: made with other feature settings than "
+                f"{utterances[0].source or utterances[0].id} ({diff}); extract the corpus again with one configuration"
+            )
+    return config
+
+
 class AlignedStreams(dict[str, np.ndarray]):
     """The statics of the streams of one utterance on the MFCC clock: a ``dict`` name -> ``(T, static_dim)``.
 

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from avlips.corpus import AlignedStreams, UtteranceFeatures, aligned_streams
+from avlips.corpus import AlignedStreams, UtteranceFeatures, aligned_streams, common_config
 from avlips.errors import InputShapeError, MediaError, TrainingError
 from avlips.features.config import FeatureConfig
 from avlips.features.eigenlips import Eigenlips
@@ -246,13 +246,7 @@ class TrainSettings:
 def _check_features(features: Sequence[UtteranceFeatures]) -> FeatureConfig:
     if len(features) == 0:
         raise TrainingError("no training utterances")
-    config = features[0].config
-    for utt in features[1:]:
-        if utt.config != config:
-            raise TrainingError(
-                f"{utt.source or utt.id}: made with other feature settings than {features[0].source or features[0].id}"
-            )
-    return config
+    return common_config(features, error=TrainingError)
 
 
 def _eigenlips_crops(features: Sequence[UtteranceFeatures], max_samples: int, rng: np.random.Generator) -> np.ndarray:

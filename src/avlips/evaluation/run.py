@@ -86,13 +86,11 @@ def check_features(utterances: Sequence[Any], settings: EvalSettings, *, where: 
     """
     if not utterances:
         raise FeatureError(f"{where}: no utterances; run `avlips extract CORPUS_DIR -o {where}` first")
-    ref = utterances[0].config
+    from avlips.corpus import common_config
+
+    common_config(utterances)
     for u in utterances:
         name = u.source or u.id
-        if u.config != ref:
-            raise FeatureError(
-                f"{name}: made with other feature settings than {utterances[0].source or utterances[0].id}"
-            )
         for stream in ("mfcc", "au", "mouth"):
             arr = getattr(u, stream, None)
             if arr is None or np.size(arr) == 0:
