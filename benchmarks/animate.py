@@ -40,8 +40,9 @@ def report(name: str, seconds: float, n_frames: int, timings: dict[str, float]) 
     fps = n_frames / seconds
     parts = ", ".join(f"{k} {1000 * timings.get(k, 0.0) / n_frames:.2f}" for k in STAGES)
     other = seconds - sum(timings.get(k, 0.0) for k in STAGES)
-    print(f"{name}: {n_frames} frames in {seconds:.2f} s = {fps:.1f} fps = {fps / REAL_TIME_FPS:.2f} x real time "
-          f"(25 fps)")
+    print(
+        f"{name}: {n_frames} frames in {seconds:.2f} s = {fps:.1f} fps = {fps / REAL_TIME_FPS:.2f} x real time (25 fps)"
+    )
     print(f"    ms per frame: {parts}, other {1000 * other / n_frames:.2f}")
 
 

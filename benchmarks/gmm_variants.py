@@ -36,12 +36,14 @@ VARIANTS = {
     "new+dd": dict(preparation=Preparation(), lips_windows="delta-delta"),
     "legacy+dd": dict(preparation=LEGACY_PREPARATION, lips_windows="delta-delta"),
     "ctx": dict(preparation=Preparation(), context_ms=160, context_stride_ms=40, context_dims=24),
-    "ctx-lin": dict(preparation=Preparation(interpolation="linear"), context_ms=160, context_stride_ms=40,
-                    context_dims=24),
+    "ctx-lin": dict(
+        preparation=Preparation(interpolation="linear"), context_ms=160, context_stride_ms=40, context_dims=24
+    ),
     "ctx32": dict(preparation=Preparation(), context_ms=160, context_stride_ms=20, context_dims=32),
     "ctx200": dict(preparation=Preparation(), context_ms=200, context_stride_ms=40, context_dims=32),
-    "ctx+dd": dict(preparation=Preparation(), context_ms=160, context_stride_ms=40, context_dims=24,
-                   lips_windows="delta-delta"),
+    "ctx+dd": dict(
+        preparation=Preparation(), context_ms=160, context_stride_ms=40, context_dims=24, lips_windows="delta-delta"
+    ),
 }
 
 
@@ -80,8 +82,11 @@ def main() -> int:
             for vname in args.variants.split(","):
                 t0 = time.perf_counter()
                 settings = TrainSettings(
-                    mixtures=args.mixtures, max_iter=args.max_iter, mcte=MCTESettings(epochs=args.epochs),
-                    random_state=seed, **VARIANTS[vname],
+                    mixtures=args.mixtures,
+                    max_iter=args.max_iter,
+                    mcte=MCTESettings(epochs=args.epochs),
+                    random_state=seed,
+                    **VARIANTS[vname],
                 )
                 eng = GMMEngine(settings)
                 ml = eng.fit(train, n_components=args.mixtures, random_state=seed)
@@ -106,9 +111,19 @@ def main() -> int:
                             zz.append(zigzag(pred))
                         m = pool(scores)
                         km = pool(kscores)
-                        row = dict(fold=fi, seed=seed, variant=vname, mode=mode, crit=crit, mse=m.mse, kmse=km.mse,
-                                   nmse=m.nmse,
-                                   corr=m.corr, art=float(np.mean(art)), zigzag=float(np.mean(zz)))
+                        row = dict(
+                            fold=fi,
+                            seed=seed,
+                            variant=vname,
+                            mode=mode,
+                            crit=crit,
+                            mse=m.mse,
+                            kmse=km.mse,
+                            nmse=m.nmse,
+                            corr=m.corr,
+                            art=float(np.mean(art)),
+                            zigzag=float(np.mean(zz)),
+                        )
                         rows.append(row)
                         print(json.dumps(row), flush=True)
                 print(f"# {vname} fold {fi} seed {seed}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
@@ -125,9 +140,11 @@ def summary(rows: list[dict[str, object]]) -> None:
     print("variant | mode | system | runs | kmse | kmse over ridge (mean ± std) | articulation | zigzag")
     for (variant, mode, crit), rs in sorted(groups.items(), key=lambda kv: str(kv[0])):
         ratios = [float(r["kmse"]) / float(ridge[(r["fold"], r["seed"], variant, mode)]) for r in rs]  # type: ignore[arg-type]
-        print(f"{variant} | {mode} | {crit} | {len(rs)} | {np.mean([r['kmse'] for r in rs]):.4g} | "
-              f"{np.mean(ratios):.3f} ± {np.std(ratios):.3f} | {np.mean([r['art'] for r in rs]):.2f} | "
-              f"{np.mean([r['zigzag'] for r in rs]):.2f}")
+        print(
+            f"{variant} | {mode} | {crit} | {len(rs)} | {np.mean([r['kmse'] for r in rs]):.4g} | "
+            f"{np.mean(ratios):.3f} ± {np.std(ratios):.3f} | {np.mean([r['art'] for r in rs]):.2f} | "
+            f"{np.mean([r['zigzag'] for r in rs]):.2f}"
+        )
 
 
 if __name__ == "__main__":

@@ -76,8 +76,9 @@ def peak_rss_mb(command: list[str], log: Path) -> tuple[float, float]:
     """Run ``command``; return its peak resident set size (MB) and wall seconds. Fails loudly on a non-zero exit."""
     t0 = time.perf_counter()
     with open(log, "wb") as out:
-        proc = subprocess.run([sys.executable, "-S", "-c", _LAUNCHER, *command], stdout=out,
-                              stderr=subprocess.PIPE, check=False)
+        proc = subprocess.run(
+            [sys.executable, "-S", "-c", _LAUNCHER, *command], stdout=out, stderr=subprocess.PIPE, check=False
+        )
     seconds = time.perf_counter() - t0
     lines = proc.stderr.decode(errors="replace").strip().splitlines()
     if proc.returncode != 0 or not lines or not lines[-1].isdigit():
@@ -90,10 +91,16 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=DATA, help="$AVLIPS_DATA or a folder of GRID s1 .mpg clips")
     parser.add_argument("--train-clips", type=int, default=4, help="clips the model is trained on (default 4)")
     parser.add_argument("--speech-clips", type=int, default=10, help="clips joined as the speech (default 10)")
-    parser.add_argument("--lengths", type=float, nargs="+", default=LENGTHS, help="seconds of audio (default "
-                        "3 60 300 1200)")
-    parser.add_argument("--no-mp4-above", type=float, default=float("inf"), metavar="S",
-                        help="skip the mp4 export above S seconds of audio (default: never)")
+    parser.add_argument(
+        "--lengths", type=float, nargs="+", default=LENGTHS, help="seconds of audio (default 3 60 300 1200)"
+    )
+    parser.add_argument(
+        "--no-mp4-above",
+        type=float,
+        default=float("inf"),
+        metavar="S",
+        help="skip the mp4 export above S seconds of audio (default: never)",
+    )
     parser.add_argument("--commands", nargs="+", default=["csv", "mp4", "live"], choices=["csv", "mp4", "live"])
     args = parser.parse_args()
 
@@ -119,8 +126,10 @@ def main() -> None:
         sounds = [read_audio(p) for p in paths[args.train_clips : args.train_clips + args.speech_clips]]
         rate = sounds[0].sample_rate
         samples = [s.samples for s in sounds]
-        print(f"driving speech: the audio of {len(sounds)} clips ({sum(s.duration for s in sounds):.1f} s at "
-              f"{rate} Hz) joined and repeated")
+        print(
+            f"driving speech: the audio of {len(sounds)} clips ({sum(s.duration for s in sounds):.1f} s at "
+            f"{rate} Hz) joined and repeated"
+        )
 
         runs = {"csv": ("animate", "out.csv"), "mp4": ("animate", "out.mp4"), "live": ("live", "live.csv")}
         peaks: dict[tuple[str, float], float] = {}  # (command, seconds) -> MB; absent: skipped
@@ -151,8 +160,10 @@ def main() -> None:
             growths.append(got[-1] - got[0])
         growth = f"{got[-1] - got[0]:+.0f}" if len(got) > 1 else "-"
         print(f"| {labels[name]} | " + " | ".join(cells) + f" | {growth} |")
-    print(f"\nlargest growth {max(growths, default=0.0):+.0f} MB from the shortest to the longest (goal at most "
-          f"{GOAL_MB:.0f} MB); largest peak {max(peaks.values(), default=0.0):.0f} MB")
+    print(
+        f"\nlargest growth {max(growths, default=0.0):+.0f} MB from the shortest to the longest (goal at most "
+        f"{GOAL_MB:.0f} MB); largest peak {max(peaks.values(), default=0.0):.0f} MB"
+    )
 
 
 if __name__ == "__main__":

@@ -67,12 +67,19 @@ def main() -> int:
         train = train[: args.train]
     t0 = time.perf_counter()
     common = dict(mixtures=args.mixtures, max_iter=args.max_iter, mcte=MCTESettings(epochs=5), random_state=args.seed)
-    default = _model(args.cache, "default", lambda: train_model(train, TrainSettings(converter="neural", **common),
-                                                                 jobs=args.jobs, quiet=True))
-    paper = _model(args.cache, "paper", lambda: train_model(train, TrainSettings.paper(**common), jobs=args.jobs,
-                                                             quiet=True))
-    print(f"trained on {len(train)} utterances in {time.perf_counter() - t0:.0f} s; rendering {len(test)} held-out "
-          "clips into their own video", file=sys.stderr)
+    default = _model(
+        args.cache,
+        "default",
+        lambda: train_model(train, TrainSettings(converter="neural", **common), jobs=args.jobs, quiet=True),
+    )
+    paper = _model(
+        args.cache, "paper", lambda: train_model(train, TrainSettings.paper(**common), jobs=args.jobs, quiet=True)
+    )
+    print(
+        f"trained on {len(train)} utterances in {time.perf_counter() - t0:.0f} s; rendering {len(test)} held-out "
+        "clips into their own video",
+        file=sys.stderr,
+    )
     systems = [("neural", default, "neural"), ("gmm", default, "gmm"), ("paper gmm", paper, "gmm")]
     rows: dict[tuple[str, str], list[tuple[float, float, float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -95,16 +102,23 @@ def main() -> int:
                     m = min(len(lips_out), len(lips_in))
                     mse = float(np.mean(np.sum((lips_out[:m] - lips_in[:m]) ** 2, axis=1)))
                     rows.setdefault((name, mode), []).append((ratio, corr, mse))
-                    print(f"{utt.id} {name:9s} {mode:9s} jaw std ratio {ratio:.2f} corr {corr:.2f} "
-                          f"mouth mse {mse:.4g}", file=sys.stderr, flush=True)
+                    print(
+                        f"{utt.id} {name:9s} {mode:9s} jaw std ratio {ratio:.2f} corr {corr:.2f} mouth mse {mse:.4g}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
     print(f"\n{len(test)} held-out GRID s1 clips (seed {args.seed}), rendered into their own video and re-tracked:")
-    print("| converter | mode | jaw-lowerer std, output / original (mean, min-max) | jaw-lowerer corr | "
-          "re-extracted mouth MSE |")
+    print(
+        "| converter | mode | jaw-lowerer std, output / original (mean, min-max) | jaw-lowerer corr | "
+        "re-extracted mouth MSE |"
+    )
     print("| --- | --- | --- | --- | --- |")
     for (name, mode), vals in rows.items():
         r = np.array(vals)
-        print(f"| {name} | {mode} | {np.nanmean(r[:, 0]):.2f} ({np.nanmin(r[:, 0]):.2f}-{np.nanmax(r[:, 0]):.2f}) | "
-              f"{np.nanmean(r[:, 1]):.2f} | {np.mean(r[:, 2]):.4g} |")
+        print(
+            f"| {name} | {mode} | {np.nanmean(r[:, 0]):.2f} ({np.nanmin(r[:, 0]):.2f}-{np.nanmax(r[:, 0]):.2f}) | "
+            f"{np.nanmean(r[:, 1]):.2f} | {np.mean(r[:, 2]):.4g} |"
+        )
     return 0
 
 

@@ -106,8 +106,9 @@ def test_rendered_video_reproduces_the_mouth_with_duration_rate_and_audio(
     # In sync: the audio tracks correlate best at zero lag (AAC's priming delay is removed by the decoder).
     n = min(len(sound.samples), len(back.samples)) - 2000
     lags = range(-400, 401, 20)
-    corr = [np.dot(sound.samples[1000 : 1000 + n - 800], back.samples[1000 + lag : 1000 + lag + n - 800])
-            for lag in lags]
+    corr = [
+        np.dot(sound.samples[1000 : 1000 + n - 800], back.samples[1000 + lag : 1000 + lag + n - 800]) for lag in lags
+    ]
     assert abs(list(lags)[int(np.argmax(corr))]) <= 20
 
     assert inputs.transforms is not None
@@ -244,8 +245,16 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path: P
     for name in ("out.mp4", "out.csv"):
         with pytest.raises(MediaError, match=rf"afile/{name}: cannot create its folder"):
             animate(model, audio=missing_audio, output=tmp_path / "afile" / name)
-    animate_err = main(["animate", str(tmp_path / "model.npz"), "--audio", str(missing_audio),
-                        "-o", str(tmp_path / "afile" / "out.mp4")])
+    animate_err = main(
+        [
+            "animate",
+            str(tmp_path / "model.npz"),
+            "--audio",
+            str(missing_audio),
+            "-o",
+            str(tmp_path / "afile" / "out.mp4"),
+        ]
+    )
     assert animate_err == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
@@ -284,8 +293,9 @@ def test_a_video_without_a_face_is_refused(tmp_path: Path) -> None:
 
 
 @pytest.mark.realdata
-def test_animate_end_to_end_with_a_trained_model(tmp_path: Path, clip: Path, model_path: Path,
-                                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_animate_end_to_end_with_a_trained_model(
+    tmp_path: Path, clip: Path, model_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     result = animate(model_path, audio=clip, video=clip, output=tmp_path / "av.mp4")
     assert result.mode == "speech+au" and result.target == "video"
     assert result.lips.shape == (596, CONFIG.n_lips_components) and np.all(np.isfinite(result.lips))
@@ -295,8 +305,24 @@ def test_animate_end_to_end_with_a_trained_model(tmp_path: Path, clip: Path, mod
     assert main(["animate", str(model_path), "--audio", str(clip), "-o", str(tmp_path / "speech.mp4"), "-q"]) == 0
     video = read_video(tmp_path / "speech.mp4")
     assert video.n_frames == 75 and video.fps == pytest.approx(25.0)
-    assert main(["animate", str(model_path), "--audio", str(clip), "--video", str(clip), "--mode", "au",
-                 "-o", str(tmp_path / "au.json"), "-q"]) == 0
+    assert (
+        main(
+            [
+                "animate",
+                str(model_path),
+                "--audio",
+                str(clip),
+                "--video",
+                str(clip),
+                "--mode",
+                "au",
+                "-o",
+                str(tmp_path / "au.json"),
+                "-q",
+            ]
+        )
+        == 0
+    )
     traj = read_trajectory(tmp_path / "au.json")
     assert traj.mode == "au" and traj.au is not None and traj.lips.shape == (75, CONFIG.n_lips_components)
     capsys.readouterr()
@@ -304,8 +330,10 @@ def test_animate_end_to_end_with_a_trained_model(tmp_path: Path, clip: Path, mod
     assert main(["animate", str(tmp_path / "missing.npz"), "--audio", str(clip), "-o", str(tmp_path / "x.mp4")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("avlips: error:") and "missing.npz" in err and len(err.strip().splitlines()) == 1
-    assert main(["animate", str(model_path), "--audio", str(clip), "--mode", "speech+au",
-                 "-o", str(tmp_path / "x.mp4")]) == 1
+    assert (
+        main(["animate", str(model_path), "--audio", str(clip), "--mode", "speech+au", "-o", str(tmp_path / "x.mp4")])
+        == 1
+    )
     assert "--video" in capsys.readouterr().err
     assert not (tmp_path / "x.mp4").exists()
 
@@ -387,6 +415,20 @@ def test_animate_offers_the_gmms_generation_choices(model_path: Path, clip: Path
     inputs = prepare_inputs(clip, CONFIG)
     want = Converter(model, "speech", "soft", gv=True).convert(model_input_streams(model, {"mfcc": inputs.mfcc}))
     np.testing.assert_allclose(soft.lips, want, rtol=1e-9, atol=1e-9)
-    assert main(["animate", str(model_path), "--audio", str(clip), "--sequence", "soft", "--gv", "-o",
-                 str(tmp_path / "c.csv")]) == 0
+    assert (
+        main(
+            [
+                "animate",
+                str(model_path),
+                "--audio",
+                str(clip),
+                "--sequence",
+                "soft",
+                "--gv",
+                "-o",
+                str(tmp_path / "c.csv"),
+            ]
+        )
+        == 0
+    )
     np.testing.assert_allclose(read_trajectory(tmp_path / "c.csv").lips, soft.trajectory.lips)

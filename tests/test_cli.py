@@ -72,9 +72,9 @@ def test_help_lists_the_commands_in_the_order_a_new_user_runs_them(capsys: pytes
         ["live", "m.npz", "--audio", "a.wav", "-o", "o.csv", "--video-delay-ms", "inf"],
     ],
 )
-def test_out_of_range_numbers_are_usage_errors_of_one_line(argv: list[str], tmp_path: Path,
-                                                           monkeypatch: pytest.MonkeyPatch,
-                                                           capsys: pytest.CaptureFixture[str]) -> None:
+def test_out_of_range_numbers_are_usage_errors_of_one_line(
+    argv: list[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as stop:
         main(argv)
@@ -90,8 +90,12 @@ def test_the_documented_ranges_are_the_ones_checked(capsys: pytest.CaptureFixtur
 
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    helps = {(cmd, opt): action.help for cmd, p in sub.choices.items() for action in p._actions
-             for opt in action.option_strings}
+    helps = {
+        (cmd, opt): action.help
+        for cmd, p in sub.choices.items()
+        for action in p._actions
+        for opt in action.option_strings
+    }
     assert f"{MIN_FPS:g} to {MAX_FPS:g}" in str(helps[("animate", "--fps")])
     for name, (low, high) in LIMITS_MS.items():
         text = str(helps[("live", "--" + name.replace("_", "-"))])
@@ -142,11 +146,15 @@ def _contents(folder: Path) -> dict[str, bytes]:
         (["animate", "model.npz", "--audio", "speech.wav", "-o", "model.npz"], "would overwrite the model"),
         (["animate", "model.npz", "--audio", "speech.wav", "-o", "./link.npz"], "would overwrite the model"),
         (["animate", "link.npz", "--audio", "speech.wav", "-o", "feats/../model.npz"], "would overwrite the model"),
-        (["animate", "model.npz", "--audio", "face.mp4", "--video", "face.mp4", "-o", "face.mp4"],
-         "would overwrite the audio"),
+        (
+            ["animate", "model.npz", "--audio", "face.mp4", "--video", "face.mp4", "-o", "face.mp4"],
+            "would overwrite the audio",
+        ),
         (["animate", "model.npz", "--audio", "speech.wav", "-o", "hardlink.mp4"], "would overwrite the audio"),
-        (["animate", "model.npz", "--audio", "speech.wav", "--avatar", "portrait.png", "-o", "portrait.png"],
-         "unknown trajectory format '.png'; use one of .csv, .tsv, .json, .npz, or .mp4"),
+        (
+            ["animate", "model.npz", "--audio", "speech.wav", "--avatar", "portrait.png", "-o", "portrait.png"],
+            "unknown trajectory format '.png'; use one of .csv, .tsv, .json, .npz, or .mp4",
+        ),
         (["live", "model.npz", "--audio", "speech.wav", "-o", "model.npz"], "would overwrite the model"),
         (["live", "model.npz", "--audio", "speech.wav", "-o", "afile/x.csv"], "afile/x.csv: cannot create its folder"),
         (["train", "feats", "-o", "feats/a.npz"], "may not go into the features folder"),
@@ -170,8 +178,9 @@ def test_an_output_that_is_an_input_or_cannot_be_written_is_refused_first(
     ), "no folder is made"
 
 
-def test_a_report_file_taken_by_a_folder_is_refused_before_the_folds(junk: Path,
-                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_report_file_taken_by_a_folder_is_refused_before_the_folds(
+    junk: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     (junk / "rep" / "report.md").mkdir(parents=True)
     assert main(["evaluate", "no-such-features", "-o", "rep"]) == 1  # the features are not even looked at
     assert "rep/report.md: is a folder" in capsys.readouterr().err
@@ -180,8 +189,9 @@ def test_a_report_file_taken_by_a_folder_is_refused_before_the_folds(junk: Path,
 # -------------------------------------------------------------------------------------- quiet and JSON progress
 
 
-def test_json_progress_ends_with_a_failure_event_and_nothing_else(junk: Path,
-                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+def test_json_progress_ends_with_a_failure_event_and_nothing_else(
+    junk: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert main(["animate", "model.npz", "--audio", "speech.wav", "-o", "model.npz", "--progress", "json"]) == 1
     events = [json.loads(line) for line in capsys.readouterr().err.splitlines()]
     assert events[0] == {"type": "start", "command": "animate", "version": __version__}
@@ -211,11 +221,31 @@ def synthetic(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     extract = _avlips("extract", str(root / "corpus"), "-o", str(root / "feats"))
     assert extract.returncode == 0, extract.stderr
     model = root / "model.npz"
-    assert main(["train", str(root / "feats"), "-o", str(model), "--mixtures", "2", "--criterion", "ml",
-                 "--max-iter", "5", "-q"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                str(root / "feats"),
+                "-o",
+                str(model),
+                "--mixtures",
+                "2",
+                "--criterion",
+                "ml",
+                "--max-iter",
+                "5",
+                "-q",
+            ]
+        )
+        == 0
+    )
     (root / "extract.err").write_text(extract.stderr)
-    return {"root": root, "model": model, "clip": sorted((root / "corpus").glob("*.mp4"))[0],
-            "extract_err": root / "extract.err"}
+    return {
+        "root": root,
+        "model": model,
+        "clip": sorted((root / "corpus").glob("*.mp4"))[0],
+        "extract_err": root / "extract.err",
+    }
 
 
 @pytest.mark.slow
@@ -227,18 +257,41 @@ def test_no_native_log_line_reaches_stderr_of_extract(synthetic: dict[str, Path]
 @pytest.mark.slow
 def test_quiet_prints_nothing_and_json_progress_is_json_only(synthetic: dict[str, Path], tmp_path: Path) -> None:
     model, clip = synthetic["model"], synthetic["clip"]
-    quiet = _avlips("animate", str(model), "--audio", str(clip), "--video", str(clip), "-o", str(tmp_path / "q.mp4"),
-                    "-q")
+    quiet = _avlips(
+        "animate", str(model), "--audio", str(clip), "--video", str(clip), "-o", str(tmp_path / "q.mp4"), "-q"
+    )
     assert quiet.returncode == 0 and quiet.stdout == "" and quiet.stderr == "", quiet.stderr
-    run = _avlips("animate", str(model), "--audio", str(clip), "--video", str(clip), "-o", str(tmp_path / "j.mp4"),
-                  "--progress", "json")
+    run = _avlips(
+        "animate",
+        str(model),
+        "--audio",
+        str(clip),
+        "--video",
+        str(clip),
+        "-o",
+        str(tmp_path / "j.mp4"),
+        "--progress",
+        "json",
+    )
     assert run.returncode == 0, run.stderr
     events = [json.loads(line) for line in run.stderr.splitlines()]  # every line is one JSON object
     assert events[0]["type"] == "start" and events[-1] == {"type": "done"}
     render = [e for e in events if e["type"] == "progress" and e["stage"] == "render"]
     assert render[0]["done"] == 0 and render[-1]["done"] == render[-1]["total"] > 0
-    train = _avlips("train", str(synthetic["root"] / "feats"), "-o", str(tmp_path / "m.npz"), "--mixtures", "2",
-                    "--criterion", "ml", "--max-iter", "3", "--progress", "json")
+    train = _avlips(
+        "train",
+        str(synthetic["root"] / "feats"),
+        "-o",
+        str(tmp_path / "m.npz"),
+        "--mixtures",
+        "2",
+        "--criterion",
+        "ml",
+        "--max-iter",
+        "3",
+        "--progress",
+        "json",
+    )
     events = [json.loads(line) for line in train.stderr.splitlines()]
     assert any(e["type"] == "log" and e["message"].startswith("EM iteration 3") for e in events)
     assert any(e["type"] == "progress" and e["stage"] == "EM" for e in events) and events[-1] == {"type": "done"}
@@ -251,8 +304,10 @@ def test_8_khz_speech_is_noted_by_animate_and_live(synthetic: dict[str, Path], t
     sound = read_audio(synthetic["clip"])
     low = tmp_path / "phone.wav"
     write_audio(low, Audio(resample_audio(sound.samples, sound.sample_rate, 8000), 8000))
-    for argv in (["animate", str(synthetic["model"]), "--audio", str(low), "-o", str(tmp_path / "a.csv")],
-                 ["live", str(synthetic["model"]), "--audio", str(low), "-o", str(tmp_path / "l.csv")]):
+    for argv in (
+        ["animate", str(synthetic["model"]), "--audio", str(low), "-o", str(tmp_path / "a.csv")],
+        ["live", str(synthetic["model"]), "--audio", str(low), "-o", str(tmp_path / "l.csv")],
+    ):
         run = _avlips(*argv)
         assert run.returncode == 0, run.stderr
         assert "avlips: note: " in run.stderr and "8000 Hz" in run.stderr and "16000 Hz" in run.stderr, run.stderr

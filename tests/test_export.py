@@ -84,10 +84,16 @@ def test_npz_keeps_extra_arrays(tmp_path: Path) -> None:
 
 
 @settings(max_examples=25, deadline=None)
-@given(arrays(np.float64, st.tuples(st.integers(1, 6), st.integers(1, 5)),
-              elements=st.floats(allow_nan=False, allow_infinity=False, width=64)))
-def test_csv_round_trip_is_exact_for_any_finite_float(tmp_path_factory: pytest.TempPathFactory,
-                                                      lips: np.ndarray) -> None:
+@given(
+    arrays(
+        np.float64,
+        st.tuples(st.integers(1, 6), st.integers(1, 5)),
+        elements=st.floats(allow_nan=False, allow_infinity=False, width=64),
+    )
+)
+def test_csv_round_trip_is_exact_for_any_finite_float(
+    tmp_path_factory: pytest.TempPathFactory, lips: np.ndarray
+) -> None:
     path = tmp_path_factory.mktemp("h") / "t.csv"
     traj = Trajectory(times=np.arange(lips.shape[0]) * 0.04, lips=lips, fps=25.0, mode="speech")
     write_trajectory(path, traj)
@@ -123,8 +129,11 @@ def test_au_names_match_the_features_module() -> None:
 
 
 def test_unknown_extension_message_lists_every_supported_one(tmp_path: Path) -> None:
-    with pytest.raises(AvlipsError, match=r"t\.avi: unknown trajectory format '\.avi'; use one of \.csv, \.tsv, "
-                                          r"\.json, \.npz, or \.mp4 for a rendered video"):
+    with pytest.raises(
+        AvlipsError,
+        match=r"t\.avi: unknown trajectory format '\.avi'; use one of \.csv, \.tsv, "
+        r"\.json, \.npz, or \.mp4 for a rendered video",
+    ):
         export_format(tmp_path / "t.avi", video=(".mp4",))
     with pytest.raises(AvlipsError, match=r"noext: no extension.*\.csv, \.tsv, \.json, \.npz$"):
         export_format(tmp_path / "noext")

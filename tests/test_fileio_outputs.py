@@ -26,8 +26,9 @@ def test_an_output_that_is_an_input_is_refused_under_any_name(tmp_path: Path, mo
             check_output(name, inputs={"model": "model.npz"})
     assert model.read_bytes() == b"the model"
     # another name is fine; what is no file (None, an array, a capture device's name) is no input to protect
-    assert check_output("out.npz", inputs={"model": "model.npz", "avatar": np.zeros(3), "audio": "default",
-                                           "video": None}) == Path("out.npz")
+    assert check_output(
+        "out.npz", inputs={"model": "model.npz", "avatar": np.zeros(3), "audio": "default", "video": None}
+    ) == Path("out.npz")
 
 
 def test_an_output_that_cannot_be_written_is_refused_naming_it(tmp_path: Path) -> None:

@@ -31,7 +31,7 @@ def _tones_and_noise(seconds: float, rate: int = 16000, seed: int = 0) -> np.nda
     rng = np.random.default_rng(seed)
     t = np.arange(int(seconds * rate)) / rate
     x = 0.2 * np.sin(2 * np.pi * (220 + 30 * np.sin(0.7 * t)) * t) + 0.1 * np.sin(2 * np.pi * 1320 * t)
-    x *= (np.sin(2 * np.pi * 0.9 * t) > -0.3)  # pauses
+    x *= np.sin(2 * np.pi * 0.9 * t) > -0.3  # pauses
     return (x + 0.02 * rng.standard_normal(t.size)).astype(np.float32)
 
 

@@ -67,8 +67,14 @@ def test_json_events_are_one_object_per_line(
     prog.emit("failure", reason="x.mp4: no face")
     events = [json.loads(line) for line in capsys.readouterr().err.splitlines()]
     steps = [e for e in events if e["type"] == "progress"]
-    assert steps[0] == {"type": "progress", "stage": "render", "done": 0, "total": 200, "unit": "frame",
-                        "elapsed": steps[0]["elapsed"]}
+    assert steps[0] == {
+        "type": "progress",
+        "stage": "render",
+        "done": 0,
+        "total": 200,
+        "unit": "frame",
+        "elapsed": steps[0]["elapsed"],
+    }
     assert [e["done"] for e in steps] == [0, *range(2, 201, 2)], "one per percent"
     assert events[-2] == {"type": "log", "level": "info", "message": "EM iteration 3: mean log-likelihood -1.5"}
     assert events[-1] == {"type": "failure", "reason": "x.mp4: no face"}
@@ -163,7 +169,8 @@ def test_python_writes_to_stderr_stay_in_order_with_stdout_while_the_filter_is_h
         "NATIVE_LOGS.release()\n"
         "print('end', flush=True)\n"
     )
-    run = subprocess.run([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                         timeout=60)
+    run = subprocess.run(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=60
+    )
     expected = [line for i in range(50) for line in (f"out {i}", f"err {i}")] + ["end"]
     assert run.stdout.splitlines() == expected

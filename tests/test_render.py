@@ -166,8 +166,13 @@ def test_render_frames_keeps_the_target_outside_the_mouth_and_review_is_side_by_
     crops = rng.integers(0, 256, (30, H, W, 3)).astype(np.uint8)
     eig = PCAStandIn(crops, n_components=5)
     frames = rng.integers(0, 256, (8, 100, 140, 3), dtype=np.uint8)
-    target = RenderTarget(frames=frames, times=frame_times(8, 25.0), fps=25.0,
-                          transforms=np.stack([similarity(70, 60)] * 8), valid=np.array([True] * 7 + [False]))
+    target = RenderTarget(
+        frames=frames,
+        times=frame_times(8, 25.0),
+        fps=25.0,
+        transforms=np.stack([similarity(70, 60)] * 8),
+        valid=np.array([True] * 7 + [False]),
+    )
     traj = rng.standard_normal((64, 5)) * 100
     out = list(render_frames(eig, traj, 200.0, target, review=True))
     assert len(out) == 8 and out[0].shape == (100, 280, 3)
@@ -193,8 +198,9 @@ def _true_trajectory_render(
     video = read_video(s1_videos[0])
     n = video.n_frames
     # Per-frame transforms with landmark-like jitter, as a tracker would give.
-    transforms = np.stack([similarity(157 + rng.normal(0, 0.5), 212 + rng.normal(0, 0.5), 0.9, rng.normal(0, 0.01))
-                           for _ in range(n)])
+    transforms = np.stack(
+        [similarity(157 + rng.normal(0, 0.5), 212 + rng.normal(0, 0.5), 0.9, rng.normal(0, 0.01)) for _ in range(n)]
+    )
     own_crops = np.stack([cv2.warpAffine(f, m, (W, H)) for f, m in zip(video.frames, transforms, strict=True)])
     coefs = eig.transform(own_crops)
     t200 = frame_times(int(round(video.duration * 200)), 200.0)
@@ -216,8 +222,9 @@ def test_true_trajectory_reproduces_the_mouth_and_leaves_the_rest(s1_videos: lis
         assert np.array_equal(out[i][alpha == 0], frames[i][alpha == 0]), f"frame {i} changed outside the mask"
     rendered_crops = np.stack([cv2.warpAffine(f, m, (W, H)) for f, m in zip(out, transforms, strict=True)])
     psnr = peak_signal_noise_ratio(own_crops, rendered_crops)
-    ssim = float(np.mean([structural_similarity(a, b, channel_axis=2) for a, b in zip(own_crops, rendered_crops,
-                                                                                         strict=True)]))
+    ssim = float(
+        np.mean([structural_similarity(a, b, channel_axis=2) for a, b in zip(own_crops, rendered_crops, strict=True)])
+    )
     limit = peak_signal_noise_ratio(own_crops, reconstructed)  # what 20 eigenlips can do, before compositing
     print(f"mouth region vs original: PSNR {psnr:.2f} dB, SSIM {ssim:.3f} (eigenlips alone: PSNR {limit:.2f} dB)")
     assert psnr > 30.0 and ssim > 0.88
@@ -230,8 +237,12 @@ def test_rendered_mp4_has_duration_rate_and_audio(s1_videos: list[Path], tmp_pat
     audio = read_audio(s1_videos[0])
     rng = np.random.default_rng(4)
     eig = PCAStandIn(rng.integers(0, 256, (25, H, W, 3)).astype(np.uint8), n_components=4)
-    target = RenderTarget(frames=video.frames, times=video.times, fps=video.fps,
-                          transforms=np.stack([similarity(157, 212, 0.9)] * video.n_frames))
+    target = RenderTarget(
+        frames=video.frames,
+        times=video.times,
+        fps=video.fps,
+        transforms=np.stack([similarity(157, 212, 0.9)] * video.n_frames),
+    )
     frames = render_frames(eig, np.zeros((600, 4)), 200.0, target, review=True)
     path = tmp_path / "out.mp4"
     write_video(path, frames, video.fps, audio=audio)

@@ -56,8 +56,13 @@ def test_score_reports_every_mode_and_converter_in_the_shape_of_evaluate(
     assert per["mse"] == pytest.approx(speech["mse"])
     assert np.mean([u["articulation"] for u in per["per_utterance"]]) == pytest.approx(speech["articulation"])
     with pytest.raises(AvlipsError, match="no 'neural' converter"):
-        score_model(train_model(features[:4], TrainSettings(mixtures=2, max_iter=3, criterion="ml"), quiet=True,
-                                reference_face=False), features[4:], converters=["neural"])
+        score_model(
+            train_model(
+                features[:4], TrainSettings(mixtures=2, max_iter=3, criterion="ml"), quiet=True, reference_face=False
+            ),
+            features[4:],
+            converters=["neural"],
+        )
 
 
 def test_score_refuses_a_report_over_its_model_before_the_work(model: LipsModel, tmp_path: Path) -> None:
@@ -76,8 +81,22 @@ def test_cli_train_heldout_prints_the_held_out_scores(
     for utt in features[:5]:
         utt.save(feats / f"{utt.id}.npz")
     out = tmp_path / "m.npz"
-    args = ["train", str(feats), "-o", str(out), "--mixtures", "2", "--max-iter", "3", "--mcte-epochs", "1",
-            "--converter", "gmm", "--heldout", "2"]
+    args = [
+        "train",
+        str(feats),
+        "-o",
+        str(out),
+        "--mixtures",
+        "2",
+        "--max-iter",
+        "3",
+        "--mcte-epochs",
+        "1",
+        "--converter",
+        "gmm",
+        "--heldout",
+        "2",
+    ]
     assert main(args) == 0
     cap = capsys.readouterr()
     assert "holding out 2 utterances" in cap.err

@@ -500,8 +500,12 @@ def test_grid_speech_streaming_equals_offline_animate_conversion(grid_model: Any
     # and it tends to the offline conversion as the look-ahead grows (past 500 ms)
     rms = [
         float(
-            np.sqrt(np.mean((_stream(StreamingConverter(grid_model, "speech", lookahead_ms=la, past_ms=1000), x, [800])
-                             - ref) ** 2))
+            np.sqrt(
+                np.mean(
+                    (_stream(StreamingConverter(grid_model, "speech", lookahead_ms=la, past_ms=1000), x, [800]) - ref)
+                    ** 2
+                )
+            )
         )
         for la in (0, 50, 200, 800)
     ]

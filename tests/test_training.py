@@ -279,7 +279,12 @@ def test_a_speech_context_widens_the_mfcc_stream_and_survives_the_model_file(
     synthetic: list[UtteranceFeatures], tmp_path: Path
 ) -> None:
     settings = TrainSettings(
-        mixtures=2, criterion="ml", max_iter=5, context_ms=40, context_stride_ms=20, context_dims=6,
+        mixtures=2,
+        criterion="ml",
+        max_iter=5,
+        context_ms=40,
+        context_stride_ms=20,
+        context_dims=6,
         lips_windows="delta-delta",
     )
     model = train_model(synthetic, settings, quiet=True, reference_face=False)

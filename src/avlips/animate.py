@@ -220,8 +220,9 @@ class AnimationResult:
 
 def _check_audio(audio: Audio, source: str) -> None:
     if audio.duration < MIN_AUDIO_S:
-        raise MediaError(f"{source}: the audio lasts {audio.duration:.3f} s, too short to animate "
-                         f"(at least {MIN_AUDIO_S} s)")
+        raise MediaError(
+            f"{source}: the audio lasts {audio.duration:.3f} s, too short to animate (at least {MIN_AUDIO_S} s)"
+        )
 
 
 def prepare_inputs(
@@ -297,10 +298,18 @@ def prepare_inputs(
         raise FaceNotFoundError(f"{video}: no mouth transforms were extracted; the mouth cannot be placed")
     # extract_recording decodes the media again; count that as decoding, the rest as features.
     redecode = stages.get("decode", 0.0)
-    t.update(decode=t.get("decode", 0.0) + t1 - t0 + redecode,
-             features=t.get("features", 0.0) + time.perf_counter() - t1 - redecode)
-    return AnimationInputs(audio=sound, mfcc=np.asarray(utt.mfcc, dtype=np.float64), config=config, video=Path(video),
-                           utterance=utt, sources=sources)
+    t.update(
+        decode=t.get("decode", 0.0) + t1 - t0 + redecode,
+        features=t.get("features", 0.0) + time.perf_counter() - t1 - redecode,
+    )
+    return AnimationInputs(
+        audio=sound,
+        mfcc=np.asarray(utt.mfcc, dtype=np.float64),
+        config=config,
+        video=Path(video),
+        utterance=utt,
+        sources=sources,
+    )
 
 
 # ------------------------------------------------------------------------------------------------------ step 2
@@ -321,8 +330,10 @@ def model_eigenlips(model: Any) -> Eigenlips:
         raise ModelFormatError("the model holds no eigenlips basis, so its trajectories cannot be rendered")
     shape = tuple(eig.crop_shape_ or ())
     if shape != (config.mouth_height, config.mouth_width, 3):
-        raise ModelFormatError(f"the model's eigenlips are of {shape} crops but its feature settings say "
-                               f"{config.mouth_height}x{config.mouth_width}x3: another feature configuration")
+        raise ModelFormatError(
+            f"the model's eigenlips are of {shape} crops but its feature settings say "
+            f"{config.mouth_height}x{config.mouth_width}x3: another feature configuration"
+        )
     return cast("Eigenlips", eig)
 
 
@@ -362,8 +373,9 @@ def convert_lips(
 
     check_model(model, mode)
     if not (block_s > 0 and context_s >= 0):
-        raise AvlipsError(f"conversion blocks of {block_s} s with {context_s} s of context: need block_s > 0, "
-                          "context_s >= 0")
+        raise AvlipsError(
+            f"conversion blocks of {block_s} s with {context_s} s of context: need block_s > 0, context_s >= 0"
+        )
     # Speech is always given: where the face is lost (no AUs), the converter falls back on it.
     statics: dict[str, np.ndarray] = {"mfcc": inputs.mfcc}
     au_missing = None
@@ -385,8 +397,9 @@ def convert_lips(
         lo, hi = max(start - context, 0), min(stop + context, T)
         piece = _convert_piece(model, which, mode, statics, au_missing, lo, hi, sequence, gv)
         if piece.ndim != 2 or piece.shape[0] != hi - lo or not np.all(np.isfinite(piece)):
-            raise ModelFormatError(f"the model's conversion gave an unusable trajectory of shape {piece.shape} for "
-                                   f"{hi - lo} input frames")
+            raise ModelFormatError(
+                f"the model's conversion gave an unusable trajectory of shape {piece.shape} for {hi - lo} input frames"
+            )
         if lips is None:
             lips = piece if (lo, hi) == (0, T) else np.empty((T, piece.shape[1]), dtype=np.float64)
         if lips is not piece:
@@ -463,8 +476,10 @@ def _output_times(inputs: AnimationInputs, fps: float | None) -> tuple[np.ndarra
     if fps is None or abs(fps - video_fps) < 1e-9:
         keep = np.flatnonzero((vt >= -0.5 / video_fps) & (vt < audio_end))
         if keep.size == 0:
-            raise MediaError(f"{inputs.sources.get('audio')}: the audio ({audio_end:.2f} s) does not overlap the "
-                             f"video's frames ({vt[0]:.2f} to {vt[-1]:.2f} s)")
+            raise MediaError(
+                f"{inputs.sources.get('audio')}: the audio ({audio_end:.2f} s) does not overlap the "
+                f"video's frames ({vt[0]:.2f} to {vt[-1]:.2f} s)"
+            )
         return vt[keep], video_fps, keep
     # Another rate: each output frame shows the video frame on screen at its time.
     start, end = max(float(vt[0]), 0.0), min(float(vt[-1]) + 1.0 / video_fps, audio_end)
@@ -605,16 +620,20 @@ def write_outputs(
     if inputs.video is not None and inputs.transforms is not None and idx is not None:
         transforms = inputs.transforms
         valid = inputs.face_valid[idx] if inputs.face_valid is not None else np.ones(len(idx), dtype=bool)
-        target = RenderTarget(frames=inputs.video_frames(idx), times=times, fps=rate,
-                              transforms=transforms[idx], valid=valid)
+        target = RenderTarget(
+            frames=inputs.video_frames(idx), times=times, fps=rate, transforms=transforms[idx], valid=valid
+        )
     elif avatar is not None and avatar_transform is not None:
         target = avatar_target(avatar, avatar_transform, duration=inputs.audio.duration, fps=rate)
     else:
         raise AvlipsError("rendering a video needs a face video or a portrait")
     t0 = time.perf_counter()
     render: dict[str, float] = {}
-    frames = _timed(render_frames(eigenlips, lips, inputs.config.frame_rate, target, settings=settings,
-                                  review=review, quiet=quiet), render, "render")
+    frames = _timed(
+        render_frames(eigenlips, lips, inputs.config.frame_rate, target, settings=settings, review=review, quiet=quiet),
+        render,
+        "render",
+    )
     # With a video, the sound ends with its last frame shown (an audio track longer than the video is cut).
     end = float(times[-1]) + 1.0 / rate if inputs.video is not None else None
     write_video(out, frames, rate, audio=_muxed_audio(inputs.audio, float(times[0]), end))
@@ -763,9 +782,11 @@ def animate(
     if inputs.utterance is not None:
         residual = eigenlips_residual(eigenlips, inputs.utterance.mouth, inputs.utterance.face_valid)
         if residual > OTHER_SPEAKER_RESIDUAL:
-            notes.append(f"{video}: the mouth in this video is unlike the model's speaker's (eigenlips residual "
-                         f"{residual:.1f} grey levels); the rendered lips are the model speaker's, so colour and shape "
-                         "will not match this face: the model is speaker dependent")
+            notes.append(
+                f"{video}: the mouth in this video is unlike the model's speaker's (eigenlips residual "
+                f"{residual:.1f} grey levels); the rendered lips are the model speaker's, so colour and shape "
+                "will not match this face: the model is speaker dependent"
+            )
     if video is None and out.suffix.lower() in VIDEO_EXTENSIONS:
         t0 = time.perf_counter()
         if isinstance(avatar, np.ndarray):
@@ -773,20 +794,46 @@ def animate(
         elif avatar is not None:
             portrait, source, target_name = load_portrait(avatar), str(avatar), "avatar"
         elif getattr(model, "reference_face", None) is not None:
-            portrait, source, target_name = np.asarray(model.reference_face, np.uint8), "the model's face", \
-                "model reference face"
+            portrait, source, target_name = (
+                np.asarray(model.reference_face, np.uint8),
+                "the model's face",
+                "model reference face",
+            )
         else:
             portrait, source, target_name = default_portrait(), "the default portrait", "default portrait"
-            notes.append("the model keeps no face of its speaker, so the mouth was rendered into the built-in portrait "
-                         "(skimage's astronaut, another person); pass --avatar PORTRAIT for the speaker's own face")
+            notes.append(
+                "the model keeps no face of its speaker, so the mouth was rendered into the built-in portrait "
+                "(skimage's astronaut, another person); pass --avatar PORTRAIT for the speaker's own face"
+            )
         portrait_m = portrait_transform(portrait, config, source=source)
         timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
     meta = {"model": model_path or "", "mode": resolved, "converter": converter or getattr(model, "converter", "gmm")}
-    traj = write_outputs(out, inputs, lips, resolved, eigenlips=eigenlips, avatar=portrait,
-                         avatar_transform=portrait_m, target_name=target_name, fps=fps, review=review,
-                         settings=settings, quiet=quiet, meta=meta, timings=timings)
-    return AnimationResult(output=out, mode=resolved, trajectory=traj, lips=lips, rate=config.frame_rate,
-                           target=target_name, notes=notes, timings=timings)
+    traj = write_outputs(
+        out,
+        inputs,
+        lips,
+        resolved,
+        eigenlips=eigenlips,
+        avatar=portrait,
+        avatar_transform=portrait_m,
+        target_name=target_name,
+        fps=fps,
+        review=review,
+        settings=settings,
+        quiet=quiet,
+        meta=meta,
+        timings=timings,
+    )
+    return AnimationResult(
+        output=out,
+        mode=resolved,
+        trajectory=traj,
+        lips=lips,
+        rate=config.frame_rate,
+        target=target_name,
+        notes=notes,
+        timings=timings,
+    )
 
 
 __all__ = [

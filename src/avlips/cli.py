@@ -30,11 +30,16 @@ DEFAULT_CONVERTER = "neural"
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-q", "--quiet", action="store_true",
-                   help="print errors only: no progress, notes, warnings or summaries")
-    p.add_argument("--progress", choices=("auto", "json", "none"), default="auto",
-                   help="progress on stderr: auto (a bar on a terminal, else a line every 10%% or 5 s), json (one "
-                   "JSON object per line, for programs: progress, log, done or failure), none (default: auto)")
+    p.add_argument(
+        "-q", "--quiet", action="store_true", help="print errors only: no progress, notes, warnings or summaries"
+    )
+    p.add_argument(
+        "--progress",
+        choices=("auto", "json", "none"),
+        default="auto",
+        help="progress on stderr: auto (a bar on a terminal, else a line every 10%% or 5 s), json (one "
+        "JSON object per line, for programs: progress, log, done or failure), none (default: auto)",
+    )
 
 
 #: Seeds numpy and scikit-learn accept (``random_state`` is a 32-bit unsigned integer there).
@@ -57,8 +62,9 @@ def _fps(text: str) -> float:
     try:
         return check_fps(float(text))
     except (ValueError, AvlipsError):
-        raise argparse.ArgumentTypeError(f"must be a frame rate from {MIN_FPS:g} to {MAX_FPS:g}, got {text!r}") \
-            from None
+        raise argparse.ArgumentTypeError(
+            f"must be a frame rate from {MIN_FPS:g} to {MAX_FPS:g}, got {text!r}"
+        ) from None
 
 
 def _milliseconds(name: str) -> Callable[[str], float]:
@@ -175,21 +181,40 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("model", help="trained model file (.npz)")
     p.add_argument("--audio", required=True, metavar="SPEECH", help="driving speech: any file with an audio track")
-    p.add_argument("--video", metavar="FACE_VIDEO", help="the speaker's face video: its AUs drive the conversion "
-                   "(speech+au by default) and its frames are the target")
-    p.add_argument("--avatar", metavar="PORTRAIT", help="without --video: a portrait image to animate (default: the "
-                   "model's face of its speaker, else a built-in portrait)")
-    p.add_argument("--mode", choices=MODES,
-                   help="input streams (default: speech+au with --video, speech without)")
-    p.add_argument("--converter", choices=("neural", "gmm"),
-                   help="the converter: neural or gmm (the paper's joint GMM); default: the model's")
-    p.add_argument("--sequence", choices=("map", "soft"), default="map",
-                   help="the GMM's mixture sequence: map (Eq. 4, the paper's) or soft (posterior-weighted)")
+    p.add_argument(
+        "--video",
+        metavar="FACE_VIDEO",
+        help="the speaker's face video: its AUs drive the conversion "
+        "(speech+au by default) and its frames are the target",
+    )
+    p.add_argument(
+        "--avatar",
+        metavar="PORTRAIT",
+        help="without --video: a portrait image to animate (default: the "
+        "model's face of its speaker, else a built-in portrait)",
+    )
+    p.add_argument("--mode", choices=MODES, help="input streams (default: speech+au with --video, speech without)")
+    p.add_argument(
+        "--converter",
+        choices=("neural", "gmm"),
+        help="the converter: neural or gmm (the paper's joint GMM); default: the model's",
+    )
+    p.add_argument(
+        "--sequence",
+        choices=("map", "soft"),
+        default="map",
+        help="the GMM's mixture sequence: map (Eq. 4, the paper's) or soft (posterior-weighted)",
+    )
     p.add_argument("--gv", action="store_true", help="the GMM's global-variance post-filter (the model's training GV)")
     p.add_argument("--side-by-side", action="store_true", help="video: original | converted, for review")
     p.add_argument("--fps", type=_fps, help="output frame rate, 1 to 240 (default: the video's, else 25)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT", help="output: .mp4, .csv, .tsv, .json or .npz "
-                   "(never one of the inputs)")
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT",
+        help="output: .mp4, .csv, .tsv, .json or .npz (never one of the inputs)",
+    )
     _common(p)
     p.set_defaults(handler=_run_animate)
 
@@ -197,14 +222,27 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
 def _run_animate(args: argparse.Namespace) -> int:
     from avlips.animate import animate
 
-    result = animate(args.model, audio=args.audio, output=args.output, video=args.video, avatar=args.avatar,
-                     mode=args.mode, fps=args.fps, review=args.side_by_side, quiet=args.quiet,
-                     converter=args.converter, sequence=args.sequence, gv=args.gv)
+    result = animate(
+        args.model,
+        audio=args.audio,
+        output=args.output,
+        video=args.video,
+        avatar=args.avatar,
+        mode=args.mode,
+        fps=args.fps,
+        review=args.side_by_side,
+        quiet=args.quiet,
+        converter=args.converter,
+        sequence=args.sequence,
+        gv=args.gv,
+    )
     for note in result.notes:
         _note(args, note)
     if not args.quiet:
-        print(f"wrote {result.output}: {result.n_frames} frames at {result.fps:g} fps, mode {result.mode}, "
-              f"target {result.target}")
+        print(
+            f"wrote {result.output}: {result.n_frames} frames at {result.fps:g} fps, mode {result.mode}, "
+            f"target {result.target}"
+        )
     return 0
 
 
@@ -219,8 +257,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--criterion", choices=("ml", "mcte"), default="mcte", help="training criterion (default: mcte)")
     p.add_argument("--covariance", choices=("diag", "full"), default="diag", help="GMM covariance (default: diag)")
     p.add_argument("--max-iter", type=_positive_int, default=100, help="EM iterations at most (default: 100)")
-    p.add_argument("--mcte-epochs", type=_positive_int, default=10,
-                   help="MCTE epochs, with --criterion mcte (default: 10)")
+    p.add_argument(
+        "--mcte-epochs", type=_positive_int, default=10, help="MCTE epochs, with --criterion mcte (default: 10)"
+    )
     p.add_argument("--seed", type=_seed, default=0, help="random seed, 0 to 2**32-1 (default: 0)")
     p.add_argument(
         "--weight",
@@ -230,16 +269,32 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         metavar="STREAM=W",
         help="stream weight of the GMM likelihood, e.g. mfcc=0 (the paper's AU mode); repeatable (default: all 1)",
     )
-    p.add_argument("--converter", choices=("gmm", "neural"),
-                   help="the model's converter: neural (a network on +-200 ms of speech, the GMM kept beside it) or "
-                   f"gmm (the paper's joint GMM only) (default: {DEFAULT_CONVERTER}; gmm with --recipe paper)")
-    p.add_argument("--recipe", choices=("default", "paper"), default="default",
-                   help="paper: the paper's own configuration (linear interpolation, zero edges, lips static + delta, "
-                   "the GMM only); default: the measured improvements (README, Evaluation)")
-    p.add_argument("--context-ms", type=float, default=0.0, metavar="MS",
-                   help="the GMM's speech context: MFCC frames within +-MS, projected (0 to 250; default 0: off)")
-    p.add_argument("--heldout", type=_positive_int, metavar="K",
-                   help="hold out K utterances (drawn with --seed), train on the rest and print their scores")
+    p.add_argument(
+        "--converter",
+        choices=("gmm", "neural"),
+        help="the model's converter: neural (a network on +-200 ms of speech, the GMM kept beside it) or "
+        f"gmm (the paper's joint GMM only) (default: {DEFAULT_CONVERTER}; gmm with --recipe paper)",
+    )
+    p.add_argument(
+        "--recipe",
+        choices=("default", "paper"),
+        default="default",
+        help="paper: the paper's own configuration (linear interpolation, zero edges, lips static + delta, "
+        "the GMM only); default: the measured improvements (README, Evaluation)",
+    )
+    p.add_argument(
+        "--context-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="the GMM's speech context: MFCC frames within +-MS, projected (0 to 250; default 0: off)",
+    )
+    p.add_argument(
+        "--heldout",
+        type=_positive_int,
+        metavar="K",
+        help="hold out K utterances (drawn with --seed), train on the rest and print their scores",
+    )
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="threads (default: 1)")
     _common(p)
     p.set_defaults(handler=_run_train)
@@ -293,8 +348,10 @@ def _run_train(args: argparse.Namespace) -> int:
         heldout = [u for i, u in enumerate(features) if i in pick]
         features = [u for i, u in enumerate(features) if i not in pick]
         say(f"holding out {len(heldout)} utterances: {', '.join(u.id for u in heldout)}")
-    say(f"training on {len(features)} utterances ({args.mixtures} mixtures, {args.criterion}, "
-        f"converter {settings.converter})")
+    say(
+        f"training on {len(features)} utterances ({args.mixtures} mixtures, {args.criterion}, "
+        f"converter {settings.converter})"
+    )
 
     def mcte_epoch(mode: str, epoch: int, loss: float) -> None:
         say(f"MCTE {mode} epoch {epoch}{' (ML)' if epoch == 0 else ''}: trajectory loss {loss:.6g}")
@@ -321,8 +378,10 @@ def _run_train(args: argparse.Namespace) -> int:
 def _print_score(e: dict[str, Any]) -> None:
     nmse = "—" if e["nmse"] is None else f"{e['nmse']:.3f}"
     art = "—" if e["articulation"] is None else f"{e['articulation']:.2f}"
-    print(f"{e['mode']:9s} {e['converter']:6s} mse {e['mse']:.4g} nmse {nmse} articulation {art} "
-          f"({e['n_utterances']} utterances)")
+    print(
+        f"{e['mode']:9s} {e['converter']:6s} mse {e['mse']:.4g} nmse {nmse} articulation {art} "
+        f"({e['n_utterances']} utterances)"
+    )
 
 
 def _add_score(sub: argparse._SubParsersAction) -> None:
@@ -334,8 +393,12 @@ def _add_score(sub: argparse._SubParsersAction) -> None:
     p.add_argument("features_dir", metavar="FEATURES_DIR", help="feature files of recordings the model did not see")
     p.add_argument("-o", "--output", required=True, metavar="REPORT_DIR", help="folder for report.json and report.md")
     p.add_argument("--modes", type=_csv, help="modes, comma-separated (default: every mode the model allows)")
-    p.add_argument("--converter", choices=("gmm", "neural"), action="append",
-                   help="converter to score; repeatable (default: every converter the model holds)")
+    p.add_argument(
+        "--converter",
+        choices=("gmm", "neural"),
+        action="append",
+        help="converter to score; repeatable (default: every converter the model holds)",
+    )
     _common(p)
     p.set_defaults(handler=_run_score)
 
@@ -343,8 +406,14 @@ def _add_score(sub: argparse._SubParsersAction) -> None:
 def _run_score(args: argparse.Namespace) -> int:
     from avlips.evaluation.score import score
 
-    report = score(args.model, args.features_dir, args.output, modes=args.modes, converters=args.converter,
-                   log=lambda text: _say(args, text))
+    report = score(
+        args.model,
+        args.features_dir,
+        args.output,
+        modes=args.modes,
+        converters=args.converter,
+        log=lambda text: _say(args, text),
+    )
     if not args.quiet:
         for e in report["results"]:
             _print_score(e)
@@ -359,8 +428,12 @@ def _add_synth_corpus(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="folder for the clips and their parameters")
     p.add_argument("--utterances", type=_positive_int, default=20, help="number of clips (default: 20)")
-    p.add_argument("--seed", type=_seed, default=0,
-                   help="random seed, 0 to 2**32-1; the same seed gives the same clips (default: 0)")
+    p.add_argument(
+        "--seed",
+        type=_seed,
+        default=0,
+        help="random seed, 0 to 2**32-1; the same seed gives the same clips (default: 0)",
+    )
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="worker processes (default: 1)")
     _common(p)
     p.set_defaults(handler=_run_synth_corpus)
@@ -396,28 +469,47 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("features_dir", metavar="FEATURES_DIR", help="folder of feature files from `avlips extract`")
     p.add_argument("-o", "--output", required=True, metavar="REPORT_DIR", help="folder for the report")
-    p.add_argument("--protocol", choices=("closed", "open", "both"), default="both",
-                   help="closed: train and convert all; open: leave-K-out cross-validation (default: both)")
+    p.add_argument(
+        "--protocol",
+        choices=("closed", "open", "both"),
+        default="both",
+        help="closed: train and convert all; open: leave-K-out cross-validation (default: both)",
+    )
     p.add_argument("--holdout", type=_positive_int, default=20, help="K of leave-K-out (default: 20)")
-    p.add_argument("--modes", type=_csv, default=MODES,
-                   help="conversion modes, comma-separated (default: speech,au,speech+au)")
+    p.add_argument(
+        "--modes", type=_csv, default=MODES, help="conversion modes, comma-separated (default: speech,au,speech+au)"
+    )
     p.add_argument("--criteria", type=_csv, default=("ml", "mcte"), help="training criteria (default: ml,mcte)")
-    p.add_argument("--mixtures", type=_csv_ints, default=(32,),
-                   help="GMM components; several (e.g. 8,16,32) are each trained and reported, the first is the "
-                   "headline and the robustness model (default: 32)")
+    p.add_argument(
+        "--mixtures",
+        type=_csv_ints,
+        default=(32,),
+        help="GMM components; several (e.g. 8,16,32) are each trained and reported, the first is the "
+        "headline and the robustness model (default: 32)",
+    )
     p.add_argument("--max-iter", type=_positive_int, default=100, help="EM iterations at most (default: 100)")
     p.add_argument("--mcte-epochs", type=_positive_int, default=10, help="MCTE epochs (default: 10)")
     p.add_argument("--no-robustness", action="store_true", help="skip the noise and face-loss conditions")
-    p.add_argument("--other", metavar="FEATURES_OR_VIDEO",
-                   help="another speaker for Fig. 6: a feature file or folder, or a video (default: GRID others/)")
+    p.add_argument(
+        "--other",
+        metavar="FEATURES_OR_VIDEO",
+        help="another speaker for Fig. 6: a feature file or folder, or a video (default: GRID others/)",
+    )
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="folds run in parallel processes (default: 1)")
-    p.add_argument("--seed", type=_seed, default=0, help="seed of folds, EM, MCTE and noise, 0 to 2**32-1 "
-                   "(default: 0)")
-    p.add_argument("--seeds", type=_csv_ints, metavar="S1,S2,...",
-                   help="run everything once per seed and report the mean and spread (e.g. 0,1,2; overrides --seed)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of folds, EM, MCTE and noise, 0 to 2**32-1 (default: 0)")
+    p.add_argument(
+        "--seeds",
+        type=_csv_ints,
+        metavar="S1,S2,...",
+        help="run everything once per seed and report the mean and spread (e.g. 0,1,2; overrides --seed)",
+    )
     p.add_argument("--no-neural", action="store_true", help="leave out the neural converter")
-    p.add_argument("--recipe", choices=("default", "paper"), default="default",
-                   help="the GMM's configuration: default (the measured improvements) or paper (as avlips train)")
+    p.add_argument(
+        "--recipe",
+        choices=("default", "paper"),
+        default="default",
+        help="the GMM's configuration: default (the measured improvements) or paper (as avlips train)",
+    )
     _common(p)
     p.set_defaults(handler=_run_evaluate)
 
@@ -443,8 +535,17 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     def say(text: str) -> None:
         _say(args, text)
 
-    summary = evaluate(args.features_dir, args.output, settings=settings, engine=engine, jobs=args.jobs,
-                       other=args.other, quiet=args.quiet, log=say, seeds=args.seeds)
+    summary = evaluate(
+        args.features_dir,
+        args.output,
+        settings=settings,
+        engine=engine,
+        jobs=args.jobs,
+        other=args.other,
+        quiet=args.quiet,
+        log=say,
+        seeds=args.seeds,
+    )
     if not args.quiet:
         for e in summary["results"]:
             if e["mixtures"] in (None, settings.mixtures[0]):
@@ -464,26 +565,54 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
         "camera).",
     )
     p.add_argument("model", help="trained model file (.npz)")
-    p.add_argument("--audio", required=True, metavar="FILE_OR_DEVICE", help="driving speech: a file with an audio "
-                   "track, or a capture device")
-    p.add_argument("--video", metavar="FILE_OR_DEVICE", help="the speaker's face video (its lip AUs join the "
-                   "speech: speech+au by default)")
-    p.add_argument("--mode", choices=MODES,
-                   help="input streams (default: speech+au with --video, speech without)")
-    p.add_argument("--lookahead-ms", type=_milliseconds("lookahead_ms"), default=50.0,
-                   help="MLPG look-ahead in ms, 0 to 5000 (default: 50)")
-    p.add_argument("--past-ms", type=_milliseconds("past_ms"), default=250.0,
-                   help="MLPG past context in ms, 0 to 5000 (default: 250)")
-    p.add_argument("--chunk-ms", type=_milliseconds("chunk_ms"), default=10.0,
-                   help="audio chunk length in ms, above 0 and at most 1000 (default: 10)")
-    p.add_argument("--video-delay-ms", type=_milliseconds("video_delay_ms"), default=0.0,
-                   help="use AUs this much older than a frame's deadline, so no frame waits for face tracking "
-                   "(0 to 1000, e.g. 40; default: 0)")
-    p.add_argument("--converter", choices=("gmm", "neural"),
-                   help="the joint GMM or the neural converter (default: the model's); the neural one's input "
-                   "window adds its right half to the latency")
-    p.add_argument("--realtime", action="store_true", help="play at the pace of the speech (default: as fast as "
-                   "possible, with simulated arrival times)")
+    p.add_argument(
+        "--audio",
+        required=True,
+        metavar="FILE_OR_DEVICE",
+        help="driving speech: a file with an audio track, or a capture device",
+    )
+    p.add_argument(
+        "--video",
+        metavar="FILE_OR_DEVICE",
+        help="the speaker's face video (its lip AUs join the speech: speech+au by default)",
+    )
+    p.add_argument("--mode", choices=MODES, help="input streams (default: speech+au with --video, speech without)")
+    p.add_argument(
+        "--lookahead-ms",
+        type=_milliseconds("lookahead_ms"),
+        default=50.0,
+        help="MLPG look-ahead in ms, 0 to 5000 (default: 50)",
+    )
+    p.add_argument(
+        "--past-ms",
+        type=_milliseconds("past_ms"),
+        default=250.0,
+        help="MLPG past context in ms, 0 to 5000 (default: 250)",
+    )
+    p.add_argument(
+        "--chunk-ms",
+        type=_milliseconds("chunk_ms"),
+        default=10.0,
+        help="audio chunk length in ms, above 0 and at most 1000 (default: 10)",
+    )
+    p.add_argument(
+        "--video-delay-ms",
+        type=_milliseconds("video_delay_ms"),
+        default=0.0,
+        help="use AUs this much older than a frame's deadline, so no frame waits for face tracking "
+        "(0 to 1000, e.g. 40; default: 0)",
+    )
+    p.add_argument(
+        "--converter",
+        choices=("gmm", "neural"),
+        help="the joint GMM or the neural converter (default: the model's); the neural one's input "
+        "window adds its right half to the latency",
+    )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="play at the pace of the speech (default: as fast as possible, with simulated arrival times)",
+    )
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="trajectory file: .csv, .tsv, .json or .npz")
     _common(p)
     p.set_defaults(handler=_run_live)
@@ -492,9 +621,19 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
 def _run_live(args: argparse.Namespace) -> int:
     from avlips.streaming.live import run_live
 
-    report = run_live(args.model, args.audio, video=args.video, mode=args.mode, lookahead_ms=args.lookahead_ms,
-                      past_ms=args.past_ms, chunk_ms=args.chunk_ms, realtime=args.realtime, output=args.output,
-                      video_delay_ms=args.video_delay_ms, converter=args.converter)
+    report = run_live(
+        args.model,
+        args.audio,
+        video=args.video,
+        mode=args.mode,
+        lookahead_ms=args.lookahead_ms,
+        past_ms=args.past_ms,
+        chunk_ms=args.chunk_ms,
+        realtime=args.realtime,
+        output=args.output,
+        video_delay_ms=args.video_delay_ms,
+        converter=args.converter,
+    )
     for note in report.notes:
         _note(args, note)
     if not args.quiet:
@@ -512,7 +651,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     # pipeline order: what a new user runs first comes first in --help
     for add in (
-        _add_demo, _add_extract, _add_train, _add_score, _add_animate, _add_live, _add_evaluate, _add_synth_corpus
+        _add_demo,
+        _add_extract,
+        _add_train,
+        _add_score,
+        _add_animate,
+        _add_live,
+        _add_evaluate,
+        _add_synth_corpus,
     ):
         add(sub)
     return parser
@@ -584,7 +730,11 @@ def _fail(reason: str) -> int:
 
 
 def _show_warning(
-    message: Warning | str, category: type[Warning], filename: str, lineno: int, file: object = None,
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: object = None,
     line: str | None = None,
 ) -> None:
     """A Python warning as one line that does not break a progress bar (a log event with --progress json)."""

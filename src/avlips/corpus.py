@@ -1149,9 +1149,7 @@ def load_features_dir(features_dir: PathLike) -> list[UtteranceFeatures]:
 # ----------------------------------------------------------------------------------------------------- alignment
 
 
-def common_config(
-    utterances: Sequence[UtteranceFeatures], *, error: type[AvlipsError] = FeatureError
-) -> FeatureConfig:
+def common_config(utterances: Sequence[UtteranceFeatures], *, error: type[AvlipsError] = FeatureError) -> FeatureConfig:
     """The feature settings every utterance was extracted with; ``error`` naming the first that differs.
 
     The one check of feature-setting consistency (training, the evaluation and feature folders use it): a model

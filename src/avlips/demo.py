@@ -165,8 +165,11 @@ def run_demo(
         return now
 
     _say(quiet, f"avlips demo: everything goes to {out}/")
-    _say(quiet, f"[1/5] synthetic corpus: {n_utterances} GRID-like sentences spoken by espeak-ng, a face photo "
-         "animated to them")
+    _say(
+        quiet,
+        f"[1/5] synthetic corpus: {n_utterances} GRID-like sentences spoken by espeak-ng, a face photo "
+        "animated to them",
+    )
     corpus = write_synth_corpus(out / "corpus", n_utterances=n_utterances, seed=seed, quiet=quiet)
     _say(quiet, "      " + corpus.report())
     t = step("corpus", started)
@@ -212,8 +215,15 @@ def run_demo(
         video = corpus.directory / f"{first.id}.mp4"
         sentence = corpus.sentences[-heldout]
         _say(quiet, f"[5/5] rendering held-out utterance {first.id} ({sentence!r}) with the MCTE model")
-        both = animate(models["mcte"], audio=video, video=video, mode="speech+au", output=out / "heldout-speech+au.mp4",
-                       review=True, quiet=quiet)
+        both = animate(
+            models["mcte"],
+            audio=video,
+            video=video,
+            mode="speech+au",
+            output=out / "heldout-speech+au.mp4",
+            review=True,
+            quiet=quiet,
+        )
         speech = animate(models["mcte"], audio=video, mode="speech", output=out / "heldout-speech.mp4", quiet=quiet)
         result.files["speech+au video (original | converted)"] = both.output
         result.files["speech-only video"] = speech.output

@@ -218,8 +218,14 @@ def _read_table(path: Path, sep: str) -> Trajectory:
     times = rows[:, 1]
     au = rows[:, 2 + n_pca :] if au_names else None
     mode = "speech" if au is None else "au-driven"
-    return Trajectory(times=times, lips=rows[:, 2 : 2 + n_pca], fps=_fps_from_times(times), mode=mode, au=au,
-                      au_names=au_names or AU_NAMES)
+    return Trajectory(
+        times=times,
+        lips=rows[:, 2 : 2 + n_pca],
+        fps=_fps_from_times(times),
+        mode=mode,
+        au=au,
+        au_names=au_names or AU_NAMES,
+    )
 
 
 def _read_json(path: Path) -> Trajectory:
@@ -238,8 +244,15 @@ def _read_json(path: Path) -> Trajectory:
         lips = np.array([f["pca"] for f in frames], dtype=np.float64).reshape(len(frames), -1)
         au_names = tuple(doc.get("au_names") or ())
         au = np.array([f["au"] for f in frames], dtype=np.float64).reshape(len(frames), -1) if au_names else None
-        return Trajectory(times=times, lips=lips, fps=float(doc["fps"]), mode=str(doc["mode"]), au=au,
-                          au_names=au_names or AU_NAMES, meta=dict(doc.get("meta") or {}))
+        return Trajectory(
+            times=times,
+            lips=lips,
+            fps=float(doc["fps"]),
+            mode=str(doc["mode"]),
+            au=au,
+            au_names=au_names or AU_NAMES,
+            meta=dict(doc.get("meta") or {}),
+        )
     except (KeyError, TypeError, ValueError) as exc:
         raise FeatureError(f"{path}: malformed trajectory ({type(exc).__name__}: {exc})") from exc
 
@@ -249,9 +262,16 @@ def _read_npz(path: Path) -> Trajectory:
     try:
         extra = {k: arrays[k] for k in meta.get("extra", [])}
         au_names = tuple(meta.get("au_names") or ())
-        return Trajectory(times=arrays["times"], lips=arrays["lips"], fps=float(meta["fps"]), mode=str(meta["mode"]),
-                          au=arrays.get("au") if au_names else None, au_names=au_names or AU_NAMES,
-                          meta=dict(meta.get("meta") or {}), extra=extra)
+        return Trajectory(
+            times=arrays["times"],
+            lips=arrays["lips"],
+            fps=float(meta["fps"]),
+            mode=str(meta["mode"]),
+            au=arrays.get("au") if au_names else None,
+            au_names=au_names or AU_NAMES,
+            meta=dict(meta.get("meta") or {}),
+            extra=extra,
+        )
     except (KeyError, TypeError, ValueError) as exc:
         raise FeatureError(f"{path}: malformed trajectory ({type(exc).__name__}: {exc})") from exc
 

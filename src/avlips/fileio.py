@@ -492,16 +492,23 @@ def check_output(
     if out.is_dir():
         raise err(f"{name}: is a folder; give a file name for the {what}")
     for desc, source in (inputs or {}).items():
-        if isinstance(source, str | os.PathLike) and os.path.exists(source) and _same_file(os.fspath(out),
-                                                                                          os.fspath(source)):
-            raise err(f"{name}: the {what} would overwrite the {desc} {os.fspath(source)!r} it is made from; "
-                      "give another output name")
+        if (
+            isinstance(source, str | os.PathLike)
+            and os.path.exists(source)
+            and _same_file(os.fspath(out), os.fspath(source))
+        ):
+            raise err(
+                f"{name}: the {what} would overwrite the {desc} {os.fspath(source)!r} it is made from; "
+                "give another output name"
+            )
     for desc, folder in (outside or {}).items():
         if isinstance(folder, str | os.PathLike) and os.path.isdir(folder):
             inside = Path(os.path.realpath(out)).is_relative_to(os.path.realpath(folder))
             if inside:
-                raise err(f"{name}: the {what} may not go into the {desc} {os.fspath(folder)!r} (everything in it "
-                          "is read as input); give a path outside it")
+                raise err(
+                    f"{name}: the {what} may not go into the {desc} {os.fspath(folder)!r} (everything in it "
+                    "is read as input); give a path outside it"
+                )
     writable_folder(out.parent, name=name, what=f"its folder {str(out.parent)!r}", error=err, create=False)
     return out
 

@@ -88,8 +88,9 @@ class NativeLogFilter:
         rb"|[IW]\d{4} \d\d:\d\d:\d+\.\d+ +\d+ [\w.+-]+:\d+\][^\n]*)\n"
     )
     #: An unfinished line that may be the start of one of them (held back until its end, or HOLD_SECONDS).
-    START = re.compile(rb"(?:I(?:N(?:F(?:O(?::.*)?)?)?)?|W(?:A(?:R(?:N(?:I(?:N(?:G(?::.*)?)?)?)?)?)?)?|[IW]\d.*)\Z",
-                       re.DOTALL)
+    START = re.compile(
+        rb"(?:I(?:N(?:F(?:O(?::.*)?)?)?)?|W(?:A(?:R(?:N(?:I(?:N(?:G(?::.*)?)?)?)?)?)?)?|[IW]\d.*)\Z", re.DOTALL
+    )
     HOLD_SECONDS = 0.2
 
     def __init__(self) -> None:
@@ -143,8 +144,9 @@ class NativeLogFilter:
             except OSError:  # no fd 2 (a daemon): nothing to filter
                 return
             self._saved = saved
-            self._pump = threading.Thread(target=self._copy, args=(read_end, os.dup(saved)), daemon=True,
-                                          name="avlips-native-log-filter")
+            self._pump = threading.Thread(
+                target=self._copy, args=(read_end, os.dup(saved)), daemon=True, name="avlips-native-log-filter"
+            )
             self._pump.start()
             if _writes_fd2(sys.stderr):  # not when it is replaced already (captured): then it has no fd 2 to bypass
                 self._python_stderr, sys.stderr = sys.stderr, DirectStderr(self, sys.stderr)
@@ -308,8 +310,11 @@ def _plain(iterable: Iterable[T], total: int | None, desc: str, unit: str) -> It
 
     def line() -> None:
         count = f"{done}/{total}" if total else f"{done}"
-        print(f"{label} {count} {unit}{_fraction(done, total)}, {time.monotonic() - start:.1f} s", file=sys.stderr,
-              flush=True)
+        print(
+            f"{label} {count} {unit}{_fraction(done, total)}, {time.monotonic() - start:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
 
     try:
         for item in iterable:
@@ -330,8 +335,14 @@ def _json(iterable: Iterable[T], total: int | None, desc: str, unit: str) -> Ite
     done = last_done = 0
 
     def event() -> None:
-        emit("progress", stage=desc or "progress", done=done, total=total, unit=unit,
-             elapsed=round(time.monotonic() - start, 3))
+        emit(
+            "progress",
+            stage=desc or "progress",
+            done=done,
+            total=total,
+            unit=unit,
+            elapsed=round(time.monotonic() - start, 3),
+        )
 
     event()
     try:

@@ -134,9 +134,7 @@ def invert_affine(transform: np.ndarray) -> np.ndarray:
     return np.concatenate([inv_a, inv_t[..., None]], axis=-1)
 
 
-def smooth_transforms(
-    transforms: np.ndarray, *, sigma_frames: float, valid: np.ndarray | None = None
-) -> np.ndarray:
+def smooth_transforms(transforms: np.ndarray, *, sigma_frames: float, valid: np.ndarray | None = None) -> np.ndarray:
     """Smooth frame-to-crop transforms over time, filling frames without a face from their neighbours.
 
     The crop-to-frame maps (where the mouth sits in frame pixels) are smoothed element-wise with a Gaussian of
@@ -258,8 +256,14 @@ class ColourMatch:
         """Lab mean and standard deviation of the target crop's ring pixels (reusable while the target is still)."""
         return _ring_stats(_to_lab(target_crop), self.ring)
 
-    def update(self, mouth: np.ndarray, target_crop: np.ndarray | None = None, *,
-               target: tuple[np.ndarray, np.ndarray] | None = None, mouth_lab: np.ndarray | None = None) -> None:
+    def update(
+        self,
+        mouth: np.ndarray,
+        target_crop: np.ndarray | None = None,
+        *,
+        target: tuple[np.ndarray, np.ndarray] | None = None,
+        mouth_lab: np.ndarray | None = None,
+    ) -> None:
         """Fold this frame's correction into the running one.
 
         ``mouth`` is float RGB in [0, 255] (or give its Lab image as ``mouth_lab``); the target is its crop (RGB) or
@@ -340,7 +344,8 @@ def paste_mouth(
     if colour is not None:
         if target_stats is None:
             target_stats = colour.target_stats(
-                cv2.warpAffine(frame, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+                cv2.warpAffine(frame, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            )
         lab = _to_lab(mouth)
         colour.update(mouth, target=target_stats, mouth_lab=lab)
         mouth = colour.apply(mouth, mouth_lab=lab)
@@ -355,10 +360,12 @@ def paste_mouth(
     sub[:, 2] = m[:, 2] + m[:, :2] @ np.array([x0, y0], dtype=np.float64)
     size = (x1 - x0, y1 - y0)
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    warped = cv2.warpAffine(np.ascontiguousarray(mouth, np.float32), sub, size, flags=flags,
-                            borderMode=cv2.BORDER_REPLICATE)
-    alpha = cv2.warpAffine(np.ascontiguousarray(mask, np.float32), sub, size, flags=flags,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    warped = cv2.warpAffine(
+        np.ascontiguousarray(mouth, np.float32), sub, size, flags=flags, borderMode=cv2.BORDER_REPLICATE
+    )
+    alpha = cv2.warpAffine(
+        np.ascontiguousarray(mask, np.float32), sub, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
+    )
     roi = out[y0:y1, x0:x1].astype(np.float32)
     blended = roi + alpha[:, :, None] * (warped - roi)
     out[y0:y1, x0:x1] = np.clip(np.rint(blended), 0, 255).astype(np.uint8)
@@ -486,18 +493,21 @@ def render_frames(
     colour: ColourMatch | None = None
     if s.colour == "lab":
         alpha = 1.0 if s.colour_smoothing_s == 0 else float(1.0 - np.exp(-1.0 / (s.colour_smoothing_s * target.fps)))
-        colour = ColourMatch(ring_mask(h, w, inner=s.ring_inner, outer=s.ring_outer), alpha=alpha,
-                             max_gain=s.max_gain)
+        colour = ColourMatch(ring_mask(h, w, inner=s.ring_inner, outer=s.ring_outer), alpha=alpha, max_gain=s.max_gain)
     n = 0
     still_stats: tuple[np.ndarray, np.ndarray] | None = None
     frames = progress(target.frames, total=target.n_frames, desc="render", quiet=quiet, unit="frame")
     for frame, mouth, m, ok in zip(frames, mouths, transforms, valid, strict=False):
         if colour is not None and target.still and still_stats is None:
             # A still target: its colour around the mouth is measured once.
-            still_stats = colour.target_stats(cv2.warpAffine(np.asarray(frame), m, (w, h), flags=cv2.INTER_LINEAR,
-                                                             borderMode=cv2.BORDER_REPLICATE))
-        out = paste_mouth(frame, mouth, m, mask, colour=colour, target_stats=still_stats) if ok else \
-            np.asarray(frame).copy()
+            still_stats = colour.target_stats(
+                cv2.warpAffine(np.asarray(frame), m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            )
+        out = (
+            paste_mouth(frame, mouth, m, mask, colour=colour, target_stats=still_stats)
+            if ok
+            else np.asarray(frame).copy()
+        )
         yield side_by_side(np.asarray(frame), out) if review else out
         n += 1
     if n != target.n_frames:

@@ -117,8 +117,11 @@ def test_bad_ground_truth_files_are_refused(tmp_path: Path) -> None:
     with pytest.raises(FeatureError, match="no such file"):
         load_mouth_params(tmp_path / "missing.mouth.npz")
     bad = tmp_path / "bad.mouth.npz"
-    save_npz(bad, {"params": np.zeros((3, 5)), "au_targets": np.zeros((3, 4)), "pose": np.zeros((2, 3)),
-                   "times": np.zeros(3)}, {"format": "avlips-synth-mouth", "version": 1})
+    save_npz(
+        bad,
+        {"params": np.zeros((3, 5)), "au_targets": np.zeros((3, 4)), "pose": np.zeros((2, 3)), "times": np.zeros(3)},
+        {"format": "avlips-synth-mouth", "version": 1},
+    )
     with pytest.raises(FeatureError, match="pose"):
         load_mouth_params(bad)
     other = tmp_path / "other.npz"
@@ -141,8 +144,9 @@ def test_cli_writes_the_same_files_with_two_workers(
         mine_v, theirs_v = read_video(out / f"{uid}.mp4"), read_video(synth_corpus.directory / f"{uid}.mp4")
         assert mine_v.frames.shape == theirs_v.frames.shape
         assert np.abs(mine_v.frames.astype(int) - theirs_v.frames.astype(int)).mean() < 1.0
-        np.testing.assert_allclose(read_audio(out / f"{uid}.mp4").samples,
-                                   read_audio(synth_corpus.directory / f"{uid}.mp4").samples, atol=1e-4)
+        np.testing.assert_allclose(
+            read_audio(out / f"{uid}.mp4").samples, read_audio(synth_corpus.directory / f"{uid}.mp4").samples, atol=1e-4
+        )
     with pytest.raises(SystemExit):
         main(["synth-corpus", "-o", str(out), "--utterances", "0"])
 

@@ -67,8 +67,11 @@ class GMMEngine:
         from avlips.model.mcte import train_mcte
 
         utts = [
-            {**self._inputs(model, s, mode, ~np.asarray(s["au_valid"], dtype=bool)), "lips": s["lips"],
-             "valid": np.asarray(s["au_valid"], dtype=bool)}
+            {
+                **self._inputs(model, s, mode, ~np.asarray(s["au_valid"], dtype=bool)),
+                "lips": s["lips"],
+                "valid": np.asarray(s["au_valid"], dtype=bool),
+            }
             for s in train
         ]
         options = dataclasses.asdict(self.settings.mcte)

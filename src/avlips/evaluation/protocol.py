@@ -347,8 +347,10 @@ def run_fold(
             pred = ridge.predict(s, mode, missing)
             out.add((mode, "ridge", None, CLEAN), score_utterance(i, pred, truth[i]))
             if neural is not None:
-                out.add((mode, "neural", None, CLEAN), score_utterance(i, engine.convert(neural, s, mode, missing),
-                                                                       truth[i]))
+                out.add(
+                    (mode, "neural", None, CLEAN),
+                    score_utterance(i, engine.convert(neural, s, mode, missing), truth[i]),
+                )
 
     wanted = settings.trajectory_id or min(utterances)
     if wanted in headline_streams:

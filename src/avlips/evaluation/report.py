@@ -204,14 +204,19 @@ SYSTEMS = ("neural", "ridge")
 
 
 def _ratio_table(
-    results: Sequence[Mapping[str, Any]], protocols: Sequence[str], modes: Sequence[str], criteria: Sequence[str],
+    results: Sequence[Mapping[str, Any]],
+    protocols: Sequence[str],
+    modes: Sequence[str],
+    criteria: Sequence[str],
     n_comp: int,
 ) -> list[str]:
     """MSE over ridge's on the same folds and inputs: the strongest simple baseline, per mode."""
     systems = [(c, n_comp) for c in criteria] + [(c, None) for c in SYSTEMS if c != "ridge"]
     lines = ["MSE over ridge's (same folds, same inputs; below 1 beats it):", ""]
-    lines += ["| Mode | " + " | ".join(f"{c} {p}" for p in protocols for c, _ in systems) + " |",
-              "|" + " --- |" * (len(systems) * len(protocols) + 1)]
+    lines += [
+        "| Mode | " + " | ".join(f"{c} {p}" for p in protocols for c, _ in systems) + " |",
+        "|" + " --- |" * (len(systems) * len(protocols) + 1),
+    ]
     for mode in modes:
         row = [MODE_LABELS[mode]]
         for p in protocols:
@@ -245,13 +250,21 @@ def summarise_seeds(summaries: Sequence[Mapping[str, Any]], seeds: Sequence[int]
         mses = np.array([v[0] for v in vals])
         ratios = np.array([v[1] for v in vals if v[1] is not None])
         arts = np.array([v[2] for v in vals if v[2] is not None])
-        out.append({
-            "protocol": protocol, "mode": mode, "criterion": crit, "mixtures": n, "n_seeds": len(vals),
-            "mse_mean": float(mses.mean()), "mse_std": float(mses.std()), "mse_seeds": mses.tolist(),
-            "ratio_to_ridge_mean": float(ratios.mean()) if ratios.size else None,
-            "ratio_to_ridge_std": float(ratios.std()) if ratios.size else None,
-            "articulation_mean": float(arts.mean()) if arts.size else None,
-        })
+        out.append(
+            {
+                "protocol": protocol,
+                "mode": mode,
+                "criterion": crit,
+                "mixtures": n,
+                "n_seeds": len(vals),
+                "mse_mean": float(mses.mean()),
+                "mse_std": float(mses.std()),
+                "mse_seeds": mses.tolist(),
+                "ratio_to_ridge_mean": float(ratios.mean()) if ratios.size else None,
+                "ratio_to_ridge_std": float(ratios.std()) if ratios.size else None,
+                "articulation_mean": float(arts.mean()) if arts.size else None,
+            }
+        )
     return {"seeds": list(seeds), "results": out}
 
 
@@ -261,8 +274,11 @@ def _seed_table(seeds: Mapping[str, Any]) -> list[str]:
     for e in seeds["results"]:
         if e["criterion"] == "mean":
             continue
-        ratio = (f"{e['ratio_to_ridge_mean']:.3f} ± {e['ratio_to_ridge_std']:.3f}"
-                 if e["ratio_to_ridge_mean"] is not None else "—")
+        ratio = (
+            f"{e['ratio_to_ridge_mean']:.3f} ± {e['ratio_to_ridge_std']:.3f}"
+            if e["ratio_to_ridge_mean"] is not None
+            else "—"
+        )
         lines.append(
             f"| {e['protocol']} | {e['mode']} | {e['criterion']} | {e['mixtures'] or '—'} | "
             f"{e['mse_mean']:.4g} ± {e['mse_std']:.2g} | {ratio} | {_fmt(e['articulation_mean'], 'r')} |"

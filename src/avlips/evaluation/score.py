@@ -94,8 +94,11 @@ def score_model(
                     "condition": "clean",
                     **m.to_dict(),
                     "per_utterance": [
-                        {"id": s.id, "mse": s.mse, "articulation": None if not np.isfinite(s.articulation)
-                         else s.articulation}
+                        {
+                            "id": s.id,
+                            "mse": s.mse,
+                            "articulation": None if not np.isfinite(s.articulation) else s.articulation,
+                        }
                         for s in scores
                     ],
                 }
@@ -116,6 +119,7 @@ def render_score_markdown(report: Mapping[str, Any]) -> str:
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for e in report["results"]:
+
         def f(x: Any, spec: str) -> str:
             return "—" if x is None else format(x, spec)
 
@@ -123,8 +127,12 @@ def render_score_markdown(report: Mapping[str, Any]) -> str:
             f"| {e['mode']} | {e['converter']} | {e['criterion']} | {f(e['mse'], '.4g')} | {f(e['nmse'], '.3f')} | "
             f"{f(e['corr'], '.3f')} | {f(e['articulation'], '.2f')} |"
         )
-    lines += ["", "MSE: Eq. 16 with a squared norm, in the model's eigenlips units, pooled over frames; "
-              "articulation: converted over true standard deviation of the first 3 PCA coefficients.", ""]
+    lines += [
+        "",
+        "MSE: Eq. 16 with a squared norm, in the model's eigenlips units, pooled over frames; "
+        "articulation: converted over true standard deviation of the first 3 PCA coefficients.",
+        "",
+    ]
     return "\n".join(lines)
 
 

@@ -303,6 +303,8 @@ def low_rate_note(source: object, rate: int, model_rate: int) -> str | None:
     """The note for driving audio sampled below the model's rate (upsampled: band-limited speech), or None."""
     if rate >= model_rate:
         return None
-    return (f"{source}: the audio is sampled at {rate} Hz and was upsampled to the {model_rate} Hz the model's "
-            f"features were made at; it holds nothing above {rate / 2000:g} kHz (band-limited speech), so the lips "
-            "may follow it less well")
+    return (
+        f"{source}: the audio is sampled at {rate} Hz and was upsampled to the {model_rate} Hz the model's "
+        f"features were made at; it holds nothing above {rate / 2000:g} kHz (band-limited speech), so the lips "
+        "may follow it less well"
+    )

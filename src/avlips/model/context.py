@@ -130,7 +130,12 @@ class SpeechContext:
 
     @classmethod
     def fit(
-        cls, frames: Sequence[np.ndarray], offsets: Sequence[int], dims: int, *, max_frames: int = 50_000,
+        cls,
+        frames: Sequence[np.ndarray],
+        offsets: Sequence[int],
+        dims: int,
+        *,
+        max_frames: int = 50_000,
         rng: np.random.Generator | None = None,
     ) -> SpeechContext:
         """Whitened PCA of the stacked frames of training utterances (each ``(T_i, D)`` normalised statics)."""

@@ -57,9 +57,7 @@ TARGET = "lips"
 __all__ = ["Converter", "Mode", "apply_gv", "convert_statics", "global_variance", "stream_frames"]
 
 
-def stream_frames(
-    layout: JointLayout, name: str, x: np.ndarray, *, what: str = "", edges: str = "zero"
-) -> np.ndarray:
+def stream_frames(layout: JointLayout, name: str, x: np.ndarray, *, what: str = "", edges: str = "zero") -> np.ndarray:
     """One stream with its dynamic features, ``(T, spec.dim)``.
 
     ``x`` may hold the statics only (``(T, static_dim)``: the layout's windows are applied with the edge rule

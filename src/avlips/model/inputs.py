@@ -250,9 +250,7 @@ def prepare_aligned(
 ) -> PreparedUtterance:
     """:class:`PreparedUtterance` from an utterance's statics on the MFCC clock (training's own statistics)."""
     valid = np.asarray(aligned.face_valid, dtype=bool)
-    inputs = input_streams(
-        layout, normalization, aligned, au_missing=~valid, edges=preparation.edges, context=context
-    )
+    inputs = input_streams(layout, normalization, aligned, au_missing=~valid, edges=preparation.edges, context=context)
     lips = np.asarray(aligned[TARGET_STREAM], dtype=np.float64)
     windows = layout.spec(TARGET_STREAM).windows
     lips_dyn = apply_windows(lips, windows)

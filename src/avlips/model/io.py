@@ -334,8 +334,12 @@ class LipsModel:
         for mode, (means, covs) in self.mode_lips.items():
             check_mode(mode)
             means, covs = np.asarray(means), np.asarray(covs)
-            if means.shape != lips_shape or covs.shape != lips_shape or means.dtype != np.float64 \
-                    or covs.dtype != np.float64:
+            if (
+                means.shape != lips_shape
+                or covs.shape != lips_shape
+                or means.dtype != np.float64
+                or covs.dtype != np.float64
+            ):
                 raise ModelFormatError(f"{source}: lips parameters of mode {mode!r} must be {lips_shape} float64")
             if not (np.all(np.isfinite(means)) and np.all(np.isfinite(covs)) and np.all(covs > 0)):
                 raise ModelFormatError(f"{source}: lips parameters of mode {mode!r} must be finite, variances > 0")
@@ -382,7 +386,8 @@ class LipsModel:
             "context": {name: list(ctx.offsets) for name, ctx in self.context.items()},
             "converter": self.converter,
             "neural": (
-                None if self.neural is None
+                None
+                if self.neural is None
                 else {"settings": self.neural.settings.to_dict(), "arrays": sorted(neural_arrays)}
             ),
         }
@@ -480,8 +485,7 @@ class LipsModel:
             reference_face=arrays.get("reference_face"),
             gv=arrays.get("gv"),
             preparation=(
-                Preparation.from_dict(meta["preparation"], source=src) if "preparation" in meta
-                else LEGACY_PREPARATION
+                Preparation.from_dict(meta["preparation"], source=src) if "preparation" in meta else LEGACY_PREPARATION
             ),
             mode_lips={m: (arrays[f"mode.{m}.lips_means"], arrays[f"mode.{m}.lips_covariances"]) for m in mode_names},
             context={k: SpeechContext(tuple(v), arrays[f"context.{k}.projection"]) for k, v in context_meta.items()},

@@ -264,7 +264,8 @@ class StreamingConverter:
         self._context = getattr(model, "context", {}).get("mfcc")
         self._mctx = (
             StreamingWindows(self._context.windows(), self._context.input_dim, edges="replicate")
-            if self._context is not None else None
+            if self._context is not None
+            else None
         )
         self._delta_right = self._mwin.right + (self._mctx.right if self._mctx is not None else 0)
         self._right = self._delta_right  # input frames after a frame's own that its features need

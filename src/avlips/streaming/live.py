@@ -279,8 +279,11 @@ def run_live(
     check_settings(lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, video_delay_ms=video_delay_ms)
     if output is not None:
         export_format(output)  # refuse an unknown extension, an unwritable folder or an input before any work
-        check_output(output, what="trajectory", inputs={
-            "model": model if isinstance(model, str | os.PathLike) else None, "audio": audio, "video": video})
+        check_output(
+            output,
+            what="trajectory",
+            inputs={"model": model if isinstance(model, str | os.PathLike) else None, "audio": audio, "video": video},
+        )
     if is_audio_device(str(audio)):
         _check_audio_device(str(audio))
     if video is not None and is_video_device(str(video)):
@@ -329,8 +332,9 @@ def warm_up(
 ) -> None:
     """Run the converter once on a little silence (and ``frame``) so that nothing is compiled or loaded while a
     session's first frames wait: the MFCC filters, the compiled MLPG kernel, the face tracker's graph."""
-    conv = StreamingConverter(model, "speech" if frame is None else mode, lookahead_ms=0, past_ms=5, tracker=tracker,
-                              converter=converter)
+    conv = StreamingConverter(
+        model, "speech" if frame is None else mode, lookahead_ms=0, past_ms=5, tracker=tracker, converter=converter
+    )
     conv.push_audio(np.zeros(int(0.1 * model.feature_config.sample_rate), dtype=np.float32))
     if frame is not None:
         conv.push_video_frame(frame, 0.0)

@@ -110,7 +110,8 @@ class StreamingWindows:
         if n_ready == 0:
             return np.zeros((0, self.width))
         beyond = (
-            np.repeat(self._pending[-1:], self.right, axis=0) if self.edges == "replicate"
+            np.repeat(self._pending[-1:], self.right, axis=0)
+            if self.edges == "replicate"
             else np.zeros((self.right, self.dim))
         )
         return self._emit(n_ready, np.concatenate([self._pending, beyond]))

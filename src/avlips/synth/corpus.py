@@ -395,8 +395,9 @@ def write_synth_corpus(
         n_workers = min(jobs, n_utterances)
         with ProcessPoolExecutor(n_workers, mp_context=context, initializer=face_rig) as pool:
             futures = [pool.submit(_write_one, out, i, seed, settings) for i in range(n_utterances)]
-            for _ in progress(as_completed(futures), total=n_utterances, desc="synthetic clips", quiet=quiet,
-                              unit="clip"):
+            for _ in progress(
+                as_completed(futures), total=n_utterances, desc="synthetic clips", quiet=quiet, unit="clip"
+            ):
                 pass
             written = [f.result() for f in futures]
     ids = [w[0] for w in written]

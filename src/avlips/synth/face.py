@@ -412,9 +412,7 @@ def _paint_mouth(rig: FaceRig, targets: np.ndarray, params: np.ndarray, canvas: 
     canvas[by0:by1, bx0:bx1] = np.round(region * (1 - alpha) + interior.astype(np.float32) * alpha).astype(np.uint8)
 
 
-def render_frame(
-    params: np.ndarray, pose: np.ndarray | None = None, *, rig: FaceRig | None = None
-) -> np.ndarray:
+def render_frame(params: np.ndarray, pose: np.ndarray | None = None, *, rig: FaceRig | None = None) -> np.ndarray:
     """One RGB frame of the synthetic face.
 
     Parameters
