@@ -158,4 +158,4 @@ def test_an_output_that_cannot_be_a_folder_is_an_error(tmp_path: Path, capsys: p
     err = capsys.readouterr().err
     assert f"{blocker / 'corpus'}: cannot create the folder" in err and "Traceback" not in err
     assert main(["demo", "-o", str(blocker), "-q"]) == 1
-    assert f"{blocker}: cannot create the folder" in capsys.readouterr().err
+    assert f"{blocker}: cannot create the demo's folder" in capsys.readouterr().err

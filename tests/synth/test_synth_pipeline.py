@@ -22,14 +22,15 @@ def test_converted_lips_beat_the_mean_trajectory(
     synth_corpus: SynthCorpus, synth_features: list[UtteranceFeatures]
 ) -> None:
     train, test = synth_features[:-2], synth_features[-2:]
-    model = train_model(train, TrainSettings(mixtures=8, criterion="ml", max_iter=40), quiet=True)
+    # the default GMM recipe, MCTE included (the paper's best; ML with the lips' delta-delta windows overshoots)
+    model = train_model(train, TrainSettings(mixtures=8, max_iter=40), quiet=True)
     prepared_train = [prepare_utterance(u, model) for u in train]
     mean = np.concatenate([p.lips[p.valid] for p in prepared_train]).mean(axis=0)
     prepared = [prepare_utterance(u, model) for u in test]
     assert all(p.valid.all() for p in prepared)
     baseline = pool([score_utterance(p.id, np.tile(mean, (len(p.lips), 1)), p.lips) for p in prepared]).mse
     for mode in MODES:
-        converter = Converter(model, mode)
+        converter = Converter(model, mode)  # each mode with its own MCTE-refined lips
         err = pool([score_utterance(p.id, converter.convert(p.inputs), p.lips) for p in prepared])
         print(f"\n{mode}: MSE {err.mse:.4g} (mean baseline {baseline:.4g}), correlation {err.corr:.3f}")
         assert err.mse < 0.7 * baseline, mode
