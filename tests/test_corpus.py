@@ -602,6 +602,7 @@ def test_a_dead_worker_fails_only_its_recording(synth_clip: Path, tmp_path: Path
 
 
 @pytest.mark.slow
+@pytest.mark.slow
 @needs_proc
 @needs_two_cores
 @pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])

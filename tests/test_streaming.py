@@ -831,6 +831,7 @@ class _CountingNet:
         return self.net.predict_frames(stacked, mode)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["speech", "speech+au"])
 def test_neural_work_and_memory_per_frame_stay_bounded(neural_model: SimpleNamespace, mode: str) -> None:
     """Each frame is predicted a bounded number of times, and tracemalloc's peak does not grow with the stream."""

@@ -130,6 +130,7 @@ def test_bad_ground_truth_files_are_refused(tmp_path: Path) -> None:
         load_mouth_params(other)
 
 
+@pytest.mark.slow
 def test_cli_writes_the_same_files_with_two_workers(
     synth_corpus: SynthCorpus, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
