@@ -63,7 +63,9 @@ def main() -> None:
         tmp = Path(tmp_dir)
         t0 = time.perf_counter()
         features = [extract_recording(p, config=config) for p in paths[: args.train_clips]]
-        model = train_model(features, TrainSettings(mixtures=args.mixtures, criterion="ml", max_iter=30), quiet=True)
+        model = train_model(
+            features, TrainSettings(mixtures=args.mixtures, criterion="ml", max_iter=30, converter="gmm"), quiet=True
+        )
         model.save(tmp / "model.npz")
         trained = time.perf_counter() - t0
         print(f"model: {args.mixtures} mixtures on {args.train_clips} clips, trained in {trained:.1f} s (not timed)")

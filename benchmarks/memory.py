@@ -119,7 +119,9 @@ def main() -> None:
         tmp = Path(tmp_dir)
         t0 = time.perf_counter()
         features = [extract_recording(p, config=FeatureConfig()) for p in paths[: args.train_clips]]
-        model = train_model(features, TrainSettings(mixtures=8, criterion="ml", max_iter=10), quiet=True)
+        model = train_model(
+            features, TrainSettings(mixtures=8, criterion="ml", max_iter=10, converter="gmm"), quiet=True
+        )
         model_path = tmp / "model.npz"
         model.save(model_path)
         print(f"model: 8 mixtures (ML, 10 iterations) on {args.train_clips} clips, {time.perf_counter() - t0:.1f} s")

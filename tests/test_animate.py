@@ -66,7 +66,9 @@ def model_path(train_features: list[UtteranceFeatures], tmp_path_factory: pytest
     from avlips.training import TrainSettings, train_model
 
     path = tmp_path_factory.mktemp("model") / "model.npz"
-    train_model(train_features, TrainSettings(mixtures=4, criterion="ml", max_iter=10), quiet=True).save(path)
+    train_model(
+        train_features, TrainSettings(mixtures=4, criterion="ml", max_iter=10, converter="gmm"), quiet=True
+    ).save(path)
     return path
 
 
@@ -388,7 +390,9 @@ def test_animate_converts_with_the_models_converter_or_the_one_asked_for(
     assert main(["animate", str(path), "--audio", str(clip), "--converter", "gmm", "-o", str(tmp_path / "c.csv")]) == 0
     np.testing.assert_allclose(read_trajectory(tmp_path / "c.csv").lips, read_trajectory(tmp_path / "b.csv").lips)
     gmm_only = tmp_path / "gmm.npz"
-    train_model(train_features, TrainSettings(mixtures=2, criterion="ml", max_iter=5), quiet=True).save(gmm_only)
+    train_model(
+        train_features, TrainSettings(mixtures=2, criterion="ml", max_iter=5, converter="gmm"), quiet=True
+    ).save(gmm_only)
     with pytest.raises(ModelFormatError, match="no neural converter"):
         animate(gmm_only, audio=clip, output=tmp_path / "d.csv", converter="neural")
 

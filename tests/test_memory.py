@@ -129,7 +129,9 @@ def train_features(s1_videos: list[Path]) -> list[UtteranceFeatures]:
 def model(train_features: list[UtteranceFeatures]):  # noqa: ANN201 - a LipsModel
     from avlips.training import TrainSettings, train_model
 
-    return train_model(train_features, TrainSettings(mixtures=8, criterion="ml", max_iter=10), quiet=True)
+    return train_model(
+        train_features, TrainSettings(mixtures=8, criterion="ml", max_iter=10, converter="gmm"), quiet=True
+    )
 
 
 @pytest.fixture(scope="module")

@@ -58,7 +58,10 @@ def test_score_reports_every_mode_and_converter_in_the_shape_of_evaluate(
     with pytest.raises(AvlipsError, match="no 'neural' converter"):
         score_model(
             train_model(
-                features[:4], TrainSettings(mixtures=2, max_iter=3, criterion="ml"), quiet=True, reference_face=False
+                features[:4],
+                TrainSettings(mixtures=2, max_iter=3, criterion="ml", converter="gmm"),
+                quiet=True,
+                reference_face=False,
             ),
             features[4:],
             converters=["neural"],

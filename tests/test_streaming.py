@@ -462,7 +462,7 @@ def grid_model(s1_videos: list[Path]) -> Any:
     from avlips.training import TrainSettings, train_model
 
     feats = [extract_recording(p, config=CONFIG) for p in s1_videos[:3]]
-    return train_model(feats, TrainSettings(mixtures=8, criterion="ml", max_iter=15), quiet=True)
+    return train_model(feats, TrainSettings(mixtures=8, criterion="ml", max_iter=15, converter="gmm"), quiet=True)
 
 
 @pytest.fixture(scope="module")

@@ -56,7 +56,7 @@ def synthetic() -> list[UtteranceFeatures]:
 
 @pytest.fixture(scope="module")
 def synthetic_model(synthetic: list[UtteranceFeatures]) -> LipsModel:
-    return train_model(synthetic, TrainSettings(mixtures=3, criterion="ml", max_iter=30), quiet=True)
+    return train_model(synthetic, TrainSettings(mixtures=3, criterion="ml", max_iter=30, converter="gmm"), quiet=True)
 
 
 def test_training_pipeline_on_synthetic_features(
@@ -135,7 +135,9 @@ def test_speech_only_model_and_stream_weights(synthetic: list[UtteranceFeatures]
     model = train_model(synthetic, speech_only, quiet=True, reference_face=False)
     assert model.layout.names == ("mfcc", "lips") and set(model.normalization) == {"mfcc"}
     weighted = train_model(
-        synthetic, TrainSettings(mixtures=2, criterion="ml", stream_weights={"mfcc": 0.0}, max_iter=5), quiet=True
+        synthetic,
+        TrainSettings(mixtures=2, criterion="ml", stream_weights={"mfcc": 0.0}, max_iter=5, converter="gmm"),
+        quiet=True,
     )
     np.testing.assert_array_equal(weighted.gmm.stream_weight_vector(), [0.0, 1.0, 1.0])
     assert weighted.stream_weights == {"mfcc": 0.0}
@@ -143,16 +145,16 @@ def test_speech_only_model_and_stream_weights(synthetic: list[UtteranceFeatures]
 
 def test_training_errors(synthetic: list[UtteranceFeatures]) -> None:
     with pytest.raises(TrainingError, match="no training utterances"):
-        train_model([], TrainSettings(criterion="ml"))
+        train_model([], TrainSettings(criterion="ml", converter="gmm"))
     with pytest.raises(TrainingError, match="criterion"):
         TrainSettings(criterion="map")
     with pytest.raises(TrainingError, match="seed"):
         TrainSettings(random_state=-1)
     other = _synthetic_utterance(np.random.default_rng(1), "x", FeatureConfig(mouth_height=12, mouth_width=16))
     with pytest.raises(TrainingError, match="other feature settings"):
-        train_model([*synthetic, other], TrainSettings(criterion="ml"))
+        train_model([*synthetic, other], TrainSettings(criterion="ml", converter="gmm"))
     with pytest.raises(TrainingError, match="fewer than the 5000 mixture"):
-        train_model(synthetic, TrainSettings(mixtures=5000, criterion="ml"), quiet=True)
+        train_model(synthetic, TrainSettings(mixtures=5000, criterion="ml", converter="gmm"), quiet=True)
     with pytest.raises(TrainingError, match="bad stream weight nose"):
         TrainSettings(criterion="ml", stream_weights={"nose": 1.0})
     with pytest.raises(TrainingError, match="bad stream weight au"):
@@ -160,7 +162,7 @@ def test_training_errors(synthetic: list[UtteranceFeatures]) -> None:
     blind = [_synthetic_utterance(np.random.default_rng(2), "b")]
     blind[0].face_valid[:] = False
     with pytest.raises(TrainingError, match="tracked face"):
-        train_model(blind, TrainSettings(criterion="ml"), quiet=True)
+        train_model(blind, TrainSettings(criterion="ml", converter="gmm"), quiet=True)
 
 
 def test_model_file_round_trip_keeps_conversion_inputs(
@@ -187,7 +189,10 @@ def grid_features(s1_videos: list[Path]) -> list[UtteranceFeatures]:
 def test_train_on_real_grid_clips(grid_features: list[UtteranceFeatures], tmp_path: Path) -> None:
     ems: list[tuple[int, float]] = []
     model = train_model(
-        grid_features[:2], TrainSettings(mixtures=4, criterion="ml"), quiet=True, on_em=lambda i, x: ems.append((i, x))
+        grid_features[:2],
+        TrainSettings(mixtures=4, criterion="ml", converter="gmm"),
+        quiet=True,
+        on_em=lambda i, x: ems.append((i, x)),
     )
     assert [i for i, _ in ems] == list(range(1, len(ems) + 1))
     assert model.training.ml_log_likelihood == [x for _, x in ems]
@@ -286,6 +291,7 @@ def test_a_speech_context_widens_the_mfcc_stream_and_survives_the_model_file(
         context_stride_ms=20,
         context_dims=6,
         lips_windows="delta-delta",
+        converter="gmm",
     )
     model = train_model(synthetic, settings, quiet=True, reference_face=False)
     ctx = model.context["mfcc"]
@@ -347,3 +353,4 @@ def test_the_paper_recipe_is_the_papers_configuration() -> None:
     assert paper.mixtures == 16 and paper.criterion == "mcte"
     default = TrainSettings()
     assert default.preparation == Preparation() and default.lips_windows == "delta-delta"
+    assert default.converter == "neural"  # the winner of the open protocol; the paper's GMM one setting away

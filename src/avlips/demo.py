@@ -191,7 +191,7 @@ def run_demo(
     _say(quiet, f"[3/5] training on {len(train)} utterances ({mixtures} mixtures): ML (EM), then MCTE")
     models: dict[str, LipsModel] = {}
     for criterion in progress(CRITERIA, total=len(CRITERIA), desc="training", quiet=quiet, unit="model"):
-        settings = TrainSettings(mixtures=mixtures, criterion=criterion, random_state=seed)
+        settings = TrainSettings(mixtures=mixtures, criterion=criterion, random_state=seed, converter="gmm")
         model = train_model(train, settings, quiet=quiet)
         path = out / f"model-{criterion}.npz"
         model.save(path)

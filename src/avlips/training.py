@@ -132,9 +132,9 @@ class TrainSettings:
         dimensions, replace the MFCC statics and their Δ/ΔΔ (the stacked frames carry the dynamics); 0 ms: the
         paper's one frame with Δ and ΔΔ. Streaming pays the right half of the context in look-ahead.
     converter
-        The model's default converter: ``"gmm"`` (the paper's joint GMM only) or ``"neural"`` (the neural converter
-        of :mod:`avlips.model.neural` too, on the same basis and normalisation; the GMM stays in the model, one
-        ``--converter gmm`` away).
+        The model's default converter: ``"neural"`` (the default: the neural converter of :mod:`avlips.model.neural`,
+        trained beside the GMM on the same basis and normalisation; the GMM stays in the model, one
+        ``--converter gmm`` away) or ``"gmm"`` (the paper's joint GMM only).
     neural
         The neural converter's settings (:class:`avlips.model.neural.NeuralSettings`).
     lips_windows
@@ -156,7 +156,7 @@ class TrainSettings:
     mcte_modes: tuple[str, ...] | None = None
     preparation: Preparation = field(default_factory=Preparation)
     lips_windows: str = "delta-delta"
-    converter: str = "gmm"
+    converter: str = "neural"
     neural: NeuralSettings = field(default_factory=NeuralSettings)
     context_ms: float = 0.0
     context_stride_ms: float = 40.0

@@ -23,7 +23,7 @@ def test_converted_lips_beat_the_mean_trajectory(
 ) -> None:
     train, test = synth_features[:-2], synth_features[-2:]
     # the default GMM recipe, MCTE included (the paper's best; ML with the lips' delta-delta windows overshoots)
-    model = train_model(train, TrainSettings(mixtures=8, max_iter=40), quiet=True)
+    model = train_model(train, TrainSettings(mixtures=8, max_iter=40, converter="gmm"), quiet=True)
     prepared_train = [prepare_utterance(u, model) for u in train]
     mean = np.concatenate([p.lips[p.valid] for p in prepared_train]).mean(axis=0)
     prepared = [prepare_utterance(u, model) for u in test]

@@ -53,7 +53,10 @@ class GMMEngine:
     def fit(self, train: Sequence[UtteranceFeatures], *, n_components: int, random_state: int) -> Any:
         from avlips.training import train_model
 
-        settings = dataclasses.replace(self.settings, criterion="ml", mixtures=n_components, random_state=random_state)
+        # the fold's GMM (ML); MCTE per mode and the neural converter are fitted by refine and fit_neural
+        settings = dataclasses.replace(
+            self.settings, criterion="ml", converter="gmm", mixtures=n_components, random_state=random_state
+        )
         return train_model(train, settings, jobs=1, quiet=True, reference_face=False)
 
     @staticmethod
