@@ -294,3 +294,26 @@ def test_live_writers_and_foreign_files_are_left_alone(tmp_path: Path) -> None:
     os.utime(old, (long_ago, long_ago))
     save_npz(target, {"a": np.zeros(1)}, META)
     assert not old.exists() and fresh.exists() and all(p.exists() for p in unrelated)
+
+
+def test_the_extract_cache_check_does_not_inflate_a_crafted_metadata_member(tmp_path: Path) -> None:
+    """corpus._read_meta (is a cached feature file up to date?) checks the metadata's declared size first."""
+    import io
+    import zipfile
+
+    from avlips.corpus import _read_meta
+    from avlips.fileio import MAX_META_BYTES, META_KEY
+
+    def archive(path: Path, text: str) -> Path:
+        buf = io.BytesIO()
+        np.save(buf, np.array(text), allow_pickle=False)
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr(f"{META_KEY}.npy", buf.getvalue())
+        return path
+
+    small = archive(tmp_path / "ok.npz", '{"format": "x"}')
+    assert _read_meta(small) == {"format": "x"}
+    # valid JSON, 4 bytes a character as numpy stores text: far beyond the bound once inflated, small on disk
+    bomb = archive(tmp_path / "bomb.npz", '{"pad": "' + "x" * MAX_META_BYTES + '"}')
+    assert bomb.stat().st_size < 1_000_000
+    assert _read_meta(bomb) is None

@@ -71,7 +71,7 @@ import numpy as np
 
 from avlips.errors import AvlipsError, FaceNotFoundError, FeatureError, InputShapeError, MediaError
 from avlips.features.config import FeatureConfig
-from avlips.fileio import META_KEY, ArrayHeader, find_duplicates, load_npz, save_npz, write_json
+from avlips.fileio import MAX_META_BYTES, META_KEY, ArrayHeader, find_duplicates, load_npz, save_npz, write_json
 from avlips.progress import progress
 from avlips.streams import resample_to_times
 
@@ -295,8 +295,17 @@ class UtteranceFeatures:
 
 
 def _read_meta(path: Path) -> dict[str, Any] | None:
-    """The metadata of a feature file, or None when it is missing or unreadable (only that entry is read)."""
+    """The metadata of a feature file, or None when it is missing or unreadable (only that entry is read).
+
+    Its declared size is checked first, as :func:`avlips.fileio.load_npz` does: a crafted cache file cannot make
+    the up-to-date check inflate gigabytes.
+    """
+    import zipfile
+
     try:
+        with zipfile.ZipFile(path) as zf:
+            if zf.getinfo(f"{META_KEY}.npy").file_size > MAX_META_BYTES:
+                return None
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data[META_KEY][()]))
     except Exception:  # any unreadable file is simply not up to date
