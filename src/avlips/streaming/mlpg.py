@@ -19,7 +19,7 @@ import numba
 import numpy as np
 
 from avlips.errors import InputShapeError
-from avlips.streams import Window
+from avlips.streams import Window, check_windows
 
 
 class WindowedMLPG:
@@ -34,9 +34,8 @@ class WindowedMLPG:
     """
 
     def __init__(self, windows: Sequence[Window], means: np.ndarray, variances: np.ndarray) -> None:
+        windows = check_windows(windows, what="MLPG windows")
         n_win = len(windows)
-        if n_win == 0:
-            raise InputShapeError("MLPG needs at least one window")
         means = np.asarray(means, dtype=np.float64)
         variances = np.asarray(variances, dtype=np.float64)
         if means.ndim != 2 or means.shape != variances.shape or means.shape[1] % n_win:
@@ -49,9 +48,7 @@ class WindowedMLPG:
         self.widths = np.array([len(w[2]) for w in windows], dtype=np.int64)
         self.coefs = np.zeros((n_win, int(self.widths.max())))
         for i, w in enumerate(windows):
-            if int(w[0]) < 0 or int(w[1]) < 0 or len(w[2]) != int(w[0]) + int(w[1]) + 1:
-                raise InputShapeError(f"window ({w[0]}, {w[1]}, {w[2]}) must have left + right + 1 coefficients")
-            self.coefs[i, : len(w[2])] = np.asarray(w[2], dtype=np.float64)
+            self.coefs[i, : len(w[2])] = w[2]
         self.half = max(max(int(w[0]), int(w[1])) for w in windows)
         self.bandwidth = max(int(w[0]) + int(w[1]) for w in windows)
         self.prec = 1.0 / variances
