@@ -466,7 +466,9 @@ def train_model(
             refine_by_mode(model, prepared, held, settings, quiet=quiet, on_mcte=on_mcte)
             lap("mcte")
         if settings.converter == "neural":
-            model.neural = fit_neural(model, aligned, settings.neural, quiet=quiet)
+            # the seed of everything random seeds the networks too
+            neural = dataclasses.replace(settings.neural, random_state=settings.random_state)
+            model.neural = fit_neural(model, aligned, neural, quiet=quiet)
             model.converter = "neural"
             lap("neural")
     if reference_face:
