@@ -275,13 +275,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="the model's converter: neural (a network on +-200 ms of speech, the GMM kept beside it) or "
         f"gmm (the paper's joint GMM only) (default: {DEFAULT_CONVERTER}; gmm with --recipe paper)",
     )
-    p.add_argument(
-        "--recipe",
-        choices=("default", "paper"),
-        default="default",
-        help="paper: the paper's own configuration (linear interpolation, zero edges, lips static + delta, "
-        "the GMM only); default: the measured improvements (README, Evaluation)",
-    )
+    _recipe_option(p)
     p.add_argument(
         "--context-ms",
         type=float,
@@ -298,6 +292,17 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="threads (default: 1)")
     _common(p)
     p.set_defaults(handler=_run_train)
+
+
+def _recipe_option(p: argparse.ArgumentParser) -> None:
+    """``--recipe default|paper`` (train and evaluate: :meth:`avlips.training.TrainSettings.paper`)."""
+    p.add_argument(
+        "--recipe",
+        choices=("default", "paper"),
+        default="default",
+        help="paper: the paper's own configuration (linear interpolation, zero edges, lips static + delta, "
+        "the GMM only); default: the measured improvements (README, Evaluation)",
+    )
 
 
 def _stream_weight(text: str) -> tuple[str, float]:
@@ -504,12 +509,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         help="run everything once per seed and report the mean and spread (e.g. 0,1,2; overrides --seed)",
     )
     p.add_argument("--no-neural", action="store_true", help="leave out the neural converter")
-    p.add_argument(
-        "--recipe",
-        choices=("default", "paper"),
-        default="default",
-        help="the GMM's configuration: default (the measured improvements) or paper (as avlips train)",
-    )
+    _recipe_option(p)
     _common(p)
     p.set_defaults(handler=_run_evaluate)
 
