@@ -59,7 +59,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
@@ -74,6 +74,7 @@ from avlips.features.config import FeatureConfig
 from avlips.fileio import MAX_META_BYTES, META_KEY, ArrayHeader, find_duplicates, load_npz, save_npz, write_json
 from avlips.progress import progress
 from avlips.streams import resample_to_times
+from avlips.timing import Laps
 
 if TYPE_CHECKING:
     from avlips.features.face import FaceTracker
@@ -381,16 +382,11 @@ def find_recordings(corpus_dir: PathLike) -> list[Recording]:
 # ----------------------------------------------------------------------------------------------------- extraction
 
 
-@contextmanager
-def _timed(timings: dict[str, float] | None, cpu_timings: dict[str, float] | None, stage: str) -> Iterator[None]:
-    start, cpu_start = time.perf_counter(), time.process_time()
-    try:
-        yield
-    finally:
-        if timings is not None:
-            timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - start
-        if cpu_timings is not None:
-            cpu_timings[stage] = cpu_timings.get(stage, 0.0) + time.process_time() - cpu_start
+def _timed(
+    timings: dict[str, float] | None, cpu_timings: dict[str, float] | None, stage: str
+) -> AbstractContextManager[None]:
+    """Wall and CPU seconds of a stage of extraction, into the (optional) dicts of the caller."""
+    return Laps({} if timings is None else timings, cpu=cpu_timings, digits=None).stage(stage)
 
 
 def _damage_text(video: Any) -> str:

@@ -22,7 +22,6 @@ Everything is set by one typed :class:`TrainSettings`.
 from __future__ import annotations
 
 import dataclasses
-import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -61,6 +60,7 @@ from avlips.streams import (
     Window,
     default_streams,
 )
+from avlips.timing import Laps
 
 # The preparation of inputs lives in the model layer (avlips.model.inputs); these names stay importable from here.
 __all__ = [
@@ -367,13 +367,7 @@ def train_model(
     from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
 
     seconds: dict[str, float] = {}
-    clock = time.perf_counter()
-
-    def lap(stage: str) -> None:
-        nonlocal clock
-        now = time.perf_counter()
-        seconds[stage] = round(now - clock, 3)
-        clock = now
+    lap = Laps(seconds).lap
 
     with threadpool_limits(limits=jobs):
         eigen = Eigenlips(config.n_lips_components, random_state=settings.random_state)

@@ -38,6 +38,7 @@ from avlips.evaluation.robustness import (
 )
 from avlips.modes import MODE_STREAMS, MODES
 from avlips.progress import progress
+from avlips.timing import Laps
 
 CRITERIA: tuple[str, ...] = ("ml", "mcte")
 PROTOCOLS: tuple[str, ...] = ("closed", "open")
@@ -218,12 +219,6 @@ class FoldOutcome:
     seconds: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
 
-    def tick(self, stage: str, since: float) -> float:
-        """Add the seconds since ``since`` to ``stage``; returns now."""
-        now = time.perf_counter()
-        self.timings[stage] = round(self.timings.get(stage, 0.0) + now - since, 3)
-        return now
-
     def add(self, key: ScoreKey, score: UtteranceScore) -> None:
         self.scores.setdefault(key, []).append(score)
 
@@ -289,22 +284,22 @@ def run_fold(
     headline: dict[str, dict[str, Any]] = {}
     headline_streams: dict[str, Streams] = {}
     train_streams: list[Streams] = []
-    tic = t0
+    laps = Laps(out.timings)
     for k, n_comp in enumerate(settings.mixtures):
         ml = engine.fit(train_utts, n_components=n_comp, random_state=settings.seed)
         for piece in ("eigenlips", "normalisation", "gmm"):
             record.add(piece, engine.fitted_ids(ml))
-        tic = out.tick("ml", tic)
+        laps.lap("ml")
         models: dict[str, dict[str, Any]] = {"ml": {mode: ml for mode in settings.modes}}
         train_streams = [engine.streams(ml, u) for u in train_utts]
-        tic = out.tick("streams", tic)
+        laps.lap("streams")
         if "mcte" in settings.criteria:
             models["mcte"] = {
                 mode: engine.refine(ml, train_streams, mode=mode, random_state=settings.seed) for mode in settings.modes
             }
             for m in models["mcte"].values():
                 record.add("mcte", engine.fitted_ids(m, "mcte"))
-            tic = out.tick("mcte", tic)
+            laps.lap("mcte")
         out.training[str(n_comp)] = {
             "ml": engine.training_info(ml),
             **{f"mcte/{mode}": engine.training_info(m) for mode, m in models.get("mcte", {}).items()},
@@ -319,7 +314,7 @@ def run_fold(
         if k == 0:
             headline, headline_streams = models, test_streams
             headline_train, headline_ml = train_streams, ml
-        tic = out.tick("convert", tic)
+        laps.lap("convert")
 
     # baselines on the same folds and features (the headline model's basis)
     train_streams = headline_train
@@ -331,14 +326,14 @@ def run_fold(
         ridge_modes, context=settings.ridge_context, stride=settings.ridge_stride, alpha=settings.ridge_alpha
     ).fit(train_streams)
     record.add("ridge", [str(s["id"]) for s in train_streams])
-    tic = out.tick("baselines", tic)
+    laps.lap("baselines")
     # the neural converter, on the headline model's basis and normalisation (the same inputs as every system)
     neural = None
     if settings.neural:
         neural = engine.fit_neural(headline_ml, train_streams, modes=ridge_modes, random_state=settings.seed)
         record.add("neural", engine.fitted_ids(neural, "neural"))
         out.training["neural"] = engine.training_info(neural)
-        tic = out.tick("neural", tic)
+        laps.lap("neural")
     del train_streams, headline_train
     for i, s in headline_streams.items():
         out.add(("none", "mean", None, CLEAN), score_utterance(i, mean.predict(len(truth[i])), truth[i]))
@@ -355,11 +350,11 @@ def run_fold(
     wanted = settings.trajectory_id or min(utterances)
     if wanted in headline_streams:
         out.trajectory = _trajectory(wanted, headline_streams[wanted], headline, engine)
-    tic = out.tick("trajectory", tic)
+    laps.lap("trajectory")
 
     if protocol == "open" and settings.robustness:
         _robustness(out, headline, ridge, train_utts, test_utts, headline_streams, truth, settings, engine)
-        tic = out.tick("robustness", tic)
+        laps.lap("robustness")
     out.seconds = time.perf_counter() - t0
     return out
 
