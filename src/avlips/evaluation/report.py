@@ -211,7 +211,8 @@ def _ratio_table(
     n_comp: int,
 ) -> list[str]:
     """MSE over ridge's on the same folds and inputs: the strongest simple baseline, per mode."""
-    systems = [(c, n_comp) for c in criteria] + [(c, None) for c in SYSTEMS if c != "ridge"]
+    fitted = {e["criterion"] for e in results}
+    systems = [(c, n_comp) for c in criteria] + [(c, None) for c in SYSTEMS if c != "ridge" and c in fitted]
     lines = ["MSE over ridge's (same folds, same inputs; below 1 beats it):", ""]
     lines += [
         "| Mode | " + " | ".join(f"{c} {p}" for p in protocols for c, _ in systems) + " |",
