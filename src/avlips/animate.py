@@ -57,6 +57,7 @@ from avlips.streams import frame_times, resample_to_times
 if TYPE_CHECKING:
     from avlips.corpus import AlignedStreams, UtteranceFeatures
     from avlips.features.eigenlips import Eigenlips
+    from avlips.model.io import LipsModel
 
 #: Output extensions: a rendered video, or trajectories (see :mod:`avlips.export`).
 VIDEO_EXTENSIONS = (".mp4",)
@@ -344,7 +345,7 @@ def check_model(model: Any, mode: Mode) -> None:
 
 
 def convert_lips(
-    model: Any,
+    model: LipsModel,
     inputs: AnimationInputs,
     mode: Mode,
     *,
@@ -409,7 +410,7 @@ def convert_lips(
 
 
 def _convert_piece(
-    model: Any,
+    model: LipsModel,
     converter: str,
     mode: Mode,
     statics: dict[str, np.ndarray],

@@ -15,13 +15,16 @@ import copy
 import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from avlips.corpus import UtteranceFeatures
 from avlips.errors import FeatureError
 from avlips.training import TrainSettings
+
+if TYPE_CHECKING:
+    from avlips.model.io import LipsModel
 
 
 @dataclass
@@ -50,7 +53,7 @@ class GMMEngine:
             "stream_weights": "equal (1) in training; each mode's posteriors use only its own streams",
         }
 
-    def fit(self, train: Sequence[UtteranceFeatures], *, n_components: int, random_state: int) -> Any:
+    def fit(self, train: Sequence[UtteranceFeatures], *, n_components: int, random_state: int) -> LipsModel:
         from avlips.training import train_model
 
         # the fold's GMM (ML); MCTE per mode and the neural converter are fitted by refine and fit_neural
@@ -60,13 +63,15 @@ class GMMEngine:
         return train_model(train, settings, jobs=1, quiet=True, reference_face=False)
 
     @staticmethod
-    def fitted_ids(model: Any, piece: str = "ml") -> list[str]:
+    def fitted_ids(model: LipsModel, piece: str = "ml") -> list[str]:
         """The utterance ids a model's ``piece`` (``"ml"``: basis, normalisation, GMM; ``"mcte"``) was fitted on,
         as recorded by the code that fitted it."""
         key = {"mcte": "mcte_utterance_ids", "neural": "neural_utterance_ids"}.get(piece, "utterance_ids")
         return [str(i) for i in model.training.settings.get(key, [])]
 
-    def refine(self, model: Any, train: Sequence[Mapping[str, np.ndarray]], *, mode: str, random_state: int) -> Any:
+    def refine(
+        self, model: LipsModel, train: Sequence[Mapping[str, np.ndarray]], *, mode: str, random_state: int
+    ) -> LipsModel:
         from avlips.model.mcte import train_mcte
 
         utts = [
@@ -88,7 +93,7 @@ class GMMEngine:
         refined.training.settings["mcte_utterance_ids"] = [str(s["id"]) for s in train if "id" in s]
         return refined
 
-    def streams(self, model: Any, utt: UtteranceFeatures) -> dict[str, np.ndarray]:
+    def streams(self, model: LipsModel, utt: UtteranceFeatures) -> dict[str, np.ndarray]:
         from avlips.model.inputs import utterance_streams
 
         aligned = utterance_streams(utt, model)
@@ -100,8 +105,8 @@ class GMMEngine:
         return out
 
     def fit_neural(
-        self, model: Any, train: Sequence[Mapping[str, np.ndarray]], *, modes: Sequence[str], random_state: int
-    ) -> Any:
+        self, model: LipsModel, train: Sequence[Mapping[str, np.ndarray]], *, modes: Sequence[str], random_state: int
+    ) -> LipsModel:
         from avlips.model.inputs import normalized_statics
         from avlips.model.neural import NeuralConverter
 
@@ -120,7 +125,7 @@ class GMMEngine:
         return out
 
     def convert(
-        self, model: Any, streams: Mapping[str, np.ndarray], mode: str, au_missing: np.ndarray | None
+        self, model: LipsModel, streams: Mapping[str, np.ndarray], mode: str, au_missing: np.ndarray | None
     ) -> np.ndarray:
         from avlips.model.convert import convert_statics
         from avlips.modes import FALLBACK_STREAM, mode_streams
@@ -133,7 +138,7 @@ class GMMEngine:
 
     @staticmethod
     def _inputs(
-        model: Any, streams: Mapping[str, np.ndarray], mode: str, au_missing: np.ndarray | None
+        model: LipsModel, streams: Mapping[str, np.ndarray], mode: str, au_missing: np.ndarray | None
     ) -> dict[str, np.ndarray]:
         """The mode's input streams (and speech, the fallback where AUs miss), prepared as training prepared them."""
         from avlips.model.inputs import model_input_streams
@@ -158,7 +163,7 @@ class GMMEngine:
         audio = Audio(samples=np.asarray(samples, dtype=np.float32), sample_rate=utt.config.sample_rate)
         return mfcc(audio, utt.config)
 
-    def training_info(self, model: Any) -> dict[str, Any]:
+    def training_info(self, model: LipsModel) -> dict[str, Any]:
         t = model.training
         ll = list(t.ml_log_likelihood)
         return {

@@ -41,7 +41,7 @@ neighbours stay finite.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -50,6 +50,9 @@ from avlips.model.inputs import windows_with_edges
 from avlips.model.mlpg import mlpg, mlpg_full
 from avlips.modes import MODE_STREAMS, Mode, check_mode
 from avlips.streams import JointLayout
+
+if TYPE_CHECKING:
+    from avlips.model.io import LipsModel
 
 SEQUENCES = ("map", "soft")
 TARGET = "lips"
@@ -370,7 +373,7 @@ class Converter:
 
 
 def convert_statics(
-    model: Any,
+    model: LipsModel,
     statics: Mapping[str, np.ndarray],
     mode: str,
     *,
