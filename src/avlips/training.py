@@ -296,7 +296,7 @@ def _speech_context(
     config: FeatureConfig,
     rng: np.random.Generator,
 ) -> dict[str, SpeechContext]:
-    """The MFCC stream's speech context fitted on the training frames with a face (none at ``context_ms=0``)."""
+    """The MFCC stream's speech context fitted on every training frame (none at ``context_ms=0``)."""
     if settings.context_ms <= 0 or "mfcc" not in settings.input_streams:
         return {}
     reach = int(round(settings.context_ms * config.frame_rate / 1000.0))
