@@ -513,19 +513,14 @@ def test_grid_speech_streaming_equals_offline_animate_conversion(grid_model: Any
     assert rms[-1] < 0.02 * np.sqrt(np.mean(ref**2))
 
 
-@pytest.mark.realdata
-def test_grid_video_streaming_equals_offline_animate_conversion(
-    grid_model: Any, grid_clip: Path, grid_inputs: Any
-) -> None:
-    """Face tracked frame by frame as the video plays; at a long look-ahead, the offline speech+au conversion."""
-    from avlips.animate import convert_lips
+def _play_clip(model: Any, clip: Path) -> np.ndarray:
+    """A GRID clip through speech+au streaming, the face tracked frame by frame as it plays, at a long look-ahead."""
     from avlips.media import read_audio, read_video
 
-    ref = convert_lips(grid_model, grid_inputs, "speech+au")
-    sound = read_audio(grid_clip, sample_rate=RATE)
-    video = read_video(grid_clip)
+    sound = read_audio(clip, sample_rate=RATE)
+    video = read_video(clip)
     vt = video.times - sound.start
-    conv = StreamingConverter(grid_model, "speech+au", lookahead_ms=3000, past_ms=3000, video_fps=video.fps)
+    conv = StreamingConverter(model, "speech+au", lookahead_ms=3000, past_ms=3000, video_fps=video.fps)
     x, ys, k = np.asarray(sound.samples), [], 0
     for i in range(0, x.size, 640):
         conv.push_audio(x[i : i + 640])
@@ -536,7 +531,18 @@ def test_grid_video_streaming_equals_offline_animate_conversion(
     conv.flush()
     ys.append(conv.pull()[1])
     conv.close()
-    out = np.concatenate(ys)
+    return np.concatenate(ys)
+
+
+@pytest.mark.realdata
+def test_grid_video_streaming_equals_offline_animate_conversion(
+    grid_model: Any, grid_clip: Path, grid_inputs: Any
+) -> None:
+    """Face tracked frame by frame as the video plays; at a long look-ahead, the offline speech+au conversion."""
+    from avlips.animate import convert_lips
+
+    ref = convert_lips(grid_model, grid_inputs, "speech+au")
+    out = _play_clip(grid_model, grid_clip)
     assert out.shape == ref.shape
     np.testing.assert_allclose(out, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
 
@@ -906,7 +912,6 @@ def test_grid_neural_streaming_equals_offline_conversion(
     grid_neural_model: Any, grid_clip: Path, grid_inputs: Any
 ) -> None:
     """Speech, and speech+au with the face tracked frame by frame: at a long look-ahead, convert_statics."""
-    from avlips.media import read_audio, read_video
     from avlips.model.convert import convert_statics
 
     model = grid_neural_model
@@ -923,21 +928,7 @@ def test_grid_neural_streaming_equals_offline_conversion(
     statics = {"mfcc": grid_inputs.mfcc, "au": grid_inputs.au_on_mfcc_clock(interp)}
     missing = grid_inputs.au_missing_on_mfcc_clock(interp)
     ref_av = convert_statics(model, statics, "speech+au", au_missing=missing, converter="neural")
-    sound = read_audio(grid_clip, sample_rate=RATE)
-    video = read_video(grid_clip)
-    vt = video.times - sound.start
-    conv = StreamingConverter(model, "speech+au", lookahead_ms=3000, past_ms=3000, video_fps=video.fps)
-    samples, ys, k = np.asarray(sound.samples), [], 0
-    for i in range(0, samples.size, 640):
-        conv.push_audio(samples[i : i + 640])
-        while k < vt.size and vt[k] <= (i + 640) / RATE:
-            conv.push_video_frame(video.frames[k], vt[k])
-            k += 1
-        ys.append(conv.pull()[1])
-    conv.flush()
-    ys.append(conv.pull()[1])
-    conv.close()
-    out_av = np.concatenate(ys)
+    out_av = _play_clip(model, grid_clip)
     assert out_av.shape == ref_av.shape
     np.testing.assert_allclose(out_av, ref_av, rtol=0, atol=1e-6 * np.abs(ref_av).max())
     assert np.abs(out_av - out).max() > 1e-3 * np.abs(ref).max()  # the AUs do drive it

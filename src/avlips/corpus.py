@@ -71,7 +71,16 @@ import numpy as np
 
 from avlips.errors import AvlipsError, FaceNotFoundError, FeatureError, InputShapeError, MediaError
 from avlips.features.config import FeatureConfig
-from avlips.fileio import MAX_META_BYTES, META_KEY, ArrayHeader, find_duplicates, load_npz, save_npz, write_json
+from avlips.fileio import (
+    MAX_META_BYTES,
+    META_KEY,
+    ArrayHeader,
+    find_duplicates,
+    load_npz,
+    save_npz,
+    writable_folder,
+    write_json,
+)
 from avlips.progress import progress
 from avlips.streams import resample_to_times
 from avlips.timing import Laps
@@ -995,13 +1004,7 @@ def extract_corpus(
     dup = find_duplicates([r.id for r in recs])
     if dup:
         raise InputShapeError(f"recordings share ids {dup[:5]}")
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise MediaError(f"{out}: cannot create the features folder ({exc.strerror or exc})") from exc
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise MediaError(f"{out}: the features folder is not writable")
+    out = writable_folder(out_dir, what="the features folder", error=MediaError)
     notes: list[str] = []
     cores = _cores()
     if jobs > cores:

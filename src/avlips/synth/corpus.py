@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from avlips.errors import FeatureError, InputShapeError, MediaError
-from avlips.fileio import atomic_path, load_npz, save_npz
+from avlips.fileio import atomic_path, load_npz, save_npz, writable_folder
 from avlips.progress import progress
 from avlips.synth.articulation import (
     AU_DRIVERS,
@@ -142,12 +142,7 @@ class SynthUtterance:
 
 def make_folder(path: PathLike) -> Path:
     """Create the folder ``path`` (and its parents) if needed; :class:`~avlips.errors.MediaError` if impossible."""
-    out = Path(path)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise MediaError(f"{out}: cannot create the folder ({exc.strerror or exc})") from exc
-    return out
+    return writable_folder(path, what="the folder", error=MediaError)
 
 
 def utterance_rng(seed: int, index: int) -> np.random.Generator:
