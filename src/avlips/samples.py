@@ -1,0 +1,374 @@
+"""The sample library: real mouth crops of the training speaker, for rendering by trajectory-guided sample selection.
+
+The PCA renderer draws the mouth as the reconstruction of 20 eigenlips, which smears the teeth and softens the lip
+edges. Sample selection (Wang, Qian, Soong et al., Interspeech 2010) instead shows real mouth images from the
+training recordings, chosen along the converted PCA trajectory (:mod:`avlips.selection`). This module keeps those
+images: the aligned mouth crops of the training utterances (``UtteranceFeatures.mouth``, the canonical crop of
+``features.mouth``), each with its eigenlips coefficients (the selection's target space) and its place in its
+recording (recording index and video frame, so selection can favour consecutive frames of one recording).
+
+Storage
+    Each crop is JPEG-encoded (quality 90, no chroma subsampling: 44 dB PSNR against the crop, its mean gradient
+    within 1 % of the crop's; the 20 eigenlips reconstruct a held-out crop at about 36 dB), about 1.6 KB for an
+    80x48 crop, against 11.5 KB raw. The encoded bytes are one ``uint8`` array with the offsets of each image
+    beside it: plain arrays, no pickles, decoded only for the frames rendered. 20 minutes of 25 fps video (30,000
+    crops) take about 49 MB; the 340 training utterances of GRID s1 (25,500 crops) about 41 MB. A size-bounded
+    library (``max_frames``) keeps whole one-second segments of recordings, chosen greedily to cover the PCA space
+    (farthest-point: each new segment holds the frame worst served so far), so consecutive frames stay together.
+
+In the model file
+    The arrays go under the ``samples_`` prefix (:func:`samples_to_arrays`, :func:`samples_from_arrays`) with a small
+    metadata entry; loading checks every array (dtype, shape, bounds, finiteness, JPEG markers) before use, and an
+    image that does not decode to the crop's shape raises :class:`~avlips.errors.ModelFormatError` when it is drawn.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+
+from avlips.errors import InputShapeError, ModelFormatError, TrainingError
+
+if TYPE_CHECKING:
+    from avlips.corpus import UtteranceFeatures
+    from avlips.features.eigenlips import Eigenlips
+
+#: Prefix of the library's arrays in a model file.
+ARRAY_PREFIX = "samples_"
+#: The library's arrays (without the prefix).
+ARRAY_KEYS = ("images", "offsets", "coefs", "recording", "frame")
+#: JPEG quality of the stored crops (see the module docstring for what it keeps).
+DEFAULT_QUALITY = 90
+#: Frames of one segment of a size-bounded library (one second of 25 fps video).
+SEGMENT_FRAMES = 25
+#: Frames of the PCA space a size-bounded library is chosen to cover (a random draw of the training frames).
+COVERAGE_POINTS = 4000
+#: The most crops a library may hold (about 27 hours of 25 fps video; the model file's size bound comes first).
+MAX_FRAMES = 2_500_000
+_JPEG_START = (0xFF, 0xD8)
+
+
+@dataclass
+class SampleLibrary:
+    """Encoded training mouth crops with their eigenlips coefficients and places in their recordings.
+
+    Samples are sorted by recording, then by video frame, so the frame after sample ``i`` in its recording, when
+    kept, is sample ``i + 1`` (:meth:`neighbour`).
+
+    Attributes
+    ----------
+    images
+        ``uint8 (B,)``: the JPEG files of every crop, one after another.
+    offsets
+        ``int64 (N + 1,)``: sample ``i`` is ``images[offsets[i]:offsets[i + 1]]``.
+    coefs
+        ``float32 (N, K)``: each crop's eigenlips coefficients (the model's basis).
+    recording
+        ``int32 (N,)``: index of the sample's recording (into :attr:`ids`), non-decreasing.
+    frame
+        ``int32 (N,)``: the sample's video frame in its recording, increasing within a recording.
+    crop_shape
+        ``(height, width)`` of the crops.
+    fps
+        Frame rate of the recordings (consecutive samples are ``1 / fps`` s apart).
+    ids
+        The recordings' ids.
+    quality
+        JPEG quality the crops were stored with.
+    """
+
+    images: np.ndarray
+    offsets: np.ndarray
+    coefs: np.ndarray
+    recording: np.ndarray
+    frame: np.ndarray
+    crop_shape: tuple[int, int]
+    fps: float
+    ids: list[str] = field(default_factory=list)
+    quality: int = DEFAULT_QUALITY
+
+    def __len__(self) -> int:
+        return int(self.coefs.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the library's arrays take (what it adds to a model file)."""
+        return int(sum(np.asarray(getattr(self, k)).nbytes for k in ARRAY_KEYS))
+
+    @property
+    def n_components(self) -> int:
+        return int(self.coefs.shape[1])
+
+    def neighbour(self, index: np.ndarray, step: int = 1) -> np.ndarray:
+        """The sample ``step`` frames after (before, if negative) each ``index`` in its recording, or -1 if not kept."""
+        idx = np.asarray(index, dtype=np.int64)
+        j = idx + step
+        inside = (idx >= 0) & (j >= 0) & (j < len(self))
+        jc = np.clip(j, 0, max(len(self) - 1, 0))
+        ic = np.clip(idx, 0, max(len(self) - 1, 0))
+        ok = inside & (self.recording[jc] == self.recording[ic]) & (self.frame[jc] == self.frame[ic] + step)
+        return np.where(ok, j, -1)
+
+    def decode(self, index: int, *, source: str = "sample library") -> np.ndarray:
+        """Sample ``index`` as a ``uint8 (h, w, 3)`` RGB crop; :class:`ModelFormatError` if it does not decode."""
+        i = int(index)
+        if not 0 <= i < len(self):
+            raise InputShapeError(f"sample {i} is not in a library of {len(self)}")
+        data = self.images[int(self.offsets[i]) : int(self.offsets[i + 1])]
+        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        h, w = self.crop_shape
+        if bgr is None or bgr.shape != (h, w, 3):
+            raise ModelFormatError(f"{source}: sample {i} is not a {w}x{h} JPEG image (damaged file?)")
+        return np.ascontiguousarray(bgr[:, :, ::-1])
+
+    def validate(self, source: str = "sample library", *, n_components: int | None = None) -> None:
+        """Check every array's dtype, shape and bounds; raise :class:`ModelFormatError` naming ``source`` if not."""
+        for key, dtype, ndim in (
+            ("images", np.uint8, 1),
+            ("offsets", np.int64, 1),
+            ("coefs", np.float32, 2),
+            ("recording", np.int32, 1),
+            ("frame", np.int32, 1),
+        ):
+            a = getattr(self, key)
+            if not isinstance(a, np.ndarray) or a.dtype != dtype or a.ndim != ndim:
+                got = f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
+                want = f"a {ndim}-D {np.dtype(dtype)} array"
+                raise ModelFormatError(f"{source}: samples {key!r} must be {want}, got {got}")
+        n = len(self)
+        if not 1 <= n <= MAX_FRAMES:
+            raise ModelFormatError(f"{source}: a sample library holds 1 to {MAX_FRAMES} samples, this one {n}")
+        if self.offsets.shape != (n + 1,) or self.recording.shape != (n,) or self.frame.shape != (n,):
+            raise ModelFormatError(f"{source}: the sample arrays disagree on the number of samples ({n})")
+        if n_components is not None and self.coefs.shape[1] != n_components:
+            raise ModelFormatError(
+                f"{source}: samples have {self.coefs.shape[1]} eigenlips coefficients, the model {n_components}"
+            )
+        if not np.all(np.isfinite(self.coefs)):
+            raise ModelFormatError(f"{source}: sample coefficients must be finite")
+        off = self.offsets
+        if off[0] != 0 or off[-1] != self.images.shape[0] or np.any(np.diff(off) < 2):
+            raise ModelFormatError(f"{source}: sample image offsets do not cut the image bytes into images")
+        starts = off[:-1]
+        if not (np.all(self.images[starts] == _JPEG_START[0]) and np.all(self.images[starts + 1] == _JPEG_START[1])):
+            raise ModelFormatError(f"{source}: a sample image is not a JPEG file (damaged file?)")
+        if not (len(self.ids) >= 1 and all(isinstance(i, str) for i in self.ids)):
+            raise ModelFormatError(f"{source}: the sample library names no recordings")
+        rec, frm = self.recording, self.frame
+        if rec.min() < 0 or rec.max() >= len(self.ids) or frm.min() < 0:
+            raise ModelFormatError(f"{source}: sample recording or frame indices out of range")
+        same = rec[1:] == rec[:-1]
+        if np.any(rec[1:] < rec[:-1]) or np.any(same & (frm[1:] <= frm[:-1])):
+            raise ModelFormatError(f"{source}: samples are not sorted by recording and frame")
+        h, w = self.crop_shape
+        if not (1 <= h <= 1024 and 1 <= w <= 1024) or not (np.isfinite(self.fps) and 1 <= self.fps <= 240):
+            raise ModelFormatError(f"{source}: bad sample crop shape {self.crop_shape} or frame rate {self.fps}")
+        if not 1 <= self.quality <= 100:
+            raise ModelFormatError(f"{source}: bad JPEG quality {self.quality}")
+
+
+# ------------------------------------------------------------------------------------------------ building
+
+
+def encode_crop(crop: np.ndarray, quality: int = DEFAULT_QUALITY) -> np.ndarray:
+    """One RGB ``uint8`` crop as JPEG bytes (no chroma subsampling)."""
+    params = [
+        cv2.IMWRITE_JPEG_QUALITY,
+        int(quality),
+        cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+        cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
+    ]
+    ok, data = cv2.imencode(".jpg", np.ascontiguousarray(crop[:, :, ::-1]), params)
+    if not ok:
+        raise InputShapeError("a mouth crop could not be JPEG-encoded")
+    return np.asarray(data, dtype=np.uint8).ravel()
+
+
+def cover_segments(
+    coefs: np.ndarray, segments: Sequence[np.ndarray], max_frames: int, *, rng: np.random.Generator
+) -> np.ndarray:
+    """Rows of ``coefs`` in whole ``segments`` (index arrays), at most ``max_frames``, chosen to cover the space.
+
+    Farthest-point selection on a random draw of :data:`COVERAGE_POINTS` rows: each step adds the segment holding
+    the drawn row farthest from every row kept so far (the first: the one nearest the mean), passing over segments
+    that no longer fit in ``max_frames``. Returns the kept rows, sorted.
+    """
+    n = coefs.shape[0]
+    owner = np.empty(n, dtype=np.int64)
+    for s, idx in enumerate(segments):
+        owner[idx] = s
+    points = np.sort(rng.choice(n, size=min(COVERAGE_POINTS, n), replace=False))
+    p = coefs[points].astype(np.float64)
+    p_sq = np.sum(p * p, axis=1)
+    point_owner = owner[points]
+    nearest = np.full(len(points), np.inf)
+    kept: list[np.ndarray] = []
+    total = 0
+    far = int(np.argmin(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))
+    while nearest[far] >= 0:
+        seg = int(point_owner[far])
+        rows = segments[seg]
+        served = point_owner == seg
+        if total + len(rows) <= max_frames:
+            kept.append(rows)
+            total += len(rows)
+            c = coefs[rows].astype(np.float64)
+            d = p_sq[:, None] + np.sum(c * c, axis=1)[None, :] - 2.0 * p @ c.T
+            nearest = np.minimum(nearest, d.min(axis=1))
+        # a segment too long for what is left is passed over; either way its points need no more service
+        nearest[served] = -1.0
+        far = int(np.argmax(nearest))
+    return np.sort(np.concatenate(kept)) if kept else np.zeros(0, dtype=np.int64)
+
+
+def build_library(
+    utterances: Sequence[UtteranceFeatures],
+    eigenlips: Eigenlips,
+    *,
+    max_frames: int | None = None,
+    quality: int = DEFAULT_QUALITY,
+    random_state: int = 0,
+) -> SampleLibrary:
+    """The sample library of the training utterances: every crop of a frame with a face, or a covering subset.
+
+    Parameters
+    ----------
+    utterances
+        Training features (one feature configuration, one frame rate); their ``mouth`` crops are the samples.
+    eigenlips
+        The model's basis: the samples' coefficients are ``eigenlips.transform`` of their crops.
+    max_frames
+        Keep at most this many crops (whole one-second segments covering the PCA space, :func:`cover_segments`);
+        None keeps all.
+    quality
+        JPEG quality of the stored crops.
+    random_state
+        Seed of the coverage draw.
+
+    Raises
+    ------
+    TrainingError
+        No utterance, no frame with a face, mixed frame rates or crop sizes, ``max_frames`` below one segment.
+    """
+    if not utterances:
+        raise TrainingError("no utterances to build a sample library from")
+    if max_frames is not None and max_frames < 1:
+        raise TrainingError(f"the sample library's size bound must be at least 1 frame, got {max_frames}")
+    fps = float(utterances[0].fps)
+    shape = tuple(np.asarray(utterances[0].mouth).shape[1:3])
+    coefs_parts, rec_parts, frame_parts, crops_of = [], [], [], []
+    for r, utt in enumerate(utterances):
+        mouth = np.asarray(utt.mouth)
+        if abs(float(utt.fps) - fps) > 1e-3 or tuple(mouth.shape[1:3]) != shape:
+            raise TrainingError(f"{utt.id}: the sample library needs one frame rate and crop size for all recordings")
+        frames = np.flatnonzero(np.asarray(utt.face_valid, dtype=bool))
+        if frames.size == 0:
+            continue
+        coefs_parts.append(np.asarray(eigenlips.transform(mouth[frames]), dtype=np.float32))
+        rec_parts.append(np.full(frames.size, r, dtype=np.int32))
+        frame_parts.append(frames.astype(np.int32))
+        crops_of.append((mouth, frames))
+    if not coefs_parts:
+        raise TrainingError("no frame of the utterances has a face: no sample library")
+    coefs = np.concatenate(coefs_parts)
+    recording = np.concatenate(rec_parts)
+    frame = np.concatenate(frame_parts)
+    keep = np.arange(len(coefs))
+    if max_frames is not None and len(coefs) > max_frames:
+        segments = _segments(recording, frame)
+        keep = cover_segments(coefs, segments, max_frames, rng=np.random.default_rng(random_state))
+        if keep.size == 0:
+            raise TrainingError(f"a sample library of at most {max_frames} frames holds no whole segment")
+    flat_crops = [(mouth, f) for mouth, frames in crops_of for f in frames]
+    encoded = [encode_crop(flat_crops[i][0][flat_crops[i][1]], quality) for i in keep]
+    offsets = np.zeros(len(encoded) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(e) for e in encoded])
+    library = SampleLibrary(
+        images=np.concatenate(encoded),
+        offsets=offsets,
+        coefs=np.ascontiguousarray(coefs[keep]),
+        recording=recording[keep],
+        frame=frame[keep],
+        crop_shape=(int(shape[0]), int(shape[1])),
+        fps=fps,
+        ids=[u.id for u in utterances],
+        quality=int(quality),
+    )
+    library.validate("the new sample library")
+    return library
+
+
+def _segments(recording: np.ndarray, frame: np.ndarray) -> list[np.ndarray]:
+    """Runs of consecutive frames of one recording, cut into pieces of at most :data:`SEGMENT_FRAMES`."""
+    breaks = np.flatnonzero((np.diff(recording) != 0) | (np.diff(frame) != 1)) + 1
+    out: list[np.ndarray] = []
+    for run in np.split(np.arange(len(recording)), breaks):
+        out.extend(run[i : i + SEGMENT_FRAMES] for i in range(0, len(run), SEGMENT_FRAMES))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ model file
+
+
+def samples_to_arrays(library: SampleLibrary) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The library as model-file arrays (``samples_<key>``) and its metadata entry."""
+    arrays = {ARRAY_PREFIX + k: np.asarray(getattr(library, k)) for k in ARRAY_KEYS}
+    meta = {
+        "crop_shape": [int(v) for v in library.crop_shape],
+        "fps": float(library.fps),
+        "ids": list(library.ids),
+        "quality": int(library.quality),
+        "n": len(library),
+    }
+    return arrays, meta
+
+
+def sample_array_names(meta: Any) -> set[str]:
+    """The arrays a model file must hold for its ``samples`` metadata entry (none when it is null)."""
+    return set() if meta is None else {ARRAY_PREFIX + k for k in ARRAY_KEYS}
+
+
+def samples_from_arrays(
+    arrays: Mapping[str, np.ndarray], meta: Any, *, source: str, n_components: int | None = None
+) -> SampleLibrary:
+    """Inverse of :func:`samples_to_arrays`, validated; :class:`ModelFormatError` naming ``source``."""
+    if not isinstance(meta, dict):
+        raise ModelFormatError(f"{source}: the sample library's metadata is not an object")
+    try:
+        shape = meta["crop_shape"]
+        crop_shape = (int(shape[0]), int(shape[1]))
+        if len(shape) != 2:
+            raise ValueError("crop_shape must be [height, width]")
+        fps, quality, ids = float(meta["fps"]), int(meta["quality"]), meta["ids"]
+        if not isinstance(ids, list):
+            raise TypeError("ids must be a list")
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise ModelFormatError(f"{source}: malformed sample library metadata: {exc}") from exc
+    missing = sorted(sample_array_names(meta) - set(arrays))
+    if missing:
+        raise ModelFormatError(f"{source}: arrays {missing} are missing (truncated or damaged file?)")
+    library = SampleLibrary(
+        **{k: arrays[ARRAY_PREFIX + k] for k in ARRAY_KEYS},
+        crop_shape=crop_shape,
+        fps=fps,
+        ids=list(ids),
+        quality=quality,
+    )
+    library.validate(source, n_components=n_components)
+    return library
+
+
+__all__ = [
+    "ARRAY_PREFIX",
+    "SampleLibrary",
+    "build_library",
+    "cover_segments",
+    "encode_crop",
+    "sample_array_names",
+    "samples_from_arrays",
+    "samples_to_arrays",
+]

@@ -1,0 +1,149 @@
+"""Trajectory-guided sample selection (avlips.selection): the Viterbi optimum, its costs, and streaming."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from avlips.errors import InputShapeError
+from avlips.samples import SampleLibrary, encode_crop
+from avlips.selection import Lattice, SelectionSettings, StreamingSelector, select_samples
+
+
+def library(coefs: np.ndarray, recording: np.ndarray, frame: np.ndarray) -> SampleLibrary:
+    """A library of the given coefficients (the images are blank: selection reads only the coefficients)."""
+    n = len(coefs)
+    enc = [encode_crop(np.full((4, 4, 3), 128, np.uint8)) for _ in range(n)]
+    offsets = np.concatenate([[0], np.cumsum([len(e) for e in enc])]).astype(np.int64)
+    lib = SampleLibrary(
+        images=np.concatenate(enc),
+        offsets=offsets,
+        coefs=np.asarray(coefs, np.float32),
+        recording=np.asarray(recording, np.int32),
+        frame=np.asarray(frame, np.int32),
+        crop_shape=(4, 4),
+        fps=25.0,
+        ids=[f"r{i}" for i in range(int(np.max(recording)) + 1)],
+    )
+    lib.validate()
+    return lib
+
+
+def random_library(seed: int = 0, recordings: int = 8, frames: int = 30, dim: int = 5) -> SampleLibrary:
+    """Smooth random trajectories, one per recording, as the samples' coefficients."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for _ in range(recordings):
+        steps = rng.normal(0, 0.3, (frames, dim))
+        parts.append(np.cumsum(steps, axis=0) + rng.normal(0, 1, dim))
+    rec = np.repeat(np.arange(recordings), frames)
+    frm = np.tile(np.arange(frames), recordings)
+    return library(np.concatenate(parts), rec, frm)
+
+
+def test_a_trajectory_from_the_library_is_its_own_run() -> None:
+    lib = random_library()
+    run = np.flatnonzero(lib.recording == 3)[4:24]
+    sel = select_samples(lib, lib.coefs[run].astype(np.float64))
+    np.testing.assert_array_equal(sel.index, run)
+    assert not sel.joins.any() and sel.cost == pytest.approx(0.0, abs=1e-6)
+
+
+def _path_cost(lattice: Lattice, path: tuple[int, ...], y: np.ndarray) -> float:
+    p = np.asarray(path)
+    cost = float(sum(lattice.target_cost(p[t : t + 1], y[t])[0] for t in range(len(p))))
+    return cost + float(sum(lattice.concat_cost(p[t - 1 : t], p[t : t + 1])[0, 0] for t in range(1, len(p))))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_viterbi_finds_the_cheapest_sequence(seed: int) -> None:
+    # every sample a candidate: the lattice is complete and Viterbi must match exhaustive search
+    rng = np.random.default_rng(seed)
+    lib = library(rng.normal(0, 1, (7, 3)), np.array([0, 0, 0, 1, 1, 2, 2]), np.array([0, 1, 2, 0, 1, 0, 1]))
+    settings = SelectionSettings(candidates=7, beam=0, join_cost=0.3, continuity=0.5)
+    y = rng.normal(0, 1, (4, 3))
+    lattice = Lattice(lib, settings)
+    best = min(itertools.product(range(7), repeat=4), key=lambda p: _path_cost(lattice, p, y))
+    sel = select_samples(lib, y, settings)
+    assert _path_cost(lattice, tuple(sel.index), y) == pytest.approx(_path_cost(lattice, best, y))
+    assert sel.cost == pytest.approx(_path_cost(lattice, best, y))
+
+
+def test_join_cost_trades_joins_for_target_distance() -> None:
+    lib = random_library(1)
+    rng = np.random.default_rng(5)
+    y = np.cumsum(rng.normal(0, 0.3, (60, 5)), axis=0)
+    free = select_samples(lib, y, SelectionSettings(join_cost=0.0, continuity=0.0))
+    # with no concatenation cost each frame takes its nearest sample
+    nearest = np.argmin(((lib.coefs[None].astype(float) - y[:, None]) ** 2).sum(-1), axis=1)
+    np.testing.assert_array_equal(free.index, nearest)
+    dear = select_samples(lib, y, SelectionSettings(join_cost=1.0))
+    assert dear.joins.sum() < free.joins.sum()
+    dist = [float(np.sum((lib.coefs[s.index] - y) ** 2)) for s in (free, dear)]
+    assert dist[0] <= dist[1]
+    # the beam keeps long runs alive: without it runs are no longer
+    nobeam = select_samples(lib, y, SelectionSettings(join_cost=1.0, beam=0))
+    assert dear.cost <= nobeam.cost + 1e-9
+
+
+def test_streaming_with_a_full_lookahead_is_the_offline_selection() -> None:
+    lib = random_library(2)
+    y = np.cumsum(np.random.default_rng(3).normal(0, 0.3, (50, 5)), axis=0)
+    offline = select_samples(lib, y)
+    sel = StreamingSelector(lib, lookahead=50)
+    got = [sel.push(y[i : i + 7]) for i in range(0, 50, 7)]
+    assert sum(len(g) for g in got) == 0
+    np.testing.assert_array_equal(sel.flush(), offline.index)
+
+
+@pytest.mark.parametrize("lookahead", [0, 3, 8])
+def test_streaming_decides_each_frame_from_the_frames_up_to_its_lookahead(lookahead: int) -> None:
+    lib = random_library(4)
+    rng = np.random.default_rng(6)
+    y = np.cumsum(rng.normal(0, 0.3, (40, 5)), axis=0)
+    other = y.copy()
+    other[25:] += rng.normal(0, 2, (15, 5))  # a different future from frame 25 on
+
+    def decided(targets: np.ndarray) -> np.ndarray:
+        sel = StreamingSelector(lib, lookahead=lookahead)
+        out = [sel.push(targets[t : t + 1]) for t in range(len(targets))]
+        assert all(len(o) == (1 if t >= lookahead else 0) for t, o in enumerate(out))
+        return np.concatenate([*out, sel.flush()])
+
+    a, b = decided(y), decided(other)
+    assert len(a) == 40
+    # frames decided before frame 25 arrived (t + lookahead < 25) are the same whatever came after
+    np.testing.assert_array_equal(a[: 25 - lookahead], b[: 25 - lookahead])
+
+
+def test_streaming_cost_approaches_offline_with_lookahead() -> None:
+    lib = random_library(7, recordings=12)
+    y = np.cumsum(np.random.default_rng(8).normal(0, 0.3, (80, 5)), axis=0)
+    lattice = Lattice(lib)
+    offline = select_samples(lib, y).cost
+
+    def cost(lookahead: int) -> float:
+        sel = StreamingSelector(lib, lookahead=lookahead)
+        path = np.concatenate([sel.push(y), sel.flush()])
+        return _path_cost(lattice, tuple(path), y)
+
+    assert cost(0) >= offline - 1e-9
+    assert cost(12) <= cost(0) + 1e-9
+    assert cost(80) == pytest.approx(offline)
+
+
+def test_bad_inputs_are_refused() -> None:
+    lib = random_library()
+    with pytest.raises(InputShapeError, match=r"\(T, 5\)"):
+        select_samples(lib, np.zeros((3, 4)))
+    with pytest.raises(InputShapeError, match="finite"):
+        select_samples(lib, np.full((3, 5), np.nan))
+    with pytest.raises(InputShapeError):
+        SelectionSettings(candidates=0)
+    with pytest.raises(InputShapeError):
+        SelectionSettings(join_cost=-1.0)
+    with pytest.raises(InputShapeError):
+        StreamingSelector(lib, lookahead=-1)
+    assert len(select_samples(lib, np.zeros((0, 5))).index) == 0
