@@ -19,6 +19,7 @@ import pytest
 
 from avlips.cli import main
 from avlips.corpus import (
+    FEATURES_VERSION,
     AlignedStreams,
     ExtractSummary,
     Recording,
@@ -33,6 +34,7 @@ from avlips.corpus import (
 from avlips.errors import FeatureError, MediaError
 from avlips.features.audio import mfcc
 from avlips.features.config import FeatureConfig
+from avlips.features.lip_shape import N_SHAPE_POINTS, column
 from avlips.fileio import save_npz
 from avlips.media import Audio, read_audio, read_video, write_video
 
@@ -168,6 +170,13 @@ def test_features_of_a_grid_clip(extracted: tuple[Path, ExtractSummary], corpus:
     np.testing.assert_allclose(utt.video_times, np.arange(75) / 25, atol=1e-9)
     assert utt.fps == 25.0 and utt.config == CONFIG
     np.testing.assert_array_equal(utt.mfcc, mfcc(read_audio(corpus / "good" / "bbaf2n.mpg"), CONFIG))
+    # the lip shape: pose-normalised lips and jaw in outer eye-corner units; the mouth opens during speech
+    assert utt.lip_shape is not None and utt.lip_neutral is not None
+    assert utt.lip_shape.shape == (75, N_SHAPE_POINTS, 3) and utt.lip_neutral.shape == (N_SHAPE_POINTS, 3)
+    width = np.linalg.norm(utt.lip_neutral[column(61)] - utt.lip_neutral[column(291)])
+    assert 0.4 < width < 0.8  # a resting mouth is about 0.6 eye-corner distances wide
+    gap = utt.lip_shape[:, column(14), 1] - utt.lip_shape[:, column(13), 1]
+    assert gap.max() - gap.min() > 0.05 and np.corrcoef(gap, utt.au[:, 1])[0, 1] > 0.99  # the jaw-lowerer's own gap
     s30 = UtteranceFeatures.load(out / "good" / "s30_bwwy5n.npz")
     assert s30.audio_source == str(corpus / "good" / "s30_bwwy5n.wav")
     assert s30.mfcc.shape == (601, 13)  # the .wav (3.00 s at 16 kHz), not the video's track (2.98 s)
@@ -177,7 +186,7 @@ def test_reextraction_reproduces_identical_features(extracted: tuple[Path, Extra
     out, _ = extracted
     stored = UtteranceFeatures.load(out / "good" / "bbaf4p.npz")
     again = extract_recording(corpus / "good" / "bbaf4p.mpg", config=CONFIG, utt_id="good/bbaf4p")
-    for name in ("mfcc", "au", "face_valid", "mouth", "video_times", "mouth_transforms"):
+    for name in ("mfcc", "au", "face_valid", "mouth", "video_times", "mouth_transforms", "lip_shape", "lip_neutral"):
         np.testing.assert_array_equal(getattr(again, name), getattr(stored, name), err_msg=name)
     assert again.stamps == stored.stamps
 
@@ -270,13 +279,19 @@ def test_load_features_dir_refuses_bad_folders(tmp_path: Path, extracted: tuple[
     with pytest.raises(FeatureError, match="no such folder"):
         load_features_dir(tmp_path / "missing")
     utt = UtteranceFeatures.load(out / "good" / "bbaf2n.npz")
-    meta = {"format": "avlips-features", "version": 1, "id": "x", "fps": 25.0, "config": CONFIG.to_dict(),
-            "source": "x.mpg", "sources": []}  # fmt: skip
+    meta = {"format": "avlips-features", "version": FEATURES_VERSION, "id": "x", "fps": 25.0,
+            "config": CONFIG.to_dict(), "source": "x.mpg", "sources": []}  # fmt: skip
     save_npz(tmp_path / "nomouth.npz", {"mfcc": utt.mfcc, "au": utt.au, "face_valid": utt.face_valid,
                                         "video_times": utt.video_times}, meta)  # fmt: skip
     with pytest.raises(FeatureError, match=r"nomouth\.npz: .*mouth"):
         load_features_dir(tmp_path)
     (tmp_path / "nomouth.npz").unlink()
+    # a file of the first version (no lip shape) is refused, saying to extract again
+    old = {k: v for k, v in np.load(out / "good" / "bbaf2n.npz").items() if not k.startswith(("lip_", "__"))}
+    save_npz(tmp_path / "old.npz", old, {**meta, "version": 1})
+    with pytest.raises(FeatureError, match=r"old\.npz: feature file version 1 .*lip shape.*avlips extract"):
+        load_features_dir(tmp_path)
+    (tmp_path / "old.npz").unlink()
     save_npz(tmp_path / "model.npz", {"w": np.ones(3)}, {"format": "avlips-model", "version": 1})
     with pytest.raises(FeatureError, match=r"model\.npz: not an avlips-features file \(its format is .avlips-model.\)"):
         load_features_dir(tmp_path)
@@ -296,6 +311,18 @@ def test_features_are_validated() -> None:
     for name, value in bad.items():
         with pytest.raises(FeatureError, match="u.mpg"):
             UtteranceFeatures(**{**base, name: value})  # type: ignore[arg-type]
+    shape, neutral = np.zeros((10, N_SHAPE_POINTS, 3)), np.zeros((N_SHAPE_POINTS, 3))
+    UtteranceFeatures(**base, lip_shape=shape, lip_neutral=neutral)  # type: ignore[arg-type]
+    nan = shape.copy()
+    nan[3, 4, 1] = np.nan
+    for extra, message in (
+        ({"lip_shape": shape}, "come together"),
+        ({"lip_shape": shape[:9], "lip_neutral": neutral}, r"lip_shape must be \(10, 67, 3\)"),
+        ({"lip_shape": shape, "lip_neutral": neutral[:5]}, "lip_neutral must be"),
+        ({"lip_shape": nan, "lip_neutral": neutral}, "lip_shape holds NaN"),
+    ):
+        with pytest.raises(FeatureError, match=f"u.mpg: .*{message}"):
+            UtteranceFeatures(**base, **extra)  # type: ignore[arg-type]
 
 
 # -- the common clock ---------------------------------------------------------------------------------------------

@@ -31,7 +31,8 @@ The clock
     dropping the last 3 (15 ms after the last video frame).
 
 The cache (:func:`extract_corpus`)
-    One ``avlips-features`` v1 file per utterance, ``OUT_DIR/<id>.npz``, written atomically with the mouth crops
+    One ``avlips-features`` v2 file per utterance, ``OUT_DIR/<id>.npz`` (v2 added the lip shape; a v1 file is refused
+    with a message to extract again, and :func:`extract_corpus` redoes it), written atomically with the mouth crops
     compressed; its metadata hold the feature configuration and the size and modification time of every source file,
     and it is skipped when all of them still match. A ``manifest.json`` lists every utterance with its status
     (``extracted``, ``cached``, ``failed``) and error message. A failing recording is reported by name, leaves no
@@ -71,6 +72,7 @@ import numpy as np
 
 from avlips.errors import AvlipsError, FaceNotFoundError, FeatureError, InputShapeError, MediaError
 from avlips.features.config import FeatureConfig
+from avlips.features.lip_shape import N_SHAPE_POINTS
 from avlips.fileio import (
     MAX_META_BYTES,
     META_KEY,
@@ -87,11 +89,14 @@ from avlips.timing import Laps
 
 if TYPE_CHECKING:
     from avlips.features.face import FaceTracker
+    from avlips.features.lip_shape import LipShapeBasis
 
 PathLike = str | os.PathLike[str]
 
 FEATURES_FORMAT = "avlips-features"
-FEATURES_VERSION = 1
+FEATURES_VERSION = 2
+#: Older versions, refused with a message to extract again (``avlips extract`` redoes them: they are never cached).
+OLD_FEATURES_VERSIONS = (1,)
 MANIFEST_NAME = "manifest.json"
 MANIFEST_FORMAT = "avlips-features-manifest"
 
@@ -159,6 +164,13 @@ class UtteranceFeatures:
         The separate audio file, or ``""`` when the video's own track was used.
     mouth_transforms : (Tv, 2, 3) float64 or None
         The frame-to-crop similarities (``cv2.warpAffine`` convention), for pasting mouths back into the source.
+    lip_shape : (Tv, K, 3) float64 or None
+        The lip shape of every video frame (:mod:`avlips.features.lip_shape`: the pose-normalised landmarks of
+        :data:`~avlips.features.lip_shape.LIP_SHAPE_LANDMARKS`); frames without a valid face hold ``lip_neutral``.
+        Extraction always records it; None only for features made in memory without one (a model trained on them
+        has no lip-shape target).
+    lip_neutral : (K, 3) float64 or None
+        The recording's neutral lip shape (the same subset of its neutral face shape); given with ``lip_shape``.
     stamps
         Size and modification time of the source files when extracted (the cache check compares them).
     """
@@ -175,6 +187,8 @@ class UtteranceFeatures:
     audio_source: str = ""
     mouth_transforms: np.ndarray | None = None
     stamps: tuple[SourceStamp, ...] = field(default=())
+    lip_shape: np.ndarray | None = None
+    lip_neutral: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         where = self.source or self.id or "features"
@@ -188,6 +202,11 @@ class UtteranceFeatures:
         ]
         if self.mouth_transforms is not None:
             checks.append(("mouth_transforms", self.mouth_transforms, (Tv, 2, 3)))
+        if (self.lip_shape is None) != (self.lip_neutral is None):
+            raise FeatureError(f"{where}: lip_shape and lip_neutral come together (one is missing)")
+        if self.lip_shape is not None:
+            checks.append(("lip_shape", self.lip_shape, (Tv, N_SHAPE_POINTS, 3)))
+            checks.append(("lip_neutral", self.lip_neutral, (N_SHAPE_POINTS, 3)))
         if Tv < 1:
             raise FeatureError(
                 f"{where}: video_times must be a non-empty (Tv,) array, got {np.shape(self.video_times)}"
@@ -201,8 +220,8 @@ class UtteranceFeatures:
             raise FeatureError(f"{where}: no MFCC frames")
         if np.any(np.diff(self.video_times) <= 0):
             raise FeatureError(f"{where}: video frame times must increase strictly")
-        for name in ("mfcc", "au", "video_times"):
-            if not np.all(np.isfinite(getattr(self, name))):
+        for name in ("mfcc", "au", "video_times", "lip_shape", "lip_neutral"):
+            if getattr(self, name) is not None and not np.all(np.isfinite(getattr(self, name))):
                 raise FeatureError(f"{where}: {name} holds NaN or infinite values")
         if np.asarray(self.mouth).dtype != np.uint8 or np.asarray(self.face_valid).dtype != np.bool_:
             raise FeatureError(f"{where}: mouth must be uint8 and face_valid bool")
@@ -214,7 +233,7 @@ class UtteranceFeatures:
         return int(len(self.video_times))
 
     def save(self, path: PathLike) -> None:
-        """Write an ``avlips-features`` v1 file atomically (compressed, no pickles)."""
+        """Write an ``avlips-features`` v2 file atomically (compressed, no pickles)."""
         arrays: dict[str, np.ndarray] = {
             "mfcc": np.asarray(self.mfcc, dtype=np.float64),
             "au": np.asarray(self.au, dtype=np.float64),
@@ -224,6 +243,9 @@ class UtteranceFeatures:
         }
         if self.mouth_transforms is not None:
             arrays["mouth_transforms"] = np.asarray(self.mouth_transforms, dtype=np.float64)
+        if self.lip_shape is not None and self.lip_neutral is not None:
+            arrays["lip_shape"] = np.asarray(self.lip_shape, dtype=np.float64)
+            arrays["lip_neutral"] = np.asarray(self.lip_neutral, dtype=np.float64)
         first = self.stamps[0] if self.stamps else None
         meta = {
             "format": FEATURES_FORMAT,
@@ -247,7 +269,7 @@ class UtteranceFeatures:
         arrays, meta = load_npz(
             path,
             kind=FEATURES_FORMAT,
-            versions=(FEATURES_VERSION,),
+            versions=(*OLD_FEATURES_VERSIONS, FEATURES_VERSION),
             error=FeatureError,
             check=lambda headers, meta: cls._check_headers(headers, meta, str(path)),
         )
@@ -270,6 +292,8 @@ class UtteranceFeatures:
                 audio_source=str(meta.get("audio_source", "")),
                 mouth_transforms=arrays.get("mouth_transforms"),
                 stamps=stamps,
+                lip_shape=arrays.get("lip_shape"),
+                lip_neutral=arrays.get("lip_neutral"),
             )
         except FeatureError as exc:
             msg = str(exc)
@@ -284,6 +308,11 @@ class UtteranceFeatures:
         So a crafted file cannot make the loader allocate more than the frame counts and crop size it states (the
         total is bounded by :func:`avlips.fileio.load_npz` too); a file without the counts is checked after loading.
         """
+        if meta.get("version") in OLD_FEATURES_VERSIONS:
+            raise FeatureError(
+                f"{source}: feature file version {meta.get('version')} (an older avlips: it lacks the lip shape); "
+                "extract the corpus again with `avlips extract CORPUS_DIR -o FEATURES_DIR` (old files are redone)"
+            )
         config_data, tv, ta = meta.get("config"), meta.get("video_frames"), meta.get("mfcc_frames")
         if not (isinstance(config_data, dict) and isinstance(tv, int) and isinstance(ta, int)):
             return
@@ -295,6 +324,8 @@ class UtteranceFeatures:
             "mouth": (tv, cfg.mouth_height, cfg.mouth_width, 3),
             "video_times": (tv,),
             "mouth_transforms": (tv, 2, 3),
+            "lip_shape": (tv, N_SHAPE_POINTS, 3),
+            "lip_neutral": (N_SHAPE_POINTS, 3),
         }
         for name, header in headers.items():
             if name in expected and header.shape != expected[name]:
@@ -477,6 +508,7 @@ def extract_recording(
     from avlips.features.action_units import action_units, neutral_shape
     from avlips.features.audio import mfcc
     from avlips.features.face import track_faces
+    from avlips.features.lip_shape import lip_shapes, neutral_lip_shape
     from avlips.features.mouth import crop_mouths, mouth_transforms
 
     video_path = Path(video_path)
@@ -508,7 +540,10 @@ def extract_recording(
     if video.n_damaged and notes is not None:
         notes.append(f"{video_path}: {_damage_text(video)}; marked invalid, never trained on")
     with _timed(timings, cpu_timings, "aus"):
-        au = action_units(track, neutral_shape(track, config.neutral_frames))
+        neutral = neutral_shape(track, config.neutral_frames)
+        au = action_units(track, neutral)
+        lip_neutral = neutral_lip_shape(neutral)
+        shapes = lip_shapes(track, fill=lip_neutral)
     with _timed(timings, cpu_timings, "crops"):
         transforms = mouth_transforms(track, config)
         crops = crop_mouths(video.frames, transforms, config)
@@ -525,6 +560,8 @@ def extract_recording(
         audio_source=str(audio_file) if audio_file is not None else "",
         mouth_transforms=transforms,
         stamps=stamps,
+        lip_shape=shapes,
+        lip_neutral=lip_neutral,
     )
 
 
@@ -1218,6 +1255,7 @@ def aligned_streams(
     *,
     interpolation: str = "linear",
     trim: bool = True,
+    lip_shape: LipShapeBasis | None = None,
 ) -> AlignedStreams:
     """Put MFCC, AU and eigenlips statics on one clock, the MFCC frames, trimmed to a common length.
 
@@ -1241,16 +1279,20 @@ def aligned_streams(
         Keep only the MFCC frames within the video's span (training: no extrapolated truth). ``False`` keeps every
         MFCC frame (animation: the output covers the whole audio), the values held beyond the video's ends (valid
         where the edge frame is, as the streaming clock holds them).
+    lip_shape
+        A fitted :class:`~avlips.features.lip_shape.LipShapeBasis`: adds the ``"shape"`` stream, the PCA
+        coefficients of the utterance's lip shapes (on the same clock, by the same interpolant).
 
     Returns
     -------
     AlignedStreams
-        ``{"mfcc": (T, n_mfcc), "au": (T, 4), "lips": (T, K)}`` with ``.face_valid``, ``.times``, ``.first_frame``.
+        ``{"mfcc": (T, n_mfcc), "au": (T, 4), "lips": (T, K)}`` (and ``"shape": (T, k)``) with ``.face_valid``,
+        ``.times``, ``.first_frame``.
 
     Raises
     ------
     FeatureError
-        The audio and video do not overlap in time.
+        The audio and video do not overlap in time; a lip shape is asked for and the features have none.
     """
     rate = utt.config.frame_rate
     t_all = np.arange(len(utt.mfcc), dtype=np.float64) / rate
@@ -1270,6 +1312,13 @@ def aligned_streams(
     video_streams: dict[str, np.ndarray] = {"au": np.asarray(utt.au, dtype=np.float64)}
     if eigenlips is not None:
         video_streams["lips"] = np.asarray(eigenlips.transform(utt.mouth), dtype=np.float64)
+    if lip_shape is not None:
+        if utt.lip_shape is None or utt.lip_neutral is None:
+            raise FeatureError(
+                f"{utt.source or utt.id}: the features hold no lip shape (made without one, or by an older avlips); "
+                "extract them again with `avlips extract`"
+            )
+        video_streams["shape"] = lip_shape.transform(utt.lip_shape, utt.lip_neutral)
     for name, values in video_streams.items():
         if values.ndim != 2 or values.shape[0] != len(vt):
             raise FeatureError(f"{utt.source or utt.id}: {name} must have one row per video frame, got {values.shape}")

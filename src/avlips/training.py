@@ -15,6 +15,9 @@ Pipeline of :func:`train_model`:
    the rest stacked into the joint ``[mfcc | au | lips]`` vectors.
 5. :class:`~avlips.model.gmm.JointGMM` is fitted by EM (ML), then, unless ``criterion="ml"``, refined by MCTE
    (Eq. 11-15, :func:`avlips.model.mcte.train_mcte`) once per mode, each mode on its own MAP mixture sequence.
+6. Where the features hold the lip shape, its PCA (:class:`~avlips.features.lip_shape.LipShapeBasis`) is fitted in
+   step 1, its coefficients put on the clock in step 2, and after EM the GMM is extended by the shape stream (its
+   M-step with the final responsibilities, :mod:`avlips.model.shape`); the neural converter gets its lip-shape head.
 
 Everything is set by one typed :class:`TrainSettings`.
 """
@@ -33,6 +36,7 @@ from avlips.corpus import AlignedStreams, UtteranceFeatures, aligned_streams, co
 from avlips.errors import InputShapeError, MediaError, TrainingError
 from avlips.features.config import FeatureConfig
 from avlips.features.eigenlips import Eigenlips
+from avlips.features.lip_shape import N_SHAPE_POINTS, LipShapeBasis
 from avlips.model.context import SpeechContext, context_offsets
 from avlips.model.convert import global_variance
 from avlips.model.gmm import JointGMM
@@ -48,6 +52,7 @@ from avlips.model.inputs import (
 )
 from avlips.model.io import CONVERTERS, TARGET_STREAM, LipsModel, TrainingInfo
 from avlips.model.neural import NeuralConverter, NeuralSettings
+from avlips.model.shape import SHAPE_STREAM, ShapeTarget
 from avlips.modes import MODES, mode_of_streams, mode_streams
 from avlips.progress import progress
 from avlips.streams import (
@@ -140,6 +145,10 @@ class TrainSettings:
     lips_windows
         The lips' dynamic features: ``"delta"`` (the paper's static + Δ) or ``"delta-delta"`` (static + Δ + ΔΔ: the
         ΔΔ term of MLPG penalises the 2-frame zigzag that the central Δ window cannot see).
+    shape_components
+        PCA components of the lip-shape target (:mod:`avlips.model.shape`; 8 keep 99.5% of the variance of the
+        lip-shape displacements on GRID's s1); 0 trains no lip-shape target. Features without a lip shape train
+        none either.
     """
 
     mixtures: int = 32
@@ -161,8 +170,20 @@ class TrainSettings:
     context_ms: float = 0.0
     context_stride_ms: float = 40.0
     context_dims: int = 24
+    #: The samples renderer's library (:mod:`avlips.samples`): at most this many training mouth crops, 0 for none,
+    #: None for every crop with a face (about 1.7 KB each: 44 MB for the 340 training clips of GRID s1).
+    samples_max_frames: int | None = None
+    shape_components: int = 8
 
     def __post_init__(self) -> None:
+        if self.samples_max_frames is not None and not (
+            isinstance(self.samples_max_frames, int) and self.samples_max_frames >= 0
+        ):
+            raise TrainingError(f"samples_max_frames must be None or an integer >= 0, got {self.samples_max_frames!r}")
+        if not (isinstance(self.shape_components, int) and 0 <= self.shape_components <= 3 * N_SHAPE_POINTS):
+            raise TrainingError(
+                f"lip-shape components must be an integer 0 to {3 * N_SHAPE_POINTS}, got {self.shape_components!r}"
+            )
         if not (0 <= self.context_ms <= 250 and 5 <= self.context_stride_ms <= 250 and 1 <= self.context_dims <= 128):
             raise TrainingError(
                 f"speech context must be 0 to 250 ms in steps of 5 to 250 ms onto 1 to 128 dimensions, got "
@@ -240,6 +261,8 @@ class TrainSettings:
             "context_ms": self.context_ms,
             "context_stride_ms": self.context_stride_ms,
             "context_dims": self.context_dims,
+            "samples_max_frames": self.samples_max_frames,
+            "shape_components": self.shape_components,
         }
 
 
@@ -256,6 +279,32 @@ def _eigenlips_crops(features: Sequence[UtteranceFeatures], max_samples: int, rn
         raise TrainingError("no frame of the training utterances has a tracked face; cannot fit the eigenlips")
     pick = np.sort(rng.choice(len(index), size=min(max_samples, len(index)), replace=False))
     return np.stack([features[index[k][0]].mouth[index[k][1]] for k in pick])
+
+
+def _lip_shape_basis(features: Sequence[UtteranceFeatures], n_components: int) -> LipShapeBasis | None:
+    """The lip-shape PCA on every valid training frame, or None (none asked for, or features without the shape)."""
+    if n_components == 0 or any(u.lip_shape is None or u.lip_neutral is None for u in features):
+        return None
+    shapes = [u.lip_shape for u in features if u.lip_shape is not None]
+    neutrals = [u.lip_neutral for u in features if u.lip_neutral is not None]
+    displacements = np.concatenate(
+        [s[np.asarray(u.face_valid, dtype=bool)] - n for u, s, n in zip(features, shapes, neutrals, strict=True)]
+    )
+    return LipShapeBasis(n_components).fit(displacements, np.mean(neutrals, axis=0))
+
+
+def _shape_target(
+    basis: LipShapeBasis,
+    gmm: JointGMM,
+    layout: JointLayout,
+    prepared: Sequence[PreparedUtterance],
+    aligned: Sequence[AlignedStreams],
+    stream_weights: Mapping[str, float],
+) -> ShapeTarget:
+    """The GMM's shape stream: its M-step with the final E-step's responsibilities (:mod:`avlips.model.shape`)."""
+    resp = [gmm.predict_proba(p.joint_frames(layout), layout.names, stream_weights or None) for p in prepared]
+    statics = [np.asarray(a["shape"], dtype=np.float64) for a in aligned]
+    return ShapeTarget.fit(basis, layout.spec(TARGET_STREAM).windows, statics, [p.em_frames for p in prepared], resp)
 
 
 def _reference_face(features: Sequence[UtteranceFeatures]) -> np.ndarray | None:
@@ -372,10 +421,11 @@ def train_model(
     with threadpool_limits(limits=jobs):
         eigen = Eigenlips(config.n_lips_components, random_state=settings.random_state)
         eigen.fit(_eigenlips_crops(features, settings.eigenlips_max_samples, rng))
+        shape_basis = _lip_shape_basis(features, settings.shape_components)
         lap("eigenlips")
 
         def align(utt: UtteranceFeatures) -> AlignedStreams:
-            return aligned_streams(utt, eigen, interpolation=settings.preparation.interpolation)
+            return aligned_streams(utt, eigen, interpolation=settings.preparation.interpolation, lip_shape=shape_basis)
 
         with ThreadPoolExecutor(max_workers=jobs) as pool:
             aligned = list(
@@ -455,6 +505,9 @@ def train_model(
             ),
         )
         del frames
+        if shape_basis is not None:
+            model.shape = _shape_target(shape_basis, gmm, layout, prepared, aligned, stream_weights)
+            lap("shape")
         if settings.criterion == "mcte":
             held = [prepare_utterance(u, model) for u in heldout]
             refine_by_mode(model, prepared, held, settings, quiet=quiet, on_mcte=on_mcte)
@@ -471,6 +524,13 @@ def train_model(
     lips = [p.lips for p in prepared if len(p.lips) >= 2]
     if lips:
         model.gv = global_variance(lips)
+    if settings.samples_max_frames != 0:  # the samples renderer's real mouth crops, in the model's basis
+        from avlips.samples import build_library
+
+        model.samples = build_library(
+            features, eigen, max_frames=settings.samples_max_frames, random_state=settings.random_state
+        )
+        lap("samples")
     model.validate("trained model")
     return model
 
@@ -483,7 +543,10 @@ def fit_neural(
     for a in aligned:
         valid = np.asarray(a.face_valid, dtype=bool)
         norm = normalized_statics(model.normalization, a, au_missing=~valid)
-        utts.append({**norm, TARGET_STREAM: np.asarray(a[TARGET_STREAM], dtype=np.float64), "valid": valid})
+        utt = {**norm, TARGET_STREAM: np.asarray(a[TARGET_STREAM], dtype=np.float64), "valid": valid}
+        if model.shape is not None and SHAPE_STREAM in a:
+            utt[SHAPE_STREAM] = np.asarray(a[SHAPE_STREAM], dtype=np.float64)
+        utts.append(utt)
     modes = [m for m in MODES if set(mode_streams(m)) <= set(model.input_streams)]
     try:
         return NeuralConverter(model.raw_layout(), settings).fit(utts, modes=modes)

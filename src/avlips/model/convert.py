@@ -53,6 +53,7 @@ from avlips.streams import JointLayout
 
 if TYPE_CHECKING:
     from avlips.model.io import LipsModel
+    from avlips.model.shape import ShapeTarget
 
 SEQUENCES = ("map", "soft")
 TARGET = "lips"
@@ -339,8 +340,27 @@ class Converter:
         (T, Dy) array
             MAP: Eq. 4 then Eq. 5; soft: see the module docstring; then the GV post-filter if enabled.
         """
+        return self.convert_targets(inputs, au_missing)["lips"]
+
+    def convert_targets(
+        self, inputs: Mapping[str, np.ndarray], au_missing: np.ndarray | None = None, shape: ShapeTarget | None = None
+    ) -> dict[str, np.ndarray]:
+        """:meth:`convert`, and with ``shape`` the lip-shape trajectory from the same posteriors.
+
+        Returns ``{"lips": (T, Dy)}`` and, with ``shape``, ``"shape": (T, k)`` (its PCA coefficients; the same
+        mixture sequence or soft posteriors, MLPG on the shape stream's means and variances,
+        :meth:`avlips.model.shape.ShapeTarget.generate`; no GV post-filter).
+        """
         frames, mask, T = self._inputs(inputs, au_missing)
         post = self._posteriors(frames, mask)
+        out = {"lips": self._generate(frames, mask, post, T)}
+        if shape is not None:
+            out["shape"] = shape.generate(post, self.sequence)
+        return out
+
+    def _generate(
+        self, frames: Mapping[str, np.ndarray], mask: np.ndarray | None, post: np.ndarray, T: int
+    ) -> np.ndarray:
         E, D = self._conditional(frames, mask)
         diag = self.gmm.covariance_type == "diag"
         t = np.arange(T)
@@ -384,6 +404,27 @@ def convert_statics(
 ) -> np.ndarray:
     """The one conversion of an utterance by a :class:`~avlips.model.io.LipsModel`, whichever converter serves it.
 
+    :func:`convert_targets` without the lip shape: the lips PCA trajectory ``(T, K)`` at the feature rate.
+    """
+    out = convert_targets(
+        model, statics, mode, au_missing=au_missing, converter=converter, sequence=sequence, gv=gv, shape=False
+    )
+    return out["lips"]
+
+
+def convert_targets(
+    model: LipsModel,
+    statics: Mapping[str, np.ndarray],
+    mode: str,
+    *,
+    au_missing: np.ndarray | None = None,
+    converter: str | None = None,
+    sequence: str = "map",
+    gv: bool | np.ndarray = False,
+    shape: bool = True,
+) -> dict[str, np.ndarray]:
+    """Every target of one utterance converted by a :class:`~avlips.model.io.LipsModel`, whichever converter serves.
+
     Parameters
     ----------
     model
@@ -399,11 +440,15 @@ def convert_statics(
     sequence, gv
         The GMM's generation (:class:`Converter`); the neural converter generates by MLPG from its own means and
         variances, so they must be left at their defaults for it.
+    shape
+        Convert the lip shape too, where the model has the target (:mod:`avlips.model.shape`).
 
     Returns
     -------
-    (T, K) array
-        The lips PCA trajectory at the feature rate.
+    dict
+        ``"lips"``: the lips PCA trajectory ``(T, K)`` at the feature rate; ``"shape"`` (with ``shape`` and a model
+        that has the target): the lip-shape PCA trajectory ``(T, k)``, :meth:`ShapeTarget.shapes` gives the
+        landmarks.
     """
     from avlips.model.inputs import model_input_streams, normalized_statics
 
@@ -415,8 +460,9 @@ def convert_statics(
         if sequence != "map" or (not isinstance(gv, bool | np.bool_) or gv):
             raise InputShapeError("the neural converter has no mixture sequence or GV post-filter to choose")
         norm = normalized_statics(model.normalization, statics, au_missing=au_missing)
-        return np.asarray(net.convert(norm, mode, au_missing), dtype=np.float64)
+        return net.convert_targets(norm, mode, au_missing, shape=shape and model.shape is not None)
     if which != "gmm":
         raise InputShapeError(f"unknown converter {which!r}; use 'gmm' or 'neural'")
     prepared = model_input_streams(model, statics, au_missing=au_missing)
-    return np.asarray(Converter(model, mode, sequence, gv).convert(prepared, au_missing), dtype=np.float64)
+    target = model.shape if shape else None
+    return Converter(model, mode, sequence, gv).convert_targets(prepared, au_missing, target)

@@ -9,6 +9,7 @@ A file of format ``"avlips-model"``, version 1 (written through :mod:`avlips.fil
 - ``eigenlips.<key>``: the eigenlips basis, as :meth:`avlips.features.eigenlips.Eigenlips.to_arrays` gives it;
 - optionally ``reference_face``: one RGB frame of the training speaker, and ``gv``: the lips' global variance;
 - optionally ``mode.<mode>.lips_means`` / ``lips_covariances``: the lips columns refined by MCTE for each mode;
+- optionally ``samples_*``: the sample library of the samples renderer (:mod:`avlips.samples`, JPEG mouth crops);
 - JSON metadata: the format and version, the feature settings, the layout (streams, dimensions, windows), the GMM's
   settings, the conversion stream weights and the training record (criterion, mixtures, ML log-likelihood and MCTE
   loss histories, software version, date), the input preparation (edge rule, interpolant) and the modes with
@@ -40,11 +41,13 @@ from avlips.model.context import SpeechContext
 from avlips.model.gmm import JointGMM
 from avlips.model.inputs import LEGACY_PREPARATION, Preparation
 from avlips.model.neural import NeuralConverter, NeuralSettings
+from avlips.model.shape import ShapeTarget
 from avlips.modes import MODES, check_mode
 from avlips.streams import JointLayout, StreamSpec, check_windows
 
 if TYPE_CHECKING:
     from avlips.features.eigenlips import Eigenlips
+    from avlips.samples import SampleLibrary
 
 FORMAT = "avlips-model"
 VERSION = 1
@@ -200,6 +203,10 @@ class LipsModel:
         and normalisation.
     converter
         The converter of this model by default: ``"gmm"`` (the paper's) or ``"neural"`` (needs :attr:`neural`).
+    shape
+        Optionally, the lip-shape target (:class:`avlips.model.shape.ShapeTarget`: its PCA basis and the GMM's shape
+        stream); the neural converter then has its lip-shape head too. Models trained on features without the lip
+        shape have none.
     """
 
     feature_config: FeatureConfig
@@ -216,6 +223,9 @@ class LipsModel:
     context: dict[str, SpeechContext] = field(default_factory=dict)
     neural: NeuralConverter | None = None
     converter: str = "gmm"
+    shape: ShapeTarget | None = None
+    #: Optionally, the sample library of the samples renderer (:mod:`avlips.samples`: training mouth crops, JPEG).
+    samples: SampleLibrary | None = None
 
     def raw_layout(self) -> JointLayout:
         """The layout with every input stream at its raw static width (what the neural converter reads)."""
@@ -330,6 +340,16 @@ class LipsModel:
             raise ModelFormatError(f"{source}: the default converter is neural but the model holds no neural one")
         if self.neural is not None and self.neural.n_lips != layout.spec(TARGET_STREAM).static_dim:
             raise ModelFormatError(f"{source}: the neural converter's lips do not fit the layout")
+        k_shape = self.shape.n_components if self.shape is not None else 0
+        if self.neural is not None and self.neural.n_shape != k_shape:
+            raise ModelFormatError(
+                f"{source}: the neural converter's lip-shape head has {self.neural.n_shape} components, the model's "
+                f"lip-shape target {k_shape}"
+            )
+        if self.shape is not None and self.shape.means.shape[0] != self.gmm.n_components:
+            raise ModelFormatError(f"{source}: the lip-shape target has {self.shape.means.shape[0]} mixtures")
+        if self.samples is not None:  # the sample library (avlips.samples) checks its own arrays
+            self.samples.validate(source, n_components=layout.spec(TARGET_STREAM).static_dim)
         lips_shape = (self.gmm.n_components, layout.spec(TARGET_STREAM).dim)
         for mode, (means, covs) in self.mode_lips.items():
             check_mode(mode)
@@ -369,6 +389,9 @@ class LipsModel:
         for mode, (means, covs) in self.mode_lips.items():
             arrays[f"mode.{mode}.lips_means"] = np.asarray(means, dtype=np.float64)
             arrays[f"mode.{mode}.lips_covariances"] = np.asarray(covs, dtype=np.float64)
+        shape_arrays = self.shape.to_arrays() if self.shape is not None else {}
+        for key, a in shape_arrays.items():
+            arrays[f"shape.{key}"] = a
         meta = {
             "format": FORMAT,
             "version": VERSION,
@@ -390,7 +413,15 @@ class LipsModel:
                 if self.neural is None
                 else {"settings": self.neural.settings.to_dict(), "arrays": sorted(neural_arrays)}
             ),
+            "shape": sorted(shape_arrays) if self.shape is not None else None,
         }
+        # the sample library (avlips.samples): its arrays under "samples_", its metadata under "samples"
+        meta["samples"] = None
+        if self.samples is not None:
+            from avlips.samples import samples_to_arrays
+
+            sample_arrays, meta["samples"] = samples_to_arrays(self.samples)
+            arrays.update(sample_arrays)
         save_npz(path, arrays, meta)
 
     @classmethod
@@ -449,6 +480,16 @@ class LipsModel:
             if not (isinstance(keys, list) and all(isinstance(k, str) for k in keys) and len(keys) <= 256):
                 raise ModelFormatError(f"{src}: malformed neural converter metadata")
             expected |= {f"neural.{k}" for k in keys}
+        shape_keys = meta.get("shape")
+        if shape_keys is not None:
+            if not (
+                isinstance(shape_keys, list) and all(isinstance(k, str) for k in shape_keys) and len(shape_keys) <= 64
+            ):
+                raise ModelFormatError(f"{src}: malformed lip-shape target metadata")
+            expected |= {f"shape.{k}" for k in shape_keys}
+        from avlips.samples import sample_array_names, samples_from_arrays  # the sample library, optional
+
+        expected |= sample_array_names(meta.get("samples"))
         missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
         if missing:
             raise ModelFormatError(f"{src}: arrays {missing} are missing (truncated or damaged file?)")
@@ -491,12 +532,23 @@ class LipsModel:
             context={k: SpeechContext(tuple(v), arrays[f"context.{k}.projection"]) for k, v in context_meta.items()},
             converter=str(meta.get("converter", "gmm")),
         )
+        if shape_keys is not None:
+            model.shape = ShapeTarget.from_arrays(
+                {k: arrays[f"shape.{k}"] for k in shape_keys},
+                windows=layout.spec(TARGET_STREAM).windows,
+                n_mixtures=gmm.n_components,
+                source=src,
+            )
         if neural_meta is not None:
             model.neural = NeuralConverter.from_arrays(
                 {k: arrays[f"neural.{k}"] for k in neural_meta["arrays"]},
                 model.raw_layout(),
                 NeuralSettings.from_dict(neural_meta.get("settings"), source=src),
                 source=src,
+            )
+        if meta.get("samples") is not None:
+            model.samples = samples_from_arrays(
+                arrays, meta["samples"], source=src, n_components=layout.spec(TARGET_STREAM).static_dim
             )
         model.validate(src)
         if "components" in eigen:

@@ -26,6 +26,15 @@ nearly equal, so a fresh draw per epoch sees more of the corpus than a fixed sub
 lowest validation error is kept (early stopping after ``patience`` epochs without improvement), and the held-out
 residuals give MLPG's variances of the statics and deltas, per dimension.
 
+The lip-shape head
+------------------
+When the training utterances carry the lip-shape target (``"shape"``: PCA coefficients of the lip shape,
+:mod:`avlips.model.shape`), each mode's network gets a linear output head on its last hidden layer, fitted after the
+network by ridge regression (``SHAPE_RIDGE`` relative to the mean squared activation) on at most ``max_frames``
+training frames, predicting the shape's ``[static | delta | ...]`` standardised; its held-out residuals give MLPG's
+variances. The network itself, and so the lips, are exactly what they are without it; the head costs one matrix
+product per frame at conversion. (With an ensemble, the head reads the first member's hidden layer.)
+
 Conversion
 ----------
 :meth:`NeuralConverter.convert` is a numpy forward pass and one MLPG solve per utterance. Frames without AUs
@@ -89,8 +98,12 @@ MAX_LAYERS = 8
 MAX_WIDTH = 4096
 MAX_INPUT = 65536
 MAX_ENSEMBLE = 16
+MAX_SHAPE = 201  # lip-shape components: 3 coordinates of 67 points
 
 _VAR_FLOOR = 1e-6  # relative to the target variance: MLPG needs positive, finite variances
+SHAPE = "shape"
+#: Ridge penalty of the lip-shape head, relative to the mean squared hidden activation.
+SHAPE_RIDGE = 1e-3
 
 
 # ------------------------------------------------------------------------------------------------------ settings
@@ -241,15 +254,39 @@ Member = tuple[list[np.ndarray], list[np.ndarray]]  # one network's weights and 
 
 def _forward(member: Member, x: np.ndarray) -> np.ndarray:
     """Standardised outputs ``(N, n_out)`` float32 of one network on stacked inputs ``(N, n_in)``."""
+    return _forward_hidden(member, x)[1]
+
+
+def _forward_hidden(member: Member, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The last hidden layer ``(N, h)`` and the standardised outputs ``(N, n_out)``, float32."""
     weights, biases = member
     h = np.asarray(x, dtype=np.float32)
+    hidden = h
     last = len(weights) - 1
     for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+        if i == last:
+            hidden = h
         h = h @ w
         h += b
         if i < last:
             np.maximum(h, 0.0, out=h)
-    return h
+    return hidden, h
+
+
+@dataclass
+class _Head:
+    """A linear output head on the last hidden layer (the lip shape's), its standardisation and MLPG's variances."""
+
+    weight: np.ndarray  # (h, n_out) float32
+    bias: np.ndarray  # (n_out,) float32
+    target_mean: np.ndarray  # (n_out,) float64
+    target_scale: np.ndarray  # (n_out,) float64
+    variance: np.ndarray  # (n_out,) float64
+
+    def predict(self, hidden: np.ndarray) -> np.ndarray:
+        out = hidden @ self.weight
+        out += self.bias
+        return out.astype(np.float64) * self.target_scale + self.target_mean
 
 
 @dataclass
@@ -260,6 +297,7 @@ class _Net:
     target_mean: np.ndarray  # (n_out,) float64
     target_scale: np.ndarray  # (n_out,) float64
     variance: np.ndarray  # (n_out,) float64, in lips units
+    shape: _Head | None = None
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Standardised outputs ``(N, n_out)`` float32: the mean of the members' outputs."""
@@ -273,6 +311,17 @@ class _Net:
     def predict(self, x: np.ndarray) -> np.ndarray:
         """Means ``(N, n_out)`` float64 in lips units."""
         return self.forward(x).astype(np.float64) * self.target_scale + self.target_mean
+
+    def predict_both(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The lips means and, with a shape head, the shape's ``[static | delta | ...]`` means."""
+        if self.shape is None:
+            return self.predict(x), None
+        hidden, out = _forward_hidden(self.members[0], x)
+        for member in self.members[1:]:
+            out += _forward(member, x)
+        if len(self.members) > 1:
+            out /= np.float32(len(self.members))
+        return out.astype(np.float64) * self.target_scale + self.target_mean, self.shape.predict(hidden)
 
 
 @dataclass
@@ -324,6 +373,8 @@ class NeuralConverter:
         self.settings = settings if settings is not None else NeuralSettings()
         self.windows = layout.spec(TARGET).windows
         self.n_lips = layout.spec(TARGET).static_dim
+        #: Static dimension of the lip-shape head's target (0: no head; see the module docstring).
+        self.n_shape = 0
         self._nets: dict[str, _Net] = {}
         self.fit_info: dict[str, Any] = {}
 
@@ -431,6 +482,32 @@ class NeuralConverter:
         """MLPG's variances ``(n_outputs,)`` of the predicted statics and deltas of ``mode`` (held-out residuals)."""
         return self._net(mode).variance.copy()
 
+    def predict_shape_frames(self, stacked: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict_frames` and the lip-shape head's ``[static | delta | ...]`` means, from one forward pass.
+
+        Raises
+        ------
+        InputShapeError
+            The converter has no lip-shape head.
+        """
+        net = self._net(mode)
+        if net.shape is None:
+            raise InputShapeError("the neural converter has no lip-shape head (train on features with the lip shape)")
+        self.predict_frames(stacked[:0], mode)  # the checks, on no rows
+        x = np.asarray(stacked)
+        if not np.all(np.isfinite(x)):
+            raise InputShapeError("stacked inputs hold NaN or infinite values")
+        lips, shape = net.predict_both(x)
+        assert shape is not None
+        return lips, shape
+
+    def shape_variances(self, mode: str) -> np.ndarray:
+        """MLPG's variances of the lip-shape head's predictions of ``mode``."""
+        head = self._net(mode).shape
+        if head is None:
+            raise InputShapeError("the neural converter has no lip-shape head")
+        return head.variance.copy()
+
     # ------------------------------------------------------------------------------------------------ convert
     def convert(
         self,
@@ -460,7 +537,23 @@ class NeuralConverter:
         InputShapeError
             An unknown or unfitted mode, a missing stream, wrong shapes, NaN or inf.
         """
+        return self.convert_targets(inputs, mode, au_missing, use_mlpg=use_mlpg, shape=False)[TARGET]
+
+    def convert_targets(
+        self,
+        inputs: Mapping[str, np.ndarray],
+        mode: str,
+        au_missing: np.ndarray | None = None,
+        *,
+        use_mlpg: bool | None = None,
+        shape: bool = True,
+    ) -> dict[str, np.ndarray]:
+        """:meth:`convert`, and with ``shape`` the lip-shape head's statics ``(T, n_shape)`` from the same pass.
+
+        Returns ``{"lips": ..., "shape": ...}`` (``"shape"`` only where asked for and the converter has the head).
+        """
         net = self._net(mode)
+        shape = shape and net.shape is not None
         missing = None
         if au_missing is not None and mode != "speech":
             missing = np.asarray(au_missing, dtype=bool)
@@ -468,22 +561,43 @@ class NeuralConverter:
                 raise InputShapeError(f"au_missing must be (T,) bool, got {missing.shape}")
             if not missing.any():
                 missing = None
-        means = net.predict(self.stack_inputs(inputs, mode, missing))
+        stacked = self.stack_inputs(inputs, mode, missing)
+        means, shape_means = net.predict_both(stacked) if shape else (net.predict(stacked), None)
         var = np.broadcast_to(net.variance, means.shape)
+        shape_var = None
+        if shape_means is not None:
+            assert net.shape is not None
+            shape_var = np.broadcast_to(net.shape.variance, shape_means.shape)
         if missing is not None:
             var = var.copy()
+            shape_var = None if shape_var is None else shape_var.copy()
             if "mfcc" in inputs:
                 speech = self._net("speech") if "speech" in self._nets else None
                 if speech is None:
                     raise InputShapeError(f"{mode} falls back to speech on frames without AUs: fit mode 'speech' too")
-                means[missing] = speech.predict(self.stack_inputs(inputs, "speech")[missing])
+                lost = self.stack_inputs(inputs, "speech")[missing]
+                if shape_means is not None and speech.shape is not None and shape_var is not None:
+                    means[missing], shape_means[missing] = speech.predict_both(lost)
+                    shape_var[missing] = speech.shape.variance
+                else:
+                    means[missing] = speech.predict(lost)
                 var[missing] = speech.variance
             else:  # no input at all on those frames: the training mean, with the training variance
                 means[missing] = net.target_mean
                 var[missing] = net.target_scale**2
-        if not (self.settings.mlpg if use_mlpg is None else use_mlpg):
-            return np.ascontiguousarray(means[:, : self.n_lips])
-        return mlpg(means, var, self.windows)
+                if shape_means is not None and shape_var is not None and net.shape is not None:
+                    shape_means[missing] = net.shape.target_mean
+                    shape_var[missing] = net.shape.target_scale**2
+        out: dict[str, np.ndarray] = {}
+        raw = not (self.settings.mlpg if use_mlpg is None else use_mlpg)
+        out[TARGET] = np.ascontiguousarray(means[:, : self.n_lips]) if raw else mlpg(means, var, self.windows)
+        if shape_means is not None and shape_var is not None:
+            out[SHAPE] = (
+                np.ascontiguousarray(shape_means[:, : self.n_shape])
+                if raw
+                else mlpg(shape_means, shape_var, self.windows)
+            )
+        return out
 
     # ---------------------------------------------------------------------------------------------------- fit
     def fit(
@@ -517,7 +631,8 @@ class NeuralConverter:
             raise TrainingError("the neural converter needs training utterances")
         s = self.settings
         rng = np.random.default_rng(s.random_state)
-        lips, valid = [], []
+        lips, valid, shapes = [], [], []
+        with_shape = all(SHAPE in u for u in utterances)
         for k, u in enumerate(utterances):
             y = np.asarray(u[TARGET] if TARGET in u else np.empty((0, 0)), dtype=np.float64)
             if y.ndim != 2 or y.shape[1] != self.n_lips or y.shape[0] == 0:
@@ -529,6 +644,13 @@ class NeuralConverter:
                 raise InputShapeError(f"training utterance {k}: valid must be ({len(y)},) bool, got {v.shape}")
             lips.append(lips_targets(y, self.windows))
             valid.append(v)
+            if with_shape:
+                z = np.asarray(u[SHAPE], dtype=np.float64)
+                if z.ndim != 2 or z.shape[0] != len(y) or z.shape[1] < 1 or not np.all(np.isfinite(z)):
+                    raise InputShapeError(
+                        f"training utterance {k}: shape must be finite (T={len(y)}, k), got {z.shape}"
+                    )
+                shapes.append(lips_targets(z, self.windows))
         n_utt = len(utterances)
         n_val = int(round(s.validation_fraction * n_utt)) if s.validation_fraction > 0 else 0
         if s.validation_fraction > 0:
@@ -579,10 +701,14 @@ class NeuralConverter:
                     runs.append(run)
             net = _Net(members, t_mean.copy(), t_scale.copy(), np.zeros(0))
             net.variance = self._residual_variance(net, data)
+            if with_shape:
+                with threadpool_limits(limits=1):
+                    net.shape = self._fit_shape_head(members[0], data, np.concatenate(shapes))
             mode_info: dict[str, Any] = runs[0] if len(runs) == 1 else {"members": runs}
             mode_info["seconds"] = round(time.perf_counter() - t0, 3)
             nets[mode], info[mode] = net, mode_info
         self._nets.update(nets)
+        self.n_shape = shapes[0].shape[1] // len(self.windows) if with_shape else 0
         self.fit_info = {**info, "seconds": round(time.perf_counter() - tic, 3), "n_validation_utterances": n_val}
         return self
 
@@ -667,6 +793,39 @@ class NeuralConverter:
             "train_mse": [round(v, 6) for v in train_hist],
         }
 
+    def _fit_shape_head(self, member: Member, data: _Data, targets: np.ndarray) -> _Head:
+        """Ridge regression of the standardised shape targets on the last hidden layer (see the module docstring)."""
+        s = self.settings
+        pick = data.train[np.linspace(0, data.train.size - 1, min(data.train.size, s.max_frames)).astype(int)]
+        t_mean = targets[data.train].mean(axis=0)
+        t_scale = targets[data.train].std(axis=0)
+        t_scale = np.where(t_scale > 1e-12 * (1.0 + np.abs(t_mean)), t_scale, 1.0)
+        y = (targets - t_mean) / t_scale
+        hidden = np.concatenate(
+            [
+                _forward_hidden(member, data.batch(pick[b : b + 8192], self.offsets))[0]
+                for b in range(0, pick.size, 8192)
+            ]
+        ).astype(np.float64)
+        h_mean = hidden.mean(axis=0)
+        hc = hidden - h_mean
+        gram = hc.T @ hc
+        ridge = SHAPE_RIDGE * max(float(np.trace(gram)) / gram.shape[0], 1e-12)
+        weight = np.linalg.solve(gram + ridge * np.eye(gram.shape[0]), hc.T @ y[pick])
+        bias = -h_mean @ weight
+        head = _Head(weight.astype(np.float32), bias.astype(np.float32), t_mean, t_scale, np.zeros(0))
+        idx = data.val if data.val.size else data.train
+        idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), 50_000)).astype(int)]
+        res = np.concatenate(
+            [
+                head.predict(_forward_hidden(member, data.batch(idx[b : b + 8192], self.offsets))[0])
+                - targets[idx[b : b + 8192]]
+                for b in range(0, len(idx), 8192)
+            ]
+        )
+        head.variance = np.maximum(np.mean(res * res, axis=0), _VAR_FLOOR * t_scale**2)
+        return head
+
     def _residual_variance(self, net: _Net, data: _Data) -> np.ndarray:
         """Per-dimension residual variance (lips units) on the validation frames, or the training frames if none."""
         idx = data.val if data.val.size else data.train
@@ -681,12 +840,45 @@ class NeuralConverter:
         return np.maximum(var, floor)
 
     # ------------------------------------------------------------------------------------------ model file
+    @staticmethod
+    def _head_from_arrays(
+        arrays: Mapping[str, np.ndarray], mode: str, settings: NeuralSettings, n_windows: int, source: str
+    ) -> _Head:
+        """A mode's lip-shape head from the model file's arrays, every shape, dtype and value checked."""
+        hidden = settings.hidden[-1]
+        w = np.asarray(arrays[f"{mode}.shape.w"])
+        n_out = w.shape[1] if w.ndim == 2 else 0
+        if not (w.dtype == np.float32 and w.shape == (hidden, n_out) and 0 < n_out <= MAX_SHAPE * n_windows):
+            raise ModelFormatError(
+                f"{source}: neural array {mode}.shape.w must be float32 ({hidden}, k), got {w.shape}"
+            )
+        if n_out % n_windows:
+            raise ModelFormatError(
+                f"{source}: neural array {mode}.shape.w width {n_out} is not a multiple of the windows"
+            )
+        parts = {"w": w}
+        for key, dtype in (("b", np.float32), ("target_mean", np.float64), ("target_scale", np.float64),
+                           ("variance", np.float64)):  # fmt: skip
+            name = f"{mode}.shape.{key}"
+            if name not in arrays:
+                raise ModelFormatError(f"{source}: neural converter array {name} is missing")
+            a = np.asarray(arrays[name])
+            if a.dtype != dtype or a.shape != (n_out,) or not np.all(np.isfinite(a)):
+                raise ModelFormatError(f"{source}: neural array {name} must be finite {dtype.__name__} ({n_out},)")
+            if key in ("target_scale", "variance") and not np.all(a > 0):
+                raise ModelFormatError(f"{source}: neural array {name} must be positive")
+            parts[key] = a.copy()
+        if not np.all(np.isfinite(w)):
+            raise ModelFormatError(f"{source}: neural array {mode}.shape.w holds NaN or infinite values")
+        return _Head(w.copy(), parts["b"], parts["target_mean"], parts["target_scale"], parts["variance"])
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The fitted networks as plain arrays (for :func:`avlips.fileio.save_npz`; store the settings beside).
 
         Keys: ``"offsets"`` (int64) and per fitted mode ``"<mode>.net<k>.w<i>"``, ``"<mode>.net<k>.b<i>"`` (float32,
         network ``k`` of the ensemble, layer ``i``), ``"<mode>.target_mean"``, ``"<mode>.target_scale"``,
-        ``"<mode>.variance"`` (float64, ``(n_outputs,)``).
+        ``"<mode>.variance"`` (float64, ``(n_outputs,)``); with a lip-shape head ``"<mode>.shape.w"``,
+        ``"<mode>.shape.b"`` (float32) and ``"<mode>.shape.target_mean"``, ``.target_scale``, ``.variance`` (float64).
         """
         if not self._nets:
             raise InputShapeError("the neural converter is not fitted")
@@ -700,6 +892,12 @@ class NeuralConverter:
             out[f"{mode}.target_mean"] = net.target_mean.copy()
             out[f"{mode}.target_scale"] = net.target_scale.copy()
             out[f"{mode}.variance"] = net.variance.copy()
+            if net.shape is not None:
+                head = net.shape
+                out[f"{mode}.shape.w"], out[f"{mode}.shape.b"] = head.weight.copy(), head.bias.copy()
+                out[f"{mode}.shape.target_mean"] = head.target_mean.copy()
+                out[f"{mode}.shape.target_scale"] = head.target_scale.copy()
+                out[f"{mode}.shape.variance"] = head.variance.copy()
         return out
 
     @classmethod
@@ -781,6 +979,13 @@ class NeuralConverter:
                     raise ModelFormatError(f"{source}: neural array {name} must be positive")
                 vecs[key] = a.copy()
             conv._nets[mode] = _Net(members, vecs["target_mean"], vecs["target_scale"], vecs["variance"])
+            if f"{mode}.shape.w" in arrays:
+                conv._nets[mode].shape = cls._head_from_arrays(arrays, mode, settings, len(conv.windows), source)
+                expected.update(f"{mode}.shape.{k}" for k in ("w", "b", "target_mean", "target_scale", "variance"))
+        heads = {m: net.shape.weight.shape[1] // len(conv.windows) for m, net in conv._nets.items() if net.shape}
+        if heads and (len(heads) != len(conv._nets) or len(set(heads.values())) != 1):
+            raise ModelFormatError(f"{source}: every neural mode needs a lip-shape head of one width, got {heads}")
+        conv.n_shape = next(iter(heads.values()), 0)
         unknown = sorted(set(arrays) - expected)
         if unknown:
             raise ModelFormatError(f"{source}: unknown neural converter arrays {unknown[:5]}")

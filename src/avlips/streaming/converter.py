@@ -26,6 +26,11 @@ once the audio up to ``t / 200 + lookahead + that reach + 10 ms`` is in. A frame
 are settled (speech: as soon as it is made; with AUs: once the AUs of its whole input window are), and until then
 with the number of AU frames it was made from, so each frame is predicted a bounded number of times.
 
+The lip shape: where the model has the lip-shape target (:mod:`avlips.model.shape`) and ``shape`` is not False,
+each frame's lip-shape PCA coefficients come out beside its lips (:meth:`StreamingConverter.pull_all`): the GMM's
+shape stream on the same MAP mixtures, or the neural converter's lip-shape head on the same forward pass, solved in
+the same MLPG window (the two targets side by side in one solve: the windows are the same, the dimensions apart).
+
 Determinism: the output depends on the inputs only, never on how they are chunked. Audio may come in chunks of any
 size. The AUs used for frame ``t`` are those of the video frames whose time is at most the frame's deadline (the
 time of the last audio sample it needs, less ``video_delay_ms``), so frame ``t`` waits until the video has reached
@@ -35,7 +40,7 @@ that time (a frame at or after it, by ``video_fps``) or :meth:`~StreamingConvert
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -54,6 +59,24 @@ _BLOCK = 8
 _SETTLED = -2
 
 _blas: Any = None
+
+
+def _side_by_side(a: np.ndarray, b: np.ndarray, n_windows: int) -> np.ndarray:
+    """Two window-major tables ``(n, Da * W)`` and ``(n, Db * W)`` as one ``(n, (Da + Db) * W)``, window-major."""
+    n = a.shape[0]
+    return np.concatenate([a.reshape(n, n_windows, -1), b.reshape(n, n_windows, -1)], axis=2).reshape(n, -1)
+
+
+class StreamFrames(NamedTuple):
+    """Frames out of a :class:`StreamingConverter`: times ``(k,)`` s, lips PCA ``(k, K)``, the AUs that drove them
+    ``(k, 4)`` and their valid mask ``(k,)`` (None in speech mode), lip-shape PCA ``(k, k_shape)`` (None without
+    the target)."""
+
+    times: np.ndarray
+    lips: np.ndarray
+    au: np.ndarray | None
+    valid: np.ndarray | None
+    shape: np.ndarray | None
 
 
 def _blas_controller() -> Any:
@@ -163,6 +186,9 @@ class StreamingConverter:
         window adds its right half to the latency (:attr:`algorithmic_latency`); a network trained without MLPG
         (``NeuralSettings.mlpg`` false) outputs its predicted statics, so it has no MLPG window (look-ahead and past
         are 0).
+    shape
+        Convert the lip shape too (:meth:`pull_all`): None (default) where the model has the target, True to require
+        it, False never.
 
     Examples
     --------
@@ -185,6 +211,7 @@ class StreamingConverter:
         tracker: Any | None = None,
         stream_weights: Mapping[str, float] | None = None,
         converter: str | None = None,
+        shape: bool | None = None,
     ) -> None:
         check_mode(mode)
         if not (lookahead_ms >= 0 and past_ms >= 0 and np.isfinite(lookahead_ms) and np.isfinite(past_ms)):
@@ -211,6 +238,11 @@ class StreamingConverter:
         preparation = getattr(model, "preparation", LEGACY_PREPARATION)
         self._edges = preparation.edges
         self._lips_spec = self.layout.spec("lips")
+        target = getattr(model, "shape", None)
+        if shape and target is None:
+            raise ModelFormatError("the model has no lip-shape target; extract the features again and retrain")
+        self.shape_target = target if shape is not False else None
+        self._n_shape = self.shape_target.n_components if self.shape_target is not None else 0
         self._mfcc = StreamingMFCC(MfccParams.from_config(self.config))
         self._sr = float(self.config.sample_rate)
         self._hop = int(self.config.hop_length)
@@ -226,6 +258,7 @@ class StreamingConverter:
         self._out_y: list[np.ndarray] = []
         self._out_au: list[np.ndarray] = []
         self._out_valid: list[np.ndarray] = []
+        self._out_shape: list[np.ndarray] = []
         # AUs
         self._clock = AuClock(preparation.interpolation)
         self._face: StreamingFaceAU | None = None
@@ -247,9 +280,12 @@ class StreamingConverter:
         self.stream_weights = dict(model.stream_weights if stream_weights is None else stream_weights)
         self._mfcc_spec = self.layout.spec("mfcc")
         lips_cols = self.layout.indices(("lips",))
-        self._mlpg = WindowedMLPG(
-            self._lips_spec.windows, np.asarray(gmm.means_)[:, lips_cols], np.asarray(gmm.covariances_)[:, lips_cols]
-        )
+        means, variances = np.asarray(gmm.means_)[:, lips_cols], np.asarray(gmm.covariances_)[:, lips_cols]
+        if self.shape_target is not None:  # the shape stream solved beside the lips, on the same mixtures
+            n_win = len(self._lips_spec.windows)
+            means = _side_by_side(means, self.shape_target.means, n_win)
+            variances = _side_by_side(variances, self.shape_target.variances, n_win)
+        self._mlpg = WindowedMLPG(self._lips_spec.windows, means, variances)
         self._streams_full: tuple[str, ...] = mode_streams(mode)
         self._score_speech = _MapScorer(gmm, (FALLBACK_STREAM,), self.stream_weights or None)
         self._score_full = (
@@ -300,13 +336,22 @@ class StreamingConverter:
         if not self._use_mlpg:  # the network's statics are the output: no MLPG window
             self.lookahead = self.past = 0
         windows = net.windows
-        self._n_out = int(net.n_outputs)
-        n_lips = self._n_out // len(windows)
+        n_win = len(windows)
+        n_lips = int(net.n_outputs) // n_win
+        # the lip-shape head's outputs sit beside the lips' in every window block: one MLPG solve for both
+        self._n_out = (n_lips + self._n_shape) * n_win
+
+        def variances(m: str) -> np.ndarray:
+            var = np.asarray(net.variances(m), dtype=np.float64)[None]
+            if self._n_shape:
+                var = _side_by_side(var, np.asarray(net.shape_variances(m), dtype=np.float64)[None], n_win)
+            return np.asarray(var[0])
+
         # MLPG's precisions per frame: row 0 the mode's network, row 1 the speech network (frames without AUs)
-        var_mode = np.asarray(net.variances(mode), dtype=np.float64)
-        var_speech = np.asarray(net.variances("speech"), dtype=np.float64) if "speech" in fitted else var_mode
+        var_mode = variances(mode)
+        var_speech = variances("speech") if "speech" in fitted else var_mode
         self._prec_of = 1.0 / np.stack([var_mode, var_speech])
-        self._mlpg = WindowedMLPG.for_frames(windows, n_lips)
+        self._mlpg = WindowedMLPG.for_frames(windows, n_lips + self._n_shape)
         # per-frame stores: normalised MFCC statics; each frame's predicted means and (network, status): status
         # _SETTLED, or the number of AU frames known when a provisional prediction was made, or -1 (none yet)
         self._xs = _Frames(int(self.config.n_mfcc))
@@ -394,6 +439,14 @@ class StreamingConverter:
     def pull_frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
         """As :meth:`pull`, with the AUs ``(k, 4)`` that drove each frame and their valid mask ``(k,)`` (None in
         speech mode): the AUs of the frame's own time as known at its deadline."""
+        return self.pull_all()[:4]
+
+    def pull_all(self) -> StreamFrames:
+        """As :meth:`pull_frames`, with the lip-shape PCA coefficients of each frame (None without the target)."""
+        shape = None
+        if self._n_shape:
+            shape = np.concatenate(self._out_shape) if self._out_shape else np.zeros((0, self._n_shape))
+        self._out_shape = []
         k = self._lips_spec.static_dim
         t = np.concatenate(self._out_t) if self._out_t else np.zeros(0)
         y = np.concatenate(self._out_y) if self._out_y else np.zeros((0, k))
@@ -402,7 +455,7 @@ class StreamingConverter:
             au = np.concatenate(self._out_au) if self._out_au else np.zeros((0, 4))
             valid = np.concatenate(self._out_valid) if self._out_valid else np.zeros(0, dtype=bool)
         self._out_t, self._out_y, self._out_au, self._out_valid = [], [], [], []
-        return t, y, au, valid
+        return StreamFrames(t, y, au, valid, shape)
 
     def close(self) -> None:
         """Release the face tracker, if this converter made one."""
@@ -569,12 +622,15 @@ class StreamingConverter:
                 prec = self._prec_of[net]
                 y = self._mlpg.solve_frames(prec, prec * mean, starts, L, lo, hi, P)
             else:
-                y = mean[t - lo_f, : self._lips_spec.static_dim].copy()
+                y = mean[t - lo_f, : self._lips_spec.static_dim + self._n_shape].copy()
         else:
             mix = self._mixtures(lo_f, hi_f, tau)
             y = self._mlpg.solve_unchecked(mix.astype(np.int64, copy=False), starts, L, lo, hi, P)
         self._out_t.append(t / self.rate)
-        self._out_y.append(y)
+        k = self._lips_spec.static_dim
+        self._out_y.append(y[:, :k])
+        if self._n_shape:
+            self._out_shape.append(y[:, k:])
         if self.use_au:
             au, valid = self._clock.values(t / self.rate, self._clock.n_known(tau))
             self._out_au.append(au)
@@ -658,9 +714,14 @@ class StreamingConverter:
         if pad:
             rows = np.concatenate([rows, np.repeat(rows[-1:], pad, axis=0)])
         out = np.empty((n + pad, self._n_out))
+        n_win = len(self._net.windows)
         with _one_blas_thread():
             for b in range(0, n + pad, _BLOCK):
-                out[b : b + _BLOCK] = self._net.predict_frames(rows[b : b + _BLOCK], mode)
+                if self._n_shape:
+                    lips, shape = self._net.predict_shape_frames(rows[b : b + _BLOCK], mode)
+                    out[b : b + _BLOCK] = _side_by_side(lips, shape, n_win)
+                else:
+                    out[b : b + _BLOCK] = self._net.predict_frames(rows[b : b + _BLOCK], mode)
         return out[:n]
 
     def _forget(self) -> None:
