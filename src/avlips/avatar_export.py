@@ -285,8 +285,10 @@ def write_weights(
             fh.write(",".join(("frame", "time", *names)) + "\n")
             for lo in range(0, len(w), 4096):  # a block of rows at a time: memory does not grow with the length
                 buf = io.StringIO()
-                for i in range(lo, min(lo + 4096, len(w))):
-                    buf.write(f"{i},{t[i]!r}," + ",".join(repr(v) for v in w[i].tolist()) + "\n")
+                block_t = t[lo : lo + 4096].tolist()
+                for k, row in enumerate(w[lo : lo + 4096].tolist()):
+                    # repr of a Python float is its shortest exact representation: it parses back bit for bit
+                    buf.write(f"{lo + k},{block_t[k]!r}," + ",".join(repr(v) for v in row) + "\n")
                 fh.write(buf.getvalue())
         else:
             head = {"format": format, "version": VERSION, "fps": float(fps), "names": list(names),
