@@ -101,7 +101,7 @@ def apply_blendshape_animation(
     InputShapeError
         The curves, times or names do not fit each other, or are not finite.
     """
-    import pygltflib  # type: ignore[import-untyped]  # (no stubs; the lead may add it to pyproject's mypy overrides)
+    import pygltflib  # type: ignore[import-untyped]  # no stubs
 
     head, out = Path(head_path), Path(out_path)
     names = tuple(str(n) for n in names)
