@@ -21,6 +21,7 @@ from typing import Any
 
 from avlips import __version__
 from avlips.errors import AvlipsError
+from avlips.formats import OUTPUT_FORMATS
 from avlips.modes import MODES
 
 Handler = Callable[[argparse.Namespace], int]
@@ -207,16 +208,45 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--gv", action="store_true", help="the GMM's global-variance post-filter (the model's training GV)")
     p.add_argument("--side-by-side", action="store_true", help="video: original | converted, for review")
+    p.add_argument(
+        "--renderer",
+        choices=("samples", "pca"),
+        help="video: samples (real mouth crops of the model's speaker, selected along the trajectory) or pca (the "
+        "eigenlips reconstruction); default: samples when the model holds its sample library, else pca",
+    )
+    p.add_argument("--crf", type=_crf, default=18, help="video: H.264 quality, 0 (lossless) to 51 (default: 18)")
     p.add_argument("--fps", type=_fps, help="output frame rate, 1 to 240 (default: the video's, else 25)")
+    p.add_argument(
+        "--format",
+        choices=OUTPUT_FORMATS,
+        help="what to write: video (.mp4), pca (the eigenlips trajectory: .csv .tsv .json .npz), arkit (ARKit "
+        "blendshape weights: .csv .json), visemes (Oculus's 15: .csv .json), rhubarb-json, rhubarb-tsv (Rhubarb "
+        "Lip Sync's mouth cues); default: by OUT's extension (.mp4 video, else pca)",
+    )
+    p.add_argument(
+        "--extended-shapes",
+        metavar="SHAPES",
+        help="rhubarb formats: the extended mouth shapes to use, as Rhubarb's option (default: GHX)",
+    )
     p.add_argument(
         "-o",
         "--output",
         required=True,
         metavar="OUT",
-        help="output: .mp4, .csv, .tsv, .json or .npz (never one of the inputs)",
+        help="output file (never one of the inputs), or - for standard output with --format (text formats)",
     )
     _common(p)
     p.set_defaults(handler=_run_animate)
+
+
+def _crf(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 51:
+        raise argparse.ArgumentTypeError(f"must be an integer from 0 to 51, got {text!r}")
+    return value
 
 
 def _run_animate(args: argparse.Namespace) -> int:
@@ -235,13 +265,18 @@ def _run_animate(args: argparse.Namespace) -> int:
         converter=args.converter,
         sequence=args.sequence,
         gv=args.gv,
+        renderer=args.renderer,
+        crf=args.crf,
+        format=args.format,
+        extended_shapes=args.extended_shapes,
     )
     for note in result.notes:
         _note(args, note)
     if not args.quiet:
         print(
-            f"wrote {result.output}: {result.n_frames} frames at {result.fps:g} fps, mode {result.mode}, "
-            f"target {result.target}"
+            f"wrote {'standard output' if args.output == '-' else result.output}: {result.n_frames} frames at "
+            f"{result.fps:g} fps, mode {result.mode}, target {result.target}",
+            file=sys.stderr if args.output == "-" else sys.stdout,
         )
     return 0
 
@@ -613,7 +648,19 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="play at the pace of the speech (default: as fast as possible, with simulated arrival times)",
     )
-    p.add_argument("-o", "--output", required=True, metavar="OUT", help="trajectory file: .csv, .tsv, .json or .npz")
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT",
+        help="trajectory file: .csv, .tsv, .json or .npz; '-': JSON lines on stdout, each frame as it is made "
+        "(the summary and notes then go to stderr)",
+    )
+    p.add_argument(
+        "--format",
+        choices=("jsonl",),
+        help="jsonl: write OUT as JSON lines while the frames are made (default: by OUT's extension; jsonl with -o -)",
+    )
     _common(p)
     p.set_defaults(handler=_run_live)
 
@@ -633,12 +680,115 @@ def _run_live(args: argparse.Namespace) -> int:
         output=args.output,
         video_delay_ms=args.video_delay_ms,
         converter=args.converter,
+        format=args.format,
     )
     for note in report.notes:
         _note(args, note)
     if not args.quiet:
-        print(report.summary())
-        print(f"wrote {report.output}")
+        out = sys.stderr if args.output == "-" else sys.stdout  # stdout carries the frames
+        print(report.summary(), file=out)
+        if report.output is not None:
+            print(f"wrote {report.output}", file=out)
+    return 0
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number from 0 (any free port) to 65535, got {text!r}")
+    return value
+
+
+def _add_serve(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve",
+        help="serve a live avatar in the browser: microphone (and camera) in, lips out in real time",
+        description="Serve a web page and a WebSocket (protocol: avlips.serve.protocol): the page streams the "
+        "microphone (and camera) to the server, which converts each connection with its own streaming converter "
+        "and streams the lips back, drawn on the avatar. Listens on 127.0.0.1 unless told otherwise; stop with "
+        "Ctrl-C.",
+    )
+    p.add_argument("model", help="trained model file (.npz)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1, this machine only)")
+    p.add_argument("--port", type=_port, default=8750, help="port (default: 8750; 0: any free port)")
+    p.add_argument(
+        "--public", action="store_true", help="allow a --host other than a loopback address (other machines connect)"
+    )
+    p.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="another page origin (scheme://host:port) allowed to connect; repeatable (default: the server's own)",
+    )
+    p.add_argument(
+        "--converter",
+        choices=("gmm", "neural"),
+        help="the joint GMM or the neural converter (default: the model's); the neural one's input window adds "
+        "its right half to the latency",
+    )
+    p.add_argument(
+        "--lookahead-ms",
+        type=_milliseconds("lookahead_ms"),
+        default=50.0,
+        help="MLPG look-ahead in ms, 0 to 5000 (default: 50)",
+    )
+    p.add_argument(
+        "--past-ms", type=_milliseconds("past_ms"), default=250.0, help="MLPG past context in ms (default: 250)"
+    )
+    p.add_argument(
+        "--video-delay-ms",
+        type=_milliseconds("video_delay_ms"),
+        default=40.0,
+        help="use camera AUs this much older than a frame's deadline, so no frame waits for a camera frame "
+        "(default: 40)",
+    )
+    p.add_argument("--avatar", metavar="IMAGE", help="portrait to draw the mouth on (default: the model's face)")
+    p.add_argument(
+        "--max-connections", type=_positive_int, default=8, help="concurrent connections (default: 8)"
+    )
+    _common(p)
+    p.set_defaults(handler=_run_serve)
+
+
+def _run_serve(args: argparse.Namespace) -> int:
+    from avlips.serve.protocol import Limits
+    from avlips.serve.server import serve
+    from avlips.serve.session import ServeSettings
+
+    settings = ServeSettings(
+        converter=args.converter,
+        lookahead_ms=args.lookahead_ms,
+        past_ms=args.past_ms,
+        video_delay_ms=args.video_delay_ms,
+        limits=Limits(max_connections=args.max_connections),
+    )
+
+    def ready(url: str, info: dict[str, Any]) -> None:
+        if not args.quiet:
+            print(
+                f"serving {url} (converter {info['converter']}, algorithmic latency "
+                f"{info['algorithmic_latency_ms']:g} ms from speech); Ctrl-C stops",
+                flush=True,
+            )
+
+    try:
+        serve(
+            args.model,
+            host=args.host,
+            port=args.port,
+            settings=settings,
+            avatar=args.avatar,
+            allow_origins=args.allow_origin,
+            public=args.public,
+            on_ready=ready,
+        )
+    except KeyboardInterrupt:
+        if not args.quiet:
+            print("stopped", file=sys.stderr)
     return 0
 
 
@@ -657,6 +807,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_score,
         _add_animate,
         _add_live,
+        _add_serve,
         _add_evaluate,
         _add_synth_corpus,
     ):

@@ -7,6 +7,11 @@ come out at the pace of the speech; without, it runs as fast as it can and *simu
 only the compute. Either way every output frame gets a latency: the time it came out minus its own time (its
 centre, ``t / 200`` s), which is the algorithmic look-ahead, plus the wait for the chunk to fill, plus the compute.
 
+Frames can also go out the moment they are made, as JSON lines (``output="-"``: standard output; ``format="jsonl"``
+with a file), one object per 5 ms frame, flushed after each chunk: ``{"t": 0.125, "lips": [...20 PCA coefficients],
+"latency_ms": 70.3}``, with ``"au": [...4]`` and ``"au_valid": true`` in the AU modes. A program reading the pipe
+gets each frame within the latency printed at the end.
+
 Sources are files; a capture device (``--audio default`` or ``--audio device:N``, ``--video camera:N``) needs the
 ``sounddevice`` package and a microphone (or a camera for OpenCV), and a clear error says which is missing.
 """
@@ -14,11 +19,13 @@ Sources are files; a capture device (``--audio default`` or ``--audio device:N``
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import os
 import re
+import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -236,6 +243,7 @@ def run_live(
     tracker: Any | None = None,
     video_delay_ms: float = 0.0,
     converter: str | None = None,
+    format: str | None = None,
 ) -> LiveReport:
     """Stream a recording through :class:`StreamingConverter` and report the latency.
 
@@ -256,13 +264,17 @@ def run_live(
     realtime
         Wait for the wall clock (a live session); otherwise as fast as possible.
     output
-        Where to write the trajectory (``.csv``, ``.tsv``, ``.json``, ``.npz``; :mod:`avlips.export`).
+        Where to write the trajectory (``.csv``, ``.tsv``, ``.json``, ``.npz``; :mod:`avlips.export`), or ``"-"``:
+        JSON lines on standard output, each frame the moment it is made.
     tracker
         A face tracker to use (a :class:`~avlips.features.face.FaceTracker`); one is made when needed.
     video_delay_ms
         See :class:`StreamingConverter`: how much older than a frame's deadline its AUs may be.
     converter
         ``"gmm"`` or ``"neural"``; the model's default when None (see :class:`StreamingConverter`).
+    format
+        ``"jsonl"``: write ``output`` as JSON lines while the frames are made (a file written as it grows, so a
+        reader can follow it; ``"-"`` implies it); None: the trajectory file by its extension, written at the end.
 
     Raises
     ------
@@ -277,7 +289,17 @@ def run_live(
     from avlips.model.io import LipsModel
 
     check_settings(lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, video_delay_ms=video_delay_ms)
-    if output is not None:
+    if format not in (None, "jsonl"):
+        raise AvlipsError(f"unknown live output format {format!r}; use jsonl (or a trajectory file's extension)")
+    to_stdout = output is not None and str(output) == "-"
+    jsonl = format == "jsonl" or to_stdout
+    if output is not None and jsonl and not to_stdout:
+        check_output(
+            output,
+            what="JSON-lines output",
+            inputs={"model": model if isinstance(model, str | os.PathLike) else None, "audio": audio, "video": video},
+        )
+    elif output is not None and not jsonl:
         export_format(output)  # refuse an unknown extension, an unwritable folder or an input before any work
         check_output(
             output,
@@ -315,16 +337,51 @@ def run_live(
         from avlips.features.face import FaceTracker
 
         tracker = own_tracker = FaceTracker()
+    stream = None
+    if jsonl and output is not None:
+        # line-buffered, not atomic: the point is that a reader sees each frame as it is made
+        stream = sys.stdout if to_stdout else open(output, "w", encoding="utf-8")  # noqa: SIM115 - closed below
     try:
         report = _play(lips_model, mode, blocks, rate, sound.expected_duration, frames, fps, tracker,
-                       lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, realtime=realtime, output=output,
-                       audio=audio, video=video, video_delay_ms=video_delay_ms, converter=converter)  # fmt: skip
+                       lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, realtime=realtime,
+                       output=None if jsonl else output, audio=audio, video=video, video_delay_ms=video_delay_ms,
+                       converter=converter, sink=None if stream is None else jsonl_writer(stream))  # fmt: skip
         report.notes[:0] = notes
+        if jsonl and output is not None:
+            report.output = None if to_stdout else Path(output)
         return report
     finally:
         sound.close()
         if own_tracker is not None:
             own_tracker.close()
+        if stream is not None and not to_stdout:
+            stream.close()
+
+
+#: What a JSON-lines sink receives per chunk: times (k,), lips (k, K), AUs (k, 4) or None, their valid mask or None,
+#: latencies (k,) in seconds.
+FrameSink = Callable[[np.ndarray, np.ndarray, "np.ndarray | None", "np.ndarray | None", np.ndarray], None]
+
+
+def jsonl_writer(stream: Any) -> FrameSink:
+    """A sink writing each frame as one JSON line on ``stream`` and flushing after each call (see the module
+    docstring for the fields)."""
+
+    def write(t: np.ndarray, y: np.ndarray, au: np.ndarray | None, valid: np.ndarray | None, lat: np.ndarray) -> None:
+        if t.size == 0:
+            return
+        lines = []
+        for i in range(t.size):
+            record: dict[str, Any] = {"t": round(float(t[i]), 6), "lips": np.round(y[i], 6).tolist()}
+            if au is not None and valid is not None:
+                record["au"] = np.round(au[i], 6).tolist()
+                record["au_valid"] = bool(valid[i])
+            record["latency_ms"] = round(float(lat[i]) * 1000.0, 3)
+            lines.append(json.dumps(record, separators=(",", ":")))
+        stream.write("\n".join(lines) + "\n")
+        stream.flush()
+
+    return write
 
 
 def warm_up(
@@ -363,6 +420,7 @@ def _play(
     video: str | os.PathLike[str] | None,
     video_delay_ms: float,
     converter: str | None = None,
+    sink: FrameSink | None = None,
 ) -> LiveReport:
     from avlips.export import AU_NAMES, Trajectory, write_trajectory
 
@@ -391,7 +449,7 @@ def _play(
 
             def take() -> None:
                 # the frames out now: their latency is the time now (simulated: arrival + compute so far)
-                t, y, au, _ = conv.pull_frames()
+                t, y, au, valid = conv.pull_frames()
                 now = time.perf_counter()
                 out_time = (now - wall0) if realtime else arrival + (now - c0)  # noqa: B023 - used at once
                 times_out.append(t)
@@ -399,6 +457,8 @@ def _play(
                 if au is not None:
                     au_out.append(au)
                 lat.append(out_time - t)
+                if sink is not None:
+                    sink(t, y, au, valid, out_time - t)
 
             conv.push_audio(samples)
             take()  # frames that do not wait for the video frames of this chunk go out before the face is tracked
@@ -410,7 +470,7 @@ def _play(
             cpu += time.process_time() - p0
         c0, p0 = time.perf_counter(), time.process_time()
         conv.flush()
-        t, y, au, _ = conv.pull_frames()
+        t, y, au, valid = conv.pull_frames()
         c1 = time.perf_counter()
         compute += c1 - c0
         cpu += time.process_time() - p0
@@ -421,6 +481,8 @@ def _play(
             au_out.append(au)
         # the frames of the last milliseconds come out only when the stream ends: timed from its end
         lat.append(np.maximum(end_time - t, 0.0))
+        if sink is not None:
+            sink(t, y, au, valid, np.maximum(end_time - t, 0.0))
     finally:
         conv.close()
     tracking = conv._face.seconds_tracking if conv._face is not None else 0.0

@@ -1,0 +1,90 @@
+"""A WebSocket client of ``avlips serve``: stream a recording's speech at its own pace, print the lips frames.
+
+    avlips serve model.npz &
+    python examples/ws_client.py bbaf2n.mpg                 # ws://127.0.0.1:8750/ws, real time
+    python examples/ws_client.py speech.wav --rate 48000 --jsonl > lips.jsonl
+
+Each ``frames`` message holds a few frames (times on the audio clock, PCA coefficients) and the latency figures;
+this client prints one JSON line per frame and, at the end, its own end-to-end latency (the time a frame arrived
+minus the time its audio was sent, on this machine's clock) beside the server's figures. The protocol is
+``avlips.serve.protocol`` (its docstring documents every message).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+
+import aiohttp
+import numpy as np
+
+from avlips.media import read_audio
+from avlips.serve.protocol import audio_message, hello_message
+
+
+async def stream(url: str, path: str, rate: int, chunk_ms: float, jsonl: bool, realtime: bool = True) -> dict:
+    samples = np.asarray(read_audio(path, sample_rate=rate).samples, dtype=np.float32)
+    chunk = max(1, int(rate * chunk_ms / 1000))
+    latencies: list[float] = []
+    info: dict = {}
+    async with aiohttp.ClientSession() as http, http.ws_connect(url, max_msg_size=0) as ws:
+        await ws.send_str(hello_message(rate, mode="speech", assets=False, client="ws_client.py"))
+        ready = json.loads((await ws.receive()).data)
+        if ready.get("type") != "ready":
+            raise SystemExit(f"server refused: {ready}")
+        info["ready"] = ready
+
+        async def receive() -> None:
+            async for msg in ws:
+                if msg.type != aiohttp.WSMsgType.TEXT:
+                    continue
+                m = json.loads(msg.data)
+                if m["type"] == "frames":
+                    now = time.perf_counter() * 1000.0
+                    lat = m["latency"]
+                    for t, lips in zip(m["times"], m["lips"], strict=True):
+                        if lat["capture_ms"] is not None:  # the chunk's send time, echoed
+                            latencies.append(now - (lat["capture_ms"] - 1000.0 * (lat["input_end"] - t)))
+                        if jsonl:
+                            print(json.dumps({"t": t, "lips": lips}), flush=True)
+                elif m["type"] in ("stats", "end", "error", "note"):
+                    info.setdefault(m["type"], []).append(m)
+                    if m["type"] == "error":
+                        print(f"error: {m['message']}", file=sys.stderr)
+
+        reader = asyncio.create_task(receive())
+        t0 = time.perf_counter()
+        for seq, i in enumerate(range(0, samples.size, chunk)):
+            if realtime:  # a live source delivers each chunk when its last sample is captured
+                await asyncio.sleep(max(0.0, t0 + (i + chunk) / rate - time.perf_counter()))
+            await ws.send_bytes(audio_message(samples[i : i + chunk], seq=seq, capture_ms=time.perf_counter() * 1e3))
+        await ws.send_str(json.dumps({"type": "end"}))
+        await reader
+    if latencies:
+        lat_ms = np.asarray(latencies[: max(1, len(latencies) - 40)])  # the last frames wait for the end
+        info["latency_ms"] = {"median": float(np.median(lat_ms)), "p99": float(np.percentile(lat_ms, 99))}
+    return info
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("audio", help="a file with an audio track")
+    p.add_argument("--url", default="ws://127.0.0.1:8750/ws")
+    p.add_argument("--rate", type=int, default=48000, help="sample rate to send at (the server resamples)")
+    p.add_argument("--chunk-ms", type=float, default=10.0)
+    p.add_argument("--jsonl", action="store_true", help="print each frame as a JSON line on stdout")
+    args = p.parse_args()
+    info = asyncio.run(stream(args.url, args.audio, args.rate, args.chunk_ms, args.jsonl))
+    ready = info["ready"]
+    lat = info.get("latency_ms", {})
+    print(f"converter {ready['converter']}, algorithmic latency {ready['algorithmic_latency_ms']} ms, resampler "
+          f"{ready['resampler_ms']} ms; client-side latency median {lat.get('median', float('nan')):.1f} ms, "
+          f"p99 {lat.get('p99', float('nan')):.1f} ms; {info.get('end', [{}])[-1].get('frames')} frames",
+          file=sys.stderr)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
