@@ -27,6 +27,7 @@ Modes
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 import time
@@ -37,14 +38,17 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
+from avlips.avatar import shape_target
 from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError
 from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_trajectory
 from avlips.features.audio import low_rate_note
 from avlips.features.config import FeatureConfig
 from avlips.fileio import check_output, writable_folder
+from avlips.formats import AVATAR_FORMATS, FORMAT_EXTENSIONS, OUTPUT_FORMATS, STDOUT
 from avlips.media import Audio, AudioFile, iter_audio, iter_video, read_video, write_video
 from avlips.modes import Mode, check_model_mode, resolve_mode, uses_au
 from avlips.render import (
+    RENDERERS,
     InverseTransformer,
     RenderSettings,
     RenderTarget,
@@ -58,6 +62,7 @@ if TYPE_CHECKING:
     from avlips.corpus import AlignedStreams, UtteranceFeatures
     from avlips.features.eigenlips import Eigenlips
     from avlips.model.io import LipsModel
+    from avlips.samples import SampleLibrary
 
 #: Output extensions: a rendered video, or trajectories (see :mod:`avlips.export`).
 VIDEO_EXTENSIONS = (".mp4",)
@@ -355,7 +360,28 @@ def convert_lips(
     sequence: str = "map",
     gv: bool = False,
 ) -> np.ndarray:
-    """The lips PCA trajectory ``(T, K)`` at the feature rate, from the input streams of ``mode`` (Eq. 4-5).
+    """The lips PCA trajectory ``(T, K)``: :func:`convert_lip_targets` without the lip shape."""
+    out = convert_lip_targets(
+        model, inputs, mode, block_s=block_s, context_s=context_s, converter=converter, sequence=sequence, gv=gv
+    )
+    return out["lips"]
+
+
+def convert_lip_targets(
+    model: LipsModel,
+    inputs: AnimationInputs,
+    mode: Mode,
+    *,
+    block_s: float = CONVERT_BLOCK_S,
+    context_s: float = CONVERT_CONTEXT_S,
+    converter: str | None = None,
+    sequence: str = "map",
+    gv: bool = False,
+    shape: bool = False,
+) -> dict[str, np.ndarray]:
+    """``{"lips": (T, K)}`` (and with ``shape`` the lip shape's PCA ``"shape": (T, k)``, :mod:`avlips.model.shape`).
+
+    The lips PCA trajectory ``(T, K)`` at the feature rate, from the input streams of ``mode`` (Eq. 4-5).
 
     The AUs are put on the MFCC clock as training put them (:func:`avlips.corpus.aligned_streams` with the model's
     interpolant, every MFCC frame kept) and converted by :func:`avlips.model.convert.convert_statics`, the one
@@ -392,21 +418,22 @@ def convert_lips(
     block, context = max(int(round(block_s * rate)), 1), int(round(context_s * rate))
     if T <= block + 2 * context:
         block = T
-    lips: np.ndarray | None = None
+    out: dict[str, np.ndarray] = {}
     for start in range(0, T, block):
         stop = min(start + block, T)
         lo, hi = max(start - context, 0), min(stop + context, T)
-        piece = _convert_piece(model, which, mode, statics, au_missing, lo, hi, sequence, gv)
-        if piece.ndim != 2 or piece.shape[0] != hi - lo or not np.all(np.isfinite(piece)):
-            raise ModelFormatError(
-                f"the model's conversion gave an unusable trajectory of shape {piece.shape} for {hi - lo} input frames"
-            )
-        if lips is None:
-            lips = piece if (lo, hi) == (0, T) else np.empty((T, piece.shape[1]), dtype=np.float64)
-        if lips is not piece:
-            lips[start:stop] = piece[start - lo : stop - lo]
-    assert lips is not None
-    return lips
+        pieces = _convert_piece(model, which, mode, statics, au_missing, lo, hi, sequence, gv, shape)
+        for name, piece in pieces.items():
+            if piece.ndim != 2 or piece.shape[0] != hi - lo or not np.all(np.isfinite(piece)):
+                raise ModelFormatError(
+                    f"the model's conversion gave an unusable {name} trajectory of shape {piece.shape} for "
+                    f"{hi - lo} input frames"
+                )
+            if name not in out:
+                out[name] = piece if (lo, hi) == (0, T) else np.empty((T, piece.shape[1]), dtype=np.float64)
+            if out[name] is not piece:
+                out[name][start:stop] = piece[start - lo : stop - lo]
+    return out
 
 
 def _convert_piece(
@@ -419,13 +446,16 @@ def _convert_piece(
     hi: int,
     sequence: str = "map",
     gv: bool = False,
-) -> np.ndarray:
-    """The trajectory of frames ``lo..hi-1`` converted on their own, by the one conversion (as any input)."""
-    from avlips.model.convert import convert_statics
+    shape: bool = False,
+) -> dict[str, np.ndarray]:
+    """The trajectories of frames ``lo..hi-1`` converted on their own, by the one conversion (as any input)."""
+    from avlips.model.convert import convert_targets
 
     missing = None if au_missing is None else au_missing[lo:hi]
     piece = {name: x[lo:hi] for name, x in statics.items()}
-    return convert_statics(model, piece, mode, au_missing=missing, converter=converter, sequence=sequence, gv=gv)
+    return convert_targets(
+        model, piece, mode, au_missing=missing, converter=converter, sequence=sequence, gv=gv, shape=shape
+    )
 
 
 # ------------------------------------------------------------------------------------------------------ step 3
@@ -576,6 +606,9 @@ def write_outputs(
     quiet: bool = True,
     meta: dict[str, Any] | None = None,
     timings: dict[str, float] | None = None,
+    samples: SampleLibrary | None = None,
+    crf: int = 18,
+    labels: tuple[str, str] | None = None,
 ) -> Trajectory:
     """Write the converted trajectory: rendered into a face (``.mp4``) or as a trajectory file (by extension).
 
@@ -597,6 +630,12 @@ def write_outputs(
         Output frame rate: the video's by default, else :data:`DEFAULT_FPS`.
     review
         ``.mp4`` side by side: original | converted.
+    samples
+        The model's sample library, for ``settings.renderer == "samples"``.
+    crf
+        ``.mp4``: H.264 quality (x264's constant rate factor: 0 lossless, 18 visually lossless, 51 worst).
+    labels
+        With ``review``, the captions of the two panels.
 
     Returns
     -------
@@ -631,16 +670,98 @@ def write_outputs(
     t0 = time.perf_counter()
     render: dict[str, float] = {}
     frames = _timed(
-        render_frames(eigenlips, lips, inputs.config.frame_rate, target, settings=settings, review=review, quiet=quiet),
+        render_frames(
+            eigenlips,
+            lips,
+            inputs.config.frame_rate,
+            target,
+            settings=settings,
+            review=review,
+            quiet=quiet,
+            samples=samples,
+            labels=labels,
+        ),
         render,
         "render",
     )
     # With a video, the sound ends with its last frame shown (an audio track longer than the video is cut).
     end = float(times[-1]) + 1.0 / rate if inputs.video is not None else None
-    write_video(out, frames, rate, audio=_muxed_audio(inputs.audio, float(times[0]), end))
+    write_video(out, frames, rate, audio=_muxed_audio(inputs.audio, float(times[0]), end), crf=crf)
     total = time.perf_counter() - t0
     t["render"] = t.get("render", 0.0) + render.get("render", 0.0)
     t["encode"] = t.get("encode", 0.0) + total - render.get("render", 0.0)
+    return traj
+
+
+def output_format(output: str | os.PathLike[str], fmt: str | None) -> str:
+    """The output's format (:data:`OUTPUT_FORMATS`): ``fmt``, checked against the output's name, or the one its
+    extension names (``.mp4`` a video, ``.csv`` / ``.tsv`` / ``.json`` / ``.npz`` the PCA trajectory). ``-`` is
+    standard output, for the text formats; AvlipsError naming the output for a mismatch."""
+    name = str(output)
+    ext = Path(name).suffix.lower()
+    if fmt is None:
+        if name == STDOUT:
+            raise AvlipsError(f"-o - (standard output) needs --format: one of {', '.join(OUTPUT_FORMATS[1:])}")
+        if ext in VIDEO_EXTENSIONS:
+            return "video"
+        export_format(name, video=VIDEO_EXTENSIONS)
+        return "pca"
+    if fmt not in OUTPUT_FORMATS:
+        raise AvlipsError(f"unknown output format {fmt!r}; use one of {', '.join(OUTPUT_FORMATS)}")
+    allowed = FORMAT_EXTENSIONS[fmt]
+    if name == STDOUT:
+        if fmt == "video":
+            raise AvlipsError("a video cannot go to standard output; name an .mp4 file")
+        return fmt
+    if ext not in allowed:
+        raise AvlipsError(f"{name}: --format {fmt} writes {' or '.join(allowed)} files, not {ext or 'no extension'!r}")
+    return fmt
+
+
+def _write_data(
+    output: str | os.PathLike[str],
+    fmt: str,
+    inputs: AnimationInputs,
+    converted: dict[str, np.ndarray],
+    mode: Mode,
+    lip_shape: Any,
+    *,
+    fps: float | None,
+    meta: dict[str, Any],
+    audio: str | os.PathLike[str],
+    extended_shapes: str | None,
+    timings: dict[str, float],
+) -> Trajectory:
+    """Write a data format (an avatar format, or the PCA trajectory to standard output); the trajectory made."""
+    import shutil
+    import sys
+    import tempfile
+
+    from avlips.avatar import avatar_track, write_avatar
+
+    t0 = time.perf_counter()
+    times, rate, _ = _output_times(inputs, fps)
+    traj = _trajectory(inputs, converted["lips"], mode, times, rate, meta)
+    to_stdout = str(output) == STDOUT
+    if fmt == "pca":  # standard output: the CSV table, written to a temporary file first (bounded memory)
+        with tempfile.TemporaryDirectory(prefix="avlips-") as tmp:
+            path = Path(tmp) / "trajectory.csv"
+            write_trajectory(path, traj)
+            with open(path, encoding="utf-8") as fh:
+                shutil.copyfileobj(fh, sys.stdout)
+        sys.stdout.flush()
+    else:
+        track = avatar_track(lip_shape, converted["shape"], inputs.config.frame_rate, times)
+        traj.extra["au_predicted"] = track.aus
+        ext = Path(str(output)).suffix.lower()
+        write_avatar(
+            sys.stdout if to_stdout else output, fmt, track, fps=rate, sound_file=str(audio),
+            duration=inputs.audio.duration, file_format="json" if to_stdout or ext == ".json" else "csv",
+            extended_shapes=extended_shapes, meta={**meta, "sources": dict(inputs.sources)},
+        )  # fmt: skip
+        if to_stdout:
+            sys.stdout.flush()
+    timings["export"] = timings.get("export", 0.0) + time.perf_counter() - t0
     return traj
 
 
@@ -657,6 +778,8 @@ def load_model(path: str | os.PathLike[str]) -> Any:
 #: RMS grey levels of a video's mouth crops left unexplained by the model's eigenlips above which the face is taken
 #: for another speaker's. Measured with a 20-clip GRID s1 model: unseen s1 clips 3-5, five other GRID speakers 10-14.
 OTHER_SPEAKER_RESIDUAL = 8.0
+#: The renderer of a model with a sample library, unless asked otherwise (README, "Renderers": the measurements).
+DEFAULT_RENDERER = "samples"
 
 
 def eigenlips_residual(eigenlips: Eigenlips, mouth: np.ndarray, valid: np.ndarray | None = None) -> float:
@@ -670,6 +793,36 @@ def eigenlips_residual(eigenlips: Eigenlips, mouth: np.ndarray, valid: np.ndarra
         return float("nan")
     rebuilt = eigenlips.inverse_transform(eigenlips.transform(crops)).astype(np.float64)
     return float(np.sqrt(np.mean((crops.astype(np.float64) - rebuilt) ** 2)))
+
+
+def other_speaker_note(
+    eigenlips: Eigenlips, mouth: np.ndarray, valid: np.ndarray | None, source: str, what: str = "video"
+) -> str | None:
+    """The note that a face is not the model's speaker's (:func:`eigenlips_residual` above the threshold), or None."""
+    residual = eigenlips_residual(eigenlips, mouth, valid)
+    if not residual > OTHER_SPEAKER_RESIDUAL:
+        return None
+    return (
+        f"{source}: the mouth in this {what} is unlike the model's speaker's (eigenlips residual "
+        f"{residual:.1f} grey levels); the rendered lips are the model speaker's, so colour and shape "
+        "will not match this face: the model is speaker dependent"
+    )
+
+
+def resolve_renderer(model: Any, renderer: str | None) -> str:
+    """The renderer to use: ``renderer`` if given (checked against the model), else :data:`DEFAULT_RENDERER` when the
+    model holds a sample library and ``"pca"`` when it does not."""
+    has_samples = getattr(model, "samples", None) is not None
+    if renderer is None:
+        return DEFAULT_RENDERER if has_samples else "pca"
+    if renderer not in RENDERERS:
+        raise AvlipsError(f"unknown renderer {renderer!r}; use one of {', '.join(RENDERERS)}")
+    if renderer == "samples" and not has_samples:
+        raise ModelFormatError(
+            "the model holds no sample library (it was trained before avlips kept one, or without it): use "
+            "--renderer pca, or train the model again"
+        )
+    return renderer
 
 
 def check_output_folder(output: str | os.PathLike[str]) -> None:
@@ -701,6 +854,10 @@ def animate(
     converter: str | None = None,
     sequence: str = "map",
     gv: bool = False,
+    renderer: str | None = None,
+    crf: int = 18,
+    format: str | None = None,
+    extended_shapes: str | None = None,
 ) -> AnimationResult:
     """Animate lips from speech (and the lip AUs of a face video): the conversion stage of the paper's Fig. 2.
 
@@ -734,6 +891,13 @@ def animate(
         The GMM's generation: the ``"map"`` mixture sequence (Eq. 4, the paper's) or ``"soft"`` (posterior-weighted,
         Toda et al. 2007), and the global-variance post-filter (the model's training GV). Not for the neural
         converter, which generates by MLPG from its own means and variances.
+    renderer
+        ``.mp4``: ``"samples"`` (real training mouth crops selected along the trajectory, :mod:`avlips.selection`;
+        needs the model's sample library) or ``"pca"`` (the eigenlips reconstruction); default
+        :func:`resolve_renderer`'s: :data:`DEFAULT_RENDERER` when the model holds a library. Overrides
+        ``settings.renderer``.
+    crf
+        ``.mp4``: H.264 quality, 0 to 51 (x264's constant rate factor; 18 is visually lossless, lower is larger).
 
     Returns
     -------
@@ -746,11 +910,16 @@ def animate(
     """
     timings: dict[str, float] = {}
     out = Path(output)
-    if out.suffix.lower() not in VIDEO_EXTENSIONS:
-        export_format(out, video=VIDEO_EXTENSIONS)
+    to_stdout = str(output) == STDOUT
+    fmt = output_format(output, format)
     fps = None if fps is None else check_fps(fps)
+    if extended_shapes is not None:
+        from avlips.visemes import check_extended_shapes
+
+        check_extended_shapes(extended_shapes)
     # Before any work: an output it cannot write, or one that is an input (it would destroy the model or the media).
-    check_output(out, error=MediaError, inputs={"model": model, "audio": audio, "video": video, "avatar": avatar})
+    if not to_stdout:
+        check_output(out, error=MediaError, inputs={"model": model, "audio": audio, "video": video, "avatar": avatar})
     model_path = None
     if isinstance(model, str | os.PathLike):
         model_path = str(model)
@@ -768,10 +937,18 @@ def animate(
         raise AvlipsError("--sequence and --gv choose the GMM's generation: add --converter gmm")
     if gv and getattr(model, "gv", None) is None:
         raise ModelFormatError("the model keeps no training global variance for --gv")
+    lip_shape = shape_target(model) if fmt in AVATAR_FORMATS else None  # refused before any work
     eigenlips = model_eigenlips(model)
+    chosen = resolve_renderer(model, renderer)
+    if not (isinstance(crf, int) and 0 <= crf <= 51):
+        raise AvlipsError(f"crf must be an integer from 0 to 51, got {crf!r}")
+    settings = dataclasses.replace(settings or RenderSettings(), renderer=cast("Any", chosen))
     inputs = prepare_inputs(audio, config, video=video, quiet=quiet, timings=timings)
     t0 = time.perf_counter()
-    lips = convert_lips(model, inputs, resolved, converter=converter, sequence=sequence, gv=gv)
+    converted = convert_lip_targets(
+        model, inputs, resolved, converter=converter, sequence=sequence, gv=gv, shape=lip_shape is not None
+    )
+    lips = converted["lips"]
     timings["conversion"] = time.perf_counter() - t0
     notes: list[str] = []
     note = low_rate_note(audio, inputs.audio.sample_rate, config.sample_rate)
@@ -781,13 +958,9 @@ def animate(
     portrait_m = None
     target_name = "video" if video is not None else "none"
     if inputs.utterance is not None:
-        residual = eigenlips_residual(eigenlips, inputs.utterance.mouth, inputs.utterance.face_valid)
-        if residual > OTHER_SPEAKER_RESIDUAL:
-            notes.append(
-                f"{video}: the mouth in this video is unlike the model's speaker's (eigenlips residual "
-                f"{residual:.1f} grey levels); the rendered lips are the model speaker's, so colour and shape "
-                "will not match this face: the model is speaker dependent"
-            )
+        note = other_speaker_note(eigenlips, inputs.utterance.mouth, inputs.utterance.face_valid, str(video))
+        if note:
+            notes.append(note)
     if video is None and out.suffix.lower() in VIDEO_EXTENSIONS:
         t0 = time.perf_counter()
         if isinstance(avatar, np.ndarray):
@@ -807,24 +980,42 @@ def animate(
                 "(skimage's astronaut, another person); pass --avatar PORTRAIT for the speaker's own face"
             )
         portrait_m = portrait_transform(portrait, config, source=source)
+        if target_name == "avatar":  # the same check as a face video's, on the portrait's one mouth
+            from avlips.features.mouth import crop_mouths
+
+            crop = crop_mouths(portrait[None], portrait_m[None], config)
+            note = other_speaker_note(eigenlips, crop, None, source, "portrait")
+            if note:
+                notes.append(note)
         timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
-    meta = {"model": model_path or "", "mode": resolved, "converter": converter or getattr(model, "converter", "gmm")}
-    traj = write_outputs(
-        out,
-        inputs,
-        lips,
-        resolved,
-        eigenlips=eigenlips,
-        avatar=portrait,
-        avatar_transform=portrait_m,
-        target_name=target_name,
-        fps=fps,
-        review=review,
-        settings=settings,
-        quiet=quiet,
-        meta=meta,
-        timings=timings,
-    )
+    meta = {"model": model_path or "", "mode": resolved, "converter": converter or getattr(model, "converter", "gmm"),
+            "renderer": chosen}  # fmt: skip
+    labels = ("original" if video is not None else "portrait", f"avlips: {resolved}, {meta['converter']}, {chosen}")
+    if fmt in AVATAR_FORMATS or to_stdout:
+        traj = _write_data(
+            output, fmt, inputs, converted, resolved, lip_shape, fps=fps, meta=meta, audio=audio,
+            extended_shapes=extended_shapes, timings=timings,
+        )  # fmt: skip
+    else:
+        traj = write_outputs(
+            out,
+            inputs,
+            lips,
+            resolved,
+            eigenlips=eigenlips,
+            avatar=portrait,
+            avatar_transform=portrait_m,
+            target_name=target_name,
+            fps=fps,
+            review=review,
+            settings=settings,
+            quiet=quiet,
+            meta=meta,
+            timings=timings,
+            samples=getattr(model, "samples", None),
+            crf=crf,
+            labels=labels,
+        )
     return AnimationResult(
         output=out,
         mode=resolved,
@@ -848,7 +1039,9 @@ __all__ = [
     "convert_lips",
     "default_portrait",
     "load_portrait",
+    "other_speaker_note",
     "prepare_inputs",
     "resolve_mode",
+    "resolve_renderer",
     "write_outputs",
 ]

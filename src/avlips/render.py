@@ -13,6 +13,12 @@ lips movement for an avatar"). The steps, per output video frame:
    jitter does not make the mouth swim, and blended in with a feathered elliptical mask (:func:`feathered_mask`), so
    there is no visible box. Pixels where the mask is zero are left exactly as they were.
 
+Two renderers make the mouth image of step 1 (``RenderSettings.renderer``): ``"pca"`` reconstructs it from the
+trajectory by the eigenlips basis, as above; ``"samples"`` shows real training mouth crops of the model's sample
+library (:mod:`avlips.samples`), chosen along the trajectory by :func:`avlips.selection.select_samples` (target and
+concatenation costs, Viterbi) and joined by short cross-fades where the sequence jumps (:func:`sample_plan`), so
+teeth and lip edges keep their real texture. Steps 2 and 3 are the same for both.
+
 Targets (:class:`RenderTarget`) are either the speaker's own video (its frames and per-frame transforms) or a still
 portrait animated as an avatar (:func:`avatar_target`: one transform, the head held still). Frames are produced
 lazily (:func:`render_frames`), so long videos are never held in memory, and go to ``media.write_video``.
@@ -22,8 +28,8 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
-from typing import Literal, Protocol
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import cv2
 import numpy as np
@@ -31,9 +37,19 @@ from scipy.ndimage import gaussian_filter1d
 
 from avlips.errors import FaceNotFoundError, InputShapeError
 from avlips.progress import progress
+from avlips.selection import SelectionSettings, select_samples
 from avlips.streams import check_finite, frame_times, resample_to_times
 
+if TYPE_CHECKING:
+    from avlips.samples import SampleLibrary
+
 ColourMode = Literal["lab", "none"]
+Interpolation = Literal["linear", "cubic", "lanczos"]
+#: OpenCV's interpolation flag of each name.
+_INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4}
+RendererName = Literal["pca", "samples"]
+#: The renderers: eigenlips reconstruction, or trajectory-guided selection of real mouth crops.
+RENDERERS: tuple[str, ...] = ("pca", "samples")
 
 
 class InverseTransformer(Protocol):
@@ -63,6 +79,17 @@ class RenderSettings:
         Time constant in seconds of the exponential smoothing of the colour correction (0: none).
     transform_sigma_s
         Standard deviation in seconds of the Gaussian smoothing of the transforms over time (0: none).
+    renderer
+        ``"pca"``: the mouth is the eigenlips reconstruction of the trajectory; ``"samples"``: real mouth crops of
+        the model's sample library, selected along the trajectory (:func:`sample_plan`).
+    crossfade_frames
+        With ``"samples"``: frames over which a jump between two recordings' samples is cross-faded (0: a cut).
+    selection
+        With ``"samples"``: the selection's costs and lattice (:class:`avlips.selection.SelectionSettings`).
+    interpolation
+        How the mouth image is resampled into the frame: ``"linear"``, ``"cubic"`` or ``"lanczos"``; None: the
+        renderer's own, ``"cubic"`` for ``"samples"`` (on GRID s1 its re-extracted mouth is 4-5 % sharper than
+        with linear, which blurs a real crop a second time) and ``"linear"`` for ``"pca"``.
     """
 
     mask_inner: float = 0.55
@@ -73,8 +100,19 @@ class RenderSettings:
     max_gain: float = 1.5
     colour_smoothing_s: float = 0.25
     transform_sigma_s: float = 0.04
+    renderer: RendererName = "pca"
+    crossfade_frames: int = 2
+    selection: SelectionSettings = field(default_factory=SelectionSettings)
+    interpolation: Interpolation | None = None
 
     def __post_init__(self) -> None:
+        if self.interpolation is not None and self.interpolation not in _INTERPOLATION:
+            names = ", ".join(_INTERPOLATION)
+            raise InputShapeError(f"unknown interpolation {self.interpolation!r}; use one of {names}")
+        if self.renderer not in RENDERERS:
+            raise InputShapeError(f"unknown renderer {self.renderer!r}; use one of {', '.join(RENDERERS)}")
+        if not (isinstance(self.crossfade_frames, int) and 0 <= self.crossfade_frames <= 25):
+            raise InputShapeError(f"crossfade_frames must be an integer from 0 to 25, got {self.crossfade_frames!r}")
         if not 0.0 <= self.mask_inner < self.mask_outer <= 1.0:
             raise InputShapeError(f"need 0 <= mask_inner < mask_outer <= 1, got {self.mask_inner}, {self.mask_outer}")
         if not 0.0 <= self.ring_inner < self.ring_outer <= 1.0:
@@ -212,6 +250,116 @@ def mouth_images(eigenlips: InverseTransformer, coefs: np.ndarray, *, chunk: int
         yield from np.clip(images, 0.0, 255.0)
 
 
+#: One output frame's mouth as a blend of library samples: ``(sample indices, weights summing to 1)``.
+Blend = tuple[np.ndarray, np.ndarray]
+
+
+def sample_plan(
+    library: SampleLibrary,
+    trajectory: np.ndarray,
+    rate: float,
+    times: np.ndarray,
+    *,
+    start: float = 0.0,
+    selection: SelectionSettings | None = None,
+    crossfade: int = 2,
+) -> list[Blend]:
+    """Which library samples make the mouth of each output frame, and with what weights.
+
+    The trajectory is resampled to a grid at the library's frame rate from the first output time, so that
+    "the next frame of a recording" means what it meant when the library was recorded, and the samples are
+    selected along it (:func:`avlips.selection.select_samples`). Where the sequence jumps (frame ``k`` is not the
+    next frame of frame ``k - 1``'s sample) the ``crossfade`` frames around the jump blend both runs, each
+    continued by its own neighbouring frames in its recording: with 2, frame ``k - 1`` is 3/4 the old run and 1/4
+    the frame before the new sample, frame ``k`` 1/4 the old run's next frame and 3/4 the new sample. An output
+    frame between two grid frames (another output rate) blends them linearly; at the library's rate, starting on
+    the grid, each output frame is one grid frame.
+
+    Parameters
+    ----------
+    library
+        The samples, in the basis of ``trajectory``.
+    trajectory
+        ``(T, K)`` PCA coefficients at ``rate`` frames per second, frame t at ``start + t / rate`` seconds.
+    times
+        ``(N,)`` output frame times (seconds), non-decreasing.
+    selection
+        The selection's costs.
+    crossfade
+        Frames of each cross-fade (0: cuts).
+
+    Returns
+    -------
+    One ``(indices, weights)`` per output frame.
+    """
+    times = np.asarray(times, dtype=np.float64)
+    if times.ndim != 1 or times.size == 0 or np.any(np.diff(times) < 0):
+        raise InputShapeError(f"output times must be a non-empty non-decreasing (N,) array, got {times.shape}")
+    fps = float(library.fps)
+    t0 = float(times[0])
+    u = (times - t0) * fps
+    last = int(np.floor(u[-1] + 1e-6))
+    n_grid = last + (2 if u[-1] - last >= 1e-3 else 1)  # one more grid frame only for a last frame between two
+    grid = t0 + np.arange(n_grid) / fps
+    sel = select_samples(library, resample_trajectory(trajectory, rate, grid, start=start), selection)
+    path = sel.index
+    plan: list[dict[int, float]] = [{int(i): 1.0} for i in path]
+    run = np.cumsum(sel.joins)  # which run of consecutive frames each grid frame is in
+    half = crossfade // 2
+    for k in np.flatnonzero(sel.joins):
+        for d in range(-half, crossfade - half):
+            g = k + d
+            if not 0 <= g < n_grid:
+                continue
+            w_new = (d + half + 0.5) / crossfade
+            if d < 0:  # still in the old run: blend in the frame |d| before the new sample
+                if run[g] != run[k - 1]:
+                    continue
+                old, new = int(path[g]), int(library.neighbour(path[k : k + 1], d)[0])
+            else:  # in the new run: blend in the old run's continuation
+                if run[g] != run[k]:
+                    continue
+                old, new = int(library.neighbour(path[k - 1 : k], d + 1)[0]), int(path[g])
+            if old < 0 or new < 0:
+                continue  # that neighbour is not in the library: a cut
+            plan[g] = _mix({old: 1.0}, {new: 1.0}, w_new)
+    out: list[Blend] = []
+    for position in u:
+        g0 = int(np.floor(position + 1e-6))
+        f = float(position - g0)
+        mix = plan[g0] if f < 1e-3 else _mix(plan[g0], plan[g0 + 1], f)
+        out.append((np.fromiter(mix.keys(), dtype=np.int64), np.fromiter(mix.values(), dtype=np.float64)))
+    return out
+
+
+def _mix(a: dict[int, float], b: dict[int, float], w: float) -> dict[int, float]:
+    """``(1 - w) a + w b`` of two sample blends."""
+    out = {i: (1.0 - w) * v for i, v in a.items()}
+    for i, v in b.items():
+        out[i] = out.get(i, 0.0) + w * v
+    return out
+
+
+def sample_mouths(
+    library: SampleLibrary, plan: Sequence[Blend], *, source: str = "sample library"
+) -> Iterator[np.ndarray]:
+    """Mouth images ``float32 (h, w, 3)`` in [0, 255] of each output frame's blend of samples, decoded lazily.
+
+    A decoded sample is kept while the frames around it use it (runs and cross-fades reuse them).
+    """
+    cache: dict[int, np.ndarray] = {}
+    for indices, weights in plan:
+        image = np.zeros((*library.crop_shape, 3), dtype=np.float32)
+        for i, w in zip(indices.tolist(), weights.tolist(), strict=True):
+            if i not in cache:
+                cache[i] = library.decode(i, source=source).astype(np.float32)
+            image += np.float32(w) * cache[i]
+        keep = set(indices.tolist())
+        for i in [j for j in cache if j not in keep and abs(j - max(keep)) > 2]:
+            del cache[i]
+        yield np.clip(image, 0.0, 255.0)
+
+
 def _to_lab(rgb255: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(rgb255, dtype=np.float32) * np.float32(1 / 255), cv2.COLOR_RGB2Lab)
 
@@ -312,6 +460,7 @@ def paste_mouth(
     *,
     colour: ColourMatch | None = None,
     target_stats: tuple[np.ndarray, np.ndarray] | None = None,
+    interpolation: Interpolation = "linear",
 ) -> np.ndarray:
     """Composite one mouth image into one frame at the place given by the frame-to-crop ``transform``.
 
@@ -329,6 +478,8 @@ def paste_mouth(
         If given, updated with this frame's statistics and applied to the mouth first.
     target_stats
         The target's ring statistics (:meth:`ColourMatch.target_stats`), when known (a still target); else measured.
+    interpolation
+        How the mouth is resampled into the frame (the mask always linearly: it is smooth).
 
     Returns
     -------
@@ -361,7 +512,11 @@ def paste_mouth(
     size = (x1 - x0, y1 - y0)
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     warped = cv2.warpAffine(
-        np.ascontiguousarray(mouth, np.float32), sub, size, flags=flags, borderMode=cv2.BORDER_REPLICATE
+        np.ascontiguousarray(mouth, np.float32),
+        sub,
+        size,
+        flags=_INTERPOLATION[interpolation] | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
     )
     alpha = cv2.warpAffine(
         np.ascontiguousarray(mask, np.float32), sub, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
@@ -372,11 +527,21 @@ def paste_mouth(
     return out
 
 
-def side_by_side(left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """``left | right`` as one frame, for reviewing a rendering against the original."""
+def side_by_side(left: np.ndarray, right: np.ndarray, labels: tuple[str, str] | None = None) -> np.ndarray:
+    """``left | right`` as one frame, for reviewing a rendering against the original, each panel labelled."""
     if left.shape != right.shape:
         raise InputShapeError(f"side-by-side frames differ in shape: {left.shape} and {right.shape}")
-    return np.concatenate([left, right], axis=1)
+    out = np.concatenate([left, right], axis=1)
+    if labels:
+        width = left.shape[1]
+        scale = max(left.shape[0] / 576.0, 0.35)
+        thick = max(int(round(2 * scale)), 1)
+        for i, text in enumerate(labels):
+            org = (i * width + max(int(8 * scale), 4), max(int(24 * scale), 12))
+            # a dark outline under white text: readable on any background
+            cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+            cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thick, cv2.LINE_AA)
+    return out
 
 
 @dataclass
@@ -454,6 +619,8 @@ def render_frames(
     review: bool = False,
     quiet: bool = True,
     start: float = 0.0,
+    samples: SampleLibrary | None = None,
+    labels: tuple[str, str] | None = None,
 ) -> Iterator[np.ndarray]:
     """Render a lips PCA trajectory into a target, one ``uint8 (H, W, 3)`` frame per target frame, lazily.
 
@@ -474,6 +641,10 @@ def render_frames(
         Side by side: the original target frame left, the rendered one right (twice as wide).
     quiet
         No progress bar.
+    samples
+        The model's sample library, for ``settings.renderer == "samples"``.
+    labels
+        With ``review``, the two panels' captions (e.g. ``("original", "avlips speech+au, samples")``).
 
     Yields
     ------
@@ -485,7 +656,16 @@ def render_frames(
     if not target.still:
         transforms = smooth_transforms(transforms, sigma_frames=s.transform_sigma_s * target.fps, valid=target.valid)
     valid = target.valid if target.valid is not None else np.ones(target.n_frames, dtype=bool)
-    mouths = iter(mouth_images(eigenlips, coefs))
+    interpolation: Interpolation = s.interpolation or ("cubic" if s.renderer == "samples" else "linear")
+    if s.renderer == "samples":
+        if samples is None:
+            raise InputShapeError("the samples renderer needs the model's sample library")
+        plan = sample_plan(
+            samples, trajectory, rate, target.times, start=start, selection=s.selection, crossfade=s.crossfade_frames
+        )
+        mouths = iter(sample_mouths(samples, plan))
+    else:
+        mouths = iter(mouth_images(eigenlips, coefs))
     first = next(mouths)  # its size sets the masks; it is still the first mouth rendered
     mouths = itertools.chain([first], mouths)
     h, w = first.shape[:2]
@@ -504,17 +684,18 @@ def render_frames(
                 cv2.warpAffine(np.asarray(frame), m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             )
         out = (
-            paste_mouth(frame, mouth, m, mask, colour=colour, target_stats=still_stats)
+            paste_mouth(frame, mouth, m, mask, colour=colour, target_stats=still_stats, interpolation=interpolation)
             if ok
             else np.asarray(frame).copy()
         )
-        yield side_by_side(np.asarray(frame), out) if review else out
+        yield side_by_side(np.asarray(frame), out, labels) if review else out
         n += 1
     if n != target.n_frames:
         raise InputShapeError(f"the target gave {n} frames, expected {target.n_frames}")
 
 
 __all__: Sequence[str] = (
+    "RENDERERS",
     "ColourMatch",
     "RenderSettings",
     "RenderTarget",
@@ -526,6 +707,8 @@ __all__: Sequence[str] = (
     "render_frames",
     "resample_trajectory",
     "ring_mask",
+    "sample_mouths",
+    "sample_plan",
     "side_by_side",
     "smooth_transforms",
 )

@@ -507,6 +507,10 @@ def train_model(
         del frames
         if shape_basis is not None:
             model.shape = _shape_target(shape_basis, gmm, layout, prepared, aligned, stream_weights)
+            model.shape.fit_calibration(
+                [u.lip_shape[np.asarray(u.face_valid, dtype=bool)] for u in features if u.lip_shape is not None],
+                [u.lip_neutral for u in features if u.lip_neutral is not None],
+            )
             lap("shape")
         if settings.criterion == "mcte":
             held = [prepare_utterance(u, model) for u in heldout]

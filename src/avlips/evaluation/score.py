@@ -21,9 +21,10 @@ import numpy as np
 
 from avlips.corpus import UtteranceFeatures
 from avlips.errors import AvlipsError
+from avlips.evaluation.avatar_metrics import score_avatar, summarize
 from avlips.evaluation.metrics import Metrics, pool, score_utterance
 from avlips.fileio import atomic_path, check_output, write_json
-from avlips.model.convert import convert_statics
+from avlips.model.convert import convert_targets
 from avlips.model.inputs import utterance_streams
 from avlips.model.io import CONVERTERS, LipsModel
 from avlips.modes import MODES, mode_streams, uses_au
@@ -74,15 +75,22 @@ def score_model(
             have = "gmm and neural" if model.neural is not None else "gmm"
             raise AvlipsError(f"the model holds no {c!r} converter; it has {have}")
     streams = [(u.id, utterance_streams(u, model)) for u in utterances]
+    with_shape = model.shape is not None and model.shape.calibration is not None
+    with_shape = with_shape and all(u.lip_shape is not None for u in utterances)
     out = []
     for mode in modes:
         for conv in converters:
             scores = []
-            for uid, a in streams:
+            avatar = []
+            for utt, (uid, a) in zip(utterances, streams, strict=True):
                 statics = {n: a[n] for n in model.input_streams if n in a}
                 missing = ~np.asarray(a.face_valid, dtype=bool) if uses_au(mode) else None
-                pred = convert_statics(model, statics, mode, au_missing=missing, converter=conv)
-                scores.append(score_utterance(uid, pred, a["lips"]))
+                pred = convert_targets(model, statics, mode, au_missing=missing, converter=conv, shape=with_shape)
+                scores.append(score_utterance(uid, pred["lips"], a["lips"]))
+                if with_shape:
+                    # the trajectory starts at the aligned streams' first frame: put it back on the audio's clock
+                    coefs = np.concatenate([np.repeat(pred["shape"][:1], a.first_frame, axis=0), pred["shape"]])
+                    avatar.append(score_avatar(model, utt, coefs))
             m: Metrics = pool(scores)
             out.append(
                 {
@@ -93,6 +101,7 @@ def score_model(
                     "mixtures": model.training.mixtures if conv == "gmm" else None,
                     "condition": "clean",
                     **m.to_dict(),
+                    "avatar": summarize(avatar, model) if avatar else None,
                     "per_utterance": [
                         {
                             "id": s.id,
@@ -127,6 +136,23 @@ def render_score_markdown(report: Mapping[str, Any]) -> str:
             f"| {e['mode']} | {e['converter']} | {e['criterion']} | {f(e['mse'], '.4g')} | {f(e['nmse'], '.3f')} | "
             f"{f(e['corr'], '.3f')} | {f(e['articulation'], '.2f')} |"
         )
+    avatar = [e for e in report["results"] if e.get("avatar")]
+    if avatar:
+        lines += [
+            "",
+            "Avatar outputs against the true video (`avlips.evaluation.avatar_metrics`): correlation of the predicted "
+            "and measured ARKit `jawOpen` per utterance, the mean over the mouth names that move, the share of "
+            "frames with the same Rhubarb cue.",
+            "",
+            "| mode | converter | jawOpen corr | mouth-set corr | Rhubarb agreement |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for e in avatar:
+            a = e["avatar"]
+            lines.append(
+                f"| {e['mode']} | {e['converter']} | {f(a['jaw_open_corr'], '.3f')} | "
+                f"{f(a['mouth_set_corr'], '.3f')} | {f(a['rhubarb_agreement'], '.3f')} |"
+            )
     lines += [
         "",
         "MSE: Eq. 16 with a squared norm, in the model's eigenlips units, pooled over frames; "

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from avlips.blendshapes import BlendshapeCalibration
 from avlips.errors import InputShapeError, ModelFormatError, TrainingError
 from avlips.features.lip_shape import LipShapeBasis
 from avlips.model.mlpg import mlpg
@@ -50,12 +51,16 @@ class ShapeTarget:
         The shape stream's windows (the lips' own).
     means, variances : (M, k * n_windows)
         Per GMM component: the shape's ``[static | delta | ...]`` mean and diagonal variance.
+    calibration
+        The speaker's ARKit calibration (:class:`avlips.blendshapes.BlendshapeCalibration`), fitted on the training
+        frames' shapes as the basis reconstructs them (what conversion predicts), on the speaker's neutral.
     """
 
     basis: LipShapeBasis
     windows: tuple[Window, ...]
     means: np.ndarray
     variances: np.ndarray
+    calibration: BlendshapeCalibration | None = None
 
     @property
     def n_components(self) -> int:
@@ -142,6 +147,8 @@ class ShapeTarget:
         out = {f"basis.{k}": v for k, v in self.basis.to_arrays().items()}
         out["means"] = np.asarray(self.means, dtype=np.float64)
         out["variances"] = np.asarray(self.variances, dtype=np.float64)
+        if self.calibration is not None:
+            out.update({f"calibration.{k}": v for k, v in self.calibration.to_arrays().items()})
         return out
 
     @classmethod
@@ -169,7 +176,16 @@ class ShapeTarget:
                 raise ModelFormatError(f"{source}: shape target {name} must be finite float64 {shape}, got {a.shape}")
         if not np.all(np.asarray(arrays["variances"]) > 0):
             raise ModelFormatError(f"{source}: shape target variances must be positive")
-        unknown = sorted(k for k in arrays if k not in ("means", "variances") and not k.startswith("basis."))
+        prefixes = ("basis.", "calibration.")
+        unknown = sorted(k for k in arrays if k not in ("means", "variances") and not k.startswith(prefixes))
         if unknown:
             raise ModelFormatError(f"{source}: unknown shape target arrays {unknown[:5]}")
-        return cls(basis, windows, np.array(arrays["means"]), np.array(arrays["variances"]))
+        cal = {k[len("calibration.") :]: v for k, v in arrays.items() if k.startswith("calibration.")}
+        calibration = BlendshapeCalibration.from_arrays(cal, source) if cal else None
+        return cls(basis, windows, np.array(arrays["means"]), np.array(arrays["variances"]), calibration)
+
+    def fit_calibration(self, shapes: Sequence[np.ndarray], neutrals: Sequence[np.ndarray]) -> None:
+        """Fit :attr:`calibration` on training recordings' shapes ``(T_i, K, 3)`` (valid frames) and neutrals."""
+        recon = [self.basis.shapes(self.basis.transform(s, n)) for s, n in zip(shapes, neutrals, strict=True)]
+        assert self.basis.neutral_ is not None
+        self.calibration = BlendshapeCalibration.fit(recon, self.basis.neutral_)

@@ -1,0 +1,105 @@
+"""The avatar outputs on unseen recordings: ARKit jawOpen, the mouth set and Rhubarb cues against the true video.
+
+Open protocol (leave-20-out folds of the 360 GRID s1 utterances, the folds of ``avlips evaluate --protocol open``):
+per fold, the default model is trained on the fold's training utterances and scored on its test utterances by
+``avlips score``'s code (:mod:`avlips.evaluation.avatar_metrics`), in speech and speech+AU modes with both
+converters. The first fold is also trained without the lip-shape target, for the target's cost in training time, and
+the conversion of its test utterances is timed with and without it, side by side.
+
+    python benchmarks/avatar_targets.py FEATURES_DIR [--folds 0,3,6,9,12,15] [--jobs 2] [-o report.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from avlips.corpus import load_features_dir
+from avlips.evaluation.folds import leave_k_out_folds
+from avlips.evaluation.score import score_model
+from avlips.model.convert import convert_targets
+from avlips.model.inputs import utterance_streams
+from avlips.training import TrainSettings, train_model
+
+MODES = ("speech", "speech+au")
+
+
+def conversion_seconds(model, utts, shape: bool, repeats: int = 3) -> float:  # type: ignore[no-untyped-def]
+    """Best of ``repeats`` of converting every utterance in both modes with the model's default converter."""
+    streams = [utterance_streams(u, model) for u in utts]
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for a in streams:
+            for mode in MODES:
+                convert_targets(model, a, mode, au_missing=~a.face_valid, shape=shape)
+        best = min(best, time.perf_counter() - t0)
+    return float(best)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("features", type=Path)
+    ap.add_argument("--folds", default="0,3,6,9,12,15", help="open-protocol fold indices (default: every third)")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("-o", "--output", type=Path, default=Path("avatar-targets.json"))
+    args = ap.parse_args()
+    feats = load_features_dir(args.features)
+    by_id = {u.id: u for u in feats}
+    folds = leave_k_out_folds(sorted(by_id), 20, seed=0)
+    picked = [int(k) for k in args.folds.split(",")]
+    results: list[dict] = []
+    cost: dict[str, float] = {}
+    for k in picked:
+        fold = folds[k]
+        train = [by_id[i] for i in fold.train_ids]
+        test = [by_id[i] for i in fold.test_ids]
+        t0 = time.perf_counter()
+        model = train_model(train, TrainSettings(), jobs=args.jobs, quiet=True)
+        seconds = time.perf_counter() - t0
+        if k == picked[0]:
+            t1 = time.perf_counter()
+            bare = train_model(train, TrainSettings(shape_components=0), jobs=args.jobs, quiet=True)
+            cost = {
+                "train_s_with_shape": seconds,
+                "train_s_without": time.perf_counter() - t1,
+                "convert_s_with_shape": conversion_seconds(model, test, True),
+                "convert_s_without": conversion_seconds(bare, test, False),
+            }
+            print(json.dumps(cost), flush=True)
+        for entry in score_model(model, test, modes=MODES):
+            row = {"fold": k, "mode": entry["mode"], "converter": entry["converter"], **entry["avatar"]}
+            results.append(row)
+            print(json.dumps(row), flush=True)
+    summary = []
+    for mode in MODES:
+        for conv in ("neural", "gmm"):
+            rows = [r for r in results if r["mode"] == mode and r["converter"] == conv]
+            if not rows:
+                continue
+            stats = {}
+            for key in ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement"):
+                v = np.array([r[key] for r in rows], dtype=np.float64)
+                stats[key] = {"mean": float(np.nanmean(v)), "std_over_folds": float(np.nanstd(v))}
+            summary.append({"mode": mode, "converter": conv, "folds": len(rows), **stats})
+    args.output.write_text(
+        json.dumps({"folds": picked, "cost": cost, "summary": summary, "results": results}, indent=1)
+    )
+    print("\n| mode | converter | jawOpen corr | mouth-set corr | all-names corr | Rhubarb agreement |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for s in summary:
+        cells = [f"{s[k]['mean']:.3f} ± {s[k]['std_over_folds']:.3f}" for k in
+                 ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement")]  # fmt: skip
+        print(f"| {s['mode']} | {s['converter']} | " + " | ".join(cells) + " |")
+    if cost:
+        print(f"\ntraining {cost['train_s_with_shape']:.0f} s with the lip shape, {cost['train_s_without']:.0f} s "
+              f"without ({cost['train_s_with_shape'] / cost['train_s_without']:.3f}x); conversion "
+              f"{cost['convert_s_with_shape'] / cost['convert_s_without']:.3f}x")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

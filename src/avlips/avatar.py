@@ -1,0 +1,114 @@
+"""From a model's converted lip shape to what avatars apply: landmarks, ARKit weights, AUs, visemes, Rhubarb cues.
+
+The one path from a lip-shape trajectory (PCA coefficients at the feature rate, from whichever converter made it,
+offline or streaming) to the outputs of ``animate --format`` and ``live`` (:data:`AVATAR_FORMATS`):
+
+1. resample the coefficients to the output frames (the lips' own cubic resampling,
+   :func:`avlips.render.resample_trajectory`);
+2. reconstruct the landmarks on the speaker's neutral (:meth:`avlips.model.shape.ShapeTarget.shapes`);
+3. measure the ARKit weights with the speaker's calibration (:class:`avlips.blendshapes.BlendshapeCalibration`) and
+   the four lip AUs (:func:`avlips.blendshapes.shape_action_units`: predicted in every mode);
+4. the visemes of :mod:`avlips.visemes` from the weights; the writers of :mod:`avlips.avatar_export`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+import numpy as np
+
+from avlips.errors import ModelFormatError
+from avlips.formats import AVATAR_FORMATS
+from avlips.model.shape import ShapeTarget
+
+
+@dataclass
+class AvatarTrack:
+    """The avatar outputs of each output frame.
+
+    Attributes
+    ----------
+    times : (n,)
+        Frame times in seconds.
+    shapes : (n, 67, 3)
+        Lip-shape landmarks (:mod:`avlips.features.lip_shape`) on the speaker's neutral.
+    arkit : (n, 27)
+        ARKit weights in [0, 1] (:data:`avlips.blendshapes.ARKIT_MOUTH_NAMES`).
+    aus : (n, 4)
+        The lip AUs measured on the predicted shape (:data:`avlips.features.action_units.AU_NAMES`).
+    """
+
+    times: np.ndarray
+    shapes: np.ndarray
+    arkit: np.ndarray
+    aus: np.ndarray
+
+
+def shape_target(model: Any) -> ShapeTarget:
+    """The model's lip-shape target with its calibration, or :class:`ModelFormatError` saying how to get one."""
+    target = getattr(model, "shape", None)
+    if target is None or target.calibration is None:
+        raise ModelFormatError(
+            "the model has no lip-shape target, so no ARKit weights or visemes: extract the features again with "
+            "`avlips extract` (older feature files lack the lip shape) and train a new model"
+        )
+    return target
+
+
+def avatar_track(target: ShapeTarget, coefs: np.ndarray, rate: float, times: np.ndarray) -> AvatarTrack:
+    """Steps 1-3 of the module docstring: coefficients ``(T, k)`` at ``rate`` frames/s to the frames at ``times``."""
+    from avlips.blendshapes import shape_action_units
+    from avlips.render import resample_trajectory
+
+    assert target.calibration is not None and target.basis.neutral_ is not None
+    at = resample_trajectory(np.asarray(coefs, dtype=np.float64), rate, np.asarray(times, dtype=np.float64))
+    shapes = target.shapes(at)
+    return AvatarTrack(
+        np.asarray(times, dtype=np.float64),
+        shapes,
+        target.calibration.weights(shapes),
+        shape_action_units(shapes, target.basis.neutral_),
+    )
+
+
+def write_avatar(
+    output: str | os.PathLike[str] | TextIO,
+    fmt: str,
+    track: AvatarTrack,
+    *,
+    fps: float,
+    sound_file: str = "",
+    duration: float | None = None,
+    file_format: str | None = None,
+    extended_shapes: str | None = None,
+    meta: Mapping[str, Any] | None = None,
+) -> None:
+    """Write one of :data:`AVATAR_FORMATS` (a path, written atomically, or a text stream).
+
+    ``file_format`` (``"csv"`` or ``"json"``) for the weight formats written to a stream; a path's extension says it
+    otherwise. ``extended_shapes``: Rhubarb's extended shapes (``GHX`` by default).
+    """
+    from avlips import avatar_export, visemes
+
+    extended = visemes.DEFAULT_EXTENDED if extended_shapes is None else extended_shapes
+    if fmt == "arkit":
+        avatar_export.write_weights(
+            output, track.arkit, track.times, fps, format=avatar_export.ARKIT_FORMAT, file_format=file_format,
+            meta=meta,
+        )  # fmt: skip
+    elif fmt == "visemes":
+        avatar_export.write_weights(
+            output, visemes.oculus_visemes(track.arkit), track.times, fps, format=avatar_export.OCULUS_FORMAT,
+            file_format=file_format, meta=meta,
+        )  # fmt: skip
+    elif fmt in ("rhubarb-json", "rhubarb-tsv"):
+        cues = visemes.rhubarb_cues(track.arkit, track.times, duration=duration, extended_shapes=extended)
+        if fmt == "rhubarb-json":
+            avatar_export.write_rhubarb_json(output, cues, sound_file=sound_file, duration=duration)
+        else:
+            avatar_export.write_rhubarb_tsv(output, cues, duration=duration, extended_shapes=extended)
+    else:
+        raise ValueError(f"unknown avatar format {fmt!r}; use one of {AVATAR_FORMATS}")
