@@ -190,3 +190,125 @@ def test_real_grid_crops_take_the_documented_size(s1_videos: list[Path]) -> None
         return float(np.mean(np.hypot(gx, gy)))
 
     assert abs(grad(decoded) / grad(crops) - 1) < 0.03
+
+
+# ------------------------------------------------------------------------------------------------ in a real model
+
+
+@pytest.fixture(scope="module")
+def real(s1_videos: list[Path], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, list]:
+    """A small real model (ML, 4 mixtures, the GMM) trained on two s1 clips, with its library; a third clip."""
+    from avlips.corpus import extract_recording
+    from avlips.features.config import FeatureConfig
+    from avlips.training import TrainSettings, train_model
+
+    feats = [extract_recording(v, config=FeatureConfig()) for v in s1_videos[:2]]
+    path = tmp_path_factory.mktemp("model") / "model.npz"
+    train_model(feats, TrainSettings(mixtures=4, criterion="ml", max_iter=10, converter="gmm"), quiet=True).save(path)
+    return path, s1_videos[2], feats
+
+
+def _mouth_sharpness(video: Path) -> float:
+    from avlips.corpus import extract_recording
+    from avlips.features.config import FeatureConfig
+
+    utt = extract_recording(video, config=FeatureConfig())
+    g = utt.mouth[utt.face_valid].astype(float).mean(axis=-1)
+    gy, gx = np.gradient(g, axis=(1, 2))
+    return float(np.mean(np.hypot(gx, gy)))
+
+
+def test_a_trained_model_keeps_its_library_through_its_file(real: tuple[Path, Path, list], tmp_path: Path) -> None:
+    from avlips.model.io import LipsModel
+
+    path, _, feats = real
+    model = LipsModel.load(path)
+    assert model.samples is not None
+    assert len(model.samples) == sum(int(u.face_valid.sum()) for u in feats)
+    assert model.samples.n_components == model.eigenlips.components_.shape[0]
+    np.testing.assert_allclose(
+        model.samples.coefs[:5], model.eigenlips.transform(feats[0].mouth[feats[0].face_valid][:5]), rtol=1e-4,
+        atol=1e-2,
+    )  # fmt: skip
+    # what the library adds to the file is its arrays (about 1.7 KB a crop), nothing more
+    added = model.samples.nbytes
+    model.samples = None
+    model.save(tmp_path / "without.npz")
+    assert abs(path.stat().st_size - (tmp_path / "without.npz").stat().st_size - added) < 4000
+    assert added / len(LipsModel.load(path).samples or ()) < 2200
+    assert model.training.settings["seconds"]["samples"] >= 0
+
+
+def test_a_damaged_library_in_a_model_file_is_refused(real: tuple[Path, Path, list], tmp_path: Path) -> None:
+    import zipfile
+
+    from avlips.model.io import LipsModel
+
+    path, _, _ = real
+    bad = tmp_path / "bad.npz"
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(bad, "w") as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            if info.filename == "samples_frame.npy":
+                continue  # a library with a missing array
+            dst.writestr(info, data)
+    with pytest.raises(ModelFormatError, match="samples_frame"):
+        LipsModel.load(bad)
+
+
+def test_the_samples_renderer_gives_sharper_mouths_than_pca(real: tuple[Path, Path, list], tmp_path: Path) -> None:
+    from avlips.animate import animate
+
+    path, clip, _ = real
+    sharp = {}
+    for renderer in ("samples", "pca"):
+        out = tmp_path / f"{renderer}.mp4"
+        result = animate(path, audio=clip, video=clip, output=out, renderer=renderer)
+        assert result.trajectory.meta["renderer"] == renderer
+        sharp[renderer] = _mouth_sharpness(out)
+    # real crops keep the teeth and lip edges that 20 eigenlips smear
+    assert sharp["samples"] > 1.05 * sharp["pca"], sharp
+    default = animate(path, audio=clip, output=tmp_path / "d.mp4")
+    assert default.trajectory.meta["renderer"] == "samples"
+
+
+def test_renderer_and_crf_are_checked(real: tuple[Path, Path, list], tmp_path: Path) -> None:
+    from avlips.animate import animate
+    from avlips.errors import AvlipsError
+    from avlips.model.io import LipsModel
+
+    path, clip, _ = real
+    model = LipsModel.load(path)
+    model.samples = None
+    with pytest.raises(ModelFormatError, match="no sample library"):
+        animate(model, audio=clip, output=tmp_path / "a.mp4", renderer="samples")
+    assert animate(model, audio=clip, output=tmp_path / "b.mp4").trajectory.meta["renderer"] == "pca"
+    with pytest.raises(AvlipsError, match="crf"):
+        animate(path, audio=clip, output=tmp_path / "c.mp4", crf=52)
+    small = tmp_path / "small.mp4"
+    animate(path, audio=clip, output=small, crf=40)
+    animate(path, audio=clip, output=tmp_path / "big.mp4", crf=10)
+    assert small.stat().st_size < (tmp_path / "big.mp4").stat().st_size
+
+
+def test_an_avatar_of_another_person_is_noted(real: tuple[Path, Path, list], grid_dir: Path, tmp_path: Path) -> None:
+    from avlips.animate import animate
+
+    path, clip, _ = real
+    other = grid_dir / "others" / "video" / "s30_bwwy5n.mpg"  # the first frame of another GRID speaker
+    noted = animate(path, audio=clip, avatar=other, output=tmp_path / "o.mp4").notes
+    assert any("portrait is unlike the model's speaker's" in n for n in noted), noted
+    own = animate(path, audio=clip, avatar=clip, output=tmp_path / "s.mp4").notes
+    assert not any("unlike the model's speaker" in n for n in own), own
+
+
+def test_side_by_side_panels_are_labelled() -> None:
+    from avlips.render import side_by_side
+
+    left = np.full((288, 360, 3), 90, np.uint8)
+    plain = side_by_side(left, left)
+    labelled = side_by_side(left, left, ("original", "avlips: speech, neural, samples"))
+    changed = np.any(labelled != plain, axis=-1)
+    rows, cols = np.nonzero(changed)
+    assert rows.max() < 40  # captions along the top only
+    assert cols.min() < 360 <= cols.max()  # one on each panel

@@ -147,3 +147,75 @@ def test_bad_inputs_are_refused() -> None:
     with pytest.raises(InputShapeError):
         StreamingSelector(lib, lookahead=-1)
     assert len(select_samples(lib, np.zeros((0, 5))).index) == 0
+
+
+# ------------------------------------------------------------------------------------------------ rendering plan
+
+
+def two_runs() -> tuple[SampleLibrary, np.ndarray]:
+    """Two recordings of 20 frames, far apart, and a trajectory: frames 0-9 of the first, then 10-19 of the second."""
+    t = np.arange(20, dtype=float)
+    a = np.stack([t, np.zeros(20), np.zeros(20)], axis=1)
+    b = np.stack([t, np.full(20, 3.0), np.zeros(20)], axis=1)
+    lib = library(np.concatenate([a, b]), np.repeat([0, 1], 20), np.tile(np.arange(20), 2))
+    return lib, np.concatenate([a[:10], b[10:]])
+
+
+def test_the_plan_at_the_library_rate_cross_fades_each_jump() -> None:
+    from avlips.render import sample_plan
+
+    lib, traj = two_runs()
+    times = np.arange(20) / 25.0
+    cut = sample_plan(lib, traj, 25.0, times, crossfade=0)
+    assert [i.tolist() for i, _ in cut] == [[k] for k in [*range(10), *range(30, 40)]]
+    fade = dict(enumerate(sample_plan(lib, traj, 25.0, times, crossfade=2)))
+    for g in (*range(9), *range(11, 20)):  # away from the jump: one sample each
+        assert fade[g][0].tolist() == [cut[g][0][0]] and fade[g][1].tolist() == [1.0]
+    # frame 9: 3/4 the old run, 1/4 the new sample's previous frame; frame 10: 1/4 the old run's next, 3/4 the new
+    assert dict(zip(*fade[9], strict=True)) == pytest.approx({9: 0.75, 29: 0.25})
+    assert dict(zip(*fade[10], strict=True)) == pytest.approx({10: 0.25, 30: 0.75})
+
+
+def test_the_plan_at_another_rate_blends_neighbouring_frames() -> None:
+    from avlips.render import sample_plan
+
+    lib, traj = two_runs()
+    plan = sample_plan(lib, traj[:8], 25.0, np.arange(14) / 50.0, crossfade=0)
+    assert [i.tolist() for i, _ in plan[::2]] == [[k] for k in range(7)]
+    for k in range(1, 14, 2):  # half-way between grid frames (k - 1) / 2 and (k + 1) / 2
+        assert dict(zip(*plan[k], strict=True)) == pytest.approx({(k - 1) // 2: 0.5, (k + 1) // 2: 0.5})
+    for _, w in plan:
+        assert w.sum() == pytest.approx(1.0)
+
+
+def test_the_samples_renderer_paints_the_selected_crop_into_the_frame() -> None:
+    from avlips.render import RenderSettings, avatar_target, render_frames
+
+    h, w = 48, 80
+    colours = np.array([[200, 40, 40], [40, 200, 40], [40, 40, 200]], dtype=np.uint8)
+    enc = [encode_crop(np.tile(c, (h, w, 1))) for c in colours]
+    offsets = np.concatenate([[0], np.cumsum([len(e) for e in enc])]).astype(np.int64)
+    lib = SampleLibrary(
+        images=np.concatenate(enc),
+        offsets=offsets,
+        coefs=np.eye(3, dtype=np.float32) * 10,
+        recording=np.array([0, 1, 2], np.int32),
+        frame=np.zeros(3, np.int32),
+        crop_shape=(h, w),
+        fps=25.0,
+        ids=["a", "b", "c"],
+    )
+    portrait = np.full((240, 320, 3), 128, np.uint8)
+    transform = np.array([[1.0, 0.0, -(160 - w / 2)], [0.0, 1.0, -(120 - h / 2)]])  # mouth crop at the centre
+    target = avatar_target(portrait, transform, duration=3 / 25, fps=25.0)
+    traj = np.repeat(np.eye(3) * 10, 8, axis=0)  # 8 feature frames (200 fps) per video frame: sample 0, 1, 2
+    # (each sample alone in its recording: a low continuity weight, so that following the trajectory pays)
+    settings = RenderSettings(
+        renderer="samples", colour="none", crossfade_frames=0, selection=SelectionSettings(continuity=0.1)
+    )
+    frames = list(render_frames(None, traj, 200.0, target, settings=settings, samples=lib))  # type: ignore[arg-type]
+    for frame, colour in zip(frames, colours, strict=True):
+        assert np.abs(frame[120, 160].astype(int) - colour).max() <= 3
+        assert np.array_equal(frame[5, 5], portrait[5, 5])  # outside the mask: untouched
+    with pytest.raises(InputShapeError, match="sample library"):
+        next(render_frames(None, traj, 200.0, target, settings=settings))  # type: ignore[arg-type]
