@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -28,3 +29,23 @@ def grid_dir() -> Path:
 def s1_videos(grid_dir: Path) -> list[Path]:
     """The s1 utterance videos, sorted by name."""
     return sorted((grid_dir / "s1" / "video").glob("*.mpg"))
+
+
+@pytest.fixture(scope="session")
+def grid_shape_features(s1_videos: list[Path]) -> list[Any]:
+    """Features of the first five s1 clips, extracted here (with the lip shape)."""
+    from avlips.corpus import extract_recording
+    from avlips.features.config import FeatureConfig
+
+    return [extract_recording(v, config=FeatureConfig()) for v in s1_videos[:5]]
+
+
+@pytest.fixture(scope="session")
+def grid_shape_model(grid_shape_features: list[Any]) -> Any:
+    """A small default model (neural and GMM, with a 6-component lip-shape target) on the first four clips."""
+    from avlips.model.neural import NeuralSettings
+    from avlips.training import TrainSettings, train_model
+
+    quick = NeuralSettings(hidden=(32, 32), epochs=6, max_frames=4000, context=20, stride=10)
+    settings = TrainSettings(mixtures=6, max_iter=15, neural=quick, shape_components=6)
+    return train_model(grid_shape_features[:4], settings, quiet=True)

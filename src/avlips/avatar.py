@@ -112,3 +112,26 @@ def write_avatar(
             avatar_export.write_rhubarb_tsv(output, cues, duration=duration, extended_shapes=extended)
     else:
         raise ValueError(f"unknown avatar format {fmt!r}; use one of {AVATAR_FORMATS}")
+
+
+def frame_fields(target: ShapeTarget, coefs: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-frame avatar outputs of streamed lip-shape rows ``(k, n_shape)`` (no resampling: the frames' own times).
+
+    Returns ``{"arkit": (k, 27), "visemes": (k, 15), "au_predicted": (k, 4)}``: ARKit weights, Oculus's viseme
+    weights (frame by frame; Rhubarb's cues need the minimum duration, so they are an offline format) and the lip
+    AUs measured on the shape. ``live`` and ``serve`` send them beside the PCA coefficients.
+    """
+    from avlips.blendshapes import shape_action_units
+    from avlips.visemes import oculus_visemes
+
+    assert target.calibration is not None and target.basis.neutral_ is not None
+    rows = np.asarray(coefs, dtype=np.float64)
+    if rows.shape[0] == 0:
+        return {"arkit": np.zeros((0, 27)), "visemes": np.zeros((0, 15)), "au_predicted": np.zeros((0, 4))}
+    shapes = target.shapes(rows)
+    weights = target.calibration.weights(shapes)
+    return {
+        "arkit": weights,
+        "visemes": oculus_visemes(weights),
+        "au_predicted": shape_action_units(shapes, target.basis.neutral_),
+    }

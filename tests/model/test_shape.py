@@ -8,19 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from avlips.corpus import UtteranceFeatures, aligned_streams, extract_recording
+from avlips.corpus import UtteranceFeatures, aligned_streams
 from avlips.errors import FeatureError, InputShapeError, ModelFormatError, TrainingError
-from avlips.features.config import FeatureConfig
 from avlips.features.lip_shape import N_SHAPE_POINTS, LipShapeBasis, column
 from avlips.fileio import load_npz, save_npz
 from avlips.media import read_audio
 from avlips.model.convert import convert_statics, convert_targets
 from avlips.model.io import FORMAT, VERSION, LipsModel
-from avlips.model.neural import NeuralSettings
 from avlips.streaming import StreamingConverter
 from avlips.training import TrainSettings, train_model
-
-QUICK_NEURAL = NeuralSettings(hidden=(32, 32), epochs=6, max_frames=4000, context=20, stride=10)
 
 
 def _opening_shapes(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -59,14 +55,13 @@ def test_the_basis_finds_the_one_motion_and_round_trips() -> None:
 
 
 @pytest.fixture(scope="module")
-def features(s1_videos: list[Path]) -> list[UtteranceFeatures]:
-    return [extract_recording(v, config=FeatureConfig()) for v in s1_videos[:5]]
+def features(grid_shape_features: list[UtteranceFeatures]) -> list[UtteranceFeatures]:
+    return grid_shape_features
 
 
 @pytest.fixture(scope="module")
-def model(features: list[UtteranceFeatures]) -> LipsModel:
-    settings = TrainSettings(mixtures=6, max_iter=15, neural=QUICK_NEURAL, shape_components=6)
-    return train_model(features[:4], settings, quiet=True)
+def model(grid_shape_model: LipsModel) -> LipsModel:
+    return grid_shape_model
 
 
 @pytest.mark.realdata

@@ -1,0 +1,166 @@
+"""The avatar outputs of a model: ``animate --format`` to files and standard output, the calibration in the model
+file, the scores against the true video, and a glTF head driven by the written ARKit curves."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from avlips.animate import animate, output_format
+from avlips.avatar import frame_fields
+from avlips.avatar_export import read_rhubarb_json, read_rhubarb_tsv, read_weights
+from avlips.blendshapes import ARKIT_MOUTH_NAMES
+from avlips.cli import main
+from avlips.errors import AvlipsError, ModelFormatError
+from avlips.evaluation.score import score_model
+from avlips.model.io import LipsModel
+from avlips.visemes import OCULUS_VISEMES, RHUBARB_SHAPES
+
+
+def test_the_output_format_follows_the_extension_or_the_flag() -> None:
+    assert output_format("a.mp4", None) == "video" and output_format("a.csv", None) == "pca"
+    assert output_format("a.json", "rhubarb-json") == "rhubarb-json" and output_format("-", "arkit") == "arkit"
+    for name, fmt, message in (
+        ("-", None, "needs --format"),
+        ("a.tsv", "arkit", r"--format arkit writes .csv or .json files, not '.tsv'"),
+        ("-", "video", "cannot go to standard output"),
+        ("a.txt", None, "unknown trajectory format"),
+        ("a.json", "blendshapes", "unknown output format"),
+    ):
+        with pytest.raises(AvlipsError, match=message):
+            output_format(name, fmt)
+
+
+@pytest.fixture(scope="module")
+def model_file(grid_shape_model: LipsModel, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("avatar") / "model.npz"
+    grid_shape_model.save(path)
+    return path
+
+
+@pytest.mark.realdata
+def test_animate_writes_every_avatar_format(model_file: Path, s1_videos: list[Path], tmp_path: Path) -> None:
+    clip = s1_videos[4]  # not trained on
+    arkit = tmp_path / "w.json"
+    result = animate(model_file, audio=clip, output=arkit, format="arkit")
+    track = read_weights(arkit)
+    assert track.names == ARKIT_MOUTH_NAMES and track.weights.shape == (len(result.trajectory.times), 27)
+    assert 0 <= track.weights.min() and track.weights.max() <= 1
+    jaw = track.weights[:, ARKIT_MOUTH_NAMES.index("jawOpen")]
+    assert jaw.max() > 0.3 and jaw[:5].max() < 0.2  # speech opens the jaw; the clip starts in silence, closed
+    # the AUs are predicted in every mode (here speech: the camera gives none)
+    assert result.trajectory.au is None and result.trajectory.extra["au_predicted"].shape == (len(jaw), 4)
+    au_open = result.trajectory.extra["au_predicted"][:, 1]
+    assert np.corrcoef(au_open, jaw)[0, 1] > 0.8
+    csv = tmp_path / "v.csv"
+    animate(model_file, audio=clip, output=csv, format="visemes")
+    visemes = read_weights(csv)
+    assert visemes.names == OCULUS_VISEMES
+    np.testing.assert_allclose(visemes.weights.sum(axis=1), 1.0, atol=1e-9)
+    cues_json = tmp_path / "cues.json"
+    animate(model_file, audio=clip, output=cues_json, format="rhubarb-json", video=clip)
+    doc = json.loads(cues_json.read_text())
+    assert set(doc) == {"metadata", "mouthCues"} and set(doc["metadata"]) == {"soundFile", "duration"}
+    assert all(set(c) == {"start", "end", "value"} and c["value"] in RHUBARB_SHAPES for c in doc["mouthCues"])
+    cues, sound, duration = read_rhubarb_json(cues_json)
+    assert sound == str(clip.absolute()) and abs(duration - 2.98) < 0.02 and len({c.value for c in cues}) >= 3
+    tsv = tmp_path / "cues.tsv"
+    animate(model_file, audio=clip, output=tsv, format="rhubarb-tsv", video=clip)
+    assert [c.value for c in read_rhubarb_tsv(tsv)][:-1] == [c.value for c in cues][: len(read_rhubarb_tsv(tsv)) - 1]
+
+
+@pytest.mark.realdata
+def test_cli_writes_to_standard_output(
+    model_file: Path, s1_videos: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["animate", str(model_file), "--audio", str(s1_videos[4]), "--format", "rhubarb-tsv", "-o", "-"]) == 0
+    out, err = capsys.readouterr()
+    lines = out.splitlines()
+    assert lines[0].startswith("0.00\t") and all(len(line.split("\t")) == 2 for line in lines)
+    assert "wrote standard output" in err  # messages go to stderr when the data goes to stdout
+    assert main(["animate", str(model_file), "--audio", str(s1_videos[4]), "--format", "pca", "-o", "-", "-q"]) == 0
+    out, err = capsys.readouterr()
+    assert out.splitlines()[0].startswith("frame,time,pca_0") and err == ""
+    assert main(["animate", str(model_file), "--audio", str(s1_videos[4]), "-o", "-"]) == 1
+    assert "needs --format" in capsys.readouterr().err
+
+
+@pytest.mark.realdata
+def test_a_model_without_the_lip_shape_says_how_to_get_one(
+    grid_shape_model: LipsModel, s1_videos: list[Path], tmp_path: Path
+) -> None:
+    bare = dataclasses.replace(grid_shape_model, shape=None, neural=None, converter="gmm")
+    out = tmp_path / "w.json"
+    with pytest.raises(ModelFormatError, match="no lip-shape target.*avlips extract"):
+        animate(bare, audio=s1_videos[4], output=out, format="arkit")
+    assert not out.exists()
+
+
+@pytest.mark.realdata
+def test_the_calibration_survives_the_model_file_and_crafted_ones_are_refused(model_file: Path, tmp_path: Path) -> None:
+    from avlips.fileio import load_npz, save_npz
+    from avlips.model.io import FORMAT, VERSION
+
+    model = LipsModel.load(model_file)
+    assert model.shape is not None and model.shape.calibration is not None
+    assert model.shape.calibration.full[ARKIT_MOUTH_NAMES.index("jawOpen")] > 0.03  # the speaker's jaw range, in E
+    arrays, meta = load_npz(model_file, kind=FORMAT, versions=(VERSION,), error=ModelFormatError)
+    bad = tmp_path / "bad.npz"
+    save_npz(bad, {**arrays, "shape.calibration.full": -np.asarray(arrays["shape.calibration.full"])}, meta)
+    with pytest.raises(ModelFormatError, match="bad.npz: the blendshape calibration's full scales must be positive"):
+        LipsModel.load(bad)
+
+
+@pytest.mark.realdata
+def test_score_reports_the_avatar_outputs(grid_shape_model: LipsModel, grid_shape_features: list[Any]) -> None:
+    results = score_model(grid_shape_model, grid_shape_features[4:], modes=("speech", "speech+au"))
+    by = {(e["mode"], e["converter"]): e["avatar"] for e in results}
+    for key, a in by.items():
+        assert a is not None and a["n_utterances"] == 1, key
+        assert -1 <= a["jaw_open_corr"] <= 1 and 0 <= a["rhubarb_agreement"] <= 1
+        assert "jawOpen" in a["mouth_names"]
+    # an unseen clip's jaw is followed (four training clips make a weak model: the figures of the README come from
+    # benchmarks/avatar_targets.py on the open protocol)
+    for mode in ("speech", "speech+au"):
+        assert by[(mode, "neural")]["jaw_open_corr"] > 0.6, mode
+
+
+@pytest.mark.realdata
+def test_streamed_frames_carry_the_avatar_fields(grid_shape_model: LipsModel, grid_shape_features: list[Any]) -> None:
+    from avlips.media import read_audio
+    from avlips.streaming import StreamingConverter
+
+    held = grid_shape_features[4]
+    conv = StreamingConverter(grid_shape_model, "speech")
+    conv.push_audio(read_audio(held.source, sample_rate=16000).samples)
+    conv.flush()
+    frames = conv.pull_all()
+    assert grid_shape_model.shape is not None and frames.shape is not None
+    fields = frame_fields(grid_shape_model.shape, frames.shape)
+    assert fields["arkit"].shape == (len(frames.times), 27) and fields["visemes"].shape == (len(frames.times), 15)
+    assert fields["au_predicted"].shape == (len(frames.times), 4)
+    assert fields["arkit"][:, ARKIT_MOUTH_NAMES.index("jawOpen")].max() > 0.3
+
+
+@pytest.mark.realdata
+def test_the_written_arkit_curves_drive_a_gltf_head(model_file: Path, s1_videos: list[Path], tmp_path: Path) -> None:
+    pygltflib = pytest.importorskip("pygltflib")
+    from avlips.gltf import apply_blendshape_animation
+    from test_gltf import make_head  # the test asset, made in the test (tests/ is on the path)
+
+    arkit = tmp_path / "w.csv"
+    animate(model_file, audio=s1_videos[4], output=arkit, format="arkit")
+    track = read_weights(arkit)
+    head = tmp_path / "head.glb"
+    names = ["jawOpen", "mouthSmileLeft", "mouthFunnel"]
+    make_head(head, names)
+    out = tmp_path / "animated.glb"
+    report = apply_blendshape_animation(head, track.weights, track.times, track.names, out)
+    assert set(report.matched) == set(names)
+    gltf = pygltflib.GLTF2().load(str(out))
+    assert gltf.animations and gltf.animations[0].channels[0].target.path == "weights"
