@@ -193,9 +193,11 @@ def test_camera_frames_drive_the_aus(assets: ServeAssets, clip: Path, clip_audio
             async with http.ws_connect(_url(server)) as ws:
                 await ws.send_str(hello_message(CLIENT_RATE, mode="speech+au", assets=False))
                 assert json.loads((await ws.receive(timeout=60)).data)["type"] == "ready"
-                k = 0
+                k, t0 = 0, time.perf_counter()
                 for seq, i in enumerate(range(0, clip_audio.size, 480)):
                     x = clip_audio[i : i + 480]
+                    # at the pace of a camera and a microphone (frames come faster than tracking are dropped)
+                    await asyncio.sleep(max(0.0, t0 + (i + x.size) / CLIENT_RATE - time.perf_counter()))
                     await ws.send_bytes(audio_message(x, seq=seq))
                     while k < len(video) and video[k][0] <= (i + x.size) / CLIENT_RATE:
                         ok, jpg = cv2.imencode(".jpg", video[k][1][:, :, ::-1])
@@ -211,6 +213,8 @@ def test_camera_frames_drive_the_aus(assets: ServeAssets, clip: Path, clip_audio
     assert au.shape == (t.size, 4)
     assert np.abs(au[t > 0.6]).max() > 0.05  # AUs from the tracked face, not the speech-only zeros
     assert not any(isinstance(m, dict) and m["type"] == "error" for m in messages)
+    stats = [m for m in messages if isinstance(m, dict) and m["type"] == "stats"][-1]
+    assert stats["tracking_cpu_s"] > 0 and stats["video_dropped"] < 10
 
 
 def test_bind_is_local_unless_public() -> None:

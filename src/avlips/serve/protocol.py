@@ -150,7 +150,7 @@ class Limits:
     max_audio_bytes: int = HEADER_BYTES + 4 * 96_000  # 2 s of float32 at 48 kHz
     max_video_bytes: int = 1024 * 1024
     max_video_pixels: int = 1920 * 1080
-    max_messages_per_s: float = 400.0
+    max_messages_per_s: float = 1000.0
     max_video_fps: float = 60.0
     burst_s: float = 2.0
     max_audio_ahead_s: float = 2.0

@@ -47,6 +47,9 @@ from avlips.serve.session import ServeAssets, ServeSettings, Session
 
 log = logging.getLogger("avlips.serve")
 
+#: Camera frames waiting for the tracker beyond which new ones are dropped (the AU clock bridges short gaps).
+MAX_TRACKING_BACKLOG = 2
+
 #: The page's files, all the server ever reads from disk after start-up (package data of avlips.serve).
 STATIC_FILES: dict[str, str] = {
     "index.html": "text/html",
@@ -236,6 +239,10 @@ class _Connection:
         self.limits = server.settings.limits
         self.loop = asyncio.get_running_loop()
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avlips-serve")
+        # face tracking in a thread of its own: a camera frame (10-30 ms to track) never holds up an audio chunk
+        self.tracker_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avlips-track")
+        self.tracking = 0
+        self.pipelines: set[asyncio.Future[None]] = set()
         self.session: Session | None = None
         self.outbox: asyncio.Queue[asyncio.Future[list[str]] | None] = asyncio.Queue()
         self.messages = _Bucket(self.limits.max_messages_per_s, self.limits.max_messages_per_s * self.limits.burst_s)
@@ -257,6 +264,10 @@ class _Connection:
             if self.failed is not None and not self.ws.closed:
                 log.info("closing a connection: %s: %s", self.failed.code, self.failed)
                 await _refuse(self.ws, self.failed)
+            for task in list(self.pipelines):
+                task.cancel()
+            # the tracker is closed with the session: after the frame being tracked, if any
+            await self.loop.run_in_executor(None, self.tracker_pool.shutdown)
             if self.session is not None:
                 with contextlib.suppress(Exception):
                     await self.loop.run_in_executor(self.pool, self.session.close)
@@ -309,14 +320,20 @@ class _Connection:
             elif isinstance(item, VideoFrame | Landmarks):
                 if not self.frames.take():
                     raise ProtocolError("rate_limit", f"more than {self.limits.max_video_fps:g} camera frames a second")
-                await self._submit(session.video if isinstance(item, VideoFrame) else session.landmarks, item,
-                                   received)  # fmt: skip
+                if isinstance(item, Landmarks):
+                    await self._submit(session.landmarks, item, received)
+                elif self.tracking >= MAX_TRACKING_BACKLOG:
+                    session.video_dropped += 1  # the tracker is behind: a lost frame is a short gap in the AUs
+                else:
+                    self._start_tracking(session, item, received)
             elif isinstance(item, Control):
                 if item.type == "ping":
                     await self.ws.send_str(json_message("pong", id=item.id, server_ms=time.time() * 1000.0))
                 elif item.type == "end_video":
-                    await self._submit(lambda: session.end_video())
+                    await self._tracked()
+                    await self._submit(session.end_video)
                 else:  # end: the last frames, then close
+                    await self._tracked()
                     await self._submit(session.end, received)
                     return
             else:
@@ -339,6 +356,33 @@ class _Connection:
                 "overloaded", f"the conversion is {session.queued_s:.1f} s behind the audio received: the server "
                 "cannot keep up (too many connections for its cores?)"
             )  # fmt: skip
+
+    def _start_tracking(self, session: Session, frame: VideoFrame, received: float) -> None:
+        """Track a camera frame in the tracking thread, then add its landmarks in the conversion thread (in order:
+        both threads take their work first come, first served)."""
+        self.tracking += 1
+
+        async def pipeline() -> None:
+            try:
+                marks = await self.loop.run_in_executor(self.tracker_pool, session.track, frame)
+            except ProtocolError as exc:
+                self.failed = self.failed or exc
+                await self.outbox.put(None)  # stop sending; the reader sees the failure at its next message
+                await _refuse(self.ws, exc)
+                return
+            finally:
+                self.tracking -= 1
+            if marks is not None and self.failed is None:
+                await self._submit(lambda: session.landmarks(marks, received, checked=True))
+
+        task = asyncio.ensure_future(pipeline())
+        self.pipelines.add(task)
+        task.add_done_callback(self.pipelines.discard)
+
+    async def _tracked(self) -> None:
+        """Wait for the camera frames being tracked (before end_video or end, which they must precede)."""
+        if self.pipelines:
+            await asyncio.gather(*list(self.pipelines), return_exceptions=True)
 
     async def _call(self, fn: Any, *args: Any) -> Any:
         return await self.loop.run_in_executor(self.pool, fn, *args)

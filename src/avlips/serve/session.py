@@ -209,13 +209,16 @@ class Session:
         self.frames_sent = 0
         self._seq = 0
         self._video_last = -math.inf
-        self._video_ended = not uses_au(hello.mode)
+        self._video_ended = not uses_au(hello.mode)  # no more frames are taken (tracking side)
+        self._converter_video_ended = self._video_ended  # the converter was told (conversion side)
+        self._cpu_tracking = 0.0
         self._cpu = 0.0
         self._stats_at = STATS_EVERY_S
         self._stats_cpu = 0.0
         self._stats_wall = time.perf_counter()
         self._closed = False
         self.queued_s = 0.0  # audio received and not yet converted (kept by the server's connection)
+        self.video_dropped = 0  # camera frames dropped while the tracker was busy (kept by the server)
 
     def _resampler_delay_ms(self) -> float:
         """The resampler's fixed delay (0 when the client sends at the model's rate)."""
@@ -246,7 +249,8 @@ class Session:
         self.audio_in += x.size
         y = self._resample(x) if self._resample is not None else x
         self.audio_out += y.size
-        if not self._video_ended and self.audio_out / self.rate - max(self._video_last, 0.0) > VIDEO_TIMEOUT_S:
+        waited = self.audio_out / self.rate - max(self._video_last, 0.0)
+        if not self._converter_video_ended and waited > VIDEO_TIMEOUT_S:
             self.end_video()
             out.append(json_message("note", message=f"no camera frame for {VIDEO_TIMEOUT_S:g} s: the lips follow "
                                     "speech alone from here"))  # fmt: skip
@@ -260,40 +264,49 @@ class Session:
             self._stats_at += STATS_EVERY_S
         return out
 
-    def video(self, frame: VideoFrame, received: float) -> list[str]:
-        """Track the face in a camera frame (JPEG) and add its AUs."""
+    def track(self, frame: VideoFrame) -> Landmarks | None:
+        """Decode a camera frame (JPEG) and track the face in it: its landmarks, for :meth:`landmarks` (None after
+        ``end_video``). The server runs this in a thread of its own, so tracking never holds up the audio."""
         import cv2
 
         if self._video_ended:
-            return []  # after end_video (or the camera timeout): frames are ignored, not an error
+            return None  # after end_video (or the camera timeout): frames are ignored, not an error
         self._check_video_time(frame.t)
+        self._video_last = frame.t
         c0 = time.thread_time()
         bgr = cv2.imdecode(np.frombuffer(frame.jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
         if bgr is None:
             raise ProtocolError("bad_message", f"video {frame.seq}: the JPEG cannot be decoded")
         if bgr.shape[1] != frame.width or bgr.shape[0] != frame.height:
             raise ProtocolError("bad_message", f"video {frame.seq}: the JPEG's header and image disagree")
-        rgb = np.ascontiguousarray(bgr[:, :, ::-1])
-        self._video_last = frame.t
-        self._push(lambda: self.converter.push_video_frame(rgb, frame.t))
-        self._cpu += time.thread_time() - c0
-        msg = self._frames(frame.seq, math.nan, received)
-        return [msg] if msg else []
+        assert self._tracker is not None
+        points = self._tracker.process(np.ascontiguousarray(bgr[:, :, ::-1]))
+        self._cpu_tracking += time.thread_time() - c0
+        return Landmarks(seq=frame.seq, t=frame.t, points=None if points is None else np.asarray(points, float))
 
-    def landmarks(self, marks: Landmarks, received: float) -> list[str]:
-        """Add a frame of face landmarks tracked by the client."""
-        if self._video_ended:
+    def video(self, frame: VideoFrame, received: float) -> list[str]:
+        """Track the face in a camera frame and add its AUs (:meth:`track`, then :meth:`landmarks`)."""
+        marks = self.track(frame)
+        return [] if marks is None else self.landmarks(marks, received, checked=True)
+
+    def landmarks(self, marks: Landmarks | None, received: float, *, checked: bool = False) -> list[str]:
+        """Add a frame of face landmarks (tracked by the client, or by :meth:`track`: ``checked``)."""
+        if marks is None or self._converter_video_ended:
             return []
-        self._check_video_time(marks.t)
-        self._video_last = marks.t
+        if not checked:
+            if self._video_ended:
+                return []
+            self._check_video_time(marks.t)
+            self._video_last = marks.t
         self._push(lambda: self.converter.push_landmarks(marks.points, marks.t))
         msg = self._frames(marks.seq, math.nan, received)
         return [msg] if msg else []
 
     def end_video(self) -> list[str]:
         """No more camera frames."""
-        if not self._video_ended:
-            self._video_ended = True
+        self._video_ended = True
+        if not self._converter_video_ended:
+            self._converter_video_ended = True
             self._push(self.converter.end_video)
         return []
 
@@ -311,10 +324,12 @@ class Session:
     def stats(self) -> str:
         """A ``stats`` message: the connection's CPU time and share of a core since the last one."""
         now = time.perf_counter()
-        share = (self._cpu - self._stats_cpu) / max(now - self._stats_wall, 1e-6)
-        self._stats_cpu, self._stats_wall = self._cpu, now
+        cpu = self._cpu + self._cpu_tracking
+        share = (cpu - self._stats_cpu) / max(now - self._stats_wall, 1e-6)
+        self._stats_cpu, self._stats_wall = cpu, now
         return json_message(
-            "stats", audio_s=round(self.audio_seconds, 3), frames=self.frames_sent, cpu_s=round(self._cpu, 4),
+            "stats", audio_s=round(self.audio_seconds, 3), frames=self.frames_sent, cpu_s=round(cpu, 4),
+            tracking_cpu_s=round(self._cpu_tracking, 4), video_dropped=self.video_dropped,
             cpu_share=round(share, 4), queue_s=round(max(self.queued_s, 0.0), 4),
         )  # fmt: skip
 

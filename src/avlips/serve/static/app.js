@@ -11,7 +11,7 @@ const HIST_MS = 2000;
 const state = {
   status: "idle", ready: null, stats: null, errors: [], notes: [],
   framesReceived: 0, drawn: 0, log: [], hist: new Uint32Array(HIST_MS + 1), histCamera: false,
-  startedAt: null,
+  startedAt: null, auFrames: 0, cameraDelays: [],  // ms from a camera frame's capture to its sending (JPEG encoding included)
 };
 window.avlips = {
   state,
@@ -27,7 +27,9 @@ window.avlips = {
     const secs = state.startedAt ? (performance.now() - state.startedAt) / 1000 : 0;
     return { drawn: state.drawn, frames: state.framesReceived, p50: q(0.5), p99: q(0.99), max: q(1.0), n,
              seconds: secs, heap: mem, status: state.status, errors: state.errors.slice(), ready: state.ready,
-             stats: state.stats, camera: state.histCamera };
+             stats: state.stats, camera: state.histCamera, inputLatencyMs: mic ? mic.inputLatencyMs : null,
+             rate: mic ? mic.rate : null, notes: state.notes.slice(), cameraFrames: videoSeq, auFrames: state.auFrames,
+             cameraDelayMs: state.cameraDelays.length ? state.cameraDelays.slice().sort((a, b) => a - b)[state.cameraDelays.length >> 1] : null };
   },
 };
 
@@ -41,16 +43,19 @@ const auCurves = new Curves($("aus"), { series: 4 });
 
 function setStatus(text) { state.status = text; $("status").textContent = text; }
 
-/** The page-clock time (ms) at which the sample at stream time t (s) was captured, or null when too old. */
+/** The page-clock time (ms) at which the sample at stream time t (s) was captured.
+ * A chunk reaches the page some time after its last sample was captured, and the audio thread hands chunks over in
+ * bursts, so a chunk's arrival time alone would make a late chunk look freshly captured (and latency look shorter):
+ * the stream's clock is the earliest arrival consistent with all recent chunks (the smallest arrival - stream time
+ * over the last 10 s), less the capture latency the browser reports for the track. */
 function captureTime(t) {
-  for (let i = chunks.length - 1; i >= 0; i--) {
-    const [start, end, at] = chunks[i];
-    if (t >= start || i === 0) {
-      if (t > end) return null;
-      return at - (end - t) * 1000 - (mic ? mic.inputLatencyMs : 0);
-    }
+  if (!chunks.length) return null;
+  let offset = Infinity;
+  const last = chunks[chunks.length - 1][1];
+  for (let i = chunks.length - 1; i >= 0 && chunks[i][1] > last - 10; i--) {
+    offset = Math.min(offset, chunks[i][2] - chunks[i][1] * 1000);
   }
-  return null;
+  return offset + t * 1000 - (mic ? mic.inputLatencyMs : 0);
 }
 
 function rmsAt(t) {
@@ -66,18 +71,18 @@ function onChunk(samples, receivedMs) {
   let s = 0;
   for (let i = 0; i < samples.length; i++) s += samples[i] * samples[i];
   chunks.push([start, end, receivedMs, Math.sqrt(s / samples.length)]);
-  if (chunks.length > 1000) chunks.splice(0, chunks.length - 1000);
+  if (chunks.length > 1500) chunks.splice(0, chunks.length - 1200);
   ws.send(audioMessage(samples, seq++, receivedMs));
 }
 
 function onCameraFrame(jpeg, capturedMs) {
   if (!ws || ws.readyState !== WebSocket.OPEN || !state.ready || !chunks.length) return;
-  const [, end, at] = chunks[chunks.length - 1];
-  // the frame's time on the audio clock: the last chunk's end, moved by the time between the two captures
-  const t = end + (capturedMs - (at - mic.inputLatencyMs)) / 1000;
+  // the frame's time on the audio clock: when the sample captured with it was taken
+  const t = (capturedMs - captureTime(0)) / 1000;
   if (!(t > lastVideoT + 1e-3)) return;  // times must increase
   lastVideoT = t;
   ws.send(videoMessage(jpeg, videoSeq++, t));
+  if (state.cameraDelays.length < 5000) state.cameraDelays.push(performance.now() - capturedMs);
 }
 
 async function onBinary(buf) {
@@ -104,7 +109,10 @@ function onText(msg) {
       state.framesReceived += k;
       for (let i = 0; i < k; i++) {
         curves.add(msg.times[i], msg.lips[i]);
-        if (msg.au) auCurves.add(msg.times[i], msg.au[i]);
+        if (msg.au) {
+          auCurves.add(msg.times[i], msg.au[i]);
+          if (msg.au[i].some((v) => v !== 0)) state.auFrames++;  // AUs of a tracked face (0: speech alone)
+        }
       }
       latest = { t: msg.times[k - 1], lips: msg.lips[k - 1], latency: msg.latency };
       break;
@@ -146,7 +154,9 @@ async function start() {
   state.histCamera = wantCamera;
   setStatus("opening the microphone");
   try {
-    mic = await openMicrophone(onChunk, { rate: params.get("rate") ? Number(params.get("rate")) : null });
+    mic = await openMicrophone(onChunk, {
+      rate: params.get("rate") ? Number(params.get("rate")) : null, chunkMs: Number(params.get("chunk") || 10),
+    });
   } catch (e) {
     setStatus(`no microphone: ${e.message || e}`);
     state.errors.push({ code: "microphone", message: String(e) });
