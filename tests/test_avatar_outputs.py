@@ -148,19 +148,34 @@ def test_streamed_frames_carry_the_avatar_fields(grid_shape_model: LipsModel, gr
 
 
 @pytest.mark.realdata
-def test_the_written_arkit_curves_drive_a_gltf_head(model_file: Path, s1_videos: list[Path], tmp_path: Path) -> None:
+def test_animate_drives_a_gltf_head(model_file: Path, s1_videos: list[Path], tmp_path: Path) -> None:
     pygltflib = pytest.importorskip("pygltflib")
-    from avlips.gltf import apply_blendshape_animation
-    from test_gltf import make_head  # the test asset, made in the test (tests/ is on the path)
+    from test_gltf import make_head, read_accessor  # the test asset, made in the test (tests/ is on the path)
 
-    arkit = tmp_path / "w.csv"
-    animate(model_file, audio=s1_videos[4], output=arkit, format="arkit")
-    track = read_weights(arkit)
     head = tmp_path / "head.glb"
     names = ["jawOpen", "mouthSmileLeft", "mouthFunnel"]
     make_head(head, names)
-    out = tmp_path / "animated.glb"
-    report = apply_blendshape_animation(head, track.weights, track.times, track.names, out)
-    assert set(report.matched) == set(names)
+    out = tmp_path / "talking.glb"
+    result = animate(model_file, audio=s1_videos[4], output=out, format="gltf", rig=head)
+    assert any("24 of the 27 ARKit names have no morph target" in n for n in result.notes)
     gltf = pygltflib.GLTF2().load(str(out))
-    assert gltf.animations and gltf.animations[0].channels[0].target.path == "weights"
+    (animation,) = gltf.animations
+    assert animation.channels[0].target.path == "weights"
+    times = read_accessor(gltf, animation.samplers[0].input)
+    weights = read_accessor(gltf, animation.samplers[0].output).reshape(len(times), -1)
+    arkit = tmp_path / "w.csv"
+    animate(model_file, audio=s1_videos[4], output=arkit, format="arkit")
+    track = read_weights(arkit)
+    np.testing.assert_allclose(times, track.times, atol=1e-6)
+    jaw = track.weights[:, ARKIT_MOUTH_NAMES.index("jawOpen")]
+    np.testing.assert_allclose(weights[:, names.index("jawOpen")], jaw, atol=1e-6)  # the head's jaw follows the curve
+    for name, bad, message in (
+        ("x.glb", dict(format="gltf"), "needs --rig"),
+        ("x.json", dict(format="arkit", rig=head), "--rig is the head"),
+    ):
+        with pytest.raises(AvlipsError, match=message):
+            animate(model_file, audio=s1_videos[4], output=tmp_path / name, **bad)  # type: ignore[arg-type]
+    with pytest.raises(AvlipsError, match="head.glb: the output would overwrite the rig"):
+        animate(model_file, audio=s1_videos[4], output=head, format="gltf", rig=head)  # the head is never overwritten
+    with pytest.raises(AvlipsError, match="cannot go to standard output"):
+        animate(model_file, audio=s1_videos[4], output="-", format="gltf", rig=head)

@@ -44,7 +44,7 @@ from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_
 from avlips.features.audio import low_rate_note
 from avlips.features.config import FeatureConfig
 from avlips.fileio import check_output, writable_folder
-from avlips.formats import AVATAR_FORMATS, FORMAT_EXTENSIONS, OUTPUT_FORMATS, STDOUT
+from avlips.formats import AVATAR_FORMATS, BINARY_FORMATS, FORMAT_EXTENSIONS, OUTPUT_FORMATS, STDOUT
 from avlips.media import Audio, AudioFile, iter_audio, iter_video, read_video, write_video
 from avlips.modes import Mode, check_model_mode, resolve_mode, uses_au
 from avlips.render import (
@@ -710,8 +710,8 @@ def output_format(output: str | os.PathLike[str], fmt: str | None) -> str:
         raise AvlipsError(f"unknown output format {fmt!r}; use one of {', '.join(OUTPUT_FORMATS)}")
     allowed = FORMAT_EXTENSIONS[fmt]
     if name == STDOUT:
-        if fmt == "video":
-            raise AvlipsError("a video cannot go to standard output; name an .mp4 file")
+        if fmt in BINARY_FORMATS:
+            raise AvlipsError(f"--format {fmt} cannot go to standard output; name a {' or '.join(allowed)} file")
         return fmt
     if ext not in allowed:
         raise AvlipsError(f"{name}: --format {fmt} writes {' or '.join(allowed)} files, not {ext or 'no extension'!r}")
@@ -731,6 +731,8 @@ def _write_data(
     audio: str | os.PathLike[str],
     extended_shapes: str | None,
     timings: dict[str, float],
+    rig: str | os.PathLike[str] | None = None,
+    notes: list[str] | None = None,
 ) -> Trajectory:
     """Write a data format (an avatar format, or the PCA trajectory to standard output); the trajectory made."""
     import shutil
@@ -750,6 +752,20 @@ def _write_data(
             with open(path, encoding="utf-8") as fh:
                 shutil.copyfileobj(fh, sys.stdout)
         sys.stdout.flush()
+    elif fmt == "gltf":
+        from avlips.blendshapes import ARKIT_MOUTH_NAMES
+        from avlips.gltf import apply_blendshape_animation
+
+        assert rig is not None
+        track = avatar_track(lip_shape, converted["shape"], inputs.config.frame_rate, times)
+        traj.extra["au_predicted"] = track.aus
+        report = apply_blendshape_animation(rig, track.arkit, track.times, ARKIT_MOUTH_NAMES, output)
+        if notes is not None and report.missing:
+            notes.append(
+                f"{rig}: {len(report.missing)} of the {len(ARKIT_MOUTH_NAMES)} ARKit names have no morph target "
+                f"there ({', '.join(report.missing[:6])}{', ...' if len(report.missing) > 6 else ''}); their curves "
+                "were left out"
+            )
     else:
         track = avatar_track(lip_shape, converted["shape"], inputs.config.frame_rate, times)
         traj.extra["au_predicted"] = track.aus
@@ -858,6 +874,7 @@ def animate(
     crf: int = 18,
     format: str | None = None,
     extended_shapes: str | None = None,
+    rig: str | os.PathLike[str] | None = None,
 ) -> AnimationResult:
     """Animate lips from speech (and the lip AUs of a face video): the conversion stage of the paper's Fig. 2.
 
@@ -918,8 +935,15 @@ def animate(
 
         check_extended_shapes(extended_shapes)
     # Before any work: an output it cannot write, or one that is an input (it would destroy the model or the media).
+    if (fmt == "gltf") != (rig is not None):
+        raise AvlipsError(
+            "--format gltf needs --rig HEAD (a .glb or .gltf head with ARKit-named morph targets)"
+            if rig is None
+            else "--rig is the head of --format gltf"
+        )
     if not to_stdout:
-        check_output(out, error=MediaError, inputs={"model": model, "audio": audio, "video": video, "avatar": avatar})
+        sources = {"model": model, "audio": audio, "video": video, "avatar": avatar, "rig": rig}
+        check_output(out, error=MediaError, inputs=sources)
     model_path = None
     if isinstance(model, str | os.PathLike):
         model_path = str(model)
@@ -994,7 +1018,7 @@ def animate(
     if fmt in AVATAR_FORMATS or to_stdout:
         traj = _write_data(
             output, fmt, inputs, converted, resolved, lip_shape, fps=fps, meta=meta, audio=audio,
-            extended_shapes=extended_shapes, timings=timings,
+            extended_shapes=extended_shapes, timings=timings, rig=rig, notes=notes,
         )  # fmt: skip
     else:
         traj = write_outputs(

@@ -86,7 +86,8 @@ def write_avatar(
     extended_shapes: str | None = None,
     meta: Mapping[str, Any] | None = None,
 ) -> None:
-    """Write one of :data:`AVATAR_FORMATS` (a path, written atomically, or a text stream).
+    """Write one of the text formats of :data:`AVATAR_FORMATS` (a path, written atomically, or a text stream); a
+    glTF head is animated by :func:`avlips.gltf.apply_blendshape_animation` (``animate --format gltf --rig HEAD``).
 
     ``file_format`` (``"csv"`` or ``"json"``) for the weight formats written to a stream; a path's extension says it
     otherwise. ``extended_shapes``: Rhubarb's extended shapes (``GHX`` by default).

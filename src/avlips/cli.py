@@ -221,12 +221,18 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
         choices=OUTPUT_FORMATS,
         help="what to write: video (.mp4), pca (the eigenlips trajectory: .csv .tsv .json .npz), arkit (ARKit "
         "blendshape weights: .csv .json), visemes (Oculus's 15: .csv .json), rhubarb-json, rhubarb-tsv (Rhubarb "
-        "Lip Sync's mouth cues); default: by OUT's extension (.mp4 video, else pca)",
+        "Lip Sync's mouth cues), gltf (--rig's head animated: .glb .gltf); default: by OUT's extension (.mp4 "
+        "video, else pca)",
     )
     p.add_argument(
         "--extended-shapes",
         metavar="SHAPES",
         help="rhubarb formats: the extended mouth shapes to use, as Rhubarb's option (default: GHX)",
+    )
+    p.add_argument(
+        "--rig",
+        metavar="HEAD",
+        help="--format gltf: a .glb/.gltf head with ARKit-named morph targets; OUT is that head with the animation",
     )
     p.add_argument(
         "-o",
@@ -269,6 +275,7 @@ def _run_animate(args: argparse.Namespace) -> int:
         crf=args.crf,
         format=args.format,
         extended_shapes=args.extended_shapes,
+        rig=args.rig,
     )
     for note in result.notes:
         _note(args, note)
