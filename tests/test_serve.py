@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import functools
 import io
 import json
@@ -154,7 +155,7 @@ def test_speech_session_streams_the_converters_frames(model: Any, assets: ServeA
     ready, basis, avatar = messages[:3]
     assert ready["type"] == "ready" and ready["version"] == 1 and ready["mode"] == "speech"
     assert ready["converter"] == "gmm" and ready["algorithmic_latency_ms"] == pytest.approx(65.0)
-    assert 0 < ready["resampler_ms"] < 3 and ready["fields"] == []
+    assert 0 < ready["resampler_ms"] < 3 and ready["fields"] == assets.fields
     mean, comp, crop = decode_basis(basis)
     np.testing.assert_allclose(mean, model.eigenlips.mean_.reshape(-1), rtol=1e-6)
     assert comp.shape == (ready["n_components"], int(np.prod(crop)))
@@ -426,3 +427,46 @@ def test_live_json_lines_are_written_as_they_are_made(model: Any, clip: Path) ->
     half = np.searchsorted(lines, lines[-1] // 2)
     assert wall[half] < (lines[-1] // 2) / 200.0 + 0.2
     assert not math.isnan(wall[0])
+
+
+@pytest.mark.realdata
+def test_lip_shape_models_send_arkit_weights_and_visemes(grid_shape_model: Any, clip_audio: np.ndarray) -> None:
+    """With a lip-shape target, each frame also carries the ARKit weights, viseme weights and shape AUs (the
+    optional fields, named in ready); without the target's calibration, none."""
+    import time as _time
+
+    from avlips.avatar import frame_fields
+    from avlips.serve.protocol import AudioChunk, Hello
+    from avlips.serve.session import Session
+
+    assets = ServeAssets.from_model(grid_shape_model)
+    assert assets.fields == ["arkit", "visemes", "au_predicted"]
+    session = Session(assets, ServeSettings(converter="gmm"), Hello(version=1, sample_rate=CLIENT_RATE))
+    ready = json.loads(session.info.message())
+    assert ready["fields"] == assets.fields and len(ready["arkit_names"]) == 27 and len(ready["viseme_names"]) == 15
+    out = []
+    for seq, i in enumerate(range(0, clip_audio.size, 480)):
+        chunk = AudioChunk(seq=seq, capture_ms=math.nan, samples=clip_audio[i : i + 480])
+        out += session.audio(chunk, _time.perf_counter())
+    out += session.end(_time.perf_counter())
+    session.close()
+    frames = [m for m in map(json.loads, out) if m["type"] == "frames"]
+    arkit = np.concatenate([m["arkit"] for m in frames])
+    visemes = np.concatenate([m["visemes"] for m in frames])
+    n = sum(len(m["times"]) for m in frames)
+    assert arkit.shape == (n, 27) and visemes.shape == (n, 15) and len(frames[0]["au_predicted"][0]) == 4
+    assert arkit.min() >= 0 and arkit.max() <= 1 and np.ptp(arkit, axis=0).max() > 0.05  # the mouth moves
+    # the fields are frame_fields of the converter's own lip-shape rows
+    conv = StreamingConverter(grid_shape_model, "speech", converter="gmm")
+    r = StreamResampler(CLIENT_RATE, CONFIG.sample_rate)
+    conv.push_audio(r(clip_audio))
+    conv.push_audio(r(np.zeros(0, np.float32), last=True))
+    conv.flush()
+    want = frame_fields(grid_shape_model.shape, conv.pull_all().shape)["arkit"]
+    np.testing.assert_allclose(arkit, want, atol=1e-4)
+    bare = Session(dataclasses.replace(assets, fields=[]), ServeSettings(converter="gmm"), Hello(1, CLIENT_RATE))
+    got = bare.audio(AudioChunk(0, math.nan, clip_audio[:48000]), _time.perf_counter())
+    bare.close()
+    first = json.loads(got[0])
+    assert first["type"] == "frames" and "arkit" not in first and "visemes" not in first
+    assert json.loads(bare.info.message())["fields"] == []

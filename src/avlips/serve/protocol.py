@@ -43,8 +43,10 @@ Text messages, server to client
     released these frames to their sending, ``input_seq``, ``input_end`` (seconds of audio received then) and
     ``capture_ms`` (the ``audio`` message's own stamp, echoed: the client's end-to-end latency of frame ``t`` is
     ``now - (capture_ms - 1000 * (input_end - t))``)). Optional fields, present only when the model provides them
-    (:data:`OPTIONAL_FIELDS`): ``arkit`` (``k`` x 52 ARKit blendshape weights, named once in ``ready``'s
-    ``arkit_names``), ``visemes`` (``k`` viseme labels). None is filled by this version's converters.
+    (:data:`OPTIONAL_FIELDS`; ``ready``'s ``fields`` lists them): with a lip-shape target and its calibration,
+    ``arkit`` (``k`` x 27 ARKit mouth blendshape weights in [0, 1], in the order of ``ready``'s ``arkit_names``),
+    ``visemes`` (``k`` x 15 Oculus viseme weights, ``ready``'s ``viseme_names``) and ``au_predicted`` (``k`` x 4
+    lip AUs measured on the converted shape) (:func:`avlips.avatar.frame_fields`).
     ``stats`` (about once a second): ``audio_s`` received, ``frames`` sent, ``cpu_s`` (the connection's compute
     thread's CPU time), ``cpu_share`` (of one core, over the last interval), ``queue_s`` (audio waiting).
     ``pong``; ``end`` (``frames``: the total sent); ``error`` (``code``, ``message``), after which the server closes
@@ -84,7 +86,7 @@ FORMAT_JPEG = 1
 
 #: Per-frame fields beside ``times``/``lips``/``au`` that a model may provide; the place where the ARKit weights and
 #: visemes of a lip-shape model go (see :func:`frames_message`). A ``ready`` message lists those a model fills.
-OPTIONAL_FIELDS = ("arkit", "visemes")
+OPTIONAL_FIELDS = ("arkit", "visemes", "au_predicted")
 
 #: The header of every client binary message: kind, format (landmarks: 0), u16 (landmarks: n), seq, f64.
 _HEADER = struct.Struct("<BBHId")
@@ -530,6 +532,8 @@ class ServerInfo:
     resampler_ms: float
     limits: dict[str, Any]
     fields: list[str] = field(default_factory=list)
+    arkit_names: list[str] | None = None
+    viseme_names: list[str] | None = None
     version: int = PROTOCOL_VERSION
 
     def message(self) -> str:

@@ -22,6 +22,7 @@ from avlips.errors import AvlipsError, InputShapeError
 from avlips.modes import check_model_mode, uses_au
 from avlips.serve.protocol import (
     KIND_AVATAR,
+    OPTIONAL_FIELDS,
     AudioChunk,
     FrameLatency,
     Hello,
@@ -119,8 +120,10 @@ class ServeAssets:
             "colour": colour,
         }
         avatar_bytes = asset_message(KIND_AVATAR, header, _png(portrait))
-        # the optional per-frame fields (OPTIONAL_FIELDS) this model fills: none yet (see Session._optional_fields)
-        return cls(model=model, basis=basis, avatar=avatar_bytes, n_components=n_components, fields=[])
+        # the optional per-frame fields this model fills (see Session._optional_fields)
+        target = getattr(model, "shape", None)
+        fields = list(OPTIONAL_FIELDS) if target is not None and target.calibration is not None else []
+        return cls(model=model, basis=basis, avatar=avatar_bytes, n_components=n_components, fields=fields)
 
 
 def _png(rgb: np.ndarray) -> bytes:
@@ -204,6 +207,14 @@ class Session:
             lookahead_ms=self.converter.lookahead * 1000.0 / self.converter.rate,
             resampler_ms=round(self._resampler_delay_ms(), 3), limits=self.limits.to_dict(), fields=assets.fields,
         )  # fmt: skip
+        self._target = model.shape if assets.fields and self.converter.shape_target is not None else None
+        if self._target is not None:
+            from avlips.blendshapes import ARKIT_MOUTH_NAMES
+            from avlips.visemes import OCULUS_VISEMES
+
+            self.info.arkit_names, self.info.viseme_names = list(ARKIT_MOUTH_NAMES), list(OCULUS_VISEMES)
+        else:
+            self.info.fields = []
         self.audio_in = 0  # samples at the client's rate
         self.audio_out = 0  # samples at the model's rate pushed into the converter
         self.frames_sent = 0
@@ -357,11 +368,12 @@ class Session:
 
     def _frames(self, seq: int, capture_ms: float, received: float) -> str | None:
         """The frames the converter has output since the last call, as one message (None when there are none)."""
-        t, y, au, _ = self.converter.pull_frames()
+        t, y, au, _, shape = self.converter.pull_all()
         if t.size and self._every > 1:
             keep = np.rint(t * self.converter.rate).astype(np.int64) % self._every == 0
             t, y = t[keep], y[keep]
             au = au[keep] if au is not None else None
+            shape = shape[keep] if shape is not None else None
         if not t.size:
             return None
         latency = FrameLatency(
@@ -371,14 +383,14 @@ class Session:
         )  # fmt: skip
         self.frames_sent += int(t.size)
         self._seq += 1
-        return frames_message(self._seq, t, y, latency, au=au, extra=self._optional_fields(t))
+        return frames_message(self._seq, t, y, latency, au=au, extra=self._optional_fields(shape))
 
-    def _optional_fields(self, times: np.ndarray) -> dict[str, Any]:
-        """The optional per-frame fields (``arkit``, ``visemes``: :data:`~avlips.serve.protocol.OPTIONAL_FIELDS`)
-        of the frames at ``times``, where the model provides them.
+    def _optional_fields(self, shape: np.ndarray | None) -> dict[str, Any]:
+        """The optional per-frame fields (:data:`~avlips.serve.protocol.OPTIONAL_FIELDS`) of frames with the
+        lip-shape coefficients ``shape`` (k, n_shape), where the model has the target and its calibration: ARKit
+        weights, viseme weights and the AUs of the shape (:func:`avlips.avatar.frame_fields`); else none."""
+        if self._target is None or shape is None:
+            return {}
+        from avlips.avatar import frame_fields
 
-        The place for a lip-shape model's outputs: when the streaming converter yields ARKit weights or visemes
-        beside the PCA coefficients, return them here (``{"arkit": (k, 52), "visemes": k labels}``) and list them in
-        :attr:`ServeAssets.fields` (``ready`` names them); clients ignore the fields they do not know.
-        """
-        return {}
+        return frame_fields(self._target, shape)
