@@ -75,6 +75,18 @@ def test_animate_writes_every_avatar_format(model_file: Path, s1_videos: list[Pa
 
 
 @pytest.mark.realdata
+def test_an_npz_keeps_the_avatar_outputs_at_the_feature_rate(
+    model_file: Path, s1_videos: list[Path], tmp_path: Path
+) -> None:
+    out = tmp_path / "all.npz"
+    result = animate(model_file, audio=s1_videos[4], output=out)
+    data = np.load(out)
+    n = result.lips.shape[0]
+    assert data["arkit_native"].shape == (n, 27) and data["au_predicted_native"].shape == (n, 4)
+    assert data["visemes_native"].shape == (n, 15) and data["shape_native"].shape == (n, 6)
+
+
+@pytest.mark.realdata
 def test_cli_writes_to_standard_output(
     model_file: Path, s1_videos: list[Path], capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -609,8 +609,11 @@ def write_outputs(
     samples: SampleLibrary | None = None,
     crf: int = 18,
     labels: tuple[str, str] | None = None,
+    extra: dict[str, np.ndarray] | None = None,
 ) -> Trajectory:
     """Write the converted trajectory: rendered into a face (``.mp4``) or as a trajectory file (by extension).
+
+    ``extra``: further arrays for the ``.npz`` (e.g. the avatar outputs at the feature rate).
 
     Parameters
     ----------
@@ -650,6 +653,7 @@ def write_outputs(
     check_output(out, inputs=inputs.sources, error=MediaError)  # never over the media it is made from
     times, rate, idx = _output_times(inputs, fps)
     traj = _trajectory(inputs, lips, mode, times, rate, {**(meta or {}), "target": target_name, "review": review})
+    traj.extra.update(extra or {})
     if not is_video:
         t0 = time.perf_counter()
         write_trajectory(out, traj)
@@ -961,7 +965,9 @@ def animate(
         raise AvlipsError("--sequence and --gv choose the GMM's generation: add --converter gmm")
     if gv and getattr(model, "gv", None) is None:
         raise ModelFormatError("the model keeps no training global variance for --gv")
-    lip_shape = shape_target(model) if fmt in AVATAR_FORMATS else None  # refused before any work
+    # an .npz keeps everything: the avatar outputs too, where the model has the lip shape
+    npz_avatar = fmt == "pca" and out.suffix.lower() == ".npz" and getattr(model, "shape", None) is not None
+    lip_shape = shape_target(model) if fmt in AVATAR_FORMATS or npz_avatar else None  # refused before any work
     eigenlips = model_eigenlips(model)
     chosen = resolve_renderer(model, renderer)
     if not (isinstance(crf, int) and 0 <= crf <= 51):
@@ -1021,6 +1027,12 @@ def animate(
             extended_shapes=extended_shapes, timings=timings, rig=rig, notes=notes,
         )  # fmt: skip
     else:
+        extra = None
+        if npz_avatar:
+            from avlips.avatar import frame_fields
+
+            extra = {f"{k}_native": v for k, v in frame_fields(lip_shape, converted["shape"]).items()}
+            extra["shape_native"] = converted["shape"]
         traj = write_outputs(
             out,
             inputs,
@@ -1039,6 +1051,7 @@ def animate(
             samples=getattr(model, "samples", None),
             crf=crf,
             labels=labels,
+            extra=extra,
         )
     return AnimationResult(
         output=out,
