@@ -70,7 +70,7 @@ def test_training_pipeline_on_synthetic_features(
     hist = np.array(model.training.ml_log_likelihood)
     assert len(hist) >= 2 and np.all(np.diff(hist) >= -1e-9 * np.abs(hist[1:]))
     assert model.training.criterion == "ml" and model.training.mcte_loss == []
-    assert set(model.training.settings["seconds"]) == {"eigenlips", "prepare", "em"}
+    assert set(model.training.settings["seconds"]) == {"eigenlips", "prepare", "em", "samples"}
     assert model.training.settings["em_iterations"] == len(hist)
     assert model.preparation == Preparation(edges="replicate", interpolation="cubic")
     lips = [utterance_streams(u, model)["lips"] for u in synthetic]
