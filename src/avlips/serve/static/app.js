@@ -165,6 +165,10 @@ async function start() {
   if (wantCamera) {
     try {
       cam = await openCamera(onCameraFrame, { fps: Number(params.get("fps") || 25) });
+      // a camera that stops (unplugged, permission withdrawn): the lips stop waiting for it
+      cam.track.addEventListener("ended", () => {
+        if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ type: "end_video" }));
+      });
     } catch (e) {
       state.notes.push(`no camera (${e.message || e}): speech alone`);
       cam = null;
