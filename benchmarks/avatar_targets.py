@@ -28,17 +28,19 @@ from avlips.training import TrainSettings, train_model
 MODES = ("speech", "speech+au")
 
 
-def conversion_seconds(model, utts, shape: bool, repeats: int = 3) -> float:  # type: ignore[no-untyped-def]
-    """Best of ``repeats`` of converting every utterance in both modes with the model's default converter."""
+def conversion_seconds(model, bare, utts, repeats: int = 7) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """Seconds to convert every utterance in both modes with the model's default converter, with the lip shape
+    (``model``) and without (``bare``), interleaved, the best of ``repeats`` each (the machine is shared)."""
     streams = [utterance_streams(u, model) for u in utts]
-    best = np.inf
+    best = {True: np.inf, False: np.inf}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        for a in streams:
-            for mode in MODES:
-                convert_targets(model, a, mode, au_missing=~a.face_valid, shape=shape)
-        best = min(best, time.perf_counter() - t0)
-    return float(best)
+        for shape, m in ((True, model), (False, bare)):
+            t0 = time.perf_counter()
+            for a in streams:
+                for mode in MODES:
+                    convert_targets(m, a, mode, au_missing=~a.face_valid, shape=shape)
+            best[shape] = min(best[shape], time.perf_counter() - t0)
+    return float(best[True]), float(best[False])
 
 
 def main() -> None:
@@ -67,9 +69,8 @@ def main() -> None:
             cost = {
                 "train_s_with_shape": seconds,
                 "train_s_without": time.perf_counter() - t1,
-                "convert_s_with_shape": conversion_seconds(model, test, True),
-                "convert_s_without": conversion_seconds(bare, test, False),
             }
+            cost["convert_s_with_shape"], cost["convert_s_without"] = conversion_seconds(model, bare, test)
             print(json.dumps(cost), flush=True)
         for entry in score_model(model, test, modes=MODES):
             row = {"fold": k, "mode": entry["mode"], "converter": entry["converter"], **entry["avatar"]}

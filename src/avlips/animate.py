@@ -1031,6 +1031,7 @@ def animate(
         if npz_avatar:
             from avlips.avatar import frame_fields
 
+            assert lip_shape is not None
             extra = {f"{k}_native": v for k, v in frame_fields(lip_shape, converted["shape"]).items()}
             extra["shape_native"] = converted["shape"]
         traj = write_outputs(

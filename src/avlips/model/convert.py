@@ -48,6 +48,7 @@ import numpy as np
 from avlips.errors import InputShapeError, ModelFormatError
 from avlips.model.inputs import windows_with_edges
 from avlips.model.mlpg import mlpg, mlpg_full
+from avlips.model.shape import side_by_side
 from avlips.modes import MODE_STREAMS, Mode, check_mode
 from avlips.streams import JointLayout
 
@@ -353,16 +354,33 @@ class Converter:
         """
         frames, mask, T = self._inputs(inputs, au_missing)
         post = self._posteriors(frames, mask)
+        diag = self.gmm.covariance_type == "diag"
+        if shape is not None and diag and len(shape.windows) == len(self.windows):
+            # one MLPG solve for both targets: the same windows, the dimensions side by side (one call's overhead)
+            k = len(self.ycols) // len(self.windows)
+            y = self._generate(frames, mask, post, T, with_shape=shape)
+            lips = y[:, :k]
+            if self.gv is not None and T > 1:
+                lips = apply_gv(lips, self.gv)
+            return {"lips": np.ascontiguousarray(lips), "shape": np.ascontiguousarray(y[:, k:])}
         out = {"lips": self._generate(frames, mask, post, T)}
         if shape is not None:
             out["shape"] = shape.generate(post, self.sequence)
         return out
 
     def _generate(
-        self, frames: Mapping[str, np.ndarray], mask: np.ndarray | None, post: np.ndarray, T: int
+        self,
+        frames: Mapping[str, np.ndarray],
+        mask: np.ndarray | None,
+        post: np.ndarray,
+        T: int,
+        with_shape: ShapeTarget | None = None,
     ) -> np.ndarray:
         E, D = self._conditional(frames, mask)
         diag = self.gmm.covariance_type == "diag"
+        if with_shape is not None:  # diagonal: the shape stream's tables beside the lips' (no GV here)
+            n_win = len(self.windows)
+            E, D = side_by_side(E, with_shape.means, n_win), side_by_side(D, with_shape.variances, n_win)
         t = np.arange(T)
         if self.sequence == "map":
             m = np.argmax(post, axis=1)
@@ -387,7 +405,7 @@ class Converter:
             cov_t = np.linalg.inv(prec_t)
             cov_t = 0.5 * (cov_t + cov_t.transpose(0, 2, 1))
             y = mlpg_full(np.einsum("tab,tb->ta", cov_t, pe), cov_t, self.windows)
-        if self.gv is not None and T > 1:
+        if self.gv is not None and T > 1 and with_shape is None:
             y = apply_gv(y, self.gv)
         return y
 

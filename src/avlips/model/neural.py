@@ -84,6 +84,7 @@ from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]  # a
 from avlips.errors import InputShapeError, ModelFormatError, TrainingError
 from avlips.model.context import context_offsets, stack_context
 from avlips.model.mlpg import mlpg
+from avlips.model.shape import side_by_side
 from avlips.modes import MODE_STREAMS as MODES
 from avlips.streams import JointLayout, apply_windows
 
@@ -588,16 +589,19 @@ class NeuralConverter:
                 if shape_means is not None and shape_var is not None and net.shape is not None:
                     shape_means[missing] = net.shape.target_mean
                     shape_var[missing] = net.shape.target_scale**2
-        out: dict[str, np.ndarray] = {}
         raw = not (self.settings.mlpg if use_mlpg is None else use_mlpg)
-        out[TARGET] = np.ascontiguousarray(means[:, : self.n_lips]) if raw else mlpg(means, var, self.windows)
-        if shape_means is not None and shape_var is not None:
-            out[SHAPE] = (
-                np.ascontiguousarray(shape_means[:, : self.n_shape])
-                if raw
-                else mlpg(shape_means, shape_var, self.windows)
-            )
-        return out
+        if shape_means is None or shape_var is None:
+            lips = np.ascontiguousarray(means[:, : self.n_lips]) if raw else mlpg(means, var, self.windows)
+            return {TARGET: lips}
+        if raw:
+            return {TARGET: np.ascontiguousarray(means[:, : self.n_lips]), SHAPE: shape_means[:, : self.n_shape].copy()}
+        # one MLPG solve for both targets: the same windows, the dimensions side by side
+        n_win = len(self.windows)
+        both = mlpg(side_by_side(means, shape_means, n_win), side_by_side(var, shape_var, n_win), self.windows)
+        return {
+            TARGET: np.ascontiguousarray(both[:, : self.n_lips]),
+            SHAPE: np.ascontiguousarray(both[:, self.n_lips :]),
+        }
 
     # ---------------------------------------------------------------------------------------------------- fit
     def fit(

@@ -39,6 +39,13 @@ SHAPE_STREAM = "shape"
 _REG = 1e-3
 
 
+def side_by_side(a: np.ndarray, b: np.ndarray, n_windows: int) -> np.ndarray:
+    """Two window-major tables ``(n, Da * W)`` and ``(n, Db * W)`` as one ``(n, (Da + Db) * W)``, window-major: the
+    lips and the shape solved in one MLPG call (the same windows, the dimensions apart)."""
+    n = a.shape[0]
+    return np.concatenate([a.reshape(n, n_windows, -1), b.reshape(n, n_windows, -1)], axis=2).reshape(n, -1)
+
+
 @dataclass
 class ShapeTarget:
     """The lip-shape basis and the GMM components' shape statistics.

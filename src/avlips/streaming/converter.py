@@ -47,6 +47,7 @@ import numpy as np
 from avlips.errors import InputShapeError, ModelFormatError
 from avlips.model.inputs import LEGACY_PREPARATION
 from avlips.model.io import CONVERTERS
+from avlips.model.shape import side_by_side
 from avlips.modes import FALLBACK_STREAM, check_mode, check_model_mode, mode_streams, uses_au
 from avlips.streaming.au import AuClock, StreamingFaceAU
 from avlips.streaming.mfcc import MfccParams, StreamingMFCC
@@ -59,12 +60,6 @@ _BLOCK = 8
 _SETTLED = -2
 
 _blas: Any = None
-
-
-def _side_by_side(a: np.ndarray, b: np.ndarray, n_windows: int) -> np.ndarray:
-    """Two window-major tables ``(n, Da * W)`` and ``(n, Db * W)`` as one ``(n, (Da + Db) * W)``, window-major."""
-    n = a.shape[0]
-    return np.concatenate([a.reshape(n, n_windows, -1), b.reshape(n, n_windows, -1)], axis=2).reshape(n, -1)
 
 
 class StreamFrames(NamedTuple):
@@ -283,8 +278,8 @@ class StreamingConverter:
         means, variances = np.asarray(gmm.means_)[:, lips_cols], np.asarray(gmm.covariances_)[:, lips_cols]
         if self.shape_target is not None:  # the shape stream solved beside the lips, on the same mixtures
             n_win = len(self._lips_spec.windows)
-            means = _side_by_side(means, self.shape_target.means, n_win)
-            variances = _side_by_side(variances, self.shape_target.variances, n_win)
+            means = side_by_side(means, self.shape_target.means, n_win)
+            variances = side_by_side(variances, self.shape_target.variances, n_win)
         self._mlpg = WindowedMLPG(self._lips_spec.windows, means, variances)
         self._streams_full: tuple[str, ...] = mode_streams(mode)
         self._score_speech = _MapScorer(gmm, (FALLBACK_STREAM,), self.stream_weights or None)
@@ -344,7 +339,7 @@ class StreamingConverter:
         def variances(m: str) -> np.ndarray:
             var = np.asarray(net.variances(m), dtype=np.float64)[None]
             if self._n_shape:
-                var = _side_by_side(var, np.asarray(net.shape_variances(m), dtype=np.float64)[None], n_win)
+                var = side_by_side(var, np.asarray(net.shape_variances(m), dtype=np.float64)[None], n_win)
             return np.asarray(var[0])
 
         # MLPG's precisions per frame: row 0 the mode's network, row 1 the speech network (frames without AUs)
@@ -719,7 +714,7 @@ class StreamingConverter:
             for b in range(0, n + pad, _BLOCK):
                 if self._n_shape:
                     lips, shape = self._net.predict_shape_frames(rows[b : b + _BLOCK], mode)
-                    out[b : b + _BLOCK] = _side_by_side(lips, shape, n_win)
+                    out[b : b + _BLOCK] = side_by_side(lips, shape, n_win)
                 else:
                     out[b : b + _BLOCK] = self._net.predict_frames(rows[b : b + _BLOCK], mode)
         return out[:n]
