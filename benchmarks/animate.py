@@ -53,6 +53,8 @@ def main() -> None:
     parser.add_argument("--speech-clips", type=int, default=10, help="clips joined as the speech (default 10)")
     parser.add_argument("--mixtures", type=int, default=16, help="GMM components of the model (default 16)")
     parser.add_argument("--repeats", type=int, default=2, help="timed runs of each case, the best kept (default 2)")
+    parser.add_argument("--model", type=Path, help="animate with this model file instead of training a small one")
+    parser.add_argument("--renderer", choices=("samples", "pca"), help="the renderer (default: animate's)")
     args = parser.parse_args()
 
     paths = sorted(args.data.glob("*.mpg"))
@@ -62,13 +64,19 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = Path(tmp_dir)
         t0 = time.perf_counter()
-        features = [extract_recording(p, config=config) for p in paths[: args.train_clips]]
-        model = train_model(
-            features, TrainSettings(mixtures=args.mixtures, criterion="ml", max_iter=30, converter="gmm"), quiet=True
-        )
-        model.save(tmp / "model.npz")
-        trained = time.perf_counter() - t0
-        print(f"model: {args.mixtures} mixtures on {args.train_clips} clips, trained in {trained:.1f} s (not timed)")
+        model_path = args.model or tmp / "model.npz"
+        if args.model is None:
+            features = [extract_recording(p, config=config) for p in paths[: args.train_clips]]
+            model = train_model(
+                features,
+                TrainSettings(mixtures=args.mixtures, criterion="ml", max_iter=30, converter="gmm"),
+                quiet=True,
+            )
+            model.save(model_path)
+            trained = time.perf_counter() - t0
+            print(f"model: {args.mixtures} mixtures on {args.train_clips} clips, trained in {trained:.1f} s (untimed)")
+        else:
+            print(f"model: {args.model}")
 
         speech_paths = paths[args.train_clips : args.train_clips + args.speech_clips]
         sounds = [read_audio(p) for p in speech_paths]
@@ -77,7 +85,7 @@ def main() -> None:
         duration = sum(s.duration for s in sounds)
         print(f"driving speech: {len(sounds)} clips joined, {duration:.1f} s at {sounds[0].sample_rate} Hz")
 
-        animate(tmp / "model.npz", audio=speech_paths[0], output=tmp / "warmup.mp4")  # compiles librosa's kernels
+        animate(model_path, audio=speech_paths[0], output=tmp / "warmup.mp4", renderer=args.renderer)  # compiles
         clip = speech_paths[0]
         cases: list[tuple[str, Path, Path | None]] = [
             ("speech -> avatar mp4", wav, None),
@@ -87,7 +95,9 @@ def main() -> None:
             best: tuple[float, int, dict[str, float]] | None = None
             for _ in range(args.repeats):
                 t = time.perf_counter()
-                result = animate(tmp / "model.npz", audio=audio, video=video, output=tmp / "out.mp4", quiet=True)
+                result = animate(
+                    model_path, audio=audio, video=video, output=tmp / "out.mp4", quiet=True, renderer=args.renderer
+                )
                 seconds = time.perf_counter() - t
                 if best is None or seconds < best[0]:
                     best = (seconds, result.n_frames, result.timings)

@@ -4,8 +4,9 @@ For each held-out clip (the model's training record says which clips it never sa
 speech+au) and each renderer (``pca``: the eigenlips reconstruction; ``samples``: real training mouth crops selected
 along the trajectory), the converted mouth is rendered into the clip's own video exactly as ``avlips animate
 MODEL --audio CLIP --video CLIP`` does (the same functions: ``prepare_inputs``, ``convert_lips``,
-``write_outputs``); the output mp4 is then extracted again as training extracts (``corpus.extract_recording``: the
-face re-tracked, the aligned mouth crop re-cut) and compared with the original video's features:
+``render_settings``, ``write_outputs``); the output mp4 is then extracted again as training extracts
+(``corpus.extract_recording``: the face re-tracked, the aligned mouth crop re-cut) and compared with the original
+video's features:
 
 - sharpness: mean gradient magnitude (grey levels per pixel) of the aligned mouth crop, output over original;
 - SSIM of the mouth region (``skimage.metrics.structural_similarity`` on the grey crops, its map averaged over the
@@ -38,7 +39,7 @@ from pathlib import Path
 import numpy as np
 from skimage.metrics import structural_similarity
 
-from avlips.animate import convert_lips, model_eigenlips, prepare_inputs, write_outputs
+from avlips.animate import convert_lips, model_eigenlips, prepare_inputs, render_settings, write_outputs
 from avlips.corpus import UtteranceFeatures, extract_recording, load_features_dir
 from avlips.features.action_units import AU_NAMES
 from avlips.media import read_audio, read_video, write_video
@@ -124,11 +125,11 @@ def main() -> int:
         f"{model.samples.nbytes / 1e6:.1f} MB",
         file=sys.stderr,
     )
-    base = RenderSettings()
+    base: RenderSettings | None = None  # animate's own settings (render_settings) unless asked otherwise
     if args.crossfade is not None:
-        base = dataclasses.replace(base, crossfade_frames=args.crossfade)
+        base = dataclasses.replace(base or RenderSettings(), crossfade_frames=args.crossfade)
     if args.join_cost is not None:
-        base = dataclasses.replace(base, selection=SelectionSettings(join_cost=args.join_cost))
+        base = dataclasses.replace(base or RenderSettings(), selection=SelectionSettings(join_cost=args.join_cost))
     rows: dict[tuple[str, str], list[dict[str, float]]] = {}
     seconds: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -151,7 +152,7 @@ def main() -> int:
                         lips,
                         mode,  # type: ignore[arg-type]
                         eigenlips=model.eigenlips,
-                        settings=dataclasses.replace(base, renderer=renderer),  # type: ignore[arg-type]
+                        settings=render_settings(base, renderer, mode),
                         samples=model.samples,
                         crf=args.crf,
                         timings=timings,

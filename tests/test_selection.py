@@ -219,3 +219,32 @@ def test_the_samples_renderer_paints_the_selected_crop_into_the_frame() -> None:
         assert np.array_equal(frame[5, 5], portrait[5, 5])  # outside the mask: untouched
     with pytest.raises(InputShapeError, match="sample library"):
         next(render_frames(None, traj, 200.0, target, settings=settings))  # type: ignore[arg-type]
+
+
+def test_a_gain_widens_the_selected_movement() -> None:
+    lib = random_library(9, recordings=12)
+    y = 0.5 * np.cumsum(np.random.default_rng(10).normal(0, 0.3, (60, 5)), axis=0)
+    spread = {}
+    for gain in (1.0, 1.5):
+        sel = select_samples(lib, y, SelectionSettings(gain=gain))
+        spread[gain] = float(np.std(lib.coefs[sel.index], axis=0).sum())
+    assert spread[1.5] > 1.2 * spread[1.0]
+    with pytest.raises(InputShapeError, match="gain"):
+        SelectionSettings(gain=3.0)
+    # streaming scales about the mean so far: with everything pushed before anything is decided it is the offline
+    # selection of the targets scaled about their running mean, which stays finite and gives one sample per frame
+    stream = StreamingSelector(lib, SelectionSettings(gain=1.5), lookahead=4)
+    path = np.concatenate([stream.push(y[:30]), stream.push(y[30:]), stream.flush()])
+    assert path.shape == (60,) and np.all((path >= 0) & (path < len(lib)))
+
+
+def test_animate_widens_speech_only_by_default() -> None:
+    from avlips.animate import SELECTION_GAIN, render_settings
+    from avlips.render import RenderSettings
+
+    assert render_settings(None, "samples", "speech").selection.gain == SELECTION_GAIN["speech"] > 1
+    assert render_settings(None, "samples", "speech+au").selection.gain == 1.0
+    assert render_settings(None, "pca", "speech").renderer == "pca"
+    own = RenderSettings(crossfade_frames=0)
+    chosen = render_settings(own, "samples", "speech")
+    assert chosen.selection.gain == 1.0 and chosen.crossfade_frames == 0 and chosen.renderer == "samples"

@@ -845,6 +845,23 @@ def resolve_renderer(model: Any, renderer: str | None) -> str:
     return renderer
 
 
+#: The samples renderer's selection gain (``SelectionSettings.gain``) by mode: a trajectory converted from speech
+#: alone moves less than the truth (articulation 0.87 on held-out GRID s1 clips), so the mouths selected along it
+#: opened less than the speaker's. 1.4 was chosen on 4 training clips left out of the library: re-measured jaw
+#: spread 0.72 at 1, 0.82 at 1.2, 0.89 at 1.4, 0.95 at 1.6, mouth SSIM 0.894-0.899 throughout (README, "Renderers").
+SELECTION_GAIN: dict[str, float] = {"speech": 1.4}
+
+
+def render_settings(settings: RenderSettings | None, renderer: str, mode: str) -> RenderSettings:
+    """The rendering settings of :func:`animate`: ``settings`` (default :class:`RenderSettings`) with ``renderer``,
+    and, for the samples renderer without settings of one's own, the mode's :data:`SELECTION_GAIN`."""
+    chosen = dataclasses.replace(settings or RenderSettings(), renderer=cast("Any", renderer))
+    if settings is None and renderer == "samples" and mode in SELECTION_GAIN:
+        selection = dataclasses.replace(chosen.selection, gain=SELECTION_GAIN[mode])
+        chosen = dataclasses.replace(chosen, selection=selection)
+    return chosen
+
+
 def check_output_folder(output: str | os.PathLike[str]) -> None:
     """Refuse an output whose folder cannot be made or written, before any of the (slow) work is done.
 
@@ -972,7 +989,7 @@ def animate(
     chosen = resolve_renderer(model, renderer)
     if not (isinstance(crf, int) and 0 <= crf <= 51):
         raise AvlipsError(f"crf must be an integer from 0 to 51, got {crf!r}")
-    settings = dataclasses.replace(settings or RenderSettings(), renderer=cast("Any", chosen))
+    settings = render_settings(settings, chosen, resolved)
     inputs = prepare_inputs(audio, config, video=video, quiet=quiet, timings=timings)
     t0 = time.perf_counter()
     converted = convert_lip_targets(
@@ -1080,6 +1097,7 @@ __all__ = [
     "other_speaker_note",
     "prepare_inputs",
     "resolve_mode",
+    "render_settings",
     "resolve_renderer",
     "write_outputs",
 ]

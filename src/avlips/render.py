@@ -44,6 +44,9 @@ if TYPE_CHECKING:
     from avlips.samples import SampleLibrary
 
 ColourMode = Literal["lab", "none"]
+#: The samples renderer's unsharp-mask amount: chosen on 4 GRID s1 training clips left out of the library (0.6:
+#: re-extracted mouth sharpness 0.96-0.97 of the original's against 0.91-0.92 without, SSIM unchanged).
+SAMPLES_SHARPEN = 0.6
 Interpolation = Literal["linear", "cubic", "lanczos"]
 #: OpenCV's interpolation flag of each name.
 _INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4}
@@ -88,8 +91,12 @@ class RenderSettings:
         With ``"samples"``: the selection's costs and lattice (:class:`avlips.selection.SelectionSettings`).
     interpolation
         How the mouth image is resampled into the frame: ``"linear"``, ``"cubic"`` or ``"lanczos"``; None: the
-        renderer's own, ``"cubic"`` for ``"samples"`` (on GRID s1 its re-extracted mouth is 4-5 % sharper than
+        renderer's own, ``"cubic"`` for ``"samples"`` (on GRID s1 its re-extracted mouth is 2-3 % sharper than
         with linear, which blurs a real crop a second time) and ``"linear"`` for ``"pca"``.
+    sharpen
+        With ``"samples"``: the amount of an unsharp mask (Gaussian, 1 pixel) on the selected crop, which restores
+        what the two resamplings of a sample (cut from its frame into the library, warped into the target) take
+        from its edges; None: :data:`SAMPLES_SHARPEN`.
     """
 
     mask_inner: float = 0.55
@@ -101,11 +108,14 @@ class RenderSettings:
     colour_smoothing_s: float = 0.25
     transform_sigma_s: float = 0.04
     renderer: RendererName = "pca"
-    crossfade_frames: int = 2
+    crossfade_frames: int = 1
     selection: SelectionSettings = field(default_factory=SelectionSettings)
     interpolation: Interpolation | None = None
+    sharpen: float | None = None
 
     def __post_init__(self) -> None:
+        if self.sharpen is not None and not (np.isfinite(self.sharpen) and 0.0 <= self.sharpen <= 2.0):
+            raise InputShapeError(f"sharpen must be from 0 to 2, got {self.sharpen!r}")
         if self.interpolation is not None and self.interpolation not in _INTERPOLATION:
             names = ", ".join(_INTERPOLATION)
             raise InputShapeError(f"unknown interpolation {self.interpolation!r}; use one of {names}")
@@ -330,6 +340,12 @@ def sample_plan(
         mix = plan[g0] if f < 1e-3 else _mix(plan[g0], plan[g0 + 1], f)
         out.append((np.fromiter(mix.keys(), dtype=np.int64), np.fromiter(mix.values(), dtype=np.float64)))
     return out
+
+
+def _unsharp(image: np.ndarray, amount: float, sigma: float = 1.0) -> np.ndarray:
+    """``image + amount (image - blur(image))``: restores the edges two resamplings soften, clipped to [0, 255]."""
+    blur = cv2.GaussianBlur(image, (0, 0), sigma)
+    return np.clip(image + np.float32(amount) * (image - blur), 0.0, 255.0)
 
 
 def _mix(a: dict[int, float], b: dict[int, float], w: float) -> dict[int, float]:
@@ -664,6 +680,9 @@ def render_frames(
             samples, trajectory, rate, target.times, start=start, selection=s.selection, crossfade=s.crossfade_frames
         )
         mouths = iter(sample_mouths(samples, plan))
+        amount = SAMPLES_SHARPEN if s.sharpen is None else s.sharpen
+        if amount > 0:
+            mouths = (_unsharp(m, amount) for m in mouths)
     else:
         mouths = iter(mouth_images(eigenlips, coefs))
     first = next(mouths)  # its size sets the masks; it is still the first mouth rendered

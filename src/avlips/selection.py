@@ -54,14 +54,21 @@ class SelectionSettings:
         (the squared PCA distance over the library's total variance).
     continuity
         Weight of the visual distance across such a jump.
+    gain
+        The targets' deviations from their mean are scaled by this before selection (1: as converted). A
+        trajectory converted from speech alone moves less than the truth (its articulation, ``avlips score``), so
+        its mouths open less; a gain above 1 selects the wider real mouths it stands for.
     """
 
     candidates: int = 12
     beam: int = 12
     join_cost: float = 0.05
     continuity: float = 1.0
+    gain: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.gain) and 0.5 <= self.gain <= 2.0):
+            raise InputShapeError(f"gain must be from 0.5 to 2, got {self.gain!r}")
         if not (isinstance(self.candidates, int) and 1 <= self.candidates <= 1024):
             raise InputShapeError(f"candidates must be an integer from 1 to 1024, got {self.candidates!r}")
         if not (isinstance(self.beam, int) and 0 <= self.beam <= 1024):
@@ -218,6 +225,9 @@ def select_samples(
     y = lattice._check(targets)
     if y.shape[0] == 0:
         return Selection(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool), 0.0)
+    if lattice.settings.gain != 1.0:
+        mean = y.mean(axis=0)
+        y = mean + lattice.settings.gain * (y - mean)
     near, near_cost = lattice.nearest(y)
     cands: list[np.ndarray] = [near[0]]
     backs: list[np.ndarray | None] = [None]
@@ -237,7 +247,8 @@ class StreamingSelector:
     Frame ``t`` is decided when frame ``t + lookahead`` has been pushed: the best path into the newest frame is
     traced back and its sample at ``t`` shown. The forward pass is the one :func:`select_samples` runs, so with a
     look-ahead reaching the end (and :meth:`flush`) the result is the same; with a short one a decided frame may not
-    lie on the path of the frame before it, which then counts as one more join.
+    lie on the path of the frame before it, which then counts as one more join. A ``gain`` scales the targets
+    about the mean of those pushed so far (offline: the whole utterance's).
 
     Parameters
     ----------
@@ -260,6 +271,8 @@ class StreamingSelector:
         self._backs: deque[np.ndarray | None] = deque()
         self._delta: np.ndarray | None = None
         self._last: np.ndarray | None = None
+        self._sum: np.ndarray | float = 0.0
+        self._count = 0
         self.decided: list[int] = []
 
     def push(self, targets: np.ndarray) -> np.ndarray:
@@ -268,6 +281,13 @@ class StreamingSelector:
         out: list[int] = []
         if y.shape[0] == 0:
             return np.zeros(0, dtype=np.int64)
+        gain = self.lattice.settings.gain
+        if gain != 1.0:  # about the mean of the targets so far (the whole utterance's is not known yet)
+            sums = self._sum + np.cumsum(y, axis=0)
+            counts = self._count + np.arange(1, y.shape[0] + 1)
+            self._sum, self._count = sums[-1], int(counts[-1])
+            mean = sums / counts[:, None]
+            y = mean + gain * (y - mean)
         near, near_cost = self.lattice.nearest(y)
         for t in range(y.shape[0]):
             if self._delta is None or self._last is None:
