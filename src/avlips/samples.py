@@ -9,10 +9,11 @@ recording (recording index and video frame, so selection can favour consecutive 
 
 Storage
     Each crop is JPEG-encoded (quality 90, no chroma subsampling: 44 dB PSNR against the crop, its mean gradient
-    within 1 % of the crop's; the 20 eigenlips reconstruct a held-out crop at about 36 dB), about 1.6 KB for an
-    80x48 crop, against 11.5 KB raw. The encoded bytes are one ``uint8`` array with the offsets of each image
-    beside it: plain arrays, no pickles, decoded only for the frames rendered. 20 minutes of 25 fps video (30,000
-    crops) take about 49 MB; the 340 training utterances of GRID s1 (25,500 crops) about 41 MB. A size-bounded
+    within 1 % of the crop's; the 20 eigenlips reconstruct a held-out crop at about 36 dB), about 1.7 KB for an
+    80x48 crop with its coefficients and place, against 11.5 KB raw. The encoded bytes are one ``uint8`` array with
+    the offsets of each image beside it: plain arrays, no pickles, decoded only for the frames rendered. The 340
+    training utterances of GRID s1 (25,461 crops) take 44 MB; 20 minutes of 25 fps video (30,000 crops) would take
+    about 52 MB. A size-bounded
     library (``max_frames``) keeps whole one-second segments of recordings, chosen greedily to cover the PCA space
     (farthest-point: each new segment holds the frame worst served so far), so consecutive frames stay together.
 
