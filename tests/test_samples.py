@@ -312,3 +312,12 @@ def test_side_by_side_panels_are_labelled() -> None:
     rows, cols = np.nonzero(changed)
     assert rows.max() < 40  # captions along the top only
     assert cols.min() < 360 <= cols.max()  # one on each panel
+
+
+def test_a_library_is_bounded_by_default(basis: Eigenlips, monkeypatch: pytest.MonkeyPatch) -> None:
+    import avlips.samples as samples
+
+    utts = corpus()
+    monkeypatch.setattr(samples, "DEFAULT_MAX_FRAMES", 100)
+    assert len(build_library(utts, basis)) <= 100
+    assert len(build_library(utts, basis, max_frames=10_000)) == sum(int(u.face_valid.sum()) for u in utts)

@@ -50,6 +50,9 @@ SEGMENT_FRAMES = 25
 COVERAGE_POINTS = 4000
 #: The most crops a library may hold (about 27 hours of 25 fps video; the model file's size bound comes first).
 MAX_FRAMES = 2_500_000
+#: Crops a library keeps unless told otherwise: 24 minutes of 25 fps video, about 62 MB (beyond: a covering subset),
+#: so a model of a long corpus stays well inside the model file's bound (``model.io.MAX_MODEL_BYTES``).
+DEFAULT_MAX_FRAMES = 36_000
 _JPEG_START = (0xFF, 0xD8)
 
 
@@ -244,7 +247,7 @@ def build_library(
         The model's basis: the samples' coefficients are ``eigenlips.transform`` of their crops.
     max_frames
         Keep at most this many crops (whole one-second segments covering the PCA space, :func:`cover_segments`);
-        None keeps all.
+        None: :data:`DEFAULT_MAX_FRAMES`.
     quality
         JPEG quality of the stored crops.
     random_state
@@ -279,7 +282,8 @@ def build_library(
     recording = np.concatenate(rec_parts)
     frame = np.concatenate(frame_parts)
     keep = np.arange(len(coefs))
-    if max_frames is not None and len(coefs) > max_frames:
+    max_frames = DEFAULT_MAX_FRAMES if max_frames is None else max_frames
+    if len(coefs) > max_frames:
         segments = _segments(recording, frame)
         keep = cover_segments(coefs, segments, max_frames, rng=np.random.default_rng(random_state))
         if keep.size == 0:
@@ -365,6 +369,7 @@ def samples_from_arrays(
 
 __all__ = [
     "ARRAY_PREFIX",
+    "DEFAULT_MAX_FRAMES",
     "SampleLibrary",
     "build_library",
     "cover_segments",

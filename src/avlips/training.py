@@ -171,7 +171,7 @@ class TrainSettings:
     context_stride_ms: float = 40.0
     context_dims: int = 24
     #: The samples renderer's library (:mod:`avlips.samples`): at most this many training mouth crops, 0 for none,
-    #: None for every crop with a face (about 1.7 KB each: 44 MB for the 340 training clips of GRID s1).
+    #: None for every crop with a face up to ``samples.DEFAULT_MAX_FRAMES`` (about 1.7 KB each: 44 MB for GRID s1).
     samples_max_frames: int | None = None
     shape_components: int = 8
 
