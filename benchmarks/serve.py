@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import signal
 import subprocess
@@ -86,51 +85,18 @@ def _speech(seconds: float) -> np.ndarray:
 
 
 async def _client(url: str, x: np.ndarray, index: int) -> dict[str, Any]:
-    import aiohttp
+    """One connection playing ``x`` at its pace (examples/ws_client.py's stream), summarised."""
+    sys.path.insert(0, str(ROOT / "examples"))
+    from ws_client import stream
 
-    from avlips.serve.protocol import audio_message, hello_message
-
-    chunk = RATE // 100
-    sent_at: dict[int, float] = {}  # chunk index -> wall time sent
-    lat: list[float] = []
-    stats: list[dict[str, Any]] = []
-    ready: dict[str, Any] = {}
-    async with aiohttp.ClientSession() as http, http.ws_connect(url.replace("http", "ws") + "ws") as ws:
-        await ws.send_str(hello_message(RATE, assets=False, client=f"bench {index}"))
-        ready.update(json.loads((await ws.receive(timeout=60)).data))
-
-        async def receive() -> None:
-            async for msg in ws:
-                if msg.type != aiohttp.WSMsgType.TEXT:
-                    continue
-                m = json.loads(msg.data)
-                if m["type"] == "frames":
-                    now = time.perf_counter()
-                    for t in m["times"]:
-                        k = int(t * RATE) // chunk  # the chunk holding the frame's centre
-                        if k in sent_at:
-                            # when that sample was "captured": the chunk's send time less the rest of the chunk
-                            captured = sent_at[k] - ((k + 1) * chunk / RATE - t)
-                            lat.append(now - captured)
-                elif m["type"] == "stats":
-                    stats.append(m)
-                elif m["type"] == "error":
-                    raise SystemExit(f"connection {index}: {m}")
-
-        reader = asyncio.create_task(receive())
-        t0 = time.perf_counter()
-        for k, i in enumerate(range(0, x.size, chunk)):
-            await asyncio.sleep(max(0.0, t0 + (i + chunk) / RATE - time.perf_counter()))
-            sent_at[k] = time.perf_counter()
-            await ws.send_bytes(audio_message(x[i : i + chunk], seq=k, capture_ms=sent_at[k] * 1e3))
-        late = time.perf_counter() - (t0 + x.size / RATE)  # how far behind the pace the sending got
-        await ws.send_str('{"type": "end"}')
-        await reader
-    arr = np.asarray(lat[: max(1, len(lat) - 100)]) * 1000.0  # the last frames wait for the end of the stream
+    info = await stream(url.replace("http", "ws") + "ws", x, RATE, client=f"bench {index}")
+    ms = info["latency_ms"][: max(1, info["latency_ms"].size - 100)]  # the last frames wait for the end
+    stats = info.get("stats", [])
     cpu = [s["cpu_share"] for s in stats[1:-1]] or [s["cpu_share"] for s in stats]
-    return {"p50": float(np.median(arr)), "p99": float(np.percentile(arr, 99)), "max": float(arr.max()),
-            "frames": len(lat), "cpu_share": float(np.mean(cpu)), "cpu_share_max": float(np.max(cpu)),
-            "send_late_s": late, "algorithmic": ready["algorithmic_latency_ms"]}  # fmt: skip
+    return {"p50": float(np.median(ms)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max()),
+            "frames": int(info["latency_ms"].size), "cpu_share": float(np.mean(cpu)),
+            "cpu_share_max": float(np.max(cpu)),
+            "send_late_s": info["send_late_s"], "algorithmic": info["ready"]["algorithmic_latency_ms"]}  # fmt: skip
 
 
 def clients(args: argparse.Namespace) -> None:

@@ -25,13 +25,16 @@ from avlips.media import read_audio
 from avlips.serve.protocol import audio_message, hello_message
 
 
-async def stream(url: str, path: str, rate: int, chunk_ms: float, jsonl: bool, realtime: bool = True) -> dict:
-    samples = np.asarray(read_audio(path, sample_rate=rate).samples, dtype=np.float32)
+async def stream(
+    url: str, samples: np.ndarray, rate: int, *, chunk_ms: float = 10.0, jsonl: bool = False, client: str = "ws_client"
+) -> dict:
+    """Send ``samples`` (mono, at ``rate``) at their own pace; returns ``ready``, the ``stats``/``end``/``note``
+    messages and ``latency_ms``: each frame's arrival minus the capture (send) time of its audio, in ms."""
     chunk = max(1, int(rate * chunk_ms / 1000))
     latencies: list[float] = []
     info: dict = {}
     async with aiohttp.ClientSession() as http, http.ws_connect(url, max_msg_size=0) as ws:
-        await ws.send_str(hello_message(rate, mode="speech", assets=False, client="ws_client.py"))
+        await ws.send_str(hello_message(rate, mode="speech", assets=False, client=client))
         ready = json.loads((await ws.receive()).data)
         if ready.get("type") != "ready":
             raise SystemExit(f"server refused: {ready}")
@@ -53,19 +56,18 @@ async def stream(url: str, path: str, rate: int, chunk_ms: float, jsonl: bool, r
                 elif m["type"] in ("stats", "end", "error", "note"):
                     info.setdefault(m["type"], []).append(m)
                     if m["type"] == "error":
-                        print(f"error: {m['message']}", file=sys.stderr)
+                        raise SystemExit(f"the server refused: {m['code']}: {m['message']}")
 
         reader = asyncio.create_task(receive())
         t0 = time.perf_counter()
         for seq, i in enumerate(range(0, samples.size, chunk)):
-            if realtime:  # a live source delivers each chunk when its last sample is captured
-                await asyncio.sleep(max(0.0, t0 + (i + chunk) / rate - time.perf_counter()))
+            # a live source delivers each chunk when its last sample is captured (the server refuses faster)
+            await asyncio.sleep(max(0.0, t0 + (i + chunk) / rate - time.perf_counter()))
             await ws.send_bytes(audio_message(samples[i : i + chunk], seq=seq, capture_ms=time.perf_counter() * 1e3))
+        info["send_late_s"] = time.perf_counter() - (t0 + samples.size / rate)  # behind the pace at the end?
         await ws.send_str(json.dumps({"type": "end"}))
         await reader
-    if latencies:
-        lat_ms = np.asarray(latencies[: max(1, len(latencies) - 40)])  # the last frames wait for the end
-        info["latency_ms"] = {"median": float(np.median(lat_ms)), "p99": float(np.percentile(lat_ms, 99))}
+    info["latency_ms"] = np.asarray(latencies)
     return info
 
 
@@ -77,9 +79,11 @@ def main() -> None:
     p.add_argument("--chunk-ms", type=float, default=10.0)
     p.add_argument("--jsonl", action="store_true", help="print each frame as a JSON line on stdout")
     args = p.parse_args()
-    info = asyncio.run(stream(args.url, args.audio, args.rate, args.chunk_ms, args.jsonl))
+    samples = np.asarray(read_audio(args.audio, sample_rate=args.rate).samples, dtype=np.float32)
+    info = asyncio.run(stream(args.url, samples, args.rate, chunk_ms=args.chunk_ms, jsonl=args.jsonl))
     ready = info["ready"]
-    lat = info.get("latency_ms", {})
+    ms = info["latency_ms"][:-40]  # the last frames come out only when the stream ends
+    lat = {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99))} if ms.size else {}
     print(f"converter {ready['converter']}, algorithmic latency {ready['algorithmic_latency_ms']} ms, resampler "
           f"{ready['resampler_ms']} ms; client-side latency median {lat.get('median', float('nan')):.1f} ms, "
           f"p99 {lat.get('p99', float('nan')):.1f} ms; {info.get('end', [{}])[-1].get('frames')} frames",

@@ -470,3 +470,35 @@ def test_lip_shape_models_send_arkit_weights_and_visemes(grid_shape_model: Any, 
     first = json.loads(got[0])
     assert first["type"] == "frames" and "arkit" not in first and "visemes" not in first
     assert json.loads(bare.info.message())["fields"] == []
+
+
+@pytest.mark.realdata
+def test_serve_command_listens_answers_and_stops(
+    model: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import signal
+    import subprocess
+    import sys
+    import urllib.request
+
+    from avlips.cli import main
+
+    path = tmp_path / "model.npz"
+    model.save(path)
+    assert main(["serve", str(path), "--host", "0.0.0.0"]) == 1
+    assert "--public" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        main(["serve", str(path), "--port", "70000"])
+    assert info.value.code == 2
+    cmd = [str(Path(sys.executable).parent / "avlips"), "serve", str(path), "--port", "0", "--converter", "gmm"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("serving http://127.0.0.1:") and "algorithmic latency 65 ms" in line, line
+        url = line.split()[1]
+        with urllib.request.urlopen(url + "health", timeout=10) as r:
+            assert json.loads(r.read())["ok"] is True
+    finally:
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
