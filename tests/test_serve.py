@@ -396,6 +396,17 @@ def test_live_writes_json_lines_to_stdout(
     again = [json.loads(line) for line in target.read_text().splitlines()]
     assert [r["lips"] for r in again] == [r["lips"] for r in lines]
     assert main(["live", str(path), "--audio", str(clip), "-o", str(tmp_path / "x.jsonl"), "-q"]) == 1
+    # a reader that stops early (`| head -n 3`) stops the command quietly, with status 0
+    import subprocess
+    import sys
+
+    cmd = [str(Path(sys.executable).parent / "avlips"), "live", str(path), "--audio", str(clip), "-o", "-"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+    assert proc.stdout is not None and proc.stderr is not None
+    first = [json.loads(proc.stdout.readline()) for _ in range(3)]
+    proc.stdout.close()
+    assert proc.wait(timeout=60) == 0 and [r["t"] for r in first] == [0.0, 0.005, 0.01]
+    assert "error" not in proc.stderr.read()
 
 
 @pytest.mark.realdata

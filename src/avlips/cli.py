@@ -675,20 +675,27 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
 def _run_live(args: argparse.Namespace) -> int:
     from avlips.streaming.live import run_live
 
-    report = run_live(
-        args.model,
-        args.audio,
-        video=args.video,
-        mode=args.mode,
-        lookahead_ms=args.lookahead_ms,
-        past_ms=args.past_ms,
-        chunk_ms=args.chunk_ms,
-        realtime=args.realtime,
-        output=args.output,
-        video_delay_ms=args.video_delay_ms,
-        converter=args.converter,
-        format=args.format,
-    )
+    try:
+        report = run_live(
+            args.model,
+            args.audio,
+            video=args.video,
+            mode=args.mode,
+            lookahead_ms=args.lookahead_ms,
+            past_ms=args.past_ms,
+            chunk_ms=args.chunk_ms,
+            realtime=args.realtime,
+            output=args.output,
+            video_delay_ms=args.video_delay_ms,
+            converter=args.converter,
+            format=args.format,
+        )
+    except BrokenPipeError:
+        if args.output != "-":
+            raise
+        # the program reading the frames has stopped (`| head`): stop too, quietly, as Unix filters do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     for note in report.notes:
         _note(args, note)
     if not args.quiet:
