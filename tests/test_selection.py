@@ -248,3 +248,35 @@ def test_animate_widens_speech_only_by_default() -> None:
     own = RenderSettings(crossfade_frames=0)
     chosen = render_settings(own, "samples", "speech")
     assert chosen.selection.gain == 1.0 and chosen.crossfade_frames == 0 and chosen.renderer == "samples"
+
+
+def test_the_plan_selects_as_select_samples_within_its_lookahead() -> None:
+    from avlips.render import iter_sample_plan, resample_trajectory
+
+    lib = random_library(11, recordings=10)
+    traj = np.cumsum(np.random.default_rng(12).normal(0, 0.3, (60 * 8, 5)), axis=0) / 8  # 60 frames at 200 fps
+    times = np.arange(60) / 25.0
+    for gain in (1.0, 1.3):
+        settings = SelectionSettings(gain=gain)
+        offline = select_samples(lib, resample_trajectory(traj, 200.0, times), settings).index
+        plan = iter_sample_plan(lib, traj, 200.0, times, selection=settings, crossfade=0, lookahead=60)
+        np.testing.assert_array_equal([int(i[0]) for i, _ in plan], offline)
+        # a short look-ahead decides most frames alike, in bounded memory
+        short = [int(i[0]) for i, _ in iter_sample_plan(lib, traj, 200.0, times, selection=settings, crossfade=0,
+                                                          lookahead=10)]  # fmt: skip
+        assert np.mean(np.asarray(short) == offline) > 0.8
+
+
+def test_deciding_in_batches_keeps_at_least_the_lookahead() -> None:
+    lib = random_library(13)
+    y = np.cumsum(np.random.default_rng(14).normal(0, 0.3, (45, 5)), axis=0)
+    many = StreamingSelector(lib, lookahead=5, batch=4)
+    counts = [len(many.push(y[t : t + 1])) for t in range(45)]
+    assert counts[:8] == [0] * 8 and counts[8] == 4  # nothing until 5 + 4 wait, then 4 at once
+    assert len(many.decided) + len(many.flush()) == 45
+    # the first batch is decided from the best path into frame 8, as a selector of those 9 frames decides them
+    alone = StreamingSelector(lib, lookahead=9)
+    alone.push(y[:9])
+    np.testing.assert_array_equal(many.decided[:4], alone.flush()[:4])
+    with pytest.raises(InputShapeError):
+        StreamingSelector(lib, batch=0)

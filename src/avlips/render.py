@@ -37,7 +37,7 @@ from scipy.ndimage import gaussian_filter1d
 
 from avlips.errors import FaceNotFoundError, InputShapeError
 from avlips.progress import progress
-from avlips.selection import SelectionSettings, select_samples
+from avlips.selection import SelectionSettings, StreamingSelector
 from avlips.streams import check_finite, frame_times, resample_to_times
 
 if TYPE_CHECKING:
@@ -264,6 +264,13 @@ def mouth_images(eigenlips: InverseTransformer, coefs: np.ndarray, *, chunk: int
 Blend = tuple[np.ndarray, np.ndarray]
 
 
+#: Grid frames of look-ahead of the samples renderer's selection (10 s at 25 fps): far beyond where Viterbi's paths
+#: merge, so a long input is selected in bounded memory with the whole utterance's result.
+PLAN_LOOKAHEAD = 250
+#: Grid frames resampled and selected at a time.
+PLAN_BLOCK = 250
+
+
 def sample_plan(
     library: SampleLibrary,
     trajectory: np.ndarray,
@@ -272,18 +279,41 @@ def sample_plan(
     *,
     start: float = 0.0,
     selection: SelectionSettings | None = None,
-    crossfade: int = 2,
+    crossfade: int = 1,
+    lookahead: int = PLAN_LOOKAHEAD,
 ) -> list[Blend]:
-    """Which library samples make the mouth of each output frame, and with what weights.
+    """:func:`iter_sample_plan` as a list."""
+    return list(
+        iter_sample_plan(
+            library, trajectory, rate, times, start=start, selection=selection, crossfade=crossfade, lookahead=lookahead
+        )
+    )
+
+
+def iter_sample_plan(
+    library: SampleLibrary,
+    trajectory: np.ndarray,
+    rate: float,
+    times: np.ndarray,
+    *,
+    start: float = 0.0,
+    selection: SelectionSettings | None = None,
+    crossfade: int = 1,
+    lookahead: int = PLAN_LOOKAHEAD,
+) -> Iterator[Blend]:
+    """Which library samples make the mouth of each output frame, and with what weights, frame by frame.
 
     The trajectory is resampled to a grid at the library's frame rate from the first output time, so that
     "the next frame of a recording" means what it meant when the library was recorded, and the samples are
-    selected along it (:func:`avlips.selection.select_samples`). Where the sequence jumps (frame ``k`` is not the
-    next frame of frame ``k - 1``'s sample) the ``crossfade`` frames around the jump blend both runs, each
-    continued by its own neighbouring frames in its recording: with 2, frame ``k - 1`` is 3/4 the old run and 1/4
-    the frame before the new sample, frame ``k`` 1/4 the old run's next frame and 3/4 the new sample. An output
-    frame between two grid frames (another output rate) blends them linearly; at the library's rate, starting on
-    the grid, each output frame is one grid frame.
+    selected along it (:class:`avlips.selection.StreamingSelector` with ``lookahead`` grid frames, a block at a
+    time: bounded memory, and :func:`avlips.selection.select_samples`'s result whenever the input is shorter than
+    the look-ahead; a ``selection.gain`` scales about the trajectory's mean). Where the sequence jumps (frame ``k``
+    is not the next frame of frame ``k - 1``'s sample) the ``crossfade`` frames around the jump blend both runs,
+    each continued by its own neighbouring frames in its recording: with 1, frame ``k`` is half the old run's next
+    frame and half the new sample; with 2, frame ``k - 1`` is 3/4 the old run and 1/4 the frame before the new
+    sample, frame ``k`` 1/4 the old run's next frame and 3/4 the new sample. An output frame between two grid frames
+    (another output rate) blends them linearly; at the library's rate, starting on the grid, each output frame is
+    one grid frame.
 
     Parameters
     ----------
@@ -297,49 +327,87 @@ def sample_plan(
         The selection's costs.
     crossfade
         Frames of each cross-fade (0: cuts).
+    lookahead
+        Grid frames of the selection's look-ahead.
 
-    Returns
-    -------
+    Yields
+    ------
     One ``(indices, weights)`` per output frame.
     """
     times = np.asarray(times, dtype=np.float64)
     if times.ndim != 1 or times.size == 0 or np.any(np.diff(times) < 0):
         raise InputShapeError(f"output times must be a non-empty non-decreasing (N,) array, got {times.shape}")
+    traj = np.asarray(trajectory, dtype=np.float64)
+    if traj.ndim != 2 or traj.shape[0] == 0:
+        raise InputShapeError(f"a trajectory must be a non-empty (T, K) array, got {traj.shape}")
+    settings = selection or SelectionSettings()
     fps = float(library.fps)
     t0 = float(times[0])
     u = (times - t0) * fps
     last = int(np.floor(u[-1] + 1e-6))
     n_grid = last + (2 if u[-1] - last >= 1e-3 else 1)  # one more grid frame only for a last frame between two
-    grid = t0 + np.arange(n_grid) / fps
-    sel = select_samples(library, resample_trajectory(trajectory, rate, grid, start=start), selection)
-    path = sel.index
-    plan: list[dict[int, float]] = [{int(i): 1.0} for i in path]
-    run = np.cumsum(sel.joins)  # which run of consecutive frames each grid frame is in
-    half = crossfade // 2
-    for k in np.flatnonzero(sel.joins):
-        for d in range(-half, crossfade - half):
-            g = k + d
-            if not 0 <= g < n_grid:
+    center = traj.mean(axis=0) if settings.gain != 1.0 else None
+    selector = StreamingSelector(library, settings, lookahead=lookahead, center=center, batch=max(lookahead, 1))
+    succ = library.neighbour(np.arange(len(library)), 1)
+    half, after = crossfade // 2, crossfade - crossfade // 2 - 1  # a jump at k fades frames k - half .. k + after
+    path: dict[int, int] = {}  # the decided grid frames still needed
+
+    def decided() -> Iterator[int]:
+        for lo in range(0, n_grid, PLAN_BLOCK):
+            grid = t0 + np.arange(lo, min(lo + PLAN_BLOCK, n_grid)) / fps
+            yield from selector.push(resample_trajectory(traj, rate, grid, start=start)).tolist()
+        yield from selector.flush().tolist()
+
+    def jump(k: int) -> bool:
+        return k >= 1 and int(succ[path[k - 1]]) != path[k]
+
+    def grid_plan(g: int) -> dict[int, float]:
+        mix = {path[g]: 1.0}
+        for k in range(max(g - after, 1), g + half + 1):
+            if k not in path or not jump(k):
                 continue
-            w_new = (d + half + 0.5) / crossfade
-            if d < 0:  # still in the old run: blend in the frame |d| before the new sample
-                if run[g] != run[k - 1]:
+            d = g - k
+            if d < 0:  # still in the old run (if no other jump comes first): the frame |d| before the new sample
+                if any(jump(j) for j in range(g + 1, k)):
                     continue
-                old, new = int(path[g]), int(library.neighbour(path[k : k + 1], d)[0])
-            else:  # in the new run: blend in the old run's continuation
-                if run[g] != run[k]:
+                old, new = path[g], int(library.neighbour(np.array([path[k]]), d)[0])
+            else:  # in the new run: the old run's continuation
+                if any(jump(j) for j in range(k + 1, g + 1)):
                     continue
-                old, new = int(library.neighbour(path[k - 1 : k], d + 1)[0]), int(path[g])
-            if old < 0 or new < 0:
-                continue  # that neighbour is not in the library: a cut
-            plan[g] = _mix({old: 1.0}, {new: 1.0}, w_new)
-    out: list[Blend] = []
+                old, new = int(library.neighbour(np.array([path[k - 1]]), d + 1)[0]), path[g]
+            if old >= 0 and new >= 0:  # else that neighbour is not in the library: a cut
+                mix = _mix({old: 1.0}, {new: 1.0}, (d + half + 0.5) / crossfade)
+        return mix
+
+    def grid_plans() -> Iterator[tuple[int, dict[int, float]]]:
+        n, g = 0, 0
+        for sample in decided():
+            path[n] = sample
+            n += 1
+            while g + half < n:  # frame g's blend needs the path up to g + half
+                yield g, grid_plan(g)
+                g += 1
+                path.pop(g - after - 2, None)
+        while g < n:
+            yield g, grid_plan(g)
+            g += 1
+
+    plans = grid_plans()
+    have: dict[int, dict[int, float]] = {}
+
+    def plan_of(g: int) -> dict[int, float]:
+        while g not in have:
+            k, mix = next(plans)
+            have[k] = mix
+        return have[g]
+
     for position in u:
         g0 = int(np.floor(position + 1e-6))
         f = float(position - g0)
-        mix = plan[g0] if f < 1e-3 else _mix(plan[g0], plan[g0 + 1], f)
-        out.append((np.fromiter(mix.keys(), dtype=np.int64), np.fromiter(mix.values(), dtype=np.float64)))
-    return out
+        mix = plan_of(g0) if f < 1e-3 else _mix(plan_of(g0), plan_of(g0 + 1), f)
+        for done in [k for k in have if k < g0]:
+            del have[done]
+        yield np.fromiter(mix.keys(), dtype=np.int64), np.fromiter(mix.values(), dtype=np.float64)
 
 
 def _unsharp(image: np.ndarray, amount: float, sigma: float = 1.0) -> np.ndarray:
@@ -357,7 +425,7 @@ def _mix(a: dict[int, float], b: dict[int, float], w: float) -> dict[int, float]
 
 
 def sample_mouths(
-    library: SampleLibrary, plan: Sequence[Blend], *, source: str = "sample library"
+    library: SampleLibrary, plan: Iterable[Blend], *, source: str = "sample library"
 ) -> Iterator[np.ndarray]:
     """Mouth images ``float32 (h, w, 3)`` in [0, 255] of each output frame's blend of samples, decoded lazily.
 
@@ -676,7 +744,7 @@ def render_frames(
     if s.renderer == "samples":
         if samples is None:
             raise InputShapeError("the samples renderer needs the model's sample library")
-        plan = sample_plan(
+        plan = iter_sample_plan(
             samples, trajectory, rate, target.times, start=start, selection=s.selection, crossfade=s.crossfade_frames
         )
         mouths = iter(sample_mouths(samples, plan))
@@ -721,6 +789,7 @@ __all__: Sequence[str] = (
     "avatar_target",
     "feathered_mask",
     "invert_affine",
+    "iter_sample_plan",
     "mouth_images",
     "paste_mouth",
     "render_frames",

@@ -240,7 +240,7 @@ class StreamingSelector:
     traced back and its sample at ``t`` shown. The forward pass is the one :func:`select_samples` runs, so with a
     look-ahead reaching the end (and :meth:`flush`) the result is the same; with a short one a decided frame may not
     lie on the path of the frame before it, which then counts as one more join. A ``gain`` scales the targets
-    about the mean of those pushed so far (offline: the whole utterance's).
+    about ``center`` or, without one, about the mean of those pushed so far (offline: the whole utterance's).
 
     Parameters
     ----------
@@ -250,13 +250,30 @@ class StreamingSelector:
         Costs and lattice size.
     lookahead
         Frames of look-ahead (0: each frame decided as it arrives).
+    center
+        ``(K,)``: what ``gain`` scales the targets about, when known beforehand (an offline trajectory's mean:
+        then the selection equals :func:`select_samples`'s with a look-ahead reaching the end); None: the mean of
+        the targets pushed so far.
+    batch
+        Frames decided at a time: once ``lookahead + batch`` wait, the oldest ``batch`` are decided from one trace
+        back (each with at least ``lookahead`` frames of look-ahead), so an offline caller with a long look-ahead
+        pays one trace back per ``batch`` frames instead of one per frame.
     """
 
     def __init__(
-        self, library: SampleLibrary, settings: SelectionSettings | None = None, *, lookahead: int = 6
+        self,
+        library: SampleLibrary,
+        settings: SelectionSettings | None = None,
+        *,
+        lookahead: int = 6,
+        center: np.ndarray | None = None,
+        batch: int = 1,
     ) -> None:
         if not (isinstance(lookahead, int) and lookahead >= 0):
             raise InputShapeError(f"the look-ahead must be an integer >= 0 frames, got {lookahead!r}")
+        if not (isinstance(batch, int) and batch >= 1):
+            raise InputShapeError(f"the batch must be an integer >= 1 frames, got {batch!r}")
+        self.batch = batch
         self.lattice = Lattice(library, settings)
         self.lookahead = lookahead
         self._cands: deque[np.ndarray] = deque()
@@ -265,6 +282,7 @@ class StreamingSelector:
         self._last: np.ndarray | None = None
         self._sum: np.ndarray | float = 0.0
         self._count = 0
+        self._center = None if center is None else np.asarray(center, dtype=np.float64)
         self.decided: list[int] = []
 
     def push(self, targets: np.ndarray) -> np.ndarray:
@@ -274,7 +292,9 @@ class StreamingSelector:
         if y.shape[0] == 0:
             return np.zeros(0, dtype=np.int64)
         gain = self.lattice.settings.gain
-        if gain != 1.0:  # about the mean of the targets so far (the whole utterance's is not known yet)
+        if gain != 1.0 and self._center is not None:
+            y = self._center + gain * (y - self._center)
+        elif gain != 1.0:  # about the mean of the targets so far (the whole utterance's is not known yet)
             sums = self._sum + np.cumsum(y, axis=0)
             counts = self._count + np.arange(1, y.shape[0] + 1)
             self._sum, self._count = sums[-1], int(counts[-1])
@@ -290,11 +310,12 @@ class StreamingSelector:
             self._cands.append(cand)
             self._backs.append(back)
             self._last, self._delta = cand, delta
-            if len(self._cands) > self.lookahead:
-                # the oldest undecided frame: on the best path into the newest one
-                out.append(_backtrack(self._cands, self._backs, int(np.argmin(delta)))[0])
-                self._cands.popleft()
-                self._backs.popleft()
+            if len(self._cands) >= self.lookahead + self.batch:
+                # the oldest undecided frames: on the best path into the newest one
+                out.extend(_backtrack(self._cands, self._backs, int(np.argmin(delta)))[: self.batch])
+                for _ in range(self.batch):
+                    self._cands.popleft()
+                    self._backs.popleft()
         self.decided.extend(out)
         return np.asarray(out, dtype=np.int64)
 
