@@ -47,12 +47,13 @@ function setStatus(text) { state.status = text; $("status").textContent = text; 
  * A chunk reaches the page some time after its last sample was captured, and the audio thread hands chunks over in
  * bursts, so a chunk's arrival time alone would make a late chunk look freshly captured (and latency look shorter):
  * the stream's clock is the earliest arrival consistent with all recent chunks (the smallest arrival - stream time
- * over the last 10 s), less the capture latency the browser reports for the track. */
+ * over the last 2 s: long enough to span the bursts, short enough to follow a capture clock that drifts or drops
+ * samples), less the capture latency the browser reports for the track. */
 function captureTime(t) {
   if (!chunks.length) return null;
   let offset = Infinity;
   const last = chunks[chunks.length - 1][1];
-  for (let i = chunks.length - 1; i >= 0 && chunks[i][1] > last - 10; i--) {
+  for (let i = chunks.length - 1; i >= 0 && chunks[i][1] > last - 2; i--) {
     offset = Math.min(offset, chunks[i][2] - chunks[i][1] * 1000);
   }
   return offset + t * 1000 - (mic ? mic.inputLatencyMs : 0);
