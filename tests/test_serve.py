@@ -513,3 +513,27 @@ def test_serve_command_listens_answers_and_stops(
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=30) == 0
+
+
+@pytest.mark.realdata
+def test_frame_rate_thins_the_frames(assets: ServeAssets, clip_audio: np.ndarray) -> None:
+    """hello's frame_rate keeps every n-th frame of the model's 200 a second (the same frames, not averaged)."""
+    import time as _time
+
+    from avlips.serve.protocol import AudioChunk, Hello
+    from avlips.serve.session import Session
+
+    def frames(rate: int) -> tuple[np.ndarray, np.ndarray]:
+        session = Session(assets, ServeSettings(), Hello(version=1, sample_rate=CLIENT_RATE, frame_rate=rate))
+        out = []
+        for seq, i in enumerate(range(0, clip_audio.size, 480)):
+            out += session.audio(AudioChunk(seq, math.nan, clip_audio[i : i + 480]), _time.perf_counter())
+        out += session.end(_time.perf_counter())
+        session.close()
+        t, y, _ = _frames([json.loads(m) for m in out])
+        return t, y
+
+    t200, y200 = frames(200)
+    t50, y50 = frames(50)
+    np.testing.assert_allclose(t50, t200[::4], atol=1e-9)
+    np.testing.assert_allclose(y50, y200[::4], atol=1e-9)
