@@ -28,19 +28,23 @@ from avlips.training import TrainSettings, train_model
 MODES = ("speech", "speech+au")
 
 
-def conversion_seconds(model, bare, utts, repeats: int = 7) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+def conversion_seconds(model, bare, utts, repeats: int = 15) -> tuple[float, float]:  # type: ignore[no-untyped-def]
     """Seconds to convert every utterance in both modes with the model's default converter, with the lip shape
-    (``model``) and without (``bare``), interleaved, the best of ``repeats`` each (the machine is shared)."""
+    (``model``) and without (``bare``): interleaved, one BLAS thread (threaded BLAS on a busy 2-core machine only
+    spins: 10x slower and noisy), the median of ``repeats``."""
+    from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
+
     streams = [utterance_streams(u, model) for u in utts]
-    best = {True: np.inf, False: np.inf}
-    for _ in range(repeats):
-        for shape, m in ((True, model), (False, bare)):
-            t0 = time.perf_counter()
-            for a in streams:
-                for mode in MODES:
-                    convert_targets(m, a, mode, au_missing=~a.face_valid, shape=shape)
-            best[shape] = min(best[shape], time.perf_counter() - t0)
-    return float(best[True]), float(best[False])
+    times: dict[bool, list[float]] = {True: [], False: []}
+    with threadpool_limits(limits=1):
+        for _ in range(repeats):
+            for shape, m in ((True, model), (False, bare)):
+                t0 = time.perf_counter()
+                for a in streams:
+                    for mode in MODES:
+                        convert_targets(m, a, mode, au_missing=~a.face_valid, shape=shape)
+                times[shape].append(time.perf_counter() - t0)
+    return float(np.median(times[True])), float(np.median(times[False]))
 
 
 def main() -> None:
@@ -49,6 +53,7 @@ def main() -> None:
     ap.add_argument("--folds", default="0,3,6,9,12,15", help="open-protocol fold indices (default: every third)")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("-o", "--output", type=Path, default=Path("avatar-targets.json"))
+    ap.add_argument("--cost-only", action="store_true", help="only the first fold's training and conversion times")
     args = ap.parse_args()
     feats = load_features_dir(args.features)
     by_id = {u.id: u for u in feats}
@@ -63,6 +68,12 @@ def main() -> None:
         t0 = time.perf_counter()
         model = train_model(train, TrainSettings(), jobs=args.jobs, quiet=True)
         seconds = time.perf_counter() - t0
+        laps = model.training.settings["seconds"]
+        heads = sum(v.get("shape_head_seconds", 0.0) for v in model.training.settings["neural_fit"].values()
+                    if isinstance(v, dict))  # fmt: skip
+        share = (laps.get("shape", 0.0) + heads) / sum(laps.values())
+        print(json.dumps({"fold": k, "train_s": seconds, "shape_s": laps.get("shape", 0.0), "shape_head_s": heads,
+                          "shape_share_of_training": share}), flush=True)  # fmt: skip
         if k == picked[0]:
             t1 = time.perf_counter()
             bare = train_model(train, TrainSettings(shape_components=0), jobs=args.jobs, quiet=True)
@@ -72,6 +83,8 @@ def main() -> None:
             }
             cost["convert_s_with_shape"], cost["convert_s_without"] = conversion_seconds(model, bare, test)
             print(json.dumps(cost), flush=True)
+            if args.cost_only:
+                break
         for entry in score_model(model, test, modes=MODES):
             row = {"fold": k, "mode": entry["mode"], "converter": entry["converter"], **entry["avatar"]}
             results.append(row)

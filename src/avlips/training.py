@@ -522,6 +522,7 @@ def train_model(
             model.neural = fit_neural(model, aligned, neural, quiet=quiet)
             model.converter = "neural"
             lap("neural")
+            model.training.settings["neural_fit"] = model.neural.fit_info
     if reference_face:
         model.reference_face = _reference_face(features)
     # Global variance of the true lips trajectories (Toda et al. 2007), for the optional GV correction.

@@ -705,11 +705,13 @@ class NeuralConverter:
                     runs.append(run)
             net = _Net(members, t_mean.copy(), t_scale.copy(), np.zeros(0))
             net.variance = self._residual_variance(net, data)
+            t_head = time.perf_counter()
             if with_shape:
                 with threadpool_limits(limits=1):
                     net.shape = self._fit_shape_head(members[0], data, np.concatenate(shapes))
             mode_info: dict[str, Any] = runs[0] if len(runs) == 1 else {"members": runs}
             mode_info["seconds"] = round(time.perf_counter() - t0, 3)
+            mode_info["shape_head_seconds"] = round(time.perf_counter() - t_head, 3) if with_shape else 0.0
             nets[mode], info[mode] = net, mode_info
         self._nets.update(nets)
         self.n_shape = shapes[0].shape[1] // len(self.windows) if with_shape else 0
