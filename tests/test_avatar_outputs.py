@@ -191,3 +191,21 @@ def test_animate_drives_a_gltf_head(model_file: Path, s1_videos: list[Path], tmp
         animate(model_file, audio=s1_videos[4], output=head, format="gltf", rig=head)  # the head is never overwritten
     with pytest.raises(AvlipsError, match="cannot go to standard output"):
         animate(model_file, audio=s1_videos[4], output="-", format="gltf", rig=head)
+
+
+@pytest.mark.realdata
+def test_train_flags_leave_out_the_lip_shape_and_the_library(grid_shape_features: list[Any], tmp_path: Path) -> None:
+    feats = tmp_path / "features"
+    for utt in grid_shape_features[:3]:
+        utt.save(feats / f"{Path(utt.id).name}.npz")
+    out = tmp_path / "model.npz"
+    args = ["train", str(feats), "-o", str(out), "--mixtures", "3", "--max-iter", "3", "--converter", "gmm", "-q"]
+    assert main([*args, "--shape-components", "0", "--samples-max-frames", "0"]) == 0
+    model = LipsModel.load(out)
+    assert model.shape is None and getattr(model, "samples", None) is None
+    assert model.training.settings["shape_components"] == 0
+    assert main([*args, "--shape-components", "3"]) == 0
+    model = LipsModel.load(out)
+    assert model.shape is not None and model.shape.n_components == 3 and model.shape.calibration is not None
+    with pytest.raises(SystemExit):
+        main([*args, "--shape-components", "-1"])

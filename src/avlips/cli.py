@@ -121,14 +121,25 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
-    return value
+def _int_in(lo: int, hi: int | None, what: str) -> Callable[[str], int]:
+    """An argparse type: an integer in ``[lo, hi]`` (no upper bound when ``hi`` is None), else "must be WHAT"."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = lo - 1
+        if value < lo or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        return value
+
+    return parse
+
+
+_positive_int = _int_in(1, None, "a positive integer")
+_non_negative_int = _int_in(0, None, "an integer >= 0")
+_crf = _int_in(0, 51, "an integer from 0 to 51")
+_port = _int_in(0, 65535, "a port number from 0 (any free port) to 65535")
 
 
 def _add_extract(sub: argparse._SubParsersAction) -> None:
@@ -245,16 +256,6 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_run_animate)
 
 
-def _crf(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value <= 51:
-        raise argparse.ArgumentTypeError(f"must be an integer from 0 to 51, got {text!r}")
-    return value
-
-
 def _run_animate(args: argparse.Namespace) -> int:
     from avlips.animate import animate
 
@@ -326,6 +327,19 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="the GMM's speech context: MFCC frames within +-MS, projected (0 to 250; default 0: off)",
     )
     p.add_argument(
+        "--shape-components",
+        type=_non_negative_int,
+        default=8,
+        metavar="K",
+        help="PCA components of the lip-shape target (ARKit weights, visemes); 0: none (default: 8)",
+    )
+    p.add_argument(
+        "--samples-max-frames",
+        type=_non_negative_int,
+        metavar="N",
+        help="mouth crops kept for the samples renderer, at most (0: no library; default: 36000, 24 min of video)",
+    )
+    p.add_argument(
         "--heldout",
         type=_positive_int,
         metavar="K",
@@ -378,6 +392,8 @@ def _run_train(args: argparse.Namespace) -> int:
         stream_weights=dict(args.weight),
         mcte=MCTESettings(epochs=args.mcte_epochs),
         context_ms=args.context_ms,
+        shape_components=args.shape_components,
+        samples_max_frames=args.samples_max_frames,
     )
     if args.recipe == "paper":
         if args.converter == "neural":
@@ -704,16 +720,6 @@ def _run_live(args: argparse.Namespace) -> int:
         if report.output is not None:
             print(f"wrote {report.output}", file=out)
     return 0
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be a port number from 0 (any free port) to 65535, got {text!r}")
-    return value
 
 
 def _add_serve(sub: argparse._SubParsersAction) -> None:
