@@ -228,3 +228,23 @@ def test_same_rate_passes_through() -> None:
     x = np.random.default_rng(0).standard_normal(1000).astype(np.float32)
     r = StreamResampler(16000, 16000)
     np.testing.assert_array_equal(np.concatenate([r(x[:300]), r(x[300:])]), x)
+
+
+@pytest.mark.realdata
+def test_resampled_speech_has_the_mfcc_of_soxr(s1_videos: list) -> None:
+    """GRID speech at 48 kHz through the streaming resampler gives the MFCC of the project's soxr resampling to
+    about 1 % (README: 0.9 %), in 10 ms chunks."""
+    from avlips.features.audio import mfcc
+    from avlips.features.config import FeatureConfig
+    from avlips.media import Audio, read_audio, resample_audio
+
+    cfg = FeatureConfig()
+    x = np.asarray(read_audio(s1_videos[0], sample_rate=48000).samples)
+    ref = mfcc(Audio(resample_audio(x, 48000, 16000), 16000), cfg)
+    r = StreamResampler(48000, 16000)
+    y = np.concatenate([r(x[i : i + 480]) for i in range(0, x.size, 480)] + [r(np.zeros(0), last=True)])
+    y = y[int(round(r.delay_s * 16000)) :]  # on the input's clock
+    got = mfcc(Audio(y.astype(np.float32), 16000), cfg)
+    n = min(len(got), len(ref))
+    d = got[:n, 1:] - ref[:n, 1:]
+    assert np.sqrt(np.mean(d**2)) / np.sqrt(np.mean(ref[:n, 1:] ** 2)) < 0.015
