@@ -122,3 +122,12 @@ def test_bad_input() -> None:
         mfcc(Audio(noisy_tone(1000), 16000), dataclasses.replace(CONFIG, fmax=9000.0))
     with pytest.raises(FeatureError, match="n_mfcc"):
         mfcc(Audio(noisy_tone(1000), 16000), dataclasses.replace(CONFIG, n_mfcc=50))
+
+
+def test_the_hann_window_is_scipys_bit_for_bit() -> None:
+    import scipy.signal
+
+    from avlips.features.audio import periodic_hann
+
+    for n in (1, 2, 3, 320, 321, 400, 512, 1024):
+        np.testing.assert_array_equal(periodic_hann(n), scipy.signal.get_window("hann", n, fftbins=True))

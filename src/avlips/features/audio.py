@@ -29,7 +29,6 @@ from functools import lru_cache
 
 import numpy as np
 import scipy.fft
-import scipy.signal
 
 from avlips.errors import FeatureError, InputShapeError
 from avlips.features.config import FeatureConfig
@@ -117,10 +116,23 @@ def mel_filters(params: MfccParams) -> np.ndarray:
     return _mel_basis(int(params.sample_rate), int(params.n_fft), int(params.n_mels), float(params.fmin), fmax)
 
 
+def periodic_hann(n: int) -> np.ndarray:
+    """``scipy.signal.get_window("hann", n, fftbins=True)``, bit for bit, without importing ``scipy.signal``
+    (0.45 s of every command's start-up): the symmetric window of ``n + 1`` points, its last one dropped."""
+    if n == 1:
+        return np.ones(1)
+    fac = np.linspace(-np.pi, np.pi, n + 1)
+    w = np.zeros(n + 1)
+    w += 0.5 * np.cos(0 * fac)
+    w += 0.5 * np.cos(fac)
+    result: np.ndarray = w[:-1]
+    return result
+
+
 @lru_cache(maxsize=8)
 def _window(win_length: int, n_fft: int) -> np.ndarray:
     """Periodic Hann window of ``win_length`` samples, zero-padded on both sides to ``n_fft`` (librosa's framing)."""
-    win = scipy.signal.get_window("hann", win_length, fftbins=True)
+    win = periodic_hann(win_length)
     left = (n_fft - win_length) // 2
     out = np.zeros(n_fft)
     out[left : left + win_length] = win

@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.fft
-import scipy.signal
 
 from avlips.errors import InputShapeError
-from avlips.features.audio import MfccParams, mel_filters
+from avlips.features.audio import MfccParams, mel_filters, periodic_hann
 
 __all__ = ["MfccParams", "StreamingMFCC"]  # MfccParams is features.audio's, re-exported for the streaming API
 
@@ -44,7 +43,7 @@ class StreamingMFCC:
         self.params = params
         dtype = np.dtype(np.float64)
         self._dtype = dtype
-        self._window = scipy.signal.get_window("hann", params.win_length, fftbins=True).astype(dtype)
+        self._window = periodic_hann(params.win_length).astype(dtype)
         # the offline filterbank itself (float32, as librosa's), so both analyses filter alike
         self._mel = mel_filters(params).astype(dtype)
         self._mel_t = np.ascontiguousarray(self._mel.T)
