@@ -209,3 +209,15 @@ def test_train_flags_leave_out_the_lip_shape_and_the_library(grid_shape_features
     assert model.shape is not None and model.shape.n_components == 3 and model.shape.calibration is not None
     with pytest.raises(SystemExit):
         main([*args, "--shape-components", "-1"])
+
+
+@pytest.mark.realdata
+def test_live_json_lines_carry_the_avatar_outputs(
+    model_file: Path, s1_videos: list[Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["live", str(model_file), "--audio", str(s1_videos[4]), "-o", "-", "-q"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(rows) > 500  # 5 ms frames of a 3 s clip
+    assert all(len(r["arkit"]) == 27 and len(r["visemes"]) == 15 and len(r["au_predicted"]) == 4 for r in rows)
+    jaw = np.array([r["arkit"][ARKIT_MOUTH_NAMES.index("jawOpen")] for r in rows])
+    assert jaw.max() > 0.3 and jaw[:40].max() < 0.2  # opens in speech, closed in the leading silence

@@ -9,8 +9,10 @@ centre, ``t / 200`` s), which is the algorithmic look-ahead, plus the wait for t
 
 Frames can also go out the moment they are made, as JSON lines (``output="-"``: standard output; ``format="jsonl"``
 with a file), one object per 5 ms frame, flushed after each chunk: ``{"t": 0.125, "lips": [...20 PCA coefficients],
-"latency_ms": 70.3}``, with ``"au": [...4]`` and ``"au_valid": true`` in the AU modes. A program reading the pipe
-gets each frame within the latency printed at the end.
+"latency_ms": 70.3}``, with ``"au": [...4]`` and ``"au_valid": true`` in the AU modes, and, where the model has the
+lip-shape target, ``"arkit": [...27]`` (:data:`avlips.blendshapes.ARKIT_MOUTH_NAMES`), ``"visemes": [...15]``
+(:data:`avlips.visemes.OCULUS_VISEMES`) and ``"au_predicted": [...4]`` (:func:`avlips.avatar.frame_fields`). A
+program reading the pipe gets each frame within the latency printed at the end.
 
 Sources are files; a capture device (``--audio default`` or ``--audio device:N``, ``--video camera:N``) needs the
 ``sounddevice`` package and a microphone (or a camera for OpenCV), and a clear error says which is missing.
@@ -360,14 +362,23 @@ def run_live(
 
 #: What a JSON-lines sink receives per chunk: times (k,), lips (k, K), AUs (k, 4) or None, their valid mask or None,
 #: latencies (k,) in seconds.
-FrameSink = Callable[[np.ndarray, np.ndarray, "np.ndarray | None", "np.ndarray | None", np.ndarray], None]
+FrameSink = Callable[
+    [np.ndarray, np.ndarray, "np.ndarray | None", "np.ndarray | None", np.ndarray, "dict[str, np.ndarray] | None"], None
+]
 
 
 def jsonl_writer(stream: Any) -> FrameSink:
     """A sink writing each frame as one JSON line on ``stream`` and flushing after each call (see the module
     docstring for the fields)."""
 
-    def write(t: np.ndarray, y: np.ndarray, au: np.ndarray | None, valid: np.ndarray | None, lat: np.ndarray) -> None:
+    def write(
+        t: np.ndarray,
+        y: np.ndarray,
+        au: np.ndarray | None,
+        valid: np.ndarray | None,
+        lat: np.ndarray,
+        fields: dict[str, np.ndarray] | None = None,
+    ) -> None:
         if t.size == 0:
             return
         lines = []
@@ -376,6 +387,8 @@ def jsonl_writer(stream: Any) -> FrameSink:
             if au is not None and valid is not None:
                 record["au"] = np.round(au[i], 6).tolist()
                 record["au_valid"] = bool(valid[i])
+            for name, values in (fields or {}).items():  # a lip-shape model's avatar outputs (avatar.frame_fields)
+                record[name] = np.round(values[i], 6).tolist()
             record["latency_ms"] = round(float(lat[i]) * 1000.0, 3)
             lines.append(json.dumps(record, separators=(",", ":")))
         stream.write("\n".join(lines) + "\n")
@@ -426,8 +439,21 @@ def _play(
 
     pending = next(frames, None) if frames is not None else None
     warm_up(lips_model, mode, tracker, None if pending is None else pending[1], converter=converter)
+    # the lip shape (ARKit weights, visemes) only where the frames go out as JSON lines and the model has it
+    target = getattr(lips_model, "shape", None)
+    with_shape = sink is not None and target is not None and target.calibration is not None
     conv = StreamingConverter(lips_model, mode, lookahead_ms=lookahead_ms, past_ms=past_ms, video_fps=fps,
-                              video_delay_ms=video_delay_ms, tracker=tracker, converter=converter)  # fmt: skip
+                              video_delay_ms=video_delay_ms, tracker=tracker, converter=converter,
+                              shape=with_shape)  # fmt: skip
+
+    def avatar_fields(shape: np.ndarray | None) -> dict[str, np.ndarray] | None:
+        if shape is None or not with_shape:
+            return None
+        from avlips.avatar import frame_fields
+
+        assert target is not None
+        return frame_fields(target, shape)
+
     chunk = max(1, int(round(chunk_ms * rate / 1000.0)))
     # one array per output, not a list of small arrays per chunk (four every 10 ms, ~100 bytes each), sized for
     # the frames the container's declared length makes (one per MFCC hop; at most an hour's set aside at once)
@@ -449,7 +475,7 @@ def _play(
 
             def take() -> None:
                 # the frames out now: their latency is the time now (simulated: arrival + compute so far)
-                t, y, au, valid = conv.pull_frames()
+                t, y, au, valid, shape = conv.pull_all()
                 now = time.perf_counter()
                 out_time = (now - wall0) if realtime else arrival + (now - c0)  # noqa: B023 - used at once
                 times_out.append(t)
@@ -458,7 +484,7 @@ def _play(
                     au_out.append(au)
                 lat.append(out_time - t)
                 if sink is not None:
-                    sink(t, y, au, valid, out_time - t)
+                    sink(t, y, au, valid, out_time - t, avatar_fields(shape))
 
             conv.push_audio(samples)
             take()  # frames that do not wait for the video frames of this chunk go out before the face is tracked
@@ -470,7 +496,7 @@ def _play(
             cpu += time.process_time() - p0
         c0, p0 = time.perf_counter(), time.process_time()
         conv.flush()
-        t, y, au, valid = conv.pull_frames()
+        t, y, au, valid, shape = conv.pull_all()
         c1 = time.perf_counter()
         compute += c1 - c0
         cpu += time.process_time() - p0
@@ -482,7 +508,7 @@ def _play(
         # the frames of the last milliseconds come out only when the stream ends: timed from its end
         lat.append(np.maximum(end_time - t, 0.0))
         if sink is not None:
-            sink(t, y, au, valid, np.maximum(end_time - t, 0.0))
+            sink(t, y, au, valid, np.maximum(end_time - t, 0.0), avatar_fields(shape))
     finally:
         conv.close()
     tracking = conv._face.seconds_tracking if conv._face is not None else 0.0
