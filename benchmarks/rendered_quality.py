@@ -121,8 +121,7 @@ def main() -> int:
         print(f"built a sample library of {len(model.samples)} crops in {time.perf_counter() - t0:.1f} s",
               file=sys.stderr)  # fmt: skip
     print(
-        f"{len(test)} held-out clips; sample library {len(model.samples)} crops, "
-        f"{model.samples.nbytes / 1e6:.1f} MB",
+        f"{len(test)} held-out clips; sample library {len(model.samples)} crops, {model.samples.nbytes / 1e6:.1f} MB",
         file=sys.stderr,
     )
     base: RenderSettings | None = None  # animate's own settings (render_settings) unless asked otherwise
@@ -161,8 +160,7 @@ def main() -> int:
                     figures = compare(utt, extract_recording(out, config=model.feature_config))
                     rows.setdefault((renderer, mode), []).append(figures)
                     print(
-                        f"{utt.id} {renderer:8s} {mode:9s} "
-                        + " ".join(f"{k} {v:.3f}" for k, v in figures.items()),
+                        f"{utt.id} {renderer:8s} {mode:9s} " + " ".join(f"{k} {v:.3f}" for k, v in figures.items()),
                         file=sys.stderr,
                         flush=True,
                     )

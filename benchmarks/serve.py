@@ -123,15 +123,21 @@ def clients(args: argparse.Namespace) -> None:
         rss1, cpu1 = server.stats()
     finally:
         server.stop()
-    print(f"{server.line}\n{args.connections} connections x {args.seconds:g} s of speech (load average before/after "
-          f"{args.load0:.1f}/{os.getloadavg()[0]:.1f}, {os.cpu_count()} cores)")
+    print(
+        f"{server.line}\n{args.connections} connections x {args.seconds:g} s of speech (load average before/after "
+        f"{args.load0:.1f}/{os.getloadavg()[0]:.1f}, {os.cpu_count()} cores)"
+    )
     for i, r in enumerate(results):
-        print(f"  connection {i}: latency median {r['p50']:.1f} ms, p99 {r['p99']:.1f} ms, max {r['max']:.1f} ms "
-              f"(algorithmic {r['algorithmic']} ms); {r['frames']} frames; CPU share {r['cpu_share']:.3f} of a core "
-              f"(max {r['cpu_share_max']:.3f}); sending {r['send_late_s'] * 1000:.0f} ms behind the pace at the end")
-    print(f"  server process: CPU {(cpu1 - cpu0) / wall:.2f} cores over {wall:.1f} s "
-          f"({(cpu1 - cpu0) / wall / args.connections:.3f} per connection, all threads); resident memory "
-          f"{rss0:.0f} MB idle, {max(s[0] for s in samples):.0f} MB peak, {rss1:.0f} MB at the end")
+        print(
+            f"  connection {i}: latency median {r['p50']:.1f} ms, p99 {r['p99']:.1f} ms, max {r['max']:.1f} ms "
+            f"(algorithmic {r['algorithmic']} ms); {r['frames']} frames; CPU share {r['cpu_share']:.3f} of a core "
+            f"(max {r['cpu_share_max']:.3f}); sending {r['send_late_s'] * 1000:.0f} ms behind the pace at the end"
+        )
+    print(
+        f"  server process: CPU {(cpu1 - cpu0) / wall:.2f} cores over {wall:.1f} s "
+        f"({(cpu1 - cpu0) / wall / args.connections:.3f} per connection, all threads); resident memory "
+        f"{rss0:.0f} MB idle, {max(s[0] for s in samples):.0f} MB peak, {rss1:.0f} MB at the end"
+    )
 
 
 def browser(args: argparse.Namespace) -> None:
@@ -171,8 +177,10 @@ def browser(args: argparse.Namespace) -> None:
                      f"dropped {s['stats']['video_dropped']}" if args.camera else ""))  # fmt: skip
         if memory:
             first, last = memory[0], memory[-1]
-            print(f"server resident memory {first[1]:.0f} MB at {first[0]:.0f} s, {last[1]:.0f} MB at {last[0]:.0f} s "
-                  f"(peak {max(m[1] for m in memory):.0f}); page JS heap {first[2]} -> {last[2]} bytes")
+            print(
+                f"server resident memory {first[1]:.0f} MB at {first[0]:.0f} s, {last[1]:.0f} MB at {last[0]:.0f} s "
+                f"(peak {max(m[1] for m in memory):.0f}); page JS heap {first[2]} -> {last[2]} bytes"
+            )
     finally:
         server.stop()
 

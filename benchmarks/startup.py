@@ -70,10 +70,14 @@ def main() -> None:
         "baseline": ("run", [sys.executable, "-c", "import numpy, scipy.linalg"]),
         "avlips --version": ("run", [avlips, "--version"]),
         "import avlips.animate": ("run", [sys.executable, "-c", "import avlips.animate"]),
-        "animate MODEL --audio CLIP -o out.csv": ("run", [avlips, "animate", args.model, "--audio", str(clip),
-                                                          "-o", str(tmp / "animate.csv"), "-q"]),  # fmt: skip
-        "live MODEL --audio CLIP -o out.csv": ("run", [avlips, "live", args.model, "--audio", str(clip),
-                                                       "-o", str(tmp / "live.csv"), "-q"]),  # fmt: skip
+        "animate MODEL --audio CLIP -o out.csv": (
+            "run",
+            [avlips, "animate", args.model, "--audio", str(clip), "-o", str(tmp / "animate.csv"), "-q"],
+        ),  # fmt: skip
+        "live MODEL --audio CLIP -o out.csv": (
+            "run",
+            [avlips, "live", args.model, "--audio", str(clip), "-o", str(tmp / "live.csv"), "-q"],
+        ),  # fmt: skip
         "serve MODEL (to listening)": ("serve", [avlips, "serve", args.model, "--port", "0"]),
     }
     times: dict[str, list[float]] = {name: [] for name in commands}

@@ -53,8 +53,10 @@ def test_page_animates_the_mouth_from_the_microphone(browser: None, assets: Serv
     algorithmic = s["ready"]["algorithmic_latency_ms"]
     assert latency.min() >= algorithmic - 2.0, (latency.min(), algorithmic)
     assert s["p50"] >= algorithmic and s["n"] == s["drawn"]
-    print(f"\npage latency (speech): median {s['p50']} ms, p99 {s['p99']} ms over {s['n']} frames drawn; "
-          f"algorithmic {algorithmic} ms; server CPU share {s['stats']['cpu_share']}")
+    print(
+        f"\npage latency (speech): median {s['p50']} ms, p99 {s['p99']} ms over {s['n']} frames drawn; "
+        f"algorithmic {algorithmic} ms; server CPU share {s['stats']['cpu_share']}"
+    )
 
 
 def test_page_sends_the_camera_and_gets_aus(browser: None, assets: ServeAssets, media: dict[str, Any]) -> None:
@@ -67,5 +69,7 @@ def test_page_sends_the_camera_and_gets_aus(browser: None, assets: ServeAssets, 
     assert s["auFrames"] > 300, s  # the face in the camera drives the AUs (after the canonical face's 0.4 s)
     assert s["stats"]["tracking_cpu_s"] > 0
     assert run.log[:, 1].min() >= s["ready"]["algorithmic_latency_ms"] - 2.0
-    print(f"\npage latency (speech + camera): median {s['p50']} ms, p99 {s['p99']} ms over {s['n']} frames; "
-          f"camera frame capture to send {s['cameraDelayMs']:.1f} ms; dropped {s['stats']['video_dropped']}")
+    print(
+        f"\npage latency (speech + camera): median {s['p50']} ms, p99 {s['p99']} ms over {s['n']} frames; "
+        f"camera frame capture to send {s['cameraDelayMs']:.1f} ms; dropped {s['stats']['video_dropped']}"
+    )

@@ -151,8 +151,10 @@ def test_cues_of_real_speech_are_not_all_idle(grid_dir: Path, s1_videos: list[Pa
         shapes_at = cues_at(cues, times)
         spoken = speech_mask(grid_dir, clip, times)
         counts = {s: int(np.count_nonzero(shapes_at[spoken] == s)) for s in RHUBARB_SHAPES}
-        print(f"\n{clip}: {len(cues)} cues; shapes on the {spoken.sum()} speech frames {counts}; "
-              f"on the silent ones {np.unique(shapes_at[~spoken], return_counts=True)}")
+        print(
+            f"\n{clip}: {len(cues)} cues; shapes on the {spoken.sum()} speech frames {counts}; "
+            f"on the silent ones {np.unique(shapes_at[~spoken], return_counts=True)}"
+        )
         assert {c.value for c in cues} <= set(RHUBARB_SHAPES)
         assert np.mean(shapes_at[spoken] == "X") < 0.5, clip
         assert len({s for s, n in counts.items() if n}) >= 3, clip  # speech goes through several mouth shapes

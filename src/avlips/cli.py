@@ -767,9 +767,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         "(default: 40)",
     )
     p.add_argument("--avatar", metavar="IMAGE", help="portrait to draw the mouth on (default: the model's face)")
-    p.add_argument(
-        "--max-connections", type=_positive_int, default=8, help="concurrent connections (default: 8)"
-    )
+    p.add_argument("--max-connections", type=_positive_int, default=8, help="concurrent connections (default: 8)")
     _common(p)
     p.set_defaults(handler=_run_serve)
 

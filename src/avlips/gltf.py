@@ -178,9 +178,7 @@ def apply_blendshape_animation(
     blob = bytearray(base)
     first_view = len(gltf.bufferViews)
     for piece in pieces:
-        gltf.bufferViews.append(
-            pygltflib.BufferView(buffer=buffer_index, byteOffset=len(blob), byteLength=len(piece))
-        )
+        gltf.bufferViews.append(pygltflib.BufferView(buffer=buffer_index, byteOffset=len(blob), byteLength=len(piece)))
         blob += piece + b"\0" * (-len(piece) % 4)
     first_accessor = len(gltf.accessors)
     gltf.accessors.append(pygltflib.Accessor(bufferView=first_view, componentType=_FLOAT, count=len(t),

@@ -194,9 +194,7 @@ def _selection(lattice: Lattice, index: np.ndarray, targets: np.ndarray) -> Sele
     return Selection(index=index, joins=joins, cost=cost)
 
 
-def select_samples(
-    library: SampleLibrary, targets: np.ndarray, settings: SelectionSettings | None = None
-) -> Selection:
+def select_samples(library: SampleLibrary, targets: np.ndarray, settings: SelectionSettings | None = None) -> Selection:
     """The sample sequence of least total cost along a PCA trajectory (Viterbi over the candidate lattice).
 
     Parameters

@@ -173,9 +173,11 @@ def _distances(features: np.ndarray, prototypes: dict[str, tuple[float, ...]]) -
 
 def check_extended_shapes(extended_shapes: str) -> str:
     """``extended_shapes`` as Rhubarb's ``--extendedShapes`` takes it (any of G, H, X, each once); else an error."""
-    if not isinstance(extended_shapes, str) or any(ch not in EXTENDED_SHAPES for ch in extended_shapes) or len(
-        set(extended_shapes)
-    ) != len(extended_shapes):
+    if (
+        not isinstance(extended_shapes, str)
+        or any(ch not in EXTENDED_SHAPES for ch in extended_shapes)
+        or len(set(extended_shapes)) != len(extended_shapes)
+    ):
         raise InputShapeError(
             f"extended shapes must be some of G, H, X, each once (Rhubarb's --extendedShapes), got {extended_shapes!r}"
         )

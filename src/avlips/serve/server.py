@@ -529,4 +529,3 @@ def serve(
             await runner.cleanup()
 
     asyncio.run(main())
-
