@@ -597,9 +597,17 @@ def test_small_real_run_writes_a_complete_valid_report(small_grid_features: Path
         assert ("speech+au", "ml", cond) in rob
     assert rob[("au", "ml", "white 0 dB")] == pytest.approx(clean[("au", "ml")])
     assert rob[("speech", "ml", "white 0 dB")] > clean[("speech", "ml")]
+    # the avatar outputs against the true video, in every mode, for the neural converter and the GMM
+    avatar = {(a["protocol"], a["mode"], a["converter"]): a for a in data["avatar"]}
+    for protocol in ("closed", "open"):
+        for mode in ("speech", "au", "speech+au"):
+            for conv in ("neural", "gmm"):
+                a = avatar[(protocol, mode, conv)]
+                assert a["n_utterances"] == 5 and -1 <= a["jaw_open_corr"] <= 1 and 0 <= a["rhubarb_agreement"] <= 1
     # the report and the figures
     md = (report / "report.md").read_text()
     assert "Table 1" in md and "AUs + Speech" in md and "+22.2%" in md
+    assert "## Avatar outputs against the true video" in md
     from matplotlib.image import imread
 
     for name in ("fig6_au_histograms.png", "fig7_trajectories.png", "robustness.png"):

@@ -24,6 +24,7 @@ from avlips.errors import FeatureError
 from avlips.training import TrainSettings
 
 if TYPE_CHECKING:
+    from avlips.evaluation.avatar_metrics import AvatarScore
     from avlips.model.io import LipsModel
 
 
@@ -114,7 +115,10 @@ class GMMEngine:
         for s in train:
             valid = np.asarray(s["au_valid"], dtype=bool)
             norm = normalized_statics(model.normalization, s, au_missing=~valid)
-            utts.append({**norm, "lips": s["lips"], "valid": valid})
+            utt = {**norm, "lips": s["lips"], "valid": valid}
+            if "shape" in s:  # the lip-shape head, as training fits it
+                utt["shape"] = s["shape"]
+            utts.append(utt)
         settings = dataclasses.replace(self.settings.neural, random_state=random_state)
         net = NeuralConverter(model.raw_layout(), settings).fit(utts, modes=list(modes))
         out = copy.copy(model)  # shares the basis and normalisation
@@ -135,6 +139,34 @@ class GMMEngine:
         missing = au_missing if "au" in statics else None
         sequence = self.sequence if model.converter == "gmm" else "map"
         return convert_statics(model, statics, mode, au_missing=missing, sequence=sequence)
+
+    def avatar(
+        self,
+        model: LipsModel,
+        utt: UtteranceFeatures,
+        streams: Mapping[str, np.ndarray],
+        mode: str,
+        au_missing: np.ndarray | None,
+    ) -> AvatarScore | None:
+        """The avatar outputs of one converted utterance against its own video (:mod:`avlips.evaluation.
+        avatar_metrics`), or None where the model or the features have no lip shape."""
+        from avlips.evaluation.avatar_metrics import score_avatar
+        from avlips.model.convert import convert_targets
+        from avlips.modes import FALLBACK_STREAM, mode_streams
+
+        target = getattr(model, "shape", None)
+        if target is None or target.calibration is None or utt.lip_shape is None:
+            return None
+        needed = set(mode_streams(mode)) | ({FALLBACK_STREAM} if au_missing is not None else set())
+        statics = {n: streams[n] for n in model.input_streams if n in needed}
+        missing = au_missing if "au" in statics else None
+        sequence = self.sequence if model.converter == "gmm" else "map"
+        out = convert_targets(model, statics, mode, au_missing=missing, sequence=sequence)
+        if "shape" not in out:
+            return None
+        first = int(streams["first_frame"])  # back on the audio's clock
+        coefs = np.concatenate([np.repeat(out["shape"][:1], first, axis=0), out["shape"]])
+        return score_avatar(model, utt, coefs)
 
     @staticmethod
     def _inputs(

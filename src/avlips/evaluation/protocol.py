@@ -218,6 +218,9 @@ class FoldOutcome:
     trajectory: dict[str, Any] | None = None
     seconds: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
+    #: Per test utterance, mode and converter: its avatar scores (``mode``, ``converter`` and the fields of
+    #: :class:`avlips.evaluation.avatar_metrics.AvatarScore`), where the engine scores them.
+    avatar: list[dict[str, Any]] = field(default_factory=list)
 
     def add(self, key: ScoreKey, score: UtteranceScore) -> None:
         self.scores.setdefault(key, []).append(score)
@@ -346,6 +349,20 @@ def run_fold(
                     (mode, "neural", None, CLEAN),
                     score_utterance(i, engine.convert(neural, s, mode, missing), truth[i]),
                 )
+
+    # the avatar outputs (ARKit weights, Rhubarb cues) against each test utterance's own video, where the engine and
+    # the model have the lip shape: the default converter and the GMM with its headline criterion
+    avatar = getattr(engine, "avatar", None)
+    if avatar is not None:
+        crit = "mcte" if "mcte" in headline else "ml"
+        for i, s in headline_streams.items():
+            for mode in settings.modes:
+                missing = _missing_on_clock(s) if mode != "speech" else None
+                for name, model in (("neural", neural), ("gmm", headline[crit][mode])):
+                    score = avatar(model, utterances[i], s, mode, missing) if model is not None else None
+                    if score is not None:
+                        out.avatar.append({"mode": mode, "converter": name, **dataclasses.asdict(score)})
+        laps.lap("avatar")
 
     wanted = settings.trajectory_id or min(utterances)
     if wanted in headline_streams:

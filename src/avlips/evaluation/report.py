@@ -126,6 +126,7 @@ def summarise(
                 "training": o.training,
             }
         )
+    avatar = _avatar_results(outcomes)
     trajectory = next((o.trajectory for o in outcomes if o.protocol == "open" and o.trajectory), None)
     if trajectory is None:
         trajectory = next((o.trajectory for o in outcomes if o.trajectory), None)
@@ -137,9 +138,37 @@ def summarise(
         "improvements": improvements,
         "paper_table1": [{"mode": m, "criterion": c, "protocol": p, "mse": v} for (m, c, p), v in PAPER_TABLE1.items()],
         "folds": folds,
+        "avatar": avatar,
         "trajectory": trajectory,
         **dict(extra or {}),
     }
+
+
+def _avatar_results(outcomes: Sequence[FoldOutcome]) -> list[dict[str, Any]]:
+    """Per protocol, mode and converter: the avatar scores' means over the test utterances, their spread over the
+    folds, and the frame-weighted Rhubarb agreement (:mod:`avlips.evaluation.avatar_metrics`)."""
+    groups: dict[tuple[str, str, str], list[tuple[int, dict[str, Any]]]] = {}
+    for o in outcomes:
+        for row in o.avatar:
+            groups.setdefault((o.protocol, row["mode"], row["converter"]), []).append((o.fold.index, row))
+    out = []
+    keys = ("jaw_open_corr", "mouth_set_corr", "all_names_corr")
+    for (protocol, mode, conv), rows in sorted(groups.items()):
+        entry: dict[str, Any] = {"protocol": protocol, "mode": mode, "converter": conv, "n_utterances": len(rows)}
+        folds = sorted({f for f, _ in rows})
+        for key in (*keys, "rhubarb_agreement"):
+            per_fold = []
+            for f in folds:
+                v = np.array([r[key] for g, r in rows if g == f], dtype=np.float64)
+                w = np.array([r["n_frames"] for g, r in rows if g == f], dtype=np.float64)
+                ok = np.isfinite(v)
+                if ok.any():
+                    per_fold.append(float((v[ok] * w[ok]).sum() / w[ok].sum()) if key == "rhubarb_agreement"
+                                    else float(v[ok].mean()))  # fmt: skip
+            entry[key] = float(np.mean(per_fold)) if per_fold else None
+            entry[f"{key}_fold_std"] = float(np.std(per_fold)) if len(per_fold) > 1 else None
+        out.append(entry)
+    return out
 
 
 def _sort_key(key: tuple[Any, ...]) -> tuple[Any, ...]:
@@ -378,6 +407,30 @@ def render_markdown(summary: Mapping[str, Any], *, figures: Sequence[str] = ()) 
         "(1: the mouth moves as much as the truth; a converter that mumbles stays well below).",
         "",
     ]
+
+    avatar = summary.get("avatar") or []
+    if avatar:
+        lines += ["## Avatar outputs against the true video", ""]
+        lines += [
+            "| protocol | mode | converter | jawOpen corr | mouth-set corr | every moving name | Rhubarb agreement |",
+            "|" + " --- |" * 7,
+        ]
+
+        def pm(a: Mapping[str, Any], key: str) -> str:
+            std = a.get(f"{key}_fold_std")
+            return _fmt(a[key], "r") + ("" if std is None else f" ± {std:.3f}")
+
+        for a in avatar:
+            lines.append(
+                f"| {a['protocol']} | {a['mode']} | {a['converter']} | {pm(a, 'jaw_open_corr')} | "
+                f"{pm(a, 'mouth_set_corr')} | {pm(a, 'all_names_corr')} | {pm(a, 'rhubarb_agreement')} |"
+            )
+        lines += [
+            "",
+            "Per test utterance, the predicted ARKit weights and Rhubarb cues against those measured on its own video "
+            "(avlips.evaluation.avatar_metrics); means over the folds ± their standard deviation.",
+            "",
+        ]
 
     rob = summary["robustness"]
     if rob:

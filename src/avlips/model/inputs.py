@@ -259,10 +259,13 @@ def prepare_aligned(
 
 
 def utterance_streams(utt: UtteranceFeatures, model: LipsModel) -> AlignedStreams:
-    """The statics of one utterance on the MFCC clock with the model's eigenlips and interpolation."""
+    """The statics of one utterance on the MFCC clock with the model's eigenlips and interpolation (and its lip-shape
+    basis, where the model has the target and the features the shape: the ``"shape"`` stream)."""
     from avlips.corpus import aligned_streams
 
-    return aligned_streams(utt, model.eigenlips, interpolation=model.preparation.interpolation)
+    target = getattr(model, "shape", None)
+    basis = target.basis if target is not None and utt.lip_shape is not None else None
+    return aligned_streams(utt, model.eigenlips, interpolation=model.preparation.interpolation, lip_shape=basis)
 
 
 def prepare_utterance(utt: UtteranceFeatures, model: LipsModel) -> PreparedUtterance:
