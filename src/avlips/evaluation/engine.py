@@ -57,9 +57,15 @@ class GMMEngine:
     def fit(self, train: Sequence[UtteranceFeatures], *, n_components: int, random_state: int) -> LipsModel:
         from avlips.training import train_model
 
-        # the fold's GMM (ML); MCTE per mode and the neural converter are fitted by refine and fit_neural
+        # the fold's GMM (ML); MCTE per mode and the neural converter are fitted by refine and fit_neural; no sample
+        # library (the evaluation scores trajectories, it renders nothing)
         settings = dataclasses.replace(
-            self.settings, criterion="ml", converter="gmm", mixtures=n_components, random_state=random_state
+            self.settings,
+            criterion="ml",
+            converter="gmm",
+            mixtures=n_components,
+            random_state=random_state,
+            samples_max_frames=0,
         )
         return train_model(train, settings, jobs=1, quiet=True, reference_face=False)
 
