@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 
 from avlips.avatar import shape_target
+from avlips.blas import one_blas_thread
 from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError
 from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_trajectory
 from avlips.features.audio import low_rate_note
@@ -419,20 +420,21 @@ def convert_lip_targets(
     if T <= block + 2 * context:
         block = T
     out: dict[str, np.ndarray] = {}
-    for start in range(0, T, block):
-        stop = min(start + block, T)
-        lo, hi = max(start - context, 0), min(stop + context, T)
-        pieces = _convert_piece(model, which, mode, statics, au_missing, lo, hi, sequence, gv, shape)
-        for name, piece in pieces.items():
-            if piece.ndim != 2 or piece.shape[0] != hi - lo or not np.all(np.isfinite(piece)):
-                raise ModelFormatError(
-                    f"the model's conversion gave an unusable {name} trajectory of shape {piece.shape} for "
-                    f"{hi - lo} input frames"
-                )
-            if name not in out:
-                out[name] = piece if (lo, hi) == (0, T) else np.empty((T, piece.shape[1]), dtype=np.float64)
-            if out[name] is not piece:
-                out[name][start:stop] = piece[start - lo : stop - lo]
+    with one_blas_thread():  # small products: threads only spin on them (avlips.blas)
+        for start in range(0, T, block):
+            stop = min(start + block, T)
+            lo, hi = max(start - context, 0), min(stop + context, T)
+            pieces = _convert_piece(model, which, mode, statics, au_missing, lo, hi, sequence, gv, shape)
+            for name, piece in pieces.items():
+                if piece.ndim != 2 or piece.shape[0] != hi - lo or not np.all(np.isfinite(piece)):
+                    raise ModelFormatError(
+                        f"the model's conversion gave an unusable {name} trajectory of shape {piece.shape} for "
+                        f"{hi - lo} input frames"
+                    )
+                if name not in out:
+                    out[name] = piece if (lo, hi) == (0, T) else np.empty((T, piece.shape[1]), dtype=np.float64)
+                if out[name] is not piece:
+                    out[name][start:stop] = piece[start - lo : stop - lo]
     return out
 
 

@@ -44,6 +44,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from avlips.blas import blas_controller, one_blas_thread
 from avlips.errors import InputShapeError, ModelFormatError
 from avlips.model.inputs import LEGACY_PREPARATION
 from avlips.model.io import CONVERTERS
@@ -59,8 +60,6 @@ _BLOCK = 8
 #: Status of a frame whose prediction can no longer change.
 _SETTLED = -2
 
-_blas: Any = None
-
 
 class StreamFrames(NamedTuple):
     """Frames out of a :class:`StreamingConverter`: times ``(k,)`` s, lips PCA ``(k, K)``, the AUs that drove them
@@ -72,21 +71,6 @@ class StreamFrames(NamedTuple):
     au: np.ndarray | None
     valid: np.ndarray | None
     shape: np.ndarray | None
-
-
-def _blas_controller() -> Any:
-    """threadpoolctl's controller of the loaded BLAS, made once (it inspects the loaded libraries: milliseconds)."""
-    global _blas
-    if _blas is None:
-        from threadpoolctl import ThreadpoolController  # type: ignore[import-untyped]  # a dependency of scikit-learn
-
-        _blas = ThreadpoolController()
-    return _blas
-
-
-def _one_blas_thread() -> Any:
-    """A context in which BLAS runs one thread: these products are a few rows, and threads only spin on them."""
-    return _blas_controller().limit(limits=1, user_api="blas")
 
 
 class _MapScorer:
@@ -353,7 +337,7 @@ class StreamingConverter:
         self._mean = _Frames(self._n_out)
         self._state = _Frames(2, dtype=np.int64, fill=-1)
         self._au_reach = self._net_left  # AU frames before a frame that its prediction reads (for _forget)
-        _blas_controller()  # now, not while the first frames wait
+        blas_controller()  # now, not while the first frames wait
 
     # ------------------------------------------------------------------------------------------------ properties
     @property
@@ -710,7 +694,7 @@ class StreamingConverter:
             rows = np.concatenate([rows, np.repeat(rows[-1:], pad, axis=0)])
         out = np.empty((n + pad, self._n_out))
         n_win = len(self._net.windows)
-        with _one_blas_thread():
+        with one_blas_thread():
             for b in range(0, n + pad, _BLOCK):
                 if self._n_shape:
                     lips, shape = self._net.predict_shape_frames(rows[b : b + _BLOCK], mode)
