@@ -30,10 +30,11 @@ The lip-shape head
 ------------------
 When the training utterances carry the lip-shape target (``"shape"``: PCA coefficients of the lip shape,
 :mod:`avlips.model.shape`), each mode's network gets a linear output head on its last hidden layer, fitted after the
-network by ridge regression (``SHAPE_RIDGE`` relative to the mean squared activation) on at most ``max_frames``
-training frames, predicting the shape's ``[static | delta | ...]`` standardised; its held-out residuals give MLPG's
-variances. The network itself, and so the lips, are exactly what they are without it; the head costs one matrix
-product per frame at conversion. (With an ensemble, the head reads the first member's hidden layer.)
+network by ridge regression (``SHAPE_RIDGE`` relative to the mean squared activation) on at most
+``SHAPE_HEAD_FRAMES`` training frames, predicting the shape's ``[static | delta | ...]`` standardised; its held-out
+residuals give MLPG's variances. The network itself, and so the lips, are exactly what they are without it; the
+head costs one matrix product per frame at conversion. (With an ensemble, the head reads the first member's hidden
+layer.)
 
 Conversion
 ----------
@@ -105,6 +106,9 @@ _VAR_FLOOR = 1e-6  # relative to the target variance: MLPG needs positive, finit
 SHAPE = "shape"
 #: Ridge penalty of the lip-shape head, relative to the mean squared hidden activation.
 SHAPE_RIDGE = 1e-3
+#: Frames the lip-shape head is fitted on, and its residuals measured on (evenly spaced): a ridge regression on 256
+#: features needs far fewer than the network, and the two forward passes are the head's whole cost.
+SHAPE_HEAD_FRAMES = 20_000
 
 
 # ------------------------------------------------------------------------------------------------------ settings
@@ -801,8 +805,7 @@ class NeuralConverter:
 
     def _fit_shape_head(self, member: Member, data: _Data, targets: np.ndarray) -> _Head:
         """Ridge regression of the standardised shape targets on the last hidden layer (see the module docstring)."""
-        s = self.settings
-        pick = data.train[np.linspace(0, data.train.size - 1, min(data.train.size, s.max_frames)).astype(int)]
+        pick = data.train[np.linspace(0, data.train.size - 1, min(data.train.size, SHAPE_HEAD_FRAMES)).astype(int)]
         t_mean = targets[data.train].mean(axis=0)
         t_scale = targets[data.train].std(axis=0)
         t_scale = np.where(t_scale > 1e-12 * (1.0 + np.abs(t_mean)), t_scale, 1.0)
@@ -821,7 +824,7 @@ class NeuralConverter:
         bias = -h_mean @ weight
         head = _Head(weight.astype(np.float32), bias.astype(np.float32), t_mean, t_scale, np.zeros(0))
         idx = data.val if data.val.size else data.train
-        idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), 50_000)).astype(int)]
+        idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), SHAPE_HEAD_FRAMES)).astype(int)]
         res = np.concatenate(
             [
                 head.predict(_forward_hidden(member, data.batch(idx[b : b + 8192], self.offsets))[0])
