@@ -207,6 +207,15 @@ def test_crafted_feature_files_are_refused_naming_the_file(tmp_path: Path) -> No
                    declare={"mouth.npy": len(header) + 60 * 10**6})  # fmt: skip
     peak = _peak_mb(lambda: UtteranceFeatures.load(bad), FeatureError, r"mouths\.npz: array 'mouth' declares shape")
     assert peak < 8
+    # the same for the lip shape: its member declares 10^6 frames of landmarks
+    header = _npy((10**6, 67, 3))
+    members = {f"{k}.npy": _array_bytes(v) for k, v in good.items()}
+    members["lip_neutral.npy"] = _array_bytes(np.zeros((67, 3)))
+    members["lip_shape.npy"] = header + bytes(2**16)
+    bad = _crafted(tmp_path / "shapes.npz", {"__meta__.npy": _meta(meta), **members},
+                   declare={"lip_shape.npy": len(header) + 8 * 201 * 10**6})  # fmt: skip
+    peak = _peak_mb(lambda: UtteranceFeatures.load(bad), FeatureError, r"shapes\.npz: array 'lip_shape' declares shape")
+    assert peak < 8
     for change, match in (
         ({"sample_rate": 0}, "sample_rate = 0"),
         ({"hop_ms": float("nan")}, "hop_ms = nan"),
