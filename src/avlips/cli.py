@@ -327,6 +327,13 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         help="the GMM's speech context: MFCC frames within +-MS, projected (0 to 250; default 0: off)",
     )
     p.add_argument(
+        "--neural-lookahead-ms",
+        type=float,
+        metavar="MS",
+        help="the neural converter's input window reaches MS ahead instead of its +-300 ms (0 to 300): streaming "
+        "waits that long, so 30 gives a low-latency live or serve stream (default: 300)",
+    )
+    p.add_argument(
         "--shape-components",
         type=_non_negative_int,
         default=8,
@@ -395,6 +402,17 @@ def _run_train(args: argparse.Namespace) -> int:
         shape_components=args.shape_components,
         samples_max_frames=args.samples_max_frames,
     )
+    if args.neural_lookahead_ms is not None:
+        import dataclasses
+
+        from avlips.model.neural import NeuralSettings
+
+        ms, default = args.neural_lookahead_ms, NeuralSettings()
+        rate = features[0].config.frame_rate  # the window is counted in feature frames
+        reach_ms = default.context * 1000.0 / rate
+        if not 0 <= ms <= reach_ms:
+            raise AvlipsError(f"--neural-lookahead-ms must be 0 to {reach_ms:g} (the window's reach), got {ms:g}")
+        chosen["neural"] = dataclasses.replace(default, lookahead=int(round(ms * rate / 1000.0)))
     if args.recipe == "paper":
         if args.converter == "neural":
             raise AvlipsError("--recipe paper is the paper's joint GMM: it takes no --converter neural")

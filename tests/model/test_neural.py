@@ -337,3 +337,22 @@ def test_training_streams_must_have_one_length() -> None:
     u[1] = {**u[1], "mfcc": u[1]["mfcc"][:50]}
     with pytest.raises(InputShapeError, match="training utterance 1: input streams have 50 frames, lips 60"):
         NeuralConverter(LAYOUT, dataclasses.replace(SETTINGS, validation_fraction=0.0)).fit(u, modes=("speech",))
+
+
+def test_a_shorter_lookahead_reads_less_of_the_future_and_says_so() -> None:
+    """The lips lead the sound by 6 frames here: a window that stops short of them cannot follow speech."""
+    test = corpus(6, 160, 7)
+    errors = {}
+    for look in (0, 6):
+        settings = dataclasses.replace(SETTINGS, lookahead=look)
+        assert settings.offsets.max() == look and settings.offsets.min() == -SETTINGS.context
+        conv = NeuralConverter(LAYOUT, settings).fit(corpus(30, 160, 1), modes=("speech",))
+        assert conv.lookahead_frames == look
+        errors[look] = np.mean([mse(conv.convert(u, "speech"), u["lips"], [0]) for u in test])
+        again = NeuralConverter.from_arrays(conv.to_arrays(), LAYOUT, settings)
+        np.testing.assert_array_equal(again.convert(test[0], "speech"), conv.convert(test[0], "speech"))
+        with pytest.raises(ModelFormatError, match="offsets"):
+            NeuralConverter.from_arrays(conv.to_arrays(), LAYOUT, dataclasses.replace(settings, lookahead=look + 3))
+    assert errors[6] < 0.5 * errors[0], errors
+    with pytest.raises(InputShapeError, match="lookahead must be an integer in"):
+        NeuralSettings(context=12, lookahead=13)

@@ -123,6 +123,9 @@ class NeuralSettings:
     context, stride
         Half-width of the input window and the step between its frames, in feature frames (200 fps: 60 and 6 are
         +-300 ms in steps of 30 ms, 21 frames).
+    lookahead
+        The window's right reach in frames, at most ``context`` (None: ``context``, the symmetric window). Streaming
+        waits for it: ``lookahead=6`` (30 ms) lets a low-latency stream keep the past ``context`` frames.
     hidden
         Widths of the hidden layers (ReLU).
     epochs
@@ -165,6 +168,7 @@ class NeuralSettings:
     ensemble: int = 1
     mlpg: bool = True
     random_state: int = 0
+    lookahead: int | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(self.hidden))
@@ -195,6 +199,8 @@ class NeuralSettings:
         real("lr_decay", 0.0, 1.0, open_lo=True)
         if self.validation_fraction == 0.5:
             problems.append("validation_fraction must be below 0.5")
+        if self.lookahead is not None:
+            integer("lookahead", 0, self.context if isinstance(self.context, int) else MAX_CONTEXT)
         if not isinstance(self.mlpg, bool):
             problems.append(f"mlpg must be true or false, got {self.mlpg!r}")
         if not 1 <= len(self.hidden) <= MAX_LAYERS or not all(
@@ -206,8 +212,13 @@ class NeuralSettings:
 
     @property
     def offsets(self) -> np.ndarray:
-        """The input window's frame offsets, :func:`~avlips.model.context.context_offsets` ``(context, stride)``."""
-        return context_offsets(self.context, self.stride)
+        """The input window's frame offsets, :func:`~avlips.model.context.context_offsets` ``(context, stride)``;
+        with ``lookahead``, those up to it on the right, and ``lookahead`` itself."""
+        both = context_offsets(self.context, self.stride)
+        if self.lookahead is None or self.lookahead >= self.context:
+            return both
+        kept = both[both <= self.lookahead]
+        return kept if kept[-1] == self.lookahead else np.append(kept, np.int64(self.lookahead))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready settings (``hidden`` as a list)."""
