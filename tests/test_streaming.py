@@ -285,8 +285,9 @@ def standin_model() -> SimpleNamespace:
     )
 
 
-def _offline(model: Any, x: np.ndarray, mode: str = "speech", au: Any = None) -> np.ndarray:
-    """The offline conversion of animate.convert_lips: MFCC, AUs on its clock, model_input_streams, Converter."""
+def _offline_statics(model: Any, x: np.ndarray, au: Any = None) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+    """The raw input statics of the audio (and the AU frames) that _stream plays, on the MFCC clock, as animate puts
+    them there, with the frames that have no AUs."""
     cep = mfcc(Audio(x, RATE), CONFIG)
     statics = {"mfcc": cep}
     missing = None
@@ -296,6 +297,12 @@ def _offline(model: Any, x: np.ndarray, mode: str = "speech", au: Any = None) ->
         kind = model.preparation.interpolation
         statics["au"] = resample_to_times(np.where(valid[:, None], values, 0.0), vt, times, kind=kind, valid=valid)
         missing = np.interp(times, vt, (~valid).astype(float)) > 0
+    return statics, missing
+
+
+def _offline(model: Any, x: np.ndarray, mode: str = "speech", au: Any = None) -> np.ndarray:
+    """The offline conversion of animate.convert_lips: MFCC, AUs on its clock, model_input_streams, Converter."""
+    statics, missing = _offline_statics(model, x, au)
     return Converter(model, mode=mode).convert(model_input_streams(model, statics, au_missing=missing), missing)
 
 
@@ -729,15 +736,7 @@ def _offline_neural(model: Any, x: np.ndarray, mode: str = "speech", au: Any = N
     """The offline neural conversion (convert_statics) of the audio and AU frames that _stream plays."""
     from avlips.model.convert import convert_statics
 
-    cep = mfcc(Audio(x, RATE), CONFIG)
-    statics = {"mfcc": cep}
-    missing = None
-    if au is not None:
-        vt, values, valid = au
-        times = np.arange(cep.shape[0]) / CONFIG.frame_rate
-        kind = model.preparation.interpolation
-        statics["au"] = resample_to_times(np.where(valid[:, None], values, 0.0), vt, times, kind=kind, valid=valid)
-        missing = np.interp(times, vt, (~valid).astype(float)) > 0
+    statics, missing = _offline_statics(model, x, au)
     return convert_statics(model, statics, mode, au_missing=missing, converter="neural")
 
 
