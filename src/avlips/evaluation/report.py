@@ -145,26 +145,24 @@ def summarise(
 
 
 def _avatar_results(outcomes: Sequence[FoldOutcome]) -> list[dict[str, Any]]:
-    """Per protocol, mode and converter: the avatar scores' means over the test utterances, their spread over the
-    folds, and the frame-weighted Rhubarb agreement (:mod:`avlips.evaluation.avatar_metrics`)."""
-    groups: dict[tuple[str, str, str], list[tuple[int, dict[str, Any]]]] = {}
+    """Per protocol, mode and converter: each fold's avatar scores pooled as ``avlips score`` pools them
+    (:func:`avlips.evaluation.avatar_metrics.summarize`), then their mean and spread over the folds."""
+    from avlips.evaluation.avatar_metrics import AvatarScore, summarize
+
+    groups: dict[tuple[str, str, str], dict[int, list[AvatarScore]]] = {}
     for o in outcomes:
         for row in o.avatar:
-            groups.setdefault((o.protocol, row["mode"], row["converter"]), []).append((o.fold.index, row))
+            score = AvatarScore(**{k: v for k, v in row.items() if k not in ("mode", "converter")})
+            folds = groups.setdefault((o.protocol, row["mode"], row["converter"]), {})
+            folds.setdefault(o.fold.index, []).append(score)
     out = []
-    keys = ("jaw_open_corr", "mouth_set_corr", "all_names_corr")
-    for (protocol, mode, conv), rows in sorted(groups.items()):
-        entry: dict[str, Any] = {"protocol": protocol, "mode": mode, "converter": conv, "n_utterances": len(rows)}
-        folds = sorted({f for f, _ in rows})
-        for key in (*keys, "rhubarb_agreement"):
-            per_fold = []
-            for f in folds:
-                v = np.array([r[key] for g, r in rows if g == f], dtype=np.float64)
-                w = np.array([r["n_frames"] for g, r in rows if g == f], dtype=np.float64)
-                ok = np.isfinite(v)
-                if ok.any():
-                    per_fold.append(float((v[ok] * w[ok]).sum() / w[ok].sum()) if key == "rhubarb_agreement"
-                                    else float(v[ok].mean()))  # fmt: skip
+    for (protocol, mode, conv), by_fold in sorted(groups.items()):
+        pooled = [summarize(scores) for _, scores in sorted(by_fold.items())]
+        entry: dict[str, Any] = {
+            "protocol": protocol, "mode": mode, "converter": conv, "n_utterances": sum(map(len, by_fold.values())),
+        }  # fmt: skip
+        for key in ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement"):
+            per_fold = [p[key] for p in pooled if p[key] is not None]
             entry[key] = float(np.mean(per_fold)) if per_fold else None
             entry[f"{key}_fold_std"] = float(np.std(per_fold)) if len(per_fold) > 1 else None
         out.append(entry)
