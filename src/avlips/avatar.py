@@ -126,10 +126,7 @@ def frame_fields(target: ShapeTarget, coefs: np.ndarray) -> dict[str, np.ndarray
     from avlips.visemes import oculus_visemes
 
     assert target.calibration is not None and target.basis.neutral_ is not None
-    rows = np.asarray(coefs, dtype=np.float64)
-    if rows.shape[0] == 0:
-        return {"arkit": np.zeros((0, 27)), "visemes": np.zeros((0, 15)), "au_predicted": np.zeros((0, 4))}
-    shapes = target.shapes(rows)
+    shapes = target.shapes(np.asarray(coefs, dtype=np.float64))  # no rows give (0, ...) arrays all through
     weights = target.calibration.weights(shapes)
     return {
         "arkit": weights,
