@@ -1,7 +1,8 @@
 """One BLAS thread for conversion: its products are small, and threaded BLAS on a busy machine only spins.
 
-On the 2-core project machine at a load of 3, converting a 3-s utterance with the neural converter took 22.9 ms with
-2 BLAS threads against 2.1 ms with one; the streaming converter and ``animate`` convert under :func:`one_blas_thread`.
+``benchmarks/blas_threads.py MODEL FEATURES`` on the 2-core project machine: a 3-s utterance's neural conversion took
+22.9 ms with 2 BLAS threads against 2.1 ms with one while other jobs kept the load at 3, and 4.97 against 4.53 ms at
+a load of 1.2: never faster with two. The streaming converter and ``animate`` convert under :func:`one_blas_thread`.
 """
 
 from __future__ import annotations

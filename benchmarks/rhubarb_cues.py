@@ -1,0 +1,75 @@
+"""Why Rhubarb cues from speech disagree with those of the true video: agreement, the majority guess, the confusions,
+and what a stronger jitter filter (larger minimum full scales of the ARKit calibration) would do.
+
+A default model (the neural converter) is trained on one open-protocol fold's training utterances; on its 20 test
+utterances the cues from speech are compared frame by frame with the cues measured on each utterance's own video,
+both through the model's calibration, then through calibrations whose minimum full scales (all names but jawOpen)
+are multiplied, refitted on the same training shapes.
+
+    python benchmarks/rhubarb_cues.py FEATURES_DIR [--fold 1] [--scales 1,1.5,2] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from avlips.avatar import avatar_track
+from avlips.blendshapes import MIN_FULL_SCALE, BlendshapeCalibration
+from avlips.corpus import load_features_dir
+from avlips.evaluation.folds import leave_k_out_folds
+from avlips.model.convert import convert_targets
+from avlips.model.inputs import utterance_streams
+from avlips.training import TrainSettings, train_model
+from avlips.visemes import cues_at, rhubarb_cues
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("features", type=Path)
+    ap.add_argument("--fold", type=int, default=1)
+    ap.add_argument("--scales", default="1,1.5,2")
+    ap.add_argument("--jobs", type=int, default=2)
+    args = ap.parse_args()
+    by_id = {u.id: u for u in load_features_dir(args.features)}
+    fold = leave_k_out_folds(sorted(by_id), 20, seed=0)[args.fold]
+    train, test = [by_id[i] for i in fold.train_ids], [by_id[i] for i in fold.test_ids]
+    model = train_model(train, TrainSettings(samples_max_frames=0), jobs=args.jobs, quiet=True)
+    target = model.shape
+    assert target is not None and target.basis.neutral_ is not None
+    basis, rate = target.basis, model.feature_config.frame_rate
+    recon = [basis.shapes(basis.transform(u.lip_shape[u.face_valid], u.lip_neutral)) for u in train]
+    pred, truth, times = [], [], []
+    for u in test:
+        a = utterance_streams(u, model)
+        coefs = convert_targets(model, a, "speech")["shape"]
+        coefs = np.concatenate([np.repeat(coefs[:1], a.first_frame, axis=0), coefs])
+        t = np.clip(u.video_times, 0.0, (len(coefs) - 1) / rate)
+        pred.append(avatar_track(target, coefs, rate, t).shapes)
+        truth.append(u.lip_shape - u.lip_neutral + basis.neutral_)
+        times.append(u.video_times)
+    for scale in (float(x) for x in args.scales.split(",")):
+        minima = {k: v * scale for k, v in MIN_FULL_SCALE.items() if k != "jawOpen"}
+        cal = BlendshapeCalibration.fit(recon, basis.neutral_, min_full=minima)
+        x, y = [], []
+        for p, s, vt in zip(pred, truth, times, strict=True):
+            duration = float(vt[-1]) + 1.0 / test[0].fps
+            x.append(cues_at(rhubarb_cues(cal.weights(s), vt, duration=duration), vt))
+            y.append(cues_at(rhubarb_cues(cal.weights(p), vt, duration=duration), vt))
+        true, got = np.concatenate(x), np.concatenate(y)
+        top, n_top = Counter(true.tolist()).most_common(1)[0]
+        wrong = true != got
+        ab_as_x = np.mean(np.isin(true[wrong], ["A", "B"]) & (got[wrong] == "X")) if wrong.any() else 0.0
+        print(
+            f"minimum full scales x{scale:g}: agreement {np.mean(~wrong):.3f};"
+            f" always-{top} guess {n_top / len(true):.3f}; true X {np.mean(true == 'X'):.3f};"
+            f" disagreeing frames true A or B predicted X {ab_as_x:.3f}",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
