@@ -10,6 +10,8 @@ $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev]'
+	# bytecode of the editable install (pip compiles none; where PYTHONDONTWRITEBYTECODE=1 Python never writes it)
+	$(BIN)/python -m compileall -q src/avlips
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -7,12 +7,20 @@ command reads warm files and numba's cache); the table gives the median wall tim
 median, measured interleaved with them (baseline, then each command, per round), so that the machine's load moves
 both alike. ``serve`` is timed to its "serving" line (model loaded, avatar tracked, listening), then stopped.
 The goal of issue 14: ``animate MODEL --audio CLIP -o out.csv`` at most 2x the baseline.
+
+Bytecode: the avlips package's ``.pyc`` files are written first (``compileall``), the state of an install by pip
+and of an editable install after its first run. Where ``PYTHONDONTWRITEBYTECODE=1`` is set (this project's machines)
+and nothing compiled them, every command compiles avlips's modules from source, about 0.06 s more;
+``--no-bytecode`` measures that case (it removes the package's ``__pycache__`` folders and runs every command with
+``PYTHONDONTWRITEBYTECODE=1``).
 """
 
 from __future__ import annotations
 
 import argparse
+import compileall
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -62,7 +70,15 @@ def main() -> None:
     p.add_argument("model", help="a trained model file")
     p.add_argument("--clip", type=Path, default=None, help="driving speech (default: the first GRID s1 clip)")
     p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--no-bytecode", action="store_true", help="compile avlips from source in every run")
     args = p.parse_args()
+    package = Path(__import__("avlips").__file__).parent
+    if args.no_bytecode:  # (numpy's and scipy's bytecode, compiled by pip, is read either way)
+        os.environ["PYTHONDONTWRITEBYTECODE"] = "1"
+        for cache in package.rglob("__pycache__"):
+            shutil.rmtree(cache)
+    elif not compileall.compile_dir(package, quiet=1):
+        raise SystemExit(f"could not compile the bytecode of {package}")
     clip = args.clip or _default_clip()
     avlips = str(BIN / "avlips")
     tmp = Path(tempfile.mkdtemp())
@@ -88,7 +104,9 @@ def main() -> None:
             times[name].append((_serve_ready if kind == "serve" else _run)(cmd))
     load = os.getloadavg()[0]
     base = sorted(times["baseline"])[len(times["baseline"]) // 2]
-    print(f"start-up, median of {args.runs} runs (load average {load:.1f}; {clip.name}, {Path(args.model).name})")
+    code = "compiled from source each run" if args.no_bytecode else "bytecode compiled"
+    print(f"start-up, median of {args.runs} runs (load average {load:.1f}; {clip.name}, {Path(args.model).name}; "
+          f"avlips {code})")  # fmt: skip
     print(f"{'command':45s} {'median s':>9s} {'min s':>7s} {'x baseline':>11s}")
     for name, ts in times.items():
         med = sorted(ts)[len(ts) // 2]

@@ -312,3 +312,17 @@ def test_8_khz_speech_is_noted_by_animate_and_live(synthetic: dict[str, Path], t
         assert run.returncode == 0, run.stderr
         assert "avlips: note: " in run.stderr and "8000 Hz" in run.stderr and "16000 Hz" in run.stderr, run.stderr
         assert _avlips(*argv, "-q").stderr == "", "a note is no error: -q hides it"
+
+
+def test_a_data_output_imports_no_renderer_numba_or_progress_bar(synthetic: dict[str, Path], tmp_path: Path) -> None:
+    # start-up (issue 14): `animate -o out.csv` pays for what it uses only (benchmarks/startup.py times it)
+    code = (
+        "import sys; from avlips.cli import main; status = main(sys.argv[1:]);"
+        "print(sorted(m for m in ('numba', 'cv2', 'tqdm', 'scipy.fft', 'scipy.ndimage', 'scipy.sparse', 'mediapipe',"
+        " 'sklearn', 'avlips.render', 'avlips.model.kernels') if m in sys.modules)); sys.exit(status)"
+    )
+    out = tmp_path / "a.csv"
+    args = ["animate", str(synthetic["model"]), "--audio", str(synthetic["clip"]), "-o", str(out), "-q"]
+    done = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]" and out.stat().st_size > 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -240,8 +241,6 @@ def test_a_trained_model_keeps_its_library_through_its_file(real: tuple[Path, Pa
 
 
 def test_a_damaged_library_in_a_model_file_is_refused(real: tuple[Path, Path, list], tmp_path: Path) -> None:
-    import zipfile
-
     from avlips.model.io import LipsModel
 
     path, _, _ = real
@@ -254,6 +253,42 @@ def test_a_damaged_library_in_a_model_file_is_refused(real: tuple[Path, Path, li
             dst.writestr(info, data)
     with pytest.raises(ModelFormatError, match="samples_frame"):
         LipsModel.load(bad)
+
+
+def test_data_outputs_leave_the_library_unread(
+    real: tuple[Path, Path, list], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import avlips.fileio
+    from avlips.animate import animate
+    from avlips.model.io import LipsModel
+
+    path, clip, _ = real
+    light = LipsModel.load(path, samples=False)
+    assert light.samples is None and light.eigenlips is not None
+    full = LipsModel.load(path)
+    np.testing.assert_array_equal(light.gmm.means_, full.gmm.means_)
+    read: list[str] = []
+    real_read = avlips.fileio._read_array
+
+    def reading(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:
+        read.append(info.filename)
+        return real_read(zf, info)
+
+    monkeypatch.setattr(avlips.fileio, "_read_array", reading)
+    result = animate(path, audio=clip, output=tmp_path / "a.csv")
+    assert read and not [name for name in read if name.startswith("samples_")]
+    assert "renderer" not in result.trajectory.meta  # nothing was rendered
+    read.clear()
+    assert animate(path, audio=clip, output=tmp_path / "a.mp4").trajectory.meta["renderer"] == "samples"
+    assert "samples_images.npy" in read
+    # an unread library's arrays are still checked against their declared sizes
+    bad = tmp_path / "bad.npz"
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(bad, "w") as dst:
+        for info in src.infolist():
+            data = src.read(info)
+            dst.writestr(info, data[: len(data) // 2] if info.filename == "samples_images.npy" else data)
+    with pytest.raises(ModelFormatError, match="samples_images"):
+        LipsModel.load(bad, samples=False)
 
 
 def test_the_samples_renderer_gives_sharper_mouths_than_pca(real: tuple[Path, Path, list], tmp_path: Path) -> None:

@@ -45,24 +45,16 @@ from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_
 from avlips.features.audio import low_rate_note
 from avlips.features.config import FeatureConfig
 from avlips.fileio import check_output, writable_folder
-from avlips.formats import AVATAR_FORMATS, BINARY_FORMATS, FORMAT_EXTENSIONS, OUTPUT_FORMATS, STDOUT
+from avlips.formats import AVATAR_FORMATS, BINARY_FORMATS, FORMAT_EXTENSIONS, OUTPUT_FORMATS, RENDERERS, STDOUT
 from avlips.media import Audio, AudioFile, iter_audio, iter_video, read_video, write_video
 from avlips.modes import Mode, check_model_mode, resolve_mode, uses_au
-from avlips.render import (
-    RENDERERS,
-    InverseTransformer,
-    RenderSettings,
-    RenderTarget,
-    avatar_target,
-    render_frames,
-    resample_trajectory,
-)
-from avlips.streams import frame_times, resample_to_times
+from avlips.streams import frame_times, resample_to_times, resample_trajectory
 
 if TYPE_CHECKING:
     from avlips.corpus import AlignedStreams, UtteranceFeatures
     from avlips.features.eigenlips import Eigenlips
     from avlips.model.io import LipsModel
+    from avlips.render import InverseTransformer, RenderSettings
     from avlips.samples import SampleLibrary
 
 #: Output extensions: a rendered video, or trajectories (see :mod:`avlips.export`).
@@ -663,6 +655,8 @@ def write_outputs(
         return traj
     if eigenlips is None:
         raise AvlipsError("rendering a video needs the model's eigenlips basis")
+    from avlips.render import RenderTarget, avatar_target, render_frames  # OpenCV and SciPy's ndimage: video only
+
     if inputs.video is not None and inputs.transforms is not None and idx is not None:
         transforms = inputs.transforms
         valid = inputs.face_valid[idx] if inputs.face_valid is not None else np.ones(len(idx), dtype=bool)
@@ -790,11 +784,11 @@ def _write_data(
 # ------------------------------------------------------------------------------------------------------ all
 
 
-def load_model(path: str | os.PathLike[str]) -> Any:
-    """``LipsModel.load(path)`` (ModelFormatError for anything that is not an avlips model)."""
+def load_model(path: str | os.PathLike[str], *, samples: bool = True) -> Any:
+    """``LipsModel.load(path, samples=samples)`` (ModelFormatError for anything that is not an avlips model)."""
     from avlips.model.io import LipsModel
 
-    return LipsModel.load(path)
+    return LipsModel.load(path, samples=samples)
 
 
 #: RMS grey levels of a video's mouth crops left unexplained by the model's eigenlips above which the face is taken
@@ -857,6 +851,8 @@ SELECTION_GAIN: dict[str, float] = {"speech": 1.4}
 def render_settings(settings: RenderSettings | None, renderer: str, mode: str) -> RenderSettings:
     """The rendering settings of :func:`animate`: ``settings`` (default :class:`RenderSettings`) with ``renderer``,
     and, for the samples renderer without settings of one's own, the mode's :data:`SELECTION_GAIN`."""
+    from avlips.render import RenderSettings
+
     chosen = dataclasses.replace(settings or RenderSettings(), renderer=cast("Any", renderer))
     if settings is None and renderer == "samples" and mode in SELECTION_GAIN:
         selection = dataclasses.replace(chosen.selection, gain=SELECTION_GAIN[mode])
@@ -952,6 +948,7 @@ def animate(
     out = Path(output)
     to_stdout = str(output) == STDOUT
     fmt = output_format(output, format)
+    is_video = not to_stdout and out.suffix.lower() in VIDEO_EXTENSIONS
     fps = None if fps is None else check_fps(fps)
     if extended_shapes is not None:
         from avlips.visemes import check_extended_shapes
@@ -970,7 +967,8 @@ def animate(
     model_path = None
     if isinstance(model, str | os.PathLike):
         model_path = str(model)
-        model = load_model(model)
+        # the sample library (most of the file) only renders video; it is left unread for data outputs
+        model = load_model(model, samples=is_video)
     resolved = resolve_mode(mode, has_video=video is not None)
     if video is not None and avatar is not None:
         raise AvlipsError("give either --video (a face video as the target) or --avatar (a portrait), not both")
@@ -988,10 +986,15 @@ def animate(
     npz_avatar = fmt == "pca" and out.suffix.lower() == ".npz" and getattr(model, "shape", None) is not None
     lip_shape = shape_target(model) if fmt in AVATAR_FORMATS or npz_avatar else None  # refused before any work
     eigenlips = model_eigenlips(model)
-    chosen = resolve_renderer(model, renderer)
+    chosen = None
+    if is_video:
+        chosen = resolve_renderer(model, renderer)
+    elif renderer is not None and renderer not in RENDERERS:
+        raise AvlipsError(f"unknown renderer {renderer!r}; use one of {', '.join(RENDERERS)}")
     if not (isinstance(crf, int) and 0 <= crf <= 51):
         raise AvlipsError(f"crf must be an integer from 0 to 51, got {crf!r}")
-    settings = render_settings(settings, chosen, resolved)
+    if chosen is not None:  # a video (the rendering modules are not imported for data outputs)
+        settings = render_settings(settings, chosen, resolved)
     inputs = prepare_inputs(audio, config, video=video, quiet=quiet, timings=timings)
     t0 = time.perf_counter()
     converted = convert_lip_targets(
@@ -1037,8 +1040,9 @@ def animate(
             if note:
                 notes.append(note)
         timings["features"] = timings.get("features", 0.0) + time.perf_counter() - t0
-    meta = {"model": model_path or "", "mode": resolved, "converter": converter or getattr(model, "converter", "gmm"),
-            "renderer": chosen}  # fmt: skip
+    meta = {"model": model_path or "", "mode": resolved, "converter": converter or getattr(model, "converter", "gmm")}
+    if is_video:  # (a data output is not rendered)
+        meta["renderer"] = chosen
     labels = ("original" if video is not None else "portrait", f"avlips: {resolved}, {meta['converter']}, {chosen}")
     if fmt in AVATAR_FORMATS or to_stdout:
         traj = _write_data(

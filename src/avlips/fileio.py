@@ -243,6 +243,7 @@ def load_npz(
     error: type[Exception],
     max_bytes: int = DEFAULT_MAX_BYTES,
     check: HeaderCheck | None = None,
+    skip: Callable[[str], bool] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Read a file written by :func:`save_npz`; raise ``error`` naming the file if it is not a ``kind`` file.
 
@@ -265,11 +266,14 @@ def load_npz(
         Called with the arrays' headers (``{name: ArrayHeader}``, the metadata left out) and the metadata, after the
         kind and version are checked and before any array is read: a kind's own bounds (shapes that must agree
         with its metadata). It raises ``error``; a message that does not name the file gets its name in front.
+    skip
+        Arrays whose names it returns True for are checked like the others (header, declared size) but not read
+        nor returned: the parts of a file a caller does not need (a model's sample library for a CSV output).
 
     Returns
     -------
     arrays, meta
-        The arrays (fully read into memory) and the metadata.
+        The arrays (fully read into memory; those ``skip`` leaves out are absent) and the metadata.
     """
     p = Path(path)
     if not p.is_file():
@@ -291,7 +295,7 @@ def load_npz(
     try:
         with zipfile.ZipFile(p) as zf:
             arrays, meta = _read_members(zf, p, kind=kind, versions=versions, error=error, max_bytes=max_bytes,
-                                         check=check)  # fmt: skip
+                                         check=check, skip=skip)  # fmt: skip
     except error:
         raise
     # A damaged archive can fail anywhere below (its zip directory, a member's deflate stream, its .npy header):
@@ -314,6 +318,7 @@ def _read_members(
     error: type[Exception],
     max_bytes: int,
     check: HeaderCheck | None,
+    skip: Callable[[str], bool] | None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     infos = zf.infolist()
     if len(infos) > MAX_MEMBERS:
@@ -365,8 +370,8 @@ def _read_members(
             if msg.startswith(str(p)):
                 raise
             raise error(f"{p}: {msg}") from exc
-    arrays = {name: _read_array(zf, info) for name, info in members.items() if name != META_KEY}
-    return arrays, meta
+    wanted = {name: info for name, info in members.items() if name != META_KEY and not (skip and skip(name))}
+    return {name: _read_array(zf, info) for name, info in wanted.items()}, meta
 
 
 def _read_array(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:

@@ -20,3 +20,5 @@ FORMAT_EXTENSIONS: dict[str, tuple[str, ...]] = {
 }  # fmt: skip
 #: The output name of standard output.
 STDOUT = "-"
+#: The renderers of ``video``: eigenlips reconstruction, or trajectory-guided selection of real mouth crops.
+RENDERERS: tuple[str, ...] = ("pca", "samples")

@@ -35,8 +35,6 @@ import weakref
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any, TypeVar
 
-from tqdm import tqdm
-
 T = TypeVar("T")
 
 #: The styles :func:`set_style` accepts.
@@ -295,7 +293,10 @@ def message(text: str, *, level: str = "info") -> None:
     if current == "json":
         emit("log", level=level, message=text)
     elif current == "auto":
-        tqdm.write(text, file=sys.stderr)
+        if "tqdm" in sys.modules:  # a bar may be drawn: write above it
+            sys.modules["tqdm"].tqdm.write(text, file=sys.stderr)
+        else:  # no bar was ever drawn (tqdm is imported with the first; its import costs 40 ms of start-up)
+            print(text, file=sys.stderr)
         sys.stderr.flush()
 
 
@@ -385,6 +386,8 @@ def progress(
     elif current == "json":
         yield from _json(iterable, total, desc, unit)
     elif stderr_is_terminal():
+        from tqdm import tqdm
+
         yield from tqdm(iterable, total=total, desc=desc, unit=unit, leave=False, file=sys.stderr)
     else:
         yield from _plain(iterable, total, desc, unit)

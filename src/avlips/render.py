@@ -36,9 +36,10 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from avlips.errors import FaceNotFoundError, InputShapeError
+from avlips.formats import RENDERERS
 from avlips.progress import progress
 from avlips.selection import SelectionSettings, StreamingSelector
-from avlips.streams import check_finite, frame_times, resample_to_times
+from avlips.streams import frame_times, resample_trajectory
 
 if TYPE_CHECKING:
     from avlips.samples import SampleLibrary
@@ -51,8 +52,6 @@ Interpolation = Literal["linear", "cubic", "lanczos"]
 #: OpenCV's interpolation flag of each name.
 _INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4}
 RendererName = Literal["pca", "samples"]
-#: The renderers: eigenlips reconstruction, or trajectory-guided selection of real mouth crops.
-RENDERERS: tuple[str, ...] = ("pca", "samples")
 
 
 class InverseTransformer(Protocol):
@@ -227,22 +226,6 @@ def smooth_transforms(transforms: np.ndarray, *, sigma_frames: float, valid: np.
     if sigma_frames > 0 and T > 1:
         flat = gaussian_filter1d(flat, sigma_frames, axis=0, mode="nearest")
     return invert_affine(flat.reshape(T, 2, 3))
-
-
-def resample_trajectory(
-    trajectory: np.ndarray, rate: float, target_times: np.ndarray, *, start: float = 0.0
-) -> np.ndarray:
-    """A ``(T, K)`` trajectory at ``rate`` frames per second (frame t at ``start + t / rate`` s), at ``target_times``.
-
-    Linear interpolation (``streams.resample_to_times``), held at the ends.
-    """
-    traj = np.asarray(trajectory, dtype=np.float64)
-    if traj.ndim != 2 or traj.shape[0] == 0:
-        raise InputShapeError(f"a trajectory must be a non-empty (T, K) array, got {traj.shape}")
-    check_finite("the lips trajectory", traj)
-    if traj.shape[0] == 1:
-        return np.repeat(traj, len(target_times), axis=0)
-    return resample_to_times(traj, frame_times(traj.shape[0], rate, start), np.asarray(target_times, float))
 
 
 def mouth_images(eigenlips: InverseTransformer, coefs: np.ndarray, *, chunk: int = 64) -> Iterator[np.ndarray]:

@@ -29,7 +29,6 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-import cv2
 import numpy as np
 
 from avlips.errors import InputShapeError, ModelFormatError, TrainingError
@@ -122,6 +121,8 @@ class SampleLibrary:
         i = int(index)
         if not 0 <= i < len(self):
             raise InputShapeError(f"sample {i} is not in a library of {len(self)}")
+        import cv2  # (imported where images are coded: a model loads without OpenCV)
+
         data = self.images[int(self.offsets[i]) : int(self.offsets[i + 1])]
         bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
         h, w = self.crop_shape
@@ -180,6 +181,8 @@ class SampleLibrary:
 
 def encode_crop(crop: np.ndarray, quality: int = DEFAULT_QUALITY) -> np.ndarray:
     """One RGB ``uint8`` crop as JPEG bytes (no chroma subsampling)."""
+    import cv2
+
     params = [
         cv2.IMWRITE_JPEG_QUALITY,
         int(quality),

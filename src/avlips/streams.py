@@ -13,11 +13,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from avlips.errors import InputShapeError
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 Window = tuple[int, int, np.ndarray]
 
@@ -195,6 +198,8 @@ def window_matrix(T: int, windows: Sequence[Window]) -> sp.csr_matrix:
                     rows.append(t * n + i)
                     cols.append(j)
                     vals.append(float(c))
+    import scipy.sparse as sp  # (only the tests and dense references build W; conversion never does)
+
     return sp.csr_matrix((vals, (rows, cols)), shape=(T * n, T))
 
 
@@ -276,3 +281,19 @@ def resample_to_times(
 def frame_times(n_frames: int, rate: float, offset: float = 0.0) -> np.ndarray:
     """Times in seconds of ``n_frames`` frames at ``rate`` frames per second, the first at ``offset``."""
     return offset + np.arange(n_frames, dtype=np.float64) / rate
+
+
+def resample_trajectory(
+    trajectory: np.ndarray, rate: float, target_times: np.ndarray, *, start: float = 0.0
+) -> np.ndarray:
+    """A ``(T, K)`` trajectory at ``rate`` frames per second (frame t at ``start + t / rate`` s), at ``target_times``.
+
+    Linear interpolation (:func:`resample_to_times`), held at the ends.
+    """
+    traj = np.asarray(trajectory, dtype=np.float64)
+    if traj.ndim != 2 or traj.shape[0] == 0:
+        raise InputShapeError(f"a trajectory must be a non-empty (T, K) array, got {traj.shape}")
+    check_finite("the lips trajectory", traj)
+    if traj.shape[0] == 1:
+        return np.repeat(traj, len(target_times), axis=0)
+    return resample_to_times(traj, frame_times(traj.shape[0], rate, start), np.asarray(target_times, float))

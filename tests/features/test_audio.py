@@ -131,3 +131,14 @@ def test_the_hann_window_is_scipys_bit_for_bit() -> None:
 
     for n in (1, 2, 3, 320, 321, 400, 512, 1024):
         np.testing.assert_array_equal(periodic_hann(n), scipy.signal.get_window("hann", n, fftbins=True))
+
+
+def test_the_dct_matrix_is_scipys_orthonormal_dct() -> None:
+    import scipy.fft
+
+    from avlips.features.audio import dct_matrix
+
+    x = np.random.default_rng(0).standard_normal((7, 40)) * 30.0
+    for n_in, n_out in ((40, 13), (40, 40), (26, 13), (1, 1)):
+        ref = scipy.fft.dct(x[:, :n_in], type=2, axis=1, norm="ortho")[:, :n_out]
+        np.testing.assert_allclose(x[:, :n_in] @ dct_matrix(n_in, n_out), ref, rtol=1e-12, atol=1e-12 * 30)

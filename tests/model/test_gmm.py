@@ -296,18 +296,19 @@ def test_threads_do_not_change_the_result() -> None:
 
 def test_sparse_m_step_equals_the_dense_one(monkeypatch: pytest.MonkeyPatch) -> None:
     import avlips.model.gmm as gmm_module
+    import avlips.model.kernels as kernels_module
 
     rng = np.random.default_rng(15)
     centres = rng.normal(scale=8.0, size=(16, D))
     X = centres[rng.integers(0, 16, size=6000)] + rng.normal(size=(6000, D))
     calls = []
-    kernel = gmm_module._sparse_moments
+    kernel = kernels_module.sparse_moments
 
     def counting(*args: np.ndarray) -> None:
         calls.append(1)
         kernel(*args)
 
-    monkeypatch.setattr(gmm_module, "_sparse_moments", counting)
+    monkeypatch.setattr(kernels_module, "sparse_moments", counting)
     sparse = JointGMM(16, layout=LAYOUT, max_iter=10, tol=0.0, random_state=1).fit(X)
     assert calls  # the posteriors of separated components are peaked: the sparse kernel ran
     monkeypatch.setattr(gmm_module, "_SPARSE_FRACTION", -1.0)

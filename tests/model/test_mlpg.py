@@ -1,11 +1,16 @@
 from __future__ import annotations
 
+import subprocess
+import sys
+from unittest import mock
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from avlips.errors import InputShapeError
+from avlips.model import mlpg as mlpg_module
 from avlips.model.mlpg import edge_mask, mlpg, mlpg_full
 from avlips.streams import STATIC_DELTA, STATIC_DELTA_DELTA2, apply_windows, window_matrix
 
@@ -14,6 +19,21 @@ nnmnkwii_paramgen = pytest.importorskip("nnmnkwii.paramgen")
 # An asymmetric window set, so that left/right and the band stride are not only exercised by symmetric windows.
 SKEWED = ((0, 0, np.array([1.0])), (1, 2, np.array([0.2, -1.0, 0.5, 0.3])))
 WINDOW_SETS = {"static+delta": STATIC_DELTA, "static+delta+delta2": STATIC_DELTA_DELTA2, "skewed": SKEWED}
+
+
+def compiled_mlpg(mean: np.ndarray, var: np.ndarray, windows) -> np.ndarray:
+    """:func:`mlpg` through the compiled kernels."""
+    with mock.patch.object(mlpg_module, "_use_kernels", lambda unknowns: True):
+        return mlpg(mean, var, windows)
+
+
+def lapack_mlpg(mean: np.ndarray, var: np.ndarray, windows) -> np.ndarray:
+    """:func:`mlpg` through LAPACK (a short system in a process that has not loaded the kernels)."""
+    with mock.patch.object(mlpg_module, "_use_kernels", lambda unknowns: False):
+        return mlpg(mean, var, windows)
+
+
+SOLVERS = {"lapack": lapack_mlpg, "compiled": compiled_mlpg}
 
 
 def dense_mlpg(mean: np.ndarray, var: np.ndarray, windows) -> np.ndarray:
@@ -74,12 +94,36 @@ def test_mlpg_equals_nnmnkwii_and_dense(T: int, D: int, which: str, seed: int, l
     rng = np.random.default_rng(seed)
     mean = rng.standard_normal((T, D * len(windows))) * 3.0
     var = 10.0 ** rng.uniform(-log_spread, log_spread, mean.shape)
-    ours = mlpg(mean, var, windows)
     theirs = nnmnkwii_paramgen.mlpg(mean, var, windows)
     scale = np.abs(theirs).max() + 1e-300
-    assert ours.shape == (T, D)
-    np.testing.assert_allclose(ours, theirs, rtol=1e-8, atol=1e-8 * scale)
-    np.testing.assert_allclose(ours, dense_mlpg(mean, var, windows), rtol=1e-8, atol=1e-8 * scale)
+    dense = dense_mlpg(mean, var, windows)
+    for solve in SOLVERS.values():  # LAPACK for small systems, the compiled kernels for large ones
+        ours = solve(mean, var, windows)
+        assert ours.shape == (T, D)
+        np.testing.assert_allclose(ours, theirs, rtol=1e-8, atol=1e-8 * scale)
+        np.testing.assert_allclose(ours, dense, rtol=1e-8, atol=1e-8 * scale)
+
+
+def test_a_large_system_goes_to_the_compiled_kernels_and_agrees_with_lapack() -> None:
+    rng = np.random.default_rng(3)
+    T = mlpg_module.COMPILED_FROM // 4 + 1
+    mean = rng.standard_normal((T, 12))
+    var = rng.uniform(0.1, 3.0, mean.shape)
+    assert mlpg_module._use_kernels(T * 4)  # 4 dimensions: above COMPILED_FROM
+    assert mlpg_module._use_kernels(1000) == ("avlips.model.kernels" in sys.modules)  # small: only once loaded
+    with mock.patch.object(mlpg_module, "_lapack_mlpg", side_effect=AssertionError("LAPACK used")):
+        compiled = mlpg(mean, var, STATIC_DELTA_DELTA2)
+    lapack = lapack_mlpg(mean, var, STATIC_DELTA_DELTA2)
+    np.testing.assert_allclose(compiled, lapack, rtol=1e-9, atol=1e-9 * np.abs(lapack).max())
+
+
+def test_converting_a_clip_does_not_load_numba() -> None:
+    code = (
+        "import sys, numpy as np; from avlips.model.mlpg import mlpg; from avlips.streams import STATIC_DELTA;"
+        "mlpg(np.zeros((600, 40)), np.ones((600, 40)), STATIC_DELTA); print('numba' in sys.modules)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "False", done.stderr
 
 
 def test_global_variance_vector_is_used_for_every_frame() -> None:
@@ -161,9 +205,10 @@ def test_mlpg_full_cross_dimension_covariance_changes_the_result() -> None:
         (np.zeros((10, 4)), np.ones((9, 4)), "variances have shape"),
     ],
 )
-def test_bad_input_raises(mean: np.ndarray, var: np.ndarray, match: str) -> None:
+@pytest.mark.parametrize("solver", sorted(SOLVERS))
+def test_bad_input_raises(mean: np.ndarray, var: np.ndarray, match: str, solver: str) -> None:
     with pytest.raises(InputShapeError, match=match):
-        mlpg(mean, var, STATIC_DELTA)
+        SOLVERS[solver](mean, var, STATIC_DELTA)
 
 
 def test_bad_windows_and_full_covariances_raise() -> None:

@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-import scipy.fft
 
 from avlips.errors import FeatureError, InputShapeError
 from avlips.features.config import FeatureConfig
@@ -167,6 +166,19 @@ def _checked_samples(samples: np.ndarray, what: str = "audio") -> np.ndarray:
     return x
 
 
+@lru_cache(maxsize=8)
+def dct_matrix(n_in: int, n_out: int) -> np.ndarray:
+    """The first ``n_out`` orthonormal DCT-II basis vectors as an ``(n_in, n_out)`` matrix: ``x @ dct_matrix(...)`` is
+    ``scipy.fft.dct(x, type=2, norm="ortho")[..., :n_out]`` (to rounding; tested), without importing ``scipy.fft``
+    (45 ms of every command's start-up). For 40 mel bands a product is as fast as the transform."""
+    k = np.arange(n_out)[None, :]
+    n = np.arange(n_in)[:, None]
+    basis = np.cos(np.pi * k * (2 * n + 1) / (2 * n_in)) * np.sqrt(2.0 / n_in)
+    basis[:, 0] /= np.sqrt(2.0)
+    basis.setflags(write=False)
+    return basis
+
+
 def _cepstra(padded: np.ndarray, params: MfccParams, out: np.ndarray) -> None:
     """The MFCC of every frame of ``padded`` (frame ``j`` its samples ``[j * hop, j * hop + n_fft)``) into ``out``.
 
@@ -180,7 +192,7 @@ def _cepstra(padded: np.ndarray, params: MfccParams, out: np.ndarray) -> None:
     for b in range(0, frames.shape[0], FRAMES_PER_BATCH):
         power = np.abs(np.fft.rfft(frames[b : b + FRAMES_PER_BATCH] * window, axis=1)) ** 2  # (n, 1 + n_fft // 2)
         log_mel = 10.0 * np.log10(np.maximum(power @ mel_t, POWER_FLOOR))
-        out[b : b + FRAMES_PER_BATCH] = scipy.fft.dct(log_mel, type=2, axis=1, norm="ortho")[:, : params.n_mfcc]
+        out[b : b + FRAMES_PER_BATCH] = log_mel @ dct_matrix(params.n_mels, params.n_mfcc)
 
 
 def n_frames(n_samples: int, params: MfccParams) -> int:

@@ -41,7 +41,6 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-import numba
 import numpy as np
 from scipy.linalg import lapack
 
@@ -82,20 +81,6 @@ def _logsumexp_rows(L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 RESP_SKIP = 1e-12
 #: A block's M-step uses the sparse kernel when at most this fraction of its posteriors exceed RESP_SKIP.
 _SPARSE_FRACTION = 0.125
-
-
-@numba.njit(cache=True)
-def _sparse_moments(resp: np.ndarray, z: np.ndarray, skip: float, nk: np.ndarray, sums: np.ndarray) -> None:
-    """``nk += resp.sum(0)`` and ``sums += resp.T @ z`` over the posteriors above ``skip`` (in frame order)."""
-    n, M = resp.shape
-    K = z.shape[1]
-    for i in range(n):
-        for m in range(M):
-            r = resp[i, m]
-            if r > skip:
-                nk[m] += r
-                for k in range(K):
-                    sums[m, k] += r * z[i, k]
 
 
 def _floor_covariances(cov: np.ndarray, floor: np.ndarray) -> np.ndarray:
@@ -450,6 +435,8 @@ class JointGMM:
         total = 0.0
         d = self.layout.dim
         if self.covariance_type == "diag":
+            from avlips.model.kernels import sparse_moments  # numba: imported by training, not by conversion
+
             A, const = self._diag_coefficients(self.means_ - self._center, self.covariances_, self._wd)
             local = threading.local()
 
@@ -472,7 +459,7 @@ class JointGMM:
                     # Peaked posteriors (the usual case after a few iterations): only the entries that matter.
                     nk = np.zeros(resp.shape[1])
                     sums = np.zeros((resp.shape[1], zb.shape[1]))
-                    _sparse_moments(resp, zb, RESP_SKIP, nk, sums)
+                    sparse_moments(resp, zb, RESP_SKIP, nk, sums)
                     return float(lse.sum()), nk, sums
                 return float(lse.sum()), resp.sum(axis=0), resp.T @ zb
 

@@ -425,8 +425,9 @@ class LipsModel:
         save_npz(path, arrays, meta)
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> LipsModel:
-        """Read and validate a model file.
+    def load(cls, path: str | os.PathLike[str], *, samples: bool = True) -> LipsModel:
+        """Read and validate a model file; with ``samples=False`` its sample library (most of a model file's bytes,
+        needed only to render with the samples renderer) is left unread and ``samples`` is None.
 
         Raises
         ------
@@ -435,17 +436,22 @@ class LipsModel:
             not fit its layout and settings. The message names the file.
         """
         src = str(Path(path))
+        from avlips.samples import ARRAY_PREFIX
+
         arrays, meta = load_npz(
-            path, kind=FORMAT, versions=(VERSION,), error=ModelFormatError, max_bytes=MAX_MODEL_BYTES
-        )
+            path, kind=FORMAT, versions=(VERSION,), error=ModelFormatError, max_bytes=MAX_MODEL_BYTES,
+            skip=None if samples else (lambda name: name.startswith(ARRAY_PREFIX)),
+        )  # fmt: skip
         try:
-            return cls._from_parts(arrays, meta, src)
+            return cls._from_parts(arrays, meta, src, samples=samples)
         except AvlipsError as exc:  # e.g. a FeatureError of the feature settings: the model file is at fault
             msg = str(exc)
             raise ModelFormatError(msg if msg.startswith(src) else f"{src}: {msg}") from exc
 
     @classmethod
-    def _from_parts(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any], src: str) -> LipsModel:
+    def _from_parts(
+        cls, arrays: dict[str, np.ndarray], meta: dict[str, Any], src: str, *, samples: bool = True
+    ) -> LipsModel:
         for key in ("feature_config", "layout", "gmm", "normalization_streams", "eigenlips_keys", "training"):
             if key not in meta:
                 raise ModelFormatError(f"{src}: metadata entry {key!r} is missing")
@@ -489,7 +495,8 @@ class LipsModel:
             expected |= {f"shape.{k}" for k in shape_keys}
         from avlips.samples import sample_array_names, samples_from_arrays  # the sample library, optional
 
-        expected |= sample_array_names(meta.get("samples"))
+        if samples:
+            expected |= sample_array_names(meta.get("samples"))
         missing, extra = sorted(expected - set(arrays)), sorted(set(arrays) - expected)
         if missing:
             raise ModelFormatError(f"{src}: arrays {missing} are missing (truncated or damaged file?)")
@@ -546,7 +553,7 @@ class LipsModel:
                 NeuralSettings.from_dict(neural_meta.get("settings"), source=src),
                 source=src,
             )
-        if meta.get("samples") is not None:
+        if samples and meta.get("samples") is not None:
             model.samples = samples_from_arrays(
                 arrays, meta["samples"], source=src, n_components=layout.spec(TARGET_STREAM).static_dim
             )

@@ -10,10 +10,14 @@ Given per-frame means ``E`` and variances ``D`` of the static and dynamic featur
 all dimensions in one pass and factored by a banded square-root-free Cholesky (``L D L^T``) whose innermost loop runs
 over the independent systems, so it vectorises. Only the diagonals ``k = c1 - c2`` of window-coefficient pairs can be
 non-zero: for the paper's static + delta windows that is ``k = 2`` alone, so even and odd frames never meet and each
-dimension splits into two tridiagonal systems (the "stride" of the band). The kernels are compiled with numba (a
-dependency of librosa already), cached on disk after the first call. LAPACK's ``dpbtrf``, which
-``scipy.linalg.cholesky_banded`` calls, factors one system at a time and for a band this narrow spends its time in a
-BLAS call per column: on one ``12000``-unknown band it is as slow as nnmnkwii (about 1.3 ms for T = 600, D = 20).
+dimension splits into two tridiagonal systems (the "stride" of the band). The kernels
+(:mod:`avlips.model.kernels`) are compiled with numba (a dependency of librosa already), cached on disk after
+the first call, and imported on first use. LAPACK's ``dpbtrf``, which ``scipy.linalg.solveh_banded`` calls, factors
+one system at a time and for a band this narrow spends its time in a BLAS call per column: about 6 times slower per
+unknown (1-2 ms for T = 600, D = 28). Loading numba and its cached kernels costs about 0.4 s, though, so until a
+process has loaded them (training does, for EM and MCTE's :func:`mlpg_precision`) :func:`mlpg` solves systems of
+fewer than :data:`COMPILED_FROM` unknowns (a conversion of a clip of some seconds) with LAPACK; the two agree to
+rounding (tested).
 
 :func:`mlpg_full` handles a full conditional covariance per frame (Eq. 8-9), which couples the dimensions; its
 system is block-banded and is solved on the frame-major interleaved layout (unknown ``t * D + d``) with
@@ -29,18 +33,18 @@ the static block of their covariance (the dynamic components are marginalised ou
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
-import numba
 import numpy as np
-from scipy.linalg import cho_solve_banded, cholesky_banded
+from scipy.linalg import cho_solve_banded, cholesky_banded, solveh_banded
 
 from avlips.errors import InputShapeError
 from avlips.streams import Window, check_windows
 
-__all__ = ["mlpg", "mlpg_full", "edge_mask"]
+__all__ = ["COMPILED_FROM", "mlpg", "mlpg_full", "edge_mask"]
 
 
 def _max_half(windows: Sequence[tuple[int, int, np.ndarray]]) -> int:
@@ -94,68 +98,6 @@ def _frame_range(T: int, shift: int) -> tuple[slice, slice]:
     return slice(lo, hi), slice(lo - shift, hi - shift)
 
 
-@numba.njit(cache=True, error_model="numpy")
-def _ldl_kernel(ab: np.ndarray) -> bool:  # pragma: no cover - compiled
-    """In-place banded ``L D L^T`` (square-root-free Cholesky) of ``K`` independent systems.
-
-    ``ab[k, j, :] = A[j + k, j]`` (lower band) per system; on return ``ab[0, j]`` holds ``D_j`` and ``ab[k, j]``
-    the unit-lower ``L[j + k, j]``. The loop over frames is compiled; the innermost loop runs over the ``K``
-    independent systems, so it vectorises. Returns False if a pivot is not positive (not positive definite).
-    """
-    bw = ab.shape[0] - 1
-    T = ab.shape[1]
-    K = ab.shape[2]
-    inv = np.empty(K)
-    for j in range(T):
-        reach = min(bw, T - 1 - j)
-        d0 = ab[0, j]
-        ok = True
-        for q in range(K):
-            ok &= d0[q] > 0.0  # also False for NaN
-            inv[q] = 1.0 / d0[q]
-        if not ok:
-            return False
-        for k in range(1, reach + 1):
-            ak = ab[k, j]
-            for m in range(k, reach + 1):
-                am = ab[m, j]
-                tgt = ab[m - k, j + k]
-                for q in range(K):
-                    tgt[q] -= am[q] * inv[q] * ak[q]
-        for k in range(1, reach + 1):
-            ak = ab[k, j]
-            for q in range(K):
-                ak[q] *= inv[q]
-    return True
-
-
-@numba.njit(cache=True, error_model="numpy")
-def _solve_kernel(cb: np.ndarray, y: np.ndarray) -> None:  # pragma: no cover - compiled
-    """In-place ``L D L^T x = y`` with the factors of :func:`_ldl_kernel`; ``y`` is ``(T, K)``."""
-    bw = cb.shape[0] - 1
-    T = cb.shape[1]
-    K = cb.shape[2]
-    for j in range(T):
-        yj = y[j]
-        for k in range(1, min(bw, T - 1 - j) + 1):
-            lk = cb[k, j]
-            yk = y[j + k]
-            for q in range(K):
-                yk[q] -= lk[q] * yj[q]
-    for j in range(T):
-        d0 = cb[0, j]
-        yj = y[j]
-        for q in range(K):
-            yj[q] /= d0[q]
-    for j in range(T - 1, -1, -1):
-        yj = y[j]
-        for k in range(1, min(bw, T - 1 - j) + 1):
-            lk = cb[k, j]
-            yk = y[j + k]
-            for q in range(K):
-                yj[q] -= lk[q] * yk[q]
-
-
 @dataclass(frozen=True)
 class _Plan:
     """What the compiled kernels need to know about a set of windows (computed once per set)."""
@@ -190,90 +132,50 @@ def _plan(windows: Sequence[tuple[int, int, np.ndarray]]) -> _Plan:
     return _plan_for(tuple((left, right, tuple(float(c) for c in coef)) for left, right, coef in windows))
 
 
-@numba.njit(cache=True, error_model="numpy")
-def _generate_kernel(
-    mean: np.ndarray,
-    weights: np.ndarray,
-    invert: bool,
-    lefts: np.ndarray,
-    coefs: np.ndarray,
-    half: int,
-    stride: int,
-    bandwidth: int,
-) -> tuple[np.ndarray, np.ndarray, int]:  # pragma: no cover - compiled
-    """Assemble, factor and solve Eq. 5 for every dimension at once; returns ``(factor, y, status)``.
+def _lapack_mlpg(mean: np.ndarray, var: np.ndarray, windows: Sequence[tuple[int, int, np.ndarray]]) -> np.ndarray:
+    """Eq. 5 by LAPACK's banded Cholesky (``dpbsv``), the ``D`` systems laid end to end in one band.
 
-    ``weights`` are precisions (or variances when ``invert``), ``(T, n_win * D)`` window-major like ``mean``.
-    ``status`` is 0 on success, 1 for a non-finite mean or a weight that is not positive and finite, 2 for a system
-    that is not positive definite.
-
-    Row ``t`` of window ``i`` holds ``coefs[i, c]`` in column ``t + c - lefts[i]``; so ``A[j + k, j]`` gains
-    ``coefs[i, c1] coefs[i, c2] p[t]`` for ``c1 - c2 = k`` and ``j = t + c2 - lefts[i]``, and ``b[j]`` gains
-    ``coefs[i, c1] p[t] mean[t]`` with ``j = t + c1 - lefts[i]``. Columns outside ``[0, T)`` do not exist (the
-    edges of :func:`avlips.streams.window_matrix`) and windows ``i >= 1`` are skipped in the first and last ``half``
-    frames (nnmnkwii's edge rule). The band is stored as ``band[k // stride, j, d] = A_d[j + k, j]`` with ``T``
-    padded to ``n * stride`` by identity rows; in memory that is the folded ``(kb + 1, n, stride * D)`` band in
-    which frame ``j`` of dimension ``d`` is frame ``j // stride`` of system ``(j % stride) * D + d``.
+    The same system as :class:`BandedFactor` (the same edge rule), assembled with numpy slices; about 6 times slower
+    per unknown than the compiled kernels (1-2 ms for T = 600, D = 28) but free of numba's 0.4 s load, so short
+    conversions come here. Systems of different dimensions never meet: the band entries that would join the last
+    frame of one to the first of the next are never written.
     """
-    T = mean.shape[0]
-    width = mean.shape[1]
-    n_win = lefts.shape[0]
-    D = width // n_win
-    n = (T + stride - 1) // stride
-    kb = bandwidth // stride
-    band = np.zeros((kb + 1, n * stride, D))
-    rhs = np.zeros((n * stride, D))
-    cb = band.reshape((kb + 1, n, stride * D))
-    y = rhs.reshape((n, stride * D))
-    prec = np.empty((T, width))
-    pm = np.empty((T, width))
-    good = True
-    for t in range(T):
-        wr, mr, pr, qr = weights[t], mean[t], prec[t], pm[t]
-        for c in range(width):
-            w = wr[c]
-            good &= (w > 0.0) & (w < np.inf) & (np.abs(mr[c]) < np.inf)
-            p = 1.0 / w if invert else w
-            pr[c] = p
-            qr[c] = p * mr[c]
-    if not good:
-        return cb, y, 1
-    for i in range(n_win):
-        left = lefts[i]
-        t_first = half if i > 0 else 0
-        t_end = T - half if i > 0 else T
-        off = i * D
-        for c1 in range(coefs.shape[1]):
-            a = coefs[i, c1]
-            if a == 0.0:
-                continue
-            lo = max(t_first, left - c1)
-            hi = min(t_end, T + left - c1)
-            for t in range(lo, hi):
-                dst = rhs[t + c1 - left]
-                src = pm[t]
-                for d in range(D):
-                    dst[d] += a * src[off + d]
-            for c2 in range(c1 + 1):
-                b = coefs[i, c2]
-                if b == 0.0:
-                    continue
-                bk = band[(c1 - c2) // stride]
-                ab_coef = a * b
-                lo = max(t_first, left - c2)
-                hi = min(t_end, T + left - c1)
-                for t in range(lo, hi):
-                    dst = bk[t + c2 - left]
-                    src = prec[t]
-                    for d in range(D):
-                        dst[d] += ab_coef * src[off + d]
-    for j in range(T, n * stride):
-        for d in range(D):
-            band[0, j, d] = 1.0
-    if not _ldl_kernel(cb):
-        return cb, y, 2
-    _solve_kernel(cb, y)
-    return cb, y, 0
+    plan = _plan(windows)
+    T, width = mean.shape
+    D, bw = width // len(windows), plan.bandwidth
+    if not (np.all(np.isfinite(mean)) and np.all((var > 0.0) & (var < np.inf))):
+        raise InputShapeError("MLPG means must be finite and variances positive and finite")
+    band = np.zeros((bw + 1, D, T))  # band[k, d, j] = A_d[j + k, j]
+    rhs = np.zeros((D, T))
+    for i, (left, _, coef) in enumerate(windows):
+        prec = 1.0 / var[:, i * D : (i + 1) * D].T
+        pm = prec * mean[:, i * D : (i + 1) * D].T
+        t_first, t_end = (plan.half, T - plan.half) if i > 0 else (0, T)  # nnmnkwii's edge rule
+        for c1 in map(int, np.flatnonzero(coef)):
+            lo, hi = max(t_first, left - c1), min(t_end, T + left - c1)
+            if hi > lo:  # row t of window i holds coef[c1] in column t + c1 - left
+                rhs[:, lo + c1 - left : hi + c1 - left] += coef[c1] * pm[:, lo:hi]
+            for c2 in map(int, np.flatnonzero(coef[: c1 + 1])):
+                lo, hi = max(t_first, left - c2), min(t_end, T + left - c1)
+                if hi > lo:
+                    band[c1 - c2, :, lo + c2 - left : hi + c2 - left] += coef[c1] * coef[c2] * prec[:, lo:hi]
+    try:
+        y = solveh_banded(band.reshape(bw + 1, D * T), rhs.reshape(-1), lower=True, check_finite=False)
+    except np.linalg.LinAlgError as exc:
+        raise InputShapeError("MLPG system is not positive definite (variances too far apart in scale?)") from exc
+    return y.reshape(D, T).T
+
+
+#: Unknowns (frames x dimensions) from which :func:`mlpg` uses the compiled kernels even before they are loaded:
+#: there numba's one-off load (about 0.4 s) is paid back within the call (LAPACK takes about 3.3 us an unknown, the
+#: kernels 0.5 us).
+COMPILED_FROM = 150_000
+
+
+def _use_kernels(unknowns: int) -> bool:
+    """The compiled kernels for a large system, or once this process has loaded them (training does): then they are
+    free; LAPACK otherwise (a command converting one clip never pays numba's load)."""
+    return unknowns >= COMPILED_FROM or "avlips.model.kernels" in sys.modules
 
 
 class BandedFactor:
@@ -289,10 +191,12 @@ class BandedFactor:
     def __init__(
         self, mean: np.ndarray, weights: np.ndarray, windows: Sequence[tuple[int, int, np.ndarray]], invert: bool
     ) -> None:
+        from avlips.model.kernels import generate_kernel  # numba: loaded on first use (see that module)
+
         plan = _plan(windows)
         T, width = mean.shape
         self.T, self.D, self.s = T, width // len(windows), plan.stride
-        self.cb, y, status = _generate_kernel(
+        self.cb, y, status = generate_kernel(
             mean, weights, invert, plan.lefts, plan.coefs, plan.half, plan.stride, plan.bandwidth
         )
         if status == 1:
@@ -307,10 +211,12 @@ class BandedFactor:
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """``(W^T P W)^-1 rhs`` for ``rhs`` of shape ``(T, D)`` (MCTE's adjoint)."""
+        from avlips.model.kernels import solve_kernel
+
         y = np.zeros((self.cb.shape[1] * self.s, self.D))
         y[: self.T] = rhs
         y = y.reshape(self.cb.shape[1], self.s * self.D)
-        _solve_kernel(self.cb, y)
+        solve_kernel(self.cb, y)
         return self._unfold(y)
 
 
@@ -354,6 +260,8 @@ def mlpg(mean_frames: np.ndarray, variance_frames: np.ndarray, windows: Sequence
     wins = check_windows(windows, what="MLPG windows")
     mean, var = _check_frames(mean_frames, variance_frames, len(wins))
     try:
+        if not _use_kernels(mean.shape[0] * (mean.shape[1] // len(wins))):
+            return _lapack_mlpg(mean, var, wins)
         return BandedFactor(np.ascontiguousarray(mean), np.ascontiguousarray(var), wins, invert=True).y
     except InputShapeError:
         _check_values(mean, var)  # the precise message, when the values are at fault

@@ -12,10 +12,9 @@ which would need the whole signal), so no frame depends on the future beyond its
 from __future__ import annotations
 
 import numpy as np
-import scipy.fft
 
 from avlips.errors import InputShapeError
-from avlips.features.audio import MfccParams, mel_filters, periodic_hann
+from avlips.features.audio import MfccParams, dct_matrix, mel_filters, periodic_hann
 
 __all__ = ["MfccParams", "StreamingMFCC"]  # MfccParams is features.audio's, re-exported for the streaming API
 
@@ -47,10 +46,8 @@ class StreamingMFCC:
         # the offline filterbank itself (float32, as librosa's), so both analyses filter alike
         self._mel = mel_filters(params).astype(dtype)
         self._mel_t = np.ascontiguousarray(self._mel.T)
-        # the orthonormal DCT-II as a matrix (n_mels, n_mfcc): a product is cheaper than a transform for a few frames
-        self._dct = np.ascontiguousarray(
-            scipy.fft.dct(np.eye(params.n_mels), axis=1, type=2, norm="ortho")[:, : params.n_mfcc]
-        )
+        # the orthonormal DCT-II as a matrix (n_mels, n_mfcc), the offline analysis's own
+        self._dct = dct_matrix(params.n_mels, params.n_mfcc)
         # Frame t's window starts at sample t*hop - left: librosa pads n_fft // 2 in front, then centres the window
         # of win_length inside the n_fft frame.
         self._left = params.n_fft // 2 - (params.n_fft - params.win_length) // 2
