@@ -7,6 +7,8 @@ Run from the project root (one process; other load on the machine changes the fi
 
 (a) MLPG: :func:`avlips.model.mlpg.mlpg` against ``nnmnkwii.paramgen.mlpg``, T = 600 frames, 20 dimensions, static +
     delta (goal: at least 10 times faster). Best of several repeats, after a warm-up call (the first call compiles).
+    Both of avlips' solvers: the compiled kernels (training, and any process that has loaded them) and LAPACK's banded
+    Cholesky (a one-off conversion of a short clip, which never pays numba's 0.4 s load).
 (b) One diagonal EM iteration: :class:`avlips.model.gmm.JointGMM` against scikit-learn's ``GaussianMixture`` on
     200,000 frames x 91 dimensions x 64 components from the same initial parameters (goal: at most half its time).
     The time per iteration is ``(t(3 iterations) - t(1 iteration)) / 2`` of whole ``fit`` calls, so set-up is not
@@ -49,19 +51,25 @@ def best_time(fn: Callable[[], object], *, repeat: int, number: int) -> float:
 def bench_mlpg(T: int, D: int, repeat: int) -> list[tuple[str, str, str]]:
     from nnmnkwii.paramgen import mlpg as nnmnkwii_mlpg
 
+    import avlips.model.kernels  # noqa: F401  (loaded, as in training: mlpg then uses the compiled kernels)
+    import avlips.model.mlpg as mlpg_module
+
     rng = np.random.default_rng(0)
     mean = rng.standard_normal((T, 2 * D))
     var = rng.uniform(0.05, 2.0, (T, 2 * D))
-    ours = mlpg(mean, var, STATIC_DELTA)  # warm-up: compiles (or loads the cached) kernels
     theirs = nnmnkwii_mlpg(mean, var, STATIC_DELTA)
-    diff = float(np.abs(ours - theirs).max() / np.abs(theirs).max())
-    t_ours = best_time(lambda: mlpg(mean, var, STATIC_DELTA), repeat=repeat, number=50)
     t_theirs = best_time(lambda: nnmnkwii_mlpg(mean, var, STATIC_DELTA), repeat=repeat, number=10)
     label = f"MLPG T={T} D={D} static+delta"
-    return [
-        (label, "nnmnkwii.paramgen.mlpg", f"{1e3 * t_theirs:.3f} ms"),
-        (label, "avlips mlpg", f"{1e3 * t_ours:.3f} ms  ({t_theirs / t_ours:.1f}x faster; max rel. diff {diff:.1e})"),
-    ]
+    rows = [(label, "nnmnkwii.paramgen.mlpg", f"{1e3 * t_theirs:.3f} ms")]
+    solvers = {"avlips mlpg, compiled kernels": mlpg, "avlips mlpg, LAPACK": mlpg_module._lapack_mlpg}
+    for name, solve in solvers.items():
+        ours = solve(mean, var, STATIC_DELTA)  # warm-up: compiles (or loads the cached) kernels
+        diff = float(np.abs(ours - theirs).max() / np.abs(theirs).max())
+        t_ours = best_time(lambda s=solve: s(mean, var, STATIC_DELTA), repeat=repeat, number=50)  # type: ignore[misc]
+        rows.append(
+            (label, name, f"{1e3 * t_ours:.3f} ms  ({t_theirs / t_ours:.1f}x faster; max rel. diff {diff:.1e})")
+        )
+    return rows
 
 
 def random_gmm_frames(n: int, d: int, m: int, rng: np.random.Generator) -> np.ndarray:

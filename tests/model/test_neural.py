@@ -356,3 +356,31 @@ def test_a_shorter_lookahead_reads_less_of_the_future_and_says_so() -> None:
     assert errors[6] < 0.5 * errors[0], errors
     with pytest.raises(InputShapeError, match="lookahead must be an integer in"):
         NeuralSettings(context=12, lookahead=13)
+
+
+def test_the_joint_output_layer_gives_the_two_table_conversion() -> None:
+    # The lip shape goes through one output layer with the lips (its columns already MLPG's side-by-side layout):
+    # the same numbers as the lips' layer and the shape head apart, and the lips the same with and without it.
+    train = corpus(12, 160, 1)
+    for u in train:
+        u["shape"] = np.stack([u["lips"][:, 0] - u["lips"][:, 1], 0.5 * u["lips"][:, 1]], axis=1)
+    conv = NeuralConverter(LAYOUT, dataclasses.replace(SETTINGS, epochs=5)).fit(train)
+    assert conv.n_shape == 2
+    u = corpus(1, 150, 4)[0]
+    lost = np.zeros(150, bool)
+    lost[40:70] = True
+    for mode in MODES:
+        net = conv._nets[mode]
+        assert net.joint is not None
+        for missing in (None, lost):
+            got = conv.convert_targets(u, mode, missing)
+            net._joint = None  # the two tables: the lips' layer, the head, interleaved for one MLPG solve
+            try:
+                ref = conv.convert_targets(u, mode, missing)
+            finally:
+                net.attach_shape(net.shape, 2)
+            for key in ("lips", "shape"):
+                np.testing.assert_allclose(got[key], ref[key], rtol=1e-5, atol=1e-5 * np.abs(ref[key]).max())
+            np.testing.assert_array_equal(got["lips"], conv.convert_targets(u, mode, missing, shape=False)["lips"])
+            raw = conv.convert_targets(u, mode, missing, use_mlpg=False)
+            assert raw["lips"].shape == (150, 2) and raw["shape"].shape == (150, 2)

@@ -76,7 +76,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -305,6 +305,19 @@ class _Head:
         return out.astype(np.float64) * self.target_scale + self.target_mean
 
 
+@dataclass(frozen=True)
+class _JointLayer:
+    """A network's lips output layer and its shape head as one layer, the two targets' columns side by side."""
+
+    weight: np.ndarray  # (h, n_lips_out + n_shape_out) float32
+    bias: np.ndarray  # float32
+    scale: np.ndarray  # float64, the standardisation of each column
+    mean: np.ndarray
+    variance: np.ndarray  # MLPG's variances, in the same order
+    lips: np.ndarray  # the joint column of each lips output
+    shape: np.ndarray  # the joint column of each shape-head output
+
+
 @dataclass
 class _Net:
     """One mode's networks (an ensemble, averaged), the targets' standardisation and MLPG's variances."""
@@ -314,6 +327,10 @@ class _Net:
     target_scale: np.ndarray  # (n_out,) float64
     variance: np.ndarray  # (n_out,) float64, in lips units
     shape: _Head | None = None
+    #: With a shape head and one member: the lips' output layer and the head as one layer whose columns are the two
+    #: targets side by side (:func:`~avlips.model.shape.side_by_side`), its standardisation and variances
+    #: (:meth:`attach_shape`).
+    _joint: _JointLayer | None = field(default=None, init=False, repr=False, compare=False)
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Standardised outputs ``(N, n_out)`` float32: the mean of the members' outputs."""
@@ -326,18 +343,72 @@ class _Net:
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         """Means ``(N, n_out)`` float64 in lips units."""
+        if self._joint is not None:  # the lips of the joint layer: the same numbers with and without the shape
+            return self.joint_means(x)[:, self._joint.lips]
         return self.forward(x).astype(np.float64) * self.target_scale + self.target_mean
 
     def predict_both(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The lips means and, with a shape head, the shape's ``[static | delta | ...]`` means."""
         if self.shape is None:
             return self.predict(x), None
+        if self._joint is not None:
+            joint = self.joint_means(x)
+            return joint[:, self._joint.lips], joint[:, self._joint.shape]
         hidden, out = _forward_hidden(self.members[0], x)
         for member in self.members[1:]:
             out += _forward(member, x)
         if len(self.members) > 1:
             out /= np.float32(len(self.members))
         return out.astype(np.float64) * self.target_scale + self.target_mean, self.shape.predict(hidden)
+
+    def attach_shape(self, head: _Head, n_windows: int) -> None:
+        """Give the network its lip-shape head; with one member, build the joint output layer (see :meth:`joint`)."""
+        self.shape = head
+        self._joint = None
+        if len(self.members) != 1:
+            return
+        weights, biases = self.members[0]
+        n_lips, n_shape = weights[-1].shape[1], head.weight.shape[1]
+        lips_cols = np.arange(n_lips).reshape(n_windows, -1)
+        shape_cols = n_lips + np.arange(n_shape).reshape(n_windows, -1)
+        order = np.concatenate([lips_cols, shape_cols], axis=1).reshape(-1)  # window-major, lips then shape
+        where = np.argsort(order)  # the joint column of each original output
+        self._joint = _JointLayer(
+            weight=np.ascontiguousarray(np.concatenate([weights[-1], head.weight], axis=1)[:, order]),
+            bias=np.concatenate([biases[-1], head.bias])[order].astype(np.float32),
+            scale=np.concatenate([self.target_scale, head.target_scale])[order],
+            mean=np.concatenate([self.target_mean, head.target_mean])[order],
+            variance=np.concatenate([self.variance, head.variance])[order],
+            lips=where[:n_lips],
+            shape=where[n_lips:],
+        )
+
+    @property
+    def joint(self) -> _JointLayer | None:
+        """The lips' and the shape's ``[static | delta | ...]`` outputs as one layer whose columns are the two targets
+        side by side (``side_by_side(lips, shape, n_windows)``, the layout of one MLPG solve for both); None without
+        a shape head or with an ensemble.
+
+        One product for both targets and no interleaving of two tables per utterance: the lip shape's share of
+        conversion (issue 12 asks at most 10 %). The lips then come from the joint layer whether or not the shape is
+        asked for (:meth:`predict`), so they are the same numbers either way.
+        """
+        return self._joint
+
+    def joint_means(self, x: np.ndarray) -> np.ndarray:
+        """Means ``(N, n_lips_out + n_shape_out)`` float64 of the :attr:`joint` layer's columns."""
+        joint = self._joint
+        assert joint is not None
+        weights, biases = self.members[0]
+        h = np.asarray(x, dtype=np.float32)
+        for w, b in zip(weights[:-1], biases[:-1], strict=True):
+            h = h @ w
+            h += b
+            np.maximum(h, 0.0, out=h)
+        out = h @ joint.weight
+        out += joint.bias
+        means: np.ndarray = out.astype(np.float64) * joint.scale + joint.mean
+        return means
 
 
 @dataclass
@@ -578,6 +649,9 @@ class NeuralConverter:
             if not missing.any():
                 missing = None
         stacked = self.stack_inputs(inputs, mode, missing)
+        raw = not (self.settings.mlpg if use_mlpg is None else use_mlpg)
+        if shape and net.joint is not None:
+            return self._convert_joint(net, mode, inputs, stacked, missing, raw)
         means, shape_means = net.predict_both(stacked) if shape else (net.predict(stacked), None)
         var = np.broadcast_to(net.variance, means.shape)
         shape_var = None
@@ -604,7 +678,6 @@ class NeuralConverter:
                 if shape_means is not None and shape_var is not None and net.shape is not None:
                     shape_means[missing] = net.shape.target_mean
                     shape_var[missing] = net.shape.target_scale**2
-        raw = not (self.settings.mlpg if use_mlpg is None else use_mlpg)
         if shape_means is None or shape_var is None:
             lips = np.ascontiguousarray(means[:, : self.n_lips]) if raw else mlpg(means, var, self.windows)
             return {TARGET: lips}
@@ -617,6 +690,38 @@ class NeuralConverter:
             TARGET: np.ascontiguousarray(both[:, : self.n_lips]),
             SHAPE: np.ascontiguousarray(both[:, self.n_lips :]),
         }
+
+    def _convert_joint(
+        self,
+        net: _Net,
+        mode: str,
+        inputs: Mapping[str, np.ndarray],
+        stacked: np.ndarray,
+        missing: np.ndarray | None,
+        raw: bool,
+    ) -> dict[str, np.ndarray]:
+        """:meth:`convert_targets` with the lip shape through the network's joint output layer: its means are already
+        the layout of one MLPG solve for both targets (the same fallback rule on frames without AUs)."""
+        joint = net.joint
+        assert joint is not None
+        means = net.joint_means(stacked)
+        var = np.broadcast_to(joint.variance, means.shape)
+        if missing is not None:
+            var = var.copy()
+            if "mfcc" in inputs:
+                speech = self._net("speech") if "speech" in self._nets else None
+                if speech is None or speech.joint is None:
+                    raise InputShapeError(f"{mode} falls back to speech on frames without AUs: fit mode 'speech' too")
+                means[missing] = speech.joint_means(self.stack_inputs(inputs, "speech")[missing])
+                var[missing] = speech.joint.variance
+            else:  # no input at all on those frames: the training mean, with the training variance
+                means[missing] = joint.mean
+                var[missing] = joint.scale**2
+        k, n = self.n_lips, self.n_lips + self.n_shape
+        if raw:  # the statics: the first block of the window-major columns
+            return {TARGET: np.ascontiguousarray(means[:, :k]), SHAPE: np.ascontiguousarray(means[:, k:n])}
+        both = mlpg(means, var, self.windows)
+        return {TARGET: np.ascontiguousarray(both[:, :k]), SHAPE: np.ascontiguousarray(both[:, k:])}
 
     # ---------------------------------------------------------------------------------------------------- fit
     def fit(
@@ -723,7 +828,7 @@ class NeuralConverter:
             t_head = time.perf_counter()
             if with_shape:
                 with threadpool_limits(limits=1):
-                    net.shape = self._fit_shape_head(members[0], data, np.concatenate(shapes))
+                    net.attach_shape(self._fit_shape_head(members[0], data, np.concatenate(shapes)), len(self.windows))
             mode_info: dict[str, Any] = runs[0] if len(runs) == 1 else {"members": runs}
             mode_info["seconds"] = round(time.perf_counter() - t0, 3)
             mode_info["shape_head_seconds"] = round(time.perf_counter() - t_head, 3) if with_shape else 0.0
@@ -1000,7 +1105,8 @@ class NeuralConverter:
                 vecs[key] = a.copy()
             conv._nets[mode] = _Net(members, vecs["target_mean"], vecs["target_scale"], vecs["variance"])
             if f"{mode}.shape.w" in arrays:
-                conv._nets[mode].shape = cls._head_from_arrays(arrays, mode, settings, len(conv.windows), source)
+                head = cls._head_from_arrays(arrays, mode, settings, len(conv.windows), source)
+                conv._nets[mode].attach_shape(head, len(conv.windows))
                 expected.update(f"{mode}.shape.{k}" for k in ("w", "b", "target_mean", "target_scale", "variance"))
         heads = {m: net.shape.weight.shape[1] // len(conv.windows) for m, net in conv._nets.items() if net.shape}
         if heads and (len(heads) != len(conv._nets) or len(set(heads.values())) != 1):
