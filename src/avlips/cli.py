@@ -157,6 +157,21 @@ def _add_extract(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="fail a recording whose video has damaged frames (by default they are left out, with a warning)",
     )
+
+    def mouth_scale(text: str) -> int | str:
+        if text == "auto":
+            return "auto"
+        return _int_in(1, 4, "auto or an integer from 1 to 4")(text)
+
+    p.add_argument(
+        "--mouth-scale",
+        type=mouth_scale,
+        default="auto",
+        metavar="auto|1|2|3|4",
+        help="also cut each mouth at K times the 80x48 crop for the samples renderer (HD video: sharper rendered "
+        "mouths); auto (default): K = the video's frame pixels per crop pixel, rounded, when at least 1.5, at most "
+        "4 (GRID-sized video: none); 1: none",
+    )
     _common(p)
     p.set_defaults(handler=_run_extract)
 
@@ -174,7 +189,10 @@ def _run_extract(args: argparse.Namespace) -> int:
             print(counts, file=sys.stderr if not summary.ok else sys.stdout)
 
     try:
-        summary = extract_corpus(args.corpus_dir, args.output, jobs=args.jobs, quiet=args.quiet, strict=args.strict)
+        summary = extract_corpus(
+            args.corpus_dir, args.output, jobs=args.jobs, quiet=args.quiet, strict=args.strict,
+            mouth_scale=args.mouth_scale,
+        )  # fmt: skip
     except ExtractInterrupted as stop:
         show(stop.summary)
         print("avlips: interrupted; the manifest lists the recordings done: run the same command to go on",

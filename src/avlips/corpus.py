@@ -71,7 +71,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from avlips.errors import AvlipsError, FaceNotFoundError, FeatureError, InputShapeError, MediaError
-from avlips.features.config import FeatureConfig
+from avlips.features.config import MAX_MOUTH_SCALE, FeatureConfig, MouthScale, check_mouth_scale
 from avlips.features.lip_shape import N_SHAPE_POINTS
 from avlips.fileio import (
     MAX_META_BYTES,
@@ -84,6 +84,7 @@ from avlips.fileio import (
     write_json,
 )
 from avlips.progress import progress
+from avlips.samples import JpegCrops, jpeg_bytes_bound
 from avlips.streams import resample_to_times
 from avlips.timing import Laps
 
@@ -171,6 +172,13 @@ class UtteranceFeatures:
         has no lip-shape target).
     lip_neutral : (K, 3) float64 or None
         The recording's neutral lip shape (the same subset of its neutral face shape); given with ``lip_shape``.
+    render_mouth : avlips.samples.JpegCrops or None
+        The render crops of an HD recording: every frame's crop ``k`` times the size (2 <= k <= 4), cut by
+        ``mouth_transforms`` scaled by ``k`` (:func:`avlips.features.mouth.scale_transforms`) and stored as JPEG;
+        the samples renderer's library is made of them. None (the default, and every file before them): the video
+        is about the crop's resolution (``mouth_scale`` 1), ``mouth`` is all there is.
+    mouth_scale
+        What extraction was asked for: ``"auto"`` or a forced scale 1 to 4 (the cache redoes a file asked otherwise).
     stamps
         Size and modification time of the source files when extracted (the cache check compares them).
     """
@@ -189,6 +197,8 @@ class UtteranceFeatures:
     stamps: tuple[SourceStamp, ...] = field(default=())
     lip_shape: np.ndarray | None = None
     lip_neutral: np.ndarray | None = None
+    render_mouth: JpegCrops | None = None
+    mouth_scale: MouthScale = 1
 
     def __post_init__(self) -> None:
         where = self.source or self.id or "features"
@@ -227,6 +237,13 @@ class UtteranceFeatures:
             raise FeatureError(f"{where}: mouth must be uint8 and face_valid bool")
         if not (np.isfinite(self.fps) and self.fps > 0):
             raise FeatureError(f"{where}: fps must be positive, got {self.fps}")
+        if self.render_mouth is not None:
+            self.render_mouth.validate(where, n_frames=Tv, base_shape=(cfg.mouth_height, cfg.mouth_width))
+
+    @property
+    def render_scale(self) -> int:
+        """The render crops' scale ``k``, 1 without them."""
+        return 1 if self.render_mouth is None else int(self.render_mouth.scale)
 
     @property
     def n_video_frames(self) -> int:
@@ -246,6 +263,10 @@ class UtteranceFeatures:
         if self.lip_shape is not None and self.lip_neutral is not None:
             arrays["lip_shape"] = np.asarray(self.lip_shape, dtype=np.float64)
             arrays["lip_neutral"] = np.asarray(self.lip_neutral, dtype=np.float64)
+        render = self.render_mouth
+        if render is not None:  # JPEG already: stored as it is (the archive's deflate would gain nothing)
+            arrays["render_images"] = np.asarray(render.images, dtype=np.uint8)
+            arrays["render_offsets"] = np.asarray(render.offsets, dtype=np.int64)
         first = self.stamps[0] if self.stamps else None
         meta = {
             "format": FEATURES_FORMAT,
@@ -260,7 +281,10 @@ class UtteranceFeatures:
             "sources": [s.to_dict() for s in self.stamps],
             "video_frames": self.n_video_frames,
             "mfcc_frames": int(len(self.mfcc)),
+            "mouth_scale": self.mouth_scale,
         }
+        if render is not None:
+            meta["render_mouth"] = {"scale": int(render.scale), "quality": int(render.quality)}
         save_npz(path, arrays, meta, compress=True)
 
     @classmethod
@@ -279,6 +303,7 @@ class UtteranceFeatures:
         try:
             config = FeatureConfig.from_dict(dict(meta["config"]), source=str(path))
             stamps = tuple(SourceStamp(str(s["path"]), int(s["size"]), int(s["mtime_ns"])) for s in meta["sources"])
+            render = _render_mouth(arrays, meta, config, str(path))
             return cls(
                 id=str(meta["id"]),
                 mfcc=arrays["mfcc"],
@@ -294,6 +319,8 @@ class UtteranceFeatures:
                 stamps=stamps,
                 lip_shape=arrays.get("lip_shape"),
                 lip_neutral=arrays.get("lip_neutral"),
+                render_mouth=render,
+                mouth_scale=_stored_mouth_scale(meta, str(path)),
             )
         except FeatureError as exc:
             msg = str(exc)
@@ -327,12 +354,69 @@ class UtteranceFeatures:
             "lip_shape": (tv, N_SHAPE_POINTS, 3),
             "lip_neutral": (N_SHAPE_POINTS, 3),
         }
+        render = _render_meta(meta, source)
+        if render is not None:
+            k = render[0]
+            bound = jpeg_bytes_bound(tv, (k * cfg.mouth_height, k * cfg.mouth_width))
+            expected["render_offsets"] = (tv + 1,)
+            for name, dtype in (("render_images", np.uint8), ("render_offsets", np.int64)):
+                if name not in headers:
+                    raise FeatureError(f"{source}: the metadata lists render crops but the array {name!r} is missing")
+                if headers[name].dtype != dtype or len(headers[name].shape) != 1:
+                    raise FeatureError(
+                        f"{source}: array {name!r} must be a 1-D {np.dtype(dtype)} array, it declares "
+                        f"{headers[name].dtype} {headers[name].shape} (a damaged or crafted file)"
+                    )
+            if headers["render_images"].shape[0] > bound:
+                raise FeatureError(
+                    f"{source}: array 'render_images' declares {headers['render_images'].shape[0]} bytes, more than "
+                    f"{tv} JPEG crops at scale {k} can take ({bound}; a damaged or crafted file)"
+                )
+        elif "render_images" in headers or "render_offsets" in headers:
+            raise FeatureError(f"{source}: render crop arrays without their metadata (a damaged or crafted file)")
         for name, header in headers.items():
             if name in expected and header.shape != expected[name]:
                 raise FeatureError(
                     f"{source}: array {name!r} declares shape {header.shape}, the metadata implies {expected[name]} "
                     "(a damaged or crafted file)"
                 )
+
+
+def _render_meta(meta: Mapping[str, Any], source: str) -> tuple[int, int] | None:
+    """The ``(scale, quality)`` of a feature file's render crops, None without; :class:`FeatureError` if malformed."""
+    entry = meta.get("render_mouth")
+    if entry is None:
+        return None
+    scale = entry.get("scale") if isinstance(entry, dict) else None
+    quality = entry.get("quality") if isinstance(entry, dict) else None
+    ok = all(isinstance(v, int) and not isinstance(v, bool) for v in (scale, quality))
+    if not (ok and 2 <= scale <= MAX_MOUTH_SCALE and 1 <= quality <= 100):  # type: ignore[operator]
+        raise FeatureError(f"{source}: malformed render crop metadata {entry!r:.80}")
+    return int(scale), int(quality)  # type: ignore[arg-type]
+
+
+def _render_mouth(
+    arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], config: FeatureConfig, source: str
+) -> JpegCrops | None:
+    """The render crops of a loaded feature file (checked again by :class:`UtteranceFeatures`), None without."""
+    render = _render_meta(meta, source)
+    if render is None:
+        if "render_images" in arrays or "render_offsets" in arrays:
+            raise FeatureError(f"{source}: render crop arrays without their metadata (a damaged or crafted file)")
+        return None
+    if "render_images" not in arrays or "render_offsets" not in arrays:
+        raise FeatureError(f"{source}: the metadata lists render crops but their arrays are missing")
+    k, quality = render
+    shape = (k * config.mouth_height, k * config.mouth_width)
+    return JpegCrops(arrays["render_images"], arrays["render_offsets"], shape, k, quality)
+
+
+def _stored_mouth_scale(meta: Mapping[str, Any], source: str) -> MouthScale:
+    """The ``mouth_scale`` a file was extracted with (files before it: 1, they hold no render crops)."""
+    try:
+        return check_mouth_scale(meta.get("mouth_scale", 1))
+    except InputShapeError as exc:
+        raise FeatureError(f"{source}: {exc}") from exc
 
 
 def _read_meta(path: Path) -> dict[str, Any] | None:
@@ -466,6 +550,7 @@ def extract_recording(
     cpu_timings: dict[str, float] | None = None,
     strict: bool = False,
     notes: list[str] | None = None,
+    mouth_scale: MouthScale = 1,
 ) -> UtteranceFeatures:
     """Extract the MFCC, AU and mouth-crop streams of one recording (also used on a single clip for conversion).
 
@@ -489,6 +574,11 @@ def extract_recording(
         out: ``face_valid`` False, as if the face had not been found there.
     notes
         If given, a warning naming the file and the count of damaged frames is appended when there are any.
+    mouth_scale
+        The render crop (``render_mouth``, for the samples renderer's library): ``"auto"`` cuts one when the video
+        holds at least 1.5 frame pixels per crop pixel, at that scale rounded, at most 4
+        (:func:`avlips.features.mouth.choose_mouth_scale`); an integer 2 to 4 forces that scale; 1 (the default:
+        conversion needs none) cuts none.
 
     Returns
     -------
@@ -509,8 +599,9 @@ def extract_recording(
     from avlips.features.audio import mfcc
     from avlips.features.face import track_faces
     from avlips.features.lip_shape import lip_shapes, neutral_lip_shape
-    from avlips.features.mouth import crop_mouths, mouth_transforms
+    from avlips.features.mouth import choose_mouth_scale, crop_mouths, mouth_transforms, native_scale
 
+    mouth_scale = check_mouth_scale(mouth_scale)
     video_path = Path(video_path)
     audio_file = Path(audio_path) if audio_path is not None else None
     stamps: tuple[SourceStamp, ...] = (SourceStamp.of(video_path),) if video_path.is_file() else ()
@@ -547,6 +638,10 @@ def extract_recording(
     with _timed(timings, cpu_timings, "crops"):
         transforms = mouth_transforms(track, config)
         crops = crop_mouths(video.frames, transforms, config)
+        scale = choose_mouth_scale(native_scale(transforms, track.valid), mouth_scale)
+        render = None
+        if scale > 1:
+            render = JpegCrops.encode(crop_mouths(video.frames, transforms, config, scale=scale), scale)
     return UtteranceFeatures(
         id=utt_id if utt_id is not None else video_path.stem,
         mfcc=cep,
@@ -562,6 +657,8 @@ def extract_recording(
         stamps=stamps,
         lip_shape=shapes,
         lip_neutral=lip_neutral,
+        render_mouth=render,
+        mouth_scale=mouth_scale,
     )
 
 
@@ -665,7 +762,7 @@ class ExtractInterrupted(KeyboardInterrupt):
         self.summary = summary
 
 
-def _is_up_to_date(target: Path, rec: Recording, config: FeatureConfig) -> bool:
+def _is_up_to_date(target: Path, rec: Recording, config: FeatureConfig, mouth_scale: MouthScale = "auto") -> bool:
     meta = _read_meta(target) if target.is_file() else None
     if meta is None or meta.get("format") != FEATURES_FORMAT or meta.get("version") != FEATURES_VERSION:
         return False
@@ -675,7 +772,32 @@ def _is_up_to_date(target: Path, rec: Recording, config: FeatureConfig) -> bool:
         now = [s.to_dict() for s in rec.stamps()]
     except OSError:
         return False
-    return bool(meta.get("sources") == now)
+    if meta.get("sources") != now:
+        return False
+    if "mouth_scale" in meta:
+        return bool(meta["mouth_scale"] == mouth_scale)
+    # A file from before render crops holds none: right for 1, and for "auto" when its video gives 1 (GRID)
+    return mouth_scale == 1 or (mouth_scale == "auto" and _old_file_scale(target) == 1)
+
+
+def _old_file_scale(path: Path) -> int | None:
+    """The scale ``"auto"`` gives the video of a feature file made before render crops, from its stored transforms
+    (so an existing cache of low-resolution video stays valid); None when they cannot be read."""
+    import zipfile
+
+    from avlips.features.mouth import choose_mouth_scale, native_scale
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            sizes = [zf.getinfo(f"{name}.npy").file_size for name in ("mouth_transforms", "face_valid")]
+        if sum(sizes) > 64 * 2**20:  # a crafted size: not read
+            return None
+        with np.load(path, allow_pickle=False) as data:
+            transforms = np.asarray(data["mouth_transforms"], dtype=np.float64)
+            valid = np.asarray(data["face_valid"], dtype=bool)
+        return choose_mouth_scale(native_scale(transforms, valid), "auto")
+    except Exception:  # unreadable: simply not up to date
+        return None
 
 
 def _previous_warnings(manifest: Path) -> dict[str, str]:
@@ -733,7 +855,12 @@ def _limit_threads() -> Callable[[], None]:
 
 
 def _extract_to_file(
-    rec: Recording, target: Path, config: FeatureConfig, tracker: FaceTracker | None, strict: bool
+    rec: Recording,
+    target: Path,
+    config: FeatureConfig,
+    tracker: FaceTracker | None,
+    strict: bool,
+    mouth_scale: MouthScale = "auto",
 ) -> _Outcome:
     """Extract one recording into ``target``; every failure becomes the outcome's error."""
     wall: dict[str, float] = {}
@@ -742,7 +869,7 @@ def _extract_to_file(
     try:
         feats = extract_recording(
             rec.video, audio_path=rec.audio, config=config, utt_id=rec.id, tracker=tracker, timings=wall,
-            cpu_timings=cpu, strict=strict, notes=notes,
+            cpu_timings=cpu, strict=strict, notes=notes, mouth_scale=mouth_scale,
         )  # fmt: skip
         with _timed(wall, cpu, "write"):
             feats.save(target)
@@ -784,7 +911,9 @@ def _die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="avlips-watch-parent", daemon=True).start()
 
 
-def _worker_main(conn: Connection, parent_pid: int, config: FeatureConfig, strict: bool) -> None:
+def _worker_main(
+    conn: Connection, parent_pid: int, config: FeatureConfig, strict: bool, mouth_scale: MouthScale = "auto"
+) -> None:
     """A worker process: set up once, say "ready", then extract each recording the parent sends, until None."""
     global _WORKER_TRACKER
     # Ctrl-C reaches the whole process group; the parent decides, and ends the workers itself. (SIGINT is ignored
@@ -809,7 +938,7 @@ def _worker_main(conn: Connection, parent_pid: int, config: FeatureConfig, stric
         if task is None:
             return
         rec, target = task
-        conn.send(_extract_to_file(rec, target, config, _WORKER_TRACKER, strict))
+        conn.send(_extract_to_file(rec, target, config, _WORKER_TRACKER, strict, mouth_scale))
 
 
 @contextmanager
@@ -861,10 +990,10 @@ class _Workers:
     #: Workers that die before they are ready, in a row, before the run gives up.
     START_FAILURES = 3
 
-    def __init__(self, n_workers: int, config: FeatureConfig, strict: bool) -> None:
+    def __init__(self, n_workers: int, config: FeatureConfig, strict: bool, mouth_scale: MouthScale = "auto") -> None:
         # spawn, not fork: mediapipe, PyAV and tqdm hold threads that a forked child would inherit half-dead.
         self._context = get_context("spawn")
-        self._args = (os.getpid(), config, strict)
+        self._args = (os.getpid(), config, strict, mouth_scale)
         self._n = n_workers
         self._workers: list[_Worker] = []
 
@@ -997,6 +1126,7 @@ def extract_corpus(
     quiet: bool = False,
     recordings: Sequence[Recording] | None = None,
     strict: bool = False,
+    mouth_scale: MouthScale = "auto",
 ) -> ExtractSummary:
     """Extract every recording of ``corpus_dir`` into a cached feature file in ``out_dir``, with a manifest.
 
@@ -1018,6 +1148,11 @@ def extract_corpus(
     strict
         Refuse (fail) a recording whose video has damaged frames; by default it is used with those frames left out
         and a warning (see the module docstring).
+    mouth_scale
+        ``"auto"`` (a render crop for the samples renderer when the video is at least 1.5 times the crop's
+        resolution), 1 (none) or a forced scale 2 to 4: :func:`extract_recording`'s. A file extracted with another
+        ``mouth_scale`` is redone (a file from before render crops counts as 1, and as up to date under ``"auto"``
+        when its video gives 1).
 
     Returns
     -------
@@ -1034,6 +1169,7 @@ def extract_corpus(
         is true); running again goes on from there.
     """
     config = config if config is not None else FeatureConfig()
+    mouth_scale = check_mouth_scale(mouth_scale)
     if int(jobs) != jobs or jobs < 1:
         raise InputShapeError(f"jobs must be a positive integer, got {jobs!r}")
     start = time.perf_counter()
@@ -1057,7 +1193,7 @@ def extract_corpus(
             rec.id, str(rec.video), str(rec.audio) if rec.audio else None, target.relative_to(out).as_posix(), ""
         )
         statuses[rec.id] = entry
-        if _is_up_to_date(target, rec, config) and not (strict and rec.id in warned):
+        if _is_up_to_date(target, rec, config, mouth_scale) and not (strict and rec.id in warned):
             meta = _read_meta(target) or {}
             entry.status, entry.warning = "cached", warned.get(rec.id)
             entry.video_frames, entry.mfcc_frames = meta.get("video_frames"), meta.get("mfcc_frames")
@@ -1091,11 +1227,12 @@ def extract_corpus(
                 try:
                     with FaceTracker() as tracker:
                         for rec, target in progress(todo, desc="extract", quiet=quiet, unit="utt"):
-                            finish(rec, target, _extract_to_file(rec, target, config, tracker, strict))
+                            outcome = _extract_to_file(rec, target, config, tracker, strict, mouth_scale)
+                            finish(rec, target, outcome)
                 finally:
                     restore()
             elif todo:
-                pool = _Workers(n_workers, config, strict)
+                pool = _Workers(n_workers, config, strict, mouth_scale)
                 try:
                     for rec, target, outcome in progress(
                         pool.run(todo), total=len(todo), desc="extract", quiet=quiet, unit="utt"

@@ -36,6 +36,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from avlips.errors import FaceNotFoundError, InputShapeError
+from avlips.features.mouth import choose_mouth_scale, native_scale, scale_transforms
 from avlips.formats import RENDERERS
 from avlips.progress import progress
 from avlips.selection import SelectionSettings, StreamingSelector
@@ -393,6 +394,16 @@ def iter_sample_plan(
         yield np.fromiter(mix.keys(), dtype=np.int64), np.fromiter(mix.values(), dtype=np.float64)
 
 
+def render_scale(library_scale: int, transforms: np.ndarray, valid: np.ndarray | None = None) -> int:
+    """The scale a library of ``library_scale`` crops is rendered at into a target with these frame-to-crop
+    transforms: what ``mouth_scale="auto"`` would cut from the target (its face's resolution), at most the
+    library's, so a small face gets the samples reduced by area rather than aliased by the warp. 1 for a library of
+    80x48 crops (as before render crops)."""
+    if library_scale <= 1:
+        return 1
+    return max(1, min(int(library_scale), choose_mouth_scale(native_scale(transforms, valid), "auto")))
+
+
 def _unsharp(image: np.ndarray, amount: float, sigma: float = 1.0) -> np.ndarray:
     """``image + amount (image - blur(image))``: restores the edges two resamplings soften, clipped to [0, 255]."""
     blur = cv2.GaussianBlur(image, (0, 0), sigma)
@@ -408,18 +419,28 @@ def _mix(a: dict[int, float], b: dict[int, float], w: float) -> dict[int, float]
 
 
 def sample_mouths(
-    library: SampleLibrary, plan: Iterable[Blend], *, source: str = "sample library"
+    library: SampleLibrary,
+    plan: Iterable[Blend],
+    *,
+    source: str = "sample library",
+    shape: tuple[int, int] | None = None,
 ) -> Iterator[np.ndarray]:
     """Mouth images ``float32 (h, w, 3)`` in [0, 255] of each output frame's blend of samples, decoded lazily.
 
-    A decoded sample is kept while the frames around it use it (runs and cross-fades reuse them).
+    A decoded sample is kept while the frames around it use it (runs and cross-fades reuse them). ``shape``
+    ``(h, w)``: each sample resized to it by area first (a library of HD crops rendered into a smaller face);
+    None: the library's ``crop_shape``.
     """
+    size = tuple(library.crop_shape) if shape is None else (int(shape[0]), int(shape[1]))
     cache: dict[int, np.ndarray] = {}
     for indices, weights in plan:
-        image = np.zeros((*library.crop_shape, 3), dtype=np.float32)
+        image = np.zeros((*size, 3), dtype=np.float32)
         for i, w in zip(indices.tolist(), weights.tolist(), strict=True):
             if i not in cache:
-                cache[i] = library.decode(i, source=source).astype(np.float32)
+                sample = library.decode(i, source=source)
+                if sample.shape[:2] != size:
+                    sample = cv2.resize(sample, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+                cache[i] = sample.astype(np.float32)
             image += np.float32(w) * cache[i]
         keep = set(indices.tolist())
         for i in [j for j in cache if j not in keep and abs(j - max(keep)) > 2]:
@@ -730,7 +751,12 @@ def render_frames(
         plan = iter_sample_plan(
             samples, trajectory, rate, target.times, start=start, selection=s.selection, crossfade=s.crossfade_frames
         )
-        mouths = iter(sample_mouths(samples, plan))
+        # The library's HD crops are pasted at their own size, or at the size the target's face allows when that is
+        # smaller (resized by area: a warp alone would alias); the transforms follow the crop's scale.
+        scale = render_scale(samples.scale, transforms, valid)
+        base_h, base_w = samples.base_shape
+        transforms = scale_transforms(transforms, scale)
+        mouths = iter(sample_mouths(samples, plan, shape=(scale * base_h, scale * base_w)))
         amount = SAMPLES_SHARPEN if s.sharpen is None else s.sharpen
         if amount > 0:
             mouths = (_unsharp(m, amount) for m in mouths)
@@ -777,6 +803,7 @@ __all__: Sequence[str] = (
     "paste_mouth",
     "render_frames",
     "resample_trajectory",
+    "render_scale",
     "ring_mask",
     "sample_mouths",
     "sample_plan",

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from avlips.errors import InputShapeError, ModelFormatError, TrainingError
+from avlips.features.config import MAX_MOUTH_SCALE
 
 if TYPE_CHECKING:
     from avlips.corpus import UtteranceFeatures
@@ -53,6 +54,129 @@ MAX_FRAMES = 2_500_000
 #: so a model of a long corpus stays well inside the model file's bound (``model.io.MAX_MODEL_BYTES``).
 DEFAULT_MAX_FRAMES = 36_000
 _JPEG_START = (0xFF, 0xD8)
+#: Bytes a library may take by default when its crops are render crops (larger than 80x48): the size of the default
+#: 80x48 library (:data:`DEFAULT_MAX_FRAMES` at about 1.7 KB), so a model of HD video is no larger than one of GRID.
+DEFAULT_MAX_BYTES = 62_000_000
+#: The most JPEG bytes one stored crop may declare per pixel value (a JPEG at quality 100 of noise takes about 1.2).
+MAX_JPEG_BYTES_PER_VALUE = 2.0
+#: ... plus this much for the JPEG headers.
+JPEG_OVERHEAD = 4096
+
+
+def jpeg_bytes_bound(n: int, shape: tuple[int, int]) -> int:
+    """The most bytes ``n`` stored JPEG crops of ``shape`` (h, w) may take: a bound checked before anything is read."""
+    return int(n) * (int(MAX_JPEG_BYTES_PER_VALUE * shape[0] * shape[1] * 3) + JPEG_OVERHEAD)
+
+
+def check_jpeg_arrays(
+    images: Any, offsets: Any, n: int, *, source: str, what: str, error: type[Exception] = ModelFormatError
+) -> None:
+    """JPEG files stored one after another: ``images`` uint8 (B,), ``offsets`` int64 (n + 1,) cutting it into ``n``
+    files that each start with the JPEG marker; ``error`` naming ``source`` and ``what`` otherwise."""
+    for key, a, dtype in (("images", images, np.uint8), ("offsets", offsets, np.int64)):
+        if not isinstance(a, np.ndarray) or a.dtype != dtype or a.ndim != 1:
+            got = f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
+            raise error(f"{source}: {what} {key!r} must be a 1-D {np.dtype(dtype)} array, got {got}")
+    if offsets.shape != (n + 1,):
+        raise error(f"{source}: {what} offsets hold {offsets.shape[0] - 1} images, expected {n}")
+    if offsets[0] != 0 or offsets[-1] != images.shape[0] or np.any(np.diff(offsets) < 2):
+        raise error(f"{source}: {what} image offsets do not cut the image bytes into images")
+    starts = offsets[:-1]
+    if not (np.all(images[starts] == _JPEG_START[0]) and np.all(images[starts + 1] == _JPEG_START[1])):
+        raise error(f"{source}: a {what} image is not a JPEG file (damaged file?)")
+
+
+def decode_jpeg(data: np.ndarray, shape: tuple[int, int]) -> np.ndarray | None:
+    """One stored JPEG as a ``uint8 (h, w, 3)`` RGB image, or None when it does not decode to ``shape``."""
+    import cv2  # (imported where images are coded: a model loads without OpenCV)
+
+    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if bgr is None or bgr.shape != (shape[0], shape[1], 3):
+        return None
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+@dataclass(frozen=True, eq=False)
+class JpegCrops:
+    """The render crops of one recording (``UtteranceFeatures.render_mouth``): ``scale`` times the 80x48 crop, JPEG.
+
+    Attributes
+    ----------
+    images
+        ``uint8 (B,)``: the JPEG files of every video frame's crop, one after another (the library's codec:
+        :data:`DEFAULT_QUALITY`, no chroma subsampling, so a library built from them keeps these bytes as they are).
+    offsets
+        ``int64 (T + 1,)``: frame ``t`` is ``images[offsets[t]:offsets[t + 1]]``.
+    shape
+        ``(height, width)`` of the crops: ``scale`` times the feature configuration's.
+    scale
+        The crop's scale ``k`` (2 to ``features.config.MAX_MOUTH_SCALE``).
+    quality
+        The JPEG quality they were stored with.
+    """
+
+    images: np.ndarray
+    offsets: np.ndarray
+    shape: tuple[int, int]
+    scale: int
+    quality: int = DEFAULT_QUALITY
+
+    def __len__(self) -> int:
+        return int(self.offsets.shape[0]) - 1
+
+    @classmethod
+    def encode(cls, crops: np.ndarray, scale: int, quality: int = DEFAULT_QUALITY) -> JpegCrops:
+        """Crops ``uint8 (T, h, w, 3)`` RGB as JPEG files."""
+        crops = np.asarray(crops)
+        if crops.ndim != 4 or crops.shape[3] != 3 or crops.dtype != np.uint8:
+            raise InputShapeError(f"render crops must be uint8 (T, h, w, 3), got {crops.dtype} {crops.shape}")
+        encoded = [encode_crop(c, quality) for c in crops]
+        offsets = np.zeros(len(encoded) + 1, dtype=np.int64)
+        offsets[1:] = np.cumsum([len(e) for e in encoded])
+        images = np.concatenate(encoded) if encoded else np.zeros(0, dtype=np.uint8)
+        return cls(images, offsets, (int(crops.shape[1]), int(crops.shape[2])), int(scale), int(quality))
+
+    def data(self, index: int) -> np.ndarray:
+        """The JPEG bytes of frame ``index``."""
+        return self.images[int(self.offsets[index]) : int(self.offsets[index + 1])]
+
+    def decode(self, index: int, *, source: str = "render crops") -> np.ndarray:
+        """Frame ``index`` as a ``uint8 (h, w, 3)`` RGB crop; :class:`~avlips.errors.FeatureError` if it is damaged."""
+        from avlips.errors import FeatureError
+
+        i = int(index)
+        if not 0 <= i < len(self):
+            raise InputShapeError(f"frame {i} is not among {len(self)} render crops")
+        image = decode_jpeg(self.data(i), self.shape)
+        if image is None:
+            h, w = self.shape
+            raise FeatureError(f"{source}: render crop {i} is not a {w}x{h} JPEG image (damaged file?)")
+        return image
+
+    def decode_all(self, *, source: str = "render crops") -> np.ndarray:
+        """Every crop, ``uint8 (T, h, w, 3)``."""
+        return np.stack([self.decode(i, source=source) for i in range(len(self))]) if len(self) else np.zeros(
+            (0, *self.shape, 3), dtype=np.uint8
+        )
+
+    def validate(self, source: str, *, n_frames: int, base_shape: tuple[int, int]) -> None:
+        """The arrays (:func:`check_jpeg_arrays`), ``n_frames`` images of ``scale`` x ``base_shape``, a bounded size;
+        :class:`~avlips.errors.FeatureError` naming ``source``."""
+        from avlips.errors import FeatureError
+
+        if not (isinstance(self.scale, int) and 2 <= self.scale <= MAX_MOUTH_SCALE):
+            raise FeatureError(f"{source}: render crop scale must be 2 to {MAX_MOUTH_SCALE}, got {self.scale!r}")
+        want = (self.scale * base_shape[0], self.scale * base_shape[1])
+        if tuple(self.shape) != want:
+            raise FeatureError(
+                f"{source}: render crops are {self.shape[1]}x{self.shape[0]}, scale {self.scale} of the "
+                f"{base_shape[1]}x{base_shape[0]} crop makes {want[1]}x{want[0]}"
+            )
+        if not 1 <= self.quality <= 100:
+            raise FeatureError(f"{source}: bad render crop JPEG quality {self.quality!r}")
+        check_jpeg_arrays(self.images, self.offsets, n_frames, source=source, what="render crop", error=FeatureError)
+        if self.images.shape[0] > jpeg_bytes_bound(n_frames, want):
+            raise FeatureError(f"{source}: render crops take {self.images.shape[0]} bytes, more than {want} JPEGs can")
 
 
 @dataclass
@@ -82,6 +206,9 @@ class SampleLibrary:
         The recordings' ids.
     quality
         JPEG quality the crops were stored with.
+    scale
+        The crops' scale ``k``: ``crop_shape`` is ``k`` times the feature crop (80x48) whose transforms place them
+        (1: the feature crops themselves; ``k`` > 1: the render crops of HD recordings, ``features.mouth``).
     """
 
     images: np.ndarray
@@ -93,9 +220,15 @@ class SampleLibrary:
     fps: float
     ids: list[str] = field(default_factory=list)
     quality: int = DEFAULT_QUALITY
+    scale: int = 1
 
     def __len__(self) -> int:
         return int(self.coefs.shape[0])
+
+    @property
+    def base_shape(self) -> tuple[int, int]:
+        """``(height, width)`` of the feature crop the samples' scale is relative to."""
+        return self.crop_shape[0] // self.scale, self.crop_shape[1] // self.scale
 
     @property
     def nbytes(self) -> int:
@@ -121,14 +254,11 @@ class SampleLibrary:
         i = int(index)
         if not 0 <= i < len(self):
             raise InputShapeError(f"sample {i} is not in a library of {len(self)}")
-        import cv2  # (imported where images are coded: a model loads without OpenCV)
-
-        data = self.images[int(self.offsets[i]) : int(self.offsets[i + 1])]
-        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
-        h, w = self.crop_shape
-        if bgr is None or bgr.shape != (h, w, 3):
+        image = decode_jpeg(self.images[int(self.offsets[i]) : int(self.offsets[i + 1])], self.crop_shape)
+        if image is None:
+            h, w = self.crop_shape
             raise ModelFormatError(f"{source}: sample {i} is not a {w}x{h} JPEG image (damaged file?)")
-        return np.ascontiguousarray(bgr[:, :, ::-1])
+        return image
 
     def validate(self, source: str = "sample library", *, n_components: int | None = None) -> None:
         """Check every array's dtype, shape and bounds; raise :class:`ModelFormatError` naming ``source`` if not."""
@@ -155,12 +285,7 @@ class SampleLibrary:
             )
         if not np.all(np.isfinite(self.coefs)):
             raise ModelFormatError(f"{source}: sample coefficients must be finite")
-        off = self.offsets
-        if off[0] != 0 or off[-1] != self.images.shape[0] or np.any(np.diff(off) < 2):
-            raise ModelFormatError(f"{source}: sample image offsets do not cut the image bytes into images")
-        starts = off[:-1]
-        if not (np.all(self.images[starts] == _JPEG_START[0]) and np.all(self.images[starts + 1] == _JPEG_START[1])):
-            raise ModelFormatError(f"{source}: a sample image is not a JPEG file (damaged file?)")
+        check_jpeg_arrays(self.images, self.offsets, n, source=source, what="sample")
         if not (len(self.ids) >= 1 and all(isinstance(i, str) for i in self.ids)):
             raise ModelFormatError(f"{source}: the sample library names no recordings")
         rec, frm = self.recording, self.frame
@@ -174,6 +299,11 @@ class SampleLibrary:
             raise ModelFormatError(f"{source}: bad sample crop shape {self.crop_shape} or frame rate {self.fps}")
         if not 1 <= self.quality <= 100:
             raise ModelFormatError(f"{source}: bad JPEG quality {self.quality}")
+        k = self.scale
+        if not (isinstance(k, int) and 1 <= k <= MAX_MOUTH_SCALE and h % k == 0 and w % k == 0 and h >= 2 * k):
+            raise ModelFormatError(
+                f"{source}: bad sample crop scale {k!r} (1 to {MAX_MOUTH_SCALE}, dividing the crop shape {h}x{w})"
+            )
 
 
 # ------------------------------------------------------------------------------------------------ building
@@ -239,27 +369,34 @@ def build_library(
     max_frames: int | None = None,
     quality: int = DEFAULT_QUALITY,
     random_state: int = 0,
+    notes: list[str] | None = None,
 ) -> SampleLibrary:
     """The sample library of the training utterances: every crop of a frame with a face, or a covering subset.
 
     Parameters
     ----------
     utterances
-        Training features (one feature configuration, one frame rate); their ``mouth`` crops are the samples.
+        Training features (one feature configuration, one frame rate); their ``mouth`` crops are the samples, or
+        their render crops (``render_mouth``, HD recordings: :mod:`avlips.features.mouth`) when every utterance has
+        them: at the smallest scale among them (larger ones are resized to it), with a note when they differ.
     eigenlips
-        The model's basis: the samples' coefficients are ``eigenlips.transform`` of their crops.
+        The model's basis: the samples' coefficients are ``eigenlips.transform`` of their (80x48) ``mouth`` crops.
     max_frames
         Keep at most this many crops (whole one-second segments covering the PCA space, :func:`cover_segments`);
-        None: :data:`DEFAULT_MAX_FRAMES`.
+        None: :data:`DEFAULT_MAX_FRAMES`, and for render crops also as many as :data:`DEFAULT_MAX_BYTES` hold (their
+        mean stored size says how many).
     quality
-        JPEG quality of the stored crops.
+        JPEG quality of the stored crops (render crops stored at this quality are kept as they are, not re-encoded).
     random_state
         Seed of the coverage draw.
+    notes
+        If given, what was adjusted is appended (render crops of mixed scales, some recordings without them).
 
     Raises
     ------
     TrainingError
-        No utterance, no frame with a face, mixed frame rates or crop sizes, ``max_frames`` below one segment.
+        No utterance, no frame with a face, mixed frame rates or crop sizes, ``max_frames`` below one segment, a
+        render crop that does not decode.
     """
     if not utterances:
         raise TrainingError("no utterances to build a sample library from")
@@ -267,7 +404,7 @@ def build_library(
         raise TrainingError(f"the sample library's size bound must be at least 1 frame, got {max_frames}")
     fps = float(utterances[0].fps)
     shape = tuple(np.asarray(utterances[0].mouth).shape[1:3])
-    coefs_parts, rec_parts, frame_parts, crops_of = [], [], [], []
+    coefs_parts, rec_parts, frame_parts = [], [], []
     for r, utt in enumerate(utterances):
         mouth = np.asarray(utt.mouth)
         if abs(float(utt.fps) - fps) > 1e-3 or tuple(mouth.shape[1:3]) != shape:
@@ -278,21 +415,25 @@ def build_library(
         coefs_parts.append(np.asarray(eigenlips.transform(mouth[frames]), dtype=np.float32))
         rec_parts.append(np.full(frames.size, r, dtype=np.int32))
         frame_parts.append(frames.astype(np.int32))
-        crops_of.append((mouth, frames))
     if not coefs_parts:
         raise TrainingError("no frame of the utterances has a face: no sample library")
     coefs = np.concatenate(coefs_parts)
     recording = np.concatenate(rec_parts)
     frame = np.concatenate(frame_parts)
+    scale = _library_scale(utterances, notes)
     keep = np.arange(len(coefs))
-    max_frames = DEFAULT_MAX_FRAMES if max_frames is None else max_frames
+    if max_frames is None:
+        max_frames = DEFAULT_MAX_FRAMES
+        if scale > 1:  # larger crops: as many as the byte budget holds
+            per_sample = _mean_render_bytes(utterances, recording, frame, scale) + 4 * coefs.shape[1] + 16
+            max_frames = max(1, min(max_frames, int(DEFAULT_MAX_BYTES // per_sample)))
     if len(coefs) > max_frames:
         segments = _segments(recording, frame)
         keep = cover_segments(coefs, segments, max_frames, rng=np.random.default_rng(random_state))
         if keep.size == 0:
             raise TrainingError(f"a sample library of at most {max_frames} frames holds no whole segment")
-    flat_crops = [(mouth, f) for mouth, frames in crops_of for f in frames]
-    encoded = [encode_crop(flat_crops[i][0][flat_crops[i][1]], quality) for i in keep]
+    crop_shape = (int(shape[0]) * scale, int(shape[1]) * scale)
+    encoded = [_sample_image(utterances[recording[i]], int(frame[i]), scale, crop_shape, quality) for i in keep]
     offsets = np.zeros(len(encoded) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(e) for e in encoded])
     library = SampleLibrary(
@@ -301,13 +442,61 @@ def build_library(
         coefs=np.ascontiguousarray(coefs[keep]),
         recording=recording[keep],
         frame=frame[keep],
-        crop_shape=(int(shape[0]), int(shape[1])),
+        crop_shape=crop_shape,
         fps=fps,
         ids=[u.id for u in utterances],
         quality=int(quality),
+        scale=scale,
     )
     library.validate("the new sample library")
     return library
+
+
+def _render_scale(utt: Any) -> int:
+    """The scale of an utterance's render crops, 1 without (``mouth`` only; also what duck-typed features give)."""
+    render = getattr(utt, "render_mouth", None)
+    return 1 if render is None else int(render.scale)
+
+
+def _library_scale(utterances: Sequence[Any], notes: list[str] | None) -> int:
+    """The smallest render-crop scale of the utterances (1 when one has none), with a note when they differ."""
+    scales = [_render_scale(u) for u in utterances]
+    scale = min(scales)
+    if len(set(scales)) > 1 and notes is not None:
+        counts = ", ".join(f"{scales.count(k)} at {k}x" for k in sorted(set(scales)))
+        h, w = np.asarray(utterances[0].mouth).shape[1:3]
+        size = f"{w * scale}x{h * scale}"
+        why = "the recordings were extracted with different --mouth-scale or differ in resolution"
+        notes.append(f"render crops of mixed scales ({counts}; {why}): the sample library holds {size} crops")
+    return scale
+
+
+def _mean_render_bytes(utterances: Sequence[Any], recording: np.ndarray, frame: np.ndarray, scale: int) -> float:
+    """Mean stored bytes of the render crops of the library's frames (at ``scale``: larger ones scaled by area)."""
+    total = 0.0
+    for r in np.unique(recording):
+        render = utterances[int(r)].render_mouth
+        sizes = np.diff(render.offsets)[frame[recording == r]]
+        total += float(sizes.sum()) * (scale / render.scale) ** 2
+    return total / max(len(frame), 1)
+
+
+def _sample_image(utt: Any, index: int, scale: int, shape: tuple[int, int], quality: int) -> np.ndarray:
+    """The stored JPEG of one sample: the 80x48 crop encoded, or the render crop (kept as stored when it has the
+    library's scale and quality, else decoded, resized by area to ``shape`` and encoded)."""
+    if scale == 1:
+        return encode_crop(np.asarray(utt.mouth)[index], quality)
+    render: JpegCrops = utt.render_mouth
+    image = decode_jpeg(render.data(index), render.shape)
+    if image is None:
+        raise TrainingError(f"{utt.source or utt.id}: render crop {index} is not a JPEG image (damaged file?)")
+    if render.scale == scale and render.quality == quality:
+        return np.array(render.data(index), dtype=np.uint8)
+    import cv2
+
+    if image.shape[:2] != shape:
+        image = cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    return encode_crop(image, quality)
 
 
 def _segments(recording: np.ndarray, frame: np.ndarray) -> list[np.ndarray]:
@@ -332,6 +521,8 @@ def samples_to_arrays(library: SampleLibrary) -> tuple[dict[str, np.ndarray], di
         "quality": int(library.quality),
         "n": len(library),
     }
+    if library.scale != 1:  # (absent: 1, what every library before render crops was)
+        meta["scale"] = int(library.scale)
     return arrays, meta
 
 
@@ -352,8 +543,11 @@ def samples_from_arrays(
         if len(shape) != 2:
             raise ValueError("crop_shape must be [height, width]")
         fps, quality, ids = float(meta["fps"]), int(meta["quality"]), meta["ids"]
+        scale = meta.get("scale", 1)
         if not isinstance(ids, list):
             raise TypeError("ids must be a list")
+        if isinstance(scale, bool) or not isinstance(scale, int):
+            raise TypeError(f"scale must be an integer, got {scale!r}")
     except (KeyError, TypeError, ValueError, IndexError) as exc:
         raise ModelFormatError(f"{source}: malformed sample library metadata: {exc}") from exc
     missing = sorted(sample_array_names(meta) - set(arrays))
@@ -365,6 +559,7 @@ def samples_from_arrays(
         fps=fps,
         ids=list(ids),
         quality=quality,
+        scale=scale,
     )
     library.validate(source, n_components=n_components)
     return library
@@ -372,7 +567,9 @@ def samples_from_arrays(
 
 __all__ = [
     "ARRAY_PREFIX",
+    "DEFAULT_MAX_BYTES",
     "DEFAULT_MAX_FRAMES",
+    "JpegCrops",
     "SampleLibrary",
     "build_library",
     "cover_segments",

@@ -532,9 +532,16 @@ def train_model(
     if settings.samples_max_frames != 0:  # the samples renderer's real mouth crops, in the model's basis
         from avlips.samples import build_library
 
+        library_notes: list[str] = []  # render crops of mixed scales: the smallest common one, said once
         model.samples = build_library(
-            features, eigen, max_frames=settings.samples_max_frames, random_state=settings.random_state
-        )
+            features, eigen, max_frames=settings.samples_max_frames, random_state=settings.random_state,
+            notes=library_notes,
+        )  # fmt: skip
+        if not quiet:
+            from avlips.progress import message
+
+            for note in library_notes:
+                message(f"avlips: note: {note}", level="note")
         lap("samples")
     model.validate("trained model")
     return model

@@ -107,6 +107,23 @@ class FeatureConfig:
         return config
 
 
+#: The largest render-crop scale (``features.mouth``: ``k`` times the crop, 320 x 192 at the default 80 x 48, what
+#: a mouth in 4 K video holds). Here, where the sample library's loader reads it without OpenCV.
+MAX_MOUTH_SCALE = 4
+#: What extraction is asked for: ``"auto"`` or a render-crop scale 1 to :data:`MAX_MOUTH_SCALE` (1: no render crop).
+MouthScale = int | str
+
+
+def check_mouth_scale(requested: object) -> MouthScale:
+    """``"auto"`` or an integer from 1 to :data:`MAX_MOUTH_SCALE`; :class:`InputShapeError` otherwise."""
+    from avlips.errors import InputShapeError
+
+    if requested == "auto":
+        return "auto"
+    if isinstance(requested, int) and not isinstance(requested, bool) and 1 <= requested <= MAX_MOUTH_SCALE:
+        return int(requested)
+    raise InputShapeError(f"mouth scale must be 'auto' or an integer from 1 to {MAX_MOUTH_SCALE}, got {requested!r}")
+
 #: The accepted range of every setting (inclusive). Generous: ten times and a tenth of the paper's values and more.
 BOUNDS: dict[str, tuple[float, float]] = {
     "sample_rate": (4000, 192000),

@@ -15,6 +15,14 @@ similarity for a turned head).
 Convention (shared with :mod:`avlips.render`): ``transforms[t]`` maps frame pixel coordinates ``(x, y, 1)`` to crop
 pixel coordinates, pixel centres at integers, as ``cv2.warpAffine(frame, transforms[t], (width, height))`` expects;
 ``cv2.invertAffineTransform`` gives the way back.
+
+Render crops
+    The eigenlips and every stored trajectory use the ``mouth_height`` x ``mouth_width`` crop (80 x 48), which is
+    about the native resolution of GRID's 360 x 288 video. A 720p or 1080p recording holds 2-3 frame pixels per crop
+    pixel (:func:`native_scale`), so the samples renderer can show its real mouths sharper: extraction also cuts a
+    *render crop* ``k`` times the size (:func:`choose_mouth_scale`; ``k`` from 2 to :data:`MAX_MOUTH_SCALE`) with the
+    same transforms scaled by ``k`` (:func:`scale_transforms`), so crop pixel ``(u, v)`` of the render crop sees the
+    point of the face that crop pixel ``((u + 0.5) / k - 0.5, (v + 0.5) / k - 0.5)`` of the 80 x 48 crop sees.
 """
 
 from __future__ import annotations
@@ -23,7 +31,7 @@ import cv2
 import numpy as np
 
 from avlips.errors import FaceNotFoundError, InputShapeError
-from avlips.features.config import FeatureConfig
+from avlips.features.config import MAX_MOUTH_SCALE, FeatureConfig, check_mouth_scale
 from avlips.features.face import FaceTrack, similarity_fit
 
 #: Landmarks whose mean on the canonical face is the resting mouth centre.
@@ -32,6 +40,9 @@ MOUTH_CENTRE_LANDMARKS: tuple[int, ...] = (0, 17, 61, 291)
 CROP_WIDTH = 0.90
 #: The crop's centre lies this far (canonical units) below the resting mouth centre, room for the jaw to open.
 CROP_CENTRE_DOWN = 0.02
+#: ``mouth_scale="auto"`` cuts a render crop once the video holds at least this many frame pixels per crop pixel
+#: (below it the k = 2 crop would be mostly interpolated: the 80 x 48 crop keeps two thirds of the detail or more).
+AUTO_SCALE_THRESHOLD = 1.5
 
 
 def crop_rectangle(canonical: np.ndarray, config: FeatureConfig) -> tuple[np.ndarray, float, float]:
@@ -100,7 +111,7 @@ def mouth_transforms(track: FaceTrack, config: FeatureConfig) -> np.ndarray:
     return out
 
 
-def crop_mouths(frames: np.ndarray, transforms: np.ndarray, config: FeatureConfig) -> np.ndarray:
+def crop_mouths(frames: np.ndarray, transforms: np.ndarray, config: FeatureConfig, *, scale: int = 1) -> np.ndarray:
     """Cut the aligned colour mouth crop out of every frame (bilinear, borders replicated).
 
     Parameters
@@ -111,20 +122,73 @@ def crop_mouths(frames: np.ndarray, transforms: np.ndarray, config: FeatureConfi
         From :func:`mouth_transforms`.
     config
         The crop size.
+    scale
+        Cut the render crop ``scale`` times the size (the ``transforms`` are those of the crop, scaled here by
+        :func:`scale_transforms`).
 
     Returns
     -------
-    (T, mouth_height, mouth_width, 3) uint8
+    (T, scale * mouth_height, scale * mouth_width, 3) uint8
     """
     h, w = _check_config(config)
+    h, w = h * scale, w * scale
     mats = np.asarray(transforms, dtype=np.float64)
     T = len(frames)
     if mats.shape != (T, 2, 3) or not np.all(np.isfinite(mats)):
         raise InputShapeError(f"transforms must be finite ({T}, 2, 3) for {T} frames, got {mats.shape}")
+    mats = scale_transforms(mats, scale)
     out = np.empty((T, h, w, 3), dtype=np.uint8)
     for i in range(T):
         frame = frames[i]
         if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
             raise InputShapeError(f"frame {i} must be a uint8 (H, W, 3) RGB array, got {getattr(frame, 'shape', '')}")
         out[i] = cv2.warpAffine(frame, mats[i], (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
+def native_scale(transforms: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """Frame pixels per crop pixel: the median over ``valid`` frames of ``1 / sqrt(|det A|)`` of each similarity.
+
+    About 1.0 on GRID (360 x 288: the 80 x 48 crop is cut at native resolution), about 2 for a face filling a third
+    of a 720p frame. NaN when no frame is valid or a transform is not finite.
+    """
+    mats = np.asarray(transforms, dtype=np.float64)
+    if mats.ndim != 3 or mats.shape[1:] != (2, 3):
+        raise InputShapeError(f"transforms must be (T, 2, 3), got {mats.shape}")
+    ok = np.ones(len(mats), dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+    if ok.shape != (len(mats),):
+        raise InputShapeError(f"valid must be ({len(mats)},), got {ok.shape}")
+    a = mats[ok, :, :2]
+    det = np.abs(a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0])
+    det = det[np.isfinite(det) & (det > 0)]
+    return float(np.median(1.0 / np.sqrt(det))) if det.size else float("nan")
+
+
+def choose_mouth_scale(native: float, requested: object = "auto") -> int:
+    """The render crop's scale ``k`` (1: no render crop) for a video of ``native`` frame pixels per crop pixel.
+
+    ``"auto"``: 1 below :data:`AUTO_SCALE_THRESHOLD`, else ``native`` rounded to the nearest integer, at most
+    :data:`MAX_MOUTH_SCALE` (rounded, not floored: at 1.6 the k = 2 crop oversamples by 1.25, where k = 1 would
+    keep 62 % of the detail); an integer is taken as asked (a forced scale, upsampling where the video is smaller).
+    """
+    asked = check_mouth_scale(requested)
+    if asked != "auto":
+        return int(asked)
+    if not (np.isfinite(native) and native >= AUTO_SCALE_THRESHOLD):
+        return 1
+    return int(min(MAX_MOUTH_SCALE, np.floor(native + 0.5)))
+
+
+def scale_transforms(transforms: np.ndarray, scale: int) -> np.ndarray:
+    """Frame-to-crop matrices for a crop ``scale`` times the size, pixel centres kept at integers.
+
+    The crop's pixel ``u`` (centre at ``u``) covers ``[u - 0.5, u + 0.5]``; at ``scale`` k it is ``k (u + 0.5) - 0.5``:
+    the linear part times k and the translation ``k t + (k - 1) / 2``. ``scale`` 1 returns ``transforms`` itself.
+    """
+    if scale == 1:
+        return np.asarray(transforms)
+    if not (isinstance(scale, int | np.integer) and 1 <= scale <= 64):
+        raise InputShapeError(f"a crop scale must be a positive integer, got {scale!r}")
+    out = np.array(transforms, dtype=np.float64) * float(scale)
+    out[..., 2] += (scale - 1) / 2.0
     return out
