@@ -537,3 +537,20 @@ def test_frame_rate_thins_the_frames(assets: ServeAssets, clip_audio: np.ndarray
     t50, y50 = frames(50)
     np.testing.assert_allclose(t50, t200[::4], atol=1e-9)
     np.testing.assert_allclose(y50, y200[::4], atol=1e-9)
+
+
+def test_a_neural_default_too_late_for_live_gives_way_to_the_gmm(grid_shape_model: Any) -> None:
+    from avlips.serve.server import live_converter
+    from avlips.serve.session import LIVE_LATENCY_MS
+
+    assert grid_shape_model.converter == "neural"
+    late = StreamingConverter(grid_shape_model, "speech").algorithmic_latency * 1000.0
+    assert late > LIVE_LATENCY_MS  # its +-100 ms input window and the 50 ms look-ahead
+    chosen, note = live_converter(grid_shape_model, ServeSettings())
+    assert chosen.converter == "gmm" and note is not None and f"{late:.0f} ms" in note and "--converter neural" in note
+    asked, none = live_converter(grid_shape_model, ServeSettings(converter="neural"))  # asked for: it serves
+    assert asked.converter == "neural" and none is None
+    gmm_default = dataclasses.replace(grid_shape_model, converter="gmm")
+    assert live_converter(gmm_default, ServeSettings()) == (ServeSettings(), None)
+    no_gmm = dataclasses.replace(grid_shape_model, gmm=None)
+    assert live_converter(no_gmm, ServeSettings()) == (ServeSettings(), None)  # nothing else to serve with

@@ -169,8 +169,8 @@ def _add_extract(sub: argparse._SubParsersAction) -> None:
         default="auto",
         metavar="auto|1|2|3|4",
         help="also cut each mouth at K times the 80x48 crop for the samples renderer (HD video: sharper rendered "
-        "mouths); auto (default): K = the video's frame pixels per crop pixel, rounded, when at least 1.5, at most "
-        "4 (GRID-sized video: none); 1: none",
+        "mouths); auto (default): K = the video's frame pixels per crop pixel, rounded, 2 to 4, when at least "
+        "1.25 (GRID's 360x288 video: 0.76, none); 1: none",
     )
     _common(p)
     p.set_defaults(handler=_run_extract)
@@ -828,6 +828,8 @@ def _run_serve(args: argparse.Namespace) -> int:
                 f"{info['algorithmic_latency_ms']:g} ms from speech); Ctrl-C stops",
                 flush=True,
             )
+            if info.get("note"):
+                print(f"note: {info['note']}", file=sys.stderr, flush=True)
 
     try:
         serve(

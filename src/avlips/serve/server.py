@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import ipaddress
 import logging
 import math
@@ -43,7 +44,7 @@ from avlips.serve.protocol import (
     parse_binary,
     parse_text,
 )
-from avlips.serve.session import ServeAssets, ServeSettings, Session
+from avlips.serve.session import LIVE_LATENCY_MS, ServeAssets, ServeSettings, Session
 
 log = logging.getLogger("avlips.serve")
 
@@ -458,6 +459,30 @@ async def start(server: LipsServer, host: str, port: int) -> web.AppRunner:
     return runner
 
 
+def live_converter(model: Any, settings: ServeSettings) -> tuple[ServeSettings, str | None]:
+    """The settings with the converter a live server uses, and a note where it is not the model's default.
+
+    With no converter chosen, the model's default serves unless its algorithmic latency from speech exceeds
+    :data:`~avlips.serve.session.LIVE_LATENCY_MS` and the model also holds the GMM: then the GMM serves (a
+    microphone's lips 360 ms late are of no use to a call), and the note says so and how to have the other.
+    """
+    from avlips.streaming.converter import StreamingConverter
+
+    if settings.converter is not None or getattr(model, "gmm", None) is None:
+        return settings, None
+    default = StreamingConverter(model, "speech", lookahead_ms=settings.lookahead_ms, past_ms=settings.past_ms)
+    latency = default.algorithmic_latency * 1000.0
+    default.close()
+    if default.converter == "gmm" or latency <= LIVE_LATENCY_MS:
+        return settings, None
+    note = (
+        f"the GMM serves: the model's {default.converter} converter reads {latency:.0f} ms of speech ahead (over "
+        f"{LIVE_LATENCY_MS:.0f} ms); --converter {default.converter} to serve it anyway, or train with "
+        "--neural-lookahead-ms 20 for a neural converter that streams at 80 ms"
+    )
+    return dataclasses.replace(settings, converter="gmm"), note
+
+
 def serve(
     model: Any,
     *,
@@ -487,7 +512,8 @@ def serve(
         Allow a host other than a loopback address.
     on_ready
         Called with the URL and a dict of what the server converts with (``converter``,
-        ``algorithmic_latency_ms`` of speech, ``avatar``) once listening.
+        ``algorithmic_latency_ms`` of speech, ``avatar``, and a ``note`` where the converter is not the model's
+        default: :func:`live_converter`) once listening.
 
     Raises
     ------
@@ -504,11 +530,13 @@ def serve(
     check_bind(host, public=public)
     settings = settings or ServeSettings()
     lips_model = LipsModel.load(model) if isinstance(model, str | os.PathLike) else model
+    settings, note = live_converter(lips_model, settings)
     assets = ServeAssets.from_model(lips_model, avatar=avatar)
     server = LipsServer(assets, settings, host=host, port=port, allow_origins=allow_origins)
     probe = StreamingConverter(lips_model, "speech", lookahead_ms=settings.lookahead_ms, past_ms=settings.past_ms,
                                converter=settings.converter)  # fmt: skip
-    info = {"converter": probe.converter, "algorithmic_latency_ms": round(probe.algorithmic_latency * 1000.0, 1)}
+    info = {"converter": probe.converter, "algorithmic_latency_ms": round(probe.algorithmic_latency * 1000.0, 1),
+            "note": note}  # fmt: skip
 
     async def main() -> None:
         try:

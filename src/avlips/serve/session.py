@@ -44,6 +44,10 @@ from avlips.streaming.converter import StreamingConverter
 VIDEO_TIMEOUT_S = 1.0
 #: Seconds of audio between two ``stats`` messages.
 STATS_EVERY_S = 1.0
+#: The most algorithmic latency (ms from speech) the server's default converter may have: the model's default
+#: converter serves when within it, else the GMM (a neural converter with the default +-300 ms input window reads 360
+#: ms ahead; one trained with ``--neural-lookahead-ms 20``, 80 ms, serves). Issue 14's budget end to end is 120 ms.
+LIVE_LATENCY_MS = 120.0
 
 
 @dataclass(frozen=True)
@@ -53,7 +57,8 @@ class ServeSettings:
     Attributes
     ----------
     converter
-        ``"gmm"`` or ``"neural"``; None: the model's default.
+        ``"gmm"`` or ``"neural"``; None: the model's default, unless its algorithmic latency exceeds
+        :data:`LIVE_LATENCY_MS` and the model has the GMM, which then serves (:func:`avlips.serve.server.serve`).
     lookahead_ms, past_ms
         The streaming MLPG window (:class:`~avlips.streaming.StreamingConverter`).
     video_delay_ms
