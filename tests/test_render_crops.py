@@ -80,6 +80,23 @@ def test_scaled_transforms_cut_the_same_face_at_k_times_the_size() -> None:
         assert psnr > 30 and psnr > 10 * np.log10(255**2 / np.mean((shifted - small[0]) ** 2)) + 3
 
 
+def test_a_face_point_lands_where_the_pixel_centre_convention_puts_it() -> None:
+    """A blob at frame point p: in the k-times crop its centroid is at ``k (M p + 0.5) - 0.5`` (each 80x48 pixel's
+    centre is the centre of the k x k block it becomes)."""
+    p = np.array([301.3, 248.6])
+    y, x = np.mgrid[0:576, 0:720]
+    blob = 255 * np.exp(-((x - p[0]) ** 2 + (y - p[1]) ** 2) / (2 * 4.0**2))
+    frame = np.repeat(blob[:, :, None], 3, axis=2).astype(np.uint8)
+    m = similarity(1 / 2.2, 0.2, 0, 0)
+    m[:, 2] = np.array([37.4, 22.7]) - m[:, :2] @ p  # p lands near the crop's centre
+    at = m[:, :2] @ p + m[:, 2]
+    for k in (1, 2, 3):
+        crop = crop_mouths(frame[None], m[None], CONFIG, scale=k)[0, :, :, 0].astype(float)
+        v, u = np.mgrid[0 : k * H, 0 : k * W]
+        centroid = np.array([(u * crop).sum(), (v * crop).sum()]) / crop.sum()
+        np.testing.assert_allclose(centroid, k * (at + 0.5) - 0.5, atol=0.08)
+
+
 def test_a_render_crop_pastes_where_the_crop_does() -> None:
     """A k = 2 crop pasted by the scaled transform covers the face exactly where its 80x48 crop would."""
     frame = textured_frame(576, 720)

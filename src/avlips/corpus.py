@@ -576,7 +576,7 @@ def extract_recording(
         If given, a warning naming the file and the count of damaged frames is appended when there are any.
     mouth_scale
         The render crop (``render_mouth``, for the samples renderer's library): ``"auto"`` cuts one when the video
-        holds at least 1.5 frame pixels per crop pixel, at that scale rounded, at most 4
+        holds at least 1.25 frame pixels per crop pixel, at that scale rounded, 2 to 4
         (:func:`avlips.features.mouth.choose_mouth_scale`); an integer 2 to 4 forces that scale; 1 (the default:
         conversion needs none) cuts none.
 
@@ -1149,8 +1149,8 @@ def extract_corpus(
         Refuse (fail) a recording whose video has damaged frames; by default it is used with those frames left out
         and a warning (see the module docstring).
     mouth_scale
-        ``"auto"`` (a render crop for the samples renderer when the video is at least 1.5 times the crop's
-        resolution), 1 (none) or a forced scale 2 to 4: :func:`extract_recording`'s. A file extracted with another
+        ``"auto"`` (a render crop for the samples renderer when the video holds at least 1.25 frame pixels per
+        crop pixel), 1 (none) or a forced scale 2 to 4: :func:`extract_recording`'s. A file extracted with another
         ``mouth_scale`` is redone (a file from before render crops counts as 1, and as up to date under ``"auto"``
         when its video gives 1).
 

@@ -41,8 +41,9 @@ CROP_WIDTH = 0.90
 #: The crop's centre lies this far (canonical units) below the resting mouth centre, room for the jaw to open.
 CROP_CENTRE_DOWN = 0.02
 #: ``mouth_scale="auto"`` cuts a render crop once the video holds at least this many frame pixels per crop pixel
-#: (below it the k = 2 crop would be mostly interpolated: the 80 x 48 crop keeps two thirds of the detail or more).
-AUTO_SCALE_THRESHOLD = 1.5
+#: (below it the 80 x 48 crop keeps 80 % of the linear detail or more; GRID's 360 x 288 video gives 0.76, the crop
+#: oversampling its mouth, and the same video upscaled twice 1.52).
+AUTO_SCALE_THRESHOLD = 1.25
 
 
 def crop_rectangle(canonical: np.ndarray, config: FeatureConfig) -> tuple[np.ndarray, float, float]:
@@ -167,7 +168,7 @@ def native_scale(transforms: np.ndarray, valid: np.ndarray | None = None) -> flo
 def choose_mouth_scale(native: float, requested: object = "auto") -> int:
     """The render crop's scale ``k`` (1: no render crop) for a video of ``native`` frame pixels per crop pixel.
 
-    ``"auto"``: 1 below :data:`AUTO_SCALE_THRESHOLD`, else ``native`` rounded to the nearest integer, at most
+    ``"auto"``: 1 below :data:`AUTO_SCALE_THRESHOLD`, else ``native`` rounded to the nearest integer, from 2 to
     :data:`MAX_MOUTH_SCALE` (rounded, not floored: at 1.6 the k = 2 crop oversamples by 1.25, where k = 1 would
     keep 62 % of the detail); an integer is taken as asked (a forced scale, upsampling where the video is smaller).
     """
@@ -176,7 +177,7 @@ def choose_mouth_scale(native: float, requested: object = "auto") -> int:
         return int(asked)
     if not (np.isfinite(native) and native >= AUTO_SCALE_THRESHOLD):
         return 1
-    return int(min(MAX_MOUTH_SCALE, np.floor(native + 0.5)))
+    return int(min(MAX_MOUTH_SCALE, max(2, np.floor(native + 0.5))))
 
 
 def scale_transforms(transforms: np.ndarray, scale: int) -> np.ndarray:
