@@ -3,8 +3,8 @@
 The one path from a lip-shape trajectory (PCA coefficients at the feature rate, from whichever converter made it,
 offline or streaming) to the outputs of ``animate --format`` and ``live`` (:data:`AVATAR_FORMATS`):
 
-1. resample the coefficients to the output frames (the lips' own cubic resampling,
-   :func:`avlips.render.resample_trajectory`);
+1. resample the coefficients to the output frames (the lips' own linear resampling,
+   :func:`avlips.streams.resample_trajectory`);
 2. reconstruct the landmarks on the speaker's neutral (:meth:`avlips.model.shape.ShapeTarget.shapes`);
 3. measure the ARKit weights with the speaker's calibration (:class:`avlips.blendshapes.BlendshapeCalibration`) and
    the four lip AUs (:func:`avlips.blendshapes.shape_action_units`: predicted in every mode);
@@ -61,7 +61,7 @@ def shape_target(model: Any) -> ShapeTarget:
 def avatar_track(target: ShapeTarget, coefs: np.ndarray, rate: float, times: np.ndarray) -> AvatarTrack:
     """Steps 1-3 of the module docstring: coefficients ``(T, k)`` at ``rate`` frames/s to the frames at ``times``."""
     from avlips.blendshapes import shape_action_units
-    from avlips.render import resample_trajectory
+    from avlips.streams import resample_trajectory
 
     assert target.calibration is not None and target.basis.neutral_ is not None
     at = resample_trajectory(np.asarray(coefs, dtype=np.float64), rate, np.asarray(times, dtype=np.float64))
