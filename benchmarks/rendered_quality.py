@@ -20,7 +20,15 @@ the frame's (the blend mask is 1 to 0.55 and fades out by 0.97). A ``passthrough
 frames as the renderers' output is encoded (same H.264 settings) and re-extracts them: what the encoding and the
 re-tracking alone cost. Each figure is the mean over clips, with the range over clips beside it.
 
-    .venv/bin/python benchmarks/rendered_quality.py MODEL FEATURES_DIR [--clips 20] [--crf 18]
+    .venv/bin/python benchmarks/rendered_quality.py MODEL FEATURES_DIR [--clips 20] [--crf 18] [--scale K]
+        [--flat-library]
+
+HD recordings (render crops, ``avlips extract --mouth-scale``): ``--scale K`` measures every figure on the aligned
+mouth cut at K times the 80x48 crop (the render crop's resolution; both the original and the output are cut again
+so), and adds the finest detail, the mean absolute Laplacian, output over original (the mean gradient's central
+differences do not see the finest scale). ``--flat-library`` renders with a library of the model's training clips'
+80x48 crops instead of its own (what the same pipeline forced to ``--mouth-scale 1`` gives: the 80x48 features are
+the same).
 
 MODEL is from ``avlips train FEATURES_DIR --heldout K`` (its held-out clips are rendered); a model without a
 sample library gets one built from its own training clips first (as ``avlips train`` now does). About 10 s per clip
@@ -81,14 +89,33 @@ def ssim(a: np.ndarray, b: np.ndarray, region: np.ndarray) -> float:
     return float(np.mean(vals))
 
 
-def compare(orig: UtteranceFeatures, out: UtteranceFeatures) -> dict[str, float]:
-    """The figures of one rendered clip against its original (frames with a face in both)."""
+def laplacian(g: np.ndarray, region: np.ndarray) -> float:
+    import cv2
+
+    return float(np.mean([np.abs(cv2.Laplacian(x.astype(np.float32), cv2.CV_32F))[region].mean() for x in g]))
+
+
+def mouths(utt: UtteranceFeatures, scale: int) -> np.ndarray:
+    """The aligned mouth crops at ``scale`` times the 80x48 crop (its render crops; the crops themselves at 1)."""
+    if scale == 1:
+        return np.asarray(utt.mouth)
+    if utt.render_mouth is None or utt.render_scale != scale:
+        raise SystemExit(f"{utt.source}: no render crops at scale {scale}")
+    return utt.render_mouth.decode_all(source=utt.source)
+
+
+def compare(orig: UtteranceFeatures, out: UtteranceFeatures, scale: int = 1) -> dict[str, float]:
+    """The figures of one rendered clip against its original (frames with a face in both), on the crops at
+    ``scale`` times the 80x48 crop."""
     n = min(len(orig.au), len(out.au))
     ok = np.asarray(orig.face_valid[:n], bool) & np.asarray(out.face_valid[:n], bool)
-    region = region_mask(*orig.mouth.shape[1:3])
-    g_in, g_out = grey(orig.mouth[:n]), grey(out.mouth[:n])
+    crops_in, crops_out = mouths(orig, scale), mouths(out, scale)
+    region = region_mask(*crops_in.shape[1:3])
+    g_in, g_out = grey(crops_in[:n]), grey(crops_out[:n])
     a, b = np.asarray(out.au)[:n][ok, JAW], np.asarray(orig.au)[:n][ok, JAW]
+    fine = {"detail": laplacian(g_out[ok], region) / laplacian(g_in[ok], region)} if scale > 1 else {}
     return {
+        **fine,
         "sharpness": sharpness(g_out[ok], region) / sharpness(g_in[ok], region),
         "ssim": ssim(g_out[ok], g_in[ok], region),
         "flicker": flicker(g_out, ok, region) / flicker(g_in, ok, region),
@@ -108,6 +135,8 @@ def main() -> int:
     ap.add_argument("--crossfade", type=int, default=None, help="the samples renderer's cross-fade frames")
     ap.add_argument("--join-cost", type=float, default=None, help="the selection's join cost")
     ap.add_argument("--no-passthrough", action="store_true")
+    ap.add_argument("--scale", type=int, default=1, help="measure at this many times the 80x48 crop (1 to 4)")
+    ap.add_argument("--flat-library", action="store_true", help="render with a library of 80x48 crops")
     args = ap.parse_args()
     model = LipsModel.load(args.model)
     utts = load_features_dir(args.features_dir)
@@ -115,13 +144,17 @@ def main() -> int:
     if not trained:
         raise SystemExit(f"{args.model}: its training record names no utterances; cannot tell which are held out")
     test = [u for u in utts if u.id not in trained][: args.clips]
-    if model.samples is None:
+    if model.samples is None or args.flat_library:
         t0 = time.perf_counter()
-        model.samples = build_library([u for u in utts if u.id in trained], model_eigenlips(model))
+        train = [u for u in utts if u.id in trained]
+        if args.flat_library:
+            train = [dataclasses.replace(u, render_mouth=None) for u in train]
+        model.samples = build_library(train, model_eigenlips(model))
         print(f"built a sample library of {len(model.samples)} crops in {time.perf_counter() - t0:.1f} s",
               file=sys.stderr)  # fmt: skip
     print(
-        f"{len(test)} held-out clips; sample library {len(model.samples)} crops, {model.samples.nbytes / 1e6:.1f} MB",
+        f"{len(test)} held-out clips; sample library {len(model.samples)} crops of {model.samples.crop_shape}, "
+        f"{model.samples.nbytes / 1e6:.1f} MB",
         file=sys.stderr,
     )
     base: RenderSettings | None = None  # animate's own settings (render_settings) unless asked otherwise
@@ -134,11 +167,17 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for utt in test:
             inputs = prepare_inputs(utt.source, model.feature_config, video=utt.source)
+            if args.scale > 1 and utt.render_scale != args.scale:  # the original's crops at the measured scale
+                utt = extract_recording(utt.source, config=model.feature_config, mouth_scale=args.scale)
+
+            def extract(path: Path) -> UtteranceFeatures:
+                return extract_recording(path, config=model.feature_config, mouth_scale=args.scale)
+
             if not args.no_passthrough:
                 out = Path(tmp) / "passthrough.mp4"
                 video = read_video(utt.source)
                 write_video(out, video.frames, video.fps, audio=read_audio(utt.source), crf=args.crf)
-                figures = compare(utt, extract_recording(out, config=model.feature_config))
+                figures = compare(utt, extract(out), args.scale)
                 rows.setdefault(("passthrough", "-"), []).append(figures)
             for mode in args.modes.split(","):
                 lips = convert_lips(model, inputs, mode)  # type: ignore[arg-type]
@@ -157,7 +196,7 @@ def main() -> int:
                         timings=timings,
                     )
                     seconds[renderer] = seconds.get(renderer, 0.0) + timings.get("render", 0.0)
-                    figures = compare(utt, extract_recording(out, config=model.feature_config))
+                    figures = compare(utt, extract(out), args.scale)
                     rows.setdefault((renderer, mode), []).append(figures)
                     print(
                         f"{utt.id} {renderer:8s} {mode:9s} " + " ".join(f"{k} {v:.3f}" for k, v in figures.items()),
@@ -167,15 +206,19 @@ def main() -> int:
     n_frames = sum(len(u.au) for u in test) * len(args.modes.split(","))
     for renderer, s in seconds.items():
         print(f"render time, {renderer}: {1000 * s / n_frames:.2f} ms per frame", file=sys.stderr)
-    print(f"\n{len(test)} held-out GRID s1 clips rendered into their own video (crf {args.crf}), re-tracked:")
+    at = f", measured at {args.scale}x the 80x48 crop" if args.scale > 1 else ""
+    print(f"\n{len(test)} held-out GRID s1 clips rendered into their own video (crf {args.crf}), re-tracked{at}:")
+    keys = ("detail",) * (args.scale > 1) + ("sharpness", "ssim", "flicker", "jaw_spread", "jaw_corr")
     print(
-        "| renderer | mode | sharpness, output / original | mouth SSIM | flicker, output / original | "
+        "| renderer | mode | "
+        + "finest detail (mean abs. Laplacian), output / original | " * (args.scale > 1)
+        + "sharpness, output / original | mouth SSIM | flicker, output / original | "
         "jaw-lowerer spread, output / original | jaw-lowerer corr |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- " * (len(keys) + 2) + "|")
     for (renderer, mode), vals in rows.items():
         cells = []
-        for key in ("sharpness", "ssim", "flicker", "jaw_spread", "jaw_corr"):
+        for key in keys:
             v = np.array([r[key] for r in vals])
             cells.append(f"{np.nanmean(v):.2f} ({np.nanmin(v):.2f}-{np.nanmax(v):.2f})")
         print(f"| {renderer} | {mode} | " + " | ".join(cells) + " |")

@@ -39,6 +39,15 @@ The cache (:func:`extract_corpus`)
     feature file behind (a stale one from an earlier run is removed) and does not stop the others. Source files are
     known by their resolved paths, so ``./corpus`` and ``/abs/corpus``, or a link and its target, share the cache.
 
+Render crops (``mouth_scale``)
+    For HD video (at least 1.25 frame pixels per 80x48-crop pixel; GRID gives 0.76) :func:`extract_corpus` also
+    stores each frame's mouth at ``k`` times the crop (``render_mouth``, JPEG, arrays ``render_images`` and
+    ``render_offsets``, metadata ``render_mouth``), for the samples renderer's library; the 80x48 ``mouth`` and every
+    other array are unchanged. The arrays are optional (files without them load as before, at version 2) and are
+    checked on load like the others, their declared sizes before anything is read. The cache redoes a file
+    extracted with another ``mouth_scale``; a file from before render crops is up to date under ``"auto"`` when its
+    own transforms give ``k`` = 1.
+
 Workers (``jobs`` > 1, at most one per core)
     Each worker process holds its own face tracker and extracts one recording at a time. A worker that dies (the
     out-of-memory killer, a crash in native code) fails only the recording it held, by name, and a new worker takes

@@ -17,7 +17,11 @@ Two renderers make the mouth image of step 1 (``RenderSettings.renderer``): ``"p
 trajectory by the eigenlips basis, as above; ``"samples"`` shows real training mouth crops of the model's sample
 library (:mod:`avlips.samples`), chosen along the trajectory by :func:`avlips.selection.select_samples` (target and
 concatenation costs, Viterbi) and joined by short cross-fades where the sequence jumps (:func:`sample_plan`), so
-teeth and lip edges keep their real texture. Steps 2 and 3 are the same for both.
+teeth and lip edges keep their real texture. Steps 2 and 3 are the same for both. A library of HD render crops
+(``k`` times the 80x48 crop, :mod:`avlips.features.mouth`) is pasted at its own size, the frame-to-crop transform
+scaled by ``k`` (:func:`avlips.features.mouth.scale_transforms`), or at the smaller scale a smaller face allows
+(:func:`render_scale`: the samples reduced by area first); masks, colour ring and sharpening are made at the size of
+the pasted image.
 
 Targets (:class:`RenderTarget`) are either the speaker's own video (its frames and per-frame transforms) or a still
 portrait animated as an avatar (:func:`avatar_target`: one transform, the head held still). Frames are produced

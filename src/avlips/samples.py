@@ -17,6 +17,15 @@ Storage
     library (``max_frames``) keeps whole one-second segments of recordings, chosen greedily to cover the PCA space
     (farthest-point: each new segment holds the frame worst served so far), so consecutive frames stay together.
 
+HD recordings
+    When every training utterance holds render crops (``UtteranceFeatures.render_mouth``: the mouth cut at ``k``
+    times the 80x48 crop from 720p/1080p video, already JPEG in the feature file), the library holds those instead,
+    their bytes kept as they are (``scale`` ``k``, ``crop_shape`` ``k`` times the feature crop); the coefficients
+    stay those of the 80x48 crops. Mixed scales give the smallest common one (larger crops reduced by area), or the
+    80x48 crops when a recording has none, with a note. A 160x96 crop takes about 3.3-3.8 KB (twice an 80x48 one),
+    so by default such a library is bounded by bytes, :data:`DEFAULT_MAX_BYTES` (62 MB, what the default 80x48
+    library takes), as well as by frames.
+
 In the model file
     The arrays go under the ``samples_`` prefix (:func:`samples_to_arrays`, :func:`samples_from_arrays`) with a small
     metadata entry; loading checks every array (dtype, shape, bounds, finiteness, JPEG markers) before use, and an
@@ -155,8 +164,10 @@ class JpegCrops:
 
     def decode_all(self, *, source: str = "render crops") -> np.ndarray:
         """Every crop, ``uint8 (T, h, w, 3)``."""
-        return np.stack([self.decode(i, source=source) for i in range(len(self))]) if len(self) else np.zeros(
-            (0, *self.shape, 3), dtype=np.uint8
+        return (
+            np.stack([self.decode(i, source=source) for i in range(len(self))])
+            if len(self)
+            else np.zeros((0, *self.shape, 3), dtype=np.uint8)
         )
 
     def validate(self, source: str, *, n_frames: int, base_shape: tuple[int, int]) -> None:
