@@ -293,6 +293,15 @@ def test_mixed_scales_give_the_smallest_common_one_with_a_note() -> None:
     assert build_library(mixed, eig, notes=notes).crop_shape == (H, W) and "1 at 1x, 1 at 2x" in notes[0]
 
 
+def test_extraction_says_which_mouths_were_kept() -> None:
+    from avlips.corpus import _scale_notes
+
+    assert _scale_notes({"a": 1, "b": 1}, CONFIG) == []
+    (mixed,) = _scale_notes({"a": 2, "b": 3, "c": 2, "d": 1}, CONFIG)
+    assert "1 without, 2 at 160x96, 1 at 240x144" in mixed and "keeps 80x48 mouths" in mixed
+    assert "keeps 160x96 mouths" in _scale_notes({"a": 2, "b": 3}, CONFIG)[0]
+
+
 # ------------------------------------------------------------------------------------------------- the CLI
 
 
@@ -316,7 +325,7 @@ def test_grid_clips_at_their_own_size_are_unchanged(s1_videos: list[Path], tmp_p
     shutil.copy(s1_videos[0], corpus / s1_videos[0].name)
     auto = extract_corpus(corpus, tmp_path / "auto", quiet=True)
     one = extract_corpus(corpus, tmp_path / "one", quiet=True, mouth_scale=1)
-    assert auto.ok and one.ok
+    assert auto.ok and one.ok and not auto.notes
     name = f"{s1_videos[0].stem}.npz"
     a = UtteranceFeatures.load(tmp_path / "auto" / name)
     b = UtteranceFeatures.load(tmp_path / "one" / name)
@@ -372,7 +381,7 @@ def test_grid_clips_upscaled_twice_render_sharper_mouths(s1_videos: list[Path], 
     corpus.mkdir()
     clips = [_upscaled(v, corpus / f"{v.stem}.mp4", cv2.INTER_NEAREST, 0) for v in s1_videos[:3]]
     summary = extract_corpus(corpus, tmp_path / "features", quiet=True)
-    assert summary.ok
+    assert summary.ok and "3 recording(s) keep mouths at 160x96" in summary.report()
     feats = load_features_dir(tmp_path / "features")
     assert [u.render_scale for u in feats] == [2, 2, 2]
     assert all(1.3 < native_scale(u.mouth_transforms, u.face_valid) < 1.8 for u in feats)

@@ -836,6 +836,7 @@ class _Outcome:
     wall: dict[str, float] = field(default_factory=dict)
     cpu: dict[str, float] = field(default_factory=dict)
     warning: str | None = None
+    render_scale: int = 1
 
 
 # The worker's tracker: one per process, made when the worker starts, because mediapipe's graph must be created in
@@ -882,7 +883,8 @@ def _extract_to_file(
         )  # fmt: skip
         with _timed(wall, cpu, "write"):
             feats.save(target)
-        return _Outcome(None, feats.n_video_frames, len(feats.mfcc), wall, cpu, "; ".join(notes) or None)
+        warning = "; ".join(notes) or None
+        return _Outcome(None, feats.n_video_frames, len(feats.mfcc), wall, cpu, warning, feats.render_scale)
     except AvlipsError as exc:
         return _Outcome(str(exc), wall=wall, cpu=cpu)
     except Exception as exc:  # a bug or a library failure on one file must not stop the corpus; it is reported
@@ -1195,6 +1197,7 @@ def extract_corpus(
     manifest = out / MANIFEST_NAME
     warned = _previous_warnings(manifest)
     statuses: dict[str, UtteranceStatus] = {}
+    scales: dict[str, int] = {}  # the render crops' scale of each recording done (1: none)
     todo: list[tuple[Recording, Path]] = []
     for rec in recs:
         target = out / f"{rec.id}.npz"
@@ -1206,6 +1209,8 @@ def extract_corpus(
             meta = _read_meta(target) or {}
             entry.status, entry.warning = "cached", warned.get(rec.id)
             entry.video_frames, entry.mfcc_frames = meta.get("video_frames"), meta.get("mfcc_frames")
+            render = meta.get("render_mouth")
+            scales[rec.id] = int(render.get("scale", 1)) if isinstance(render, dict) else 1
         else:
             todo.append((rec, target))
 
@@ -1221,6 +1226,7 @@ def extract_corpus(
         if outcome.error is None:
             entry.video_frames, entry.mfcc_frames = outcome.video_frames, outcome.mfcc_frames
             entry.warning, entry.status = outcome.warning, "extracted"
+            scales[rec.id] = outcome.render_scale
         else:
             target.unlink(missing_ok=True)  # a stale file from an earlier run no longer matches its source
             entry.error, entry.status = outcome.error, "failed"
@@ -1260,6 +1266,7 @@ def extract_corpus(
     else:
         entries = [statuses[r.id] for r in recs]
         _write_manifest(manifest, entries, config, corpus_dir)
+        notes.extend(_scale_notes(scales, config))
     summary = ExtractSummary(
         entries, manifest, time.perf_counter() - start, n_workers or 1, timings, cpu_timings, notes, interrupted,
         len(recs) - len(entries),
@@ -1267,6 +1274,22 @@ def extract_corpus(
     if interrupted:
         raise ExtractInterrupted(summary)
     return summary
+
+
+def _scale_notes(scales: Mapping[str, int], config: FeatureConfig) -> list[str]:
+    """What the user should know of the render crops: that there are some, and when recordings got different ones
+    (training then uses the smallest common scale, or the 80x48 crops)."""
+    counts = {k: sum(1 for v in scales.values() if v == k) for k in sorted(set(scales.values()))}
+    if set(counts) <= {1}:
+        return []
+    h, w = config.mouth_height, config.mouth_width
+    kinds = ", ".join(f"{n} at {w * k}x{h * k}" if k > 1 else f"{n} without" for k, n in counts.items())
+    if len(counts) == 1:
+        ((k, n),) = counts.items()
+        return [f"render crops for the samples renderer (HD video): {n} recording(s) keep mouths at {w * k}x{h * k}"]
+    low = min(counts)
+    used = f"{w * low}x{h * low}" if low > 1 else f"{w}x{h}"
+    return [f"render crops of different sizes ({kinds}): a model trained on all of them keeps {used} mouths"]
 
 
 def _write_manifest(
