@@ -124,6 +124,7 @@ def check_mouth_scale(requested: object) -> MouthScale:
         return int(requested)
     raise InputShapeError(f"mouth scale must be 'auto' or an integer from 1 to {MAX_MOUTH_SCALE}, got {requested!r}")
 
+
 #: The accepted range of every setting (inclusive). Generous: ten times and a tenth of the paper's values and more.
 BOUNDS: dict[str, tuple[float, float]] = {
     "sample_rate": (4000, 192000),
