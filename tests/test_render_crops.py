@@ -370,7 +370,9 @@ def _detail(crops: np.ndarray) -> tuple[float, float]:
 
 @pytest.mark.realdata
 @pytest.mark.slow
-def test_grid_clips_upscaled_twice_render_sharper_mouths(s1_videos: list[Path], tmp_path: Path) -> None:
+def test_grid_clips_upscaled_twice_render_sharper_mouths(
+    s1_videos: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """Three s1 clips upscaled 2x (nearest neighbour, lossless: detail at the new resolution that an 80x48 crop
     cannot hold); a model on two with k = 2 against the same pipeline forced to scale 1, rendered into the third."""
     from avlips.animate import animate
@@ -395,6 +397,10 @@ def test_grid_clips_upscaled_twice_render_sharper_mouths(s1_videos: list[Path], 
     path = tmp_path / "model.npz"
     model.save(path)
     assert LipsModel.load(path).samples.crop_shape == (96, 160)  # type: ignore[union-attr]
+    # recordings of mixed scales train (the 80x48 library here), with a note
+    mixed = [train[0], dataclasses.replace(train[1], render_mouth=None)]
+    assert train_model(mixed, settings).samples.crop_shape == (48, 80)  # type: ignore[union-attr]
+    assert "render crops of mixed scales (1 at 1x, 1 at 2x" in capsys.readouterr().err
     forced = LipsModel.load(path)
     forced.samples = build_library([dataclasses.replace(u, render_mouth=None) for u in train], forced.eigenlips)
     measured = {}
