@@ -27,6 +27,7 @@ from avlips.fileio import (
     remove_stale_temporaries,
     save_npz,
 )
+from crafted_zip import declare_sizes
 
 META = {"format": "t", "version": 1}
 
@@ -49,17 +50,7 @@ def _crafted(path: Path, members: dict[str, bytes], *, declare: dict[str, int] |
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
         for name, data in members.items():
             zf.writestr(name, data)
-    raw = bytearray(path.read_bytes())
-    for name, size in (declare or {}).items():
-        for sig, size_at, name_len_at, name_at in ((b"PK\x03\x04", 22, 26, 30), (b"PK\x01\x02", 24, 28, 46)):
-            pos = raw.find(sig)
-            while pos >= 0:
-                (n,) = struct.unpack("<H", raw[pos + name_len_at : pos + name_len_at + 2])
-                if raw[pos + name_at : pos + name_at + n] == name.encode():
-                    raw[pos + size_at : pos + size_at + 4] = struct.pack("<L", size)
-                pos = raw.find(sig, pos + 4)
-    path.write_bytes(bytes(raw))
-    return path
+    return declare_sizes(path, declare or {})
 
 
 def _peak_mb(call: Callable[[], object], error: type[Exception], match: str) -> float:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import shutil
-import struct
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from avlips.features.mouth import choose_mouth_scale, crop_mouths, native_scale,
 from avlips.fileio import load_npz, save_npz
 from avlips.render import feathered_mask, paste_mouth, render_scale
 from avlips.samples import JpegCrops, build_library, samples_from_arrays, samples_to_arrays
+from crafted_zip import declare_sizes
 
 CONFIG = FeatureConfig()
 H, W = CONFIG.mouth_height, CONFIG.mouth_width
@@ -171,17 +171,7 @@ def _rewrite(src: Path, dst: Path, members: dict[str, bytes], *, declare: dict[s
     with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
         for name in zin.namelist():
             zout.writestr(name, members.get(name, zin.read(name)))
-    raw = bytearray(dst.read_bytes())
-    for name, size in (declare or {}).items():
-        for sig, size_at, name_len_at, name_at in ((b"PK\x03\x04", 22, 26, 30), (b"PK\x01\x02", 24, 28, 46)):
-            pos = raw.find(sig)
-            while pos >= 0:
-                (n,) = struct.unpack("<H", raw[pos + name_len_at : pos + name_len_at + 2])
-                if raw[pos + name_at : pos + name_at + n] == name.encode():
-                    raw[pos + size_at : pos + size_at + 4] = struct.pack("<L", size)
-                pos = raw.find(sig, pos + 4)
-    dst.write_bytes(bytes(raw))
-    return dst
+    return declare_sizes(dst, declare or {})
 
 
 def _array(a: np.ndarray) -> bytes:
