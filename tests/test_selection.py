@@ -238,12 +238,14 @@ def test_a_gain_widens_the_selected_movement() -> None:
     assert path.shape == (60,) and np.all((path >= 0) & (path < len(lib)))
 
 
-def test_animate_widens_speech_only_by_default() -> None:
+def test_animate_widens_the_selection_by_mode() -> None:
     from avlips.animate import SELECTION_GAIN, render_settings
     from avlips.render import RenderSettings
 
-    assert render_settings(None, "samples", "speech").selection.gain == SELECTION_GAIN["speech"] > 1
-    assert render_settings(None, "samples", "speech+au").selection.gain == 1.0
+    # speech alone moves least, so it is widened most
+    assert render_settings(None, "samples", "speech").selection.gain == SELECTION_GAIN["speech"]
+    assert SELECTION_GAIN["speech"] > render_settings(None, "samples", "speech+au").selection.gain > 1
+    assert render_settings(None, "samples", "au").selection.gain == 1.0
     assert render_settings(None, "pca", "speech").renderer == "pca"
     own = RenderSettings(crossfade_frames=0)
     chosen = render_settings(own, "samples", "speech")

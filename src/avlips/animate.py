@@ -841,11 +841,14 @@ def resolve_renderer(model: Any, renderer: str | None) -> str:
     return renderer
 
 
-#: The samples renderer's selection gain (``SelectionSettings.gain``) by mode: a trajectory converted from speech
-#: alone moves less than the truth (articulation 0.87 on held-out GRID s1 clips), so the mouths selected along it
-#: opened less than the speaker's. 1.4 was chosen on 4 training clips left out of the library: re-measured jaw
-#: spread 0.72 at 1, 0.82 at 1.2, 0.89 at 1.4, 0.95 at 1.6, mouth SSIM 0.894-0.899 throughout (README, "Renderers").
-SELECTION_GAIN: dict[str, float] = {"speech": 1.4}
+#: The samples renderer's selection gain (``SelectionSettings.gain``) by mode: the mouths selected along a converted
+#: trajectory open less than the speaker's (from speech alone the trajectory itself moves less than the truth, and
+#: nearest samples of a finite library pull towards its dense middle in every mode). Chosen on 8 s1 clips a model
+#: trained on the other 352 never saw (neither in training nor in its library), as the smallest gain at which the
+#: jaw-lowerer AU re-measured on the rendered video spreads at least 0.91 of the original's (the re-tracking's own
+#: ceiling: 0.90-0.93 for the untouched video): speech 0.90 at 1.4, 0.94 at 1.6, 0.97 at 1.8; speech+au 0.85 at 1,
+#: 0.90 at 1.2, 0.91 at 1.4; mouth SSIM within 0.005 throughout (README, "Renderers"). AU mode: not measured, 1.
+SELECTION_GAIN: dict[str, float] = {"speech": 1.6, "speech+au": 1.4}
 
 
 def render_settings(settings: RenderSettings | None, renderer: str, mode: str) -> RenderSettings:
