@@ -671,3 +671,18 @@ def test_the_mean_and_spread_over_seeds_and_the_ratio_to_ridge() -> None:
     assert len(set(per_seed)) > 1, "each seed draws its own folds"
     text = render_markdown({**summaries[0], "seeds": agg})
     assert "Over 3 seeds (0, 1, 2)" in text and "MSE over ridge's" in text and "| neural open" in text
+    # the avatar scores too: each seed's fold means, then their mean and spread over the seeds
+    names = ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement")
+    for k, summary in enumerate(summaries):
+        summary["avatar"] = [{"protocol": "open", "mode": "speech", "converter": "neural",
+                              **{n: 0.5 + 0.1 * k + 0.01 * i for i, n in enumerate(names)}}]  # fmt: skip
+    summaries[2]["avatar"][0]["rhubarb_agreement"] = None  # a seed without cues: left out, not counted as 0
+    (row,) = summarise_seeds(summaries, (0, 1, 2))["avatar"]
+    assert (row["mode"], row["converter"], row["n_seeds"]) == ("speech", "neural", 3)
+    assert row["jaw_open_corr_seeds"] == pytest.approx([0.5, 0.6, 0.7]) and row["jaw_open_corr_mean"] == pytest.approx(
+        0.6
+    )
+    assert row["jaw_open_corr_std"] == pytest.approx(np.std([0.5, 0.6, 0.7]))
+    assert row["rhubarb_agreement_seeds"] == pytest.approx([0.53, 0.63])
+    text = render_markdown({**summaries[0], "seeds": summarise_seeds(summaries, (0, 1, 2))})
+    assert "| open | speech | neural | 0.600 ± 0.082 |" in text

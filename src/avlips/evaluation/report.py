@@ -258,7 +258,8 @@ def _ratio_table(
 
 
 def summarise_seeds(summaries: Sequence[Mapping[str, Any]], seeds: Sequence[int]) -> dict[str, Any]:
-    """Mean and spread over seeds of every clean result, and of its ratio to ridge's on the same seed.
+    """Mean and spread over seeds of every clean result, and of its ratio to ridge's on the same seed; and of the
+    avatar scores (``avatar``: each seed's fold means, :func:`_avatar_results`).
 
     Each seed is a whole evaluation (its own folds, initialisation, MCTE order and neural draws); the spread is the
     standard deviation over seeds (``ddof=0``).
@@ -293,7 +294,29 @@ def summarise_seeds(summaries: Sequence[Mapping[str, Any]], seeds: Sequence[int]
                 "articulation_mean": float(arts.mean()) if arts.size else None,
             }
         )
-    return {"seeds": list(seeds), "results": out}
+    return {"seeds": list(seeds), "results": out, "avatar": _avatar_over_seeds(summaries)}
+
+
+def _avatar_over_seeds(summaries: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    keyed: dict[tuple[str, str, str], list[Mapping[str, Any]]] = {}
+    for summary in summaries:
+        for e in summary.get("avatar") or []:
+            keyed.setdefault((e["protocol"], e["mode"], e["converter"]), []).append(e)
+    out = []
+    for (protocol, mode, conv), entries in keyed.items():
+        row: dict[str, Any] = {"protocol": protocol, "mode": mode, "converter": conv, "n_seeds": len(entries)}
+        for key in ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement"):
+            v = np.array([e[key] for e in entries if e.get(key) is not None], dtype=np.float64)
+            row[f"{key}_mean"] = float(v.mean()) if v.size else None
+            row[f"{key}_std"] = float(v.std()) if v.size else None
+            row[f"{key}_seeds"] = v.tolist()
+        out.append(row)
+    return out
+
+
+_AVATAR_HEADER = (
+    "| protocol | mode | converter | jawOpen corr | mouth-set corr | every moving name | Rhubarb agreement |"
+)
 
 
 def _seed_table(seeds: Mapping[str, Any]) -> list[str]:
@@ -311,6 +334,16 @@ def _seed_table(seeds: Mapping[str, Any]) -> list[str]:
             f"| {e['protocol']} | {e['mode']} | {e['criterion']} | {e['mixtures'] or '—'} | "
             f"{e['mse_mean']:.4g} ± {e['mse_std']:.2g} | {ratio} | {_fmt(e['articulation_mean'], 'r')} |"
         )
+    avatar = seeds.get("avatar") or []
+    if avatar:
+        lines += ["", "Avatar outputs (each seed's mean over its folds), mean ± std over the seeds:", ""]
+        lines += [_AVATAR_HEADER, "|" + " --- |" * 7]
+        for a in avatar:
+            cells = [
+                "—" if a[f"{k}_mean"] is None else f"{a[f'{k}_mean']:.3f} ± {a[f'{k}_std']:.3f}"
+                for k in ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement")
+            ]
+            lines.append(f"| {a['protocol']} | {a['mode']} | {a['converter']} | " + " | ".join(cells) + " |")
     return [*lines, ""]
 
 
@@ -409,10 +442,7 @@ def render_markdown(summary: Mapping[str, Any], *, figures: Sequence[str] = ()) 
     avatar = summary.get("avatar") or []
     if avatar:
         lines += ["## Avatar outputs against the true video", ""]
-        lines += [
-            "| protocol | mode | converter | jawOpen corr | mouth-set corr | every moving name | Rhubarb agreement |",
-            "|" + " --- |" * 7,
-        ]
+        lines += [_AVATAR_HEADER, "|" + " --- |" * 7]
 
         def pm(a: Mapping[str, Any], key: str) -> str:
             std = a.get(f"{key}_fold_std")
