@@ -239,9 +239,11 @@ def test_a_gain_widens_the_selected_movement() -> None:
 
 
 def test_animate_widens_the_selection_by_mode() -> None:
-    from avlips.animate import SELECTION_GAIN, render_settings
+    from avlips.animate import SELECTION_GAIN, SELECTION_SHARPEN, render_settings
     from avlips.render import RenderSettings
 
+    assert render_settings(None, "samples", "speech").sharpen == SELECTION_SHARPEN["speech"]
+    assert render_settings(None, "samples", "speech+au").sharpen is None  # the renderer's own amount
     # speech alone moves least, so it is widened most
     assert render_settings(None, "samples", "speech").selection.gain == SELECTION_GAIN["speech"]
     assert SELECTION_GAIN["speech"] > render_settings(None, "samples", "speech+au").selection.gain > 1
@@ -250,6 +252,7 @@ def test_animate_widens_the_selection_by_mode() -> None:
     own = RenderSettings(crossfade_frames=0)
     chosen = render_settings(own, "samples", "speech")
     assert chosen.selection.gain == 1.0 and chosen.crossfade_frames == 0 and chosen.renderer == "samples"
+    assert chosen.sharpen is None
 
 
 def test_the_plan_selects_as_select_samples_within_its_lookahead() -> None:

@@ -849,17 +849,27 @@ def resolve_renderer(model: Any, renderer: str | None) -> str:
 #: ceiling: 0.90-0.93 for the untouched video): speech 0.90 at 1.4, 0.94 at 1.6, 0.97 at 1.8; speech+au 0.85 at 1,
 #: 0.90 at 1.2, 0.91 at 1.4; mouth SSIM within 0.005 throughout (README, "Renderers"). AU mode: not measured, 1.
 SELECTION_GAIN: dict[str, float] = {"speech": 1.6, "speech+au": 1.4}
+#: The samples renderer's unsharp mask by mode where it differs from :data:`avlips.render.SAMPLES_SHARPEN` (0.6):
+#: mouths selected from speech alone change sample more often, and each cross-fade and resampling softens them.
+#: Chosen on the same 8 unseen clips, at the gains above, as the smallest amount whose re-extracted mouth is at least
+#: 0.97 as sharp as the original's (0.95, the goal, plus the 0.02 by which the mean moves between sets of clips):
+#: speech 0.963 at 0.6, 0.979 at 0.8, 0.994 at 1.0; speech+au 0.972 at 0.6; mouth SSIM within 0.004 throughout.
+SELECTION_SHARPEN: dict[str, float] = {"speech": 0.8}
 
 
 def render_settings(settings: RenderSettings | None, renderer: str, mode: str) -> RenderSettings:
     """The rendering settings of :func:`animate`: ``settings`` (default :class:`RenderSettings`) with ``renderer``,
-    and, for the samples renderer without settings of one's own, the mode's :data:`SELECTION_GAIN`."""
+    and, for the samples renderer without settings of one's own, the mode's :data:`SELECTION_GAIN` and
+    :data:`SELECTION_SHARPEN`."""
     from avlips.render import RenderSettings
 
     chosen = dataclasses.replace(settings or RenderSettings(), renderer=cast("Any", renderer))
-    if settings is None and renderer == "samples" and mode in SELECTION_GAIN:
-        selection = dataclasses.replace(chosen.selection, gain=SELECTION_GAIN[mode])
-        chosen = dataclasses.replace(chosen, selection=selection)
+    if settings is None and renderer == "samples":
+        if mode in SELECTION_GAIN:
+            selection = dataclasses.replace(chosen.selection, gain=SELECTION_GAIN[mode])
+            chosen = dataclasses.replace(chosen, selection=selection)
+        if mode in SELECTION_SHARPEN:
+            chosen = dataclasses.replace(chosen, sharpen=SELECTION_SHARPEN[mode])
     return chosen
 
 
