@@ -847,7 +847,8 @@ def resolve_renderer(model: Any, renderer: str | None) -> str:
 #: trained on the other 352 never saw (neither in training nor in its library), as the smallest gain at which the
 #: jaw-lowerer AU re-measured on the rendered video spreads at least 0.91 of the original's (the re-tracking's own
 #: ceiling: 0.90-0.93 for the untouched video): speech 0.90 at 1.4, 0.94 at 1.6, 0.97 at 1.8; speech+au 0.85 at 1,
-#: 0.90 at 1.2, 0.91 at 1.4; mouth SSIM within 0.005 throughout (README, "Renderers"). AU mode: not measured, 1.
+#: 0.90 at 1.2, 0.91 at 1.4; mouth SSIM within 0.005 throughout (``benchmarks/render_tuning.py``; README,
+#: "Renderers"). AU mode: not measured, 1.
 SELECTION_GAIN: dict[str, float] = {"speech": 1.6, "speech+au": 1.4}
 #: The samples renderer's unsharp mask by mode where it differs from :data:`avlips.render.SAMPLES_SHARPEN` (0.6):
 #: mouths selected from speech alone change sample more often, and each cross-fade and resampling softens them.
