@@ -215,7 +215,9 @@ def test_camera_frames_drive_the_aus(assets: ServeAssets, clip: Path, clip_audio
     assert np.abs(au[t > 0.6]).max() > 0.05  # AUs from the tracked face, not the speech-only zeros
     assert not any(isinstance(m, dict) and m["type"] == "error" for m in messages)
     stats = [m for m in messages if isinstance(m, dict) and m["type"] == "stats"][-1]
-    assert stats["tracking_cpu_s"] > 0 and stats["video_dropped"] < 10
+    # a tracker slower than the camera drops frames by design, so how many depends on the machine's load (a few when
+    # quiet, 25 of 75 while an evaluation held both cores): most must still be tracked
+    assert stats["tracking_cpu_s"] > 0 and stats["video_dropped"] < len(video) // 2
 
 
 def test_bind_is_local_unless_public() -> None:

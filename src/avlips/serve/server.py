@@ -529,7 +529,8 @@ def serve(
 
     check_bind(host, public=public)
     settings = settings or ServeSettings()
-    lips_model = LipsModel.load(model) if isinstance(model, str | os.PathLike) else model
+    # the page draws the eigenlips mouth: the model's sample library is left unread
+    lips_model = LipsModel.load(model, samples=False) if isinstance(model, str | os.PathLike) else model
     settings, note = live_converter(lips_model, settings)
     assets = ServeAssets.from_model(lips_model, avatar=avatar)
     server = LipsServer(assets, settings, host=host, port=port, allow_origins=allow_origins)

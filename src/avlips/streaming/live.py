@@ -312,7 +312,8 @@ def run_live(
         _check_audio_device(str(audio))
     if video is not None and is_video_device(str(video)):
         _check_video_device(str(video))
-    lips_model = model if not isinstance(model, str | os.PathLike) else LipsModel.load(model)
+    # (its sample library, most of a model file, is left unread: live renders no video)
+    lips_model = model if not isinstance(model, str | os.PathLike) else LipsModel.load(model, samples=False)
     mode = resolve_mode(mode, has_video=video is not None)
     check_model_mode(lips_model.layout.names, mode)
     cfg = lips_model.feature_config
