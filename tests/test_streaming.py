@@ -830,10 +830,10 @@ class _CountingNet:
     def __getattr__(self, name: str) -> Any:
         return getattr(self.net, name)
 
-    def predict_frames(self, stacked: np.ndarray, mode: str) -> np.ndarray:
+    def predict_frames(self, stacked: np.ndarray, mode: str, **options: Any) -> np.ndarray:
         self.rows += stacked.shape[0]
         self.distinct += np.unique(stacked, axis=0).shape[0]
-        return self.net.predict_frames(stacked, mode)
+        return self.net.predict_frames(stacked, mode, **options)
 
 
 @pytest.mark.slow

@@ -360,7 +360,8 @@ def test_a_shorter_lookahead_reads_less_of_the_future_and_says_so() -> None:
 
 def test_the_joint_output_layer_gives_the_two_table_conversion() -> None:
     # The lip shape goes through one output layer with the lips (its columns already MLPG's side-by-side layout):
-    # the same numbers as the lips' layer and the shape head apart, and the lips the same with and without it.
+    # the same numbers as the lips' layer and the shape head apart, interleaved (an ensemble's path), and the lips
+    # the same with and without it.
     train = corpus(12, 160, 1)
     for u in train:
         u["shape"] = np.stack([u["lips"][:, 0] - u["lips"][:, 1], 0.5 * u["lips"][:, 1]], axis=1)
@@ -371,16 +372,24 @@ def test_the_joint_output_layer_gives_the_two_table_conversion() -> None:
     lost[40:70] = True
     for mode in MODES:
         net = conv._nets[mode]
-        assert net.joint is not None
+        fused = net._joint
+        assert fused is not None and fused.weight is not None
         for missing in (None, lost):
             got = conv.convert_targets(u, mode, missing)
-            net._joint = None  # the two tables: the lips' layer, the head, interleaved for one MLPG solve
+            # the two tables: the lips' layer and the head, interleaved for one MLPG solve
+            two_tables = {m: dataclasses.replace(n._joint, weight=None, bias=None) for m, n in conv._nets.items()}
+            kept = {m: n._joint for m, n in conv._nets.items()}
+            for m, n in conv._nets.items():
+                n._joint = two_tables[m]
             try:
                 ref = conv.convert_targets(u, mode, missing)
             finally:
-                net.attach_shape(net.shape, 2)
+                for m, n in conv._nets.items():
+                    n._joint = kept[m]
             for key in ("lips", "shape"):
                 np.testing.assert_allclose(got[key], ref[key], rtol=1e-5, atol=1e-5 * np.abs(ref[key]).max())
             np.testing.assert_array_equal(got["lips"], conv.convert_targets(u, mode, missing, shape=False)["lips"])
             raw = conv.convert_targets(u, mode, missing, use_mlpg=False)
             assert raw["lips"].shape == (150, 2) and raw["shape"].shape == (150, 2)
+            np.testing.assert_array_equal(raw["lips"], conv.convert_targets(u, mode, missing, shape=False,
+                                                                            use_mlpg=False)["lips"])  # fmt: skip

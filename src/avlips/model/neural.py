@@ -75,9 +75,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]  # a dependency of scikit-learn
@@ -85,7 +85,6 @@ from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]  # a
 from avlips.errors import InputShapeError, ModelFormatError, TrainingError
 from avlips.model.context import context_offsets, stack_context
 from avlips.model.mlpg import mlpg
-from avlips.model.shape import side_by_side
 from avlips.modes import MODE_STREAMS as MODES
 from avlips.streams import JointLayout, apply_windows
 
@@ -307,15 +306,26 @@ class _Head:
 
 @dataclass(frozen=True)
 class _JointLayer:
-    """A network's lips output layer and its shape head as one layer, the two targets' columns side by side."""
+    """A network's lips outputs and its shape head's side by side, window-major: the layout of one MLPG solve."""
 
-    weight: np.ndarray  # (h, n_lips_out + n_shape_out) float32
-    bias: np.ndarray  # float32
-    scale: np.ndarray  # float64, the standardisation of each column
-    mean: np.ndarray
-    variance: np.ndarray  # MLPG's variances, in the same order
+    order: np.ndarray  # the joint columns' indices into [lips outputs | shape-head outputs]
     lips: np.ndarray  # the joint column of each lips output
     shape: np.ndarray  # the joint column of each shape-head output
+    scale: np.ndarray  # float64, the standardisation of each joint column
+    mean: np.ndarray
+    variance: np.ndarray  # MLPG's variances, in the same order
+    weight: np.ndarray | None  # (h, n_lips_out + n_shape_out) float32: the two output layers as one (one member)
+    bias: np.ndarray | None  # float32
+
+
+class _Table(NamedTuple):
+    """What conversion needs of a network for its targets: their means from stacked inputs, MLPG's variances, and
+    the training mean and scale (the prior where a frame has no input)."""
+
+    predict: Callable[[np.ndarray], np.ndarray]
+    variance: np.ndarray
+    mean: np.ndarray
+    scale: np.ndarray
 
 
 @dataclass
@@ -327,8 +337,8 @@ class _Net:
     target_scale: np.ndarray  # (n_out,) float64
     variance: np.ndarray  # (n_out,) float64, in lips units
     shape: _Head | None = None
-    #: With a shape head and one member: the lips' output layer and the head as one layer whose columns are the two
-    #: targets side by side (:func:`~avlips.model.shape.side_by_side`), its standardisation and variances
+    #: With a shape head: the two targets' columns side by side (:func:`~avlips.model.shape.side_by_side`), their
+    #: standardisation and variances, and with one member the lips' output layer and the head as one layer
     #: (:meth:`attach_shape`).
     _joint: _JointLayer | None = field(default=None, init=False, repr=False, compare=False)
 
@@ -343,15 +353,15 @@ class _Net:
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         """Means ``(N, n_out)`` float64 in lips units."""
-        if self._joint is not None:  # the lips of the joint layer: the same numbers with and without the shape
-            return self.joint_means(x)[:, self._joint.lips]
+        if self._joint is not None and self._joint.weight is not None:  # the lips of the one output layer: the same
+            return self.joint_means(x)[:, self._joint.lips]  # numbers with and without the shape
         return self.forward(x).astype(np.float64) * self.target_scale + self.target_mean
 
     def predict_both(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The lips means and, with a shape head, the shape's ``[static | delta | ...]`` means."""
         if self.shape is None:
             return self.predict(x), None
-        if self._joint is not None:
+        if self._joint is not None and self._joint.weight is not None:
             joint = self.joint_means(x)
             return joint[:, self._joint.lips], joint[:, self._joint.shape]
         hidden, out = _forward_hidden(self.members[0], x)
@@ -362,43 +372,49 @@ class _Net:
         return out.astype(np.float64) * self.target_scale + self.target_mean, self.shape.predict(hidden)
 
     def attach_shape(self, head: _Head, n_windows: int) -> None:
-        """Give the network its lip-shape head; with one member, build the joint output layer (see :meth:`joint`)."""
+        """Give the network its lip-shape head, and the two targets' joint table (see :meth:`table`)."""
         self.shape = head
-        self._joint = None
-        if len(self.members) != 1:
-            return
         weights, biases = self.members[0]
         n_lips, n_shape = weights[-1].shape[1], head.weight.shape[1]
         lips_cols = np.arange(n_lips).reshape(n_windows, -1)
         shape_cols = n_lips + np.arange(n_shape).reshape(n_windows, -1)
         order = np.concatenate([lips_cols, shape_cols], axis=1).reshape(-1)  # window-major, lips then shape
         where = np.argsort(order)  # the joint column of each original output
+        one = len(self.members) == 1  # an ensemble averages its members' lips: no single output layer to join
         self._joint = _JointLayer(
-            weight=np.ascontiguousarray(np.concatenate([weights[-1], head.weight], axis=1)[:, order]),
-            bias=np.concatenate([biases[-1], head.bias])[order].astype(np.float32),
+            order=order,
+            lips=where[:n_lips],
+            shape=where[n_lips:],
             scale=np.concatenate([self.target_scale, head.target_scale])[order],
             mean=np.concatenate([self.target_mean, head.target_mean])[order],
             variance=np.concatenate([self.variance, head.variance])[order],
-            lips=where[:n_lips],
-            shape=where[n_lips:],
+            weight=np.ascontiguousarray(np.concatenate([weights[-1], head.weight], axis=1)[:, order]) if one else None,
+            bias=np.concatenate([biases[-1], head.bias])[order].astype(np.float32) if one else None,
         )
 
-    @property
-    def joint(self) -> _JointLayer | None:
-        """The lips' and the shape's ``[static | delta | ...]`` outputs as one layer whose columns are the two targets
-        side by side (``side_by_side(lips, shape, n_windows)``, the layout of one MLPG solve for both); None without
-        a shape head or with an ensemble.
+    def table(self, with_shape: bool) -> _Table:
+        """The lips' table, or with ``with_shape`` (and a head) the lips' and the shape's ``[static | delta | ...]``
+        side by side (``side_by_side(lips, shape, n_windows)``, the layout of one MLPG solve for both).
 
-        One product for both targets and no interleaving of two tables per utterance: the lip shape's share of
-        conversion (issue 12 asks at most 10 %). The lips then come from the joint layer whether or not the shape is
-        asked for (:meth:`predict`), so they are the same numbers either way.
+        With one member the joint means come from one output layer (the lips' and the head's as one product, no
+        interleaving per utterance: the lip shape's share of conversion, issue 12 asks at most 10 %), and
+        :meth:`predict` takes the lips from it too, so they are the same numbers with or without the shape.
         """
-        return self._joint
+        joint = self._joint
+        if not with_shape:
+            return _Table(self.predict, self.variance, self.target_mean, self.target_scale)
+        if joint is None:
+            raise InputShapeError("the neural converter has no lip-shape head (train on features with the lip shape)")
+        return _Table(self.joint_means, joint.variance, joint.mean, joint.scale)
 
     def joint_means(self, x: np.ndarray) -> np.ndarray:
-        """Means ``(N, n_lips_out + n_shape_out)`` float64 of the :attr:`joint` layer's columns."""
+        """Means ``(N, n_lips_out + n_shape_out)`` float64 of the joint table's columns."""
         joint = self._joint
         assert joint is not None
+        if joint.weight is None or joint.bias is None:  # an ensemble: its lips and the head's outputs, interleaved
+            lips, shape = self.predict_both(x)
+            assert shape is not None
+            return np.concatenate([lips, shape], axis=1)[:, joint.order]
         weights, biases = self.members[0]
         h = np.asarray(x, dtype=np.float32)
         for w, b in zip(weights[:-1], biases[:-1], strict=True):
@@ -546,8 +562,10 @@ class NeuralConverter:
             raise InputShapeError("the utterance is empty (0 frames)")
         return stack_context(x, self.offsets)
 
-    def predict_frames(self, stacked: np.ndarray, mode: str) -> np.ndarray:
-        """Predicted lips ``[static | delta | ...]`` means ``(N, n_outputs)`` in eigenlips units, before MLPG.
+    def predict_frames(self, stacked: np.ndarray, mode: str, *, shape: bool = False) -> np.ndarray:
+        """Predicted lips ``[static | delta | ...]`` means ``(N, n_outputs)`` in eigenlips units, before MLPG; with
+        ``shape``, the lips' and the lip-shape head's side by side in each window block (``side_by_side``: the
+        layout of one MLPG solve for both), from one forward pass.
 
         Parameters
         ----------
@@ -556,6 +574,8 @@ class NeuralConverter:
             with :attr:`offsets`).
         mode
             A fitted mode.
+        shape
+            The lip-shape head's outputs too (:class:`InputShapeError` without one).
         """
         net = self._net(mode)
         x = np.asarray(stacked)
@@ -563,37 +583,11 @@ class NeuralConverter:
             raise InputShapeError(f"stacked inputs of mode {mode!r} must be (N, {self.input_dim(mode)}), got {x.shape}")
         if not np.all(np.isfinite(x)):
             raise InputShapeError("stacked inputs hold NaN or infinite values")
-        return net.predict(x)
+        return net.table(shape).predict(x)
 
-    def variances(self, mode: str) -> np.ndarray:
-        """MLPG's variances ``(n_outputs,)`` of the predicted statics and deltas of ``mode`` (held-out residuals)."""
-        return self._net(mode).variance.copy()
-
-    def predict_shape_frames(self, stacked: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`predict_frames` and the lip-shape head's ``[static | delta | ...]`` means, from one forward pass.
-
-        Raises
-        ------
-        InputShapeError
-            The converter has no lip-shape head.
-        """
-        net = self._net(mode)
-        if net.shape is None:
-            raise InputShapeError("the neural converter has no lip-shape head (train on features with the lip shape)")
-        self.predict_frames(stacked[:0], mode)  # the checks, on no rows
-        x = np.asarray(stacked)
-        if not np.all(np.isfinite(x)):
-            raise InputShapeError("stacked inputs hold NaN or infinite values")
-        lips, shape = net.predict_both(x)
-        assert shape is not None
-        return lips, shape
-
-    def shape_variances(self, mode: str) -> np.ndarray:
-        """MLPG's variances of the lip-shape head's predictions of ``mode``."""
-        head = self._net(mode).shape
-        if head is None:
-            raise InputShapeError("the neural converter has no lip-shape head")
-        return head.variance.copy()
+    def variances(self, mode: str, *, shape: bool = False) -> np.ndarray:
+        """MLPG's variances of :meth:`predict_frames`'s columns (held-out residuals), with ``shape`` its joint ones."""
+        return self._net(mode).table(shape).variance.copy()
 
     # ------------------------------------------------------------------------------------------------ convert
     def convert(
@@ -649,79 +643,29 @@ class NeuralConverter:
             if not missing.any():
                 missing = None
         stacked = self.stack_inputs(inputs, mode, missing)
-        raw = not (self.settings.mlpg if use_mlpg is None else use_mlpg)
-        if shape and net.joint is not None:
-            return self._convert_joint(net, mode, inputs, stacked, missing, raw)
-        means, shape_means = net.predict_both(stacked) if shape else (net.predict(stacked), None)
-        var = np.broadcast_to(net.variance, means.shape)
-        shape_var = None
-        if shape_means is not None:
-            assert net.shape is not None
-            shape_var = np.broadcast_to(net.shape.variance, shape_means.shape)
+        table = net.table(shape)
+        means = table.predict(stacked)
+        var = np.broadcast_to(table.variance, means.shape)
         if missing is not None:
             var = var.copy()
-            shape_var = None if shape_var is None else shape_var.copy()
             if "mfcc" in inputs:
                 speech = self._net("speech") if "speech" in self._nets else None
                 if speech is None:
                     raise InputShapeError(f"{mode} falls back to speech on frames without AUs: fit mode 'speech' too")
-                lost = self.stack_inputs(inputs, "speech")[missing]
-                if shape_means is not None and speech.shape is not None and shape_var is not None:
-                    means[missing], shape_means[missing] = speech.predict_both(lost)
-                    shape_var[missing] = speech.shape.variance
-                else:
-                    means[missing] = speech.predict(lost)
-                var[missing] = speech.variance
+                fallback = speech.table(shape)
+                means[missing] = fallback.predict(self.stack_inputs(inputs, "speech")[missing])
+                var[missing] = fallback.variance
             else:  # no input at all on those frames: the training mean, with the training variance
-                means[missing] = net.target_mean
-                var[missing] = net.target_scale**2
-                if shape_means is not None and shape_var is not None and net.shape is not None:
-                    shape_means[missing] = net.shape.target_mean
-                    shape_var[missing] = net.shape.target_scale**2
-        if shape_means is None or shape_var is None:
-            lips = np.ascontiguousarray(means[:, : self.n_lips]) if raw else mlpg(means, var, self.windows)
-            return {TARGET: lips}
-        if raw:
-            return {TARGET: np.ascontiguousarray(means[:, : self.n_lips]), SHAPE: shape_means[:, : self.n_shape].copy()}
-        # one MLPG solve for both targets: the same windows, the dimensions side by side
-        n_win = len(self.windows)
-        both = mlpg(side_by_side(means, shape_means, n_win), side_by_side(var, shape_var, n_win), self.windows)
-        return {
-            TARGET: np.ascontiguousarray(both[:, : self.n_lips]),
-            SHAPE: np.ascontiguousarray(both[:, self.n_lips :]),
-        }
-
-    def _convert_joint(
-        self,
-        net: _Net,
-        mode: str,
-        inputs: Mapping[str, np.ndarray],
-        stacked: np.ndarray,
-        missing: np.ndarray | None,
-        raw: bool,
-    ) -> dict[str, np.ndarray]:
-        """:meth:`convert_targets` with the lip shape through the network's joint output layer: its means are already
-        the layout of one MLPG solve for both targets (the same fallback rule on frames without AUs)."""
-        joint = net.joint
-        assert joint is not None
-        means = net.joint_means(stacked)
-        var = np.broadcast_to(joint.variance, means.shape)
-        if missing is not None:
-            var = var.copy()
-            if "mfcc" in inputs:
-                speech = self._net("speech") if "speech" in self._nets else None
-                if speech is None or speech.joint is None:
-                    raise InputShapeError(f"{mode} falls back to speech on frames without AUs: fit mode 'speech' too")
-                means[missing] = speech.joint_means(self.stack_inputs(inputs, "speech")[missing])
-                var[missing] = speech.joint.variance
-            else:  # no input at all on those frames: the training mean, with the training variance
-                means[missing] = joint.mean
-                var[missing] = joint.scale**2
-        k, n = self.n_lips, self.n_lips + self.n_shape
-        if raw:  # the statics: the first block of the window-major columns
-            return {TARGET: np.ascontiguousarray(means[:, :k]), SHAPE: np.ascontiguousarray(means[:, k:n])}
-        both = mlpg(means, var, self.windows)
-        return {TARGET: np.ascontiguousarray(both[:, :k]), SHAPE: np.ascontiguousarray(both[:, k:])}
+                means[missing] = table.mean
+                var[missing] = table.scale**2
+        k = self.n_lips
+        raw = not (self.settings.mlpg if use_mlpg is None else use_mlpg)
+        # the statics are the first block of the window-major columns; MLPG solves both targets at once
+        y = means[:, : k + (self.n_shape if shape else 0)] if raw else mlpg(means, var, self.windows)
+        out = {TARGET: np.ascontiguousarray(y[:, :k])}
+        if shape:
+            out[SHAPE] = np.ascontiguousarray(y[:, k:])
+        return out
 
     # ---------------------------------------------------------------------------------------------------- fit
     def fit(

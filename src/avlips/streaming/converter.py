@@ -321,10 +321,7 @@ class StreamingConverter:
         self._n_out = (n_lips + self._n_shape) * n_win
 
         def variances(m: str) -> np.ndarray:
-            var = np.asarray(net.variances(m), dtype=np.float64)[None]
-            if self._n_shape:
-                var = side_by_side(var, np.asarray(net.shape_variances(m), dtype=np.float64)[None], n_win)
-            return np.asarray(var[0])
+            return np.asarray(net.variances(m, shape=bool(self._n_shape)), dtype=np.float64)
 
         # MLPG's precisions per frame: row 0 the mode's network, row 1 the speech network (frames without AUs)
         var_mode = variances(mode)
@@ -693,14 +690,10 @@ class StreamingConverter:
         if pad:
             rows = np.concatenate([rows, np.repeat(rows[-1:], pad, axis=0)])
         out = np.empty((n + pad, self._n_out))
-        n_win = len(self._net.windows)
         with one_blas_thread():
             for b in range(0, n + pad, _BLOCK):
-                if self._n_shape:
-                    lips, shape = self._net.predict_shape_frames(rows[b : b + _BLOCK], mode)
-                    out[b : b + _BLOCK] = side_by_side(lips, shape, n_win)
-                else:
-                    out[b : b + _BLOCK] = self._net.predict_frames(rows[b : b + _BLOCK], mode)
+                # with the lip shape, its head's outputs beside the lips' (one MLPG solve), from one forward pass
+                out[b : b + _BLOCK] = self._net.predict_frames(rows[b : b + _BLOCK], mode, shape=bool(self._n_shape))
         return out[:n]
 
     def _forget(self) -> None:
