@@ -63,8 +63,7 @@ def main() -> None:
     cost: dict[str, float] = {}
     for k in picked:
         fold = folds[k]
-        train = [by_id[i] for i in fold.train_ids]
-        test = [by_id[i] for i in fold.test_ids]
+        train, test = fold.split(by_id)
         t0 = time.perf_counter()
         model = train_model(train, TrainSettings(), jobs=args.jobs, quiet=True)
         seconds = time.perf_counter() - t0

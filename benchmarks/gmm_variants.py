@@ -74,10 +74,9 @@ def main() -> int:
     rows = []
     for fi in map(int, args.folds.split(",")):
         fold = folds[fi]
-        train = [utts[i] for i in fold.train_ids]
+        train, test = fold.split(utts)
         if args.n_train:
             train = train[: args.n_train]
-        test = [utts[i] for i in fold.test_ids]
         for seed in map(int, args.seeds.split(",")):
             for vname in args.variants.split(","):
                 t0 = time.perf_counter()

@@ -31,7 +31,7 @@ def main() -> None:
     args = ap.parse_args()
     by_id = {u.id: u for u in load_features_dir(args.features)}
     fold = leave_k_out_folds(sorted(by_id), 20, seed=0)[args.fold]
-    train, test = [by_id[i] for i in fold.train_ids], [by_id[i] for i in fold.test_ids]
+    train, test = fold.split(by_id)
     rate = train[0].config.frame_rate
     print("| window ahead (ms) | mode | converter | mse | articulation | jawOpen corr | latency (ms) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")

@@ -36,7 +36,7 @@ def main() -> None:
     args = ap.parse_args()
     by_id = {u.id: u for u in load_features_dir(args.features)}
     fold = leave_k_out_folds(sorted(by_id), 20, seed=0)[args.fold]
-    train, test = [by_id[i] for i in fold.train_ids], [by_id[i] for i in fold.test_ids]
+    train, test = fold.split(by_id)
     model = train_model(train, TrainSettings(samples_max_frames=0), jobs=args.jobs, quiet=True)
     target = model.shape
     assert target is not None and target.basis.neutral_ is not None

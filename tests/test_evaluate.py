@@ -68,6 +68,9 @@ def test_folds_are_deterministic_for_a_seed_and_change_with_it() -> None:
     assert a != leave_k_out_folds(ids, 20, seed=4)
     assert len(a) == 3
     assert closed_fold(ids).train_ids == closed_fold(ids).test_ids == tuple(sorted(ids))
+    by_id = {i: i.upper() for i in ids}
+    train, test = a[0].split(by_id)
+    assert train == [i.upper() for i in a[0].train_ids] and test == [i.upper() for i in a[0].test_ids]
 
 
 def test_repeated_ids_and_bad_holdout_are_refused() -> None:

@@ -9,13 +9,16 @@ test set is its training set.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 
 from avlips.errors import AvlipsError
 from avlips.fileio import find_duplicates
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -33,6 +36,10 @@ class Fold:
     index: int
     train_ids: tuple[str, ...]
     test_ids: tuple[str, ...]
+
+    def split(self, by_id: Mapping[str, T]) -> tuple[list[T], list[T]]:
+        """The fold's training and test items (utterances, streams...) from a mapping by utterance id."""
+        return [by_id[i] for i in self.train_ids], [by_id[i] for i in self.test_ids]
 
 
 @dataclass

@@ -279,8 +279,7 @@ def run_fold(
     t0 = time.perf_counter()
     record = FitRecord()
     out = FoldOutcome(protocol, fold, record)
-    train_utts = [utterances[i] for i in fold.train_ids]
-    test_utts = [utterances[i] for i in fold.test_ids]
+    train_utts, test_utts = fold.split(utterances)
 
     # models[criterion][mode]: ML serves every mode; MCTE is trained per mode, since the MAP mixture sequence it holds
     # fixed (Eq. 4) comes from that mode's inputs
