@@ -1027,7 +1027,7 @@ def animate(
         note = other_speaker_note(eigenlips, inputs.utterance.mouth, inputs.utterance.face_valid, str(video))
         if note:
             notes.append(note)
-    if video is None and out.suffix.lower() in VIDEO_EXTENSIONS:
+    if video is None and is_video:
         t0 = time.perf_counter()
         if isinstance(avatar, np.ndarray):
             portrait, source, target_name = np.ascontiguousarray(avatar, dtype=np.uint8), "the portrait", "avatar"
