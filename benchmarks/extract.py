@@ -8,6 +8,10 @@ say what idle cores would give where the machine is shared, as the project's is.
 
     nice .venv/bin/python benchmarks/extract.py              # all 360 clips, --jobs 1 then --jobs 2
     nice .venv/bin/python benchmarks/extract.py --clips 40   # a quick run
+    nice .venv/bin/python benchmarks/extract.py --corpus DIR --jobs 1 --mouth-scale 1,auto   # render crops' cost
+
+``--corpus`` times another folder of clips (e.g. ``benchmarks/upscaled_corpus.py``'s HD stand-ins) and
+``--mouth-scale`` each of the given settings in turn (``avlips extract --mouth-scale``).
 """
 
 from __future__ import annotations
@@ -35,24 +39,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clips", type=int, default=None, help="only the first N s1 clips (default: all)")
     parser.add_argument("--jobs", default="1,2", help="comma-separated job counts to time (default: 1,2)")
     parser.add_argument("--data", type=Path, default=default_data(), help="folder holding grid/ (AVLIPS_DATA)")
+    parser.add_argument("--corpus", type=Path, default=None, help="another folder of clips (default: GRID s1's)")
+    parser.add_argument("--mouth-scale", default="auto", help="comma-separated --mouth-scale settings (default: auto)")
     args = parser.parse_args(argv)
 
-    corpus = args.data / "grid" / "s1" / "video"
+    corpus = args.corpus or args.data / "grid" / "s1" / "video"
     if not corpus.is_dir():
-        print(f"GRID s1 clips not found at {corpus}; set AVLIPS_DATA", file=sys.stderr)
+        print(f"clips not found at {corpus}; set AVLIPS_DATA or give --corpus", file=sys.stderr)
         return 2
     recordings = find_recordings(corpus)[: args.clips]
     jobs_list = [int(j) for j in args.jobs.split(",")]
     config = FeatureConfig()
     load = os.getloadavg()[0]
-    print(f"extraction of {len(recordings)} GRID s1 clips, {os.cpu_count()} CPUs, load average {load:.1f} before")
+    print(f"extraction of {len(recordings)} clips of {corpus}, {os.cpu_count()} CPUs, load average {load:.1f} before")
     results: dict[int, float] = {}
-    for jobs in jobs_list:
+    for jobs, scale in ((j, m) for m in args.mouth_scale.split(",") for j in jobs_list):
+        mouth_scale = scale if scale == "auto" else int(scale)
         with tempfile.TemporaryDirectory(prefix="avlips-bench-") as out:
             t0 = time.perf_counter()
-            summary = extract_corpus(corpus, out, config=config, jobs=jobs, quiet=True, recordings=recordings)
+            summary = extract_corpus(
+                corpus, out, config=config, jobs=jobs, quiet=True, recordings=recordings, mouth_scale=mouth_scale
+            )
             wall = time.perf_counter() - t0
-        print(f"  load average after --jobs {jobs}: {os.getloadavg()[0]:.1f}")
+            size = sum(f.stat().st_size for f in Path(out).glob("*.npz")) / max(len(recordings), 1)
+        print(f"  load average after --jobs {jobs} --mouth-scale {scale}: {os.getloadavg()[0]:.1f}")
+        print(f"  feature files: {size / 1024:.0f} KB a clip")
         if not summary.ok:
             for u in summary.failures:
                 print(f"  failed: {u.id}: {u.error}", file=sys.stderr)
@@ -62,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         work = sum(summary.timings.get(s, 0.0) for s in STAGES)
         cpu = sum(summary.cpu_timings.get(s, 0.0) for s in STAGES)
         print(
-            f"--jobs {jobs}: {frames} video frames in {wall:.1f} s = {fps:.0f} frames/s "
+            f"--jobs {jobs} --mouth-scale {scale}: {frames} video frames in {wall:.1f} s = {fps:.0f} frames/s "
             f"({fps / GOAL_FPS:.2f} x the {GOAL_FPS:.0f} frames/s goal)"
         )
         print(f"    {'stage':9s} {'wall s':>7s} {'ms/frame':>8s} {'share':>6s} {'CPU s':>7s} {'CPU ms/frame':>12s}")
