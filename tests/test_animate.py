@@ -436,3 +436,11 @@ def test_animate_offers_the_gmms_generation_choices(model_path: Path, clip: Path
         == 0
     )
     np.testing.assert_allclose(read_trajectory(tmp_path / "c.csv").lips, soft.trajectory.lips)
+    # GV-based MLPG by name, on the command line as in the API
+    gvm = animate(model, audio=clip, output=tmp_path / "m.csv", gv="mlpg")
+    ours = Converter(model, "speech", gv="mlpg").convert(model_input_streams(model, {"mfcc": inputs.mfcc}))
+    np.testing.assert_allclose(gvm.lips, ours, rtol=1e-9, atol=1e-9)
+    assert not np.allclose(gvm.lips, animate(model, audio=clip, output=tmp_path / "o.csv").lips)
+    argv = ["animate", str(model_path), "--audio", str(clip), "--gv", "mlpg", "-o", str(tmp_path / "g.csv")]
+    assert main(argv) == 0
+    np.testing.assert_allclose(read_trajectory(tmp_path / "g.csv").lips, gvm.trajectory.lips)

@@ -68,6 +68,37 @@ def test_score_reports_every_mode_and_converter_in_the_shape_of_evaluate(
         )
 
 
+def test_score_gv_choice_scores_the_gv_correction_of_both_converters(
+    model: LipsModel, features: list[UtteranceFeatures], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from avlips.model.convert import convert_statics
+    from avlips.model.inputs import utterance_streams
+
+    feats = tmp_path / "unseen"
+    for utt in features[4:]:
+        utt.save(feats / f"{utt.id}.npz")
+    model_path = tmp_path / "m.npz"
+    model.save(model_path)
+    assert (
+        main(["score", str(model_path), str(feats), "-o", str(tmp_path / "r"), "--modes", "speech", "--gv", "mlpg"])
+        == 0
+    )
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["info"]["gv"] == "mlpg" and {e["gv"] for e in report["results"]} == {"mlpg"}
+    plain = {e["converter"]: e for e in score_model(model, features[4:], modes=["speech"])}
+    for e in report["results"]:
+        a = utterance_streams(features[4], model)
+        want = convert_statics(model, {"mfcc": a["mfcc"]}, "speech", converter=e["converter"], gv="mlpg")
+        got = e["per_utterance"][0]["mse"]
+        assert got == pytest.approx(float(np.mean(np.sum((want - a["lips"]) ** 2, axis=1))))
+        assert got != pytest.approx(plain[e["converter"]]["per_utterance"][0]["mse"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        main(["score", str(model_path), str(feats), "-o", str(tmp_path / "r2"), "--gv", "boost"])
+    assert exit_.value.code == 2
+    assert "invalid choice: 'boost'" in capsys.readouterr().err
+
+
 def test_score_refuses_a_report_over_its_model_before_the_work(model: LipsModel, tmp_path: Path) -> None:
     path = tmp_path / "report.json"
     model.save(path)
@@ -97,6 +128,8 @@ def test_cli_train_heldout_prints_the_held_out_scores(
         "1",
         "--converter",
         "gmm",
+        "--gv",
+        "mlpg",
         "--heldout",
         "2",
     ]
@@ -105,7 +138,12 @@ def test_cli_train_heldout_prints_the_held_out_scores(
     assert "holding out 2 utterances" in cap.err
     lines = [line for line in cap.out.splitlines() if " mse " in line]
     assert len(lines) == 3 and all("(2 utterances)" in line for line in lines)
-    assert LipsModel.load(out).training.n_utterances == 3
+    trained = LipsModel.load(out)
+    assert trained.training.n_utterances == 3
+    assert trained.gv_default == "mlpg"  # kept as the model's default: score and animate use it unless told
+    held = [u for u in features[:5] if u.id not in trained.training.settings["utterance_ids"]]
+    assert score_model(trained, held) == score_model(trained, held, gv="mlpg")
+    assert score_model(trained, held)[0]["mse"] != score_model(trained, held, gv="off")[0]["mse"]
     assert main([*args[:-1], "5"]) == 1
     assert "leaves nothing to train on" in capsys.readouterr().err
     assert main(["train", str(feats), "-o", str(out), "--recipe", "paper", "--converter", "neural", "-q"]) == 1

@@ -956,3 +956,14 @@ def test_live_command_streams_with_the_chosen_converter(
     assert "algorithmic latency 65.0 ms" in capsys.readouterr().out
     expected = _stream(StreamingConverter(grid_neural_model, "speech", lookahead_ms=50, converter="gmm"), x, [160])
     np.testing.assert_array_equal(read_trajectory(out).lips, expected)
+
+
+def test_live_says_it_streams_without_the_models_gv_correction(grid_model: Any, grid_clip: Path) -> None:
+    """A model trained with --gv keeps its correction as the default: live cannot apply it, and says so."""
+    import dataclasses
+
+    from avlips.streaming.live import run_live
+
+    report = run_live(dataclasses.replace(grid_model, gv_default="postfilter"), grid_clip, lookahead_ms=50)
+    assert any("GV correction (postfilter) needs the whole utterance" in n for n in report.notes)
+    assert not any("GV" in n for n in run_live(grid_model, grid_clip, lookahead_ms=50).notes)

@@ -76,6 +76,7 @@ def test_training_pipeline_on_synthetic_features(
     lips = [utterance_streams(u, model)["lips"] for u in synthetic]
     assert model.gv is not None
     np.testing.assert_allclose(model.gv, np.mean([y.var(axis=0) for y in lips], axis=0))
+    np.testing.assert_allclose(model.gv_variance, np.var([y.var(axis=0) for y in lips], axis=0))
     # Frames: every aligned frame with a valid face, but the first and last (their lips delta reaches beyond).
     n_valid = sum(int(aligned_streams(u).face_valid[1:-1].sum()) for u in synthetic)
     assert model.training.n_frames == n_valid < sum(len(aligned_streams(u).times) for u in synthetic)

@@ -351,7 +351,7 @@ def convert_lips(
     context_s: float = CONVERT_CONTEXT_S,
     converter: str | None = None,
     sequence: str = "map",
-    gv: bool = False,
+    gv: bool | str | None = None,
 ) -> np.ndarray:
     """The lips PCA trajectory ``(T, K)``: :func:`convert_lip_targets` without the lip shape."""
     out = convert_lip_targets(
@@ -369,7 +369,7 @@ def convert_lip_targets(
     context_s: float = CONVERT_CONTEXT_S,
     converter: str | None = None,
     sequence: str = "map",
-    gv: bool = False,
+    gv: bool | str | None = None,
     shape: bool = False,
 ) -> dict[str, np.ndarray]:
     """``{"lips": (T, K)}`` (and with ``shape`` the lip shape's PCA ``"shape": (T, k)``, :mod:`avlips.model.shape`).
@@ -380,8 +380,8 @@ def convert_lip_targets(
     interpolant, every MFCC frame kept) and converted by :func:`avlips.model.convert.convert_statics`, the one
     conversion: the model layer's one preparation of inputs, then the ``converter`` (the model's default when None):
     the neural converter, or the GMM's MAP mixture sequence (Eq. 4, or ``sequence="soft"``) and MLPG trajectory
-    (Eq. 5, with the GV post-filter when ``gv``). Frame t is at ``t / frame_rate`` seconds; frames without AUs (no
-    face, or beyond the video) use speech alone.
+    (Eq. 5; ``gv`` a GV correction, :func:`avlips.model.convert.gv_choice`, for either converter). Frame t is at
+    ``t / frame_rate`` seconds; frames without AUs (no face, or beyond the video) use speech alone.
 
     Long inputs are converted in pieces, so memory does not grow with their length: each ``block_s`` seconds are
     converted with ``context_s`` seconds more on each side, which are then dropped. MLPG couples all the frames
@@ -439,7 +439,7 @@ def _convert_piece(
     lo: int,
     hi: int,
     sequence: str = "map",
-    gv: bool = False,
+    gv: bool | str | None = None,
     shape: bool = False,
 ) -> dict[str, np.ndarray]:
     """The trajectories of frames ``lo..hi-1`` converted on their own, by the one conversion (as any input)."""
@@ -902,7 +902,7 @@ def animate(
     quiet: bool = True,
     converter: str | None = None,
     sequence: str = "map",
-    gv: bool = False,
+    gv: bool | str | None = None,
     renderer: str | None = None,
     crf: int = 18,
     format: str | None = None,
@@ -937,10 +937,13 @@ def animate(
         No progress bars.
     converter
         ``"neural"`` or ``"gmm"`` (the paper's); default: the model's (``LipsModel.converter``).
-    sequence, gv
-        The GMM's generation: the ``"map"`` mixture sequence (Eq. 4, the paper's) or ``"soft"`` (posterior-weighted,
-        Toda et al. 2007), and the global-variance post-filter (the model's training GV). Not for the neural
-        converter, which generates by MLPG from its own means and variances.
+    sequence
+        The GMM's mixture sequence: ``"map"`` (Eq. 4, the paper's) or ``"soft"`` (posterior-weighted, Toda et al.
+        2007); not for the neural converter.
+    gv
+        The global-variance correction, either converter: ``"off"`` (or False), ``"postfilter"`` (or True: scaled
+        to the model's training GV) or ``"mlpg"`` (Toda & Tokuda's GV-based MLPG, :mod:`avlips.model.gv`); None:
+        the model's default (``LipsModel.gv_default``, chosen by ``avlips train --gv``).
     renderer
         ``.mp4``: ``"samples"`` (real training mouth crops selected along the trajectory, :mod:`avlips.selection`;
         needs the model's sample library) or ``"pca"`` (the eigenlips reconstruction); default
@@ -992,10 +995,11 @@ def animate(
         raise AvlipsError(f"unknown converter {converter!r}; use gmm or neural")
     if converter == "neural" and getattr(model, "neural", None) is None:
         raise ModelFormatError("the model holds no neural converter; train it with --converter neural, or use gmm")
-    if (sequence != "map" or gv) and (converter or getattr(model, "converter", "gmm")) != "gmm":
-        raise AvlipsError("--sequence and --gv choose the GMM's generation: add --converter gmm")
-    if gv and getattr(model, "gv", None) is None:
-        raise ModelFormatError("the model keeps no training global variance for --gv")
+    if sequence != "map" and (converter or getattr(model, "converter", "gmm")) != "gmm":
+        raise AvlipsError("--sequence chooses the GMM's mixture sequence: add --converter gmm")
+    from avlips.model.convert import gv_choice
+
+    gv_choice(model, gv)  # an unknown choice, or a model without the GV it needs: refused before any work
     # an .npz keeps everything: the avatar outputs too, where the model has the lip shape
     npz_avatar = fmt == "pca" and out.suffix.lower() == ".npz" and getattr(model, "shape", None) is not None
     lip_shape = shape_target(model) if fmt in AVATAR_FORMATS or npz_avatar else None  # refused before any work

@@ -22,6 +22,7 @@ from typing import Any
 from avlips import __version__
 from avlips.errors import AvlipsError
 from avlips.formats import OUTPUT_FORMATS
+from avlips.model.gv import GV_METHODS
 from avlips.modes import MODES
 
 Handler = Callable[[argparse.Namespace], int]
@@ -235,7 +236,7 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
         default="map",
         help="the GMM's mixture sequence: map (Eq. 4, the paper's) or soft (posterior-weighted)",
     )
-    p.add_argument("--gv", action="store_true", help="the GMM's global-variance post-filter (the model's training GV)")
+    _gv_option(p)
     p.add_argument("--side-by-side", action="store_true", help="video: original | converted, for review")
     p.add_argument(
         "--renderer",
@@ -370,9 +371,22 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         metavar="K",
         help="hold out K utterances (drawn with --seed), train on the rest and print their scores",
     )
+    _gv_option(p, "off; the model keeps it as its default, and --heldout scores with it")
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="threads (default: 1)")
     _common(p)
     p.set_defaults(handler=_run_train)
+
+
+def _gv_option(p: argparse.ArgumentParser, default: str = "the model's, off unless trained with --gv") -> None:
+    """``--gv [off|postfilter|mlpg]`` (animate, score, train: :mod:`avlips.model.gv`)."""
+    p.add_argument(
+        "--gv",
+        nargs="?",
+        const="postfilter",
+        choices=GV_METHODS,
+        help="the global-variance correction of the lips, either converter: off, postfilter (scaled to the "
+        f"training GV; --gv alone) or mlpg (Toda & Tokuda's GV-based MLPG); default: {default}",
+    )
 
 
 def _recipe_option(p: argparse.ArgumentParser) -> None:
@@ -463,6 +477,7 @@ def _run_train(args: argparse.Namespace) -> int:
         on_em=lambda it, ll: say(f"EM iteration {it}: mean log-likelihood {ll:.4f}"),
         on_mcte=mcte_epoch,
     )
+    model.gv_default = args.gv or "off"
     model.save(args.output)
     info = model.training
     say(f"wrote {args.output}: {info.mixtures} mixtures, {info.n_frames} frames of {info.n_utterances} utterances")
@@ -498,6 +513,7 @@ def _add_score(sub: argparse._SubParsersAction) -> None:
         action="append",
         help="converter to score; repeatable (default: every converter the model holds)",
     )
+    _gv_option(p)
     _common(p)
     p.set_defaults(handler=_run_score)
 
@@ -511,6 +527,7 @@ def _run_score(args: argparse.Namespace) -> int:
         args.output,
         modes=args.modes,
         converters=args.converter,
+        gv=args.gv,
         log=lambda text: _say(args, text),
     )
     if not args.quiet:

@@ -38,8 +38,8 @@ from avlips.features.config import FeatureConfig
 from avlips.features.eigenlips import Eigenlips
 from avlips.features.lip_shape import N_SHAPE_POINTS, LipShapeBasis
 from avlips.model.context import SpeechContext, context_offsets
-from avlips.model.convert import global_variance
 from avlips.model.gmm import JointGMM
+from avlips.model.gv import gv_statistics
 from avlips.model.inputs import (
     LEGACY_PREPARATION,
     Preparation,
@@ -528,7 +528,7 @@ def train_model(
     # Global variance of the true lips trajectories (Toda et al. 2007), for the optional GV correction.
     lips = [p.lips for p in prepared if len(p.lips) >= 2]
     if lips:
-        model.gv = global_variance(lips)
+        model.gv, model.gv_variance = gv_statistics(lips)
     if settings.samples_max_frames != 0:  # the samples renderer's real mouth crops, in the model's basis
         from avlips.samples import build_library
 

@@ -57,6 +57,7 @@ def _model(covariance_type: str = "diag") -> LipsModel:
         eigenlips_arrays=_eigenlips_arrays(rng),
         reference_face=rng.integers(0, 256, size=(6, 7, 3), dtype=np.uint8),
         gv=np.array([3.0, 1.5]),
+        gv_variance=np.array([0.5, 0.25]),
         gmm=gmm,
         stream_weights={"mfcc": 1.0, "au": 0.7},
         training=TrainingInfo(
@@ -93,6 +94,7 @@ def test_round_trip(tmp_path: Path, covariance_type: str) -> None:
     assert back.reference_face is not None and model.reference_face is not None
     np.testing.assert_array_equal(back.reference_face, model.reference_face)
     np.testing.assert_array_equal(back.gv, [3.0, 1.5])
+    np.testing.assert_array_equal(back.gv_variance, [0.5, 0.25])
     assert back.stream_weights == model.stream_weights
     assert back.training == model.training
     x = np.random.default_rng(1).normal(size=(10, 9))
@@ -186,6 +188,9 @@ def test_other_version(saved: Path, tmp_path: Path) -> None:
         ({"meta": {"stream_weights": {"nose": 1.0}}}, "stream weight"),
         ({"arrays": {"reference_face": np.zeros((4, 4, 3))}}, "reference face"),
         ({"arrays": {"gv": np.array([1.0, -1.0])}}, "global variance"),
+        ({"arrays": {"gv_variance": np.array([1.0, 0.0])}}, "GV's variance must be positive"),
+        ({"arrays": {"gv_variance": np.array([1.0, 1.0, 1.0])}}, "GV's variance must be"),
+        ({"drop": "gv_variance"}, "missing"),
     ],
 )
 def test_inconsistent_contents(saved: Path, tmp_path: Path, change: dict, message: str) -> None:

@@ -99,6 +99,24 @@ def test_mlpg_smooths_the_frame_predictions() -> None:
         assert mse(smooth, u["lips"]) < 1.1 * mse(raw, u["lips"])
 
 
+def test_the_gv_corrections_generate_from_the_networks_means_and_variances() -> None:
+    from avlips.model.gv import GlobalVariance, apply_gv, gv_mlpg, gv_statistics
+
+    conv = fitted()
+    u = corpus(1, 200, 3)[0]
+    mean, var = gv_statistics([t["lips"] for t in corpus(30, 160, 1)])
+    windows = LAYOUT.spec("lips").windows
+    for mode in MODES:
+        plain = conv.convert(u, mode)
+        post = conv.convert_targets(u, mode, gv=GlobalVariance("postfilter", mean))["lips"]
+        np.testing.assert_allclose(post, apply_gv(plain, mean))
+        ours = conv.convert_targets(u, mode, gv=GlobalVariance("mlpg", mean, var))["lips"]
+        means = conv.predict_frames(conv.stack_inputs(u, mode), mode)
+        np.testing.assert_allclose(ours, gv_mlpg(means, conv.variances(mode), windows, mean, var))
+    with pytest.raises(InputShapeError, match="needs MLPG"):
+        conv.convert_targets(u, "speech", use_mlpg=False, gv=GlobalVariance("postfilter", mean))
+
+
 def test_variances_are_residual_variances_of_statics_and_deltas() -> None:
     conv = fitted()
     for mode in MODES:

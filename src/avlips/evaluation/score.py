@@ -24,7 +24,7 @@ from avlips.errors import AvlipsError
 from avlips.evaluation.avatar_metrics import score_avatar, summarize
 from avlips.evaluation.metrics import Metrics, pool, score_utterance
 from avlips.fileio import atomic_path, check_output, write_json
-from avlips.model.convert import convert_targets
+from avlips.model.convert import convert_targets, gv_choice
 from avlips.model.inputs import utterance_streams
 from avlips.model.io import CONVERTERS, LipsModel
 from avlips.modes import MODES, mode_streams, uses_au
@@ -44,6 +44,7 @@ def score_model(
     *,
     modes: Sequence[str] | None = None,
     converters: Sequence[str] | None = None,
+    gv: str | None = None,
 ) -> list[dict[str, Any]]:
     """Score ``model`` on ``utterances`` in each mode and with each converter it holds.
 
@@ -57,6 +58,9 @@ def score_model(
         Modes to score (default: every mode the model's inputs allow).
     converters
         ``"gmm"`` and/or ``"neural"`` (default: every converter the model holds, its default first).
+    gv
+        The GV correction of every conversion (``"off"``, ``"postfilter"``, ``"mlpg"``; :mod:`avlips.model.gv`);
+        None: the model's default (``LipsModel.gv_default``).
 
     Returns
     -------
@@ -85,7 +89,9 @@ def score_model(
             for utt, (uid, a) in zip(utterances, streams, strict=True):
                 statics = {n: a[n] for n in model.input_streams if n in a}
                 missing = ~np.asarray(a.face_valid, dtype=bool) if uses_au(mode) else None
-                pred = convert_targets(model, statics, mode, au_missing=missing, converter=conv, shape=with_shape)
+                pred = convert_targets(
+                    model, statics, mode, au_missing=missing, converter=conv, shape=with_shape, gv=gv
+                )
                 scores.append(score_utterance(uid, pred["lips"], a["lips"]))
                 if with_shape:
                     # the trajectory starts at the aligned streams' first frame: put it back on the audio's clock
@@ -100,6 +106,7 @@ def score_model(
                     "converter": conv,
                     "mixtures": model.training.mixtures if conv == "gmm" else None,
                     "condition": "clean",
+                    "gv": model.gv_default if gv is None else gv,
                     **m.to_dict(),
                     "avatar": summarize(avatar, model) if avatar else None,
                     "per_utterance": [
@@ -169,6 +176,7 @@ def score(
     *,
     modes: Sequence[str] | None = None,
     converters: Sequence[str] | None = None,
+    gv: str | None = None,
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """``avlips score``: score a model file on a folder of feature files, write ``report.json`` and ``report.md``.
@@ -184,10 +192,11 @@ def score(
     for name in ("report.json", "report.md"):
         check_output(out / name, what="score report", inputs=inputs, outside={"features folder": features_dir})
     lips_model = model if isinstance(model, LipsModel) else LipsModel.load(model)
+    gv_choice(lips_model, gv)  # an unknown choice, or a model without the GV it needs, before the features load
     utterances = load_features_dir(features_dir)
     if log:
         log(f"scoring on {len(utterances)} utterances")
-    results = score_model(lips_model, utterances, modes=modes, converters=converters)
+    results = score_model(lips_model, utterances, modes=modes, converters=converters, gv=gv)
     report = {
         "format": FORMAT,
         "version": VERSION,
@@ -195,6 +204,7 @@ def score(
             "model": str(model) if not isinstance(model, LipsModel) else "(in memory)",
             "features_dir": str(features_dir),
             "n_utterances": len(utterances),
+            "gv": lips_model.gv_default if gv is None else gv,
             "utterance_ids": [u.id for u in utterances],
             "version": __version__,
             "seconds": round(time.perf_counter() - t0, 3),

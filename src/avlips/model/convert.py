@@ -23,11 +23,15 @@ with weights ``gamma_tm = P(m | X_t)`` in the natural (precision) parameters::
 
 Global variance
 ---------------
-``gv`` enables a post-filter (not Toda's GV likelihood term): each static dimension's trajectory is scaled about its
-utterance mean so that its variance over the utterance equals the training global variance ``v_d`` (the mean over
-training utterances of the per-utterance variance of the true trajectory, :func:`global_variance`)::
+``gv="postfilter"`` scales each static dimension's trajectory about its utterance mean so that its variance over
+the utterance equals the training global variance ``v_d`` (the mean over training utterances of the per-utterance
+variance of the true trajectory, :func:`~avlips.model.gv.global_variance`)::
 
     y_td <- mean_d + sqrt(v_d / var_t(y_hat_d)) (y_hat_td - mean_d)
+
+``gv="mlpg"`` replaces Eq. 5 by Toda & Tokuda's GV-based MLPG, which maximises the trajectory likelihood and the
+likelihood of its global variance together (:mod:`avlips.model.gv`). Both serve the neural converter too
+(:func:`convert_targets`).
 
 Missing AUs
 -----------
@@ -46,8 +50,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from avlips.errors import InputShapeError, ModelFormatError
+from avlips.model.gv import GV_METHODS, GlobalVariance, apply_gv, generate, global_variance
 from avlips.model.inputs import windows_with_edges
-from avlips.model.mlpg import mlpg, mlpg_full
+from avlips.model.mlpg import mlpg_full
 from avlips.model.shape import side_by_side
 from avlips.modes import MODE_STREAMS, Mode, check_mode
 from avlips.streams import JointLayout
@@ -59,7 +64,16 @@ if TYPE_CHECKING:
 SEQUENCES = ("map", "soft")
 TARGET = "lips"
 
-__all__ = ["Converter", "Mode", "apply_gv", "convert_statics", "global_variance", "stream_frames"]
+__all__ = [
+    "GV_METHODS",
+    "Converter",
+    "Mode",
+    "apply_gv",
+    "convert_statics",
+    "global_variance",
+    "gv_choice",
+    "stream_frames",
+]
 
 
 def stream_frames(layout: JointLayout, name: str, x: np.ndarray, *, what: str = "", edges: str = "zero") -> np.ndarray:
@@ -80,44 +94,29 @@ def stream_frames(layout: JointLayout, name: str, x: np.ndarray, *, what: str = 
     )
 
 
-def global_variance(trajectories: Sequence[np.ndarray]) -> np.ndarray:
-    """Training global variance: the mean over utterances of each static dimension's variance over the utterance.
+def gv_choice(model: Any, gv: bool | str | np.ndarray | None) -> GlobalVariance | None:
+    """The GV correction that ``gv`` names, from ``model``'s training GV (a LipsModel's ``gv`` and ``gv_variance``).
 
-    Parameters
-    ----------
-    trajectories : sequence of (T_i, D) arrays
-        True static trajectories (e.g. the lips PCA coefficients of the training utterances).
-
-    Returns
-    -------
-    (D,) array
+    ``None``: the model's default (``LipsModel.gv_default``, ``"off"`` unless chosen at training); ``False`` or
+    ``"off"``: none; ``True`` or ``"postfilter"``: the post-filter; ``"mlpg"``: GV-based MLPG; a ``(Dy,)`` array:
+    the post-filter aiming at that variance.
     """
-    if len(trajectories) == 0:
-        raise InputShapeError("global variance needs at least one trajectory")
-    vs = []
-    for i, y in enumerate(trajectories):
-        y = np.asarray(y, dtype=np.float64)
-        if y.ndim != 2 or y.shape[0] < 2 or not np.all(np.isfinite(y)):
-            raise InputShapeError(f"trajectory {i} must be a finite (T, D) array with T >= 2, got {y.shape}")
-        vs.append(y.var(axis=0))
-    if len({v.shape for v in vs}) != 1:
-        raise InputShapeError("trajectories have different dimensions")
-    return np.mean(vs, axis=0)
-
-
-def apply_gv(y: np.ndarray, gv: np.ndarray) -> np.ndarray:
-    """Scale each dimension of ``y`` (``(T, D)``) about its mean so its variance over time is ``gv`` (``(D,)``).
-
-    Constant dimensions (variance 0) are left as they are.
-    """
-    y = np.asarray(y, dtype=np.float64)
-    gv = np.asarray(gv, dtype=np.float64)
-    if gv.shape != (y.shape[1],) or not np.all(np.isfinite(gv)) or np.any(gv < 0):
-        raise InputShapeError(f"global variance must be ({y.shape[1]},) finite and non-negative, got {gv.shape}")
-    mean = y.mean(axis=0)
-    var = y.var(axis=0)
-    scale = np.where(var > 1e-300, np.sqrt(gv / np.maximum(var, 1e-300)), 1.0)
-    return mean + (y - mean) * scale
+    if gv is None:
+        gv = getattr(model, "gv_default", "off")
+    if isinstance(gv, bool | np.bool_):
+        gv = "postfilter" if gv else "off"
+    if not isinstance(gv, str):
+        return GlobalVariance("postfilter", np.asarray(gv, dtype=np.float64))
+    if gv not in GV_METHODS:
+        raise InputShapeError(f"unknown GV choice {gv!r}; use one of {GV_METHODS}")
+    if gv == "off":
+        return None
+    mean = getattr(model, "gv", None)
+    if mean is None:
+        mean = getattr(getattr(model, "gmm", model), "gv_", None)
+    if mean is None:
+        raise ModelFormatError(f"the model keeps no training global variance for the GV correction {gv!r}")
+    return GlobalVariance(gv, mean, getattr(model, "gv_variance", None))
 
 
 class Converter:
@@ -133,8 +132,9 @@ class Converter:
     sequence
         ``"map"`` (Eq. 4, the paper) or ``"soft"`` (posterior-weighted, Toda et al. 2007; see the module docstring).
     gv
-        ``False``; ``True`` to use the model's training global variance (``model.gv``); or a ``(Dy,)`` array of it.
-        See :func:`global_variance` and the module docstring.
+        ``"off"`` (or ``False``); ``"postfilter"`` (or ``True``) to scale to the model's training global variance
+        (``model.gv``), or a ``(Dy,)`` array of it; ``"mlpg"``: GV-based MLPG (diagonal covariance; the model's
+        ``gv`` and ``gv_variance``). See :func:`gv_choice` and the module docstring.
     stream_weights
         Overrides the model's stream weights in the posteriors (``{stream: weight}``).
     target
@@ -146,7 +146,7 @@ class Converter:
         model: Any,
         mode: str = "speech",
         sequence: str = "map",
-        gv: bool | np.ndarray = False,
+        gv: bool | str | np.ndarray | None = False,
         *,
         stream_weights: Mapping[str, float] | None = None,
         target: str = TARGET,
@@ -180,19 +180,11 @@ class Converter:
         spec = layout.spec(target)
         self.windows = spec.windows
         self.ycols = layout.indices((target,))
-        self.gv: np.ndarray | None = None
-        if isinstance(gv, bool | np.bool_):
-            if gv:
-                stored = getattr(model, "gv", None)
-                if stored is None:
-                    stored = getattr(gmm, "gv_", None)
-                if stored is None:
-                    raise ModelFormatError("gv=True but the model stores no training global variance; pass it as gv=")
-                self.gv = np.asarray(stored, dtype=np.float64)
-        else:
-            self.gv = np.asarray(gv, dtype=np.float64)
-        if self.gv is not None and (self.gv.shape != (spec.static_dim,) or not np.all(np.isfinite(self.gv))):
-            raise InputShapeError(f"global variance must be ({spec.static_dim},) finite, got {self.gv.shape}")
+        self.gv = gv_choice(model, gv)
+        if self.gv is not None and self.gv.mean.shape != (spec.static_dim,):
+            raise InputShapeError(f"global variance must be ({spec.static_dim},) finite, got {self.gv.mean.shape}")
+        if self.gv is not None and self.gv.method == "mlpg" and gmm.covariance_type != "diag":
+            raise InputShapeError("GV-based MLPG needs a diagonal-covariance model; use the post-filter")
 
     # ------------------------------------------------------------------------------------------------ inputs
     def _inputs(
@@ -358,11 +350,8 @@ class Converter:
         if shape is not None and diag and len(shape.windows) == len(self.windows):
             # one MLPG solve for both targets: the same windows, the dimensions side by side (one call's overhead)
             k = len(self.ycols) // len(self.windows)
-            y = self._generate(frames, mask, post, T, with_shape=shape)
-            lips = y[:, :k]
-            if self.gv is not None and T > 1:
-                lips = apply_gv(lips, self.gv)
-            return {"lips": np.ascontiguousarray(lips), "shape": np.ascontiguousarray(y[:, k:])}
+            y = self._generate(frames, mask, post, T, with_shape=shape)  # the GV correction on the lips alone
+            return {"lips": np.ascontiguousarray(y[:, :k]), "shape": np.ascontiguousarray(y[:, k:])}
         out = {"lips": self._generate(frames, mask, post, T)}
         if shape is not None:
             out["shape"] = shape.generate(post, self.sequence)
@@ -378,22 +367,22 @@ class Converter:
     ) -> np.ndarray:
         E, D = self._conditional(frames, mask)
         diag = self.gmm.covariance_type == "diag"
-        if with_shape is not None:  # diagonal: the shape stream's tables beside the lips' (no GV here)
+        if with_shape is not None:  # diagonal: the shape stream's tables beside the lips' (the GV: lips only)
             n_win = len(self.windows)
             E, D = side_by_side(E, with_shape.means, n_win), side_by_side(D, with_shape.variances, n_win)
         t = np.arange(T)
         if self.sequence == "map":
             m = np.argmax(post, axis=1)
             if diag:
-                y = mlpg(E[m], D[m], self.windows)
+                y = generate(E[m], D[m], self.windows, self.gv)
             else:
                 Dt = D[0][m]
                 if mask is not None:
                     Dt[mask] = D[1][m[mask]]
-                y = mlpg_full(E[t, m], Dt, self.windows)
+                y = self._postfilter(mlpg_full(E[t, m], Dt, self.windows))
         elif diag:
             prec = post @ (1.0 / D)  # (T, Dy): sum_m gamma_tm D_m^-1
-            y = mlpg((post @ (E / D)) / prec, 1.0 / prec, self.windows)
+            y = generate((post @ (E / D)) / prec, 1.0 / prec, self.windows, self.gv)
         else:
             inv = np.linalg.inv(D)  # (2, M, Dy, Dy)
             groups = [np.ones(T, dtype=bool)] if mask is None else [~mask, mask]
@@ -404,10 +393,12 @@ class Converter:
                 pe[rows] = np.einsum("tm,tma->ta", post[rows], np.einsum("mab,tmb->tma", inv[g], E[rows]))
             cov_t = np.linalg.inv(prec_t)
             cov_t = 0.5 * (cov_t + cov_t.transpose(0, 2, 1))
-            y = mlpg_full(np.einsum("tab,tb->ta", cov_t, pe), cov_t, self.windows)
-        if self.gv is not None and T > 1 and with_shape is None:
-            y = apply_gv(y, self.gv)
+            y = self._postfilter(mlpg_full(np.einsum("tab,tb->ta", cov_t, pe), cov_t, self.windows))
         return y
+
+    def _postfilter(self, y: np.ndarray) -> np.ndarray:
+        # full covariance: the post-filter only (the constructor refuses GV-based MLPG there)
+        return apply_gv(y, self.gv.mean) if self.gv is not None and y.shape[0] > 1 else y
 
 
 def convert_statics(
@@ -418,7 +409,7 @@ def convert_statics(
     au_missing: np.ndarray | None = None,
     converter: str | None = None,
     sequence: str = "map",
-    gv: bool | np.ndarray = False,
+    gv: bool | str | np.ndarray | None = None,
 ) -> np.ndarray:
     """The one conversion of an utterance by a :class:`~avlips.model.io.LipsModel`, whichever converter serves it.
 
@@ -438,7 +429,7 @@ def convert_targets(
     au_missing: np.ndarray | None = None,
     converter: str | None = None,
     sequence: str = "map",
-    gv: bool | np.ndarray = False,
+    gv: bool | str | np.ndarray | None = None,
     shape: bool = True,
 ) -> dict[str, np.ndarray]:
     """Every target of one utterance converted by a :class:`~avlips.model.io.LipsModel`, whichever converter serves.
@@ -455,9 +446,11 @@ def convert_targets(
         ``(T,)`` bool: frames without AUs (they use speech alone, :mod:`avlips.modes`).
     converter
         ``"gmm"`` (the paper's: MAP mixture sequence and MLPG) or ``"neural"``; the model's default when None.
-    sequence, gv
-        The GMM's generation (:class:`Converter`); the neural converter generates by MLPG from its own means and
-        variances, so they must be left at their defaults for it.
+    sequence
+        The GMM's mixture sequence (:class:`Converter`); the neural converter has none, so it must stay ``"map"``.
+    gv
+        The GV correction of the lips (:func:`gv_choice`): ``"off"``, ``"postfilter"`` or ``"mlpg"``, for either
+        converter (the neural converter's MLPG takes it as the GMM's does); None: the model's default.
     shape
         Convert the lip shape too, where the model has the target (:mod:`avlips.model.shape`).
 
@@ -475,10 +468,12 @@ def convert_targets(
         net = getattr(model, "neural", None)
         if net is None:
             raise ModelFormatError("the model holds no neural converter; train it with --converter neural")
-        if sequence != "map" or (not isinstance(gv, bool | np.bool_) or gv):
-            raise InputShapeError("the neural converter has no mixture sequence or GV post-filter to choose")
+        if sequence != "map":
+            raise InputShapeError("the neural converter has no mixture sequence to choose")
         norm = normalized_statics(model.normalization, statics, au_missing=au_missing)
-        return net.convert_targets(norm, mode, au_missing, shape=shape and model.shape is not None)
+        return net.convert_targets(
+            norm, mode, au_missing, shape=shape and model.shape is not None, gv=gv_choice(model, gv)
+        )
     if which != "gmm":
         raise InputShapeError(f"unknown converter {which!r}; use 'gmm' or 'neural'")
     prepared = model_input_streams(model, statics, au_missing=au_missing)

@@ -39,6 +39,7 @@ from avlips.features.config import FeatureConfig
 from avlips.fileio import load_npz, save_npz
 from avlips.model.context import SpeechContext
 from avlips.model.gmm import JointGMM
+from avlips.model.gv import GV_METHODS
 from avlips.model.inputs import LEGACY_PREPARATION, Preparation
 from avlips.model.neural import NeuralConverter, NeuralSettings
 from avlips.model.shape import ShapeTarget
@@ -188,6 +189,9 @@ class LipsModel:
     gv
         Optionally, the training global variance of the lips statics ``(K,)``: the mean over training utterances of
         each coefficient's variance over the utterance (for the optional GV correction at conversion).
+    gv_variance
+        Optionally, the variance over training utterances of that per-utterance variance ``(K,)``: the GV model of
+        GV-based MLPG (:mod:`avlips.model.gv`); files written before it was kept have none.
     preparation
         How inputs are prepared (:class:`avlips.model.inputs.Preparation`: edge rule, interpolant); files written
         before it was recorded load with :data:`~avlips.model.inputs.LEGACY_PREPARATION`.
@@ -203,6 +207,9 @@ class LipsModel:
         and normalisation.
     converter
         The converter of this model by default: ``"gmm"`` (the paper's) or ``"neural"`` (needs :attr:`neural`).
+    gv_default
+        The GV correction of this model's conversions when none is asked for (:data:`avlips.model.gv.GV_METHODS`;
+        ``avlips train --gv``): ``"off"`` unless chosen at training.
     shape
         Optionally, the lip-shape target (:class:`avlips.model.shape.ShapeTarget`: its PCA basis and the GMM's shape
         stream); the neural converter then has its lip-shape head too. Models trained on features without the lip
@@ -218,11 +225,13 @@ class LipsModel:
     training: TrainingInfo = field(default_factory=TrainingInfo)
     reference_face: np.ndarray | None = None
     gv: np.ndarray | None = None
+    gv_variance: np.ndarray | None = None
     preparation: Preparation = field(default_factory=Preparation)
     mode_lips: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     context: dict[str, SpeechContext] = field(default_factory=dict)
     neural: NeuralConverter | None = None
     converter: str = "gmm"
+    gv_default: str = "off"
     shape: ShapeTarget | None = None
     #: Optionally, the sample library of the samples renderer (:mod:`avlips.samples`: training mouth crops, JPEG).
     samples: SampleLibrary | None = None
@@ -325,6 +334,13 @@ class LipsModel:
             k = layout.spec(TARGET_STREAM).static_dim
             if gv.shape != (k,) or gv.dtype != np.float64 or not np.all(np.isfinite(gv)) or np.any(gv < 0):
                 raise ModelFormatError(f"{source}: global variance must be ({k},) finite, >= 0, got {gv.shape}")
+        if self.gv_variance is not None:
+            gvv = np.asarray(self.gv_variance)
+            k = layout.spec(TARGET_STREAM).static_dim
+            if self.gv is None or gvv.shape != (k,) or gvv.dtype != np.float64 or not np.all(np.isfinite(gvv)):
+                raise ModelFormatError(f"{source}: the GV's variance must be ({k},) finite, beside a GV")
+            if np.any(gvv <= 0):
+                raise ModelFormatError(f"{source}: the GV's variance must be positive")
         if layout_to_dict(self.gmm.layout) != layout_to_dict(layout):
             raise ModelFormatError(f"{source}: the GMM's layout differs from the model's")
         if self.mode_lips and self.gmm.covariance_type != "diag":
@@ -334,6 +350,12 @@ class LipsModel:
                 raise ModelFormatError(f"{source}: the {name!r} context does not fit the layout")
             if np.asarray(self.normalization[name][0]).shape != (ctx.input_dim,):
                 raise ModelFormatError(f"{source}: the {name!r} context does not fit its normalisation")
+        if self.gv_default not in GV_METHODS:
+            raise ModelFormatError(
+                f"{source}: unknown default GV correction {self.gv_default!r}; use one of {GV_METHODS}"
+            )
+        if self.gv_default != "off" and (self.gv is None or (self.gv_default == "mlpg" and self.gv_variance is None)):
+            raise ModelFormatError(f"{source}: the default GV correction {self.gv_default!r} needs the training GV")
         if self.converter not in CONVERTERS:
             raise ModelFormatError(f"{source}: unknown converter {self.converter!r}; use one of {CONVERTERS}")
         if self.converter == "neural" and self.neural is None:
@@ -381,6 +403,8 @@ class LipsModel:
             arrays["reference_face"] = np.asarray(self.reference_face)
         if self.gv is not None:
             arrays["gv"] = np.asarray(self.gv, dtype=np.float64)
+        if self.gv_variance is not None:
+            arrays["gv_variance"] = np.asarray(self.gv_variance, dtype=np.float64)
         for name, ctx in self.context.items():
             arrays[f"context.{name}.projection"] = np.asarray(ctx.projection, dtype=np.float64)
         neural_arrays = self.neural.to_arrays() if self.neural is not None else {}
@@ -402,12 +426,14 @@ class LipsModel:
             "eigenlips_keys": sorted(self.eigenlips_arrays),
             "reference_face": self.reference_face is not None,
             "gv": self.gv is not None,
+            "gv_variance": self.gv_variance is not None,
             "stream_weights": {k: float(v) for k, v in self.stream_weights.items()},
             "training": self.training.to_dict(),
             "preparation": self.preparation.to_dict(),
             "mode_lips": sorted(self.mode_lips),
             "context": {name: list(ctx.offsets) for name, ctx in self.context.items()},
             "converter": self.converter,
+            "gv_default": self.gv_default,
             "neural": (
                 None
                 if self.neural is None
@@ -466,7 +492,7 @@ class LipsModel:
         expected = {f"gmm.{k}" for k in _GMM_KEYS}
         expected |= {f"norm.{n}.{w}" for n in norm_streams for w in ("mean", "std")}
         expected |= {f"eigenlips.{k}" for k in eig_keys}
-        for optional in ("reference_face", "gv"):
+        for optional in ("reference_face", "gv", "gv_variance"):
             if meta.get(optional, False):
                 expected.add(optional)
         mode_names = meta.get("mode_lips", [])
@@ -532,12 +558,14 @@ class LipsModel:
             training=TrainingInfo.from_dict(meta["training"], source=src),
             reference_face=arrays.get("reference_face"),
             gv=arrays.get("gv"),
+            gv_variance=arrays.get("gv_variance"),
             preparation=(
                 Preparation.from_dict(meta["preparation"], source=src) if "preparation" in meta else LEGACY_PREPARATION
             ),
             mode_lips={m: (arrays[f"mode.{m}.lips_means"], arrays[f"mode.{m}.lips_covariances"]) for m in mode_names},
             context={k: SpeechContext(tuple(v), arrays[f"context.{k}.projection"]) for k, v in context_meta.items()},
             converter=str(meta.get("converter", "gmm")),
+            gv_default=str(meta.get("gv_default", "off")),
         )
         if shape_keys is not None:
             model.shape = ShapeTarget.from_arrays(

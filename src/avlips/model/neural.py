@@ -84,7 +84,7 @@ from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]  # a
 
 from avlips.errors import InputShapeError, ModelFormatError, TrainingError
 from avlips.model.context import context_offsets, stack_context
-from avlips.model.mlpg import mlpg
+from avlips.model.gv import GlobalVariance, generate
 from avlips.modes import MODE_STREAMS as MODES
 from avlips.streams import JointLayout, apply_windows
 
@@ -628,10 +628,12 @@ class NeuralConverter:
         *,
         use_mlpg: bool | None = None,
         shape: bool = True,
+        gv: GlobalVariance | None = None,
     ) -> dict[str, np.ndarray]:
         """:meth:`convert`, and with ``shape`` the lip-shape head's statics ``(T, n_shape)`` from the same pass.
 
-        Returns ``{"lips": ..., "shape": ...}`` (``"shape"`` only where asked for and the converter has the head).
+        ``gv``: a GV correction of the lips in MLPG (:mod:`avlips.model.gv`). Returns ``{"lips": ..., "shape":
+        ...}`` (``"shape"`` only where asked for and the converter has the head).
         """
         net = self._net(mode)
         shape = shape and net.shape is not None
@@ -661,7 +663,9 @@ class NeuralConverter:
         k = self.n_lips
         raw = not (self.settings.mlpg if use_mlpg is None else use_mlpg)
         # the statics are the first block of the window-major columns; MLPG solves both targets at once
-        y = means[:, : k + (self.n_shape if shape else 0)] if raw else mlpg(means, var, self.windows)
+        if raw and gv is not None:
+            raise InputShapeError("a GV correction needs MLPG (use_mlpg=False leaves none)")
+        y = means[:, : k + (self.n_shape if shape else 0)] if raw else generate(means, var, self.windows, gv)
         out = {TARGET: np.ascontiguousarray(y[:, :k])}
         if shape:
             out[SHAPE] = np.ascontiguousarray(y[:, k:])

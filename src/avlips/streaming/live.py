@@ -328,6 +328,12 @@ def run_live(
     note = low_rate_note(audio, sound.native_rate, cfg.sample_rate)
     if note:
         notes.append(note)
+    if getattr(lips_model, "gv_default", "off") != "off":
+        # the GV is a whole utterance's variance: a stream never has it, so streaming generates by plain MLPG
+        notes.append(
+            f"the model's GV correction ({lips_model.gv_default}) needs the whole utterance; live converts without "
+            "it (avlips animate applies it)"
+        )
     rate = cfg.sample_rate
     fps = 25.0
     frames: Iterator[tuple[float, np.ndarray]] | None = None
