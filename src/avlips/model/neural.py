@@ -144,6 +144,10 @@ class NeuralSettings:
         Epochs without a lower validation error before training stops.
     lr_decay
         Factor on the learning rate after each epoch without a lower validation error (1: constant).
+    weight_power
+        The loss weight of each lips coefficient (its static and dynamic targets alike, all standardised): its
+        static variance to this power, normalised to a mean of 1. 0: every target counts alike; 1: the coefficients
+        count as in the paper's error (Eq. 16, the squared norm in PCA units), where the first few dominate.
     ensemble
         Networks trained per mode, each from its own initial weights and frame draws; their outputs are averaged.
     mlpg
@@ -164,6 +168,7 @@ class NeuralSettings:
     validation_fraction: float = 0.1
     patience: int = 5
     lr_decay: float = 0.5
+    weight_power: float = 0.0
     ensemble: int = 1
     mlpg: bool = True
     random_state: int = 0
@@ -196,6 +201,7 @@ class NeuralSettings:
         real("validation_fraction", 0.0, 0.5)
         integer("ensemble", 1, MAX_ENSEMBLE)
         real("lr_decay", 0.0, 1.0, open_lo=True)
+        real("weight_power", 0.0, 2.0)
         if self.validation_fraction == 0.5:
             problems.append("validation_fraction must be below 0.5")
         if self.lookahead is not None:
@@ -437,11 +443,28 @@ class _Data:
     stop: np.ndarray  # (N,) int64: one past its last frame
     train: np.ndarray  # indices of the training target frames
     val: np.ndarray  # indices of the validation target frames
+    weight: np.ndarray  # (n_out,) float32: each target column's weight in the loss
+    _padded: tuple[int, np.ndarray, np.ndarray] | None = None  # (reach, x with edges repeated, row shift per frame)
 
     def batch(self, idx: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         """Stacked inputs ``(len(idx), n_off * d_in)`` of frames ``idx``, edges repeated within each utterance."""
-        cols = np.clip(idx[:, None] + offsets[None, :], self.start[idx, None], self.stop[idx, None] - 1)
-        return self.x[cols].reshape(len(idx), -1)
+        reach = int(np.max(np.abs(offsets))) if offsets.size else 0
+        if self._padded is None or self._padded[0] < reach:
+            self._padded = (reach, *self._pad(reach))
+        _, padded, shift = self._padded
+        # the same rows as clipping every index to its utterance, without the clip on every batch
+        return padded[(idx + shift[idx])[:, None] + offsets[None, :]].reshape(len(idx), -1)
+
+    def _pad(self, reach: int) -> tuple[np.ndarray, np.ndarray]:
+        """``x`` with each utterance's edge frames repeated ``reach`` times, and each frame's row shift into it."""
+        firsts = np.flatnonzero(np.r_[True, self.start[1:] != self.start[:-1]]) if self.x.shape[0] else np.zeros(0, int)
+        parts, shift = [], np.empty(self.x.shape[0], dtype=np.int64)
+        for k, a in enumerate(firsts):
+            b = int(self.stop[a])
+            u = self.x[a:b]
+            parts += [np.repeat(u[:1], reach, axis=0), u, np.repeat(u[-1:], reach, axis=0)]
+            shift[a:b] = reach * (2 * k + 1)
+        return (np.concatenate(parts) if parts else self.x), shift
 
 
 # ----------------------------------------------------------------------------------------------------- converter
@@ -748,6 +771,10 @@ class NeuralConverter:
         t_scale = y_all[train_idx].std(axis=0)
         t_scale = np.where(t_scale > 1e-12 * (1.0 + np.abs(t_mean)), t_scale, 1.0)
         y_std = ((y_all - t_mean) / t_scale).astype(np.float32)
+        static_var = t_scale[: self.n_lips] ** 2
+        w = (static_var / static_var.mean()) ** s.weight_power
+        column_weight = np.tile(w / w.mean(), len(self.windows)).astype(np.float32)
+        shape_targets = np.concatenate(shapes) if with_shape else np.zeros((0, 0))  # every mode's head fits them
         seeds = rng.integers(0, 2**32, size=len(MODES))
         nets: dict[str, _Net] = {}
         info: dict[str, Any] = {}
@@ -760,7 +787,7 @@ class NeuralConverter:
                     raise InputShapeError(f"{what}input streams have {xk.shape[0]} frames, lips {len(v)}")
                 parts.append(xk)
             x = np.concatenate(parts)
-            data = _Data(x, y_std, start, stop, train_idx, val_idx)
+            data = _Data(x, y_std, start, stop, train_idx, val_idx, column_weight)
             t0 = time.perf_counter()
             # one BLAS thread: these products are small, and threaded BLAS on a busy machine only spins (a fit took
             # 6x longer with two threads than with one at a load of 6 on 2 cores)
@@ -776,7 +803,7 @@ class NeuralConverter:
             t_head = time.perf_counter()
             if with_shape:
                 with threadpool_limits(limits=1):
-                    net.attach_shape(self._fit_shape_head(members[0], data, np.concatenate(shapes)), len(self.windows))
+                    net.attach_shape(self._fit_shape_head(members[0], data, shape_targets), len(self.windows))
             mode_info: dict[str, Any] = runs[0] if len(runs) == 1 else {"members": runs}
             mode_info["seconds"] = round(time.perf_counter() - t0, 3)
             mode_info["shape_head_seconds"] = round(time.perf_counter() - t_head, 3) if with_shape else 0.0
@@ -799,6 +826,7 @@ class NeuralConverter:
         params = [*weights, *biases]
         m1 = [np.zeros_like(p) for p in params]
         m2 = [np.zeros_like(p) for p in params]
+        work = [(np.empty_like(p), np.empty_like(p)) for p in params]  # Adam's temporaries, allocated once
         beta1, beta2, eps = 0.9, 0.999, 1e-8
         n_layers = len(weights)
         # early stopping on at most 20,000 evenly spaced validation frames: enough to rank epochs, cheap to run
@@ -826,7 +854,8 @@ class NeuralConverter:
                         np.maximum(h, 0.0, out=h)
                     acts.append(h)
                 delta = acts[-1] - data.y[idx]
-                sse += float(np.einsum("ij,ij->", delta, delta))
+                sse += float(np.einsum("ij,ij,j->", delta, delta, data.weight))
+                delta *= data.weight  # the gradient of the weighted loss
                 grads_w: list[np.ndarray] = [np.empty(0)] * n_layers
                 grads_b: list[np.ndarray] = [np.empty(0)] * n_layers
                 for i in range(n_layers - 1, -1, -1):
@@ -840,16 +869,25 @@ class NeuralConverter:
                         delta *= acts[i] > 0
                 step += 1
                 lr = rate * math.sqrt(1 - beta2**step) / (1 - beta1**step)
-                for p, g, a, v in zip(params, [*grads_w, *grads_b], m1, m2, strict=True):
+                for p, g, a, v, (b1, b2) in zip(params, [*grads_w, *grads_b], m1, m2, work, strict=True):
+                    # a = beta1 a + (1 - beta1) g; v = beta2 v + (1 - beta2) g^2; p -= lr a / (sqrt(v) + eps),
+                    # in place, each product in the order the plain expressions take
                     a *= beta1
-                    a += (1 - beta1) * g
+                    np.multiply(g, 1 - beta1, out=b1)
+                    a += b1
                     v *= beta2
-                    v += (1 - beta2) * (g * g)
-                    p -= lr * a / (np.sqrt(v) + eps)
+                    np.multiply(g, g, out=b1)
+                    b1 *= 1 - beta2
+                    v += b1
+                    np.sqrt(v, out=b2)
+                    b2 += eps
+                    np.multiply(a, lr, out=b1)
+                    b1 /= b2
+                    p -= b1
             train_hist.append(sse / (n * data.y.shape[1]))
             if x_val is not None:
                 err = _forward((weights, biases), x_val) - data.y[val]
-                loss = float(np.mean(err * err))
+                loss = float(np.mean(err * err * data.weight))
             else:
                 loss = train_hist[-1]
             history.append(loss)
@@ -873,7 +911,7 @@ class NeuralConverter:
         t_mean = targets[data.train].mean(axis=0)
         t_scale = targets[data.train].std(axis=0)
         t_scale = np.where(t_scale > 1e-12 * (1.0 + np.abs(t_mean)), t_scale, 1.0)
-        y = (targets - t_mean) / t_scale
+        y_pick = (targets[pick] - t_mean) / t_scale
         hidden = np.concatenate(
             [
                 _forward_hidden(member, data.batch(pick[b : b + 8192], self.offsets))[0]
@@ -884,7 +922,7 @@ class NeuralConverter:
         hc = hidden - h_mean
         gram = hc.T @ hc
         ridge = SHAPE_RIDGE * max(float(np.trace(gram)) / gram.shape[0], 1e-12)
-        weight = np.linalg.solve(gram + ridge * np.eye(gram.shape[0]), hc.T @ y[pick])
+        weight = np.linalg.solve(gram + ridge * np.eye(gram.shape[0]), hc.T @ y_pick)
         bias = -h_mean @ weight
         head = _Head(weight.astype(np.float32), bias.astype(np.float32), t_mean, t_scale, np.zeros(0))
         idx = data.val if data.val.size else data.train
