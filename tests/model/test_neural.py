@@ -255,7 +255,8 @@ def test_frames_without_a_face_are_not_trained_on() -> None:
 def test_settings_are_validated_and_round_trip() -> None:
     s = NeuralSettings(context=30, stride=6, hidden=[64], mlpg=False)  # a list becomes a tuple
     assert s.hidden == (64,) and NeuralSettings.from_dict(s.to_dict()) == s
-    assert NeuralSettings.from_dict({"context": 20}) == NeuralSettings(context=20)  # missing fields: defaults
+    # missing fields: defaults, but for the loss weights, which files from before them were trained without
+    assert NeuralSettings.from_dict({"context": 20}) == NeuralSettings(context=20, weight_power=0.0)
     for bad in (
         {"context": -1},
         {"stride": 0},
@@ -272,9 +273,36 @@ def test_settings_are_validated_and_round_trip() -> None:
         {"lr_decay": 1.5},
         {"ensemble": 0},
         {"ensemble": 17},
+        {"weight_power": -0.5},
+        {"weight_power": 3.0},
     ):
         with pytest.raises(InputShapeError, match="neural converter settings"):
             NeuralSettings(**bad)  # type: ignore[arg-type]
+
+
+def test_each_coefficient_weighs_in_the_loss_by_its_variance_to_the_weight_power(monkeypatch) -> None:
+    seen = {}
+    real_train = NeuralConverter._train
+
+    def spy(self, data, rng):
+        seen[self.settings.weight_power] = data.weight.copy()
+        return real_train(self, data, rng)
+
+    monkeypatch.setattr(NeuralConverter, "_train", spy)
+    utts = corpus(8, 80, 4)
+    var = np.concatenate([u["lips"] for u in utts]).var(axis=0)
+    fits = {}
+    for power in (0.0, 1.0):
+        settings = dataclasses.replace(SETTINGS, weight_power=power, epochs=2, validation_fraction=0.25)
+        fits[power] = NeuralConverter(LAYOUT, settings).fit(utts, ("speech",))
+    n_win = len(LAYOUT.spec("lips").windows)
+    np.testing.assert_array_equal(seen[0.0], np.ones(2 * n_win, np.float32))
+    w = var / var.mean()  # the statics' variances (those of the training frames the network fits)
+    np.testing.assert_allclose(seen[1.0], np.tile(w / w.mean(), n_win), rtol=0.05)
+    assert not np.allclose(fits[0.0].convert(utts[0], "speech"), fits[1.0].convert(utts[0], "speech"))
+    # a model file from before the setting existed was trained with equal weights, and says so
+    old = {k: v for k, v in NeuralSettings().to_dict().items() if k != "weight_power"}
+    assert NeuralSettings.from_dict(old).weight_power == 0.0 and NeuralSettings().weight_power == 0.5
 
 
 def test_lookahead_and_streaming_rows() -> None:

@@ -60,7 +60,13 @@ in steps of 30 ms 0.78 against 0.79 for +-200 ms in steps of 25 ms (+-150 ms had
 in an earlier round); ``alpha`` 1 0.81 against 0.81 for 1e-4 and 0.85 for 10; halving the step on a plateau 0.79
 against 0.81 for a constant one; MLPG 0.78 against 0.85 for the raw statics (and better in every mode). Dropout (0.83
 and 0.86), a smaller step (0.81), 128-wide layers (0.82) were worse; 512-wide layers (0.805) and two-network ensembles
-(0.80) gained little for 2-4 times the time. One fit of the three modes on 340 GRID utterances (200,000 frames)
+(0.80) gained little for 2-4 times the time. A later round (three inner folds, ``--inner 3``; speech, AUs,
+speech+au as shares of ridge's): weighting each lips coefficient's loss by its variance to the power 0.5
+(``weight_power``, so the loss leans towards the coefficients that dominate the paper's error) 0.758, 0.656, 0.642
+against 0.767, 0.662, 0.658 with equal weights and 0.761, 0.669, 0.655 at the power 1; on top of it, an exponential
+moving average of the weights (decay 0.995 or 0.999 a step) 0.762-0.763, 0.643, 0.646-0.648; two networks on 20,000
+frames an epoch each 0.754, 0.672, 0.638, with the moving average 0.751, 0.655, 0.629, for 1.3 times the time (they
+run all 30 epochs). One fit of the three modes on 340 GRID utterances (200,000 frames)
 takes about 30-35 s on one core.
 
 The model file
@@ -168,7 +174,7 @@ class NeuralSettings:
     validation_fraction: float = 0.1
     patience: int = 5
     lr_decay: float = 0.5
-    weight_power: float = 0.0
+    weight_power: float = 0.5
     ensemble: int = 1
     mlpg: bool = True
     random_state: int = 0
@@ -249,6 +255,7 @@ class NeuralSettings:
             if not isinstance(h, list | tuple):
                 raise ModelFormatError(f"{source}: neural converter settings: hidden must be a list, got {h!r}")
             values["hidden"] = tuple(h)
+        values.setdefault("weight_power", 0.0)  # files from before it existed were trained with equal weights
         try:
             return cls(**values)
         except InputShapeError as exc:
