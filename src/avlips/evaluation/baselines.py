@@ -96,10 +96,16 @@ class RidgeBaseline:
         y = np.concatenate([np.asarray(u["lips"], dtype=np.float64) for u in train])
         self.lips_mean_ = y.mean(axis=0)
         keep = np.linspace(0, len(y) - 1, min(len(y), self.max_frames)).astype(int)
+        # the kept frames by utterance (keep is sorted): each utterance's regressors are built whole (the context
+        # window reaches its neighbours) and only its kept rows stacked, not every frame's
+        ends = np.cumsum([len(u["lips"]) for u in train])
+        bounds = np.searchsorted(keep, np.concatenate([[0], ends]))
+        rows = [keep[bounds[k] : bounds[k + 1]] - (ends[k - 1] if k else 0) for k in range(len(train))]
         self.models_: dict[str, Ridge] = {}
         for mode in self.modes:
-            X = np.concatenate([self._regressors(u, mode) for u in train])
-            self.models_[mode] = Ridge(alpha=self.alpha).fit(X[keep], y[keep])
+            X = np.concatenate([self._regressors(u, mode)[r] for u, r in zip(train, rows, strict=True)])
+            # X is this fit's own array: Ridge may centre it in place (the same arithmetic, one copy fewer)
+            self.models_[mode] = Ridge(alpha=self.alpha, copy_X=False).fit(X, y[keep])
         return self
 
     def predict(self, utt: Streams, mode: str, au_missing: np.ndarray | None = None) -> np.ndarray:
