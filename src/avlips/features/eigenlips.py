@@ -87,14 +87,16 @@ class Eigenlips:
         if self.max_samples is not None and n > self.max_samples:
             x = x[np.sort(rng.choice(n, size=self.max_samples, replace=False))]
         seed = None if self.random_state is None else int(self.random_state)
-        pca = PCA(n_components=self.n_components, svd_solver="randomized", random_state=seed)
-        # float32 halves the memory of a corpus of crops; the basis is kept in float64
+        # float32 halves the memory of a corpus of crops; the basis is kept in float64. x is this fit's own copy of
+        # the crops, so PCA may centre it in place (copy=False: the same arithmetic without a second copy)
+        pca = PCA(n_components=self.n_components, svd_solver="randomized", random_state=seed, copy=False)
         pca.fit(x)
         self.mean_ = np.asarray(pca.mean_, dtype=np.float64)
         comps = np.asarray(pca.components_, dtype=np.float64)
         # re-orthonormalise in float64 (float32 SVD leaves ~1e-7 errors) and keep sklearn's deterministic signs
         q, r = np.linalg.qr(comps.T)
-        self.components_ = (q * np.sign(np.diag(r))).T
+        # C order, as from_arrays gives it: a fitted basis and the model file's one project with the same products
+        self.components_ = np.ascontiguousarray((q * np.sign(np.diag(r))).T)
         self.explained_variance_ = np.asarray(pca.explained_variance_, dtype=np.float64)
         self.explained_variance_ratio_ = np.asarray(pca.explained_variance_ratio_, dtype=np.float64)
         return self
@@ -104,8 +106,14 @@ class Eigenlips:
     def transform(self, crops: np.ndarray) -> np.ndarray:
         """Eigenlips coefficients ``(T, K)`` of crops ``(T, h, w, 3)``."""
         mean, comps = self._basis()
-        x = self._flatten(crops)
-        coefs: np.ndarray = (x - mean) @ comps.T
+        rows = self._rows(crops)
+        if np.issubdtype(rows.dtype, np.integer):
+            # pixels (always finite) converted to float64 inside the subtraction: the same numbers as
+            # ``rows.astype(float64) - mean`` without a float64 copy of the crops (8 bytes per pixel)
+            centred = np.subtract(rows, mean)
+        else:
+            centred = self._flatten(crops) - mean
+        coefs: np.ndarray = centred @ comps.T
         return coefs
 
     def inverse_transform(self, coefs: np.ndarray) -> np.ndarray:
@@ -186,9 +194,8 @@ class Eigenlips:
             raise TrainingError("eigenlips basis is not fitted; call fit() or load it first")
         return self.mean_, self.components_
 
-    def _flatten(
-        self, crops: np.ndarray, *, fitting: bool = False, dtype: type[np.floating] = np.float64
-    ) -> np.ndarray:
+    def _rows(self, crops: np.ndarray, *, fitting: bool = False) -> np.ndarray:
+        """The crops ``(N, h, w, 3)`` as ``(N, h*w*3)`` rows of their own dtype, their shape checked (or set)."""
         x = np.asarray(crops)
         if x.ndim != 4 or x.shape[3] != 3:
             raise InputShapeError(f"mouth crops must be (N, h, w, 3), got {x.shape}")
@@ -197,7 +204,14 @@ class Eigenlips:
             self.crop_shape_ = shape
         elif shape != self.crop_shape_:
             raise InputShapeError(f"mouth crops are {shape[:2]} but the eigenlips basis is for {self.crop_shape_}")
-        flat = x.reshape(len(x), -1).astype(dtype)
-        if not np.all(np.isfinite(flat)):
+        return x.reshape(len(x), -1)
+
+    def _flatten(
+        self, crops: np.ndarray, *, fitting: bool = False, dtype: type[np.floating] = np.float64
+    ) -> np.ndarray:
+        """The crops as rows converted to ``dtype`` (always a new array), checked finite unless they are integers."""
+        rows = self._rows(crops, fitting=fitting)
+        flat = rows.astype(dtype)
+        if not np.issubdtype(rows.dtype, np.integer) and not np.all(np.isfinite(flat)):
             raise InputShapeError("mouth crops hold NaN or inf")
         return flat
