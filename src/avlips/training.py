@@ -76,6 +76,7 @@ __all__ = [
     "model_input_streams",
     "prepare_utterance",
     "train_model",
+    "train_model_with_streams",
     "utterance_streams",
 ]
 
@@ -407,6 +408,36 @@ def train_model(
     TrainingError
         No utterances, mixed feature settings, no valid frames, fewer frames than mixtures.
     """
+    model, _ = train_model_with_streams(
+        features,
+        settings,
+        jobs=jobs,
+        quiet=quiet,
+        heldout=heldout,
+        reference_face=reference_face,
+        on_em=on_em,
+        on_mcte=on_mcte,
+    )
+    return model
+
+
+def train_model_with_streams(
+    features: Sequence[UtteranceFeatures],
+    settings: TrainSettings | None = None,
+    *,
+    jobs: int = 1,
+    quiet: bool = False,
+    heldout: Sequence[UtteranceFeatures] = (),
+    reference_face: bool = True,
+    on_em: Callable[[int, float], None] | None = None,
+    on_mcte: Callable[[str, int, float], None] | None = None,
+) -> tuple[LipsModel, list[AlignedStreams]]:
+    """:func:`train_model`, and the training utterances' streams it put on the MFCC clock (in ``features`` order).
+
+    They are what :func:`avlips.model.inputs.utterance_streams` gives for each utterance and the trained model (the
+    same basis, lip-shape basis and interpolant), so a caller that needs them next (the evaluation's folds) need not
+    align the utterances again. Same arguments, errors and model as :func:`train_model`.
+    """
     settings = settings or TrainSettings()
     if jobs < 1:
         raise TrainingError(f"jobs must be at least 1, got {jobs}")
@@ -544,7 +575,7 @@ def train_model(
                 message(f"avlips: note: {note}", level="note")
         lap("samples")
     model.validate("trained model")
-    return model
+    return model, aligned
 
 
 def fit_neural(

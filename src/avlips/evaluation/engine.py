@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from avlips.corpus import UtteranceFeatures
+from avlips.corpus import AlignedStreams, UtteranceFeatures
 from avlips.errors import FeatureError
 from avlips.training import TrainSettings
 
@@ -44,6 +44,11 @@ class GMMEngine:
 
     settings: TrainSettings = field(default_factory=lambda: TrainSettings(eigenlips_max_samples=6000))
     sequence: str = "map"
+    # The last fit's model and its training utterances' aligned streams (by id of the utterance object, with the
+    # object), which training has just computed: streams() hands each out once instead of aligning it again.
+    _aligned: tuple[Any, dict[int, tuple[UtteranceFeatures, AlignedStreams]]] | None = field(
+        default=None, init=False, repr=False, compare=False
+    )
 
     def describe(self) -> dict[str, Any]:
         """The engine's settings, for the report."""
@@ -55,7 +60,7 @@ class GMMEngine:
         }
 
     def fit(self, train: Sequence[UtteranceFeatures], *, n_components: int, random_state: int) -> LipsModel:
-        from avlips.training import train_model
+        from avlips.training import train_model_with_streams
 
         # the fold's GMM (ML); MCTE per mode and the neural converter are fitted by refine and fit_neural; no sample
         # library (the evaluation scores trajectories, it renders nothing)
@@ -67,7 +72,10 @@ class GMMEngine:
             random_state=random_state,
             samples_max_frames=0,
         )
-        return train_model(train, settings, jobs=1, quiet=True, reference_face=False)
+        self._aligned = None
+        model, aligned = train_model_with_streams(train, settings, jobs=1, quiet=True, reference_face=False)
+        self._aligned = (model, {id(u): (u, a) for u, a in zip(train, aligned, strict=True)})
+        return model
 
     @staticmethod
     def fitted_ids(model: LipsModel, piece: str = "ml") -> list[str]:
@@ -103,13 +111,25 @@ class GMMEngine:
     def streams(self, model: LipsModel, utt: UtteranceFeatures) -> dict[str, np.ndarray]:
         from avlips.model.inputs import utterance_streams
 
-        aligned = utterance_streams(utt, model)
+        aligned = self._take_aligned(model, utt)
+        if aligned is None:
+            aligned = utterance_streams(utt, model)
         out = {k: np.asarray(v, dtype=np.float64) for k, v in aligned.items()}
         out["au_valid"] = np.asarray(aligned.face_valid, dtype=bool)
         out["times"] = np.asarray(aligned.times, dtype=np.float64)
         out["first_frame"] = np.array(aligned.first_frame)
         out["id"] = np.array(utt.id)
         return out
+
+    def _take_aligned(self, model: LipsModel, utt: UtteranceFeatures) -> AlignedStreams | None:
+        """The streams the fit of ``model`` aligned for ``utt`` (once: the entry is dropped), or None."""
+        if self._aligned is None or self._aligned[0] is not model:
+            return None
+        cache = self._aligned[1]
+        entry = cache.pop(id(utt), None)
+        if not cache:
+            self._aligned = None  # all handed out: hold neither the model nor the streams any longer
+        return entry[1] if entry is not None and entry[0] is utt else None
 
     def fit_neural(
         self, model: LipsModel, train: Sequence[Mapping[str, np.ndarray]], *, modes: Sequence[str], random_state: int
