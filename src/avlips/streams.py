@@ -165,7 +165,15 @@ def apply_windows(x: np.ndarray, windows: Sequence[Window]) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     if x.ndim != 2:
         raise InputShapeError(f"expected a (T, D) array, got shape {x.shape}")
-    windows = check_windows(windows)
+    return apply_checked_windows(x, check_windows(windows))
+
+
+def apply_checked_windows(x: np.ndarray, windows: Sequence[Window]) -> np.ndarray:
+    """:func:`apply_windows` of a ``(T, D)`` float64 array and windows already checked by :func:`check_windows`.
+
+    For callers that apply the same windows many times (MCTE's gradients); the arithmetic is that of
+    :func:`apply_windows` (which calls this), so the results are the same to the bit.
+    """
     T, D = x.shape
     out = np.zeros((T, D * len(windows)))
     for i, (left, _right, coef) in enumerate(windows):
@@ -176,10 +184,9 @@ def apply_windows(x: np.ndarray, windows: Sequence[Window]) -> np.ndarray:
             shift = k - left  # this coefficient multiplies x[t + shift]
             if abs(shift) >= T:
                 continue  # it reaches past the stream from every frame: zero (and the slices below would misfit)
-            if shift >= 0:
-                block[: T - shift] += c * x[shift:]
-            else:
-                block[-shift:] += c * x[: T + shift]
+            src = x[shift:] if shift >= 0 else x[: T + shift]
+            # 1.0 * x is x to the bit: no product to compute for the static window
+            block[max(-shift, 0) : T - max(shift, 0)] += src if c == 1.0 else c * src
     return out
 
 

@@ -47,7 +47,7 @@ from avlips.model.convert import TARGET, Converter
 from avlips.model.mlpg import edge_mask, mlpg_precision
 from avlips.modes import mode_of_streams
 from avlips.progress import progress
-from avlips.streams import Window, apply_windows, check_windows
+from avlips.streams import Window, apply_checked_windows, check_windows
 
 __all__ = ["MCTEResult", "train_mcte", "trajectory_loss", "mixture_gradients"]
 
@@ -104,14 +104,19 @@ def _forward(
 def _frame_gradients(
     r: np.ndarray, factor: Any, E: np.ndarray, P: np.ndarray, y_hat: np.ndarray, used: np.ndarray, windows: Any
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``dD/dE`` and ``dD/dtheta`` per frame (Eq. 14-15 through the adjoint ``lambda = A^-1 (-2 r)``)."""
+    """``dD/dE`` and ``dD/dtheta`` per frame (Eq. 14-15 through the adjoint ``lambda = A^-1 (-2 r)``).
+
+    ``windows`` are checked (:func:`~avlips.streams.check_windows`): this runs once per utterance and update.
+    """
     lam = factor.solve(-2.0 * r)
-    T, Dy = lam.shape
-    # W lambda and W y_hat in one pass: columns [static(lam) | static(y_hat) | delta(lam) | delta(y_hat) | ...]
-    both = apply_windows(np.hstack([lam, y_hat]), windows).reshape(T, len(windows), 2, Dy)
-    w_lam = both[:, :, 0, :].reshape(T, -1) * used
-    g_E = P * w_lam
-    g_theta = g_E * (E - both[:, :, 1, :].reshape(T, -1))
+    # P * (W lambda * used) and that times (E - W y_hat), window-major (T, n_win * Dy), the products in place on
+    # the two windowed arrays (the same operations on the same numbers as with temporaries)
+    g_E = apply_checked_windows(lam, windows)
+    g_E *= used
+    g_E *= P
+    g_theta = apply_checked_windows(y_hat, windows)
+    np.subtract(E, g_theta, out=g_theta)
+    g_theta *= g_E
     return g_E, g_theta
 
 
