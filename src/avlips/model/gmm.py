@@ -322,10 +322,7 @@ class JointGMM:
             sample = (X[pick] if pick is not None else X) - self._center
             km = KMeans(n_clusters=M, n_init=1, random_state=int(rng.integers(2**31 - 1)))
             km.fit(sample / std)
-            labels = km.predict((X - self._center) / std)
-            resp = np.zeros((X.shape[0], M))
-            resp[np.arange(X.shape[0]), labels] = 1.0
-            self._m_step_from_resp(X, resp)
+            self._m_step_from_labels(X, km.predict((X - self._center) / std))
         if self.weights_init is not None:
             w = np.asarray(self.weights_init, dtype=np.float64)
             if w.shape != (M,) or np.any(w < 0) or not np.isclose(w.sum(), 1.0):
@@ -346,12 +343,15 @@ class JointGMM:
                     raise ValueError(f"precisions_init must be ({M}, {d}, {d}) for full")
                 self.covariances_ = np.asarray(np.linalg.inv(p), dtype=np.float64)
 
-    def _m_step_from_resp(self, X: np.ndarray, resp: np.ndarray) -> None:
-        """Parameters from hard or soft responsibilities (used for the k-means start)."""
+    def _m_step_from_labels(self, X: np.ndarray, labels: np.ndarray) -> None:
+        """Parameters from hard assignments (the k-means start): one-hot responsibilities built a chunk at a time
+        (not one (N, M) array)."""
         stats = self._new_stats()
         for start in range(0, X.shape[0], self.chunk_size):
             xc = X[start : start + self.chunk_size] - self._center
-            self._accumulate(stats, xc, resp[start : start + self.chunk_size])
+            resp = np.zeros((xc.shape[0], self.n_components))
+            resp[np.arange(xc.shape[0]), labels[start : start + self.chunk_size]] = 1.0
+            self._accumulate(stats, xc, resp)
         self._m_step(stats, X.shape[0])
 
     def _new_stats(self) -> dict[str, np.ndarray]:
