@@ -87,8 +87,8 @@ def test_training_pipeline_on_synthetic_features(
         statics = np.concatenate([p.inputs[name][p.valid][:, :dim] for p in prepared])
         np.testing.assert_allclose(statics.mean(axis=0), 0.0, atol=1e-9)
         np.testing.assert_allclose(statics.std(axis=0), 1.0, atol=1e-9)
-    # The GMM saw exactly these frames: its likelihood of them is its last recorded one.
-    frames = np.concatenate([p.joint_frames(model.layout) for p in prepared])
+    # The GMM saw exactly these frames (every em_frame_step-th): its likelihood of them is its last recorded one.
+    frames = np.concatenate([p.joint_frames(model.layout) for p in prepared])[:: TrainSettings().em_frame_step]
     assert model.gmm.score(frames) == pytest.approx(hist[-1], rel=1e-9)
 
 
@@ -351,7 +351,30 @@ def test_the_paper_recipe_is_the_papers_configuration() -> None:
     paper = TrainSettings.paper(mixtures=16)
     assert paper.preparation == Preparation(edges="zero", interpolation="linear")
     assert paper.lips_windows == "delta" and paper.converter == "gmm" and paper.context_ms == 0
-    assert paper.mixtures == 16 and paper.criterion == "mcte"
+    assert paper.mixtures == 16 and paper.criterion == "mcte" and paper.em_frame_step == 1
     default = TrainSettings()
+    assert default.em_frame_step == 2
     assert default.preparation == Preparation() and default.lips_windows == "delta-delta"
     assert default.converter == "neural"  # the winner of the open protocol; the paper's GMM one setting away
+
+
+def test_em_fits_on_every_kth_frame_and_the_rest_of_training_on_all(synthetic: list[UtteranceFeatures]) -> None:
+    from avlips.model.gmm import JointGMM
+
+    fits: list[int] = []
+    real_fit = JointGMM.fit
+
+    def counting_fit(self, X, callback=None):  # type: ignore[no-untyped-def]
+        fits.append(len(X))
+        return real_fit(self, X, callback=callback)
+
+    settings = TrainSettings(mixtures=3, criterion="ml", max_iter=5, converter="gmm", em_frame_step=3)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(JointGMM, "fit", counting_fit)
+        model = train_model(synthetic, settings, quiet=True)
+    n = model.training.n_frames  # every prepared frame: what the rest of training uses
+    assert fits == [len(range(0, n, 3))] and model.training.settings["em_frames"] == fits[0]
+    assert model.training.settings["em_frame_step"] == 3
+    for bad in (0, 1.5, 101):
+        with pytest.raises(TrainingError, match="em_frame_step"):
+            TrainSettings(em_frame_step=bad)  # type: ignore[arg-type]

@@ -123,6 +123,11 @@ class TrainSettings:
         Seed of everything random (eigenlips subsample and SVD, k-means, MCTE order).
     max_iter, tol, reg_covar
         EM settings (:class:`~avlips.model.gmm.JointGMM`).
+    em_frame_step
+        EM (and its k-means start) fits on every ``em_frame_step``-th training frame: at the 5 ms hop neighbouring
+        frames are nearly equal (the MFCC windows overlap by 75 %, the lips and AUs are interpolated from 25 fps
+        video), so every second frame carries nearly all of the information at half the cost. MCTE, the lip-shape
+        stream and the neural converter use every frame. 1: every frame (the paper's recipe).
     eigenlips_max_samples
         Mouth crops the PCA is fitted on, at most.
     mcte
@@ -161,6 +166,7 @@ class TrainSettings:
     max_iter: int = 100
     tol: float = 1e-4
     reg_covar: float = 1e-3
+    em_frame_step: int = 2
     eigenlips_max_samples: int = 6000
     mcte: MCTESettings = field(default_factory=MCTESettings)
     mcte_modes: tuple[str, ...] | None = None
@@ -214,6 +220,8 @@ class TrainSettings:
         for mode in self.mcte_modes or ():
             if mode not in MODES or not set(mode_streams(mode)) <= set(self.input_streams):
                 raise TrainingError(f"MCTE mode {mode!r} needs input streams the model lacks ({self.input_streams})")
+        if not (isinstance(self.em_frame_step, int) and 1 <= self.em_frame_step <= 100):
+            raise TrainingError(f"em_frame_step must be an integer 1 to 100, got {self.em_frame_step!r}")
         if self.mcte.epochs < 0:
             raise TrainingError(f"MCTE epochs must be >= 0, got {self.mcte.epochs}")
 
@@ -229,6 +237,7 @@ class TrainSettings:
                 "preparation": LEGACY_PREPARATION,
                 "lips_windows": "delta",
                 "converter": "gmm",
+                "em_frame_step": 1,
                 **changes,
             }
         )
@@ -252,6 +261,7 @@ class TrainSettings:
             "max_iter": self.max_iter,
             "tol": self.tol,
             "reg_covar": self.reg_covar,
+            "em_frame_step": self.em_frame_step,
             "eigenlips_max_samples": self.eigenlips_max_samples,
             "mcte": self.mcte.to_dict(),
             "mcte_modes": list(self.modes),
@@ -494,7 +504,7 @@ def train_model_with_streams(
                 on_em(it, ll)
 
         try:
-            gmm.fit(frames, callback=em_step)
+            gmm.fit(frames[:: settings.em_frame_step], callback=em_step)
         except (TrainingError, InputShapeError) as exc:
             raise TrainingError(
                 f"training the GMM on {len(frames)} frames of {len(features)} utterances: {exc}"
@@ -528,6 +538,7 @@ def train_model_with_streams(
                     ),
                     "eigenlips_explained_variance_ratio": float(np.sum(eigen_arrays["explained_variance_ratio"])),
                     "em_iterations": int(gmm.n_iter_),
+                    "em_frames": int(frames[:: settings.em_frame_step].shape[0]),
                     "em_converged": bool(gmm.converged_),
                     "seconds": seconds,
                     # what was actually fitted on, so an evaluation can check that no test utterance leaked in
