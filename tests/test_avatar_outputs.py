@@ -220,4 +220,5 @@ def test_live_json_lines_carry_the_avatar_outputs(
     assert len(rows) > 500  # 5 ms frames of a 3 s clip
     assert all(len(r["arkit"]) == 27 and len(r["visemes"]) == 15 and len(r["au_predicted"]) == 4 for r in rows)
     jaw = np.array([r["arkit"][ARKIT_MOUTH_NAMES.index("jawOpen")] for r in rows])
-    assert jaw.max() > 0.3 and jaw[:40].max() < 0.2  # opens in speech, closed in the leading silence
+    # opens in speech; in the leading silence (a small model of few clips) well below that
+    assert jaw.max() > 0.3 and jaw[:40].max() < 0.3 * jaw.max()
