@@ -68,8 +68,8 @@ moving average of the weights (decay 0.995 or 0.999 a step) 0.762-0.763, 0.643, 
 frames an epoch each 0.754, 0.672, 0.638, with the moving average 0.751, 0.655, 0.629, for 1.3 times the time (they
 run all 30 epochs). Minimum trajectory error fine-tuning of the networks through MLPG (3 epochs after the frame
 training, Adam's step a tenth, the gradient through MLPG's adjoint as MCTE's; Wu & King 2016) did worse: 0.763,
-0.675, 0.630, articulation 1.08 from speech, for twice the time; it was not kept. One fit of the three modes on 340 GRID utterances (200,000 frames)
-takes about 30-35 s on one core.
+0.675, 0.630, articulation 1.08 from speech, for twice the time; it was not kept. One fit of the three modes on 340
+GRID utterances (200,000 frames) takes about 30-35 s on one core.
 
 The model file
 --------------

@@ -525,13 +525,15 @@ def serve(
 
     from avlips.errors import AvlipsError
     from avlips.model.io import LipsModel
-    from avlips.streaming.converter import StreamingConverter
+    from avlips.streaming.converter import StreamingConverter, gv_stream_note
 
     check_bind(host, public=public)
     settings = settings or ServeSettings()
     # the page draws the eigenlips mouth: the model's sample library is left unread
     lips_model = LipsModel.load(model, samples=False) if isinstance(model, str | os.PathLike) else model
     settings, note = live_converter(lips_model, settings)
+    gv_note = gv_stream_note(lips_model)
+    note = "; ".join(n for n in (note, gv_note) if n) or None
     assets = ServeAssets.from_model(lips_model, avatar=avatar)
     server = LipsServer(assets, settings, host=host, port=port, allow_origins=allow_origins)
     probe = StreamingConverter(lips_model, "speech", lookahead_ms=settings.lookahead_ms, past_ms=settings.past_ms,

@@ -61,6 +61,15 @@ _BLOCK = 8
 _SETTLED = -2
 
 
+def gv_stream_note(model: Any) -> str | None:
+    """What ``live`` and ``serve`` say of a model whose default GV correction (``avlips train --gv``) they cannot
+    apply: the GV is a whole utterance's variance, which a stream never has, so streaming generates by plain MLPG."""
+    gv = getattr(model, "gv_default", "off")
+    if gv == "off":
+        return None
+    return f"the model's GV correction ({gv}) needs the whole utterance; streaming converts without it (animate has it)"
+
+
 class StreamFrames(NamedTuple):
     """Frames out of a :class:`StreamingConverter`: times ``(k,)`` s, lips PCA ``(k, K)``, the AUs that drove them
     ``(k, 4)`` and their valid mask ``(k,)`` (None in speech mode), lip-shape PCA ``(k, k_shape)`` (None without

@@ -37,7 +37,7 @@ import numpy as np
 from avlips.errors import AvlipsError, MediaError
 from avlips.features.audio import low_rate_note
 from avlips.modes import check_model_mode, resolve_mode
-from avlips.streaming.converter import StreamingConverter
+from avlips.streaming.converter import StreamingConverter, gv_stream_note
 
 #: Accepted ranges (ms) of the session's settings: beyond them a window would take seconds per frame, or a chunk
 #: most of a clip, while nothing is gained (the converter's output converges within 250 ms of look-ahead).
@@ -328,12 +328,9 @@ def run_live(
     note = low_rate_note(audio, sound.native_rate, cfg.sample_rate)
     if note:
         notes.append(note)
-    if getattr(lips_model, "gv_default", "off") != "off":
-        # the GV is a whole utterance's variance: a stream never has it, so streaming generates by plain MLPG
-        notes.append(
-            f"the model's GV correction ({lips_model.gv_default}) needs the whole utterance; live converts without "
-            "it (avlips animate applies it)"
-        )
+    gv_note = gv_stream_note(lips_model)
+    if gv_note:
+        notes.append(gv_note)
     rate = cfg.sample_rate
     fps = 25.0
     frames: Iterator[tuple[float, np.ndarray]] | None = None
