@@ -1,0 +1,98 @@
+"""Rhubarb cues from the predicted lip shape: the documented rules against two learned decoders, on unseen utterances.
+
+MODEL must come from ``avlips train FEATURES -o MODEL --heldout K --seed S``: its K held-out utterances (the same draw)
+are converted from speech, and their cues from the predicted ARKit weights compared frame by frame with the cues of
+the true video (both by :func:`avlips.visemes.frame_shapes`, hysteresis and minimum duration included). The decoders
+are fitted and scored by 2-fold cross-validation over those K utterances (even against odd), never on their own
+utterances: a multinomial logistic regression from the predicted weights and the five viseme features to the true
+cue (per frame, no hysteresis), and the rules on the predicted weights mapped, name by name, onto the truth's
+distribution (quantile mapping).
+
+    python benchmarks/rhubarb_decoders.py MODEL FEATURES_DIR [--heldout 20] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+
+import numpy as np
+from sklearn.linear_model import LogisticRegression
+
+from avlips.avatar import avatar_track, shape_target
+from avlips.corpus import load_features_dir
+from avlips.model.convert import convert_targets
+from avlips.model.inputs import utterance_streams
+from avlips.model.io import LipsModel
+from avlips.visemes import frame_shapes, viseme_features
+
+
+def quantile_map(source: np.ndarray, target: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Each column of ``x`` through the quantiles of ``source`` onto those of ``target``."""
+    qs = np.linspace(0, 1, 101)
+    a, b = np.quantile(source, qs, axis=0), np.quantile(target, qs, axis=0)
+    ramp = np.arange(qs.size) * 1e-12  # strictly increasing, for flat stretches
+    return np.column_stack([np.interp(x[:, k], a[:, k] + ramp, b[:, k]) for k in range(x.shape[1])])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("model")
+    ap.add_argument("features")
+    ap.add_argument("--heldout", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    feats = load_features_dir(args.features)
+    pick = set(np.random.default_rng(args.seed).choice(len(feats), args.heldout, replace=False).tolist())
+    held = [u for i, u in enumerate(feats) if i in pick]
+    model = LipsModel.load(args.model, samples=False)
+    trained = set(model.training.settings.get("utterance_ids", []))
+    if trained & {u.id for u in held}:
+        raise SystemExit(
+            "the model trained on some of these utterances: give the --heldout and --seed it was trained with"
+        )
+    target = shape_target(model)
+    assert target.calibration is not None and target.basis.neutral_ is not None
+    rate = model.feature_config.frame_rate
+    rows = []  # (predicted weights, true weights, true cues, rule cues, times) on the frames with a face
+    for u in held:
+        a = utterance_streams(u, model)
+        pred = convert_targets(model, {"mfcc": a["mfcc"]}, "speech", shape=True)
+        coefs = np.concatenate([np.repeat(pred["shape"][:1], a.first_frame, axis=0), pred["shape"]])
+        times = np.asarray(u.video_times, dtype=np.float64)
+        end = (len(coefs) - 1) / rate
+        keep = np.asarray(u.face_valid, dtype=bool) & (times >= 0) & (times <= end)
+        truth = target.calibration.weights(u.lip_shape - u.lip_neutral + target.basis.neutral_)
+        weights = avatar_track(target, coefs, rate, np.clip(times, 0.0, end)).arkit
+        rows.append((weights[keep], truth[keep], frame_shapes(truth, times)[keep], frame_shapes(weights, times)[keep],
+                     times[keep]))  # fmt: skip
+    total = sum(len(r[2]) for r in rows)
+    truth_cues = np.concatenate([r[2] for r in rows])
+    print(f"{len(held)} utterances, {total} frames; true cues: "
+          + ", ".join(f"{c} {np.mean(truth_cues == c):.1%}" for c in sorted(set(truth_cues))))  # fmt: skip
+    print(f"rules on the predicted weights: {sum((r[2] == r[3]).sum() for r in rows) / total:.1%}")
+    halves = [
+        ([r for i, r in enumerate(rows) if i % 2 != h], [r for i, r in enumerate(rows) if i % 2 == h]) for h in (0, 1)
+    ]
+
+    def features(w: np.ndarray) -> np.ndarray:
+        return np.hstack([viseme_features(w), w])
+
+    for C in (0.1, 1.0):
+        agree = 0
+        for fit, test in halves:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                lr = LogisticRegression(C=C, max_iter=2000).fit(np.vstack([features(r[0]) for r in fit]),
+                                                                np.concatenate([r[2] for r in fit]))  # fmt: skip
+            agree += sum(int((lr.predict(features(r[0])) == r[2]).sum()) for r in test)
+        print(f"logistic regression (C={C}): {agree / total:.1%}")
+    agree = 0
+    for fit, test in halves:
+        source, dest = np.vstack([r[0] for r in fit]), np.vstack([r[1] for r in fit])
+        agree += sum(int((frame_shapes(quantile_map(source, dest, r[0]), r[4]) == r[2]).sum()) for r in test)
+    print(f"rules on the quantile-mapped weights: {agree / total:.1%}")
+
+
+if __name__ == "__main__":
+    main()
