@@ -249,6 +249,7 @@ def gv_mlpg(
         alpha = _best_steps(omega, b1, b2, A, B, C, sig2)
         if np.any(alpha == 0.0):  # no ascent along the conjugate direction: restart from the gradient there
             direction = np.where(alpha == 0.0, 0.0, direction)
+            Wd = np.where(alpha == 0.0, 0.0, Wd)  # (the direction's windowed image with it)
         y[:, :G] += alpha * direction
         if not np.all(np.isfinite(y)):
             raise InputShapeError("GV-based MLPG diverged (NaN); the variances may be far apart in scale")
