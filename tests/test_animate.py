@@ -444,3 +444,11 @@ def test_animate_offers_the_gmms_generation_choices(model_path: Path, clip: Path
     argv = ["animate", str(model_path), "--audio", str(clip), "--gv", "mlpg", "-o", str(tmp_path / "g.csv")]
     assert main(argv) == 0
     np.testing.assert_allclose(read_trajectory(tmp_path / "g.csv").lips, gvm.trajectory.lips)
+    # a model file from before the GV's variance was kept: refused before any work, naming the file and the way out
+    import dataclasses
+
+    old = tmp_path / "old.npz"
+    dataclasses.replace(model, gv_variance=None).save(old)
+    with pytest.raises(ModelFormatError, match="old.npz: GV-based MLPG.*--gv postfilter"):
+        animate(old, audio=clip, output=tmp_path / "x.csv", gv="mlpg")
+    assert not (tmp_path / "x.csv").exists()

@@ -222,3 +222,14 @@ def test_live_json_lines_carry_the_avatar_outputs(
     jaw = np.array([r["arkit"][ARKIT_MOUTH_NAMES.index("jawOpen")] for r in rows])
     # opens in speech; in the leading silence (a small model of few clips) well below that
     assert jaw.max() > 0.3 and jaw[:40].max() < 0.3 * jaw.max()
+
+
+@pytest.mark.realdata
+def test_gv_on_an_avatar_format_says_the_lip_shape_is_left_as_generated(
+    model_file: Path, s1_videos: list[Path], tmp_path: Path
+) -> None:
+    plain = animate(model_file, audio=s1_videos[4], output=tmp_path / "a.json", format="arkit")
+    corrected = animate(model_file, audio=s1_videos[4], output=tmp_path / "b.json", format="arkit", gv="postfilter")
+    assert any("--gv corrects the eigenlips trajectory" in n for n in corrected.notes)
+    assert not any("--gv" in n for n in plain.notes)
+    assert (tmp_path / "a.json").read_bytes() == (tmp_path / "b.json").read_bytes()  # what the note says

@@ -137,7 +137,7 @@ def test_cli_train_heldout_prints_the_held_out_scores(
     cap = capsys.readouterr()
     assert "holding out 2 utterances" in cap.err
     lines = [line for line in cap.out.splitlines() if " mse " in line]
-    assert len(lines) == 3 and all("(2 utterances)" in line for line in lines)
+    assert len(lines) == 3 and all("(2 utterances, GV mlpg)" in line for line in lines)
     trained = LipsModel.load(out)
     assert trained.training.n_utterances == 3
     assert trained.gv_default == "mlpg"  # kept as the model's default: score and animate use it unless told
@@ -146,5 +146,10 @@ def test_cli_train_heldout_prints_the_held_out_scores(
     assert score_model(trained, held)[0]["mse"] != score_model(trained, held, gv="off")[0]["mse"]
     assert main([*args[:-1], "5"]) == 1
     assert "leaves nothing to train on" in capsys.readouterr().err
+    # GV-based MLPG and a full-covariance GMM: refused before training (the model could not convert by its default)
+    full = [*args[:-2], "--covariance", "full", "--criterion", "ml", "-o", str(tmp_path / "full.npz")]
+    assert main(full) == 1
+    assert "--gv mlpg needs a diagonal-covariance GMM" in capsys.readouterr().err
+    assert not (tmp_path / "full.npz").exists()
     assert main(["train", str(feats), "-o", str(out), "--recipe", "paper", "--converter", "neural", "-q"]) == 1
     assert "paper" in capsys.readouterr().err

@@ -997,9 +997,9 @@ def animate(
         raise ModelFormatError("the model holds no neural converter; train it with --converter neural, or use gmm")
     if sequence != "map" and (converter or getattr(model, "converter", "gmm")) != "gmm":
         raise AvlipsError("--sequence chooses the GMM's mixture sequence: add --converter gmm")
-    from avlips.model.convert import gv_choice
+    from avlips.model.convert import check_gv, gv_choice
 
-    gv_choice(model, gv)  # an unknown choice, or a model without the GV it needs: refused before any work
+    check_gv(model, gv, model_path, converters=(converter,))  # a choice the model cannot serve: before any work
     # an .npz keeps everything: the avatar outputs too, where the model has the lip shape
     npz_avatar = fmt == "pca" and out.suffix.lower() == ".npz" and getattr(model, "shape", None) is not None
     lip_shape = shape_target(model) if fmt in AVATAR_FORMATS or npz_avatar else None  # refused before any work
@@ -1024,6 +1024,10 @@ def animate(
     note = low_rate_note(audio, inputs.audio.sample_rate, config.sample_rate)
     if note:
         notes.append(note)
+    if lip_shape is not None and fmt != "pca" and gv_choice(model, gv) is not None:
+        # the avatar outputs come from the lip shape, which the GV (a statistic of the eigenlips) does not correct
+        notes.append("--gv corrects the eigenlips trajectory (video, pca); the avatar formats come from the lip shape "
+                     "as generated")  # fmt: skip
     portrait = None
     portrait_m = None
     target_name = "video" if video is not None else "none"

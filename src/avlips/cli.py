@@ -384,8 +384,9 @@ def _gv_option(p: argparse.ArgumentParser, default: str = "the model's, off unle
         nargs="?",
         const="postfilter",
         choices=GV_METHODS,
-        help="the global-variance correction of the lips, either converter: off, postfilter (scaled to the "
-        f"training GV; --gv alone) or mlpg (Toda & Tokuda's GV-based MLPG); default: {default}",
+        help="the global-variance correction of the eigenlips trajectory (video and pca outputs; livelier mouths, "
+        "more error), either converter: off, postfilter (scaled to the training GV; --gv alone) or mlpg (Toda & "
+        f"Tokuda's GV-based MLPG, diagonal covariance); default: {default}",
     )
 
 
@@ -445,6 +446,8 @@ def _run_train(args: argparse.Namespace) -> int:
         if not 0 <= ms <= reach_ms:
             raise AvlipsError(f"--neural-lookahead-ms must be 0 to {reach_ms:g} (the window's reach), got {ms:g}")
         chosen["neural"] = dataclasses.replace(default, lookahead=int(round(ms * rate / 1000.0)))
+    if args.gv == "mlpg" and args.covariance == "full":  # the model's GMM could not convert by its own default
+        raise AvlipsError("--gv mlpg needs a diagonal-covariance GMM; use --gv postfilter, or --covariance diag")
     if args.recipe == "paper":
         if args.converter == "neural":
             raise AvlipsError("--recipe paper is the paper's joint GMM: it takes no --converter neural")
@@ -492,9 +495,10 @@ def _run_train(args: argparse.Namespace) -> int:
 def _print_score(e: dict[str, Any]) -> None:
     nmse = "—" if e["nmse"] is None else f"{e['nmse']:.3f}"
     art = "—" if e["articulation"] is None else f"{e['articulation']:.2f}"
+    gv = "" if e.get("gv", "off") == "off" else f", GV {e['gv']}"
     print(
         f"{e['mode']:9s} {e['converter']:6s} mse {e['mse']:.4g} nmse {nmse} articulation {art} "
-        f"({e['n_utterances']} utterances)"
+        f"({e['n_utterances']} utterances{gv})"
     )
 
 

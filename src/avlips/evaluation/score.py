@@ -24,7 +24,7 @@ from avlips.errors import AvlipsError
 from avlips.evaluation.avatar_metrics import score_avatar, summarize
 from avlips.evaluation.metrics import Metrics, pool, score_utterance
 from avlips.fileio import atomic_path, check_output, write_json
-from avlips.model.convert import convert_targets, gv_choice
+from avlips.model.convert import check_gv, convert_targets
 from avlips.model.inputs import utterance_streams
 from avlips.model.io import CONVERTERS, LipsModel
 from avlips.modes import MODES, mode_streams, uses_au
@@ -36,6 +36,12 @@ VERSION = 1
 def model_modes(model: LipsModel) -> tuple[str, ...]:
     """The modes a model's input streams allow."""
     return tuple(m for m in MODES if set(mode_streams(m)) <= set(model.input_streams))
+
+
+def scored_converters(model: LipsModel, converters: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The converters to score: those asked for, or every converter the model holds, its default first."""
+    held = [model.converter] + [c for c in CONVERTERS if c != model.converter]
+    return tuple(converters or [c for c in held if c == "gmm" or model.neural is not None])
 
 
 def score_model(
@@ -72,8 +78,7 @@ def score_model(
     if not utterances:
         raise AvlipsError("no utterances to score")
     modes = tuple(modes or model_modes(model))
-    held = [model.converter] + [c for c in CONVERTERS if c != model.converter]
-    converters = tuple(converters or [c for c in held if c == "gmm" or model.neural is not None])
+    converters = scored_converters(model, converters)
     for c in converters:
         if c not in CONVERTERS or (c == "neural" and model.neural is None):
             have = "gmm and neural" if model.neural is not None else "gmm"
@@ -129,7 +134,7 @@ def render_score_markdown(report: Mapping[str, Any]) -> str:
         "# avlips score",
         "",
         f"Model `{info['model']}` on {info['n_utterances']} utterances of `{info['features_dir']}` "
-        f"(avlips {info['version']}, {info['seconds']:.1f} s).",
+        f"(avlips {info['version']}, {info['seconds']:.1f} s); GV correction of the lips: {info.get('gv', 'off')}.",
         "",
         "| mode | converter | criterion | mse | nmse | corr | articulation |",
         "| --- | --- | --- | --- | --- | --- | --- |",
@@ -192,7 +197,9 @@ def score(
     for name in ("report.json", "report.md"):
         check_output(out / name, what="score report", inputs=inputs, outside={"features folder": features_dir})
     lips_model = model if isinstance(model, LipsModel) else LipsModel.load(model)
-    gv_choice(lips_model, gv)  # an unknown choice, or a model without the GV it needs, before the features load
+    # a GV choice the model cannot serve, before the features load
+    source = None if isinstance(model, LipsModel) else str(model)
+    check_gv(lips_model, gv, source, converters=scored_converters(lips_model, converters))
     utterances = load_features_dir(features_dir)
     if log:
         log(f"scoring on {len(utterances)} utterances")

@@ -119,6 +119,31 @@ def gv_choice(model: Any, gv: bool | str | np.ndarray | None) -> GlobalVariance 
     return GlobalVariance(gv, mean, getattr(model, "gv_variance", None))
 
 
+def check_gv(
+    model: Any,
+    gv: bool | str | np.ndarray | None,
+    source: str | None = None,
+    converters: Sequence[str | None] = (None,),
+) -> None:
+    """Refuse, before any work, a GV choice the model cannot serve: :func:`gv_choice`'s errors naming ``source``.
+
+    Also GV-based MLPG by a full-covariance GMM, where one of ``converters`` (None: the model's default) is the GMM.
+    """
+    try:
+        chosen = gv_choice(model, gv)
+        gmm = getattr(model, "gmm", None)
+        full = gmm is not None and getattr(gmm, "covariance_type", "diag") != "diag"
+        by_gmm = any((c or getattr(model, "converter", "gmm")) == "gmm" for c in converters)
+        if chosen is not None and chosen.method == "mlpg" and full and by_gmm:
+            raise InputShapeError(
+                "GV-based MLPG needs a diagonal-covariance GMM: use --gv postfilter, or --converter neural"
+            )
+    except (InputShapeError, ModelFormatError) as exc:
+        if source:
+            raise type(exc)(f"{source}: {exc}") from exc
+        raise
+
+
 class Converter:
     """Converts the input streams of one utterance into the lips trajectory (Eq. 4-5, or soft generation).
 
@@ -184,7 +209,9 @@ class Converter:
         if self.gv is not None and self.gv.mean.shape != (spec.static_dim,):
             raise InputShapeError(f"global variance must be ({spec.static_dim},) finite, got {self.gv.mean.shape}")
         if self.gv is not None and self.gv.method == "mlpg" and gmm.covariance_type != "diag":
-            raise InputShapeError("GV-based MLPG needs a diagonal-covariance model; use the post-filter")
+            raise InputShapeError(
+                "GV-based MLPG needs a diagonal-covariance GMM: use --gv postfilter, or --converter neural"
+            )
 
     # ------------------------------------------------------------------------------------------------ inputs
     def _inputs(

@@ -114,24 +114,12 @@ class GlobalVariance:
         if self.method == "mlpg":
             if self.variance is None:
                 raise ModelFormatError(
-                    "GV-based MLPG needs the variance of the training GV, which this model does not keep: "
-                    "retrain it with this version of avlips, or use the post-filter"
+                    "GV-based MLPG needs the variance of the training GV, which this model does not keep (it was "
+                    "trained before avlips kept it): retrain it, or use --gv postfilter"
                 )
             var = np.asarray(self.variance, dtype=np.float64)
             if var.shape != mean.shape or not np.all(np.isfinite(var)) or np.any(var <= 0):
                 raise InputShapeError(f"GV variances must be ({mean.size},) finite and positive, got {var.shape}")
-
-    @classmethod
-    def of_model(cls, model: object, method: str) -> GlobalVariance | None:
-        """The correction ``method`` (one of :data:`GV_METHODS`) from a model's training GV; None for ``"off"``."""
-        if method == "off":
-            return None
-        if method not in GV_METHODS:
-            raise InputShapeError(f"unknown GV method {method!r}; use one of {GV_METHODS}")
-        mean = getattr(model, "gv", None)
-        if mean is None:
-            raise ModelFormatError("the model keeps no training global variance for a GV correction")
-        return cls(method, mean, getattr(model, "gv_variance", None))
 
 
 def generate(
