@@ -32,14 +32,20 @@ def model(features: list[UtteranceFeatures]) -> LipsModel:
     return train_model(features[:4], settings, quiet=True, reference_face=False)
 
 
-def test_score_reports_every_mode_and_converter_in_the_shape_of_evaluate(
-    model: LipsModel, features: list[UtteranceFeatures], tmp_path: Path
-) -> None:
+def _on_disk(model: LipsModel, unseen: list[UtteranceFeatures], tmp_path: Path) -> tuple[Path, Path]:
+    """The model file and a folder of the unseen utterances' feature files, as a user has them."""
     feats = tmp_path / "unseen"
-    for utt in features[4:]:
+    for utt in unseen:
         utt.save(feats / f"{utt.id}.npz")
     model_path = tmp_path / "m.npz"
     model.save(model_path)
+    return model_path, feats
+
+
+def test_score_reports_every_mode_and_converter_in_the_shape_of_evaluate(
+    model: LipsModel, features: list[UtteranceFeatures], tmp_path: Path
+) -> None:
+    model_path, feats = _on_disk(model, features[4:], tmp_path)
     report = score(model_path, feats, tmp_path / "report")
     on_disk = json.loads((tmp_path / "report" / "report.json").read_text())
     assert on_disk["results"] == report["results"]
@@ -74,11 +80,7 @@ def test_score_gv_choice_scores_the_gv_correction_of_both_converters(
     from avlips.model.convert import convert_statics
     from avlips.model.inputs import utterance_streams
 
-    feats = tmp_path / "unseen"
-    for utt in features[4:]:
-        utt.save(feats / f"{utt.id}.npz")
-    model_path = tmp_path / "m.npz"
-    model.save(model_path)
+    model_path, feats = _on_disk(model, features[4:], tmp_path)
     assert (
         main(["score", str(model_path), str(feats), "-o", str(tmp_path / "r"), "--modes", "speech", "--gv", "mlpg"])
         == 0
