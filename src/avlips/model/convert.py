@@ -71,6 +71,7 @@ __all__ = [
     "apply_gv",
     "convert_statics",
     "global_variance",
+    "check_gv",
     "gv_choice",
     "stream_frames",
 ]
@@ -119,6 +120,14 @@ def gv_choice(model: Any, gv: bool | str | np.ndarray | None) -> GlobalVariance 
     return GlobalVariance(gv, mean, getattr(model, "gv_variance", None))
 
 
+def _refuse_mlpg_unless_diagonal(chosen: GlobalVariance | None, gmm: Any) -> None:
+    """GV-based MLPG separates the dimensions, which a full-covariance GMM's conditional couples."""
+    if chosen is not None and chosen.method == "mlpg" and getattr(gmm, "covariance_type", "diag") != "diag":
+        raise InputShapeError(
+            "GV-based MLPG needs a diagonal-covariance GMM: use --gv postfilter, or --converter neural"
+        )
+
+
 def check_gv(
     model: Any,
     gv: bool | str | np.ndarray | None,
@@ -132,12 +141,8 @@ def check_gv(
     try:
         chosen = gv_choice(model, gv)
         gmm = getattr(model, "gmm", None)
-        full = gmm is not None and getattr(gmm, "covariance_type", "diag") != "diag"
-        by_gmm = any((c or getattr(model, "converter", "gmm")) == "gmm" for c in converters)
-        if chosen is not None and chosen.method == "mlpg" and full and by_gmm:
-            raise InputShapeError(
-                "GV-based MLPG needs a diagonal-covariance GMM: use --gv postfilter, or --converter neural"
-            )
+        if gmm is not None and any((c or getattr(model, "converter", "gmm")) == "gmm" for c in converters):
+            _refuse_mlpg_unless_diagonal(chosen, gmm)
     except (InputShapeError, ModelFormatError) as exc:
         if source:
             raise type(exc)(f"{source}: {exc}") from exc
@@ -208,10 +213,7 @@ class Converter:
         self.gv = gv_choice(model, gv)
         if self.gv is not None and self.gv.mean.shape != (spec.static_dim,):
             raise InputShapeError(f"global variance must be ({spec.static_dim},) finite, got {self.gv.mean.shape}")
-        if self.gv is not None and self.gv.method == "mlpg" and gmm.covariance_type != "diag":
-            raise InputShapeError(
-                "GV-based MLPG needs a diagonal-covariance GMM: use --gv postfilter, or --converter neural"
-            )
+        _refuse_mlpg_unless_diagonal(self.gv, gmm)
 
     # ------------------------------------------------------------------------------------------------ inputs
     def _inputs(
@@ -425,7 +427,7 @@ class Converter:
 
     def _postfilter(self, y: np.ndarray) -> np.ndarray:
         # full covariance: the post-filter only (the constructor refuses GV-based MLPG there)
-        return apply_gv(y, self.gv.mean) if self.gv is not None and y.shape[0] > 1 else y
+        return self.gv.postfilter(y) if self.gv is not None else y
 
 
 def convert_statics(

@@ -121,6 +121,15 @@ class GlobalVariance:
             if var.shape != mean.shape or not np.all(np.isfinite(var)) or np.any(var <= 0):
                 raise InputShapeError(f"GV variances must be ({mean.size},) finite and positive, got {var.shape}")
 
+    def postfilter(self, y: np.ndarray) -> np.ndarray:
+        """The post-filter of the first ``G`` dimensions of ``y`` (``(T, D)``); one frame has no variance to scale."""
+        if y.shape[0] < 2:
+            return y
+        out = np.array(y, dtype=np.float64)
+        G = self.mean.shape[0]
+        out[:, :G] = apply_gv(out[:, :G], self.mean)
+        return out
+
 
 def generate(
     mean_frames: np.ndarray, variance_frames: np.ndarray, windows: Sequence[Window], gv: GlobalVariance | None = None
@@ -139,11 +148,7 @@ def generate(
     if gv.method == "mlpg":
         assert gv.variance is not None  # checked on construction
         return gv_mlpg(mean_frames, variance_frames, windows, gv.mean, gv.variance)
-    y = mlpg(mean_frames, variance_frames, windows)
-    if y.shape[0] > 1:
-        G = gv.mean.shape[0]
-        y[:, :G] = apply_gv(y[:, :G], gv.mean)
-    return y
+    return gv.postfilter(mlpg(mean_frames, variance_frames, windows))
 
 
 def gv_mlpg(
