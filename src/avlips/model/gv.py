@@ -18,8 +18,7 @@ converter's means and variances alike):
     The maximiser is found by ascent from the post-filtered MLPG trajectory (Toda's initialisation): nonlinear
     conjugate gradients (Polak-Ribiere) preconditioned by ``(omega W^T D^-1 W)^-1`` (one banded factor, reused),
     with an exact line search per dimension: along a direction the objective is a quartic in the step, whose
-    stationary points are the roots of a cubic. (Steepest ascent with the same preconditioner needed about 200
-    steps where this takes 25.)
+    stationary points are the roots of a cubic (steepest ascent with the same preconditioner converged far slower).
 """
 
 from __future__ import annotations
@@ -173,8 +172,7 @@ def gv_mlpg(
     weight
         ``omega``; ``1 / (n_win T)`` by default.
     max_iter, tol
-        Ascent steps at most; stop once no dimension moves by more than ``tol`` of its standard deviation (at the
-        default, about 25 steps for a GRID utterance, within 1e-4 of the optimum's objective).
+        Ascent steps at most; stop once no dimension moves by more than ``tol`` of its standard deviation.
 
     Returns
     -------

@@ -60,16 +60,15 @@ in steps of 30 ms 0.78 against 0.79 for +-200 ms in steps of 25 ms (+-150 ms had
 in an earlier round); ``alpha`` 1 0.81 against 0.81 for 1e-4 and 0.85 for 10; halving the step on a plateau 0.79
 against 0.81 for a constant one; MLPG 0.78 against 0.85 for the raw statics (and better in every mode). Dropout (0.83
 and 0.86), a smaller step (0.81), 128-wide layers (0.82) were worse; 512-wide layers (0.805) and two-network ensembles
-(0.80) gained little for 2-4 times the time. A later round (three inner folds, ``--inner 3``; speech, AUs,
-speech+au as shares of ridge's): weighting each lips coefficient's loss by its variance to the power 0.5
-(``weight_power``, so the loss leans towards the coefficients that dominate the paper's error) 0.758, 0.656, 0.642
-against 0.767, 0.662, 0.658 with equal weights and 0.761, 0.669, 0.655 at the power 1; on top of it, an exponential
-moving average of the weights (decay 0.995 or 0.999 a step) 0.762-0.763, 0.643, 0.646-0.648; two networks on 20,000
-frames an epoch each 0.754, 0.672, 0.638, with the moving average 0.751, 0.655, 0.629, for 1.3 times the time (they
-run all 30 epochs). Minimum trajectory error fine-tuning of the networks through MLPG (3 epochs after the frame
-training, Adam's step a tenth, the gradient through MLPG's adjoint as MCTE's; Wu & King 2016) did worse: 0.763,
-0.675, 0.630, articulation 1.08 from speech, for twice the time; it was not kept. One fit of the three modes on 340
-GRID utterances (200,000 frames) takes about 30-35 s on one core.
+(0.80) gained little for 2-4 times the time. A later round (three inner folds, ``--inner 3 --try weight_power=0
+--try weight_power=0.5 --try weight_power=1``; speech, AUs, speech+au as shares of ridge's): weighting each lips
+coefficient's loss by its variance to the power 0.5 (``weight_power``, so the loss leans towards the coefficients
+that dominate the paper's error) 0.758, 0.656, 0.642 against 0.767, 0.662, 0.658 with equal weights and 0.761,
+0.669, 0.655 at the power 1; two networks on 20,000 frames an epoch each (``--try ensemble=2,max_frames=20000``)
+0.754, 0.672, 0.638, for 1.3 times the time (they run all 30 epochs). Also tried in that round, and not kept (their
+code is gone, so no figures here): an exponential moving average of the weights (better from AUs, worse from
+speech), and minimum trajectory error fine-tuning through MLPG's adjoint (worse from speech and AUs, twice the
+time). One fit of the three modes on 340 GRID utterances (200,000 frames) takes about 30-35 s on one core.
 
 The model file
 --------------
