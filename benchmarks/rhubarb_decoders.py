@@ -8,7 +8,13 @@ utterances: a multinomial logistic regression from the predicted weights and the
 cue (per frame, no hysteresis), and the rules on the predicted weights mapped, name by name, onto the truth's
 distribution (quantile mapping).
 
-    python benchmarks/rhubarb_decoders.py MODEL FEATURES_DIR [--heldout 20] [--seed 0]
+``--classifiers`` also trains two classifiers of the true cue directly from speech, on the true cues of the model's
+own training utterances (many more frames than the held-out halves), and scores them on the K held-out utterances:
+a multinomial logistic regression on the last hidden layer of the model's speech network, and a two-layer MLP on the
+stacked MFCC context the network reads (+-200 ms). They bound what speech tells about these cues: where a
+classifier trained for the cue itself does no better than the rules, the rules are not what falls short.
+
+    python benchmarks/rhubarb_decoders.py MODEL FEATURES_DIR [--heldout 20] [--seed 0] [--classifiers]
 """
 
 from __future__ import annotations
@@ -18,12 +24,14 @@ import warnings
 
 import numpy as np
 from sklearn.linear_model import LogisticRegression
+from sklearn.neural_network import MLPClassifier
 
 from avlips.avatar import avatar_track, shape_target
 from avlips.corpus import load_features_dir
 from avlips.model.convert import convert_targets
-from avlips.model.inputs import utterance_streams
+from avlips.model.inputs import normalized_statics, utterance_streams
 from avlips.model.io import LipsModel
+from avlips.model.neural import _forward_hidden
 from avlips.visemes import frame_shapes, viseme_features
 
 
@@ -41,6 +49,7 @@ def main() -> None:
     ap.add_argument("features")
     ap.add_argument("--heldout", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--classifiers", action="store_true", help="also classifiers trained on the training cues")
     args = ap.parse_args()
     feats = load_features_dir(args.features)
     pick = set(np.random.default_rng(args.seed).choice(len(feats), args.heldout, replace=False).tolist())
@@ -92,6 +101,45 @@ def main() -> None:
         source, dest = np.vstack([r[0] for r in fit]), np.vstack([r[1] for r in fit])
         agree += sum(int((frame_shapes(quantile_map(source, dest, r[0]), r[4]) == r[2]).sum()) for r in test)
     print(f"rules on the quantile-mapped weights: {agree / total:.1%}")
+    if args.classifiers:
+        speech_classifiers(model, [u for u in feats if u.id in trained], held)
+
+
+def speech_frames(model: LipsModel, u: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """At the frames of ``u``'s video with a face: the speech network's stacked inputs, its last hidden layer, and
+    the true cue (the rules on the video's own lip shape)."""
+    target = shape_target(model)
+    assert target.calibration is not None and target.basis.neutral_ is not None
+    net = model.neural
+    a = utterance_streams(u, model)  # type: ignore[arg-type]
+    x = net.stack_inputs(normalized_statics(model.normalization, {"mfcc": a["mfcc"]}), "speech")
+    hidden = _forward_hidden(net._net("speech").members[0], x)[0]  # the layer the shape head reads
+    rate = model.feature_config.frame_rate
+    times = np.asarray(u.video_times, dtype=np.float64)  # type: ignore[attr-defined]
+    end = (a.first_frame + len(x) - 1) / rate
+    keep = np.asarray(u.face_valid, dtype=bool) & (times >= 0) & (times <= end)  # type: ignore[attr-defined]
+    idx = np.clip(np.round(times * rate).astype(int) - a.first_frame, 0, len(x) - 1)[keep]
+    truth = target.calibration.weights(u.lip_shape - u.lip_neutral + target.basis.neutral_)  # type: ignore[attr-defined]
+    return x[idx], hidden[idx], frame_shapes(truth, times)[keep]
+
+
+def speech_classifiers(model: LipsModel, train: list[object], held: list[object]) -> None:
+    """Two classifiers of the true cue from speech, trained on ``train``'s frames and scored on ``held``'s."""
+    fit = [speech_frames(model, u) for u in train]
+    test = [speech_frames(model, u) for u in held]
+    y_fit, y_test = np.concatenate([f[2] for f in fit]), np.concatenate([f[2] for f in test])
+    for name, k, clf in (
+        ("logistic regression on the speech network's last hidden layer", 1, LogisticRegression(C=0.1, max_iter=500)),
+        ("MLP (256, 256) on the stacked MFCC context", 0,
+         MLPClassifier((256, 256), alpha=1e-3, max_iter=60, early_stopping=True, random_state=0)),
+    ):  # fmt: skip
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            clf.fit(np.vstack([f[k] for f in fit]), y_fit)
+        held_acc = float(np.mean(clf.predict(np.vstack([f[k] for f in test])) == y_test))
+        train_acc = float(np.mean(clf.predict(np.vstack([f[k] for f in fit])) == y_fit))
+        print(f"{name}, trained on {len(y_fit)} frames of {len(train)} utterances: {held_acc:.1%} "
+              f"(on its own training frames {train_acc:.1%})")  # fmt: skip
 
 
 if __name__ == "__main__":
