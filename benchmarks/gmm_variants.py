@@ -41,6 +41,17 @@ VARIANTS = {
     ),
     "ctx32": dict(preparation=Preparation(), context_ms=160, context_stride_ms=20, context_dims=32),
     "ctx200": dict(preparation=Preparation(), context_ms=200, context_stride_ms=40, context_dims=32),
+    "cca": dict(context_ms=160, context_stride_ms=40, context_dims=24, context_projection="cca"),
+    "cca200": dict(context_ms=200, context_stride_ms=40, context_dims=24, context_projection="cca"),
+    "cca40": dict(context_ms=200, context_stride_ms=40, context_dims=40, context_projection="cca"),
+    "pca200": dict(context_ms=200, context_stride_ms=40, context_dims=24),
+    "base": dict(),
+    "experts": dict(gmm_experts=True),
+    "experts-a": dict(gmm_experts=True, mcte_update=("means", "precisions", "experts")),
+    "cca-experts": dict(
+        context_ms=200, context_stride_ms=40, context_dims=24, context_projection="cca", gmm_experts=True
+    ),
+    "pca-experts": dict(context_ms=200, context_stride_ms=40, context_dims=24, gmm_experts=True),
     "ctx+dd": dict(
         preparation=Preparation(), context_ms=160, context_stride_ms=40, context_dims=24, lips_windows="delta-delta"
     ),
@@ -67,6 +78,9 @@ def main() -> int:
     ap.add_argument("--epochs", type=int, default=5)
     ap.add_argument("--n-train", type=int, default=0)
     ap.add_argument("--modes", default="speech,speech+au")
+    ap.add_argument(
+        "--inner", action="store_true", help="test on 20 of each fold's training utterances (seeded), train on the rest"
+    )
     args = ap.parse_args()
     utts = {u.id: u for u in load_features_dir(args.features)}
     folds = leave_k_out_folds(sorted(utts), 20, seed=0)
@@ -75,17 +89,21 @@ def main() -> int:
     for fi in map(int, args.folds.split(",")):
         fold = folds[fi]
         train, test = fold.split(utts)
+        if args.inner:  # choose settings without the fold's test utterances
+            pick = set(np.random.default_rng(fi).choice(len(train), 20, replace=False).tolist())
+            train, test = [u for i, u in enumerate(train) if i not in pick], [train[i] for i in sorted(pick)]
         if args.n_train:
             train = train[: args.n_train]
         for seed in map(int, args.seeds.split(",")):
             for vname in args.variants.split(","):
                 t0 = time.perf_counter()
+                variant = dict(VARIANTS[vname])
                 settings = TrainSettings(
                     mixtures=args.mixtures,
                     max_iter=args.max_iter,
-                    mcte=MCTESettings(epochs=args.epochs),
+                    mcte=MCTESettings(epochs=args.epochs, update=variant.pop("mcte_update", ("means", "precisions"))),
                     random_state=seed,
-                    **VARIANTS[vname],
+                    **variant,
                 )
                 eng = GMMEngine(settings)
                 ml = eng.fit(train, n_components=args.mixtures, random_state=seed)

@@ -391,6 +391,30 @@ def test_streaming_with_aus_equals_offline_with_a_long_look_ahead(standin_model:
     np.testing.assert_allclose(_stream(conv, x, [160], au), _offline(standin_model, x, mode, au), rtol=0, atol=1e-9)
 
 
+@pytest.fixture(scope="module")
+def experts_model(standin_model: SimpleNamespace) -> SimpleNamespace:
+    """The stand-in with linear experts in every mode (avlips.model.experts), small random weights."""
+    from avlips.model.experts import LinearExperts
+
+    rng = np.random.default_rng(12)
+    experts = {
+        mode: LinearExperts(0.05 * rng.standard_normal((8, dx, 40)), 0.1 * rng.standard_normal((8, 40)))
+        for mode, dx in (("speech", 39), ("au", 12), ("speech+au", 51))
+    }
+    return SimpleNamespace(**{**vars(standin_model), "experts": experts})
+
+
+@pytest.mark.parametrize("mode", ["speech", "au", "speech+au"])
+def test_streaming_with_linear_experts_equals_offline(
+    experts_model: SimpleNamespace, standin_model: SimpleNamespace, mode: str
+) -> None:
+    x = _speech_like(1.5)
+    au = _aus(1.5) if mode != "speech" else None  # with face losses: speech's experts serve those frames
+    out = _stream(StreamingConverter(experts_model, mode, lookahead_ms=2000, past_ms=2000), x, [160, 37], au)
+    np.testing.assert_allclose(out, _offline(experts_model, x, mode, au), rtol=0, atol=1e-9)
+    assert np.abs(out - _offline(standin_model, x, mode, au)).max() > 1e-3  # the experts move the trajectory
+
+
 @pytest.mark.parametrize("mode", ["speech", "speech+au"])
 def test_chunk_size_does_not_change_the_result(standin_model: SimpleNamespace, mode: str) -> None:
     x = _speech_like(1.2)

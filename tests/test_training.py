@@ -70,7 +70,7 @@ def test_training_pipeline_on_synthetic_features(
     hist = np.array(model.training.ml_log_likelihood)
     assert len(hist) >= 2 and np.all(np.diff(hist) >= -1e-9 * np.abs(hist[1:]))
     assert model.training.criterion == "ml" and model.training.mcte_loss == []
-    assert set(model.training.settings["seconds"]) == {"eigenlips", "prepare", "em", "samples"}
+    assert set(model.training.settings["seconds"]) == {"eigenlips", "prepare", "em", "experts", "samples"}
     assert model.training.settings["em_iterations"] == len(hist)
     assert model.preparation == Preparation(edges="replicate", interpolation="cubic")
     lips = [utterance_streams(u, model)["lips"] for u in synthetic]
@@ -247,7 +247,8 @@ def test_cli_train(grid_features: list[UtteranceFeatures], tmp_path: Path, capsy
 
 def test_mcte_refines_only_the_lips_and_lowers_the_trajectory_loss(synthetic: list[UtteranceFeatures]) -> None:
     epochs: list[tuple[str, int, float]] = []
-    base = TrainSettings(mixtures=3, max_iter=30, criterion="mcte", mcte=MCTESettings(epochs=3))
+    # the paper's GMM (no linear experts: with them every mode's lips are in mode_lips, tests/model/test_experts.py)
+    base = TrainSettings(mixtures=3, max_iter=30, criterion="mcte", mcte=MCTESettings(epochs=3), gmm_experts=False)
     model = train_model(
         synthetic[:3], base, quiet=True, reference_face=False, on_mcte=lambda m, e, loss: epochs.append((m, e, loss))
     )
@@ -352,7 +353,9 @@ def test_the_paper_recipe_is_the_papers_configuration() -> None:
     assert paper.preparation == Preparation(edges="zero", interpolation="linear")
     assert paper.lips_windows == "delta" and paper.converter == "gmm" and paper.context_ms == 0
     assert paper.mixtures == 16 and paper.criterion == "mcte" and paper.em_frame_step == 1
+    assert not paper.gmm_experts  # Eq. 10: the lips mean of a mixture does not depend on the input
     default = TrainSettings()
+    assert default.gmm_experts
     assert default.em_frame_step == 2
     assert default.preparation == Preparation() and default.lips_windows == "delta-delta"
     assert default.converter == "neural"  # the winner of the open protocol; the paper's GMM one setting away

@@ -338,6 +338,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         f"gmm (the paper's joint GMM only) (default: {DEFAULT_CONVERTER}; gmm with --recipe paper)",
     )
     _recipe_option(p)
+    _experts_option(p)
     p.add_argument(
         "--context-ms",
         type=float,
@@ -390,6 +391,21 @@ def _gv_option(p: argparse.ArgumentParser, default: str = "the model's, off unle
     )
 
 
+def _experts_option(p: argparse.ArgumentParser) -> None:
+    """``--gmm-experts/--no-gmm-experts`` (train and evaluate: :attr:`avlips.training.TrainSettings.gmm_experts`)."""
+    p.add_argument(
+        "--gmm-experts",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="the GMM's linear experts: each mixture's lips mean moved by its own regression on the inputs "
+        "(default: on; off with --recipe paper, the paper's Eq. 10)",
+    )
+
+
+def _chosen_experts(args: argparse.Namespace) -> dict[str, bool]:
+    return {} if args.gmm_experts is None else {"gmm_experts": bool(args.gmm_experts)}
+
+
 def _recipe_option(p: argparse.ArgumentParser) -> None:
     """``--recipe default|paper`` (train and evaluate: :meth:`avlips.training.TrainSettings.paper`)."""
     p.add_argument(
@@ -434,6 +450,7 @@ def _run_train(args: argparse.Namespace) -> int:
         context_ms=args.context_ms,
         shape_components=args.shape_components,
         samples_max_frames=args.samples_max_frames,
+        **_chosen_experts(args),
     )
     if args.neural_lookahead_ms is not None:
         import dataclasses
@@ -625,6 +642,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-neural", action="store_true", help="leave out the neural converter")
     _recipe_option(p)
+    _experts_option(p)
     _common(p)
     p.set_defaults(handler=_run_evaluate)
 
@@ -644,7 +662,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         robustness=not args.no_robustness,
         neural=not args.no_neural,
     )
-    chosen = dict(max_iter=args.max_iter, mcte=MCTESettings(epochs=args.mcte_epochs))
+    chosen = dict(max_iter=args.max_iter, mcte=MCTESettings(epochs=args.mcte_epochs), **_chosen_experts(args))
     engine = GMMEngine(TrainSettings.paper(**chosen) if args.recipe == "paper" else TrainSettings(**chosen))
 
     def say(text: str) -> None:

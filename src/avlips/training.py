@@ -81,6 +81,8 @@ __all__ = [
 ]
 
 CRITERIA = ("ml", "mcte")
+#: How the GMM's speech context is projected: a whitened PCA of the frames, or CCA against the lips statics and Δ.
+CONTEXT_PROJECTIONS = ("pca", "cca")
 #: The lips stream's windows by name.
 LIPS_WINDOWS: dict[str, tuple[Window, ...]] = {"delta": STATIC_DELTA, "delta-delta": STATIC_DELTA_DELTA2}
 
@@ -142,6 +144,13 @@ class TrainSettings:
         ``+-context_ms`` in steps of ``context_stride_ms``, projected by a whitened PCA onto ``context_dims``
         dimensions, replace the MFCC statics and their Δ/ΔΔ (the stacked frames carry the dynamics); 0 ms: the
         paper's one frame with Δ and ΔΔ. Streaming pays the right half of the context in look-ahead.
+    context_projection
+        How the speech context is projected: ``"pca"`` (a whitened PCA of the stacked frames) or ``"cca"`` (their
+        canonical directions against the lips statics and Δ: what predicts the lips; :meth:`SpeechContext.fit`).
+    gmm_experts
+        Linear experts of the diagonal GMM (:mod:`avlips.model.experts`): each mixture's lips mean moved by its own
+        ridge regression on the mode's inputs, fitted on the ML MAP sequence, with the residual variances; MCTE
+        then refines the means and variances about them. The paper's Eq. 10 without (``False``, its recipe).
     converter
         The model's default converter: ``"neural"`` (the default: the neural converter of :mod:`avlips.model.neural`,
         trained beside the GMM on the same basis and normalisation; the GMM stays in the model, one
@@ -177,6 +186,8 @@ class TrainSettings:
     context_ms: float = 0.0
     context_stride_ms: float = 40.0
     context_dims: int = 24
+    context_projection: str = "pca"
+    gmm_experts: bool = True
     #: The samples renderer's library (:mod:`avlips.samples`): at most this many training mouth crops, 0 for none,
     #: None for every crop with a face up to ``samples.DEFAULT_MAX_FRAMES`` (about 1.7 KB each: 44 MB for GRID s1).
     samples_max_frames: int | None = None
@@ -195,6 +206,10 @@ class TrainSettings:
             raise TrainingError(
                 f"speech context must be 0 to 250 ms in steps of 5 to 250 ms onto 1 to 128 dimensions, got "
                 f"{self.context_ms} ms, {self.context_stride_ms} ms, {self.context_dims}"
+            )
+        if self.context_projection not in CONTEXT_PROJECTIONS:
+            raise TrainingError(
+                f"unknown context projection {self.context_projection!r}; use one of {CONTEXT_PROJECTIONS}"
             )
         if self.converter not in CONVERTERS:
             raise TrainingError(f"unknown converter {self.converter!r}; use one of {CONVERTERS}")
@@ -238,6 +253,8 @@ class TrainSettings:
                 "lips_windows": "delta",
                 "converter": "gmm",
                 "em_frame_step": 1,
+                "context_ms": 0.0,
+                "gmm_experts": False,
                 **changes,
             }
         )
@@ -272,6 +289,8 @@ class TrainSettings:
             "context_ms": self.context_ms,
             "context_stride_ms": self.context_stride_ms,
             "context_dims": self.context_dims,
+            "context_projection": self.context_projection,
+            "gmm_experts": self.gmm_experts,
             "samples_max_frames": self.samples_max_frames,
             "shape_components": self.shape_components,
         }
@@ -364,8 +383,22 @@ def _speech_context(
     mean, std = normalization["mfcc"]
     frames = [((a["mfcc"] - mean) / std) for a in aligned]
     offsets = [int(o) for o in context_offsets(reach, stride)]
-    ctx = SpeechContext.fit(frames, offsets, settings.context_dims, rng=rng)
+    targets = None
+    if settings.context_projection == "cca":  # what the speech should predict: the lips statics and their Δ
+        targets = [_lips_and_delta(a[TARGET_STREAM], a.face_valid) for a in aligned]
+    ctx = SpeechContext.fit(frames, offsets, settings.context_dims, rng=rng, targets=targets)
     return {"mfcc": ctx}
+
+
+def _lips_and_delta(lips: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``[lips | central difference]`` per frame, NaN where the frame or a neighbour has no face (left out)."""
+    y = np.asarray(lips, dtype=np.float64)
+    padded = np.concatenate([y[:1], y, y[-1:]])
+    out = np.concatenate([y, 0.5 * (padded[2:] - padded[:-2])], axis=1)
+    ok = np.asarray(valid, dtype=bool)
+    ok = ok & np.r_[ok[:1], ok[:-1]] & np.r_[ok[1:], ok[-1:]]
+    out[~ok] = np.nan
+    return out
 
 
 def _layout(config: FeatureConfig, settings: TrainSettings, context: Mapping[str, SpeechContext]) -> JointLayout:
@@ -547,6 +580,9 @@ def train_model_with_streams(
             ),
         )
         del frames
+        if settings.gmm_experts and settings.covariance_type == "diag":
+            fit_mode_experts(model, prepared, settings.modes)
+            lap("experts")
         if shape_basis is not None:
             model.shape = _shape_target(shape_basis, gmm, layout, prepared, aligned, stream_weights)
             model.shape.fit_calibration(
@@ -608,6 +644,36 @@ def fit_neural(
         raise TrainingError(f"training the neural converter: {exc}") from exc
 
 
+def fit_mode_experts(model: LipsModel, train: Sequence[PreparedUtterance], modes: Sequence[str]) -> None:
+    """Each mode's linear experts (:mod:`avlips.model.experts`) on its ML MAP sequence over the EM frames, in place.
+
+    The mode's lips variances become the residual variances about the experts' means (:attr:`LipsModel.mode_lips`,
+    every mode's: :attr:`LipsModel.gmm` stays the density EM fitted), which MCTE then refines.
+    """
+    from avlips.model.convert import Converter
+    from avlips.model.experts import fit_experts
+
+    base = model.gmm
+    cols = model.layout.indices((TARGET_STREAM,))
+    fitted = {}
+    for mode in modes:
+        conv = Converter(base, mode, stream_weights=model.stream_weights or None, experts={})
+        queries = [(p.inputs, None if mode == "speech" else ~p.valid) for p in train]
+        seqs = conv.mixture_sequences(queries)
+        xs = [conv._stack(conv._inputs(*q)[0], conv.streams, slice(None)) for q in queries]
+        fitted[mode] = fit_experts(
+            xs,
+            [p.lips_dynamic for p in train],
+            seqs,
+            base.means_[:, cols],
+            base.covariances_[:, cols],
+            valid=[p.em_frames for p in train],
+        )
+    for mode, (experts, resid) in fitted.items():  # every mode's, the full one's too: the GMM stays EM's density
+        model.experts[mode] = experts
+        model.mode_lips[mode] = (np.array(base.means_[:, cols], dtype=np.float64), resid)
+
+
 def refine_by_mode(
     model: LipsModel,
     train: Sequence[PreparedUtterance],
@@ -626,16 +692,18 @@ def refine_by_mode(
     """
     from avlips.model.mcte import train_mcte
 
-    ml = model.gmm
     full_mode = mode_of_streams(model.input_streams)
     options = dataclasses.asdict(settings.mcte)
     cols = model.layout.indices((TARGET_STREAM,))
     record: dict[str, Any] = {}
+    starts = {mode: model.gmm_for(mode) for mode in settings.modes}  # ML (with experts: residual variances)
+    refined_experts: dict[str, Any] = {}
     for mode in settings.modes:
         callback = None if on_mcte is None else (lambda ep, loss, m=mode: on_mcte(m, ep, loss))
         result = train_mcte(
-            ml,
+            starts[mode],
             list(train),
+            experts=model.experts,
             mode=mode,
             heldout=list(held) or None,
             stream_weights=model.stream_weights or None,
@@ -645,10 +713,13 @@ def refine_by_mode(
             **options,
         )
         refined = result.gmm
+        if result.experts is not None:  # every mode's MCTE ran with the ML experts; the refined ones serve after
+            refined_experts[mode] = result.experts
         if mode == full_mode:
-            model.gmm = refined
             model.training.mcte_loss = [float(v) for v in result.loss_history]
             model.training.mcte_heldout_loss = [float(v) for v in result.heldout_loss_history]
+        if mode == full_mode and mode not in model.mode_lips:  # (with experts every mode has its own)
+            model.gmm = refined
         else:
             model.mode_lips[mode] = (
                 np.array(refined.means_[:, cols], dtype=np.float64),
@@ -659,4 +730,5 @@ def refine_by_mode(
             "loss": [float(v) for v in result.loss_history],
             "heldout_loss": [float(v) for v in result.heldout_loss_history],
         }
+    model.experts.update(refined_experts)
     model.training.settings["mcte_by_mode"] = record

@@ -98,9 +98,15 @@ class GMMEngine:
             for s in train
         ]
         options = dataclasses.asdict(self.settings.mcte)
-        result = train_mcte(model.gmm, utts, mode=mode, random_state=random_state, quiet=True, **options)
+        # from the mode's own ML lips parameters (with linear experts: the residual variances about them)
+        result = train_mcte(
+            model.gmm_for(mode), utts, mode=mode, random_state=random_state, quiet=True, experts=model.experts,
+            **options,
+        )  # fmt: skip
         refined = copy.copy(model)  # shares the basis and normalisation; only the GMM differs
         refined.gmm = result.gmm
+        if result.experts is not None:  # the mode's experts refined beside its means
+            refined.experts = {**model.experts, mode: result.experts}
         refined.mode_lips = {}
         refined.training = copy.deepcopy(model.training)
         refined.training.criterion = "mcte"

@@ -137,20 +137,66 @@ class SpeechContext:
         *,
         max_frames: int = 50_000,
         rng: np.random.Generator | None = None,
+        targets: Sequence[np.ndarray] | None = None,
     ) -> SpeechContext:
-        """Whitened PCA of the stacked frames of training utterances (each ``(T_i, D)`` normalised statics)."""
+        """The projection of the stacked frames of training utterances (each ``(T_i, D)`` normalised statics).
+
+        Without ``targets``: a whitened PCA (the directions of most speech variance). With ``targets`` (each
+        ``(T_i, K)``, what the speech should predict, e.g. the lips statics and their Δ; NaN rows are left out): the
+        canonical directions of speech against them (CCA, in the whitened space of the stacked frames), which keep
+        what predicts the lips rather than what varies most in the sound; past the targets' rank the remaining
+        dimensions are the leading principal directions orthogonal to those. Either way each projected dimension
+        has unit variance and no correlation with the others over the training frames, as a diagonal GMM wants.
+        """
         offs = np.asarray(sorted(set(int(o) for o in offsets)))
         stacked = np.concatenate([stack_context(np.asarray(x, dtype=np.float64), offs) for x in frames if len(x)])
+        y = None
+        if targets is not None:
+            if len(targets) != len(frames) or any(len(t) != len(x) for t, x in zip(targets, frames, strict=True)):
+                raise TrainingError("the speech context's targets must have one row per stacked frame")
+            pairs = zip(targets, frames, strict=True)
+            y = np.concatenate([np.asarray(t, dtype=np.float64) for t, x in pairs if len(x)])
+            keep = np.all(np.isfinite(y), axis=1)
+            stacked, y = stacked[keep], y[keep]
         if stacked.shape[0] <= dims:
             raise TrainingError(f"the speech context needs more than {dims} training frames, got {stacked.shape[0]}")
         if stacked.shape[0] > max_frames:
             rng = rng or np.random.default_rng(0)
-            stacked = stacked[np.sort(rng.choice(stacked.shape[0], max_frames, replace=False))]
+            pick = np.sort(rng.choice(stacked.shape[0], max_frames, replace=False))
+            stacked = stacked[pick]
+            y = None if y is None else y[pick]
         if not 1 <= dims <= min(stacked.shape[1], MAX_CONTEXT_DIMS):
             top = min(stacked.shape[1], MAX_CONTEXT_DIMS)
             raise TrainingError(f"context dimensions must be 1 to {top}, got {dims}")
         centred = stacked - stacked.mean(axis=0)
         _, sv, vt = np.linalg.svd(centred, full_matrices=False)
-        var = sv[:dims] ** 2 / max(centred.shape[0] - 1, 1)
-        proj = vt[:dims].T / np.sqrt(np.maximum(var, 1e-12))
+        var = sv**2 / max(centred.shape[0] - 1, 1)
+        if y is None:
+            proj = vt[:dims].T / np.sqrt(np.maximum(var[:dims], 1e-12))
+        else:
+            proj = _canonical_projection(centred, y, vt, var, dims)
         return cls(tuple(int(o) for o in offs), np.ascontiguousarray(proj, dtype=np.float64))
+
+
+def _canonical_projection(centred: np.ndarray, y: np.ndarray, vt: np.ndarray, var: np.ndarray, dims: int) -> np.ndarray:
+    """CCA of the centred stacked frames against ``y``, then principal directions: ``(D, dims)``, whitened.
+
+    ``vt`` and ``var`` are the frames' principal directions and variances. Directions of negligible variance are
+    dropped before whitening (a stacked window repeats near-constant MFCCs), so that noise is not amplified.
+    """
+    n = max(centred.shape[0] - 1, 1)
+    keep = var > 1e-10 * var[0]
+    white = vt[keep].T / np.sqrt(var[keep])  # (D, r): the stacked frames to unit-variance, uncorrelated coordinates
+    z = centred @ white
+    yc = y - y.mean(axis=0)
+    uy, sy, vyt = np.linalg.svd(yc, full_matrices=False)
+    y_rank = int(np.sum(sy > 1e-10 * max(float(sy[0]), 1e-300)))
+    y_white = uy[:, :y_rank] * np.sqrt(n)  # the targets whitened
+    a, _, _ = np.linalg.svd(z.T @ y_white / n, full_matrices=False)  # canonical directions in z, by correlation
+    k = min(dims, y_rank, a.shape[1])
+    basis = a[:, :k]
+    if k < dims:  # then the leading principal directions of what the canonical ones leave out
+        lead = np.eye(z.shape[1])[:, : min(dims + k, z.shape[1])]  # z's leading principal axes
+        u, _, _ = np.linalg.svd(lead - basis @ (basis.T @ lead), full_matrices=False)  # orthogonal to the basis
+        basis = np.concatenate([basis, u[:, : dims - k]], axis=1)
+    return white @ basis

@@ -50,6 +50,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from avlips.errors import InputShapeError, ModelFormatError
+from avlips.model.experts import LinearExperts
 from avlips.model.gv import GV_METHODS, GlobalVariance, apply_gv, generate, global_variance
 from avlips.model.inputs import windows_with_edges
 from avlips.model.mlpg import mlpg_full
@@ -169,6 +170,10 @@ class Converter:
         Overrides the model's stream weights in the posteriors (``{stream: weight}``).
     target
         The output stream (``"lips"``).
+    experts
+        ``{mode: LinearExperts}`` (:mod:`avlips.model.experts`): the lips mean of each frame's mixture moved by the
+        mode's regression on its inputs (frames without AUs: speech's). By default a LipsModel's ``experts``;
+        none for a bare GMM (the paper's Eq. 10).
     """
 
     def __init__(
@@ -180,6 +185,7 @@ class Converter:
         *,
         stream_weights: Mapping[str, float] | None = None,
         target: str = TARGET,
+        experts: Mapping[str, LinearExperts] | None = None,
     ) -> None:
         check_mode(mode)
         # A LipsModel converts each mode with that mode's own MCTE-refined lips parameters, where it has them.
@@ -214,6 +220,12 @@ class Converter:
         if self.gv is not None and self.gv.mean.shape != (spec.static_dim,):
             raise InputShapeError(f"global variance must be ({spec.static_dim},) finite, got {self.gv.mean.shape}")
         _refuse_mlpg_unless_diagonal(self.gv, gmm)
+        if experts is None:
+            experts = getattr(model, "experts", None) or {}
+        if experts and (gmm.covariance_type != "diag" or target != TARGET):
+            raise ModelFormatError("linear experts need a diagonal-covariance GMM and the lips target")
+        self.experts: LinearExperts | None = experts.get(mode)
+        self.fallback_experts: LinearExperts | None = experts.get("speech")
 
     # ------------------------------------------------------------------------------------------------ inputs
     def _inputs(
@@ -396,6 +408,13 @@ class Converter:
     ) -> np.ndarray:
         E, D = self._conditional(frames, mask)
         diag = self.gmm.covariance_type == "diag"
+        offsets = None
+        if self.experts is not None:  # (T, Dy) for the MAP sequence, (T, M, Dy) for the soft one
+            offsets = self.expert_offsets(frames, mask, None if self.sequence == "soft" else np.argmax(post, axis=1))
+            if with_shape is not None:  # the shape stream has no experts: no offset in its columns
+                flat = offsets.reshape(-1, offsets.shape[-1])
+                zeros = np.zeros((flat.shape[0], with_shape.means.shape[1]))
+                offsets = side_by_side(flat, zeros, len(self.windows)).reshape(*offsets.shape[:-1], -1)
         if with_shape is not None:  # diagonal: the shape stream's tables beside the lips' (the GV: lips only)
             n_win = len(self.windows)
             E, D = side_by_side(E, with_shape.means, n_win), side_by_side(D, with_shape.variances, n_win)
@@ -403,7 +422,7 @@ class Converter:
         if self.sequence == "map":
             m = np.argmax(post, axis=1)
             if diag:
-                y = generate(E[m], D[m], self.windows, self.gv)
+                y = generate(E[m] if offsets is None else E[m] + offsets, D[m], self.windows, self.gv)
             else:
                 Dt = D[0][m]
                 if mask is not None:
@@ -411,7 +430,8 @@ class Converter:
                 y = self._postfilter(mlpg_full(E[t, m], Dt, self.windows))
         elif diag:
             prec = post @ (1.0 / D)  # (T, Dy): sum_m gamma_tm D_m^-1
-            y = generate((post @ (E / D)) / prec, 1.0 / prec, self.windows, self.gv)
+            pe = post @ (E / D) if offsets is None else np.einsum("tm,tmk->tk", post, (E[None] + offsets) / D[None])
+            y = generate(pe / prec, 1.0 / prec, self.windows, self.gv)
         else:
             inv = np.linalg.inv(D)  # (2, M, Dy, Dy)
             groups = [np.ones(T, dtype=bool)] if mask is None else [~mask, mask]
@@ -424,6 +444,27 @@ class Converter:
             cov_t = 0.5 * (cov_t + cov_t.transpose(0, 2, 1))
             y = self._postfilter(mlpg_full(np.einsum("tab,tb->ta", cov_t, pe), cov_t, self.windows))
         return y
+
+    def expert_offsets(
+        self, frames: Mapping[str, np.ndarray], mask: np.ndarray | None, sequence: np.ndarray | None
+    ) -> np.ndarray:
+        """The linear experts' offsets of the lips means: ``(T, Dy)`` for a mixture ``sequence``, ``(T, M, Dy)``
+        for every mixture (``sequence`` None). Frames of ``mask`` (no AUs) read speech's experts, or none."""
+        assert self.experts is not None
+        x = self._stack(frames, self.streams, slice(None))
+        out = self.experts.offsets(x, sequence) if sequence is not None else self.experts.all_offsets(x)
+        if mask is not None:
+            fb = self._fallback_streams(frames)
+            if fb == ("mfcc",) and self.fallback_experts is not None:
+                xf = self._stack(frames, fb, mask)
+                out[mask] = (
+                    self.fallback_experts.offsets(xf, sequence[mask])
+                    if sequence is not None
+                    else self.fallback_experts.all_offsets(xf)
+                )
+            else:
+                out[mask] = 0.0
+        return out
 
     def _postfilter(self, y: np.ndarray) -> np.ndarray:
         # full covariance: the post-filter only (the constructor refuses GV-based MLPG there)

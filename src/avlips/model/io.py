@@ -38,12 +38,13 @@ from avlips.errors import AvlipsError, ModelFormatError
 from avlips.features.config import FeatureConfig
 from avlips.fileio import load_npz, save_npz
 from avlips.model.context import SpeechContext
+from avlips.model.experts import LinearExperts
 from avlips.model.gmm import JointGMM
 from avlips.model.gv import GV_METHODS
 from avlips.model.inputs import LEGACY_PREPARATION, Preparation
 from avlips.model.neural import NeuralConverter, NeuralSettings
 from avlips.model.shape import ShapeTarget
-from avlips.modes import MODES, check_mode
+from avlips.modes import MODE_STREAMS, MODES, check_mode
 from avlips.streams import JointLayout, StreamSpec, check_windows
 
 if TYPE_CHECKING:
@@ -233,6 +234,9 @@ class LipsModel:
     converter: str = "gmm"
     gv_default: str = "off"
     shape: ShapeTarget | None = None
+    #: ``{mode: LinearExperts}`` (:mod:`avlips.model.experts`): the GMM's lips means moved per frame by each mixture's
+    #: regression on the mode's inputs; none: the paper's Eq. 10. Old files have none.
+    experts: dict[str, LinearExperts] = field(default_factory=dict)
     #: Optionally, the sample library of the samples renderer (:mod:`avlips.samples`: training mouth crops, JPEG).
     samples: SampleLibrary | None = None
 
@@ -259,6 +263,14 @@ class LipsModel:
         out.means_[:, cols] = means
         out.covariances_[:, cols] = covs
         return out
+
+    def experts_shape(self, mode: str) -> tuple[int, int, int] | None:
+        """``(M, Dx, Dy)`` of a mode's linear experts: its input streams' width with their dynamics, the lips'."""
+        streams = [n for n in self.layout.names if n in MODE_STREAMS.get(mode, ())]
+        if not streams or any(n not in self.layout.names for n in MODE_STREAMS.get(mode, ())):
+            return None
+        dx = sum(self.layout.spec(n).dim for n in streams)
+        return (self.gmm.n_components, dx, self.layout.spec(TARGET_STREAM).dim)
 
     @property
     def config(self) -> FeatureConfig:
@@ -385,6 +397,15 @@ class LipsModel:
                 raise ModelFormatError(f"{source}: lips parameters of mode {mode!r} must be {lips_shape} float64")
             if not (np.all(np.isfinite(means)) and np.all(np.isfinite(covs)) and np.all(covs > 0)):
                 raise ModelFormatError(f"{source}: lips parameters of mode {mode!r} must be finite, variances > 0")
+        if self.experts and self.gmm.covariance_type != "diag":
+            raise ModelFormatError(f"{source}: linear experts need a diagonal-covariance GMM")
+        for mode, experts in self.experts.items():
+            check_mode(mode)
+            want = self.experts_shape(mode)
+            if want is None or experts.weight.shape != want or experts.bias.shape != (want[0], want[2]):
+                raise ModelFormatError(f"{source}: the linear experts of mode {mode!r} do not fit the layout")
+            if not (np.all(np.isfinite(experts.weight)) and np.all(np.isfinite(experts.bias))):
+                raise ModelFormatError(f"{source}: the linear experts of mode {mode!r} hold NaN or infinite values")
         for name, w in self.stream_weights.items():
             if name not in names or not (np.isfinite(w) and w >= 0):
                 raise ModelFormatError(f"{source}: bad stream weight {name!r}: {w!r}")
@@ -416,6 +437,8 @@ class LipsModel:
         shape_arrays = self.shape.to_arrays() if self.shape is not None else {}
         for key, a in shape_arrays.items():
             arrays[f"shape.{key}"] = a
+        for mode, experts in self.experts.items():
+            arrays.update(experts.to_arrays(f"experts.{mode}"))
         meta = {
             "format": FORMAT,
             "version": VERSION,
@@ -431,6 +454,7 @@ class LipsModel:
             "training": self.training.to_dict(),
             "preparation": self.preparation.to_dict(),
             "mode_lips": sorted(self.mode_lips),
+            "experts": sorted(self.experts),
             "context": {name: list(ctx.offsets) for name, ctx in self.context.items()},
             "converter": self.converter,
             "gv_default": self.gv_default,
@@ -499,6 +523,10 @@ class LipsModel:
         if not isinstance(mode_names, list) or not all(isinstance(m, str) and m in MODES for m in mode_names):
             raise ModelFormatError(f"{src}: malformed list of per-mode lips parameters {mode_names!r}")
         expected |= {f"mode.{m}.lips_{w}" for m in mode_names for w in ("means", "covariances")}
+        expert_modes = meta.get("experts", [])
+        if not isinstance(expert_modes, list) or not all(isinstance(m, str) and m in MODES for m in expert_modes):
+            raise ModelFormatError(f"{src}: malformed list of linear experts {expert_modes!r:.200}")
+        expected |= {f"experts.{m}.{w}" for m in expert_modes for w in ("weight", "bias")}
         context_meta = meta.get("context", {})
         if not isinstance(context_meta, dict) or not all(
             k in norm_streams and isinstance(v, list) and all(isinstance(o, int) for o in v)
@@ -567,6 +595,11 @@ class LipsModel:
             converter=str(meta.get("converter", "gmm")),
             gv_default=str(meta.get("gv_default", "off")),
         )
+        for m in expert_modes:  # shapes checked against the layout before anything is copied
+            want = model.experts_shape(m)
+            if want is None:
+                raise ModelFormatError(f"{src}: linear experts of mode {m!r}, which the layout cannot convert")
+            model.experts[m] = LinearExperts.from_arrays(arrays, f"experts.{m}", want, src)
         if shape_keys is not None:
             model.shape = ShapeTarget.from_arrays(
                 {k: arrays[f"shape.{k}"] for k in shape_keys},

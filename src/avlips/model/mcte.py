@@ -44,6 +44,7 @@ import scipy.sparse as sp
 
 from avlips.errors import InputShapeError, TrainingError
 from avlips.model.convert import TARGET, Converter
+from avlips.model.experts import LinearExperts
 from avlips.model.mlpg import edge_mask, mlpg_precision
 from avlips.modes import mode_of_streams
 from avlips.progress import progress
@@ -78,6 +79,8 @@ class MCTEResult:
     loss_history: list[float] = field(default_factory=list)
     heldout_loss_history: list[float] = field(default_factory=list)
     best_epoch: int = 0
+    #: The mode's linear experts with their weights refined beside the means (None without experts).
+    experts: Any = None
 
 
 @dataclass
@@ -87,12 +90,23 @@ class _Utt:
     used: np.ndarray  # (T, n_win * Dy) float: 1 where MLPG uses the feature
     valid: np.ndarray | None = None  # (T, 1) float: 1 where the truth counts in the loss (None: everywhere)
     gather: Any = None  # (M, T) sparse 0/1: row m sums the frames of mixture m (the scatter-add of the gradients)
+    offset: np.ndarray | None = None  # (T, n_win * Dy): the fixed offsets of the means (frames without AUs)
+    x: np.ndarray | None = None  # (T, Dx): the mode's input frames, for its linear experts (refined)
+    own: np.ndarray | None = None  # (T,) bool: the frames the mode's experts serve (the others: offset)
 
 
 def _forward(
-    mu: np.ndarray, theta: np.ndarray, u: _Utt, windows: Sequence[tuple[int, int, np.ndarray]]
+    mu: np.ndarray,
+    theta: np.ndarray,
+    u: _Utt,
+    windows: Sequence[tuple[int, int, np.ndarray]],
+    experts: LinearExperts | None = None,
 ) -> tuple[float, np.ndarray, Any, np.ndarray, np.ndarray, np.ndarray]:
     E = mu[u.seq]
+    if u.offset is not None:
+        E += u.offset
+    if experts is not None and u.x is not None and u.own is not None:
+        E[u.own] += experts.offsets(u.x[u.own], u.seq[u.own])
     P = np.exp(theta)[u.seq]  # exp of the M mixtures, then gathered: cheaper than exp of every frame
     y_hat, factor = mlpg_precision(E, P, windows)
     r = u.y - y_hat
@@ -244,14 +258,36 @@ def _prepare(conv: Converter, utterances: Sequence[Any], what: str, windows: Any
     except InputShapeError as exc:
         raise InputShapeError(f"{what} utterances: {exc}") from exc
     out = []
-    for seq, (y, mask) in zip(seqs, truths, strict=True):
+    for seq, (y, mask), query in zip(seqs, truths, queries, strict=True):
         weight = None if mask is None or mask.all() else mask[:, None].astype(np.float64)
-        out.append(_Utt(seq, y, _used(y.shape[0], windows, Dy), weight, _gather_matrix(seq, conv.gmm.n_components)))
+        offset = x = own = None
+        if conv.experts is not None:  # the mode's experts are refined; speech's on frames without AUs are fixed
+            frames, lost, _ = conv._inputs(*query)
+            x = conv._stack(frames, conv.streams, slice(None))
+            own = np.ones(len(seq), dtype=bool) if lost is None else ~lost
+            offset = conv.expert_offsets(frames, lost, seq)
+            offset[own] = 0.0
+        gather = _gather_matrix(seq, conv.gmm.n_components)
+        out.append(_Utt(seq, y, _used(y.shape[0], windows, Dy), weight, gather, offset, x, own))
     return out
 
 
-def _mean_loss(mu: np.ndarray, theta: np.ndarray, utts: Sequence[_Utt], windows: Any) -> float:
-    return float(np.mean([_forward(mu, theta, u, windows)[0] for u in utts]))
+def _expert_step(ex: LinearExperts, u: _Utt, g_E: np.ndarray, rate: float, sd: np.ndarray) -> None:
+    """One descent step of the experts' weights in place: ``dD/dA_m = sum_t x_t g_E,t`` over the frames of ``m``,
+    each weight's step clipped so that a unit input moves the mean by at most ``sd / Dx``."""
+    assert u.x is not None and u.own is not None
+    seq = u.seq[u.own]
+    x, g = u.x[u.own], g_E[u.own]
+    dx = x.shape[1]
+    for m in np.unique(seq):
+        rows = seq == m
+        ex.weight[m] -= np.clip(rate * (x[rows].T @ g[rows]), -sd[m] / dx, sd[m] / dx)
+
+
+def _mean_loss(
+    mu: np.ndarray, theta: np.ndarray, utts: Sequence[_Utt], windows: Any, experts: LinearExperts | None = None
+) -> float:
+    return float(np.mean([_forward(mu, theta, u, windows, experts)[0] for u in utts]))
 
 
 def train_mcte(
@@ -270,6 +306,7 @@ def train_mcte(
     random_state: int | np.random.Generator | None = 0,
     callback: EpochCallback | None = None,
     quiet: bool = True,
+    experts: Mapping[str, Any] | None = None,
 ) -> MCTEResult:
     """Refine the lips means and precisions of a diagonal joint GMM by MCTE (Eq. 11-15, probabilistic descent).
 
@@ -294,7 +331,8 @@ def train_mcte(
     decay_updates
         ``N_0`` of ``eps_n = eps_0 / (1 + n / N_0)`` (default: the number of training utterances).
     update
-        Which parameters to train: ``"means"``, ``"precisions"`` or both.
+        Which parameters to train: ``"means"``, ``"precisions"`` and, with linear experts, ``"experts"`` (their
+        weights: ``dD/dA_m = sum_t x_t (dD/dE_t)^T`` over the frames of ``m``, at the means' rate).
     heldout
         Optional held-out utterances (same form): the kept parameters are those of the epoch with the lowest
         held-out loss, and training stops after ``patience`` epochs without improvement. Without them the epoch
@@ -306,6 +344,9 @@ def train_mcte(
         (epoch 0). The held-out losses are in the result.
     quiet
         No progress bar.
+    experts
+        ``{mode: LinearExperts}`` (:mod:`avlips.model.experts`): each frame's lips mean is its mixture's plus the
+        experts' fixed offset (as the converter with the same experts converts); by default a LipsModel's, else none.
 
     Returns
     -------
@@ -326,9 +367,9 @@ def train_mcte(
         raise TrainingError("MCTE needs at least one training utterance")
     if epochs < 0 or learning_rate <= 0 or (precision_learning_rate is not None and precision_learning_rate <= 0):
         raise TrainingError("MCTE needs epochs >= 0 and positive learning rates")
-    unknown = set(update) - {"means", "precisions"}
+    unknown = set(update) - {"means", "precisions", "experts"}
     if unknown or not update:
-        raise TrainingError(f"update must name 'means' and/or 'precisions', got {list(update)}")
+        raise TrainingError(f"update must name some of 'means', 'precisions', 'experts', got {list(update)}")
     if decay_updates is not None and decay_updates <= 0:
         raise TrainingError("decay_updates must be positive")
     if stream_weights is None:
@@ -337,7 +378,9 @@ def train_mcte(
         mode = mode_of_streams(model.layout.names)
         if mode is None:
             raise TrainingError(f"the model has no mfcc or au input stream (streams {model.layout.names})")
-    conv = Converter(model, mode=mode, stream_weights=stream_weights)
+    if experts is None:
+        experts = getattr(gmm, "experts", None) or {}
+    conv = Converter(model, mode=mode, stream_weights=stream_weights, experts=experts)
     windows = check_windows(conv.windows, what="lips windows")
     Dy = model.layout.spec(TARGET).static_dim
     train = _prepare(conv, utterances, "training", windows, Dy)
@@ -356,46 +399,53 @@ def train_mcte(
     rng = np.random.default_rng(random_state)
 
     result = MCTEResult(gmm=None)
-    result.loss_history.append(_mean_loss(mu, theta, train, windows))
+    ex = conv.experts  # refined beside the means (a copy; the model's stay as they are)
+    ex = None if ex is None or "experts" not in update else LinearExperts(ex.weight.copy(), ex.bias.copy())
+    fixed = conv.experts if ex is None else ex
+    result.loss_history.append(_mean_loss(mu, theta, train, windows, fixed))
     if held:
-        result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows))
+        result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows, fixed))
     if callback is not None:
         callback(0, result.loss_history[0])
     criterion = result.heldout_loss_history if held else result.loss_history
-    best = (criterion[0], mu.copy(), theta.copy(), 0)
+    best = (criterion[0], mu.copy(), theta.copy(), 0, None if ex is None else ex.weight.copy())
     n = 0
     for epoch in progress(range(1, epochs + 1), total=epochs, desc="MCTE", quiet=quiet, unit="epoch"):
         for i in rng.permutation(len(train)):
             u = train[i]
             T = u.y.shape[0]
-            _, r, factor, E, P, y_hat = _forward(mu, theta, u, windows)
+            _, r, factor, E, P, y_hat = _forward(mu, theta, u, windows, fixed)
             g_E, g_theta = _frame_gradients(r, factor, E, P, y_hat, u.used, windows)
             step = 1.0 / (1.0 + n / N0)
+            # trust region: no mean moves by more than one standard deviation of its Gaussian per update
+            sd = np.exp(-0.5 * theta)
+            if ex is not None and u.x is not None and u.own is not None:
+                _expert_step(ex, u, g_E, learning_rate * step / T, sd)
             if eps_mu:
                 G = u.gather @ g_E
-                # trust region: no mean moves by more than one standard deviation of its Gaussian per update
-                sd = np.exp(-0.5 * theta)
                 mu -= np.clip((eps_mu * step / T) * G, -sd, sd)
             if eps_theta:
                 G = u.gather @ g_theta
                 theta -= np.clip((eps_theta * step / (T * s2)) * G, -_MAX_THETA_STEP, _MAX_THETA_STEP)
                 np.clip(theta, theta0 - _MAX_THETA_DRIFT, theta0 + _MAX_THETA_DRIFT, out=theta)
             n += 1
-        result.loss_history.append(_mean_loss(mu, theta, train, windows))
+        result.loss_history.append(_mean_loss(mu, theta, train, windows, fixed))
         if held:
-            result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows))
+            result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows, fixed))
         if callback is not None:
             callback(epoch, result.loss_history[-1])
         if not np.isfinite(criterion[-1]):
             raise TrainingError(f"MCTE diverged at epoch {epoch} (loss {criterion[-1]}); lower the learning rate")
         if criterion[-1] < best[0]:
-            best = (criterion[-1], mu.copy(), theta.copy(), epoch)
+            best = (criterion[-1], mu.copy(), theta.copy(), epoch, None if ex is None else ex.weight.copy())
         elif held and epoch - best[3] >= patience:
             break
 
     out = copy.deepcopy(model)
     out.means_[:, ycols] = best[1]
     out.covariances_[:, ycols] = np.exp(-best[2])
+    if ex is not None and best[4] is not None:
+        result.experts = LinearExperts(best[4], ex.bias)
     result.gmm = out
     result.best_epoch = best[3]
     return result

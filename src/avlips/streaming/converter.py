@@ -274,6 +274,10 @@ class StreamingConverter:
             means = side_by_side(means, self.shape_target.means, n_win)
             variances = side_by_side(variances, self.shape_target.variances, n_win)
         self._mlpg = WindowedMLPG(self._lips_spec.windows, means, variances)
+        # linear experts (avlips.model.experts): each frame's mean moved by its mixture's regression on the inputs
+        experts = getattr(model, "experts", None) or {}
+        self._experts = experts.get(mode)
+        self._speech_experts = experts.get("speech")
         self._streams_full: tuple[str, ...] = mode_streams(mode)
         self._score_speech = _MapScorer(gmm, (FALLBACK_STREAM,), self.stream_weights or None)
         self._score_full = (
@@ -564,6 +568,26 @@ class StreamingConverter:
         prov[todo, 1] = n_known
         return mix
 
+    def _expert_offsets(self, start: int, stop: int, tau: float, mix: np.ndarray) -> np.ndarray:
+        """The linear experts' offsets of frames ``[start, stop)`` on their mixtures ``mix`` (the offline
+        Converter's: frames without AUs read speech's experts), window-major beside zeros for the lip shape."""
+        assert self._experts is not None
+        xm = self._xm.get(start, stop)
+        if not self.use_au:
+            off = self._experts.offsets(xm, mix)
+        else:
+            au_dyn, valid, _ = self._au_features(np.arange(start, stop), tau)
+            off = np.zeros((stop - start, self._experts.bias.shape[1]))
+            if valid.any():
+                x = np.concatenate([xm[valid], au_dyn[valid]], axis=1) if self.mode == "speech+au" else au_dyn[valid]
+                off[valid] = self._experts.offsets(x, mix[valid])
+            if (~valid).any() and self._speech_experts is not None:
+                off[~valid] = self._speech_experts.offsets(xm[~valid], mix[~valid])
+        if self._n_shape:
+            off = side_by_side(off, np.zeros((len(off), self._mlpg.dim * len(self._lips_spec.windows) - off.shape[1])),
+                               len(self._lips_spec.windows))  # fmt: skip
+        return off
+
     def _au_features(self, frames: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Normalised AUs with dynamics of ``frames`` (sorted), their valid masks and whether they are settled."""
         assert self._au_sums is not None
@@ -609,8 +633,13 @@ class StreamingConverter:
             else:
                 y = mean[t - lo_f, : self._lips_spec.static_dim + self._n_shape].copy()
         else:
-            mix = self._mixtures(lo_f, hi_f, tau)
-            y = self._mlpg.solve_unchecked(mix.astype(np.int64, copy=False), starts, L, lo, hi, P)
+            mix = self._mixtures(lo_f, hi_f, tau).astype(np.int64, copy=False)
+            if self._experts is None:
+                y = self._mlpg.solve_unchecked(mix, starts, L, lo, hi, P)
+            else:  # per-frame means: the mixture's plus its expert's offset, as offline
+                prec = self._mlpg.prec[mix]
+                prec_mean = self._mlpg.prec_mean[mix] + prec * self._expert_offsets(lo_f, hi_f, tau, mix)
+                y = self._mlpg.solve_frames(prec, prec_mean, starts, L, lo, hi, P)
         self._out_t.append(t / self.rate)
         k = self._lips_spec.static_dim
         self._out_y.append(y[:, :k])
