@@ -222,7 +222,9 @@ def _parts(utt: Any) -> tuple[Mapping[str, np.ndarray], Any, Any]:
     return inputs, getattr(utt, TARGET, None), getattr(utt, "valid", None)
 
 
-def _prepare(conv: Converter, utterances: Sequence[Any], what: str, windows: Any, Dy: int) -> list[_Utt]:
+def _prepare(
+    conv: Converter, utterances: Sequence[Any], what: str, windows: Any, Dy: int, refine_experts: bool = False
+) -> list[_Utt]:
     truths: list[tuple[np.ndarray, np.ndarray | None]] = []
     queries: list[tuple[Mapping[str, np.ndarray], np.ndarray | None]] = []
     for i, utt in enumerate(utterances):
@@ -261,12 +263,13 @@ def _prepare(conv: Converter, utterances: Sequence[Any], what: str, windows: Any
     for seq, (y, mask), query in zip(seqs, truths, queries, strict=True):
         weight = None if mask is None or mask.all() else mask[:, None].astype(np.float64)
         offset = x = own = None
-        if conv.experts is not None:  # the mode's experts are refined; speech's on frames without AUs are fixed
+        if conv.experts is not None:  # fixed per frame, as the sequence is (computed once)
             frames, lost, _ = conv._inputs(*query)
-            x = conv._stack(frames, conv.streams, slice(None))
-            own = np.ones(len(seq), dtype=bool) if lost is None else ~lost
             offset = conv.expert_offsets(frames, lost, seq)
-            offset[own] = 0.0
+            if refine_experts:  # the mode's own experts change: their part is recomputed per update
+                x = conv._stack(frames, conv.streams, slice(None))
+                own = np.ones(len(seq), dtype=bool) if lost is None else ~lost
+                offset[own] = 0.0
         gather = _gather_matrix(seq, conv.gmm.n_components)
         out.append(_Utt(seq, y, _used(y.shape[0], windows, Dy), weight, gather, offset, x, own))
     return out
@@ -383,8 +386,9 @@ def train_mcte(
     conv = Converter(model, mode=mode, stream_weights=stream_weights, experts=experts)
     windows = check_windows(conv.windows, what="lips windows")
     Dy = model.layout.spec(TARGET).static_dim
-    train = _prepare(conv, utterances, "training", windows, Dy)
-    held = _prepare(conv, heldout, "held-out", windows, Dy) if heldout else []
+    refine = conv.experts is not None and "experts" in update
+    train = _prepare(conv, utterances, "training", windows, Dy, refine)
+    held = _prepare(conv, heldout, "held-out", windows, Dy, refine) if heldout else []
 
     ycols = conv.ycols
     mu = np.array(model.means_[:, ycols], dtype=np.float64)
@@ -399,9 +403,10 @@ def train_mcte(
     rng = np.random.default_rng(random_state)
 
     result = MCTEResult(gmm=None)
-    ex = conv.experts  # refined beside the means (a copy; the model's stay as they are)
-    ex = None if ex is None or "experts" not in update else LinearExperts(ex.weight.copy(), ex.bias.copy())
-    fixed = conv.experts if ex is None else ex
+    # the experts' weights refined beside the means: a copy (the model's stay as they are); fixed ones are in the
+    # utterances' offsets already
+    ex = LinearExperts(conv.experts.weight.copy(), conv.experts.bias.copy()) if refine and conv.experts else None
+    fixed = ex
     result.loss_history.append(_mean_loss(mu, theta, train, windows, fixed))
     if held:
         result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows, fixed))
