@@ -381,3 +381,25 @@ def test_em_fits_on_every_kth_frame_and_the_rest_of_training_on_all(synthetic: l
     for bad in (0, 1.5, 101):
         with pytest.raises(TrainingError, match="em_frame_step"):
             TrainSettings(em_frame_step=bad)  # type: ignore[arg-type]
+
+
+@pytest.mark.realdata
+def test_train_keeps_linear_experts_unless_told_or_the_paper_recipe(
+    grid_shape_features: list[UtteranceFeatures], tmp_path: Path
+) -> None:
+    from avlips.cli import main
+
+    feats = tmp_path / "features"
+    for utt in grid_shape_features[:3]:
+        utt.save(feats / f"{Path(utt.id).name}.npz")
+    out = tmp_path / "model.npz"
+    args = ["train", str(feats), "-o", str(out), "--mixtures", "3", "--max-iter", "3", "--converter", "gmm",
+            "--mcte-epochs", "1", "--shape-components", "0", "--samples-max-frames", "0", "-q"]  # fmt: skip
+    assert main(args) == 0
+    model = LipsModel.load(out)
+    assert set(model.experts) == {"speech", "au", "speech+au"} and model.training.settings["gmm_experts"]
+    assert set(model.mode_lips) == {"speech", "au", "speech+au"}  # each mode's residual variances, refined
+    for flags in (["--no-gmm-experts"], ["--recipe", "paper"]):
+        assert main([*args, *flags]) == 0
+        model = LipsModel.load(out)
+        assert model.experts == {} and not model.training.settings["gmm_experts"]
