@@ -138,16 +138,19 @@ def fit_experts(
     if X.shape[0] != Y.shape[0] or Y.shape[1] != Dy or X.ndim != 2:
         raise TrainingError(f"linear experts: inputs {X.shape} and lips {Y.shape} do not match ({Dy} lips columns)")
     Dx = X.shape[1]
-    floor = variance_floor * np.maximum(Y.var(axis=0), 1e-12) if len(Y) > 1 else np.full(Dy, variance_floor)
+    # the floor's scale from every 10th frame: a pass over all of them costs more than the fits (memory-bound)
+    floor = variance_floor * np.maximum(Y[::10].var(axis=0), 1e-12) if len(Y) > 10 else np.full(Dy, variance_floor)
     weight = np.zeros((M, Dx, Dy))
     bias = np.zeros((M, Dy))
     resid = variances.copy()
+    order = np.argsort(S, kind="stable")  # each mixture's frames one slice, not a mask over all frames per mixture
+    X, Y = X[order], Y[order]
+    bounds = np.searchsorted(S[order], np.arange(M + 1))
     for m in range(M):
-        rows = S == m
-        n = int(rows.sum())
+        n = int(bounds[m + 1] - bounds[m])
         if n < 2 * Dx:
             continue
-        xm, ym = X[rows], Y[rows]
+        xm, ym = X[bounds[m] : bounds[m + 1]], Y[bounds[m] : bounds[m + 1]]
         x_bar, y_bar = xm.mean(axis=0), ym.mean(axis=0)
         xc, yc = xm - x_bar, ym - y_bar
         a = np.linalg.solve(xc.T @ xc + ridge * n * np.eye(Dx), xc.T @ yc)
