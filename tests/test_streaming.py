@@ -416,6 +416,20 @@ def test_streaming_with_linear_experts_equals_offline(
 
 
 @pytest.mark.parametrize("mode", ["speech", "speech+au"])
+def test_streaming_with_linear_experts_at_a_short_look_ahead_does_not_depend_on_the_chunks(
+    experts_model: SimpleNamespace, mode: str
+) -> None:
+    x = _speech_like(1.2)
+    au = _aus(1.2) if mode != "speech" else None  # offsets kept per frame only once its mixture is settled
+    results = [
+        _stream(StreamingConverter(experts_model, mode, lookahead_ms=30, past_ms=100), x, sizes, au)
+        for sizes in ([160], [37, 1000, 5], [x.size])
+    ]
+    for r in results[1:]:
+        np.testing.assert_allclose(r, results[0], rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("mode", ["speech", "speech+au"])
 def test_chunk_size_does_not_change_the_result(standin_model: SimpleNamespace, mode: str) -> None:
     x = _speech_like(1.2)
     au = _aus(1.2) if mode != "speech" else None

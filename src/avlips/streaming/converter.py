@@ -103,6 +103,7 @@ class _Frames:
     """A growing per-frame array that forgets its oldest frames: frames ``[base, base + n)``, amortised O(1)."""
 
     def __init__(self, width: int, dtype: Any = np.float64, fill: float = 0.0) -> None:
+        self.width = width
         self._a = np.full((1024, width), fill, dtype=dtype)
         self._fill = fill
         self.base = 0
@@ -278,6 +279,10 @@ class StreamingConverter:
         experts = getattr(model, "experts", None) or {}
         self._experts = experts.get(mode)
         self._speech_experts = experts.get("speech")
+        # their offsets per frame, kept once the frame's mixture is settled (its inputs are then final)
+        width = self._experts.bias.shape[1] if self._experts is not None else 1
+        self._off = _Frames(width)
+        self._off_ok = _Frames(1, dtype=np.int64, fill=0)
         self._streams_full: tuple[str, ...] = mode_streams(mode)
         self._score_speech = _MapScorer(gmm, (FALLBACK_STREAM,), self.stream_weights or None)
         self._score_full = (
@@ -495,6 +500,9 @@ class StreamingConverter:
         if final:
             dyn = np.concatenate([dyn, self._mwin.flush()])
         self._xm.append(dyn)
+        if self._experts is not None:
+            self._off.append(np.zeros((dyn.shape[0], self._off.width)))
+            self._off_ok.append(np.zeros((dyn.shape[0], 1), dtype=np.int64))
         self._mix.append(np.full((dyn.shape[0], 1), -1, dtype=np.int64))
         self._prov.append(np.full((dyn.shape[0], 2), -1, dtype=np.int64))
         self._n_feat += dyn.shape[0]
@@ -572,17 +580,25 @@ class StreamingConverter:
         """The linear experts' offsets of frames ``[start, stop)`` on their mixtures ``mix`` (the offline
         Converter's: frames without AUs read speech's experts), window-major beside zeros for the lip shape."""
         assert self._experts is not None
-        xm = self._xm.get(start, stop)
-        if not self.use_au:
-            off = self._experts.offsets(xm, mix)
-        else:
-            au_dyn, valid, _ = self._au_features(np.arange(start, stop), tau)
-            off = np.zeros((stop - start, self._experts.bias.shape[1]))
-            if valid.any():
-                x = np.concatenate([xm[valid], au_dyn[valid]], axis=1) if self.mode == "speech+au" else au_dyn[valid]
-                off[valid] = self._experts.offsets(x, mix[valid])
-            if (~valid).any() and self._speech_experts is not None:
-                off[~valid] = self._speech_experts.offsets(xm[~valid], mix[~valid])
+        off = self._off.get(start, stop).copy()
+        todo = np.flatnonzero(self._off_ok.get(start, stop)[:, 0] == 0)
+        if todo.size:
+            xm, m = self._xm.get(start, stop)[todo], mix[todo]
+            if not self.use_au:
+                off[todo] = self._experts.offsets(xm, m)
+            else:
+                au_dyn, valid, _ = self._au_features(start + todo, tau)
+                new = np.zeros((todo.size, off.shape[1]))
+                if valid.any():
+                    both = self.mode == "speech+au"
+                    x = np.concatenate([xm[valid], au_dyn[valid]], axis=1) if both else au_dyn[valid]
+                    new[valid] = self._experts.offsets(x, m[valid])
+                if (~valid).any() and self._speech_experts is not None:
+                    new[~valid] = self._speech_experts.offsets(xm[~valid], m[~valid])
+                off[todo] = new
+            keep = todo[self._mix.get(start, stop)[todo, 0] >= 0]  # a settled mixture: its inputs are final
+            self._off.get(start, stop)[keep] = off[keep]
+            self._off_ok.get(start, stop)[keep] = 1
         if self._n_shape:
             off = side_by_side(off, np.zeros((len(off), self._mlpg.dim * len(self._lips_spec.windows) - off.shape[1])),
                                len(self._lips_spec.windows))  # fmt: skip
@@ -746,7 +762,7 @@ class StreamingConverter:
         else:
             if keep_from - self._xm.base < 512:
                 return
-            for store in (self._xm, self._mix, self._prov):
+            for store in (self._xm, self._mix, self._prov, self._off, self._off_ok):
                 store.forget(keep_from)
         if self.use_au:
             before = (keep_from - self._au_reach - 1) / self.rate
