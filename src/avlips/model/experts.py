@@ -2,8 +2,9 @@
 
 With diagonal covariance (the paper's Eq. 10) the lips mean of a mixture does not depend on the input: conversion
 by the MAP mixture sequence picks one of ``M`` fixed lips vectors per frame, a vector quantiser that MLPG then
-smooths. Within a mixture the inputs still say much about the lips (on GRID s1 a least-squares line per mixture
-removes about 13 % of the ML GMM's error from speech before any MCTE), so each mixture ``m`` of a mode gets a
+smooths. Within a mixture the inputs still say much about the lips (on GRID s1's open protocol a ridge line per
+mixture takes the ML GMM's error from speech from 1.10 to 0.94 of a ridge regression's, README "Results on GRID
+s1"), so each mixture ``m`` of a mode gets a
 linear regression of the lips ``[static | delta | ...]`` on that mode's input frames ``x_t`` (with their dynamics,
 as the GMM reads them), fitted on the training frames of its MAP sequence:
 
