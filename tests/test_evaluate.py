@@ -610,6 +610,7 @@ def test_small_real_run_writes_a_complete_valid_report(small_grid_features: Path
     # the report and the figures
     md = (report / "report.md").read_text()
     assert "Table 1" in md and "AUs + Speech" in md and "+22.2%" in md
+    assert "The GMM with its linear experts" in md  # the paper's Table 1 beside it is the plain GMM's
     assert "## Avatar outputs against the true video" in md
     from matplotlib.image import imread
 

@@ -392,12 +392,16 @@ def test_live_writes_json_lines_to_stdout(
     np.testing.assert_allclose(t, np.arange(t.size) / 200.0, atol=1e-6)
     assert all(len(r["lips"]) == 20 and r["latency_ms"] >= 0 for r in lines)
     assert "au" not in lines[0]
-    # a file too, with --format jsonl, holding the same frames; refused: an unknown extension without it
-    target = tmp_path / "frames.jsonl"
+    # a file too, with --format jsonl (any name) or by its .jsonl extension, holding the same frames; refused: an
+    # unknown extension without --format
+    target = tmp_path / "frames.txt"
     assert main(["live", str(path), "--audio", str(clip), "-o", str(target), "--format", "jsonl", "-q"]) == 0
     again = [json.loads(line) for line in target.read_text().splitlines()]
     assert [r["lips"] for r in again] == [r["lips"] for r in lines]
-    assert main(["live", str(path), "--audio", str(clip), "-o", str(tmp_path / "x.jsonl"), "-q"]) == 1
+    by_name = tmp_path / "x.jsonl"
+    assert main(["live", str(path), "--audio", str(clip), "-o", str(by_name), "-q"]) == 0
+    assert [json.loads(line)["lips"] for line in by_name.read_text().splitlines()] == [r["lips"] for r in lines]
+    assert main(["live", str(path), "--audio", str(clip), "-o", str(tmp_path / "x.xyz"), "-q"]) == 1
     # a reader that stops early (`| head -n 3`) stops the command quietly, with status 0
     import subprocess
     import sys

@@ -397,8 +397,9 @@ def _experts_option(p: argparse.ArgumentParser) -> None:
         "--gmm-experts",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="the GMM's linear experts: each mixture's lips mean moved by its own regression on the inputs "
-        "(default: on; off with --recipe paper, the paper's Eq. 10)",
+        help="the GMM's linear experts: each mixture's lips mean moved by its own regression on the inputs, "
+        "diagonal covariance only (default: on; off with --recipe paper, the paper's Eq. 10, whose Table 1 it "
+        "compares with)",
     )
 
 
@@ -463,6 +464,8 @@ def _run_train(args: argparse.Namespace) -> int:
         if not 0 <= ms <= reach_ms:
             raise AvlipsError(f"--neural-lookahead-ms must be 0 to {reach_ms:g} (the window's reach), got {ms:g}")
         chosen["neural"] = dataclasses.replace(default, lookahead=int(round(ms * rate / 1000.0)))
+    if args.gmm_experts and args.covariance == "full":  # a full-covariance GMM has conditional means of its own
+        raise AvlipsError("--gmm-experts needs a diagonal-covariance GMM; use --covariance diag, or leave it out")
     if args.gv == "mlpg" and args.covariance == "full":  # the model's GMM could not convert by its own default
         raise AvlipsError("--gv mlpg needs a diagonal-covariance GMM; use --gv postfilter, or --covariance diag")
     if args.recipe == "paper":
@@ -757,7 +760,8 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--format",
         choices=("jsonl",),
-        help="jsonl: write OUT as JSON lines while the frames are made (default: by OUT's extension; jsonl with -o -)",
+        help="jsonl: write OUT as JSON lines while the frames are made (default: by OUT's extension, .jsonl "
+        "included; jsonl with -o -)",
     )
     _common(p)
     p.set_defaults(handler=_run_live)

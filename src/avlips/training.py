@@ -151,6 +151,7 @@ class TrainSettings:
         Linear experts of the diagonal GMM (:mod:`avlips.model.experts`): each mixture's lips mean moved by its own
         ridge regression on the mode's inputs, fitted on the ML MAP sequence, with the residual variances; MCTE
         then refines the means and variances about them. The paper's Eq. 10 without (``False``, its recipe).
+        Diagonal covariance only: a full-covariance GMM has its own conditional means (Eq. 8) and trains none.
     converter
         The model's default converter: ``"neural"`` (the default: the neural converter of :mod:`avlips.model.neural`,
         trained beside the GMM on the same basis and normalisation; the GMM stays in the model, one
@@ -290,7 +291,7 @@ class TrainSettings:
             "context_stride_ms": self.context_stride_ms,
             "context_dims": self.context_dims,
             "context_projection": self.context_projection,
-            "gmm_experts": self.gmm_experts,
+            "gmm_experts": self.gmm_experts and self.covariance_type == "diag",  # what is trained: diagonal only
             "samples_max_frames": self.samples_max_frames,
             "shape_components": self.shape_components,
         }

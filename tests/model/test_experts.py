@@ -202,8 +202,9 @@ def test_training_fits_experts_for_every_mode_and_the_file_keeps_them(trained: t
 @pytest.mark.parametrize(
     ("key", "damage", "message"),
     [
-        ("experts.speech.weight", lambda a: a[:, :5], r"experts\.speech\.weight must be finite float64"),
-        ("experts.au.bias", lambda a: np.full_like(a, np.nan), r"experts\.au\.bias must be finite"),
+        ("experts.speech.weight", lambda a: a[:, :5], r"experts\.speech\.weight must be float64 \(3, "),
+        ("experts.au.bias", lambda a: np.full_like(a, np.nan), r"experts\.au\.bias holds NaN or infinite"),
+        ("experts.speech.weight", lambda a: np.where(a == a.flat[0], np.inf, a), r"speech\.weight holds NaN"),
         ("experts.speech+au.weight", lambda a: a.astype(np.float32), r"experts\.speech\+au\.weight"),
     ],
 )
@@ -234,3 +235,35 @@ def test_a_model_file_listing_experts_it_lacks_is_refused(trained: tuple[object,
     save_npz(bad, arrays, meta)
     with pytest.raises(ModelFormatError, match=r"experts\.au\.weight.*missing"):
         LipsModel.load(bad)
+
+
+def test_a_model_file_listing_a_mode_twice_is_refused(trained: tuple[object, Path], tmp_path: Path) -> None:
+    from avlips.fileio import load_npz, save_npz
+    from avlips.model.io import FORMAT, LipsModel
+
+    _, path = trained
+    arrays, meta = load_npz(path, kind=FORMAT, versions=(1,), error=ModelFormatError)
+    meta["experts"] = [*meta["experts"], *meta["experts"]]  # each copy would be loaded again
+    bad = tmp_path / "twice.npz"
+    save_npz(bad, arrays, meta)
+    with pytest.raises(ModelFormatError, match=r"twice\.npz: malformed list of linear experts \(modes, each once\)"):
+        LipsModel.load(bad)
+
+
+def test_full_covariance_trains_no_experts_and_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.test_training import _synthetic_utterance
+
+    from avlips.cli import main
+    from avlips.training import TrainSettings
+
+    assert TrainSettings(covariance_type="full", criterion="ml").to_dict()["gmm_experts"] is False  # as trained
+    assert TrainSettings().to_dict()["gmm_experts"] is True
+    feats = tmp_path / "features"
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        _synthetic_utterance(rng, f"u{i}").save(feats / f"u{i}.npz")
+    out = tmp_path / "model.npz"
+    args = ["train", str(feats), "-o", str(out), "--covariance", "full", "--criterion", "ml", "--gmm-experts", "-q"]
+    assert main(args) == 1
+    assert "--gmm-experts needs a diagonal-covariance GMM" in capsys.readouterr().err
+    assert not out.exists()

@@ -370,6 +370,14 @@ def render_markdown(summary: Mapping[str, Any], *, figures: Sequence[str] = ()) 
             f"avlips {info.get('version', '?')}; seed {s['seed']}; leave-{s['holdout']}-out for the open set; "
             f"wall time {info.get('seconds', 0.0):.0f} s with {info.get('jobs', 1)} job(s)."
         )
+        training = info.get("engine", {}).get("training", {}) if isinstance(info.get("engine"), dict) else {}
+        if "gmm_experts" in training:  # the paper's Table 1 is the plain GMM's (Eq. 10)
+            lines.append(
+                "The GMM with its linear experts (each mixture's lips mean moved by its regression on the inputs; "
+                "the paper's GMM: `--no-gmm-experts`)."
+                if training["gmm_experts"]
+                else "The paper's GMM (Eq. 10: no linear experts)."
+            )
         lines.append("")
     lines += [summary["mse_definition"], ""]
 

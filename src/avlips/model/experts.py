@@ -89,8 +89,10 @@ class LinearExperts:
             if name not in arrays:
                 raise ModelFormatError(f"{source}: array {name} is missing")
             a = np.asarray(arrays[name])
-            if a.dtype != np.float64 or a.shape != want or not np.all(np.isfinite(a)):
-                raise ModelFormatError(f"{source}: array {name} must be finite float64 {want}, got {a.dtype} {a.shape}")
+            if a.dtype != np.float64 or a.shape != want:
+                raise ModelFormatError(f"{source}: array {name} must be float64 {want}, got {a.dtype} {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise ModelFormatError(f"{source}: array {name} holds NaN or infinite values")
             parts.append(a.copy())
         return cls(parts[0], parts[1])
 

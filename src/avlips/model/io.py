@@ -524,8 +524,12 @@ class LipsModel:
             raise ModelFormatError(f"{src}: malformed list of per-mode lips parameters {mode_names!r}")
         expected |= {f"mode.{m}.lips_{w}" for m in mode_names for w in ("means", "covariances")}
         expert_modes = meta.get("experts", [])
-        if not isinstance(expert_modes, list) or not all(isinstance(m, str) and m in MODES for m in expert_modes):
-            raise ModelFormatError(f"{src}: malformed list of linear experts {expert_modes!r:.200}")
+        if (
+            not isinstance(expert_modes, list)
+            or not all(isinstance(m, str) and m in MODES for m in expert_modes)
+            or len(set(expert_modes)) != len(expert_modes)
+        ):
+            raise ModelFormatError(f"{src}: malformed list of linear experts (modes, each once) {expert_modes!r:.200}")
         expected |= {f"experts.{m}.{w}" for m in expert_modes for w in ("weight", "bias")}
         context_meta = meta.get("context", {})
         if not isinstance(context_meta, dict) or not all(

@@ -294,7 +294,8 @@ def run_live(
     if format not in (None, "jsonl"):
         raise AvlipsError(f"unknown live output format {format!r}; use jsonl (or a trajectory file's extension)")
     to_stdout = output is not None and str(output) == "-"
-    jsonl = format == "jsonl" or to_stdout
+    # a ".jsonl" file is JSON lines by its extension, as every other output's format is
+    jsonl = format == "jsonl" or to_stdout or (output is not None and Path(output).suffix.lower() == ".jsonl")
     if output is not None and jsonl and not to_stdout:
         check_output(
             output,
