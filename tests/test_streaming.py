@@ -671,6 +671,11 @@ def test_live_command_writes_the_trajectory_and_prints_latency(
     expected = _stream(StreamingConverter(grid_model, "speech", lookahead_ms=50), x, [160])
     np.testing.assert_array_equal(traj.lips, expected)
     np.testing.assert_allclose(traj.times, np.arange(expected.shape[0]) / CONFIG.frame_rate)
+    # what the model cannot do is said with its file's name, before any output
+    again = tmp_path / "again.csv"
+    assert main(["live", str(model_path), "--audio", str(grid_clip), "--converter", "neural", "-o", str(again)]) == 1
+    err = capsys.readouterr().err
+    assert f"{model_path}: the model holds no neural converter" in err and not again.exists()
 
 
 def test_live_command_says_clearly_when_there_is_no_capture_device(

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from avlips.errors import AvlipsError, MediaError
+from avlips.errors import AvlipsError, MediaError, ModelFormatError
 from avlips.features.audio import low_rate_note
 from avlips.modes import check_model_mode, resolve_mode
 from avlips.streaming.converter import StreamingConverter, gv_stream_note
@@ -316,7 +316,15 @@ def run_live(
     # (its sample library, most of a model file, is left unread: live renders no video)
     lips_model = model if not isinstance(model, str | os.PathLike) else LipsModel.load(model, samples=False)
     mode = resolve_mode(mode, has_video=video is not None)
-    check_model_mode(lips_model.layout.names, mode)
+    try:  # what the model cannot do, said with its file's name before any work
+        check_model_mode(lips_model.layout.names, mode)
+        which = converter or getattr(lips_model, "converter", "gmm")
+        if which == "neural" and getattr(lips_model, "neural", None) is None:
+            raise ModelFormatError("the model holds no neural converter; train it with --converter neural, or use gmm")
+    except ModelFormatError as exc:
+        if isinstance(model, str | os.PathLike):
+            raise ModelFormatError(f"{model}: {exc}") from None
+        raise
     cfg = lips_model.feature_config
     # The file is read a block at a time as it is played, never whole: memory does not grow with its length. The
     # first block opens it (an unreadable file fails here, before any work) and tells its rate and start.
