@@ -50,7 +50,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from avlips.errors import InputShapeError, ModelFormatError
-from avlips.model.experts import LinearExperts
+from avlips.model.experts import LinearExperts, mode_offsets
 from avlips.model.gv import GV_METHODS, GlobalVariance, apply_gv, generate, global_variance
 from avlips.model.inputs import windows_with_edges
 from avlips.model.mlpg import mlpg_full
@@ -451,20 +451,18 @@ class Converter:
         """The linear experts' offsets of the lips means: ``(T, Dy)`` for a mixture ``sequence``, ``(T, M, Dy)``
         for every mixture (``sequence`` None). Frames of ``mask`` (no AUs) read speech's experts, or none."""
         assert self.experts is not None
-        x = self._stack(frames, self.streams, slice(None))
-        out = self.experts.offsets(x, sequence) if sequence is not None else self.experts.all_offsets(x)
-        if mask is not None:
-            fb = self._fallback_streams(frames)
-            if fb == ("mfcc",) and self.fallback_experts is not None:
-                xf = self._stack(frames, fb, mask)
-                out[mask] = (
-                    self.fallback_experts.offsets(xf, sequence[mask])
-                    if sequence is not None
-                    else self.fallback_experts.all_offsets(xf)
-                )
-            else:
-                out[mask] = 0.0
-        return out
+        if mask is None or not mask.any():
+            return mode_offsets(self.experts, None, self._stack(frames, self.streams, slice(None)), sequence)
+        fb = self._fallback_streams(frames)
+        fallback = self.fallback_experts if fb == ("mfcc",) else None  # speech's experts read speech's frames
+        return mode_offsets(
+            self.experts,
+            fallback,
+            self._stack(frames, self.streams, ~mask),
+            sequence,
+            mask,
+            self._stack(frames, fb, mask) if fallback is not None else None,
+        )
 
     def _postfilter(self, y: np.ndarray) -> np.ndarray:
         # full covariance: the post-filter only (the constructor refuses GV-based MLPG there)

@@ -25,7 +25,7 @@ import numpy as np
 
 from avlips.errors import InputShapeError, ModelFormatError, TrainingError
 
-__all__ = ["LinearExperts", "fit_experts", "EXPERTS_RIDGE"]
+__all__ = ["LinearExperts", "fit_experts", "mode_offsets", "EXPERTS_RIDGE"]
 
 #: Ridge penalty per training frame of a mixture, on the normalised inputs (unit variance): a light shrinkage.
 EXPERTS_RIDGE = 1e-2
@@ -95,6 +95,35 @@ class LinearExperts:
                 raise ModelFormatError(f"{source}: array {name} holds NaN or infinite values")
             parts.append(a.copy())
         return cls(parts[0], parts[1])
+
+
+def mode_offsets(
+    experts: LinearExperts,
+    fallback: LinearExperts | None,
+    x: np.ndarray,
+    sequence: np.ndarray | None,
+    lost: np.ndarray | None = None,
+    x_lost: np.ndarray | None = None,
+) -> np.ndarray:
+    """A mode's offsets, the one rule of offline and streaming conversion: the mode's ``experts`` on the frames
+    with their inputs (``x``: those frames' rows), speech's (``fallback``, on ``x_lost``) on the ``lost`` frames (no
+    AUs, as their posteriors are speech's), none there without a fallback.
+
+    ``sequence``: each frame's mixture ``(T,)``, giving ``(T, Dy)``; None: every mixture, ``(T, M, Dy)``.
+    """
+
+    def part(ex: LinearExperts, rows: np.ndarray, where: np.ndarray | slice) -> np.ndarray:
+        return ex.offsets(rows, sequence[where]) if sequence is not None else ex.all_offsets(rows)
+
+    if lost is None or not lost.any():
+        return part(experts, x, slice(None))
+    T, (M, _, Dy) = lost.shape[0], experts.weight.shape
+    out = np.zeros((T, Dy) if sequence is not None else (T, M, Dy))
+    if not lost.all():
+        out[~lost] = part(experts, x, ~lost)
+    if fallback is not None and x_lost is not None:
+        out[lost] = part(fallback, x_lost, lost)
+    return out
 
 
 def fit_experts(

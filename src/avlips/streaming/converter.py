@@ -46,6 +46,7 @@ import numpy as np
 
 from avlips.blas import blas_controller, one_blas_thread
 from avlips.errors import InputShapeError, ModelFormatError
+from avlips.model.experts import mode_offsets
 from avlips.model.inputs import LEGACY_PREPARATION
 from avlips.model.io import CONVERTERS
 from avlips.model.shape import side_by_side
@@ -585,17 +586,11 @@ class StreamingConverter:
         if todo.size:
             xm, m = self._xm.get(start, stop)[todo], mix[todo]
             if not self.use_au:
-                off[todo] = self._experts.offsets(xm, m)
-            else:
+                off[todo] = mode_offsets(self._experts, None, xm, m)
+            else:  # the offline rule: speech's experts where a frame has no AUs
                 au_dyn, valid, _ = self._au_features(start + todo, tau)
-                new = np.zeros((todo.size, off.shape[1]))
-                if valid.any():
-                    both = self.mode == "speech+au"
-                    x = np.concatenate([xm[valid], au_dyn[valid]], axis=1) if both else au_dyn[valid]
-                    new[valid] = self._experts.offsets(x, m[valid])
-                if (~valid).any() and self._speech_experts is not None:
-                    new[~valid] = self._speech_experts.offsets(xm[~valid], m[~valid])
-                off[todo] = new
+                x = np.concatenate([xm[valid], au_dyn[valid]], axis=1) if self.mode == "speech+au" else au_dyn[valid]
+                off[todo] = mode_offsets(self._experts, self._speech_experts, x, m, ~valid, xm[~valid])
             keep = todo[self._mix.get(start, stop)[todo, 0] >= 0]  # a settled mixture: its inputs are final
             self._off.get(start, stop)[keep] = off[keep]
             self._off_ok.get(start, stop)[keep] = 1
