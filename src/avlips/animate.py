@@ -989,15 +989,16 @@ def animate(
     resolved = resolve_mode(mode, has_video=video is not None)
     if video is not None and avatar is not None:
         raise AvlipsError("give either --video (a face video as the target) or --avatar (a portrait), not both")
+    from avlips.model.convert import check_gv, gv_choice, neural_converter
+
     config = _model_config(model)
     check_model(model, resolved)
     if converter is not None and converter not in ("gmm", "neural"):
         raise AvlipsError(f"unknown converter {converter!r}; use gmm or neural")
-    if converter == "neural" and getattr(model, "neural", None) is None:
-        raise ModelFormatError("the model holds no neural converter; train it with --converter neural, or use gmm")
+    if converter == "neural":
+        neural_converter(model)
     if sequence != "map" and (converter or getattr(model, "converter", "gmm")) != "gmm":
         raise AvlipsError("--sequence chooses the GMM's mixture sequence: add --converter gmm")
-    from avlips.model.convert import check_gv, gv_choice
 
     check_gv(model, gv, model_path, converters=(converter,))  # a choice the model cannot serve: before any work
     # an .npz keeps everything: the avatar outputs too, where the model has the lip shape

@@ -66,6 +66,7 @@ SEQUENCES = ("map", "soft")
 TARGET = "lips"
 
 __all__ = [
+    "neural_converter",
     "GV_METHODS",
     "Converter",
     "Mode",
@@ -469,6 +470,14 @@ class Converter:
         return self.gv.postfilter(y) if self.gv is not None else y
 
 
+def neural_converter(model: Any) -> Any:
+    """The model's neural converter, or the one error (every command's) where it holds none."""
+    net = getattr(model, "neural", None)
+    if net is None:
+        raise ModelFormatError("the model holds no neural converter; train it with --converter neural, or use gmm")
+    return net
+
+
 def convert_statics(
     model: LipsModel,
     statics: Mapping[str, np.ndarray],
@@ -533,9 +542,7 @@ def convert_targets(
 
     which = converter or getattr(model, "converter", "gmm")
     if which == "neural":
-        net = getattr(model, "neural", None)
-        if net is None:
-            raise ModelFormatError("the model holds no neural converter; train it with --converter neural")
+        net = neural_converter(model)
         if sequence != "map":
             raise InputShapeError("the neural converter has no mixture sequence to choose")
         norm = normalized_statics(model.normalization, statics, au_missing=au_missing)

@@ -46,6 +46,7 @@ import numpy as np
 
 from avlips.blas import blas_controller, one_blas_thread
 from avlips.errors import InputShapeError, ModelFormatError
+from avlips.model.convert import neural_converter
 from avlips.model.experts import mode_offsets
 from avlips.model.inputs import LEGACY_PREPARATION
 from avlips.model.io import CONVERTERS
@@ -313,9 +314,7 @@ class StreamingConverter:
     def _init_neural(self, model: Any, mode: str) -> None:
         """The neural converter's stages: the network's means of each frame from its stacked input statics, MLPG
         on those means with the network's variances (:class:`avlips.model.neural.NeuralConverter`)."""
-        net = getattr(model, "neural", None)
-        if net is None:
-            raise ModelFormatError("the model holds no neural converter; train it with --converter neural")
+        net = neural_converter(model)
         fitted = tuple(net.modes)
         if mode not in fitted:
             raise ModelFormatError(f"the neural converter has no {mode!r} network (it has {list(fitted)})")

@@ -36,6 +36,7 @@ import numpy as np
 
 from avlips.errors import AvlipsError, MediaError, ModelFormatError
 from avlips.features.audio import low_rate_note
+from avlips.model.convert import neural_converter
 from avlips.modes import check_model_mode, resolve_mode
 from avlips.streaming.converter import StreamingConverter, gv_stream_note
 
@@ -318,9 +319,8 @@ def run_live(
     mode = resolve_mode(mode, has_video=video is not None)
     try:  # what the model cannot do, said with its file's name before any work
         check_model_mode(lips_model.layout.names, mode)
-        which = converter or getattr(lips_model, "converter", "gmm")
-        if which == "neural" and getattr(lips_model, "neural", None) is None:
-            raise ModelFormatError("the model holds no neural converter; train it with --converter neural, or use gmm")
+        if (converter or getattr(lips_model, "converter", "gmm")) == "neural":
+            neural_converter(lips_model)
     except ModelFormatError as exc:
         if isinstance(model, str | os.PathLike):
             raise ModelFormatError(f"{model}: {exc}") from None
