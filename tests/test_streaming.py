@@ -255,19 +255,23 @@ def test_au_clock_is_the_offline_resampling_of_the_frames_known() -> None:
 # ---------------------------------------------------------------------------------------- the converter
 
 
+def standin_gmm(layout: JointLayout, rng: np.random.Generator, *, mixtures: int = 8, n: int = 2000) -> JointGMM:
+    """A diagonal joint GMM fitted on frames where lips (20 statics and their Δ), MFCC and AUs share a latent."""
+    z = rng.standard_normal((n, 3))
+    dm, da = layout.spec("mfcc").dim, layout.spec("au").dim
+    blocks = {
+        "mfcc": np.tanh(z @ rng.standard_normal((3, dm))) + 0.3 * rng.standard_normal((n, dm)),
+        "au": z @ rng.standard_normal((3, da)) + 0.3 * rng.standard_normal((n, da)),
+        "lips": np.concatenate([z @ rng.standard_normal((3, 20)), 0.05 * rng.standard_normal((n, 20))], axis=1),
+    }
+    return JointGMM(mixtures, layout=layout, max_iter=10, random_state=0).fit(layout.stack(blocks))
+
+
 @pytest.fixture(scope="module")
 def standin_model() -> SimpleNamespace:
     """A LipsModel stand-in: a diagonal joint GMM fitted on frames where lips, MFCC and AUs are related."""
-    rng = np.random.default_rng(6)
     layout = JointLayout(default_streams())
-    n = 2000
-    z = rng.standard_normal((n, 3))
-    blocks = {
-        "mfcc": np.tanh(z @ rng.standard_normal((3, 39))) + 0.3 * rng.standard_normal((n, 39)),
-        "au": z @ rng.standard_normal((3, 12)) + 0.3 * rng.standard_normal((n, 12)),
-        "lips": np.concatenate([z @ rng.standard_normal((3, 20)), 0.05 * rng.standard_normal((n, 20))], axis=1),
-    }
-    gmm = JointGMM(8, layout=layout, max_iter=10, random_state=0).fit(layout.stack(blocks))
+    gmm = standin_gmm(layout, np.random.default_rng(6))
     normalization = {"mfcc": (np.full(13, -20.0), np.full(13, 40.0)), "au": (np.zeros(4), np.full(4, 0.5))}
 
     def normalize(stream: str, x: np.ndarray) -> np.ndarray:
@@ -346,14 +350,7 @@ def context_model(standin_model: SimpleNamespace) -> SimpleNamespace:
     ctx = SpeechContext((-8, 0, 8), rng.standard_normal((13 * 3, 6)) / 6)
     streams = (StreamSpec("mfcc", 6, (STATIC_WINDOW,)), *standin_model.layout.streams[1:])
     layout = JointLayout(streams)
-    n = 2000
-    z = rng.standard_normal((n, 3))
-    blocks = {
-        "mfcc": np.tanh(z @ rng.standard_normal((3, 6))) + 0.3 * rng.standard_normal((n, 6)),
-        "au": z @ rng.standard_normal((3, 12)) + 0.3 * rng.standard_normal((n, 12)),
-        "lips": np.concatenate([z @ rng.standard_normal((3, 20)), 0.05 * rng.standard_normal((n, 20))], axis=1),
-    }
-    gmm = JointGMM(8, layout=layout, max_iter=10, random_state=0).fit(layout.stack(blocks))
+    gmm = standin_gmm(layout, rng)
     return SimpleNamespace(**{**vars(standin_model), "layout": layout, "gmm": gmm, "context": {"mfcc": ctx}})
 
 

@@ -71,16 +71,9 @@ def test_offsets_refuse_inputs_of_the_wrong_width() -> None:
 
 @pytest.fixture(scope="module")
 def gmm() -> JointGMM:
-    rng = np.random.default_rng(6)
-    layout = JointLayout(default_streams())
-    n = 3000
-    z = rng.standard_normal((n, 3))
-    blocks = {
-        "mfcc": np.tanh(z @ rng.standard_normal((3, 39))) + 0.3 * rng.standard_normal((n, 39)),
-        "au": z @ rng.standard_normal((3, 12)) + 0.3 * rng.standard_normal((n, 12)),
-        "lips": np.concatenate([z @ rng.standard_normal((3, 20)), 0.05 * rng.standard_normal((n, 20))], axis=1),
-    }
-    return JointGMM(4, layout=layout, max_iter=10, random_state=0).fit(layout.stack(blocks))
+    from tests.test_streaming import standin_gmm
+
+    return standin_gmm(JointLayout(default_streams()), np.random.default_rng(6), mixtures=4, n=3000)
 
 
 def _random_experts(gmm: JointGMM, mode: str, seed: int) -> LinearExperts:
