@@ -51,6 +51,14 @@ VARIANTS = {
     "cca-experts": dict(
         context_ms=200, context_stride_ms=40, context_dims=24, context_projection="cca", gmm_experts=True
     ),
+    "cca-experts-a": dict(
+        context_ms=200,
+        context_stride_ms=40,
+        context_dims=24,
+        context_projection="cca",
+        gmm_experts=True,
+        mcte_update=("means", "precisions", "experts"),
+    ),
     "pca-experts": dict(context_ms=200, context_stride_ms=40, context_dims=24, gmm_experts=True),
     "ctx+dd": dict(
         preparation=Preparation(), context_ms=160, context_stride_ms=40, context_dims=24, lips_windows="delta-delta"
