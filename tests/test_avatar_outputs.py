@@ -69,6 +69,9 @@ def test_animate_writes_every_avatar_format(model_file: Path, s1_videos: list[Pa
     assert all(set(c) == {"start", "end", "value"} and c["value"] in RHUBARB_SHAPES for c in doc["mouthCues"])
     cues, sound, duration = read_rhubarb_json(cues_json)
     assert sound == str(clip.absolute()) and abs(duration - 2.98) < 0.02 and len({c.value for c in cues}) >= 3
+    # X is Rhubarb's pause shape: the clip's leading and trailing silences, and no cue of X shorter than a pause
+    assert cues[0].value == "X" and cues[-1].value == "X"
+    assert all(c.end - c.start >= 0.34 for c in cues if c.value == "X")
     tsv = tmp_path / "cues.tsv"
     animate(model_file, audio=clip, output=tsv, format="rhubarb-tsv", video=clip)
     assert [c.value for c in read_rhubarb_tsv(tsv)][:-1] == [c.value for c in cues][: len(read_rhubarb_tsv(tsv)) - 1]
@@ -114,7 +117,9 @@ def test_a_model_without_the_lip_shape_says_how_to_get_one(
 
 
 @pytest.mark.realdata
-def test_the_calibration_survives_the_model_file_and_crafted_ones_are_refused(model_file: Path, tmp_path: Path) -> None:
+def test_the_calibration_survives_the_model_file_and_crafted_ones_are_refused(
+    model_file: Path, grid_shape_features: list[Any], tmp_path: Path
+) -> None:
     from avlips.fileio import load_npz, save_npz
     from avlips.model.io import FORMAT, VERSION
 
@@ -126,6 +131,18 @@ def test_the_calibration_survives_the_model_file_and_crafted_ones_are_refused(mo
     save_npz(bad, {**arrays, "shape.calibration.full": -np.asarray(arrays["shape.calibration.full"])}, meta)
     with pytest.raises(ModelFormatError, match="bad.npz: the blendshape calibration's full scales must be positive"):
         LipsModel.load(bad)
+    # the pause level: between the clips' silence and their speech (GRID clips start in silence)
+    assert model.shape.pause_level is not None
+    clip = grid_shape_features[0]
+    assert np.median(clip.mfcc[:20, 0]) < model.shape.pause_level < np.percentile(clip.mfcc[:, 0], 90)
+    for value in (np.array(np.nan), np.zeros(2), np.array(-300, dtype=np.float32)):
+        save_npz(bad, {**arrays, "shape.pause_level": value}, meta)
+        with pytest.raises(ModelFormatError, match="bad.npz: shape target pause_level must be one finite float64"):
+            LipsModel.load(bad)
+    # a model from before the pause level loads, and its cues take X from the lips
+    old = {k: v for k, v in arrays.items() if k != "shape.pause_level"}
+    save_npz(bad, old, {**meta, "shape": [k for k in meta["shape"] if k != "pause_level"]})
+    assert LipsModel.load(bad).shape.pause_level is None
 
 
 @pytest.mark.realdata

@@ -113,6 +113,23 @@ def test_oculus_visemes_sum_to_one_and_peak_where_expected(shape: str, viseme: s
     assert OCULUS_VISEMES[int(v.argmax())] == viseme
 
 
+def test_pauses_alone_are_x_and_x_is_chosen_nowhere_else() -> None:
+    w, t = held(("X", 10), ("C", 10), ("X", 10), ("D", 10))
+    pauses = np.zeros(len(t), bool)
+    pauses[:10] = True  # the neutral lips of frames 20-29 are in speech: not idle
+    shapes = "".join(frame_shapes(w, t, pauses=pauses).tolist())
+    assert shapes[:10] == "X" * 10 and "X" not in shapes[10:] and shapes[10:20] == "C" * 10
+    assert shapes[20:30] in ("A" * 10, "B" * 10, "C" * 10)  # the nearest of the speech shapes, held
+    everywhere = np.ones(len(t), bool)
+    assert set(frame_shapes(w, t, pauses=everywhere).tolist()) == {"X"}
+    assert set(frame_shapes(w, t, pauses=everywhere, extended_shapes="GH").tolist()) == {"A"}  # X's basic shape
+    cues = rhubarb_cues(w, t, pauses=pauses)
+    assert cues[0] == MouthCue(0.0, 0.38, "X")
+    for bad in (np.zeros(len(t) - 1, bool), np.zeros(len(t)), np.zeros((len(t), 1), bool)):
+        with pytest.raises(InputShapeError, match="pauses"):
+            frame_shapes(w, t, pauses=bad)
+
+
 # -- real clips --------------------------------------------------------------------------------------------------
 
 

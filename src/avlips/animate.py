@@ -767,7 +767,7 @@ def _write_data(
                 "were left out"
             )
     else:
-        track = avatar_track(lip_shape, converted["shape"], inputs.config.frame_rate, times)
+        track = avatar_track(lip_shape, converted["shape"], inputs.config.frame_rate, times, mfcc=inputs.mfcc)
         traj.extra["au_predicted"] = track.aus
         ext = Path(str(output)).suffix.lower()
         write_avatar(

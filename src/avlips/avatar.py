@@ -39,12 +39,16 @@ class AvatarTrack:
         ARKit weights in [0, 1] (:data:`avlips.blendshapes.ARKIT_MOUTH_NAMES`).
     aus : (n, 4)
         The lip AUs measured on the predicted shape (:data:`avlips.features.action_units.AU_NAMES`).
+    pauses : (n,) bool or None
+        The frames in a pause of the speech (:mod:`avlips.pauses`), where Rhubarb's cues are X; None where the
+        audio or the model's pause level is not known (X is then read off the lips).
     """
 
     times: np.ndarray
     shapes: np.ndarray
     arkit: np.ndarray
     aus: np.ndarray
+    pauses: np.ndarray | None = None
 
 
 def shape_target(model: Any) -> ShapeTarget:
@@ -58,20 +62,36 @@ def shape_target(model: Any) -> ShapeTarget:
     return target
 
 
-def avatar_track(target: ShapeTarget, coefs: np.ndarray, rate: float, times: np.ndarray) -> AvatarTrack:
-    """Steps 1-3 of the module docstring: coefficients ``(T, k)`` at ``rate`` frames/s to the frames at ``times``."""
+def avatar_track(
+    target: ShapeTarget, coefs: np.ndarray, rate: float, times: np.ndarray, *, mfcc: np.ndarray | None = None
+) -> AvatarTrack:
+    """Steps 1-3 of the module docstring: coefficients ``(T, k)`` at ``rate`` frames/s to the frames at ``times``;
+    with the recording's ``mfcc`` ``(Ta, n_mfcc)`` (the same clock and rate), its pauses for Rhubarb's X."""
     from avlips.blendshapes import shape_action_units
     from avlips.streams import resample_trajectory
 
     assert target.calibration is not None and target.basis.neutral_ is not None
-    at = resample_trajectory(np.asarray(coefs, dtype=np.float64), rate, np.asarray(times, dtype=np.float64))
+    t = np.asarray(times, dtype=np.float64)
+    at = resample_trajectory(np.asarray(coefs, dtype=np.float64), rate, t)
     shapes = target.shapes(at)
     return AvatarTrack(
-        np.asarray(times, dtype=np.float64),
+        t,
         shapes,
         target.calibration.weights(shapes),
         shape_action_units(shapes, target.basis.neutral_),
+        speech_pauses(target, mfcc, rate, t),
     )
+
+
+def speech_pauses(target: ShapeTarget, mfcc: np.ndarray | None, rate: float, times: np.ndarray) -> np.ndarray | None:
+    """``(n,)`` bool: which of ``times`` lie in a pause of the speech whose MFCCs ``(Ta, n_mfcc)`` are at ``rate``
+    (:mod:`avlips.pauses`, the model's pause level); None without MFCCs or a pause level."""
+    from avlips.pauses import pause_frames, pauses_at
+
+    if mfcc is None or target.pause_level is None:
+        return None
+    m = np.asarray(mfcc, dtype=np.float64)
+    return pauses_at(pause_frames(m[:, 0], target.pause_level, rate), rate, np.asarray(times, dtype=np.float64))
 
 
 def write_avatar(
@@ -106,7 +126,9 @@ def write_avatar(
             file_format=file_format, meta=meta,
         )  # fmt: skip
     elif fmt in ("rhubarb-json", "rhubarb-tsv"):
-        cues = visemes.rhubarb_cues(track.arkit, track.times, duration=duration, extended_shapes=extended)
+        cues = visemes.rhubarb_cues(
+            track.arkit, track.times, duration=duration, extended_shapes=extended, pauses=track.pauses
+        )
         if fmt == "rhubarb-json":
             avatar_export.write_rhubarb_json(output, cues, sound_file=sound_file, duration=duration)
         else:

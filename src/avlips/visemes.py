@@ -33,6 +33,12 @@ H     tongue raised behind the upper teeth (long L)          never chosen: the t
 X     idle, lips closed and relaxed (pauses)                 (0, 0, 0, 0, 0)
 ===== ====================================================== ==============================
 
+**X is a time, not a geometry, where the audio is known.** Rhubarb gives its idle shape to the pauses in speech of
+at least 35 cs and nothing else; with ``pauses`` (:mod:`avlips.pauses`: the audio's frames in such a pause, from the
+speaker's pause level) X is the shape of exactly those frames, and every other frame is read off the lips with X left
+out of the prototypes. Without ``pauses`` (no audio, or a model from before the pause level) X is one more prototype:
+the lips closed and relaxed.
+
 Per frame the nearest prototype is the candidate; the shape held so far stays while its distance is within
 ``hysteresis`` of the nearest one, and a new shape takes over only once it has been the candidate for
 ``min_duration`` seconds in a row (it then starts where it first was the candidate): cues do not flicker from frame
@@ -192,6 +198,7 @@ def frame_shapes(
     extended_shapes: str = DEFAULT_EXTENDED,
     hysteresis: float = DEFAULT_HYSTERESIS,
     min_duration: float = DEFAULT_MIN_DURATION,
+    pauses: np.ndarray | None = None,
 ) -> np.ndarray:
     """The Rhubarb shape of every frame, ``(T,)`` of one-letter strings, after hysteresis and the minimum duration.
 
@@ -207,17 +214,26 @@ def frame_shapes(
         How much nearer (feature distance) a new shape must be than the one held for it to become the candidate.
     min_duration
         Seconds a new shape must stay the candidate before it takes over (at least one frame).
+    pauses : (T,) bool, optional
+        The frames in a pause of speech (:func:`avlips.pauses.pauses_at`): X there and nowhere else (the module
+        docstring); None: X by its prototype.
     """
     allowed = check_extended_shapes(extended_shapes)
     f = viseme_features(weights, names)
     t = _check_times(times, len(f))
     if not (hysteresis >= 0 and math.isfinite(hysteresis)) or not (min_duration >= 0 and math.isfinite(min_duration)):
         raise InputShapeError(f"hysteresis and min_duration must be finite and >= 0, got {hysteresis}, {min_duration}")
-    letters = list(RHUBARB_PROTOTYPES)
+    prototypes = RHUBARB_PROTOTYPES
+    if pauses is not None:
+        pauses = np.asarray(pauses)
+        if pauses.dtype != bool or pauses.shape != (len(f),):
+            raise InputShapeError(f"pauses must be ({len(f)},) bool, got {pauses.dtype} {pauses.shape}")
+        prototypes = {k: v for k, v in RHUBARB_PROTOTYPES.items() if k != "X"}
+    letters = list(prototypes)
     out = np.empty(len(f), dtype="<U1")
     if len(f) == 0:
         return out
-    d = _distances(f, RHUBARB_PROTOTYPES)
+    d = _distances(f, prototypes)
     best = np.argmin(d, axis=1)
     step = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
     needed = max(1, int(round(min_duration / step))) if step > 0 else 1
@@ -237,6 +253,8 @@ def frame_shapes(
             chosen[since : i + 1] = pending
             held, pending, count = pending, -1, 0
     out[:] = [letters[k] for k in chosen]
+    if pauses is not None:
+        out[pauses] = "X"
     for shape, basic in BASIC_OF.items():
         if shape not in allowed:
             out[out == shape] = basic
@@ -301,8 +319,10 @@ def rhubarb_cues(
     extended_shapes: str = DEFAULT_EXTENDED,
     hysteresis: float = DEFAULT_HYSTERESIS,
     min_duration: float = DEFAULT_MIN_DURATION,
+    pauses: np.ndarray | None = None,
 ) -> list[MouthCue]:
-    """Rhubarb Lip Sync mouth cues from ARKit weights: :func:`frame_shapes`, then :func:`cues_from_frames`.
+    """Rhubarb Lip Sync mouth cues from ARKit weights: :func:`frame_shapes` (``pauses`` included), then
+    :func:`cues_from_frames`.
 
     Returns
     -------
@@ -310,7 +330,7 @@ def rhubarb_cues(
         Contiguous from 0 to ``duration`` (centiseconds), neighbours of different shapes, as Rhubarb writes them.
     """
     shapes = frame_shapes(weights, times, names=names, extended_shapes=extended_shapes, hysteresis=hysteresis,
-                          min_duration=min_duration)  # fmt: skip
+                          min_duration=min_duration, pauses=pauses)  # fmt: skip
     idle = "X" if "X" in extended_shapes else BASIC_OF["X"]
     return cues_from_frames(shapes, times, duration=duration, idle=idle)
 

@@ -12,7 +12,9 @@ calibration (:class:`avlips.blendshapes.BlendshapeCalibration`). The prediction 
   utterance, then the mean over utterances; ``mouth_names`` lists them; ``all_names_corr`` is the same over every
   name whose true weight moves in the utterance, the speaker's own or not;
 - ``rhubarb_agreement``: the share of frames whose Rhubarb cue (:func:`avlips.visemes.rhubarb_cues`) from the
-  prediction is the cue from the truth.
+  prediction is the cue from the truth. Both take the pauses of the utterance's own audio (:mod:`avlips.pauses`,
+  the model's pause level) for Rhubarb's X, as ``animate`` does, so the two agree on pause frames by construction;
+  ``rhubarb_speech_agreement`` is the share over the other frames alone, where the lips decide.
 """
 
 from __future__ import annotations
@@ -39,6 +41,12 @@ class AvatarScore:
     all_names_corr: float
     rhubarb_agreement: float
     n_frames: int
+    rhubarb_speech_agreement: float = float("nan")
+    n_speech_frames: int = 0
+
+
+#: The summary's scores, in the reports' column order.
+AVATAR_KEYS = ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement", "rhubarb_speech_agreement")
 
 
 def _corr(a: np.ndarray, b: np.ndarray) -> float:
@@ -56,7 +64,7 @@ def moving_names(calibration: Any) -> np.ndarray:
 
 def score_avatar(model: Any, utt: UtteranceFeatures, shape_coefs: np.ndarray) -> AvatarScore:
     """Score a converted lip-shape trajectory ``(T, k)`` (at the feature rate, frame 0 at the audio's start)."""
-    from avlips.avatar import avatar_track, shape_target
+    from avlips.avatar import avatar_track, shape_target, speech_pauses
     from avlips.blendshapes import ARKIT_MOUTH_NAMES
     from avlips.visemes import cues_at, rhubarb_cues
 
@@ -70,15 +78,18 @@ def score_avatar(model: Any, utt: UtteranceFeatures, shape_coefs: np.ndarray) ->
     keep = valid & (times >= 0) & (times <= end)
     truth_shapes = utt.lip_shape - utt.lip_neutral + target.basis.neutral_
     truth = target.calibration.weights(truth_shapes)
-    pred = avatar_track(target, shape_coefs, model.feature_config.frame_rate, np.clip(times, 0.0, end)).arkit
+    rate = model.feature_config.frame_rate
+    pred = avatar_track(target, shape_coefs, rate, np.clip(times, 0.0, end)).arkit
+    pauses = speech_pauses(target, utt.mfcc, rate, times)
     jaw = ARKIT_MOUTH_NAMES.index("jawOpen")
     corrs = [_corr(truth[keep, k], pred[keep, k]) for k in range(truth.shape[1])]
     finite = [c for c, k in zip(corrs, moving_names(target.calibration), strict=True) if k and np.isfinite(c)]
     every = [c for c in corrs if np.isfinite(c)]
     duration = float(times[-1]) + 1.0 / utt.fps
-    cue_t = rhubarb_cues(truth, times, duration=duration)
-    cue_p = rhubarb_cues(pred, times, duration=duration)
+    cue_t = rhubarb_cues(truth, times, duration=duration, pauses=pauses)
+    cue_p = rhubarb_cues(pred, times, duration=duration, pauses=pauses)
     same = cues_at(cue_t, times[keep]) == cues_at(cue_p, times[keep])
+    spoken = same[~pauses[keep]] if pauses is not None else same
     return AvatarScore(
         utt.id,
         corrs[jaw],
@@ -86,11 +97,13 @@ def score_avatar(model: Any, utt: UtteranceFeatures, shape_coefs: np.ndarray) ->
         float(np.mean(every)) if every else float("nan"),
         float(np.mean(same)) if same.size else float("nan"),
         int(keep.sum()),
+        float(np.mean(spoken)) if spoken.size else float("nan"),
+        int(spoken.size),
     )
 
 
 def summarize(scores: Sequence[AvatarScore], model: Any = None) -> dict[str, Any]:
-    """Means over utterances (NaN entries left out) and the frame-weighted Rhubarb agreement; with the model, the
+    """Means over utterances (NaN entries left out) and the frame-weighted Rhubarb agreements; with the model, the
     names the mouth-set correlation is over."""
     from avlips.blendshapes import ARKIT_MOUTH_NAMES
 
@@ -99,14 +112,18 @@ def summarize(scores: Sequence[AvatarScore], model: Any = None) -> dict[str, Any
         v = v[np.isfinite(v)]
         return float(v.mean()) if v.size else None
 
-    frames = np.array([s.n_frames for s in scores], dtype=np.float64)
-    agree = np.array([s.rhubarb_agreement for s in scores], dtype=np.float64)
-    ok = np.isfinite(agree)
+    def pooled(name: str, count: str) -> float | None:
+        frames = np.array([getattr(s, count) for s in scores], dtype=np.float64)
+        agree = np.array([getattr(s, name) for s in scores], dtype=np.float64)
+        ok = np.isfinite(agree) & (frames > 0)
+        return float((agree[ok] * frames[ok]).sum() / frames[ok].sum()) if ok.any() else None
+
     return {
         "jaw_open_corr": mean("jaw_open_corr"),
         "mouth_set_corr": mean("mouth_set_corr"),
         "all_names_corr": mean("all_names_corr"),
-        "rhubarb_agreement": float((agree[ok] * frames[ok]).sum() / frames[ok].sum()) if ok.any() else None,
+        "rhubarb_agreement": pooled("rhubarb_agreement", "n_frames"),
+        "rhubarb_speech_agreement": pooled("rhubarb_speech_agreement", "n_speech_frames"),
         "n_utterances": len(scores),
         "mouth_names": (
             None

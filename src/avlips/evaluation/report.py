@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from avlips.evaluation.avatar_metrics import AVATAR_KEYS
 from avlips.evaluation.metrics import Metrics, average_folds, pool, relative_improvement
 from avlips.evaluation.protocol import CLEAN, EvalSettings, FoldOutcome
 from avlips.fileio import atomic_path
@@ -161,7 +162,7 @@ def _avatar_results(outcomes: Sequence[FoldOutcome]) -> list[dict[str, Any]]:
         entry: dict[str, Any] = {
             "protocol": protocol, "mode": mode, "converter": conv, "n_utterances": sum(map(len, by_fold.values())),
         }  # fmt: skip
-        for key in ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement"):
+        for key in AVATAR_KEYS:
             per_fold = [p[key] for p in pooled if p[key] is not None]
             entry[key] = float(np.mean(per_fold)) if per_fold else None
             entry[f"{key}_fold_std"] = float(np.std(per_fold)) if len(per_fold) > 1 else None
@@ -305,7 +306,7 @@ def _avatar_over_seeds(summaries: Sequence[Mapping[str, Any]]) -> list[dict[str,
     out = []
     for (protocol, mode, conv), entries in keyed.items():
         row: dict[str, Any] = {"protocol": protocol, "mode": mode, "converter": conv, "n_seeds": len(entries)}
-        for key in ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement"):
+        for key in AVATAR_KEYS:
             v = np.array([e[key] for e in entries if e.get(key) is not None], dtype=np.float64)
             row[f"{key}_mean"] = float(v.mean()) if v.size else None
             row[f"{key}_std"] = float(v.std()) if v.size else None
@@ -315,7 +316,8 @@ def _avatar_over_seeds(summaries: Sequence[Mapping[str, Any]]) -> list[dict[str,
 
 
 _AVATAR_HEADER = (
-    "| protocol | mode | converter | jawOpen corr | mouth-set corr | every moving name | Rhubarb agreement |"
+    "| protocol | mode | converter | jawOpen corr | mouth-set corr | every moving name | Rhubarb agreement "
+    "| Rhubarb, speech frames |"
 )
 
 
@@ -337,11 +339,10 @@ def _seed_table(seeds: Mapping[str, Any]) -> list[str]:
     avatar = seeds.get("avatar") or []
     if avatar:
         lines += ["", "Avatar outputs (each seed's mean over its folds), mean ± std over the seeds:", ""]
-        lines += [_AVATAR_HEADER, "|" + " --- |" * 7]
+        lines += [_AVATAR_HEADER, "|" + " --- |" * 8]
         for a in avatar:
             cells = [
-                "—" if a[f"{k}_mean"] is None else f"{a[f'{k}_mean']:.3f} ± {a[f'{k}_std']:.3f}"
-                for k in ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement")
+                "—" if a[f"{k}_mean"] is None else f"{a[f'{k}_mean']:.3f} ± {a[f'{k}_std']:.3f}" for k in AVATAR_KEYS
             ]
             lines.append(f"| {a['protocol']} | {a['mode']} | {a['converter']} | " + " | ".join(cells) + " |")
     return [*lines, ""]
@@ -450,16 +451,17 @@ def render_markdown(summary: Mapping[str, Any], *, figures: Sequence[str] = ()) 
     avatar = summary.get("avatar") or []
     if avatar:
         lines += ["## Avatar outputs against the true video", ""]
-        lines += [_AVATAR_HEADER, "|" + " --- |" * 7]
+        lines += [_AVATAR_HEADER, "|" + " --- |" * 8]
 
         def pm(a: Mapping[str, Any], key: str) -> str:
             std = a.get(f"{key}_fold_std")
-            return _fmt(a[key], "r") + ("" if std is None else f" ± {std:.3f}")
+            return _fmt(a.get(key), "r") + ("" if std is None else f" ± {std:.3f}")
 
         for a in avatar:
             lines.append(
                 f"| {a['protocol']} | {a['mode']} | {a['converter']} | {pm(a, 'jaw_open_corr')} | "
-                f"{pm(a, 'mouth_set_corr')} | {pm(a, 'all_names_corr')} | {pm(a, 'rhubarb_agreement')} |"
+                f"{pm(a, 'mouth_set_corr')} | {pm(a, 'all_names_corr')} | {pm(a, 'rhubarb_agreement')} | "
+                f"{pm(a, 'rhubarb_speech_agreement')} |"
             )
         lines += [
             "",

@@ -154,16 +154,17 @@ def render_score_markdown(report: Mapping[str, Any]) -> str:
             "",
             "Avatar outputs against the true video (`avlips.evaluation.avatar_metrics`): correlation of the predicted "
             "and measured ARKit `jawOpen` per utterance, the mean over the mouth names that move, the share of "
-            "frames with the same Rhubarb cue.",
+            "frames with the same Rhubarb cue (pauses, X in both, included, and the speech frames alone).",
             "",
-            "| mode | converter | jawOpen corr | mouth-set corr | Rhubarb agreement |",
-            "| --- | --- | --- | --- | --- |",
+            "| mode | converter | jawOpen corr | mouth-set corr | Rhubarb agreement | Rhubarb, speech frames |",
+            "| --- | --- | --- | --- | --- | --- |",
         ]
         for e in avatar:
             a = e["avatar"]
             lines.append(
                 f"| {e['mode']} | {e['converter']} | {f(a['jaw_open_corr'], '.3f')} | "
-                f"{f(a['mouth_set_corr'], '.3f')} | {f(a['rhubarb_agreement'], '.3f')} |"
+                f"{f(a['mouth_set_corr'], '.3f')} | {f(a['rhubarb_agreement'], '.3f')} | "
+                f"{f(a.get('rhubarb_speech_agreement'), '.3f')} |"
             )
     lines += [
         "",

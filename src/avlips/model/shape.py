@@ -61,6 +61,10 @@ class ShapeTarget:
     calibration
         The speaker's ARKit calibration (:class:`avlips.blendshapes.BlendshapeCalibration`), fitted on the training
         frames' shapes as the basis reconstructs them (what conversion predicts), on the speaker's neutral.
+    pause_level
+        The speaker's pause level (:mod:`avlips.pauses`: the MFCC ``c0`` below which a frame is quiet), fitted on the
+        training audio; Rhubarb's idle shape X is given to the pauses it finds. None in models from before it, or
+        where the training audio showed no pauses: X is then read off the lip geometry (:mod:`avlips.visemes`).
     """
 
     basis: LipShapeBasis
@@ -68,6 +72,7 @@ class ShapeTarget:
     means: np.ndarray
     variances: np.ndarray
     calibration: BlendshapeCalibration | None = None
+    pause_level: float | None = None
 
     @property
     def n_components(self) -> int:
@@ -156,6 +161,8 @@ class ShapeTarget:
         out["variances"] = np.asarray(self.variances, dtype=np.float64)
         if self.calibration is not None:
             out.update({f"calibration.{k}": v for k, v in self.calibration.to_arrays().items()})
+        if self.pause_level is not None:
+            out["pause_level"] = np.array(self.pause_level, dtype=np.float64)
         return out
 
     @classmethod
@@ -184,12 +191,21 @@ class ShapeTarget:
         if not np.all(np.asarray(arrays["variances"]) > 0):
             raise ModelFormatError(f"{source}: shape target variances must be positive")
         prefixes = ("basis.", "calibration.")
-        unknown = sorted(k for k in arrays if k not in ("means", "variances") and not k.startswith(prefixes))
+        unknown = sorted(
+            k for k in arrays if k not in ("means", "variances", "pause_level") and not k.startswith(prefixes)
+        )
         if unknown:
             raise ModelFormatError(f"{source}: unknown shape target arrays {unknown[:5]}")
         cal = {k[len("calibration.") :]: v for k, v in arrays.items() if k.startswith("calibration.")}
         calibration = BlendshapeCalibration.from_arrays(cal, source) if cal else None
-        return cls(basis, windows, np.array(arrays["means"]), np.array(arrays["variances"]), calibration)
+        pause_level = None
+        if "pause_level" in arrays:
+            p = np.asarray(arrays["pause_level"])
+            if p.dtype != np.float64 or p.shape != () or not np.isfinite(p):
+                raise ModelFormatError(f"{source}: shape target pause_level must be one finite float64, got "
+                                       f"{p.dtype} {p.shape}")  # fmt: skip
+            pause_level = float(p)
+        return cls(basis, windows, np.array(arrays["means"]), np.array(arrays["variances"]), calibration, pause_level)
 
     def fit_calibration(self, shapes: Sequence[np.ndarray], neutrals: Sequence[np.ndarray]) -> None:
         """Fit :attr:`calibration` on training recordings' shapes ``(T_i, K, 3)`` (valid frames) and neutrals."""

@@ -1,0 +1,60 @@
+"""Pauses in speech (Rhubarb's X): the pause level fitted on a speaker's frames, runs of quiet frames, and times."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from avlips.errors import InputShapeError
+from avlips.pauses import MAX_GAP, MIN_ACTIVITY, MIN_PAUSE, MIN_SEPARATION, fit_pause_level, pause_frames, pauses_at
+
+RATE = 100.0
+
+
+def test_the_pause_level_splits_quiet_from_speech_frames() -> None:
+    rng = np.random.default_rng(0)
+    quiet, loud = rng.normal(-380, 15, 3000), rng.normal(-200, 30, 2000)
+    level = fit_pause_level([quiet[:1000], np.concatenate([loud, quiet[1000:]])])
+    assert level is not None and -345 < level < -260
+    assert np.mean(quiet < level) > 0.99 and np.mean(loud > level) > 0.99
+
+
+def test_no_level_where_the_frames_show_no_pauses() -> None:
+    rng = np.random.default_rng(1)
+    assert fit_pause_level([rng.normal(-200, 0.2 * MIN_SEPARATION, 4000)]) is None  # speech only: one class
+    assert fit_pause_level([np.full(100, -300.0)]) is None
+    assert fit_pause_level([]) is None
+    assert fit_pause_level([np.array([np.nan, np.inf])]) is None
+
+
+def test_only_runs_of_quiet_frames_at_least_the_minimum_pause_are_pauses() -> None:
+    n = int(MIN_PAUSE * RATE)
+    c0 = np.concatenate([np.full(30, -400.0), np.full(30, -100.0), np.full(n - 1, -400.0), np.full(30, -100.0),
+                         np.full(n, -400.0)])  # fmt: skip
+    p = pause_frames(c0, -300.0, RATE)
+    assert not p[: 60 + n - 1].any() and p[-n:].all() and p.sum() == n
+    assert pause_frames(c0, -300.0, RATE, min_pause=0.0)[60 : 60 + n - 1].all()
+    with pytest.raises(InputShapeError, match="one value per frame"):
+        pause_frames(c0[:, None], -300.0, RATE)
+    with pytest.raises(InputShapeError, match="finite"):
+        pause_frames(c0, float("nan"), RATE)
+
+
+def test_short_bursts_and_gaps_are_rhubarbs_voice_activity() -> None:
+    n = int(MIN_PAUSE * RATE)
+    c0 = np.full(3 * n, -400.0)
+    c0[n : n + int(MIN_ACTIVITY * RATE) - 1] = -100.0  # a click: shorter than any sound Rhubarb keeps
+    c0[2 * n] = np.nan  # NaN is not quiet, and alone it is a click too
+    assert pause_frames(c0, -300.0, RATE).all()
+    speech = np.full(3 * n, -100.0)
+    speech[n : n + int(MAX_GAP * RATE)] = -400.0  # a stop closure inside speech: filled
+    assert not pause_frames(speech, -300.0, RATE, min_pause=0.0).any()
+    speech[:5] = -400.0  # quiet at the recording's start is not a gap in speech
+    assert pause_frames(speech, -300.0, RATE, min_pause=0.0)[:5].all()
+
+
+def test_pauses_at_video_times_take_the_nearest_audio_frame() -> None:
+    frames = np.zeros(100, bool)
+    frames[40:60] = True
+    times = np.array([-0.1, 0.394, 0.396, 0.59, 0.6, 0.99, 5.0])
+    np.testing.assert_array_equal(pauses_at(frames, RATE, times), [False, False, True, True, False, False, False])
