@@ -690,3 +690,76 @@ def test_the_mean_and_spread_over_seeds_and_the_ratio_to_ridge() -> None:
     assert row["rhubarb_agreement_seeds"] == pytest.approx([0.53, 0.63])
     text = render_markdown({**summaries[0], "seeds": summarise_seeds(summaries, (0, 1, 2))})
     assert "| open | speech | neural | 0.600 ± 0.082 |" in text
+
+
+def _seed_reports(tmp_path: Path, seeds: Sequence[int]) -> list[Path]:
+    """Report folders of the spy engine's open protocol, one per seed, as ``evaluate --seed S`` writes them."""
+    from avlips.fileio import write_json
+
+    utts = _fake_corpus(6)
+    folders = []
+    for seed in seeds:
+        cfg = EvalSettings(protocols=("open",), holdout=3, mixtures=(2,), seed=seed, robustness=False)
+        summary = summarise(run_folds(utts, cfg, SpyEngine(), quiet=True), cfg)
+        summary["info"] = {"engine": "spy", "n_utterances": 6, "feature_config": {}, "seconds": 1.0 + seed}
+        write_json(tmp_path / f"s{seed}" / "report.json", summary)
+        folders.append(tmp_path / f"s{seed}")
+    return folders
+
+
+def test_seed_reports_run_apart_merge_into_the_report_over_seeds(tmp_path: Path) -> None:
+    import json
+
+    from avlips.cli import main
+    from avlips.evaluation.merge import merge_reports
+    from avlips.evaluation.report import summarise_seeds
+
+    folders = _seed_reports(tmp_path, (0, 1, 2))
+    merged = merge_reports(folders, tmp_path / "all")
+    reports = [json.loads((f / "report.json").read_text()) for f in folders]
+    assert merged["seeds"] == json.loads(json.dumps(summarise_seeds(reports, (0, 1, 2))))  # as --seeds makes it
+    assert merged["results"] == reports[0]["results"] and merged["info"]["seconds_per_seed"] == [1.0, 2.0, 3.0]
+    assert json.loads((tmp_path / "all" / "report.json").read_text())["seeds"]["seeds"] == [0, 1, 2]
+    assert "Over 3 seeds (0, 1, 2)" in (tmp_path / "all" / "report.md").read_text()
+    assert main(["evaluate", "--merge", *map(str, folders[:2]), "-o", str(tmp_path / "two"), "-q"]) == 0
+    assert "Over 2 seeds (0, 1)" in (tmp_path / "two" / "report.md").read_text()
+
+
+def test_merging_refuses_what_is_not_one_evaluation_seed_by_seed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from avlips.cli import main
+    from avlips.errors import AvlipsError
+    from avlips.evaluation.merge import merge_reports
+
+    a, b = _seed_reports(tmp_path, (0, 1))
+    other = tmp_path / "other"
+    doc = json.loads((b / "report.json").read_text())
+    for bad, message in (
+        ({**doc, "settings": {**doc["settings"], "holdout": 4}}, r"another evaluation than .*settings\.holdout"),
+        ({**doc, "info": {**doc["info"], "n_utterances": 7}}, r"info\.n_utterances"),
+        ({**doc, "settings": {**doc["settings"], "seed": 0}}, "seed 0 again"),
+        ({"results": []}, "not an `avlips evaluate` report"),
+    ):
+        other.mkdir(exist_ok=True)
+        (other / "report.json").write_text(json.dumps(bad))
+        with pytest.raises(AvlipsError, match=message):
+            merge_reports([a, other], tmp_path / "out")
+    (other / "report.json").write_text("{not json")
+    for folders, message in (
+        ([a, other], "not a readable report.json"),
+        ([a, tmp_path / "nowhere"], "no report here"),
+        ([a], "two seeds or more"),
+    ):
+        with pytest.raises(AvlipsError, match=message):
+            merge_reports(folders, tmp_path / "out")
+    with pytest.raises(AvlipsError, match="report"):  # the merged report would overwrite a seed's
+        merge_reports([a, b], a)
+    assert not (tmp_path / "out").exists()
+    assert json.loads((a / "report.json").read_text())["settings"]["seed"] == 0  # untouched
+    assert main(["evaluate", "-o", str(tmp_path / "out")]) == 1
+    assert "needs FEATURES_DIR" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path), "--merge", str(a), str(b), "-o", str(tmp_path / "out")]) == 1
+    assert "leave out" in capsys.readouterr().err

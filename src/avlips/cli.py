@@ -372,22 +372,26 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         metavar="K",
         help="hold out K utterances (drawn with --seed), train on the rest and print their scores",
     )
-    _gv_option(p, "off; the model keeps it as its default, and --heldout scores with it")
+    _gv_option(p, "off", applies="the model keeps it as its default, and --heldout scores with it")
     p.add_argument("-j", "--jobs", type=_positive_int, default=1, help="threads (default: 1)")
     _common(p)
     p.set_defaults(handler=_run_train)
 
 
-def _gv_option(p: argparse.ArgumentParser, default: str = "the model's, off unless trained with --gv") -> None:
-    """``--gv [off|postfilter|mlpg]`` (animate, score, train: :mod:`avlips.model.gv`)."""
+def _gv_option(
+    p: argparse.ArgumentParser,
+    default: str = "the model's, off unless trained with --gv",
+    applies: str = "video and pca outputs",
+) -> None:
+    """``--gv [off|postfilter|mlpg]`` (animate, score, train: :mod:`avlips.model.gv`); ``applies``: what it changes."""
     p.add_argument(
         "--gv",
         nargs="?",
         const="postfilter",
         choices=GV_METHODS,
-        help="the global-variance correction of the eigenlips trajectory (video and pca outputs; livelier mouths, "
-        "more error), either converter: off, postfilter (scaled to the training GV; --gv alone) or mlpg (Toda & "
-        f"Tokuda's GV-based MLPG, diagonal covariance); default: {default}",
+        help=f"the global-variance correction of the eigenlips trajectory ({applies}; livelier mouths, more error), "
+        "either converter: off, postfilter (scaled to the training GV; --gv alone) or mlpg (Toda & Tokuda's "
+        f"GV-based MLPG, diagonal covariance); default: {default}",
     )
 
 
@@ -537,7 +541,7 @@ def _add_score(sub: argparse._SubParsersAction) -> None:
         action="append",
         help="converter to score; repeatable (default: every converter the model holds)",
     )
-    _gv_option(p)
+    _gv_option(p, applies="the scored eigenlips trajectories")
     _common(p)
     p.set_defaults(handler=_run_score)
 
@@ -607,8 +611,17 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         help="the paper's Table 1 on extracted features (closed set, leave-K-out), baselines, noise and face loss",
         description="Train and convert fold by fold, and write REPORT_DIR/report.md, report.json and the figures.",
     )
-    p.add_argument("features_dir", metavar="FEATURES_DIR", help="folder of feature files from `avlips extract`")
+    p.add_argument(
+        "features_dir", metavar="FEATURES_DIR", nargs="?", help="folder of feature files from `avlips extract`"
+    )
     p.add_argument("-o", "--output", required=True, metavar="REPORT_DIR", help="folder for the report")
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="SEED_REPORT",
+        help="instead of evaluating, merge the report folders of one evaluation run seed by seed (--seed S) into "
+        "one report over the seeds, as --seeds writes it (no FEATURES_DIR)",
+    )
     p.add_argument(
         "--protocol",
         choices=("closed", "open", "both"),
@@ -655,6 +668,10 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     from avlips.evaluation.run import EvalSettings, evaluate
     from avlips.training import MCTESettings, TrainSettings
 
+    if args.merge:
+        return _merge_reports(args)
+    if args.features_dir is None:
+        raise AvlipsError("evaluate needs FEATURES_DIR (or --merge with seed reports)")
     settings = EvalSettings(
         protocols=("closed", "open") if args.protocol == "both" else (args.protocol,),
         holdout=args.holdout,
@@ -688,6 +705,24 @@ def _run_evaluate(args: argparse.Namespace) -> int:
                 nmse = "—" if e["nmse"] is None else f"{e['nmse']:.3f}"
                 print(f"{e['protocol']:6s} {e['mode']:9s} {e['criterion']:6s} mse {e['mse']:.4g} nmse {nmse}")
         print(f"wrote {args.output}/report.md and report.json in {summary['info']['seconds']:.0f} s")
+    return 0
+
+
+def _merge_reports(args: argparse.Namespace) -> int:
+    from avlips.evaluation.merge import merge_reports
+
+    if args.features_dir is not None:
+        raise AvlipsError(f"--merge reads seed reports, not features: leave out {args.features_dir!r}")
+    summary = merge_reports(args.merge, args.output)
+    if not args.quiet:
+        seeds = summary["seeds"]
+        for e in seeds["results"]:
+            if e["criterion"] != "mean" and e["ratio_to_ridge_mean"] is not None:
+                print(
+                    f"{e['protocol']:6s} {e['mode']:9s} {e['criterion']:6s} mse {e['mse_mean']:.4g} ± "
+                    f"{e['mse_std']:.2g} over ridge {e['ratio_to_ridge_mean']:.3f} ± {e['ratio_to_ridge_std']:.3f}"
+                )
+        print(f"wrote {args.output}/report.md and report.json over seeds {', '.join(map(str, seeds['seeds']))}")
     return 0
 
 

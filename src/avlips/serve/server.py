@@ -536,10 +536,10 @@ def serve(
     note = "; ".join(n for n in (note, gv_note) if n) or None
     assets = ServeAssets.from_model(lips_model, avatar=avatar)
     server = LipsServer(assets, settings, host=host, port=port, allow_origins=allow_origins)
-    probe = StreamingConverter(lips_model, "speech", lookahead_ms=settings.lookahead_ms, past_ms=settings.past_ms,
-                               converter=settings.converter)  # fmt: skip
-    info = {"converter": probe.converter, "algorithmic_latency_ms": round(probe.algorithmic_latency * 1000.0, 1),
-            "note": note}  # fmt: skip
+    with StreamingConverter(lips_model, "speech", lookahead_ms=settings.lookahead_ms, past_ms=settings.past_ms,
+                            converter=settings.converter) as probe:  # fmt: skip
+        info = {"converter": probe.converter, "algorithmic_latency_ms": round(probe.algorithmic_latency * 1000.0, 1),
+                "note": note}  # fmt: skip
 
     async def main() -> None:
         try:
