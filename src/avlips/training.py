@@ -64,6 +64,7 @@ from avlips.streams import (
     JointLayout,
     StreamSpec,
     Window,
+    apply_windows,
     default_streams,
 )
 from avlips.timing import Laps
@@ -582,9 +583,6 @@ def train_model_with_streams(
             ),
         )
         del frames
-        if settings.gmm_experts and settings.covariance_type == "diag":
-            fit_mode_experts(model, prepared, settings.modes)
-            lap("experts")
         if shape_basis is not None:
             model.shape = _shape_target(shape_basis, gmm, layout, prepared, aligned, stream_weights)
             model.shape.fit_calibration(
@@ -593,6 +591,10 @@ def train_model_with_streams(
             )
             model.shape.pause_level = fit_pause_level([np.asarray(u.mfcc)[:, 0] for u in features])
             lap("shape")
+        if settings.gmm_experts and settings.covariance_type == "diag":
+            shape_statics = [a["shape"] for a in aligned] if model.shape is not None else None
+            fit_mode_experts(model, prepared, settings.modes, shape_statics=shape_statics)
+            lap("experts")
         if settings.criterion == "mcte":
             held = [prepare_utterance(u, model) for u in heldout]
             refine_by_mode(model, prepared, held, settings, quiet=quiet, on_mcte=on_mcte)
@@ -647,31 +649,43 @@ def fit_neural(
         raise TrainingError(f"training the neural converter: {exc}") from exc
 
 
-def fit_mode_experts(model: LipsModel, train: Sequence[PreparedUtterance], modes: Sequence[str]) -> None:
+def fit_mode_experts(
+    model: LipsModel,
+    train: Sequence[PreparedUtterance],
+    modes: Sequence[str],
+    *,
+    shape_statics: Sequence[np.ndarray] | None = None,
+) -> None:
     """Each mode's linear experts (:mod:`avlips.model.experts`) on its ML MAP sequence over the EM frames, in place.
 
     The mode's lips variances become the residual variances about the experts' means (:attr:`LipsModel.mode_lips`,
-    every mode's: :attr:`LipsModel.gmm` stays the density EM fitted), which MCTE then refines.
+    every mode's: :attr:`LipsModel.gmm` stays the density EM fitted), which MCTE then refines. With
+    ``shape_statics`` (per training utterance, the lip-shape PCA coefficients on its clock) the lip-shape target's
+    experts too, on the same inputs and sequences (:attr:`avlips.model.shape.ShapeTarget.experts`; its variances
+    stay the mixtures', as MCTE leaves the shape's).
     """
     from avlips.model.convert import Converter
     from avlips.model.experts import fit_experts
 
     base = model.gmm
     cols = model.layout.indices((TARGET_STREAM,))
+    target = model.shape if shape_statics is not None else None
+    shape_dyn = (
+        [apply_windows(np.asarray(s, dtype=np.float64), target.windows) for s in shape_statics]
+        if target is not None and shape_statics is not None
+        else None
+    )
     fitted = {}
     for mode in modes:
         conv = Converter(base, mode, stream_weights=model.stream_weights or None, experts={})
         queries = [(p.inputs, None if mode == "speech" else ~p.valid) for p in train]
         seqs = conv.mixture_sequences(queries)
         xs = [conv._stack(conv._inputs(*q)[0], conv.streams, slice(None)) for q in queries]
-        fitted[mode] = fit_experts(
-            xs,
-            [p.lips_dynamic for p in train],
-            seqs,
-            base.means_[:, cols],
-            base.covariances_[:, cols],
-            valid=[p.em_frames for p in train],
-        )
+        valid = [p.em_frames for p in train]
+        fitted[mode] = fit_experts(xs, [p.lips_dynamic for p in train], seqs, base.means_[:, cols],
+                                   base.covariances_[:, cols], valid=valid)  # fmt: skip
+        if target is not None and shape_dyn is not None:
+            target.experts[mode] = fit_experts(xs, shape_dyn, seqs, target.means, target.variances, valid=valid)[0]
     for mode, (experts, resid) in fitted.items():  # every mode's, the full one's too: the GMM stays EM's density
         model.experts[mode] = experts
         model.mode_lips[mode] = (np.array(base.means_[:, cols], dtype=np.float64), resid)

@@ -102,6 +102,8 @@ def test_crafted_shape_arrays_are_refused(model: LipsModel, tmp_path: Path) -> N
     model.save(path)
     arrays, meta = load_npz(path, kind=FORMAT, versions=(VERSION,), error=ModelFormatError)
     cases = {
+        "shape.experts.speech.weight": np.zeros((3, 4, 5)),
+        "shape.experts.au.bias": np.full_like(arrays["shape.experts.au.bias"], np.nan),
         "shape.means": np.zeros((99, 18)),
         "shape.variances": -np.asarray(arrays["shape.variances"]),
         "neural.speech.shape.w": np.zeros((32, 17), np.float32),
@@ -109,9 +111,16 @@ def test_crafted_shape_arrays_are_refused(model: LipsModel, tmp_path: Path) -> N
     }
     for key, value in cases.items():
         bad = tmp_path / f"bad-{key}.npz"
-        save_npz(bad, {**arrays, key: value}, meta)
+        listed = {**meta, "shape": sorted({*meta["shape"], key[len("shape.") :]})} if key.startswith("shape.") else meta
+        save_npz(bad, {**arrays, key: value}, listed)
         with pytest.raises(ModelFormatError, match=f"bad-{key}"):
             LipsModel.load(bad)
+    bad = tmp_path / "bad-mode.npz"
+    other = {"shape.experts.other.weight": np.zeros((1, 1, 1)), "shape.experts.other.bias": np.zeros((1, 1))}
+    save_npz(bad, {**arrays, **other}, {**meta, "shape": [*meta["shape"], "experts.other.weight",
+                                                          "experts.other.bias"]})  # fmt: skip
+    with pytest.raises(ModelFormatError, match="bad-mode.npz: lip-shape experts of mode 'other', whose lips have none"):
+        LipsModel.load(bad)
     # a neural converter with a head of another width than the shape target
     model2 = dataclasses.replace(model, shape=None)
     with pytest.raises(ModelFormatError, match="lip-shape head has 6 components, the model's lip-shape target 0"):
@@ -140,6 +149,36 @@ def test_streaming_gives_the_offline_lip_shape(model: LipsModel, features: list[
     without = dataclasses.replace(model, shape=None, neural=None, converter="gmm")
     with pytest.raises(ModelFormatError, match="no lip-shape target"):
         StreamingConverter(without, "speech", shape=True)
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("mode", ["speech", "au", "speech+au"])
+def test_the_gmms_lip_shape_experts_stream_as_offline_with_face_losses(
+    model: LipsModel, features: list[UtteranceFeatures], mode: str
+) -> None:
+    from tests.test_streaming import _aus, _offline_statics
+
+    assert model.shape is not None and set(model.shape.experts) == set(model.experts) == {"speech", "au", "speech+au"}
+    rate = model.feature_config.sample_rate
+    x = read_audio(features[4].source, sample_rate=rate).samples
+    au = _aus(len(x) / rate) if mode != "speech" else None  # the face lost for 160 ms: speech's experts there
+    conv = StreamingConverter(model, mode, converter="gmm", past_ms=3500, lookahead_ms=3500)
+    k = 0
+    for i in range(0, len(x), 1234):
+        conv.push_audio(x[i : i + 1234])
+        while au is not None and k < au[0].size and au[0][k] <= min(i + 1234, len(x)) / rate:
+            conv.push_au(au[1][k] if au[2][k] else None, au[0][k])
+            k += 1
+    conv.flush()
+    streamed = conv.pull_all().shape
+    statics, missing = _offline_statics(model, x, au)
+    offline = convert_targets(model, statics, mode, au_missing=missing, converter="gmm")["shape"]
+    assert streamed is not None and streamed.shape == offline.shape
+    np.testing.assert_allclose(streamed, offline, rtol=0, atol=1e-6 * offline.std())
+    # the experts move the shape (a model from before them converts with the mixtures' means alone, as it did)
+    bare = dataclasses.replace(model, shape=dataclasses.replace(model.shape, experts={}))
+    plain = convert_targets(bare, statics, mode, au_missing=missing, converter="gmm")["shape"]
+    assert np.abs(plain - offline).max() > 1e-2 * offline.std()
 
 
 @pytest.mark.realdata

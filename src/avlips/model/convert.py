@@ -411,11 +411,17 @@ class Converter:
         diag = self.gmm.covariance_type == "diag"
         offsets = None
         if self.experts is not None:  # (T, Dy) for the MAP sequence, (T, M, Dy) for the soft one
-            offsets = self.expert_offsets(frames, mask, None if self.sequence == "soft" else np.argmax(post, axis=1))
-            if with_shape is not None:  # the shape stream has no experts: no offset in its columns
+            seq = None if self.sequence == "soft" else np.argmax(post, axis=1)
+            offsets = self.expert_offsets(frames, mask, seq)
+            if with_shape is not None:  # the shape's experts' offsets beside the lips' (zero without them)
                 flat = offsets.reshape(-1, offsets.shape[-1])
-                zeros = np.zeros((flat.shape[0], with_shape.means.shape[1]))
-                offsets = side_by_side(flat, zeros, len(self.windows)).reshape(*offsets.shape[:-1], -1)
+                own = with_shape.experts.get(self.mode)
+                if own is not None:
+                    shape_off = self.expert_offsets(frames, mask, seq, (own, with_shape.experts.get("speech")))
+                    shape_flat = shape_off.reshape(flat.shape[0], -1)
+                else:
+                    shape_flat = np.zeros((flat.shape[0], with_shape.means.shape[1]))
+                offsets = side_by_side(flat, shape_flat, len(self.windows)).reshape(*offsets.shape[:-1], -1)
         if with_shape is not None:  # diagonal: the shape stream's tables beside the lips' (the GV: lips only)
             n_win = len(self.windows)
             E, D = side_by_side(E, with_shape.means, n_win), side_by_side(D, with_shape.variances, n_win)
@@ -447,17 +453,23 @@ class Converter:
         return y
 
     def expert_offsets(
-        self, frames: Mapping[str, np.ndarray], mask: np.ndarray | None, sequence: np.ndarray | None
+        self,
+        frames: Mapping[str, np.ndarray],
+        mask: np.ndarray | None,
+        sequence: np.ndarray | None,
+        experts: tuple[LinearExperts, LinearExperts | None] | None = None,
     ) -> np.ndarray:
         """The linear experts' offsets of the lips means: ``(T, Dy)`` for a mixture ``sequence``, ``(T, M, Dy)``
-        for every mixture (``sequence`` None). Frames of ``mask`` (no AUs) read speech's experts, or none."""
-        assert self.experts is not None
+        for every mixture (``sequence`` None). Frames of ``mask`` (no AUs) read speech's experts, or none.
+        ``experts``: another target's ``(mode's, speech's)`` experts (the lip shape's), by the same rule."""
+        own, speech = experts if experts is not None else (self.experts, self.fallback_experts)
+        assert own is not None
         if mask is None or not mask.any():
-            return mode_offsets(self.experts, None, self._stack(frames, self.streams, slice(None)), sequence)
+            return mode_offsets(own, None, self._stack(frames, self.streams, slice(None)), sequence)
         fb = self._fallback_streams(frames)
-        fallback = self.fallback_experts if fb == ("mfcc",) else None  # speech's experts read speech's frames
+        fallback = speech if fb == ("mfcc",) else None  # speech's experts read speech's frames
         return mode_offsets(
-            self.experts,
+            own,
             fallback,
             self._stack(frames, self.streams, ~mask),
             sequence,

@@ -406,6 +406,17 @@ class LipsModel:
                 raise ModelFormatError(f"{source}: the linear experts of mode {mode!r} do not fit the layout")
             if not (np.all(np.isfinite(experts.weight)) and np.all(np.isfinite(experts.bias))):
                 raise ModelFormatError(f"{source}: the linear experts of mode {mode!r} hold NaN or infinite values")
+        for mode, experts in (self.shape.experts if self.shape is not None else {}).items():
+            want = self.experts_shape(mode)
+            lips = self.experts.get(mode)
+            if want is None or lips is None:
+                raise ModelFormatError(f"{source}: lip-shape experts of mode {mode!r}, whose lips have none")
+            assert self.shape is not None
+            want = (want[0], want[1], self.shape.means.shape[1])
+            if experts.weight.shape != want or experts.bias.shape != (want[0], want[2]):
+                raise ModelFormatError(f"{source}: the lip-shape experts of mode {mode!r} do not fit the layout")
+            if not (np.all(np.isfinite(experts.weight)) and np.all(np.isfinite(experts.bias))):
+                raise ModelFormatError(f"{source}: the lip-shape experts of mode {mode!r} hold NaN or infinite values")
         for name, w in self.stream_weights.items():
             if name not in names or not (np.isfinite(w) and w >= 0):
                 raise ModelFormatError(f"{source}: bad stream weight {name!r}: {w!r}")
@@ -610,6 +621,7 @@ class LipsModel:
                 windows=layout.spec(TARGET_STREAM).windows,
                 n_mixtures=gmm.n_components,
                 source=src,
+                expert_inputs={m: e.input_dim for m, e in model.experts.items()},
             )
         if neural_meta is not None:
             model.neural = NeuralConverter.from_arrays(

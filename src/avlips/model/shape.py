@@ -23,13 +23,14 @@ The arrays are stored in the model file under ``shape.`` (:meth:`ShapeTarget.to_
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from avlips.blendshapes import BlendshapeCalibration
 from avlips.errors import InputShapeError, ModelFormatError, TrainingError
 from avlips.features.lip_shape import LipShapeBasis
+from avlips.model.experts import LinearExperts
 from avlips.model.mlpg import mlpg
 from avlips.streams import Window, apply_windows, check_windows
 
@@ -61,6 +62,10 @@ class ShapeTarget:
     calibration
         The speaker's ARKit calibration (:class:`avlips.blendshapes.BlendshapeCalibration`), fitted on the training
         frames' shapes as the basis reconstructs them (what conversion predicts), on the speaker's neutral.
+    experts
+        ``{mode: LinearExperts}`` (:mod:`avlips.model.experts`): each mixture's shape mean moved by a regression on
+        the mode's inputs, fitted with the lips' experts on the same MAP sequence (empty without them: the mixture
+        means alone, as in models from before them).
     pause_level
         The speaker's pause level (:mod:`avlips.pauses`: the MFCC ``c0`` below which a frame is quiet), fitted on the
         training audio; Rhubarb's idle shape X is given to the pauses it finds. None in models from before it, or
@@ -73,6 +78,7 @@ class ShapeTarget:
     variances: np.ndarray
     calibration: BlendshapeCalibration | None = None
     pause_level: float | None = None
+    experts: dict[str, LinearExperts] = field(default_factory=dict)
 
     @property
     def n_components(self) -> int:
@@ -163,13 +169,22 @@ class ShapeTarget:
             out.update({f"calibration.{k}": v for k, v in self.calibration.to_arrays().items()})
         if self.pause_level is not None:
             out["pause_level"] = np.array(self.pause_level, dtype=np.float64)
+        for mode, experts in self.experts.items():
+            out.update(experts.to_arrays(f"experts.{mode}"))
         return out
 
     @classmethod
     def from_arrays(
-        cls, arrays: Mapping[str, np.ndarray], *, windows: Sequence[Window], n_mixtures: int, source: str
+        cls,
+        arrays: Mapping[str, np.ndarray],
+        *,
+        windows: Sequence[Window],
+        n_mixtures: int,
+        source: str,
+        expert_inputs: Mapping[str, int] | None = None,
     ) -> ShapeTarget:
-        """Rebuild from :meth:`to_arrays` output, checking shapes against the basis, windows and mixtures.
+        """Rebuild from :meth:`to_arrays` output, checking shapes against the basis, windows and mixtures, and the
+        experts' against ``expert_inputs`` (``{mode: input width}`` of the modes whose lips have experts).
 
         Raises
         ------
@@ -190,7 +205,7 @@ class ShapeTarget:
                 raise ModelFormatError(f"{source}: shape target {name} must be finite float64 {shape}, got {a.shape}")
         if not np.all(np.asarray(arrays["variances"]) > 0):
             raise ModelFormatError(f"{source}: shape target variances must be positive")
-        prefixes = ("basis.", "calibration.")
+        prefixes = ("basis.", "calibration.", "experts.")
         unknown = sorted(
             k for k in arrays if k not in ("means", "variances", "pause_level") and not k.startswith(prefixes)
         )
@@ -205,7 +220,19 @@ class ShapeTarget:
                 raise ModelFormatError(f"{source}: shape target pause_level must be one finite float64, got "
                                        f"{p.dtype} {p.shape}")  # fmt: skip
             pause_level = float(p)
-        return cls(basis, windows, np.array(arrays["means"]), np.array(arrays["variances"]), calibration, pause_level)
+        experts = {}
+        inputs = dict(expert_inputs or {})
+        for mode in sorted({k.split(".")[1] for k in arrays if k.startswith("experts.") and k.count(".") == 2}):
+            if mode not in inputs:
+                raise ModelFormatError(f"{source}: lip-shape experts of mode {mode!r}, whose lips have none")
+            want = (n_mixtures, inputs[mode], shape[1])
+            experts[mode] = LinearExperts.from_arrays(arrays, f"experts.{mode}", want, source)
+        malformed = [k for k in arrays if k.startswith("experts.") and k.count(".") != 2]
+        if malformed:
+            raise ModelFormatError(f"{source}: unknown shape target arrays {sorted(malformed)[:5]}")
+        return cls(
+            basis, windows, np.array(arrays["means"]), np.array(arrays["variances"]), calibration, pause_level, experts
+        )
 
     def fit_calibration(self, shapes: Sequence[np.ndarray], neutrals: Sequence[np.ndarray]) -> None:
         """Fit :attr:`calibration` on training recordings' shapes ``(T_i, K, 3)`` (valid frames) and neutrals."""

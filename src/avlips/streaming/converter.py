@@ -281,8 +281,15 @@ class StreamingConverter:
         experts = getattr(model, "experts", None) or {}
         self._experts = experts.get(mode)
         self._speech_experts = experts.get("speech")
-        # their offsets per frame, kept once the frame's mixture is settled (its inputs are then final)
+        # the lip shape's experts, fitted with the lips' (none in models from before them: zero offsets)
+        shape_experts = getattr(self.shape_target, "experts", None) or {}
+        self._shape_experts = shape_experts.get(mode) if self._experts is not None else None
+        self._speech_shape_experts = shape_experts.get("speech")
+        # their offsets per frame ([lips | shape]), kept once the frame's mixture is settled (its inputs are final)
         width = self._experts.bias.shape[1] if self._experts is not None else 1
+        self._lips_off_width = width
+        if self._shape_experts is not None:
+            width += self._shape_experts.bias.shape[1]
         self._off = _Frames(width)
         self._off_ok = _Frames(1, dtype=np.int64, fill=0)
         self._streams_full: tuple[str, ...] = mode_streams(mode)
@@ -578,24 +585,31 @@ class StreamingConverter:
 
     def _expert_offsets(self, start: int, stop: int, tau: float, mix: np.ndarray) -> np.ndarray:
         """The linear experts' offsets of frames ``[start, stop)`` on their mixtures ``mix`` (the offline
-        Converter's: frames without AUs read speech's experts), window-major beside zeros for the lip shape."""
+        Converter's: frames without AUs read speech's experts), window-major beside the lip shape's (or zeros)."""
         assert self._experts is not None
         off = self._off.get(start, stop).copy()
         todo = np.flatnonzero(self._off_ok.get(start, stop)[:, 0] == 0)
         if todo.size:
             xm, m = self._xm.get(start, stop)[todo], mix[todo]
+            pairs = [(self._experts, self._speech_experts)]
+            if self._shape_experts is not None:
+                pairs.append((self._shape_experts, self._speech_shape_experts))
             if not self.use_au:
-                off[todo] = mode_offsets(self._experts, None, xm, m)
+                parts = [mode_offsets(own, None, xm, m) for own, _ in pairs]
             else:  # the offline rule: speech's experts where a frame has no AUs
                 au_dyn, valid, _ = self._au_features(start + todo, tau)
                 x = np.concatenate([xm[valid], au_dyn[valid]], axis=1) if self.mode == "speech+au" else au_dyn[valid]
-                off[todo] = mode_offsets(self._experts, self._speech_experts, x, m, ~valid, xm[~valid])
+                parts = [mode_offsets(own, speech, x, m, ~valid, xm[~valid]) for own, speech in pairs]
+            off[todo] = np.concatenate(parts, axis=1)
             keep = todo[self._mix.get(start, stop)[todo, 0] >= 0]  # a settled mixture: its inputs are final
             self._off.get(start, stop)[keep] = off[keep]
             self._off_ok.get(start, stop)[keep] = 1
         if self._n_shape:
-            off = side_by_side(off, np.zeros((len(off), self._mlpg.dim * len(self._lips_spec.windows) - off.shape[1])),
-                               len(self._lips_spec.windows))  # fmt: skip
+            n_win = len(self._lips_spec.windows)
+            lips, shape = off[:, : self._lips_off_width], off[:, self._lips_off_width :]
+            if shape.shape[1] == 0:
+                shape = np.zeros((len(off), self._n_shape * n_win))
+            off = side_by_side(lips, shape, n_win)
         return off
 
     def _au_features(self, frames: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
