@@ -2,7 +2,9 @@
 
 MODEL must come from ``avlips train FEATURES -o MODEL --heldout K --seed S``: its K held-out utterances (the same draw)
 are converted from speech, and their cues from the predicted ARKit weights compared frame by frame with the cues of
-the true video (both by :func:`avlips.visemes.frame_shapes`, hysteresis and minimum duration included). The decoders
+the true video (both by :func:`avlips.visemes.frame_shapes`, hysteresis and minimum duration included, X on the
+pauses of the utterance's audio as ``animate`` and ``evaluate`` give it: both agree there by construction, so every
+decoder below is fitted and scored on the speech frames, outside the pauses). The decoders
 are fitted and scored by 2-fold cross-validation over those K utterances (even against odd), never on their own
 utterances: a multinomial logistic regression from the predicted weights and the five viseme features to the true
 cue (per frame, no hysteresis), and the rules on the predicted weights mapped, name by name, onto the truth's
@@ -26,7 +28,7 @@ import numpy as np
 from sklearn.linear_model import LogisticRegression
 from sklearn.neural_network import MLPClassifier
 
-from avlips.avatar import avatar_track, shape_target
+from avlips.avatar import avatar_track, shape_target, speech_pauses
 from avlips.corpus import load_features_dir
 from avlips.model.convert import convert_targets
 from avlips.model.inputs import normalized_statics, utterance_streams
@@ -63,7 +65,7 @@ def main() -> None:
     target = shape_target(model)
     assert target.calibration is not None and target.basis.neutral_ is not None
     rate = model.feature_config.frame_rate
-    rows = []  # (predicted weights, true weights, true cues, rule cues, times) on the frames with a face
+    rows = []  # (predicted weights, true weights, true cues, rule cues, times, pauses) on the frames with a face
     for u in held:
         a = utterance_streams(u, model)
         pred = convert_targets(model, {"mfcc": a["mfcc"]}, "speech", shape=True)
@@ -73,13 +75,19 @@ def main() -> None:
         keep = np.asarray(u.face_valid, dtype=bool) & (times >= 0) & (times <= end)
         truth = target.calibration.weights(u.lip_shape - u.lip_neutral + target.basis.neutral_)
         weights = avatar_track(target, coefs, rate, np.clip(times, 0.0, end)).arkit
-        rows.append((weights[keep], truth[keep], frame_shapes(truth, times)[keep], frame_shapes(weights, times)[keep],
-                     times[keep]))  # fmt: skip
+        pauses = speech_pauses(target, u.mfcc, rate, times)
+        if pauses is None:
+            raise SystemExit(f"{args.model}: the model has no pause level (trained before it): train it again")
+        rows.append((weights[keep], truth[keep], frame_shapes(truth, times, pauses=pauses)[keep],
+                     frame_shapes(weights, times, pauses=pauses)[keep], times[keep], pauses[keep]))  # fmt: skip
     total = sum(len(r[2]) for r in rows)
     truth_cues = np.concatenate([r[2] for r in rows])
     print(f"{len(held)} utterances, {total} frames; true cues: "
           + ", ".join(f"{c} {np.mean(truth_cues == c):.1%}" for c in sorted(set(truth_cues))))  # fmt: skip
-    print(f"rules on the predicted weights: {sum((r[2] == r[3]).sum() for r in rows) / total:.1%}")
+    spoken = sum(int((~r[5]).sum()) for r in rows)
+    print(f"{total - spoken} frames in pauses (X in both), {spoken} speech frames")
+    print(f"rules on the predicted weights: {sum((r[2] == r[3]).sum() for r in rows) / total:.1%} of all frames, "
+          f"{sum((r[2] == r[3])[~r[5]].sum() for r in rows) / spoken:.1%} of the speech frames")  # fmt: skip
     halves = [
         ([r for i, r in enumerate(rows) if i % 2 != h], [r for i, r in enumerate(rows) if i % 2 == h]) for h in (0, 1)
     ]
@@ -92,22 +100,24 @@ def main() -> None:
         for fit, test in halves:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                lr = LogisticRegression(C=C, max_iter=2000).fit(np.vstack([features(r[0]) for r in fit]),
-                                                                np.concatenate([r[2] for r in fit]))  # fmt: skip
-            agree += sum(int((lr.predict(features(r[0])) == r[2]).sum()) for r in test)
-        print(f"logistic regression (C={C}): {agree / total:.1%}")
+                lr = LogisticRegression(C=C, max_iter=2000).fit(np.vstack([features(r[0][~r[5]]) for r in fit]),
+                                                                np.concatenate([r[2][~r[5]] for r in fit]))  # fmt: skip
+            agree += sum(int((lr.predict(features(r[0][~r[5]])) == r[2][~r[5]]).sum()) for r in test if (~r[5]).any())
+        print(f"logistic regression (C={C}): {agree / spoken:.1%} of the speech frames")
     agree = 0
     for fit, test in halves:
         source, dest = np.vstack([r[0] for r in fit]), np.vstack([r[1] for r in fit])
-        agree += sum(int((frame_shapes(quantile_map(source, dest, r[0]), r[4]) == r[2]).sum()) for r in test)
-    print(f"rules on the quantile-mapped weights: {agree / total:.1%}")
+        agree += sum(
+            int((frame_shapes(quantile_map(source, dest, r[0]), r[4], pauses=r[5]) == r[2])[~r[5]].sum()) for r in test
+        )
+    print(f"rules on the quantile-mapped weights: {agree / spoken:.1%} of the speech frames")
     if args.classifiers:
         speech_classifiers(model, [u for u in feats if u.id in trained], held)
 
 
 def speech_frames(model: LipsModel, u: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """At the frames of ``u``'s video with a face: the speech network's stacked inputs, its last hidden layer, and
-    the true cue (the rules on the video's own lip shape)."""
+    """At the speech frames (outside the pauses) of ``u``'s video with a face: the speech network's stacked inputs,
+    its last hidden layer, and the true cue (the rules on the video's own lip shape)."""
     target = shape_target(model)
     assert target.calibration is not None and target.basis.neutral_ is not None
     net = model.neural
@@ -117,10 +127,12 @@ def speech_frames(model: LipsModel, u: object) -> tuple[np.ndarray, np.ndarray, 
     rate = model.feature_config.frame_rate
     times = np.asarray(u.video_times, dtype=np.float64)  # type: ignore[attr-defined]
     end = (a.first_frame + len(x) - 1) / rate
-    keep = np.asarray(u.face_valid, dtype=bool) & (times >= 0) & (times <= end)  # type: ignore[attr-defined]
+    pauses = speech_pauses(target, u.mfcc, rate, times)  # type: ignore[attr-defined]
+    assert pauses is not None
+    keep = np.asarray(u.face_valid, dtype=bool) & (times >= 0) & (times <= end) & ~pauses  # type: ignore[attr-defined]
     idx = np.clip(np.round(times * rate).astype(int) - a.first_frame, 0, len(x) - 1)[keep]
     truth = target.calibration.weights(u.lip_shape - u.lip_neutral + target.basis.neutral_)  # type: ignore[attr-defined]
-    return x[idx], hidden[idx], frame_shapes(truth, times)[keep]
+    return x[idx], hidden[idx], frame_shapes(truth, times, pauses=pauses)[keep]
 
 
 def speech_classifiers(model: LipsModel, train: list[object], held: list[object]) -> None:
@@ -138,7 +150,8 @@ def speech_classifiers(model: LipsModel, train: list[object], held: list[object]
             clf.fit(np.vstack([f[k] for f in fit]), y_fit)
         held_acc = float(np.mean(clf.predict(np.vstack([f[k] for f in test])) == y_test))
         train_acc = float(np.mean(clf.predict(np.vstack([f[k] for f in fit])) == y_fit))
-        print(f"{name}, trained on {len(y_fit)} frames of {len(train)} utterances: {held_acc:.1%} "
+        print(f"{name}, trained on {len(y_fit)} speech frames of {len(train)} utterances: {held_acc:.1%} of the "
+              "held-out speech frames "
               f"(on its own training frames {train_acc:.1%})")  # fmt: skip
 
 
