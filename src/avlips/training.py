@@ -665,7 +665,7 @@ def fit_mode_experts(
     stay the mixtures', as MCTE leaves the shape's).
     """
     from avlips.model.convert import Converter
-    from avlips.model.experts import fit_experts
+    from avlips.model.experts import LinearExperts, fit_experts
 
     base = model.gmm
     cols = model.layout.indices((TARGET_STREAM,))
@@ -682,10 +682,18 @@ def fit_mode_experts(
         seqs = conv.mixture_sequences(queries)
         xs = [conv._stack(conv._inputs(*q)[0], conv.streams, slice(None)) for q in queries]
         valid = [p.em_frames for p in train]
-        fitted[mode] = fit_experts(xs, [p.lips_dynamic for p in train], seqs, base.means_[:, cols],
-                                   base.covariances_[:, cols], valid=valid)  # fmt: skip
+        ys, means, variances = [p.lips_dynamic for p in train], base.means_[:, cols], base.covariances_[:, cols]
+        if target is not None and shape_dyn is not None:  # one fit for both: each mixture's inputs solved once
+            ys = [np.hstack([y, s]) for y, s in zip(ys, shape_dyn, strict=True)]
+            means, variances = np.hstack([means, target.means]), np.hstack([variances, target.variances])
+        experts, resid = fit_experts(xs, ys, seqs, means, variances, valid=valid)
+        dy = len(cols)
+        lips = LinearExperts(
+            np.ascontiguousarray(experts.weight[:, :, :dy]), np.ascontiguousarray(experts.bias[:, :dy])
+        )
+        fitted[mode] = (lips, np.ascontiguousarray(resid[:, :dy]))
         if target is not None and shape_dyn is not None:
-            target.experts[mode] = fit_experts(xs, shape_dyn, seqs, target.means, target.variances, valid=valid)[0]
+            target.experts[mode] = LinearExperts(experts.weight[:, :, dy:].copy(), experts.bias[:, dy:].copy())
     for mode, (experts, resid) in fitted.items():  # every mode's, the full one's too: the GMM stays EM's density
         model.experts[mode] = experts
         model.mode_lips[mode] = (np.array(base.means_[:, cols], dtype=np.float64), resid)
