@@ -135,7 +135,7 @@ def test_the_calibration_survives_the_model_file_and_crafted_ones_are_refused(
     assert model.shape.pause_level is not None
     clip = grid_shape_features[0]
     assert np.median(clip.mfcc[:20, 0]) < model.shape.pause_level < np.percentile(clip.mfcc[:, 0], 90)
-    for value in (np.array(np.nan), np.zeros(2), np.array(-300, dtype=np.float32)):
+    for value in (np.array(np.nan), np.zeros(2), np.array(-300, dtype=np.float32), np.array(1e308)):
         save_npz(bad, {**arrays, "shape.pause_level": value}, meta)
         with pytest.raises(ModelFormatError, match="bad.npz: shape target pause_level must be one finite float64"):
             LipsModel.load(bad)

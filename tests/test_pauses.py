@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 
 from avlips.errors import InputShapeError
-from avlips.pauses import MAX_GAP, MIN_ACTIVITY, MIN_PAUSE, MIN_SEPARATION, fit_pause_level, pause_frames, pauses_at
+from avlips.pauses import (
+    MAX_GAP,
+    MIN_ACTIVITY,
+    MIN_PAUSE,
+    fit_pause_level,
+    pause_frames,
+    pauses_at,
+    recording_pause_level,
+)
 
 RATE = 100.0
 
@@ -21,10 +29,25 @@ def test_the_pause_level_splits_quiet_from_speech_frames() -> None:
 
 def test_no_level_where_the_frames_show_no_pauses() -> None:
     rng = np.random.default_rng(1)
-    assert fit_pause_level([rng.normal(-200, 0.2 * MIN_SEPARATION, 4000)]) is None  # speech only: one class
+    assert fit_pause_level([rng.normal(-200, 40, 4000)]) is None  # speech only: one class
     assert fit_pause_level([np.full(100, -300.0)]) is None
     assert fit_pause_level([]) is None
     assert fit_pause_level([np.array([np.nan, np.inf])]) is None
+
+
+def test_each_recording_splits_on_its_own_level_and_a_one_class_one_on_the_speakers() -> None:
+    rng = np.random.default_rng(2)
+    c0 = np.concatenate([rng.normal(-380, 15, 300), rng.normal(-200, 30, 400), rng.normal(-380, 15, 300)])
+    speaker = fit_pause_level([c0])
+    assert speaker is not None
+    quieter = c0 - 20 * np.sqrt(40)  # the same recording 20 dB quieter: every frame below the speaker's level
+    level = recording_pause_level(quieter, speaker)
+    assert level == pytest.approx(speaker - 20 * np.sqrt(40), abs=15)
+    np.testing.assert_array_equal(pause_frames(quieter, level, RATE), pause_frames(c0, speaker, RATE))
+    speech = rng.normal(-200, 30, 500)
+    assert recording_pause_level(speech, speaker) == speaker and not pause_frames(speech, speaker, RATE).any()
+    silence = rng.normal(-380, 15, 500)
+    assert recording_pause_level(silence, speaker) == speaker and pause_frames(silence, speaker, RATE).all()
 
 
 def test_only_runs_of_quiet_frames_at_least_the_minimum_pause_are_pauses() -> None:

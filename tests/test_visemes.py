@@ -125,6 +125,18 @@ def test_pauses_alone_are_x_and_x_is_chosen_nowhere_else() -> None:
     assert set(frame_shapes(w, t, pauses=everywhere, extended_shapes="GH").tolist()) == {"A"}  # X's basic shape
     cues = rhubarb_cues(w, t, pauses=pauses)
     assert cues[0] == MouthCue(0.0, 0.38, "X")
+    # a shape that a pause cuts shorter than the minimum duration (80 ms, 2 frames) takes its other neighbour's
+    w2, t2 = held(("C", 10), ("D", 6), ("X", 10))
+    cut = np.zeros(len(t2), bool)
+    cut[11:] = True  # the pause starts one frame into the run of C... and D is in it
+    assert "".join(frame_shapes(w2, t2, pauses=cut).tolist()) == "C" * 11 + "X" * 15
+    cut[:] = False
+    cut[1:] = True  # one frame of C at the recording's start, then the pause: X
+    assert set(frame_shapes(w2, t2, pauses=cut).tolist()) == {"X"}
+    cut[:] = False
+    cut[:9] = True
+    cut[10:] = True  # one speech frame between two pauses: X
+    assert set(frame_shapes(w2, t2, pauses=cut).tolist()) == {"X"}
     for bad in (np.zeros(len(t) - 1, bool), np.zeros(len(t)), np.zeros((len(t), 1), bool)):
         with pytest.raises(InputShapeError, match="pauses"):
             frame_shapes(w, t, pauses=bad)

@@ -85,13 +85,15 @@ def avatar_track(
 
 def speech_pauses(target: ShapeTarget, mfcc: np.ndarray | None, rate: float, times: np.ndarray) -> np.ndarray | None:
     """``(n,)`` bool: which of ``times`` lie in a pause of the speech whose MFCCs ``(Ta, n_mfcc)`` are at ``rate``
-    (:mod:`avlips.pauses`, the model's pause level); None without MFCCs or a pause level."""
-    from avlips.pauses import pause_frames, pauses_at
+    (:mod:`avlips.pauses`: the recording's own pause level, else the model's); None without MFCCs or a model pause
+    level (a model from before it)."""
+    from avlips.pauses import pause_frames, pauses_at, recording_pause_level
 
     if mfcc is None or target.pause_level is None:
         return None
-    m = np.asarray(mfcc, dtype=np.float64)
-    return pauses_at(pause_frames(m[:, 0], target.pause_level, rate), rate, np.asarray(times, dtype=np.float64))
+    c0 = np.asarray(mfcc, dtype=np.float64)[:, 0]
+    level = recording_pause_level(c0, target.pause_level)
+    return pauses_at(pause_frames(c0, level, rate), rate, np.asarray(times, dtype=np.float64))
 
 
 def write_avatar(

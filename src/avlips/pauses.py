@@ -9,10 +9,13 @@ frames at least :data:`MIN_PAUSE` long.
 
 ``c0`` is the orthonormal DCT's first coefficient of the log mel spectrum (:mod:`avlips.features.audio`):
 ``sqrt(n_mels)`` times the mean mel band level in dB, so it follows the recording's loudness. The pause level is the
-Otsu split of the speaker's training frames' ``c0`` (the threshold that best separates the two classes, pauses and
-speech, of their histogram), fitted at training and kept in the model
-(:attr:`avlips.model.shape.ShapeTarget.pause_level`). It assumes the training recordings' level: audio recorded much
-quieter reads as pauses.
+Otsu split of the frames' ``c0`` (the threshold that best separates the two classes of their histogram, pauses and
+speech): each recording's own (:func:`recording_pause_level`), so that a recording made quieter or louder than the
+training ones still finds its pauses, and where the recording shows no two classes (all speech, all silence, or too
+short) the speaker's, fitted at training on the training audio and kept in the model
+(:attr:`avlips.model.shape.ShapeTarget.pause_level`). Two classes are there when the split explains at least
+:data:`MIN_BIMODALITY` of the variance (Otsu's effectiveness, unit-free: 0.64 for one Gaussian class, 0.75 for a
+uniform one, 0.77-0.93 for GRID s1's 360 utterances).
 """
 
 from __future__ import annotations
@@ -28,17 +31,16 @@ MIN_PAUSE = 0.35
 #: Rhubarb's voice activity: quiet gaps up to 10 cs are filled, sounds shorter than 5 cs dropped.
 MAX_GAP = 0.10
 MIN_ACTIVITY = 0.05
-#: Below this gap between the two classes' mean ``c0`` (6 dB on 40 mel bands) the training audio has no distinct
-#: pauses, and no pause level is fitted.
-MIN_SEPARATION = 6.0 * np.sqrt(40)
+#: The share of the frames' variance that the split between pauses and speech must explain (see the module docstring).
+MIN_BIMODALITY = 0.75
 _BINS = 256
 
 
 def fit_pause_level(c0: Sequence[np.ndarray]) -> float | None:
-    """The Otsu split of the training frames' ``c0`` (one array per recording), or None if they show no pauses.
+    """The Otsu split of the frames' ``c0`` (one array per recording), or None if they show no pauses.
 
-    None where the frames have fewer than two distinct values or the two classes' means are closer than
-    :data:`MIN_SEPARATION`.
+    None where the frames have fewer than two distinct finite values or the split explains less than
+    :data:`MIN_BIMODALITY` of their variance (one class: all speech or all silence).
     """
     x = np.concatenate([np.asarray(c, dtype=np.float64).ravel() for c in c0]) if len(c0) else np.empty(0)
     x = x[np.isfinite(x)]
@@ -52,12 +54,19 @@ def fit_pause_level(c0: Sequence[np.ndarray]) -> float | None:
     with np.errstate(divide="ignore", invalid="ignore"):
         mean_below = sum_below / below
         mean_above = (float(np.sum(hist * centres)) - sum_below) / above
-        between = below * above * (mean_below - mean_above) ** 2  # Otsu's between-class variance (times N^2)
+        between = below * above * (mean_below - mean_above) ** 2 / x.size**2  # Otsu's between-class variance
     between[~np.isfinite(between)] = -1.0
     k = int(np.argmax(between))
-    if mean_above[k] - mean_below[k] < MIN_SEPARATION:
+    if between[k] < MIN_BIMODALITY * float(x.var()):
         return None
     return float(edges[k + 1])
+
+
+def recording_pause_level(c0: np.ndarray, speaker_level: float) -> float:
+    """The pause level of one recording: its own split (:func:`fit_pause_level`), or ``speaker_level`` where it
+    shows no two classes."""
+    own = fit_pause_level([np.asarray(c0, dtype=np.float64)])
+    return own if own is not None else float(speaker_level)
 
 
 def pause_frames(c0: np.ndarray, level: float, rate: float, *, min_pause: float = MIN_PAUSE) -> np.ndarray:

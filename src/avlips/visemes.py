@@ -39,6 +39,8 @@ speaker's pause level) X is the shape of exactly those frames, and every other f
 out of the prototypes. Without ``pauses`` (no audio, or a model from before the pause level) X is one more prototype:
 the lips closed and relaxed.
 
+A shape that a pause cuts shorter than the minimum duration takes its other neighbour's shape.
+
 Per frame the nearest prototype is the candidate; the shape held so far stays while its distance is within
 ``hysteresis`` of the nearest one, and a new shape takes over only once it has been the candidate for
 ``min_duration`` seconds in a row (it then starts where it first was the candidate): cues do not flicker from frame
@@ -255,10 +257,26 @@ def frame_shapes(
     out[:] = [letters[k] for k in chosen]
     if pauses is not None:
         out[pauses] = "X"
+        _absorb_cut_shapes(out, needed)
     for shape, basic in BASIC_OF.items():
         if shape not in allowed:
             out[out == shape] = basic
     return out
+
+
+def _absorb_cut_shapes(shapes: np.ndarray, needed: int) -> None:
+    """In place: a shape that a pause cut shorter than ``needed`` frames (a run beside an X) becomes its other
+    neighbour's shape (X where that is X too, or the recording's end), so that no cue is shorter than the minimum."""
+    change = np.flatnonzero(shapes[1:] != shapes[:-1]) + 1
+    starts, stops = np.concatenate([[0], change]), np.concatenate([change, [len(shapes)]])
+    values = [str(shapes[i]) for i in starts]
+    for i, (lo, hi) in enumerate(zip(starts.tolist(), stops.tolist(), strict=True)):
+        left = values[i - 1] if i > 0 else None
+        right = values[i + 1] if i + 1 < len(values) else None
+        if values[i] == "X" or hi - lo >= needed or "X" not in (left, right):
+            continue
+        other = right if left == "X" else left
+        shapes[lo:hi] = other if other is not None else "X"
 
 
 def _check_times(times: np.ndarray, n: int) -> np.ndarray:

@@ -121,6 +121,14 @@ def test_crafted_shape_arrays_are_refused(model: LipsModel, tmp_path: Path) -> N
                                                           "experts.other.bias"]})  # fmt: skip
     with pytest.raises(ModelFormatError, match="bad-mode.npz: lip-shape experts of mode 'other', whose lips have none"):
         LipsModel.load(bad)
+    # the messages name the shape's arrays as the file does, not the lips' of the same mode
+    save_npz(bad, {**arrays, "shape.experts.speech.bias": np.zeros((1, 2))}, meta)
+    with pytest.raises(ModelFormatError, match=r"array shape\.experts\.speech\.bias must be float64"):
+        LipsModel.load(bad)
+    listed = {**meta, "shape": [*meta["shape"], "experts.speech.foo"]}
+    save_npz(bad, {**arrays, "shape.experts.speech.foo": np.zeros(1)}, listed)
+    with pytest.raises(ModelFormatError, match=r"unknown shape target arrays \['experts\.speech\.foo'\]"):
+        LipsModel.load(bad)
     # a neural converter with a head of another width than the shape target
     model2 = dataclasses.replace(model, shape=None)
     with pytest.raises(ModelFormatError, match="lip-shape head has 6 components, the model's lip-shape target 0"):

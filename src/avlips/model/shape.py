@@ -47,6 +47,10 @@ def side_by_side(a: np.ndarray, b: np.ndarray, n_windows: int) -> np.ndarray:
     return np.concatenate([a.reshape(n, n_windows, -1), b.reshape(n, n_windows, -1)], axis=2).reshape(n, -1)
 
 
+#: Largest pause level a model file may hold: c0 of +-100 dB mean mel levels on the most mel bands settings allow.
+MAX_PAUSE_LEVEL = 1e4
+
+
 @dataclass
 class ShapeTarget:
     """The lip-shape basis and the GMM components' shape statistics.
@@ -216,18 +220,25 @@ class ShapeTarget:
         pause_level = None
         if "pause_level" in arrays:
             p = np.asarray(arrays["pause_level"])
-            if p.dtype != np.float64 or p.shape != () or not np.isfinite(p):
-                raise ModelFormatError(f"{source}: shape target pause_level must be one finite float64, got "
-                                       f"{p.dtype} {p.shape}")  # fmt: skip
+            if p.dtype != np.float64 or p.shape != () or not np.isfinite(p) or abs(float(p)) > MAX_PAUSE_LEVEL:
+                raise ModelFormatError(
+                    f"{source}: shape target pause_level must be one finite float64 within +-{MAX_PAUSE_LEVEL:g} "
+                    f"(an MFCC c0), got {p.dtype} {p.shape} {p!r:.40}"
+                )
             pause_level = float(p)
         experts = {}
         inputs = dict(expert_inputs or {})
+        named = {f"shape.{k}": v for k, v in arrays.items() if k.startswith("experts.")}  # as the file names them
         for mode in sorted({k.split(".")[1] for k in arrays if k.startswith("experts.") and k.count(".") == 2}):
             if mode not in inputs:
                 raise ModelFormatError(f"{source}: lip-shape experts of mode {mode!r}, whose lips have none")
             want = (n_mixtures, inputs[mode], shape[1])
-            experts[mode] = LinearExperts.from_arrays(arrays, f"experts.{mode}", want, source)
-        malformed = [k for k in arrays if k.startswith("experts.") and k.count(".") != 2]
+            experts[mode] = LinearExperts.from_arrays(named, f"shape.experts.{mode}", want, source)
+        malformed = [
+            k
+            for k in arrays
+            if k.startswith("experts.") and (k.count(".") != 2 or k.rsplit(".", 1)[1] not in ("weight", "bias"))
+        ]
         if malformed:
             raise ModelFormatError(f"{source}: unknown shape target arrays {sorted(malformed)[:5]}")
         return cls(
