@@ -19,8 +19,8 @@ from avlips.errors import AvlipsError
 from avlips.evaluation.report import render_markdown, summarise_seeds, write_text
 from avlips.fileio import check_output, writable_folder, write_json
 
-#: A report.json larger than this is no report of ours (a 3-mode open protocol's is about 1 MB).
-MAX_REPORT_BYTES = 256 * 1024 * 1024
+#: A report.json larger than this is no report of ours (a 3-mode open protocol's is about 1.2 MB).
+MAX_REPORT_BYTES = 32 * 1024 * 1024
 #: What must agree between the merged reports (``info`` keys beside the whole ``settings`` but its seed).
 SAME_INFO = ("engine", "n_utterances", "feature_config")
 
@@ -34,6 +34,8 @@ def read_report(folder: str | os.PathLike[str]) -> dict[str, Any]:
         size = path.stat().st_size
     except OSError as exc:
         raise AvlipsError(f"{path}: no report here ({exc.strerror or exc})") from exc
+    if not path.is_file():
+        raise AvlipsError(f"{path}: not a regular file")
     if size > MAX_REPORT_BYTES:
         raise AvlipsError(f"{path}: {size} bytes is too large for a report.json (at most {MAX_REPORT_BYTES})")
     try:
@@ -48,8 +50,35 @@ def read_report(folder: str | os.PathLike[str]) -> dict[str, Any]:
         and isinstance(doc["settings"].get("seed"), int)
     ):
         raise AvlipsError(f"{path}: not an `avlips evaluate` report (settings, seed, results and info expected)")
-    doc["_path"] = str(path)
+    for e in doc["results"]:
+        if not (
+            isinstance(e, dict)
+            and all(isinstance(e.get(k), str) for k in ("protocol", "mode", "criterion"))
+            and (e.get("mse") is None or isinstance(e.get("mse"), (int, float)))
+            and "mse" in e
+        ):
+            raise AvlipsError(f"{path}: a malformed result {e!r:.120}")
+    avatar = doc.get("avatar") or []
+    if not isinstance(avatar, list) or not all(
+        isinstance(a, dict) and all(isinstance(a.get(k), str) for k in ("protocol", "mode", "converter"))
+        for a in avatar
+    ):
+        raise AvlipsError(f"{path}: malformed avatar scores")
+    if doc.get("seeds") is not None:
+        raise AvlipsError(f"{path}: already a report over seeds {doc['seeds'].get('seeds')!r:.60}; merge seed reports")
+    doc["_path"] = str(path.absolute())
     return doc
+
+
+def _rows(report: dict[str, Any]) -> tuple[set[tuple[Any, ...]], set[tuple[Any, ...]]]:
+    """The result rows a report holds, and its avatar rows with their score names: what a merge must find in each."""
+    results = {(e["protocol"], e["mode"], e["criterion"], e.get("mixtures")) for e in report["results"]}
+    avatar = {(a["protocol"], a["mode"], a["converter"], *sorted(a)) for a in report.get("avatar") or []}
+    return results, avatar
+
+
+def _test_ids(report: dict[str, Any]) -> list[str]:
+    return sorted(i for f in report.get("folds") or [] if isinstance(f, dict) for i in f.get("test_ids") or [])
 
 
 def merge_reports(folders: Sequence[str | os.PathLike[str]], report_dir: str | os.PathLike[str]) -> dict[str, Any]:
@@ -58,15 +87,26 @@ def merge_reports(folders: Sequence[str | os.PathLike[str]], report_dir: str | o
     Raises
     ------
     AvlipsError
-        Fewer than two reports, a report that is unreadable or not an evaluation, two of the same seed, reports
-        of different evaluations (naming the first setting that differs), or a report folder among the inputs.
+        Fewer than two reports, a report that is unreadable, not an evaluation or already over seeds, two of the
+        same seed, reports of different evaluations (a setting, the engine, the features, the result rows, the
+        avatar scores or the test utterances differ), a report folder among the inputs, or an output folder that
+        holds a seed's own report.
     """
     if len(folders) < 2:
         raise AvlipsError(f"--merge needs the reports of two seeds or more, got {len(folders)}")
     out = writable_folder(report_dir, what="the report folder", create=False)
     reports = [read_report(f) for f in folders]
     for name in ("report.json", "report.md"):
-        check_output(out / name, what="report file", inputs={f"report {r['_path']}": r["_path"] for r in reports})
+        check_output(
+            out / name, what="report file", inputs={f"seed report {i + 1}": r["_path"] for i, r in enumerate(reports)}
+        )
+    if (out / "report.json").exists():
+        try:
+            merged_before = "merged_from" in json.loads((out / "report.json").read_text(encoding="utf-8"))["info"]
+        except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+            merged_before = False
+        if not merged_before:  # a seed's own report (and its figures) would be overwritten
+            raise AvlipsError(f"{out / 'report.json'}: a report is there already; merge into another folder")
     first = reports[0]
     seen: dict[int, str] = {}
     for r in reports:
@@ -74,6 +114,12 @@ def merge_reports(folders: Sequence[str | os.PathLike[str]], report_dir: str | o
         if seed in seen:
             raise AvlipsError(f"{r['_path']}: seed {seed} again (also {seen[seed]}); merge one report per seed")
         seen[seed] = r["_path"]
+        if _rows(r) != _rows(first):
+            raise AvlipsError(
+                f"{r['_path']}: other results or avatar scores than {first['_path']} (another version or evaluation)"
+            )
+        if _test_ids(r) != _test_ids(first):
+            raise AvlipsError(f"{r['_path']}: other test utterances than {first['_path']}")
         for key in sorted(set(first["settings"]) | set(r["settings"])):
             if key != "seed" and first["settings"].get(key) != r["settings"].get(key):
                 raise AvlipsError(
@@ -85,12 +131,17 @@ def merge_reports(folders: Sequence[str | os.PathLike[str]], report_dir: str | o
                 raise AvlipsError(f"{r['_path']}: another evaluation than {first['_path']} (info.{key} differs)")
     seeds = [r["settings"]["seed"] for r in reports]
     summary = {k: v for k, v in first.items() if k != "_path"}
-    summary["seeds"] = summarise_seeds(reports, seeds)
     summary["info"] = {
         **first["info"],
         "merged_from": [r["_path"] for r in reports],
         "seconds_per_seed": [r["info"].get("seconds") for r in reports],
     }
+    try:  # everything is made before anything is written
+        summary["seeds"] = summarise_seeds(reports, seeds)
+        markdown = render_markdown(summary, figures=[])
+    except (KeyError, TypeError, ValueError, ZeroDivisionError) as exc:
+        names = ", ".join(r["_path"] for r in reports)
+        raise AvlipsError(f"cannot merge {names}: a report lacks what `avlips evaluate` writes ({exc!r:.80})") from exc
     write_json(out / "report.json", summary)
-    write_text(out / "report.md", render_markdown(summary, figures=[]))
+    write_text(out / "report.md", markdown)
     return summary
