@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from avlips.corpus import load_features_dir
+from avlips.evaluation.avatar_metrics import AVATAR_KEYS
 from avlips.evaluation.folds import leave_k_out_folds
 from avlips.evaluation.score import score_model
 from avlips.model.convert import convert_targets
@@ -28,8 +29,8 @@ from avlips.training import TrainSettings, train_model
 MODES = ("speech", "speech+au")
 
 
-def conversion_seconds(model, bare, utts, repeats: int = 15) -> tuple[float, float]:  # type: ignore[no-untyped-def]
-    """Seconds to convert every utterance in both modes with the model's default converter, with the lip shape
+def conversion_seconds(model, bare, utts, repeats: int = 15, converter=None) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """Seconds to convert every utterance in both modes with ``converter`` (the model's default), with the lip shape
     (``model``) and without (``bare``): interleaved, one BLAS thread (threaded BLAS on a busy 2-core machine only
     spins: 10x slower and noisy), the median of ``repeats``."""
     from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
@@ -42,7 +43,7 @@ def conversion_seconds(model, bare, utts, repeats: int = 15) -> tuple[float, flo
                 t0 = time.perf_counter()
                 for a in streams:
                     for mode in MODES:
-                        convert_targets(m, a, mode, au_missing=~a.face_valid, shape=shape)
+                        convert_targets(m, a, mode, au_missing=~a.face_valid, shape=shape, converter=converter)
                 times[shape].append(time.perf_counter() - t0)
     return float(np.median(times[True])), float(np.median(times[False]))
 
@@ -81,6 +82,10 @@ def main() -> None:
                 "train_s_without": time.perf_counter() - t1,
             }
             cost["convert_s_with_shape"], cost["convert_s_without"] = conversion_seconds(model, bare, test)
+            # the GMM converts the shape with its own linear experts
+            cost["gmm_convert_s_with_shape"], cost["gmm_convert_s_without"] = conversion_seconds(
+                model, bare, test, converter="gmm"
+            )
             print(json.dumps(cost), flush=True)
             if args.cost_only:
                 break
@@ -95,23 +100,23 @@ def main() -> None:
             if not rows:
                 continue
             stats = {}
-            for key in ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement"):
+            for key in AVATAR_KEYS:
                 v = np.array([r[key] for r in rows], dtype=np.float64)
                 stats[key] = {"mean": float(np.nanmean(v)), "std_over_folds": float(np.nanstd(v))}
             summary.append({"mode": mode, "converter": conv, "folds": len(rows), **stats})
     args.output.write_text(
         json.dumps({"folds": picked, "cost": cost, "summary": summary, "results": results}, indent=1)
     )
-    print("\n| mode | converter | jawOpen corr | mouth-set corr | all-names corr | Rhubarb agreement |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("\n| mode | converter | jawOpen corr | mouth-set corr | all-names corr | Rhubarb agreement | speech frames |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for s in summary:
-        cells = [f"{s[k]['mean']:.3f} ± {s[k]['std_over_folds']:.3f}" for k in
-                 ("jaw_open_corr", "mouth_set_corr", "all_names_corr", "rhubarb_agreement")]  # fmt: skip
+        cells = [f"{s[k]['mean']:.3f} ± {s[k]['std_over_folds']:.3f}" for k in AVATAR_KEYS]
         print(f"| {s['mode']} | {s['converter']} | " + " | ".join(cells) + " |")
     if cost:
         print(f"\ntraining {cost['train_s_with_shape']:.0f} s with the lip shape, {cost['train_s_without']:.0f} s "
               f"without ({cost['train_s_with_shape'] / cost['train_s_without']:.3f}x); conversion "
-              f"{cost['convert_s_with_shape'] / cost['convert_s_without']:.3f}x")  # fmt: skip
+              f"{cost['convert_s_with_shape'] / cost['convert_s_without']:.3f}x (the GMM's "
+              f"{cost['gmm_convert_s_with_shape'] / cost['gmm_convert_s_without']:.3f}x)")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -64,10 +64,18 @@ class LinearExperts:
             raise InputShapeError(
                 f"expert inputs must be (T, {self.input_dim}) with one mixture per frame, got {x.shape}, {seq.shape}"
             )
-        out = self.bias[seq].copy()
-        for m in np.unique(seq):  # one product per mixture used: (T_m, Dx) @ (Dx, Dy)
-            rows = seq == m
-            out[rows] += x[rows] @ self.weight[m]
+        # one product per mixture used, (T_m, Dx) @ (Dx, Dy), on the frames sorted by mixture: contiguous slices
+        # instead of a mask over every frame per mixture
+        order = np.argsort(seq, kind="stable")
+        ordered = seq[order]
+        xs = x[order]
+        sorted_out = self.bias[ordered]
+        cuts = (np.flatnonzero(np.diff(ordered)) + 1).tolist()
+        for lo, hi in zip([0, *cuts], [*cuts, len(seq)], strict=True):
+            if hi > lo:  # (no frames: no slice)
+                sorted_out[lo:hi] += xs[lo:hi] @ self.weight[ordered[lo]]
+        out = np.empty_like(sorted_out)
+        out[order] = sorted_out
         return out
 
     def all_offsets(self, x: np.ndarray) -> np.ndarray:
