@@ -2,7 +2,7 @@
 
 Rhubarb's X is not a lip geometry but a time of the recording: "used for pauses in speech" (its README), given to
 every pause of at least 35 cs (shorter ones hold or relax the shape around them; Rhubarb's ``pauseAnimation``).
-A frame of the audio is quiet when its MFCC ``c0`` is below the speaker's **pause level**. As Rhubarb's voice
+A frame of the audio is quiet when its MFCC ``c0`` is below the recording's **pause level** (below). As Rhubarb's voice
 activity detection does, quiet gaps of at most :data:`MAX_GAP` inside speech are filled and bursts of sound shorter
 than :data:`MIN_ACTIVITY` (a click, a breath) dropped; a frame is then in a pause when it lies in a run of quiet
 frames at least :data:`MIN_PAUSE` long.
@@ -71,7 +71,7 @@ def recording_pause_level(c0: np.ndarray, speaker_level: float) -> float:
 
 def pause_frames(c0: np.ndarray, level: float, rate: float, *, min_pause: float = MIN_PAUSE) -> np.ndarray:
     """``(T,)`` bool: the audio frames (``c0`` at ``rate`` frames/s) in a run below ``level`` at least ``min_pause``
-    seconds long."""
+    seconds long, after Rhubarb's smoothing of voice activity (the module docstring)."""
     c = np.asarray(c0, dtype=np.float64)
     if c.ndim != 1:
         raise InputShapeError(f"c0 must be one value per frame (T,), got {c.shape}")

@@ -35,7 +35,7 @@ X     idle, lips closed and relaxed (pauses)                 (0, 0, 0, 0, 0)
 
 **X is a time, not a geometry, where the audio is known.** Rhubarb gives its idle shape to the pauses in speech of
 at least 35 cs and nothing else; with ``pauses`` (:mod:`avlips.pauses`: the audio's frames in such a pause, from the
-speaker's pause level) X is the shape of exactly those frames, and every other frame is read off the lips with X left
+recording's pause level) X is the shape of exactly those frames, and every other frame is read off the lips with X left
 out of the prototypes. Without ``pauses`` (no audio, or a model from before the pause level) X is one more prototype:
 the lips closed and relaxed.
 

@@ -72,8 +72,9 @@ class ShapeTarget:
         means alone, as in models from before them).
     pause_level
         The speaker's pause level (:mod:`avlips.pauses`: the MFCC ``c0`` below which a frame is quiet), fitted on the
-        training audio; Rhubarb's idle shape X is given to the pauses it finds. None in models from before it, or
-        where the training audio showed no pauses: X is then read off the lip geometry (:mod:`avlips.visemes`).
+        training audio: a recording that shows no two levels of its own is split there, and Rhubarb's idle shape X
+        is given to the pauses found. None in models from before it, or where the training audio showed no pauses:
+        X is then read off the lip geometry (:mod:`avlips.visemes`).
     """
 
     basis: LipShapeBasis
