@@ -720,7 +720,8 @@ def test_seed_reports_run_apart_merge_into_the_report_over_seeds(tmp_path: Path)
     assert merged["seeds"] == json.loads(json.dumps(summarise_seeds(reports, (0, 1, 2))))  # as --seeds makes it
     assert merged["results"] == reports[0]["results"] and merged["info"]["seconds_per_seed"] == [1.0, 2.0, 3.0]
     assert json.loads((tmp_path / "all" / "report.json").read_text())["seeds"]["seeds"] == [0, 1, 2]
-    assert "Over 3 seeds (0, 1, 2)" in (tmp_path / "all" / "report.md").read_text()
+    text = (tmp_path / "all" / "report.md").read_text()
+    assert "Over 3 seeds (0, 1, 2)" in text and "Merged from 3 seed reports" in text
     assert main(["evaluate", "--merge", *map(str, folders[:2]), "-o", str(tmp_path / "two"), "-q"]) == 0
     assert "Over 2 seeds (0, 1)" in (tmp_path / "two" / "report.md").read_text()
 

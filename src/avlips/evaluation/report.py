@@ -371,6 +371,12 @@ def render_markdown(summary: Mapping[str, Any], *, figures: Sequence[str] = ()) 
             f"avlips {info.get('version', '?')}; seed {s['seed']}; leave-{s['holdout']}-out for the open set; "
             f"wall time {info.get('seconds', 0.0):.0f} s with {info.get('jobs', 1)} job(s)."
         )
+        merged = info.get("merged_from")
+        if merged:  # avlips evaluate --merge: the tables are the first seed's, "Over N seeds" all of them
+            lines.append(
+                f"Merged from {len(merged)} seed reports ({', '.join(map(str, merged))}): the tables are seed "
+                f"{s['seed']}'s, the section over seeds all of theirs."
+            )
         training = info.get("engine", {}).get("training", {}) if isinstance(info.get("engine"), dict) else {}
         if "gmm_experts" in training:  # the paper's Table 1 is the plain GMM's (Eq. 10)
             lines.append(
