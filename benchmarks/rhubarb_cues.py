@@ -2,8 +2,9 @@
 and what a stronger jitter filter (larger minimum full scales of the ARKit calibration) would do.
 
 A default model (the neural converter) is trained on one open-protocol fold's training utterances; on its 20 test
-utterances the cues from speech are compared frame by frame with the cues measured on each utterance's own video,
-both through the model's calibration, then through calibrations whose minimum full scales (all names but jawOpen)
+utterances the cues from speech are compared frame by frame with the cues measured on each utterance's own video
+(X on the pauses of the utterance's audio in both, as ``avlips evaluate`` compares them), both through the model's
+calibration, then through calibrations whose minimum full scales (all names but jawOpen)
 are multiplied, refitted on the same training shapes. ``--gains`` also widens the predicted lip shape before the
 cue rules (its coefficients times each gain; 1 is the plain prediction); ``--inner K`` scores on K utterances drawn
 from the fold's training set (seeded) with a model trained on the others, so that a gain can be chosen without the
@@ -20,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avlips.avatar import avatar_track
+from avlips.avatar import avatar_track, speech_pauses
 from avlips.blendshapes import MIN_FULL_SCALE, BlendshapeCalibration
 from avlips.corpus import load_features_dir
 from avlips.evaluation.folds import leave_k_out_folds
@@ -65,10 +66,11 @@ def main() -> None:
         minima = {k: v * scale for k, v in MIN_FULL_SCALE.items() if k != "jawOpen"}
         cal = BlendshapeCalibration.fit(recon, basis.neutral_, min_full=minima)
         x, y = [], []
-        for p, s, vt in zip(pred, truth, times, strict=True):
+        for p, s, vt, u in zip(pred, truth, times, test, strict=True):
             duration = float(vt[-1]) + 1.0 / test[0].fps
-            x.append(cues_at(rhubarb_cues(cal.weights(s), vt, duration=duration), vt))
-            y.append(cues_at(rhubarb_cues(cal.weights(p), vt, duration=duration), vt))
+            pauses = speech_pauses(target, u.mfcc, rate, vt)  # X on the audio's pauses in both, as evaluate has it
+            x.append(cues_at(rhubarb_cues(cal.weights(s), vt, duration=duration, pauses=pauses), vt))
+            y.append(cues_at(rhubarb_cues(cal.weights(p), vt, duration=duration, pauses=pauses), vt))
         true, got = np.concatenate(x), np.concatenate(y)
         top, n_top = Counter(true.tolist()).most_common(1)[0]
         wrong = true != got
