@@ -78,6 +78,24 @@ def test_animate_writes_every_avatar_format(model_file: Path, s1_videos: list[Pa
 
 
 @pytest.mark.realdata
+def test_the_pauses_do_not_depend_on_the_recording_level(
+    model_file: Path, s1_videos: list[Path], tmp_path: Path
+) -> None:
+    from avlips.media import Audio, read_audio, write_audio
+
+    audio = read_audio(s1_videos[4])
+    idle = {}
+    for gain in (1.0, 0.1, 3.0):  # -20 dB and +10 dB: each recording is split on its own level
+        wav = tmp_path / f"gain{gain}.wav"
+        write_audio(wav, Audio(np.clip(audio.samples * gain, -1, 1).astype(np.float32), audio.sample_rate))
+        out = tmp_path / f"gain{gain}.json"
+        animate(model_file, audio=wav, output=out, format="rhubarb-json")
+        cues, _, _ = read_rhubarb_json(out)
+        idle[gain] = [(c.start, c.end) for c in cues if c.value == "X"]
+    assert idle[1.0] and idle[0.1] == idle[1.0] and idle[3.0] == idle[1.0]
+
+
+@pytest.mark.realdata
 def test_an_npz_keeps_the_avatar_outputs_at_the_feature_rate(
     model_file: Path, s1_videos: list[Path], tmp_path: Path
 ) -> None:
