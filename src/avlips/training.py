@@ -678,9 +678,9 @@ def fit_mode_experts(
     fitted = {}
     for mode in modes:
         conv = Converter(base, mode, stream_weights=model.stream_weights or None, experts={})
-        queries = [(p.inputs, None if mode == "speech" else ~p.valid) for p in train]
-        seqs = conv.mixture_sequences(queries)
-        xs = [conv._stack(conv._inputs(*q)[0], conv.streams, slice(None)) for q in queries]
+        prepared = [conv._inputs(p.inputs, None if mode == "speech" else ~p.valid) for p in train]  # once
+        seqs = conv._sequences(prepared)
+        xs = [conv._stack(frames, conv.streams, slice(None)) for frames, _, _ in prepared]
         valid = [p.em_frames for p in train]
         ys, means, variances = [p.lips_dynamic for p in train], base.means_[:, cols], base.covariances_[:, cols]
         if target is not None and shape_dyn is not None:  # one fit for both: each mixture's inputs solved once

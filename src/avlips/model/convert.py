@@ -322,7 +322,12 @@ class Converter:
         The dynamic features are taken per utterance; the frames are then scored together (the posteriors are per
         frame), which saves the per-call cost of many short utterances.
         """
-        prepared = [self._inputs(inputs, au_missing) for inputs, au_missing in utterances]
+        return self._sequences([self._inputs(inputs, au_missing) for inputs, au_missing in utterances])
+
+    def _sequences(
+        self, prepared: Sequence[tuple[Mapping[str, np.ndarray], np.ndarray | None, int]]
+    ) -> list[np.ndarray]:
+        """:meth:`mixture_sequences` of utterances whose inputs :meth:`_inputs` has prepared."""
         if not prepared:
             return []
         keys = {tuple(sorted(frames)) for frames, _, _ in prepared}

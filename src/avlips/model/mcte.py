@@ -256,15 +256,15 @@ def _prepare(
         truths.append((y, mask))
         queries.append((inputs, None if mask is None else ~mask))
     try:
-        seqs = conv.mixture_sequences(queries)
+        prepared = [conv._inputs(*q) for q in queries]  # once: the sequences and the experts' offsets read them
+        seqs = conv._sequences(prepared)
     except InputShapeError as exc:
         raise InputShapeError(f"{what} utterances: {exc}") from exc
     out = []
-    for seq, (y, mask), query in zip(seqs, truths, queries, strict=True):
+    for seq, (y, mask), (frames, lost, _) in zip(seqs, truths, prepared, strict=True):
         weight = None if mask is None or mask.all() else mask[:, None].astype(np.float64)
         offset = x = own = None
         if conv.experts is not None:  # fixed per frame, as the sequence is (computed once)
-            frames, lost, _ = conv._inputs(*query)
             offset = conv.expert_offsets(frames, lost, seq)
             if refine_experts:  # the mode's own experts change: their part is recomputed per update
                 x = conv._stack(frames, conv.streams, slice(None))
@@ -406,10 +406,9 @@ def train_mcte(
     # the experts' weights refined beside the means: a copy (the model's stay as they are); fixed ones are in the
     # utterances' offsets already
     ex = LinearExperts(conv.experts.weight.copy(), conv.experts.bias.copy()) if refine and conv.experts else None
-    fixed = ex
-    result.loss_history.append(_mean_loss(mu, theta, train, windows, fixed))
+    result.loss_history.append(_mean_loss(mu, theta, train, windows, ex))
     if held:
-        result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows, fixed))
+        result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows, ex))
     if callback is not None:
         callback(0, result.loss_history[0])
     criterion = result.heldout_loss_history if held else result.loss_history
@@ -419,7 +418,7 @@ def train_mcte(
         for i in rng.permutation(len(train)):
             u = train[i]
             T = u.y.shape[0]
-            _, r, factor, E, P, y_hat = _forward(mu, theta, u, windows, fixed)
+            _, r, factor, E, P, y_hat = _forward(mu, theta, u, windows, ex)
             g_E, g_theta = _frame_gradients(r, factor, E, P, y_hat, u.used, windows)
             step = 1.0 / (1.0 + n / N0)
             # trust region: no mean moves by more than one standard deviation of its Gaussian per update
@@ -434,9 +433,9 @@ def train_mcte(
                 theta -= np.clip((eps_theta * step / (T * s2)) * G, -_MAX_THETA_STEP, _MAX_THETA_STEP)
                 np.clip(theta, theta0 - _MAX_THETA_DRIFT, theta0 + _MAX_THETA_DRIFT, out=theta)
             n += 1
-        result.loss_history.append(_mean_loss(mu, theta, train, windows, fixed))
+        result.loss_history.append(_mean_loss(mu, theta, train, windows, ex))
         if held:
-            result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows, fixed))
+            result.heldout_loss_history.append(_mean_loss(mu, theta, held, windows, ex))
         if callback is not None:
             callback(epoch, result.loss_history[-1])
         if not np.isfinite(criterion[-1]):
