@@ -401,22 +401,14 @@ class LipsModel:
             raise ModelFormatError(f"{source}: linear experts need a diagonal-covariance GMM")
         for mode, experts in self.experts.items():
             check_mode(mode)
-            want = self.experts_shape(mode)
-            if want is None or experts.weight.shape != want or experts.bias.shape != (want[0], want[2]):
-                raise ModelFormatError(f"{source}: the linear experts of mode {mode!r} do not fit the layout")
-            if not (np.all(np.isfinite(experts.weight)) and np.all(np.isfinite(experts.bias))):
-                raise ModelFormatError(f"{source}: the linear experts of mode {mode!r} hold NaN or infinite values")
+            _check_experts(experts, self.experts_shape(mode), f"{source}: the linear experts of mode {mode!r}")
         for mode, experts in (self.shape.experts if self.shape is not None else {}).items():
             want = self.experts_shape(mode)
-            lips = self.experts.get(mode)
-            if want is None or lips is None:
+            if want is None or mode not in self.experts:
                 raise ModelFormatError(f"{source}: lip-shape experts of mode {mode!r}, whose lips have none")
             assert self.shape is not None
             want = (want[0], want[1], self.shape.means.shape[1])
-            if experts.weight.shape != want or experts.bias.shape != (want[0], want[2]):
-                raise ModelFormatError(f"{source}: the lip-shape experts of mode {mode!r} do not fit the layout")
-            if not (np.all(np.isfinite(experts.weight)) and np.all(np.isfinite(experts.bias))):
-                raise ModelFormatError(f"{source}: the lip-shape experts of mode {mode!r} hold NaN or infinite values")
+            _check_experts(experts, want, f"{source}: the lip-shape experts of mode {mode!r}")
         for name, w in self.stream_weights.items():
             if name not in names or not (np.isfinite(w) and w >= 0):
                 raise ModelFormatError(f"{source}: bad stream weight {name!r}: {w!r}")
@@ -643,3 +635,11 @@ class LipsModel:
 
 
 _GMM_SETTINGS = ("covariance_type", "reg_covar", "max_iter", "tol", "n_init", "random_state")
+
+
+def _check_experts(experts: LinearExperts, want: tuple[int, int, int] | None, what: str) -> None:
+    """:meth:`LipsModel.validate`'s check of one set of linear experts against the ``(M, Dx, Dy)`` it must have."""
+    if want is None or experts.weight.shape != want or experts.bias.shape != (want[0], want[2]):
+        raise ModelFormatError(f"{what} do not fit the layout")
+    if not (np.all(np.isfinite(experts.weight)) and np.all(np.isfinite(experts.bias))):
+        raise ModelFormatError(f"{what} hold NaN or infinite values")
