@@ -12,6 +12,7 @@ the conversion of its test utterances is timed with and without it, side by side
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -86,6 +87,11 @@ def main() -> None:
             cost["gmm_convert_s_with_shape"], cost["gmm_convert_s_without"] = conversion_seconds(
                 model, bare, test, converter="gmm"
             )
+            # ... and without those experts (the mixtures' shape means alone, as models from before them)
+            plain = dataclasses.replace(model, shape=dataclasses.replace(model.shape, experts={}))
+            cost["gmm_convert_s_shape_no_experts"], cost["gmm_convert_s_without_2"] = conversion_seconds(
+                plain, bare, test, converter="gmm"
+            )
             print(json.dumps(cost), flush=True)
             if args.cost_only:
                 break
@@ -116,7 +122,8 @@ def main() -> None:
         print(f"\ntraining {cost['train_s_with_shape']:.0f} s with the lip shape, {cost['train_s_without']:.0f} s "
               f"without ({cost['train_s_with_shape'] / cost['train_s_without']:.3f}x); conversion "
               f"{cost['convert_s_with_shape'] / cost['convert_s_without']:.3f}x (the GMM's "
-              f"{cost['gmm_convert_s_with_shape'] / cost['gmm_convert_s_without']:.3f}x)")  # fmt: skip
+              f"{cost['gmm_convert_s_with_shape'] / cost['gmm_convert_s_without']:.3f}x, without the shape's experts "
+              f"{cost['gmm_convert_s_shape_no_experts'] / cost['gmm_convert_s_without_2']:.3f}x)")  # fmt: skip
 
 
 if __name__ == "__main__":
