@@ -22,6 +22,7 @@ from avlips.animate import (
     resolve_mode,
     write_outputs,
 )
+from avlips.blas import one_blas_thread
 from avlips.cli import main
 from avlips.corpus import UtteranceFeatures, extract_recording
 from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError
@@ -438,7 +439,8 @@ def test_animate_offers_the_gmms_generation_choices(model_path: Path, clip: Path
     np.testing.assert_allclose(read_trajectory(tmp_path / "c.csv").lips, soft.trajectory.lips)
     # GV-based MLPG by name, on the command line as in the API
     gvm = animate(model, audio=clip, output=tmp_path / "m.csv", gv="mlpg")
-    ours = Converter(model, "speech", gv="mlpg").convert(model_input_streams(model, {"mfcc": inputs.mfcc}))
+    with one_blas_thread():  # as animate converts (avlips.blas): GV's iterations carry BLAS's rounding far
+        ours = Converter(model, "speech", gv="mlpg").convert(model_input_streams(model, {"mfcc": inputs.mfcc}))
     np.testing.assert_allclose(gvm.lips, ours, rtol=1e-9, atol=1e-9)
     assert not np.allclose(gvm.lips, animate(model, audio=clip, output=tmp_path / "o.csv").lips)
     argv = ["animate", str(model_path), "--audio", str(clip), "--gv", "mlpg", "-o", str(tmp_path / "g.csv")]

@@ -789,7 +789,9 @@ def test_neural_streaming_equals_offline_with_a_long_look_ahead(neural_model: Si
     ref = _offline_neural(neural_model, x, mode, au)
     out = _stream(conv, x, [160, 37], au)
     assert out.shape == ref.shape
-    np.testing.assert_allclose(out, ref, rtol=0, atol=(1e-9 if mode == "speech" else 1e-6) * np.abs(ref).max())
+    # to the float32 network's rounding: offline it runs on the whole utterance, streaming on blocks of 8 rows, and some
+    # BLAS kernels (OpenBLAS on AMD EPYC) round a product differently by its number of rows
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
     # and a short look-ahead is not the offline trajectory (the test can fail)
     short = _stream(StreamingConverter(neural_model, mode, lookahead_ms=0, past_ms=100), x, [160], au)
     assert np.abs(short - ref).max() > 1e-3 * np.abs(ref).max()
@@ -857,7 +859,8 @@ def test_neural_without_mlpg_streams_the_predicted_statics(standin_model: Simple
     x = _speech_like(0.6)
     conv = StreamingConverter(model, "speech", lookahead_ms=50, past_ms=250)
     assert conv.window_frames == 1 and conv.algorithmic_latency == pytest.approx(0.060)
-    np.testing.assert_allclose(_stream(conv, x, [160]), _offline_neural(model, x), rtol=0, atol=1e-12)
+    ref = _offline_neural(model, x)  # to float32 rounding: offline the network runs on all rows, streaming on 8
+    np.testing.assert_allclose(_stream(conv, x, [160]), ref, rtol=0, atol=1e-6 * np.abs(ref).max())
 
 
 class _CountingNet:
@@ -959,7 +962,9 @@ def test_grid_neural_streaming_equals_offline_conversion(
     x = _grid_audio(grid_clip)
     out = _stream(StreamingConverter(model, "speech", lookahead_ms=3000, past_ms=3000), x, [160])
     assert out.shape == ref.shape
-    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+    # to float32 rounding: offline the network runs on the whole clip, streaming on blocks of 8 rows (BLAS may round
+    # a product by its shape; on some machines they agree to 1e-9)
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
     a = _stream(StreamingConverter(model, "speech"), x, [160])
     np.testing.assert_allclose(_stream(StreamingConverter(model, "speech"), x, [37, 2000, 1]), a, rtol=0, atol=1e-10)
 

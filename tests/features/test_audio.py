@@ -92,7 +92,8 @@ def test_silence_is_finite_and_constant() -> None:
     feats = mfcc(Audio(np.zeros(3200, np.float32), 16000), CONFIG)
     assert feats.shape == (41, 13)
     assert np.all(np.isfinite(feats))
-    np.testing.assert_allclose(feats, feats[0][None, :].repeat(len(feats), axis=0))
+    # constant to rounding: the cepstra other than c0 are zero to 1e-13, whose last digits depend on BLAS's kernels
+    np.testing.assert_allclose(feats, feats[0][None, :].repeat(len(feats), axis=0), rtol=1e-12, atol=1e-11)
 
 
 def test_features_are_local_to_their_frame() -> None:

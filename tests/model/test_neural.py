@@ -136,7 +136,8 @@ def test_au_missing_frames_use_the_speech_network() -> None:
     for mode in ("au", "speech+au"):
         own = conv.convert(u, mode, use_mlpg=False)
         out = conv.convert(with_nan, mode, lost, use_mlpg=False)
-        np.testing.assert_allclose(out[lost], speech[lost], rtol=1e-6, atol=1e-6)
+        # to float32 rounding: the lost frames are one block of the product there, and BLAS may round by shape
+        np.testing.assert_allclose(out[lost], speech[lost], rtol=0, atol=1e-6 * np.abs(speech).max())
         assert not np.allclose(out[~lost], speech[~lost])
         assert np.allclose(out[:20], own[:20], atol=1e-3)  # far from the lost frames the AU context is unchanged
         # with MLPG the speech network's means and variances are spliced in before the solve
@@ -145,7 +146,8 @@ def test_au_missing_frames_use_the_speech_network() -> None:
         var = np.tile(conv.variances(mode), (160, 1))
         means[lost] = conv.predict_frames(conv.stack_inputs(u, "speech"), "speech")[lost]
         var[lost] = conv.variances("speech")
-        np.testing.assert_allclose(conv.convert(with_nan, mode, lost), mlpg(means, var, LAYOUT.spec("lips").windows))
+        ref = mlpg(means, var, LAYOUT.spec("lips").windows)
+        np.testing.assert_allclose(conv.convert(with_nan, mode, lost), ref, rtol=0, atol=1e-6 * np.abs(ref).max())
     # AU mode without speech falls back on the training mean; speech mode ignores au_missing
     au_only = {"au": with_nan["au"]}
     out = conv.convert(au_only, "au", lost, use_mlpg=False)
@@ -315,7 +317,10 @@ def test_lookahead_and_streaming_rows() -> None:
     rows = stack_context(np.concatenate([u["mfcc"], u["au"]], axis=1)[20:70], conv.offsets)
     full = conv.predict_frames(conv.stack_inputs(u, "speech+au"), "speech+au")
     inner = slice(12, 50 - 12)
-    np.testing.assert_allclose(conv.predict_frames(rows, "speech+au")[inner], full[20:70][inner], rtol=1e-6)
+    # to float32 rounding (some BLAS kernels round a product by its number of rows)
+    np.testing.assert_allclose(
+        conv.predict_frames(rows, "speech+au")[inner], full[20:70][inner], rtol=0, atol=1e-6 * np.abs(full).max()
+    )
     assert conv.input_dim("speech+au") == 9 * 5
     with pytest.raises(InputShapeError, match=r"\(N, 45\)"):
         conv.predict_frames(rows[:, :-1], "speech+au")

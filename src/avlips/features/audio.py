@@ -183,16 +183,21 @@ def _cepstra(padded: np.ndarray, params: MfccParams, out: np.ndarray) -> None:
     """The MFCC of every frame of ``padded`` (frame ``j`` its samples ``[j * hop, j * hop + n_fft)``) into ``out``.
 
     Frame by frame the same arithmetic whatever the batch, so a signal analysed in pieces gives the frames of the
-    whole one (the FFT and the DCT are per row; only the filterbank product's rounding may differ, ~1e-13).
+    whole one (the FFT and the DCT are per row; only the filterbank product's rounding may differ, ~1e-13). One
+    BLAS thread: threaded OpenBLAS splits these products differently from run to run on some CPUs (AMD EPYC), and
+    the features of one recording would differ in their last bits between two extractions.
     """
+    from avlips.blas import one_blas_thread
+
     hop, n_fft = params.hop_length, params.n_fft
     frames = np.lib.stride_tricks.sliding_window_view(padded, n_fft)[::hop]
     window = _window(params.win_length, n_fft)
     mel_t = mel_filters(params).T.astype(np.float64)  # the filterbank the streaming MFCC uses too
-    for b in range(0, frames.shape[0], FRAMES_PER_BATCH):
-        power = np.abs(np.fft.rfft(frames[b : b + FRAMES_PER_BATCH] * window, axis=1)) ** 2  # (n, 1 + n_fft // 2)
-        log_mel = 10.0 * np.log10(np.maximum(power @ mel_t, POWER_FLOOR))
-        out[b : b + FRAMES_PER_BATCH] = log_mel @ dct_matrix(params.n_mels, params.n_mfcc)
+    with one_blas_thread():
+        for b in range(0, frames.shape[0], FRAMES_PER_BATCH):
+            power = np.abs(np.fft.rfft(frames[b : b + FRAMES_PER_BATCH] * window, axis=1)) ** 2  # (n, 1 + n_fft // 2)
+            log_mel = 10.0 * np.log10(np.maximum(power @ mel_t, POWER_FLOOR))
+            out[b : b + FRAMES_PER_BATCH] = log_mel @ dct_matrix(params.n_mels, params.n_mfcc)
 
 
 def n_frames(n_samples: int, params: MfccParams) -> int:
