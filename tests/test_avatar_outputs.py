@@ -260,6 +260,56 @@ def test_live_json_lines_carry_the_avatar_outputs(
 
 
 @pytest.mark.realdata
+def test_live_writes_animates_formats_from_the_streamed_frames(
+    model_file: Path, s1_videos: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from avlips.streaming.live import run_live
+
+    clip = s1_videos[4]
+    # with look-ahead and past beyond the clip the stream is the offline conversion: the same files as animate's
+    for fmt, name in (("rhubarb-json", "cues.json"), ("rhubarb-tsv", "cues.tsv"), ("arkit", "w.csv")):
+        live, offline = tmp_path / f"live-{name}", tmp_path / f"animate-{name}"
+        report = run_live(model_file, clip, output=live, format=fmt, lookahead_ms=5000, past_ms=5000)
+        animate(model_file, audio=clip, output=offline, format=fmt)
+        assert report.output == live
+        if fmt == "arkit":
+            a, b = read_weights(live), read_weights(offline)
+            np.testing.assert_allclose(a.times, b.times, atol=1e-9)
+            np.testing.assert_allclose(a.weights, b.weights, atol=1e-6)
+        elif fmt == "rhubarb-json":
+            assert read_rhubarb_json(live) == read_rhubarb_json(offline)
+            assert read_rhubarb_json(live)[0][0].value == "X"  # the pauses of the streamed audio
+        else:
+            assert read_rhubarb_tsv(live) == read_rhubarb_tsv(offline)
+    # at the default look-ahead, to standard output, at another frame rate
+    assert main(["live", str(model_file), "--audio", str(clip), "--format", "visemes", "--fps", "60", "-o", "-",
+                 "-q"]) == 0  # fmt: skip
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["fps"] == 60.0 and doc["names"] == list(OCULUS_VISEMES) and abs(len(doc["frames"]) - 60 * 2.98) < 1
+    assert main(["live", str(model_file), "--audio", str(clip), "--format", "pca", "-o", "-", "-q"]) == 0
+    assert capsys.readouterr().out.splitlines()[0].startswith("frame,time,pca_0")
+    for args, message in (
+        (["--fps", "30", "-o", str(tmp_path / "t.csv")], "--fps sets the frame rate of the avatar formats"),
+        (["--format", "arkit", "-o", str(tmp_path / "t.tsv")], "--format arkit writes .csv or .json files"),
+        (["--format", "gltf", "-o", str(tmp_path / "x.glb")], "needs --rig"),
+        (["--format", "gltf", "--rig", str(tmp_path / "x.glb"), "-o", "-"], "cannot go to standard output"),
+        (["--format", "rhubarb-json", "--extended-shapes", "GQ", "-o", str(tmp_path / "c.json")], "extended shapes"),
+    ):
+        code = main(["live", str(model_file), "--audio", str(clip), *args, "-q"])
+        err = capsys.readouterr().err
+        assert code == 1 and message in err, err
+    assert not (tmp_path / "t.csv").exists() and not (tmp_path / "c.json").exists()  # refused before any work
+    pytest.importorskip("pygltflib")
+    from test_gltf import make_head  # the test asset, made in the test (tests/ is on the path)
+
+    head, out = tmp_path / "head.glb", tmp_path / "talking.glb"
+    make_head(head, ["jawOpen", "mouthFunnel"])
+    report = run_live(model_file, clip, output=out, format="gltf", rig=head)
+    assert report.output == out and out.stat().st_size > head.stat().st_size
+    assert any("25 of the 27 ARKit names have no morph target" in n for n in report.notes)
+
+
+@pytest.mark.realdata
 def test_gv_on_an_avatar_format_says_the_lip_shape_is_left_as_generated(
     model_file: Path, s1_videos: list[Path], tmp_path: Path
 ) -> None:

@@ -45,7 +45,15 @@ from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_
 from avlips.features.audio import low_rate_note
 from avlips.features.config import FeatureConfig
 from avlips.fileio import check_output, writable_folder
-from avlips.formats import AVATAR_FORMATS, BINARY_FORMATS, FORMAT_EXTENSIONS, OUTPUT_FORMATS, RENDERERS, STDOUT
+from avlips.formats import (
+    AVATAR_FORMATS,
+    BINARY_FORMATS,
+    FORMAT_EXTENSIONS,
+    OUTPUT_FORMATS,
+    RENDERERS,
+    STDOUT,
+    check_rig,
+)
 from avlips.media import Audio, AudioFile, iter_audio, iter_video, read_video, write_video
 from avlips.modes import Mode, check_model_mode, resolve_mode, uses_au
 from avlips.streams import frame_times, resample_to_times, resample_trajectory
@@ -735,48 +743,21 @@ def _write_data(
     notes: list[str] | None = None,
 ) -> Trajectory:
     """Write a data format (an avatar format, or the PCA trajectory to standard output); the trajectory made."""
-    import shutil
-    import sys
-    import tempfile
-
-    from avlips.avatar import avatar_track, write_avatar
+    from avlips.avatar import avatar_track, export_avatar
+    from avlips.export import write_trajectory_stdout
 
     t0 = time.perf_counter()
     times, rate, _ = _output_times(inputs, fps)
     traj = _trajectory(inputs, converted["lips"], mode, times, rate, meta)
-    to_stdout = str(output) == STDOUT
-    if fmt == "pca":  # standard output: the CSV table, written to a temporary file first (bounded memory)
-        with tempfile.TemporaryDirectory(prefix="avlips-") as tmp:
-            path = Path(tmp) / "trajectory.csv"
-            write_trajectory(path, traj)
-            with open(path, encoding="utf-8") as fh:
-                shutil.copyfileobj(fh, sys.stdout)
-        sys.stdout.flush()
-    elif fmt == "gltf":
-        from avlips.blendshapes import ARKIT_MOUTH_NAMES
-        from avlips.gltf import apply_blendshape_animation
-
-        assert rig is not None
-        track = avatar_track(lip_shape, converted["shape"], inputs.config.frame_rate, times)
-        traj.extra["au_predicted"] = track.aus
-        report = apply_blendshape_animation(rig, track.arkit, track.times, ARKIT_MOUTH_NAMES, output)
-        if notes is not None and report.missing:
-            notes.append(
-                f"{rig}: {len(report.missing)} of the {len(ARKIT_MOUTH_NAMES)} ARKit names have no morph target "
-                f"there ({', '.join(report.missing[:6])}{', ...' if len(report.missing) > 6 else ''}); their curves "
-                "were left out"
-            )
+    if fmt == "pca":  # (only standard output comes here)
+        write_trajectory_stdout(traj)
     else:
         track = avatar_track(lip_shape, converted["shape"], inputs.config.frame_rate, times, mfcc=inputs.mfcc)
         traj.extra["au_predicted"] = track.aus
-        ext = Path(str(output)).suffix.lower()
-        write_avatar(
-            sys.stdout if to_stdout else output, fmt, track, fps=rate, sound_file=str(audio),
-            duration=inputs.audio.duration, file_format="json" if to_stdout or ext == ".json" else "csv",
-            extended_shapes=extended_shapes, meta={**meta, "sources": dict(inputs.sources)},
+        export_avatar(
+            output, fmt, track, fps=rate, sound_file=str(audio), duration=inputs.audio.duration,
+            extended_shapes=extended_shapes, meta={**meta, "sources": dict(inputs.sources)}, rig=rig, notes=notes,
         )  # fmt: skip
-        if to_stdout:
-            sys.stdout.flush()
     timings["export"] = timings.get("export", 0.0) + time.perf_counter() - t0
     return traj
 
@@ -972,12 +953,7 @@ def animate(
 
         check_extended_shapes(extended_shapes)
     # Before any work: an output it cannot write, or one that is an input (it would destroy the model or the media).
-    if (fmt == "gltf") != (rig is not None):
-        raise AvlipsError(
-            "--format gltf needs --rig HEAD (a .glb or .gltf head with ARKit-named morph targets)"
-            if rig is None
-            else "--rig is the head of --format gltf"
-        )
+    check_rig(fmt, rig)
     if not to_stdout:
         sources = {"model": model, "audio": audio, "video": video, "avatar": avatar, "rig": rig}
         check_output(out, error=MediaError, inputs=sources)

@@ -139,6 +139,52 @@ def write_avatar(
         raise ValueError(f"unknown avatar format {fmt!r}; use one of {AVATAR_FORMATS}")
 
 
+def export_avatar(
+    output: str | os.PathLike[str],
+    fmt: str,
+    track: AvatarTrack,
+    *,
+    fps: float,
+    sound_file: str = "",
+    duration: float | None = None,
+    extended_shapes: str | None = None,
+    meta: Mapping[str, Any] | None = None,
+    rig: str | os.PathLike[str] | None = None,
+    notes: list[str] | None = None,
+) -> None:
+    """Write ``track`` as ``fmt`` (:data:`AVATAR_FORMATS`) to ``output``, a path or ``-`` (standard output), as
+    ``animate`` and ``live`` do: the text formats by :func:`write_avatar` (CSV or JSON by the extension, JSON on
+    standard output); ``gltf`` as ``rig``'s head with its ARKit-named morph targets animated (the names it lacks said
+    in ``notes``)."""
+    import sys
+    from pathlib import Path
+
+    from avlips.formats import STDOUT
+
+    if fmt == "gltf":
+        from avlips.blendshapes import ARKIT_MOUTH_NAMES
+        from avlips.gltf import apply_blendshape_animation
+
+        if rig is None:
+            raise ValueError("--format gltf needs the rig to animate")
+        report = apply_blendshape_animation(rig, track.arkit, track.times, ARKIT_MOUTH_NAMES, output)
+        if notes is not None and report.missing:
+            notes.append(
+                f"{rig}: {len(report.missing)} of the {len(ARKIT_MOUTH_NAMES)} ARKit names have no morph target "
+                f"there ({', '.join(report.missing[:6])}{', ...' if len(report.missing) > 6 else ''}); their curves "
+                "were left out"
+            )
+        return
+    to_stdout = str(output) == STDOUT
+    write_avatar(
+        sys.stdout if to_stdout else output, fmt, track, fps=fps, sound_file=sound_file, duration=duration,
+        file_format="json" if to_stdout or Path(str(output)).suffix.lower() == ".json" else "csv",
+        extended_shapes=extended_shapes, meta=meta,
+    )  # fmt: skip
+    if to_stdout:
+        sys.stdout.flush()
+
+
 def frame_fields(target: ShapeTarget, coefs: np.ndarray) -> dict[str, np.ndarray]:
     """Per-frame avatar outputs of streamed lip-shape rows ``(k, n_shape)`` (no resampling: the frames' own times).
 

@@ -21,7 +21,7 @@ from typing import Any
 
 from avlips import __version__
 from avlips.errors import AvlipsError
-from avlips.formats import OUTPUT_FORMATS
+from avlips.formats import LIVE_FORMATS, OUTPUT_FORMATS
 from avlips.model.gv import GV_METHODS
 from avlips.modes import MODES
 
@@ -659,8 +659,14 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-neural", action="store_true", help="leave out the neural converter")
     _recipe_option(p)
     _experts_option(p)
+    # what --merge cannot take: every option of an evaluation (the merged reports say how they were run)
+    evaluation_options = {
+        a.dest: (a.option_strings[-1], a.default)
+        for a in p._actions
+        if a.option_strings and a.dest not in ("help", "output", "merge")
+    }
     _common(p)
-    p.set_defaults(handler=_run_evaluate)
+    p.set_defaults(handler=_run_evaluate, evaluation_options=evaluation_options)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
@@ -713,6 +719,11 @@ def _merge_reports(args: argparse.Namespace) -> int:
 
     if args.features_dir is not None:
         raise AvlipsError(f"--merge reads seed reports, not features: leave out {args.features_dir!r}")
+    given = [flag for dest, (flag, default) in args.evaluation_options.items() if getattr(args, dest) != default]
+    if given:
+        raise AvlipsError(
+            f"--merge reads finished seed reports, which say how they were run: leave out {', '.join(given)}"
+        )
     summary = merge_reports(args.merge, args.output)
     if not args.quiet:
         seeds = summary["seeds"]
@@ -789,14 +800,31 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
         "--output",
         required=True,
         metavar="OUT",
-        help="trajectory file: .csv, .tsv, .json or .npz; '-': JSON lines on stdout, each frame as it is made "
-        "(the summary and notes then go to stderr)",
+        help="trajectory file: .csv, .tsv, .json or .npz (or .jsonl); an avatar format's file with --format; '-': "
+        "standard output, JSON lines each frame as it is made unless --format says otherwise (the summary and notes "
+        "then go to stderr)",
     )
     p.add_argument(
         "--format",
-        choices=("jsonl",),
-        help="jsonl: write OUT as JSON lines while the frames are made (default: by OUT's extension, .jsonl "
-        "included; jsonl with -o -)",
+        choices=LIVE_FORMATS,
+        help="jsonl: OUT as JSON lines while the frames are made; pca, arkit, visemes, rhubarb-json, rhubarb-tsv, "
+        "gltf: animate's formats, written from the streamed frames when the stream ends (default: by OUT's "
+        "extension, .jsonl included; jsonl with -o -)",
+    )
+    p.add_argument(
+        "--fps",
+        type=_fps,
+        help="avatar formats: output frame rate, 1 to 240 (default: the video's, else 25)",
+    )
+    p.add_argument(
+        "--extended-shapes",
+        metavar="SHAPES",
+        help="rhubarb formats: the extended mouth shapes to use, as Rhubarb's option (default: GHX)",
+    )
+    p.add_argument(
+        "--rig",
+        metavar="HEAD",
+        help="--format gltf: a .glb/.gltf head with ARKit-named morph targets; OUT is that head with the animation",
     )
     _common(p)
     p.set_defaults(handler=_run_live)
@@ -819,6 +847,9 @@ def _run_live(args: argparse.Namespace) -> int:
             video_delay_ms=args.video_delay_ms,
             converter=args.converter,
             format=args.format,
+            fps=args.fps,
+            extended_shapes=args.extended_shapes,
+            rig=args.rig,
         )
     except BrokenPipeError:
         if args.output != "-":

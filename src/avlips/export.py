@@ -190,6 +190,21 @@ def write_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None:
 ROWS_PER_WRITE = 4096
 
 
+def write_trajectory_stdout(traj: Trajectory) -> None:
+    """The trajectory's CSV table on standard output (``-o -``), written to a temporary file first: memory stays
+    bounded and the text is exactly the file's."""
+    import shutil
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="avlips-") as tmp:
+        path = Path(tmp) / "trajectory.csv"
+        write_trajectory(path, traj)
+        with open(path, encoding="utf-8") as fh:
+            shutil.copyfileobj(fh, sys.stdout)
+    sys.stdout.flush()
+
+
 def _fps_from_times(times: np.ndarray) -> float:
     if times.shape[0] < 2 or times[-1] <= times[0]:
         return 0.0

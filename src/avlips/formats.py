@@ -1,4 +1,5 @@
-"""The output formats of ``animate --format`` (and of ``live``), in one place the CLI can read without heavy imports.
+"""The output formats of ``animate --format`` and ``live --format``, in one place the CLI can read without heavy
+imports.
 
 ``video`` renders the mouth into a face (.mp4); ``pca`` is the eigenlips trajectory (:mod:`avlips.export`); the
 avatar formats are measured on the converted lip shape (:mod:`avlips.avatar`): ``arkit`` blendshape weights,
@@ -8,10 +9,17 @@ user's glTF head (``--rig``) with an animation of its ARKit-named morph targets.
 
 from __future__ import annotations
 
+import os
+
+from avlips.errors import AvlipsError
+
 AVATAR_FORMATS = ("arkit", "visemes", "rhubarb-json", "rhubarb-tsv", "gltf")
 #: The formats that cannot go to standard output.
 BINARY_FORMATS = ("video", "gltf")
 OUTPUT_FORMATS = ("video", "pca", *AVATAR_FORMATS)
+#: ``live --format``: JSON lines written as the frames are made, or a data format of ``animate`` written once the
+#: stream has ended (live renders no video).
+LIVE_FORMATS = ("jsonl", *OUTPUT_FORMATS[1:])
 #: The file extensions each format writes.
 FORMAT_EXTENSIONS: dict[str, tuple[str, ...]] = {
     "video": (".mp4",), "pca": (".csv", ".tsv", ".json", ".npz"), "arkit": (".csv", ".json"),
@@ -22,3 +30,13 @@ FORMAT_EXTENSIONS: dict[str, tuple[str, ...]] = {
 STDOUT = "-"
 #: The renderers of ``video``: eigenlips reconstruction, or trajectory-guided selection of real mouth crops.
 RENDERERS: tuple[str, ...] = ("pca", "samples")
+
+
+def check_rig(fmt: str | None, rig: str | os.PathLike[str] | None) -> None:
+    """``--format gltf`` animates a head, ``--rig``, and nothing else takes one: AvlipsError for either mismatch."""
+    if (fmt == "gltf") != (rig is not None):
+        raise AvlipsError(
+            "--format gltf needs --rig HEAD (a .glb or .gltf head with ARKit-named morph targets)"
+            if rig is None
+            else "--rig is the head of --format gltf"
+        )

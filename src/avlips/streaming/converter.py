@@ -180,6 +180,9 @@ class StreamingConverter:
     shape
         Convert the lip shape too (:meth:`pull_all`): None (default) where the model has the target, True to require
         it, False never.
+    keep_energy
+        Keep every MFCC frame's c0 (:attr:`energy`, 8 bytes a frame), on which Rhubarb's pauses are found
+        (:mod:`avlips.pauses`): ``live`` writes the Rhubarb formats from it once the stream has ended.
 
     Examples
     --------
@@ -203,6 +206,7 @@ class StreamingConverter:
         stream_weights: Mapping[str, float] | None = None,
         converter: str | None = None,
         shape: bool | None = None,
+        keep_energy: bool = False,
     ) -> None:
         check_mode(mode)
         if not (lookahead_ms >= 0 and past_ms >= 0 and np.isfinite(lookahead_ms) and np.isfinite(past_ms)):
@@ -235,6 +239,7 @@ class StreamingConverter:
         self.shape_target = target if shape is not False else None
         self._n_shape = self.shape_target.n_components if self.shape_target is not None else 0
         self._mfcc = StreamingMFCC(MfccParams.from_config(self.config))
+        self._energy: list[np.ndarray] | None = [] if keep_energy else None
         self._sr = float(self.config.sample_rate)
         self._hop = int(self.config.hop_length)
         if which == "gmm":
@@ -458,6 +463,13 @@ class StreamingConverter:
         self._out_t, self._out_y, self._out_au, self._out_valid = [], [], [], []
         return StreamFrames(t, y, au, valid, shape)
 
+    @property
+    def energy(self) -> np.ndarray:
+        """``(n,)``: c0 of every MFCC frame so far (the offline analysis's numbers), with ``keep_energy``."""
+        if self._energy is None:
+            raise InputShapeError("the converter keeps no energy: make it with keep_energy=True")
+        return np.concatenate(self._energy) if self._energy else np.zeros(0)
+
     def close(self) -> None:
         """Release the face tracker, if this converter made one."""
         if self._face is not None:
@@ -490,6 +502,8 @@ class StreamingConverter:
             self._clock.push(t, au, known_at=pushed_time)
 
     def _add_mfcc(self, cep: np.ndarray, *, final: bool = False) -> None:
+        if self._energy is not None:
+            self._energy.append(np.array(cep[:, 0], dtype=np.float64))
         stat = self.model.normalize("mfcc", cep)
         if self.converter == "neural":  # the network stacks the statics itself
             n = stat.shape[0]

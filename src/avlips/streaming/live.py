@@ -34,8 +34,10 @@ from typing import Any
 
 import numpy as np
 
+from avlips.avatar import shape_target
 from avlips.errors import AvlipsError, MediaError, ModelFormatError
 from avlips.features.audio import low_rate_note
+from avlips.formats import AVATAR_FORMATS, LIVE_FORMATS, STDOUT, check_rig
 from avlips.model.convert import neural_converter
 from avlips.modes import check_model_mode, resolve_mode
 from avlips.streaming.converter import StreamingConverter, gv_stream_note
@@ -247,6 +249,9 @@ def run_live(
     video_delay_ms: float = 0.0,
     converter: str | None = None,
     format: str | None = None,
+    fps: float | None = None,
+    extended_shapes: str | None = None,
+    rig: str | os.PathLike[str] | None = None,
 ) -> LiveReport:
     """Stream a recording through :class:`StreamingConverter` and report the latency.
 
@@ -277,7 +282,16 @@ def run_live(
         ``"gmm"`` or ``"neural"``; the model's default when None (see :class:`StreamingConverter`).
     format
         ``"jsonl"``: write ``output`` as JSON lines while the frames are made (a file written as it grows, so a
-        reader can follow it; ``"-"`` implies it); None: the trajectory file by its extension, written at the end.
+        reader can follow it; ``"-"`` without a format implies it). One of ``animate``'s data formats
+        (:data:`avlips.formats.LIVE_FORMATS`: ``pca``, ``arkit``, ``visemes``, ``rhubarb-json``, ``rhubarb-tsv``,
+        ``gltf``): that file (or standard output, for the text formats) from the streamed frames, written once the
+        stream has ended, as ``animate`` writes it. None: the trajectory file by its extension, written at the end.
+    fps
+        The frame rate of the avatar formats (default: the video's with a video, else 25, as ``animate``).
+    extended_shapes
+        The Rhubarb formats' extended shapes (Rhubarb's ``--extendedShapes``; default ``GHX``).
+    rig
+        ``format="gltf"``: the head whose ARKit-named morph targets the animation drives.
 
     Raises
     ------
@@ -286,30 +300,40 @@ def run_live(
     ModelFormatError
         A model file that cannot be read or a model the mode cannot use.
     """
-    from avlips.export import export_format
+    from avlips.animate import output_format
+    from avlips.export import check_fps
     from avlips.fileio import check_output
     from avlips.media import iter_audio
     from avlips.model.io import LipsModel
+    from avlips.visemes import check_extended_shapes
 
     check_settings(lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, video_delay_ms=video_delay_ms)
-    if format not in (None, "jsonl"):
-        raise AvlipsError(f"unknown live output format {format!r}; use jsonl (or a trajectory file's extension)")
-    to_stdout = output is not None and str(output) == "-"
+    if format is not None and format not in LIVE_FORMATS:
+        raise AvlipsError(f"unknown live output format {format!r}; use one of {', '.join(LIVE_FORMATS)}")
+    to_stdout = output is not None and str(output) == STDOUT
     # a ".jsonl" file is JSON lines by its extension, as every other output's format is
-    jsonl = format == "jsonl" or to_stdout or (output is not None and Path(output).suffix.lower() == ".jsonl")
-    if output is not None and jsonl and not to_stdout:
+    jsonl = format == "jsonl" or (
+        format is None and output is not None and (to_stdout or Path(output).suffix.lower() == ".jsonl")
+    )
+    fmt = None if output is None or jsonl else output_format(output, format)  # written at the end: the data format
+    check_rig(fmt, rig)
+    if fps is not None:
+        if fmt not in AVATAR_FORMATS:
+            raise AvlipsError(
+                "--fps sets the frame rate of the avatar formats (arkit, visemes, rhubarb-json, rhubarb-tsv, gltf); "
+                "the trajectory and the JSON lines have the converter's frames (200 a second)"
+            )
+        fps = check_fps(fps)
+    if extended_shapes is not None:
+        check_extended_shapes(extended_shapes)
+    if output is not None and not to_stdout:
+        # refuse an unknown extension, an unwritable folder or an input before any work
         check_output(
             output,
-            what="JSON-lines output",
-            inputs={"model": model if isinstance(model, str | os.PathLike) else None, "audio": audio, "video": video},
-        )
-    elif output is not None and not jsonl:
-        export_format(output)  # refuse an unknown extension, an unwritable folder or an input before any work
-        check_output(
-            output,
-            what="trajectory",
-            inputs={"model": model if isinstance(model, str | os.PathLike) else None, "audio": audio, "video": video},
-        )
+            what="JSON-lines output" if jsonl else "trajectory" if fmt == "pca" else f"{fmt} output",
+            inputs={"model": model if isinstance(model, str | os.PathLike) else None, "audio": audio, "video": video,
+                    "rig": rig},
+        )  # fmt: skip
     if is_audio_device(str(audio)):
         _check_audio_device(str(audio))
     if video is not None and is_video_device(str(video)):
@@ -321,6 +345,8 @@ def run_live(
         check_model_mode(lips_model.layout.names, mode)
         if (converter or getattr(lips_model, "converter", "gmm")) == "neural":
             neural_converter(lips_model)
+        if fmt in AVATAR_FORMATS:
+            shape_target(lips_model)
     except ModelFormatError as exc:
         if isinstance(model, str | os.PathLike):
             raise ModelFormatError(f"{model}: {exc}") from None
@@ -341,12 +367,16 @@ def run_live(
     if gv_note:
         notes.append(gv_note)
     rate = cfg.sample_rate
-    fps = 25.0
+    video_fps = 25.0
     frames: Iterator[tuple[float, np.ndarray]] | None = None
     if video is not None and mode != "speech":
         # video times on the driving audio's clock, as the offline extraction puts them (corpus.extract_recording)
-        fps = _nominal_fps(video)
+        video_fps = _nominal_fps(video)
         frames = _video_frames(video, sound.start)
+    if fmt in AVATAR_FORMATS and fps is None:
+        from avlips.animate import DEFAULT_FPS
+
+        fps = video_fps if frames is not None else DEFAULT_FPS  # animate's rule: the video's rate, else 25
     own_tracker = None
     if frames is not None and tracker is None:
         from avlips.features.face import FaceTracker
@@ -357,12 +387,13 @@ def run_live(
         # line-buffered, not atomic: the point is that a reader sees each frame as it is made
         stream = sys.stdout if to_stdout else open(output, "w", encoding="utf-8")  # noqa: SIM115 - closed below
     try:
-        report = _play(lips_model, mode, blocks, rate, sound.expected_duration, frames, fps, tracker,
+        export = None if fmt is None or output is None else Export(output, fmt, fps, extended_shapes, rig)
+        report = _play(lips_model, mode, blocks, rate, sound.expected_duration, frames, video_fps, tracker,
                        lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, realtime=realtime,
-                       output=None if jsonl else output, audio=audio, video=video, video_delay_ms=video_delay_ms,
+                       export=export, audio=audio, video=video, video_delay_ms=video_delay_ms,
                        converter=converter, sink=None if stream is None else jsonl_writer(stream))  # fmt: skip
         report.notes[:0] = notes
-        if jsonl and output is not None:
+        if output is not None:
             report.output = None if to_stdout else Path(output)
         return report
     finally:
@@ -371,6 +402,17 @@ def run_live(
             own_tracker.close()
         if stream is not None and not to_stdout:
             stream.close()
+
+
+@dataclass(frozen=True)
+class Export:
+    """A data format of ``run_live``'s ``format``, written from the streamed frames once the stream has ended."""
+
+    output: str | os.PathLike[str]  # a path, or "-": standard output
+    fmt: str  # avlips.formats.LIVE_FORMATS but jsonl
+    fps: float | None  # of the avatar formats
+    extended_shapes: str | None = None
+    rig: str | os.PathLike[str] | None = None
 
 
 #: What a JSON-lines sink receives per chunk: times (k,), lips (k, K), AUs (k, 4) or None, their valid mask or None,
@@ -441,23 +483,23 @@ def _play(
     past_ms: float,
     chunk_ms: float,
     realtime: bool,
-    output: str | os.PathLike[str] | None,
+    export: Export | None,
     audio: str | os.PathLike[str],
     video: str | os.PathLike[str] | None,
     video_delay_ms: float,
     converter: str | None = None,
     sink: FrameSink | None = None,
 ) -> LiveReport:
-    from avlips.export import AU_NAMES, Trajectory, write_trajectory
-
     pending = next(frames, None) if frames is not None else None
     warm_up(lips_model, mode, tracker, None if pending is None else pending[1], converter=converter)
-    # the lip shape (ARKit weights, visemes) only where the frames go out as JSON lines and the model has it
+    # the lip shape (ARKit weights, visemes) where the frames go out as JSON lines and the model has it, or where an
+    # avatar format is asked for (run_live has checked that the model has it)
     target = getattr(lips_model, "shape", None)
-    with_shape = sink is not None and target is not None and target.calibration is not None
+    avatar_out = export is not None and export.fmt in AVATAR_FORMATS
+    with_shape = avatar_out or (sink is not None and target is not None and target.calibration is not None)
     conv = StreamingConverter(lips_model, mode, lookahead_ms=lookahead_ms, past_ms=past_ms, video_fps=fps,
                               video_delay_ms=video_delay_ms, tracker=tracker, converter=converter,
-                              shape=with_shape)  # fmt: skip
+                              shape=with_shape, keep_energy=avatar_out)  # fmt: skip
 
     def avatar_fields(shape: np.ndarray | None) -> dict[str, np.ndarray] | None:
         if shape is None or not with_shape:
@@ -473,6 +515,7 @@ def _play(
     hop = lips_model.feature_config.hop_length
     expected = 1 + int(min(expected_duration or 0.0, 3600.0) * rate) // hop
     times_out, lips_out, au_out, lat = _Rows(expected), _Rows(expected), _Rows(expected), _Rows(expected)
+    shape_out = _Rows(expected if avatar_out else 1)  # the lip shape of every frame, for an avatar format
     compute = cpu = 0.0
     n_in = 0
     wall0 = time.perf_counter()
@@ -496,6 +539,8 @@ def _play(
                 if au is not None:
                     au_out.append(au)
                 lat.append(out_time - t)
+                if avatar_out and shape is not None:
+                    shape_out.append(shape)
                 if sink is not None:
                     sink(t, y, au, valid, out_time - t, avatar_fields(shape))
 
@@ -518,6 +563,8 @@ def _play(
         lips_out.append(y)
         if au is not None:
             au_out.append(au)
+        if avatar_out and shape is not None:
+            shape_out.append(shape)
         # the frames of the last milliseconds come out only when the stream ends: timed from its end
         lat.append(np.maximum(end_time - t, 0.0))
         if sink is not None:
@@ -528,7 +575,7 @@ def _play(
     times, lips, latencies = times_out.array(), lips_out.array(), lat.array()
     n_stream = max(0, times.size - conv.lookahead - 3)  # frames that did not wait for the end of the stream
     report = LiveReport(
-        output=Path(output) if output is not None else None, mode=mode, n_frames=int(times.size),
+        output=None, mode=mode, n_frames=int(times.size),
         duration=n_in / rate, lookahead_ms=conv.lookahead * 1000.0 / conv.rate,
         algorithmic_latency=conv.algorithmic_latency, latencies=latencies[:n_stream], compute_seconds=compute,
         cpu_seconds=cpu, tracking_seconds=tracking, chunk_ms=chunk * 1000.0 / rate, realtime=realtime,
@@ -549,19 +596,57 @@ def _play(
             else f"{video}: the face was found in {100 * share:.0f}% of its {face.n_frames} frames; the others "
             "fell back on speech"
         )
-    if output is not None:
-        traj = Trajectory(
-            times=times, lips=lips, fps=conv.rate, mode=mode, au=au_out.array() if au_out.n else None,
-            au_names=AU_NAMES,
-            meta={"source": "avlips live", "audio": str(audio), "video": None if video is None else str(video),
-                  "lookahead_ms": report.lookahead_ms, "past_ms": conv.past * 1000.0 / conv.rate,
-                  "video_delay_ms": video_delay_ms,
-                  "algorithmic_latency_ms": report.algorithmic_latency * 1000.0,
-                  "latency_median_ms": _finite(report.latency_ms(50)),
-                  "latency_p99_ms": _finite(report.latency_ms(99))},
-        )  # fmt: skip
-        write_trajectory(output, traj)
+    if export is not None:
+        _write_export(export, lips_model, conv, report, times, lips, au_out.array() if au_out.n else None,
+                      shape_out.array() if avatar_out else None, audio=audio, video=video,
+                      video_delay_ms=video_delay_ms)  # fmt: skip
     return report
+
+
+def _write_export(
+    export: Export,
+    lips_model: Any,
+    conv: StreamingConverter,
+    report: LiveReport,
+    times: np.ndarray,
+    lips: np.ndarray,
+    au: np.ndarray | None,
+    shape: np.ndarray | None,
+    *,
+    audio: str | os.PathLike[str],
+    video: str | os.PathLike[str] | None,
+    video_delay_ms: float,
+) -> None:
+    """Write the streamed frames as ``export`` says, as ``animate`` writes its outputs: the trajectory at the
+    converter's frames; an avatar format from the lip shape at ``export.fps``, Rhubarb's X on the pauses of the
+    streamed audio (the recording's own pause level, found on all of it: the file is written at the end)."""
+    from avlips.avatar import avatar_track, export_avatar
+    from avlips.export import AU_NAMES, Trajectory, write_trajectory, write_trajectory_stdout
+    from avlips.streams import frame_times
+
+    meta = {
+        "source": "avlips live", "audio": str(audio), "video": None if video is None else str(video),
+        "lookahead_ms": report.lookahead_ms, "past_ms": conv.past * 1000.0 / conv.rate,
+        "video_delay_ms": video_delay_ms, "algorithmic_latency_ms": report.algorithmic_latency * 1000.0,
+        "latency_median_ms": _finite(report.latency_ms(50)), "latency_p99_ms": _finite(report.latency_ms(99)),
+    }  # fmt: skip
+    if export.fmt == "pca":
+        traj = Trajectory(times=times, lips=lips, fps=conv.rate, mode=report.mode, au=au, au_names=AU_NAMES, meta=meta)
+        if str(export.output) == STDOUT:
+            write_trajectory_stdout(traj)
+        else:
+            write_trajectory(export.output, traj)
+        return
+    assert shape is not None and export.fps is not None
+    if shape.shape[0] == 0:
+        raise MediaError(f"{audio}: too short to make a single frame")
+    n = max(int(np.ceil(report.duration * export.fps - 1e-6)), 1)
+    track = avatar_track(shape_target(lips_model), shape, conv.rate, frame_times(n, export.fps),
+                         mfcc=conv.energy[:, None])  # fmt: skip
+    export_avatar(
+        export.output, export.fmt, track, fps=export.fps, sound_file=str(audio), duration=report.duration,
+        extended_shapes=export.extended_shapes, meta=meta, rig=export.rig, notes=report.notes,
+    )  # fmt: skip
 
 
 def _finite(x: float) -> float | None:
