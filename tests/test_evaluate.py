@@ -717,6 +717,8 @@ def test_seed_reports_run_apart_merge_into_the_report_over_seeds(tmp_path: Path)
     folders = _seed_reports(tmp_path, (0, 1, 2))
     merged = merge_reports(folders, tmp_path / "all")
     reports = [json.loads((f / "report.json").read_text()) for f in folders]
+    assert reports[0]["format"] == "avlips-evaluation" and reports[0]["version"] == 1
+    assert merged["format"] == "avlips-evaluation" and merged["version"] == 1
     assert merged["seeds"] == json.loads(json.dumps(summarise_seeds(reports, (0, 1, 2))))  # as --seeds makes it
     assert merged["results"] == reports[0]["results"] and merged["info"]["seconds_per_seed"] == [1.0, 2.0, 3.0]
     assert json.loads((tmp_path / "all" / "report.json").read_text())["seeds"]["seeds"] == [0, 1, 2]
@@ -743,6 +745,8 @@ def test_merging_refuses_what_is_not_one_evaluation_seed_by_seed(
         ({**doc, "info": {**doc["info"], "n_utterances": 7}}, r"info\.n_utterances"),
         ({**doc, "settings": {**doc["settings"], "seed": 0}}, "seed 0 again"),
         ({"results": []}, "not an `avlips evaluate` report"),
+        ({**doc, "format": "avlips-score"}, "'avlips-score' file, not an `avlips evaluate` report"),
+        ({**doc, "version": 2}, "report format version 2; this avlips reads version 1"),
     ):
         other.mkdir(exist_ok=True)
         (other / "report.json").write_text(json.dumps(bad))
@@ -764,3 +768,10 @@ def test_merging_refuses_what_is_not_one_evaluation_seed_by_seed(
     assert "needs FEATURES_DIR" in capsys.readouterr().err
     assert main(["evaluate", str(tmp_path), "--merge", str(a), str(b), "-o", str(tmp_path / "out")]) == 1
     assert "leave out" in capsys.readouterr().err
+    # the options of an evaluation would be ignored by a merge: refused, named
+    assert (
+        main(["evaluate", "--merge", str(a), str(b), "--protocol", "open", "--jobs", "2", "-o", str(tmp_path / "out")])
+        == 1
+    )
+    assert "leave out --protocol, --jobs" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

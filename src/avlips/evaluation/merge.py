@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from avlips.errors import AvlipsError
-from avlips.evaluation.report import render_markdown, summarise_seeds, write_text
+from avlips.evaluation.report import REPORT_FORMAT, REPORT_VERSION, render_markdown, summarise_seeds, write_text
 from avlips.fileio import check_output, writable_folder, write_json
 
 #: A report.json larger than this is no report of ours (a 3-mode open protocol's is about 1.2 MB).
@@ -42,6 +42,13 @@ def read_report(folder: str | os.PathLike[str]) -> dict[str, Any]:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise AvlipsError(f"{path}: not a readable report.json ({exc})") from exc
+    if isinstance(doc, dict) and doc.get("format", REPORT_FORMAT) != REPORT_FORMAT:
+        raise AvlipsError(f"{path}: a {doc.get('format')!r:.40} file, not an `avlips evaluate` report")
+    if isinstance(doc, dict) and doc.get("version", REPORT_VERSION) != REPORT_VERSION:
+        raise AvlipsError(
+            f"{path}: report format version {doc.get('version')!r:.20}; this avlips reads version {REPORT_VERSION} "
+            "(run the evaluation again with this version)"
+        )
     if not (
         isinstance(doc, dict)
         and isinstance(doc.get("settings"), dict)
@@ -130,7 +137,7 @@ def merge_reports(folders: Sequence[str | os.PathLike[str]], report_dir: str | o
             if first["info"].get(key) != r["info"].get(key):
                 raise AvlipsError(f"{r['_path']}: another evaluation than {first['_path']} (info.{key} differs)")
     seeds = [r["settings"]["seed"] for r in reports]
-    summary = {k: v for k, v in first.items() if k != "_path"}
+    summary = {"format": REPORT_FORMAT, "version": REPORT_VERSION, **{k: v for k, v in first.items() if k != "_path"}}
     summary["info"] = {
         **first["info"],
         "merged_from": [r["_path"] for r in reports],

@@ -41,6 +41,11 @@ MSE_NOTE = (
 )
 
 
+#: ``report.json``'s ``format`` and ``version`` (reports from before version 1 have neither; they read as version 1).
+REPORT_FORMAT = "avlips-evaluation"
+REPORT_VERSION = 1
+
+
 def _fold_metrics(outcomes: Sequence[FoldOutcome]) -> dict[tuple[Any, ...], list[Metrics]]:
     groups: dict[tuple[Any, ...], list[Metrics]] = {}
     for o in outcomes:
@@ -132,6 +137,8 @@ def summarise(
     if trajectory is None:
         trajectory = next((o.trajectory for o in outcomes if o.trajectory), None)
     return {
+        "format": REPORT_FORMAT,
+        "version": REPORT_VERSION,
         "mse_definition": MSE_NOTE,
         "settings": settings.to_dict(),
         "results": results,
