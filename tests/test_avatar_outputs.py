@@ -96,6 +96,22 @@ def test_the_pauses_do_not_depend_on_the_recording_level(
 
 
 @pytest.mark.realdata
+def test_the_cues_do_not_depend_on_the_output_frame_rate(
+    model_file: Path, s1_videos: list[Path], tmp_path: Path
+) -> None:
+    from avlips.streaming.live import run_live
+
+    cues = {}
+    for fps in (10.0, 25.0, 60.0):  # decided at visemes.CUE_RATE whatever --fps says
+        animate(model_file, audio=s1_videos[4], output=tmp_path / f"a{fps}.json", format="rhubarb-json", fps=fps)
+        cues[fps] = read_rhubarb_json(tmp_path / f"a{fps}.json")[0]
+    assert cues[10.0] == cues[25.0] == cues[60.0] and len(cues[25.0]) >= 4
+    run_live(model_file, s1_videos[4], output=tmp_path / "l.json", format="rhubarb-json", fps=60, lookahead_ms=5000,
+             past_ms=5000)  # fmt: skip
+    assert read_rhubarb_json(tmp_path / "l.json")[0] == cues[25.0]
+
+
+@pytest.mark.realdata
 def test_an_npz_keeps_the_avatar_outputs_at_the_feature_rate(
     model_file: Path, s1_videos: list[Path], tmp_path: Path
 ) -> None:

@@ -743,7 +743,7 @@ def _write_data(
     notes: list[str] | None = None,
 ) -> Trajectory:
     """Write a data format (an avatar format, or the PCA trajectory to standard output); the trajectory made."""
-    from avlips.avatar import avatar_track, export_avatar
+    from avlips.avatar import avatar_track, export_avatar, format_track
     from avlips.export import write_trajectory_stdout
 
     t0 = time.perf_counter()
@@ -752,8 +752,13 @@ def _write_data(
     if fmt == "pca":  # (only standard output comes here)
         write_trajectory_stdout(traj)
     else:
-        track = avatar_track(lip_shape, converted["shape"], inputs.config.frame_rate, times, mfcc=inputs.mfcc)
+        rate_in, duration = inputs.config.frame_rate, inputs.audio.duration
+        track = avatar_track(lip_shape, converted["shape"], rate_in, times, mfcc=inputs.mfcc)
         traj.extra["au_predicted"] = track.aus
+        if fmt.startswith("rhubarb"):  # the cues at their own rate (the track's AUs stay the output frames')
+            track = format_track(
+                lip_shape, converted["shape"], rate_in, times, fmt, duration=duration, mfcc=inputs.mfcc
+            )
         export_avatar(
             output, fmt, track, fps=rate, sound_file=str(audio), duration=inputs.audio.duration,
             extended_shapes=extended_shapes, meta={**meta, "sources": dict(inputs.sources)}, rig=rig, notes=notes,

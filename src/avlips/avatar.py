@@ -83,6 +83,27 @@ def avatar_track(
     )
 
 
+def format_track(
+    target: ShapeTarget,
+    coefs: np.ndarray,
+    rate: float,
+    times: np.ndarray,
+    fmt: str,
+    *,
+    duration: float,
+    mfcc: np.ndarray | None = None,
+) -> AvatarTrack:
+    """The track ``fmt`` is written from: :func:`avatar_track` at the output frames ``times``, but for the Rhubarb
+    formats at :data:`avlips.visemes.CUE_RATE` over ``[0, duration)`` seconds, so that the cues do not depend on
+    the output's frame rate."""
+    from avlips.streams import frame_times
+    from avlips.visemes import CUE_RATE
+
+    if fmt in ("rhubarb-json", "rhubarb-tsv"):
+        times = frame_times(max(int(np.ceil(duration * CUE_RATE - 1e-6)), 1), CUE_RATE)
+    return avatar_track(target, coefs, rate, times, mfcc=mfcc)
+
+
 def speech_pauses(target: ShapeTarget, mfcc: np.ndarray | None, rate: float, times: np.ndarray) -> np.ndarray | None:
     """``(n,)`` bool: which of ``times`` lie in a pause of the speech whose MFCCs ``(Ta, n_mfcc)`` are at ``rate``
     (:mod:`avlips.pauses`: the recording's own pause level, else the model's); None without MFCCs or a model pause

@@ -105,6 +105,10 @@ RHUBARB_PROTOTYPES: dict[str, tuple[float, ...]] = {
 DEFAULT_HYSTERESIS = 0.05
 #: Rhubarb's own shortest segment is 8 cs.
 DEFAULT_MIN_DURATION = 0.08
+#: Frames per second on which Rhubarb cues are decided, whatever the output's frame rate (``--fps``): the hysteresis
+#: acts frame by frame, so a finer grid would give other cues, and it was set at the video rate the speaker's true
+#: lip shape has (GRID's 25 fps). Cue times stay Rhubarb's centiseconds.
+CUE_RATE = 25.0
 
 #: Oculus OVRLipSync's visemes, in its order.
 OCULUS_VISEMES: tuple[str, ...] = ("sil", "PP", "FF", "TH", "DD", "kk", "CH", "SS", "nn", "RR", "aa", "E", "ih", "oh",

@@ -64,7 +64,7 @@ def moving_names(calibration: Any) -> np.ndarray:
 
 def score_avatar(model: Any, utt: UtteranceFeatures, shape_coefs: np.ndarray) -> AvatarScore:
     """Score a converted lip-shape trajectory ``(T, k)`` (at the feature rate, frame 0 at the audio's start)."""
-    from avlips.avatar import avatar_track, shape_target, speech_pauses
+    from avlips.avatar import avatar_track, format_track, shape_target, speech_pauses
     from avlips.blendshapes import ARKIT_MOUTH_NAMES
     from avlips.visemes import cues_at, rhubarb_cues
 
@@ -86,8 +86,10 @@ def score_avatar(model: Any, utt: UtteranceFeatures, shape_coefs: np.ndarray) ->
     finite = [c for c, k in zip(corrs, moving_names(target.calibration), strict=True) if k and np.isfinite(c)]
     every = [c for c in corrs if np.isfinite(c)]
     duration = float(times[-1]) + 1.0 / utt.fps
-    cue_t = rhubarb_cues(truth, times, duration=duration, pauses=pauses)
-    cue_p = rhubarb_cues(pred, times, duration=duration, pauses=pauses)
+    cue_t = rhubarb_cues(truth, times, duration=duration, pauses=pauses)  # at the truth's own frames
+    # the cues animate writes: decided at the cue rate (the video's frames for GRID's 25 fps)
+    cues = format_track(target, shape_coefs, rate, times, "rhubarb-json", duration=duration, mfcc=utt.mfcc)
+    cue_p = rhubarb_cues(cues.arkit, cues.times, duration=duration, pauses=cues.pauses)
     same = cues_at(cue_t, times[keep]) == cues_at(cue_p, times[keep])
     spoken = same[~pauses[keep]] if pauses is not None else same
     return AvatarScore(

@@ -620,7 +620,7 @@ def _write_export(
     """Write the streamed frames as ``export`` says, as ``animate`` writes its outputs: the trajectory at the
     converter's frames; an avatar format from the lip shape at ``export.fps``, Rhubarb's X on the pauses of the
     streamed audio (the recording's own pause level, found on all of it: the file is written at the end)."""
-    from avlips.avatar import avatar_track, export_avatar
+    from avlips.avatar import export_avatar, format_track
     from avlips.export import AU_NAMES, Trajectory, write_trajectory, write_trajectory_stdout
     from avlips.streams import frame_times
 
@@ -641,8 +641,8 @@ def _write_export(
     if shape.shape[0] == 0:
         raise MediaError(f"{audio}: too short to make a single frame")
     n = max(int(np.ceil(report.duration * export.fps - 1e-6)), 1)
-    track = avatar_track(shape_target(lips_model), shape, conv.rate, frame_times(n, export.fps),
-                         mfcc=conv.energy[:, None])  # fmt: skip
+    track = format_track(shape_target(lips_model), shape, conv.rate, frame_times(n, export.fps), export.fmt,
+                         duration=report.duration, mfcc=conv.energy[:, None])  # fmt: skip
     export_avatar(
         export.output, export.fmt, track, fps=export.fps, sound_file=str(audio), duration=report.duration,
         extended_shapes=export.extended_shapes, meta=meta, rig=export.rig, notes=report.notes,
