@@ -46,6 +46,26 @@ def test_an_output_that_cannot_be_written_is_refused_naming_it(tmp_path: Path) -
     assert not (tmp_path / "new").exists()
     assert writable_folder(tmp_path / "made" / "here") == tmp_path / "made" / "here"
     assert (tmp_path / "made" / "here").is_dir()
+    assert [p.name for p in (tmp_path / "made" / "here").iterdir()] == []  # the probe file is gone
+
+
+def test_a_folder_no_file_can_be_made_in_is_refused_before_any_work(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # root passes os.access on any folder, read-only mounts and /sys included: the check makes a file instead
+    if Path("/sys").is_dir():
+        with pytest.raises(MediaError, match=r"/sys/m\.npz: its folder '/sys' is not writable"):
+            check_output("/sys/m.npz")
+    import tempfile
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    with pytest.raises(MediaError, match=r"out\.csv: its folder .* is not writable \(Permission denied\)"):
+        check_output(tmp_path / "out.csv")
+    with pytest.raises(MediaError, match=r"cannot create its folder .* is not writable: Permission denied"):
+        check_output(tmp_path / "new" / "out.csv")
 
 
 def test_an_output_inside_a_folder_that_is_read_whole_is_refused(tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ Loading never allows pickles and checks the kind and version before anything els
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -432,17 +433,32 @@ def writable_folder(
         except OSError as exc:
             raise err(f"{label}: cannot create {what} ({exc.strerror or exc})") from exc
     if out.is_dir():
-        if not os.access(out, os.W_OK | os.X_OK):
-            raise err(f"{label}: {what} is not writable")
+        problem = _cannot_create_in(out)
+        if problem:
+            raise err(f"{label}: {what} is not writable ({problem})")
         return out
     existing = out
     while not existing.exists() and existing != existing.parent:  # the part of the path that is there
         existing = existing.parent
     if not existing.is_dir():
         raise err(f"{label}: cannot create {what} ({str(existing)!r} is a file, not a folder)")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise err(f"{label}: cannot create {what} ({str(existing)!r} is not writable)")
+    problem = _cannot_create_in(existing)
+    if problem:
+        raise err(f"{label}: cannot create {what} ({str(existing)!r} is not writable: {problem})")
     return out
+
+
+def _cannot_create_in(folder: Path) -> str | None:
+    """Why no file can be created in ``folder``, or None: a file is made and removed at once. (``os.access`` is
+    true for root on any folder, read-only mounts and /sys included, so the work would be done and then lost.)"""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".avlips-probe-", dir=folder)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(probe)
+    return None
 
 
 def _same_file(a: str, b: str) -> bool:
