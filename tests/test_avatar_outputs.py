@@ -34,6 +34,8 @@ def test_the_output_format_follows_the_extension_or_the_flag() -> None:
     ):
         with pytest.raises(AvlipsError, match=message):
             output_format(name, fmt)
+    with pytest.raises(AvlipsError, match="rhubarb-tsv$"):  # only the formats that can go there
+        output_format("-", None)
 
 
 @pytest.fixture(scope="module")

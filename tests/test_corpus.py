@@ -101,6 +101,9 @@ def test_empty_or_missing_folder(tmp_path: Path) -> None:
     assert not (tmp_path / "out").exists()
     with pytest.raises(MediaError, match="no such folder"):
         find_recordings(tmp_path / "missing")
+    (tmp_path / "clip.mpg").write_bytes(b"")
+    with pytest.raises(MediaError, match="clip.mpg: a file, not a folder: give the folder of the recordings"):
+        find_recordings(tmp_path / "clip.mpg")
 
 
 def test_a_features_folder_that_cannot_be_made_is_one_clear_error(
@@ -278,6 +281,8 @@ def test_load_features_dir_refuses_bad_folders(tmp_path: Path, extracted: tuple[
         load_features_dir(tmp_path)
     with pytest.raises(FeatureError, match="no such folder"):
         load_features_dir(tmp_path / "missing")
+    with pytest.raises(FeatureError, match=r"bbaf2n\.npz: a file, not a folder: give the folder of the feature files"):
+        load_features_dir(out / "good" / "bbaf2n.npz")
     utt = UtteranceFeatures.load(out / "good" / "bbaf2n.npz")
     meta = {"format": "avlips-features", "version": FEATURES_VERSION, "id": "x", "fps": 25.0,
             "config": CONFIG.to_dict(), "source": "x.mpg", "sources": []}  # fmt: skip
@@ -320,6 +325,7 @@ def test_features_are_validated() -> None:
         ({"lip_shape": shape[:9], "lip_neutral": neutral}, r"lip_shape must be \(10, 67, 3\)"),
         ({"lip_shape": shape, "lip_neutral": neutral[:5]}, "lip_neutral must be"),
         ({"lip_shape": nan, "lip_neutral": neutral}, "lip_shape holds NaN"),
+        ({"mouth_transforms": np.full((10, 2, 3), np.inf)}, "mouth_transforms holds NaN"),
     ):
         with pytest.raises(FeatureError, match=f"u.mpg: .*{message}"):
             UtteranceFeatures(**base, **extra)  # type: ignore[arg-type]

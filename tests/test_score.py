@@ -144,10 +144,13 @@ def test_cli_train_heldout_prints_the_held_out_scores(
     assert trained.training.n_utterances == 3
     assert trained.gv_default == "mlpg"  # kept as the model's default: score and animate use it unless told
     held = [u for u in features[:5] if u.id not in trained.training.settings["utterance_ids"]]
+    assert sorted(trained.training.settings["heldout_ids"]) == sorted(u.id for u in held)  # kept to score again
     assert score_model(trained, held) == score_model(trained, held, gv="mlpg")
     assert score_model(trained, held)[0]["mse"] != score_model(trained, held, gv="off")[0]["mse"]
     assert main([*args[:-1], "5"]) == 1
     assert "leaves nothing to train on" in capsys.readouterr().err
+    assert main([*args[:-1], "4"]) == 1
+    assert "leaves 1 of the 5 utterances to train on; training needs 2" in capsys.readouterr().err
     # GV-based MLPG and a full-covariance GMM: refused before training (the model could not convert by its default)
     full = [*args[:-2], "--covariance", "full", "--criterion", "ml", "-o", str(tmp_path / "full.npz")]
     assert main(full) == 1

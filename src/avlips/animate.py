@@ -709,7 +709,8 @@ def output_format(output: str | os.PathLike[str], fmt: str | None) -> str:
     ext = Path(name).suffix.lower()
     if fmt is None:
         if name == STDOUT:
-            raise AvlipsError(f"-o - (standard output) needs --format: one of {', '.join(OUTPUT_FORMATS[1:])}")
+            text = [f for f in OUTPUT_FORMATS if f not in BINARY_FORMATS]
+            raise AvlipsError(f"-o - (standard output) needs --format: one of {', '.join(text)}")
         if ext in VIDEO_EXTENSIONS:
             return "video"
         export_format(name, video=VIDEO_EXTENSIONS)

@@ -334,7 +334,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--converter",
         choices=("gmm", "neural"),
-        help="the model's converter: neural (a network on +-200 ms of speech, the GMM kept beside it) or "
+        help="the model's converter: neural (a network on +-300 ms of speech, the GMM kept beside it) or "
         f"gmm (the paper's joint GMM only) (default: {DEFAULT_CONVERTER}; gmm with --recipe paper)",
     )
     _recipe_option(p)
@@ -484,6 +484,11 @@ def _run_train(args: argparse.Namespace) -> int:
 
         if args.heldout >= len(features):
             raise AvlipsError(f"--heldout {args.heldout} leaves nothing to train on ({len(features)} utterances)")
+        if len(features) - args.heldout < 2:  # the network's early stopping holds one of them out in turn
+            raise AvlipsError(
+                f"--heldout {args.heldout} leaves 1 of the {len(features)} utterances to train on; training needs 2 "
+                "or more"
+            )
         pick = set(np.random.default_rng(args.seed).choice(len(features), args.heldout, replace=False).tolist())
         heldout = [u for i, u in enumerate(features) if i in pick]
         features = [u for i, u in enumerate(features) if i not in pick]
@@ -505,6 +510,8 @@ def _run_train(args: argparse.Namespace) -> int:
         on_mcte=mcte_epoch,
     )
     model.gv_default = args.gv or "off"
+    if heldout:  # kept in the model, so that they can be scored again (`avlips score`) and never trained on by mistake
+        model.training.settings["heldout_ids"] = [u.id for u in heldout]
     model.save(args.output)
     info = model.training
     say(f"wrote {args.output}: {info.mixtures} mixtures, {info.n_frames} frames of {info.n_utterances} utterances")

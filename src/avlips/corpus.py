@@ -239,7 +239,7 @@ class UtteranceFeatures:
             raise FeatureError(f"{where}: no MFCC frames")
         if np.any(np.diff(self.video_times) <= 0):
             raise FeatureError(f"{where}: video frame times must increase strictly")
-        for name in ("mfcc", "au", "video_times", "lip_shape", "lip_neutral"):
+        for name in ("mfcc", "au", "video_times", "lip_shape", "lip_neutral", "mouth_transforms"):
             if getattr(self, name) is not None and not np.all(np.isfinite(getattr(self, name))):
                 raise FeatureError(f"{where}: {name} holds NaN or infinite values")
         if np.asarray(self.mouth).dtype != np.uint8 or np.asarray(self.face_valid).dtype != np.bool_:
@@ -472,6 +472,8 @@ def find_recordings(corpus_dir: PathLike) -> list[Recording]:
         The folder does not exist or holds no video file.
     """
     root = Path(corpus_dir)
+    if root.is_file():
+        raise MediaError(f"{root}: a file, not a folder: give the folder of the recordings ({root.parent})")
     if not root.is_dir():
         raise MediaError(f"{root}: no such folder")
     videos: list[Path] = []
@@ -1337,6 +1339,8 @@ def load_features_dir(features_dir: PathLike) -> list[UtteranceFeatures]:
         were made with different feature settings (the first differing file and settings are named).
     """
     root = Path(features_dir)
+    if root.is_file():
+        raise FeatureError(f"{root}: a file, not a folder: give the folder of the feature files ({root.parent})")
     if not root.is_dir():
         raise FeatureError(f"{root}: no such folder")
     files = sorted(

@@ -104,9 +104,8 @@ def merge_reports(folders: Sequence[str | os.PathLike[str]], report_dir: str | o
     out = writable_folder(report_dir, what="the report folder", create=False)
     reports = [read_report(f) for f in folders]
     for name in ("report.json", "report.md"):
-        check_output(
-            out / name, what="report file", inputs={f"seed report {i + 1}": r["_path"] for i, r in enumerate(reports)}
-        )
+        seed_reports = {f"report of seed {r['settings']['seed']}": r["_path"] for r in reports}
+        check_output(out / name, what="report file", inputs=seed_reports)
     if (out / "report.json").exists():
         try:
             merged_before = "merged_from" in json.loads((out / "report.json").read_text(encoding="utf-8"))["info"]
