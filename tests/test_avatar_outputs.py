@@ -114,6 +114,33 @@ def test_the_cues_do_not_depend_on_the_output_frame_rate(
 
 
 @pytest.mark.realdata
+def test_a_crafted_model_that_converts_to_no_face_is_refused_naming_it(
+    model_file: Path, s1_videos: list[Path], tmp_path: Path
+) -> None:
+    from avlips.fileio import load_npz, save_npz
+    from avlips.model.io import FORMAT, VERSION
+    from avlips.streaming.live import run_live
+
+    arrays, meta = load_npz(model_file, kind=FORMAT, versions=(VERSION,), error=ModelFormatError)
+    # finite and of the right shapes, so they load: scaled by 1e12 they convert to 1e14, which no mouth image gives
+    for key, converter, what in (
+        ("experts.speech.weight", "gmm", "lips coefficients"),
+        ("norm.mfcc.std", "neural", "lips coefficients"),
+        ("shape.experts.speech.weight", "gmm", "lip-shape coefficients"),
+    ):
+        bad = tmp_path / f"{key}.npz"
+        scale = 1e-12 if key.endswith("std") else 1e12
+        save_npz(bad, {**arrays, key: scale * np.asarray(arrays[key])}, meta)
+        out = tmp_path / "w.csv"
+        message = f"{key}.npz: the model converts to {what} of .* beyond what any face gives"
+        with pytest.raises(ModelFormatError, match=message):
+            animate(bad, audio=s1_videos[4], output=out, format="arkit", converter=converter)
+        with pytest.raises(ModelFormatError, match=message):
+            run_live(bad, s1_videos[4], output=out, format="arkit", converter=converter)
+        assert not out.exists()
+
+
+@pytest.mark.realdata
 def test_an_npz_keeps_the_avatar_outputs_at_the_feature_rate(
     model_file: Path, s1_videos: list[Path], tmp_path: Path
 ) -> None:
@@ -167,6 +194,9 @@ def test_the_calibration_survives_the_model_file_and_crafted_ones_are_refused(
     save_npz(bad, {**arrays, "shape.calibration.full": -np.asarray(arrays["shape.calibration.full"])}, meta)
     with pytest.raises(ModelFormatError, match="bad.npz: the blendshape calibration's full scales must be positive"):
         LipsModel.load(bad)
+    save_npz(bad, {**arrays, "shape.calibration.full": 1e12 * np.asarray(arrays["shape.calibration.full"])}, meta)
+    with pytest.raises(ModelFormatError, match="bad.npz: .*full scales must be positive and at most 2.0"):
+        LipsModel.load(bad)  # (it would freeze every weight at 0)
     # the pause level: between the clips' silence and their speech (GRID clips start in silence)
     assert model.shape.pause_level is not None
     clip = grid_shape_features[0]

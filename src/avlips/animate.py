@@ -40,7 +40,7 @@ import numpy as np
 
 from avlips.avatar import shape_target
 from avlips.blas import one_blas_thread
-from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError
+from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError, naming_model
 from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_trajectory
 from avlips.features.audio import low_rate_note
 from avlips.features.config import FeatureConfig
@@ -998,9 +998,10 @@ def animate(
         settings = render_settings(settings, chosen, resolved)
     inputs = prepare_inputs(audio, config, video=video, quiet=quiet, timings=timings)
     t0 = time.perf_counter()
-    converted = convert_lip_targets(
-        model, inputs, resolved, converter=converter, sequence=sequence, gv=gv, shape=lip_shape is not None
-    )
+    with naming_model(model_path):
+        converted = convert_lip_targets(
+            model, inputs, resolved, converter=converter, sequence=sequence, gv=gv, shape=lip_shape is not None
+        )
     lips = converted["lips"]
     timings["conversion"] = time.perf_counter() - t0
     notes: list[str] = []

@@ -300,6 +300,11 @@ def shape_action_units(shapes: np.ndarray, neutral: np.ndarray) -> np.ndarray:
     return result
 
 
+#: The largest full scale a calibration may hold: a measure of two eye-corner distances is a whole face, not a mouth
+#: motion (a model file whose calibration is scaled by 1e12 would otherwise freeze every weight at 0).
+MAX_FULL_SCALE = 2.0
+
+
 @dataclass(frozen=True)
 class BlendshapeCalibration:
     """A speaker's mapping of lip shapes to ARKit weights: the neutral shape and the change that means 1 per name.
@@ -403,8 +408,11 @@ class BlendshapeCalibration:
                 raise ModelFormatError(f"{source}: the blendshape calibration's {key} must be finite floats of "
                                        f"shape {shape}, got {a.dtype} {a.shape}")  # fmt: skip
             checked[key] = a.astype(np.float64)
-        if np.any(checked["full"] <= 0):
-            raise ModelFormatError(f"{source}: the blendshape calibration's full scales must be positive")
+        if np.any(checked["full"] <= 0) or np.any(checked["full"] > MAX_FULL_SCALE):
+            raise ModelFormatError(
+                f"{source}: the blendshape calibration's full scales must be positive and at most {MAX_FULL_SCALE} "
+                f"(eye-corner distances; a speaker's are below 0.1), got {checked['full'].max():.3g} at most"
+            )
         percentile = float(checked["percentile"])
         if not 50.0 < percentile <= 100.0:
             raise ModelFormatError(

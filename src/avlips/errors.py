@@ -6,6 +6,10 @@ on stderr and a non-zero exit status; anything else is a bug and keeps its trace
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 
 class AvlipsError(Exception):
     """Base class of every error avlips raises on bad input or bad use."""
@@ -25,6 +29,18 @@ class FeatureError(AvlipsError):
 
 class ModelFormatError(AvlipsError):
     """A model file is truncated, corrupted, from elsewhere, or does not fit the data it is used with."""
+
+
+@contextmanager
+def naming_model(path: str | os.PathLike[str] | None) -> Iterator[None]:
+    """Within: a :class:`ModelFormatError` that does not name the model file gets ``path`` in front (found at
+    conversion, e.g. a crafted model's impossible output, where the file's name is not known)."""
+    try:
+        yield
+    except ModelFormatError as exc:
+        if path is None or str(exc).startswith(os.fspath(path)):
+            raise
+        raise ModelFormatError(f"{os.fspath(path)}: {exc}") from None
 
 
 class TrainingError(AvlipsError):

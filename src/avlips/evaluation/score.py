@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from avlips.corpus import UtteranceFeatures
-from avlips.errors import AvlipsError
+from avlips.errors import AvlipsError, naming_model
 from avlips.evaluation.avatar_metrics import score_avatar, summarize
 from avlips.evaluation.metrics import Metrics, pool, score_utterance
 from avlips.fileio import atomic_path, check_output, write_json
@@ -204,7 +204,8 @@ def score(
     utterances = load_features_dir(features_dir)
     if log:
         log(f"scoring on {len(utterances)} utterances")
-    results = score_model(lips_model, utterances, modes=modes, converters=converters, gv=gv)
+    with naming_model(source):
+        results = score_model(lips_model, utterances, modes=modes, converters=converters, gv=gv)
     report = {
         "format": FORMAT,
         "version": VERSION,

@@ -563,11 +563,42 @@ def convert_targets(
         if sequence != "map":
             raise InputShapeError("the neural converter has no mixture sequence to choose")
         norm = normalized_statics(model.normalization, statics, au_missing=au_missing)
-        return net.convert_targets(
+        out = net.convert_targets(
             norm, mode, au_missing, shape=shape and model.shape is not None, gv=gv_choice(model, gv)
         )
-    if which != "gmm":
+    elif which == "gmm":
+        prepared = model_input_streams(model, statics, au_missing=au_missing)
+        target = model.shape if shape else None
+        out = Converter(model, mode, sequence, gv).convert_targets(prepared, au_missing, target)
+    else:
         raise InputShapeError(f"unknown converter {which!r}; use 'gmm' or 'neural'")
-    prepared = model_input_streams(model, statics, au_missing=au_missing)
-    target = model.shape if shape else None
-    return Converter(model, mode, sequence, gv).convert_targets(prepared, au_missing, target)
+    check_plausible(model, out["lips"], out.get("shape"))
+    return out
+
+
+#: How far (in outer eye-corner distances) a lip-shape landmark can be from its neutral place in any real face.
+MAX_LANDMARK_SHIFT = 2.0
+
+
+def check_plausible(model: Any, lips: np.ndarray, shape: np.ndarray | None = None) -> None:
+    """Refuse converted trajectories that no face can give: ModelFormatError.
+
+    No mouth crop differs from the eigenlips' mean by more than 255 grey levels in any value, so no coefficient of
+    the orthonormal basis exceeds ``255 * sqrt(values)`` (about 27 000 for an 80 x 48 colour crop; real mouths stay
+    below 2 000); no lip-shape landmark moves :data:`MAX_LANDMARK_SHIFT` eye-corner distances. Beyond that the model
+    file is damaged or crafted (arrays scaled by 1e12 convert to 1e14 and would otherwise be written as they are).
+    """
+    checks = []
+    eigenlips = getattr(model, "eigenlips_arrays", None)  # (stand-ins of a model in tests may have no basis)
+    if eigenlips is not None:
+        checks.append(("lips coefficients", lips, 255.0 * np.sqrt(np.shape(eigenlips["components"])[1])))
+    if shape is not None and getattr(model, "shape", None) is not None:
+        n_coords = int(np.shape(model.shape.basis.components_)[1])
+        checks.append(("lip-shape coefficients", shape, MAX_LANDMARK_SHIFT * np.sqrt(n_coords)))
+    for what, values, bound in checks:
+        top = float(np.max(np.abs(values))) if np.size(values) else 0.0
+        if not top <= bound:  # NaN too
+            raise ModelFormatError(
+                f"the model converts to {what} of {top:.3g}, beyond what any face gives (at most {bound:.3g}): "
+                "its file is damaged or was not written by avlips"
+            )

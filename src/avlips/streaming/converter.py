@@ -46,7 +46,7 @@ import numpy as np
 
 from avlips.blas import blas_controller, one_blas_thread
 from avlips.errors import InputShapeError, ModelFormatError
-from avlips.model.convert import neural_converter
+from avlips.model.convert import check_plausible, neural_converter
 from avlips.model.experts import mode_offsets
 from avlips.model.inputs import LEGACY_PREPARATION
 from avlips.model.io import CONVERTERS
@@ -678,8 +678,9 @@ class StreamingConverter:
                 prec = self._mlpg.prec[mix]
                 prec_mean = self._mlpg.prec_mean[mix] + prec * self._expert_offsets(lo_f, hi_f, tau, mix)
                 y = self._mlpg.solve_frames(prec, prec_mean, starts, L, lo, hi, P)
-        self._out_t.append(t / self.rate)
         k = self._lips_spec.static_dim
+        check_plausible(self.model, y[:, :k], y[:, k:] if self._n_shape else None)  # a damaged model, named
+        self._out_t.append(t / self.rate)
         self._out_y.append(y[:, :k])
         if self._n_shape:
             self._out_shape.append(y[:, k:])

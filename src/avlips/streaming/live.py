@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from avlips.avatar import shape_target
-from avlips.errors import AvlipsError, MediaError, ModelFormatError
+from avlips.errors import AvlipsError, MediaError, ModelFormatError, naming_model
 from avlips.features.audio import low_rate_note
 from avlips.formats import AVATAR_FORMATS, LIVE_FORMATS, STDOUT, check_rig
 from avlips.model.convert import neural_converter
@@ -388,10 +388,11 @@ def run_live(
         stream = sys.stdout if to_stdout else open(output, "w", encoding="utf-8")  # noqa: SIM115 - closed below
     try:
         export = None if fmt is None or output is None else Export(output, fmt, fps, extended_shapes, rig)
-        report = _play(lips_model, mode, blocks, rate, sound.expected_duration, frames, video_fps, tracker,
-                       lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, realtime=realtime,
-                       export=export, audio=audio, video=video, video_delay_ms=video_delay_ms,
-                       converter=converter, sink=None if stream is None else jsonl_writer(stream))  # fmt: skip
+        with naming_model(model if isinstance(model, str | os.PathLike) else None):
+            report = _play(lips_model, mode, blocks, rate, sound.expected_duration, frames, video_fps, tracker,
+                           lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, realtime=realtime,
+                           export=export, audio=audio, video=video, video_delay_ms=video_delay_ms,
+                           converter=converter, sink=None if stream is None else jsonl_writer(stream))  # fmt: skip
         report.notes[:0] = notes
         if output is not None:
             report.output = None if to_stdout else Path(output)
