@@ -224,6 +224,23 @@ def test_truncated_wav_is_refused_every_time(tmp_path: Path) -> None:
             read_audio(path)
 
 
+def test_a_wav_cut_on_a_packet_boundary_is_refused_by_its_header(tmp_path: Path) -> None:
+    from avlips.media import iter_audio
+
+    path = tmp_path / "speech.wav"
+    write_audio(path, tone(1.0, 16000))
+    data = path.read_bytes()
+    header = len(data) - 2 * 16000  # 16-bit mono: the header, then 2 bytes a sample
+    for cut in (header + 2048 * 4, header + 2048 * 10):  # on FFmpeg's packet boundaries: it says nothing
+        path.write_bytes(data[:cut])
+        with pytest.raises(MediaError, match=r"speech\.wav: the file is truncated: its header declares 1\.00 s"):
+            read_audio(path)
+        with pytest.raises(MediaError, match="truncated"):
+            list(iter_audio(path, block_seconds=0.1))
+    path.write_bytes(data)
+    assert len(read_audio(path).samples) == 16000  # whole, it reads
+
+
 def damage(data: bytes, offset: int, n: int, seed: int = 0) -> bytes:
     """``data`` with ``n`` random bytes from ``offset`` on."""
     out = bytearray(data)

@@ -110,6 +110,22 @@ def test_score_refuses_a_report_over_its_model_before_the_work(model: LipsModel,
     assert path.read_bytes() == before
 
 
+def test_train_says_when_it_cannot_read_the_speakers_face(
+    features: list[UtteranceFeatures], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import dataclasses
+
+    feats = tmp_path / "features"
+    for utt in features[:3]:  # extracted elsewhere, with a relative path that does not lead here
+        dataclasses.replace(utt, source="elsewhere/clip.mpg").save(feats / f"{utt.id}.npz")
+    args = ["train", str(feats), "-o", str(tmp_path / "m.npz"), "--mixtures", "2", "--max-iter", "2",
+            "--mcte-epochs", "1", "--converter", "gmm"]  # fmt: skip
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "none of the first training videos could be read ('elsewhere/clip.mpg'" in err
+    assert LipsModel.load(tmp_path / "m.npz").reference_face is None
+
+
 def test_cli_train_heldout_prints_the_held_out_scores(
     features: list[UtteranceFeatures], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

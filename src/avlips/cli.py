@@ -510,6 +510,14 @@ def _run_train(args: argparse.Namespace) -> int:
         on_mcte=mcte_epoch,
     )
     model.gv_default = args.gv or "off"
+    if model.reference_face is None:
+        sources = ", ".join(repr(u.source) for u in features[:3])
+        _note(
+            args,
+            f"none of the first training videos could be read ({sources}; feature files keep the path they were "
+            "extracted from), so the model keeps no face of its speaker: `animate` without --video or --avatar will "
+            "animate a built-in portrait",
+        )
     if heldout:  # kept in the model, so that they can be scored again (`avlips score`) and never trained on by mistake
         model.training.settings["heldout_ids"] = [u.id for u in heldout]
     model.save(args.output)

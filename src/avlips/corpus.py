@@ -662,8 +662,9 @@ def extract_recording(
         video_times=video.times - audio.start,
         fps=video.fps,
         config=config,
-        source=str(video_path),
-        audio_source=str(audio_file) if audio_file is not None else "",
+        # absolute: training reads the speaker's face from it, from whatever folder it runs in
+        source=os.path.abspath(video_path),
+        audio_source=os.path.abspath(audio_file) if audio_file is not None else "",
         mouth_transforms=transforms,
         stamps=stamps,
         lip_shape=shapes,

@@ -688,6 +688,9 @@ class AudioStream:
                 self.expected_duration = float(stream.duration * stream.time_base)
             elif container.duration is not None:
                 self.expected_duration = float(container.duration) / av.time_base
+            # uncompressed audio's header tells its length exactly (a WAV's data size): a file cut short on a packet
+            # boundary decodes without a word from FFmpeg, so the length is checked against it at the end
+            declared = _wav_declared_seconds(p) if stream.codec_context.name.startswith("pcm_") else None
             out_rate = self.sample_rate or rate
             block = max(1, int(round(self.block_seconds * rate)))
             # The same decoding as read_audio's: planar float at the native rate, the plain mean of the channels.
@@ -747,11 +750,52 @@ class AudioStream:
                 self.n_native += x.size
                 if done and self.n_native == 0:
                     raise MediaError(f"{p}: the audio track holds no samples")
+                if done and declared is not None and self.n_native < (declared - 0.01) * rate:
+                    raise MediaError(
+                        f"{p}: the file is truncated: its header declares {declared:.2f} s of audio, it holds "
+                        f"{self.n_native / rate:.2f} s"
+                    )
                 if soxr_stream is not None:
                     x = np.asarray(soxr_stream.resample_chunk(x, last=done), dtype=np.float32)
                 if x.size:
                     self.n_samples += x.size
                     yield x
+
+
+def _wav_declared_seconds(path: Path) -> float | None:
+    """The length a RIFF/WAVE file's header declares (its ``data`` chunk's size over the block size), or None: not
+    a WAV, a header that gives none (0, or a placeholder near 2**31 or 2**32 as streamed WAVs write), or one that
+    cannot be read.
+    (FFmpeg's own duration of a WAV comes from the file's size, so it cannot tell a truncated file.)"""
+    import struct
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(12)
+            if len(head) < 12 or head[:4] != b"RIFF" or head[8:12] != b"WAVE":
+                return None
+            rate = align = 0
+            for _ in range(64):  # chunks before the data: fmt, LIST, fact, ...
+                header = fh.read(8)
+                if len(header) < 8:
+                    return None
+                tag, size = header[:4], struct.unpack("<I", header[4:])[0]
+                if tag == b"fmt ":
+                    fmt = fh.read(size)
+                    if len(fmt) < 16:
+                        return None
+                    rate, align = struct.unpack("<I", fmt[4:8])[0], struct.unpack("<H", fmt[12:14])[0]
+                    if size % 2:
+                        fh.seek(1, 1)
+                elif tag == b"data":
+                    if not rate or not align or size == 0 or size >= 0x7FFF0000:  # placeholders of a streamed WAV
+                        return None
+                    return size / align / rate
+                else:
+                    fh.seek(size + size % 2, 1)
+    except OSError:
+        return None
+    return None
 
 
 def iter_audio(path: PathLike, *, sample_rate: int | None = None, block_seconds: float = 10.0) -> AudioStream:
