@@ -743,6 +743,10 @@ def test_merging_refuses_what_is_not_one_evaluation_seed_by_seed(
     for bad, message in (
         ({**doc, "settings": {**doc["settings"], "holdout": 4}}, r"another evaluation than .*settings\.holdout"),
         ({**doc, "info": {**doc["info"], "n_utterances": 7}}, r"info\.n_utterances"),
+        (
+            {**doc, "settings": {**doc["settings"], "holdout": 4, "mixtures": [8]}},
+            r"settings\.holdout: 4 against 3; settings\.mixtures: \[8\] against \[2\]",
+        ),
         ({**doc, "settings": {**doc["settings"], "seed": 0}}, "seed 0 again"),
         ({"results": []}, "not an `avlips evaluate` report"),
         ({**doc, "format": "avlips-score"}, "'avlips-score' file, not an `avlips evaluate` report"),

@@ -108,6 +108,9 @@ def test_score_refuses_a_report_over_its_model_before_the_work(model: LipsModel,
     with pytest.raises(AvlipsError, match="report.json"):
         score(path, tmp_path / "nothing-here", tmp_path)
     assert path.read_bytes() == before
+    # an unknown mode is refused before the features are read (here there are none to read)
+    with pytest.raises(AvlipsError, match="unknown mode 'foo'"):
+        score(path, tmp_path / "nothing-here", tmp_path / "out", modes=["speech", "foo"])
 
 
 def test_train_says_when_it_cannot_read_the_speakers_face(

@@ -120,21 +120,20 @@ def merge_reports(folders: Sequence[str | os.PathLike[str]], report_dir: str | o
         if seed in seen:
             raise AvlipsError(f"{r['_path']}: seed {seed} again (also {seen[seed]}); merge one report per seed")
         seen[seed] = r["_path"]
+        # the settings first: they say what differs (other rows or test utterances follow from them)
+        differ = [
+            f"settings.{key}: {r['settings'].get(key)!r:.60} against {first['settings'].get(key)!r:.60}"
+            for key in sorted(set(first["settings"]) | set(r["settings"]))
+            if key != "seed" and first["settings"].get(key) != r["settings"].get(key)
+        ] + [f"info.{key} differs" for key in SAME_INFO if first["info"].get(key) != r["info"].get(key)]
+        if differ:
+            raise AvlipsError(f"{r['_path']}: another evaluation than {first['_path']} ({'; '.join(differ)})")
         if _rows(r) != _rows(first):
             raise AvlipsError(
                 f"{r['_path']}: other results or avatar scores than {first['_path']} (another version or evaluation)"
             )
         if _test_ids(r) != _test_ids(first):
             raise AvlipsError(f"{r['_path']}: other test utterances than {first['_path']}")
-        for key in sorted(set(first["settings"]) | set(r["settings"])):
-            if key != "seed" and first["settings"].get(key) != r["settings"].get(key):
-                raise AvlipsError(
-                    f"{r['_path']}: another evaluation than {first['_path']} (settings.{key}: "
-                    f"{r['settings'].get(key)!r:.80} against {first['settings'].get(key)!r:.80})"
-                )
-        for key in SAME_INFO:
-            if first["info"].get(key) != r["info"].get(key):
-                raise AvlipsError(f"{r['_path']}: another evaluation than {first['_path']} (info.{key} differs)")
     seeds = [r["settings"]["seed"] for r in reports]
     summary = {"format": REPORT_FORMAT, "version": REPORT_VERSION, **{k: v for k, v in first.items() if k != "_path"}}
     summary["info"] = {

@@ -27,7 +27,7 @@ from avlips.fileio import atomic_path, check_output, write_json
 from avlips.model.convert import check_gv, convert_targets
 from avlips.model.inputs import utterance_streams
 from avlips.model.io import CONVERTERS, LipsModel
-from avlips.modes import MODES, mode_streams, uses_au
+from avlips.modes import MODES, check_mode, check_model_mode, mode_streams, uses_au
 
 FORMAT = "avlips-score"
 VERSION = 1
@@ -201,6 +201,9 @@ def score(
     # a GV choice the model cannot serve, before the features load
     source = None if isinstance(model, LipsModel) else str(model)
     check_gv(lips_model, gv, source, converters=scored_converters(lips_model, converters))
+    with naming_model(source):  # modes the model cannot convert in: before the features load too
+        for mode in modes or ():
+            check_model_mode(lips_model.layout.names, check_mode(mode))
     utterances = load_features_dir(features_dir)
     if log:
         log(f"scoring on {len(utterances)} utterances")
