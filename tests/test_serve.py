@@ -402,6 +402,13 @@ def test_live_writes_json_lines_to_stdout(
     assert main(["live", str(path), "--audio", str(clip), "-o", str(by_name), "-q"]) == 0
     assert [json.loads(line)["lips"] for line in by_name.read_text().splitlines()] == [r["lips"] for r in lines]
     assert main(["live", str(path), "--audio", str(clip), "-o", str(tmp_path / "x.xyz"), "-q"]) == 1
+    # a stream that fails (damage found at its end) leaves no partial lines behind
+    cut = tmp_path / "cut.mpg"
+    data = clip.read_bytes()
+    cut.write_bytes(data[: len(data) * 4 // 5])
+    capsys.readouterr()
+    assert main(["live", str(path), "--audio", str(cut), "-o", str(by_name), "-q"]) == 1
+    assert "the partial JSON lines written to" in capsys.readouterr().err and not by_name.exists()
     # a reader that stops early (`| head -n 3`) stops the command quietly, with status 0
     import subprocess
     import sys

@@ -397,6 +397,15 @@ def run_live(
         if output is not None:
             report.output = None if to_stdout else Path(output)
         return report
+    except AvlipsError as exc:
+        if stream is None or to_stdout:
+            raise
+        # JSON lines cannot be written atomically (a reader follows them): a failed stream's lines are removed, so
+        # that no partial output passes for a whole one (Ctrl-C keeps them: the session's frames so far)
+        stream.close()
+        Path(output).unlink(missing_ok=True)  # type: ignore[arg-type]
+        exc.args = (f"{exc} (the partial JSON lines written to {output} were removed)",)
+        raise
     finally:
         sound.close()
         if own_tracker is not None:
