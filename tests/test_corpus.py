@@ -300,6 +300,12 @@ def test_load_features_dir_refuses_bad_folders(tmp_path: Path, extracted: tuple[
     save_npz(tmp_path / "model.npz", {"w": np.ones(3)}, {"format": "avlips-model", "version": 1})
     with pytest.raises(FeatureError, match=r"model\.npz: not an avlips-features file \(its format is .avlips-model.\)"):
         load_features_dir(tmp_path)
+    # several bad files: every one of them said at once
+    (tmp_path / "zero.npz").write_bytes(b"")
+    with pytest.raises(
+        FeatureError, match=r"2 of its 2 feature files cannot be used:\n  .*model\.npz.*\n  .*zero\.npz"
+    ):
+        load_features_dir(tmp_path)
 
 
 def test_features_are_validated() -> None:
@@ -326,9 +332,13 @@ def test_features_are_validated() -> None:
         ({"lip_shape": shape, "lip_neutral": neutral[:5]}, "lip_neutral must be"),
         ({"lip_shape": nan, "lip_neutral": neutral}, "lip_shape holds NaN"),
         ({"mouth_transforms": np.full((10, 2, 3), np.inf)}, "mouth_transforms holds NaN"),
+        # finite but no extraction's: they would train and score into figures of 1e29
+        ({"mfcc": np.full((100, 13), 1e6)}, "mfcc holds 1e.06, beyond any audio's MFCC"),
+        ({"au": np.full((10, 4), 1e12)}, r"au holds 1e\+12, beyond any AU's \(at most 10\)"),
+        ({"lip_shape": shape + 1e12, "lip_neutral": neutral}, "lip_shape holds coordinates beyond 10 eye-corner"),
     ):
         with pytest.raises(FeatureError, match=f"u.mpg: .*{message}"):
-            UtteranceFeatures(**base, **extra)  # type: ignore[arg-type]
+            UtteranceFeatures(**{**base, **extra})  # type: ignore[arg-type]
 
 
 # -- the common clock ---------------------------------------------------------------------------------------------

@@ -302,7 +302,8 @@ def _run_animate(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(
             f"wrote {'standard output' if args.output == '-' else result.output}: {result.n_frames} frames at "
-            f"{result.fps:g} fps, mode {result.mode}, target {result.target}",
+            f"{result.fps:g} fps, mode {result.mode}"
+            + ("" if result.target in (None, "none") else f", rendered into {result.target}"),
             file=sys.stderr if args.output == "-" else sys.stdout,
         )
     return 0

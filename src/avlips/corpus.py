@@ -127,6 +127,14 @@ class _Transform(Protocol):
 # ------------------------------------------------------------------------------------------------- feature files
 
 
+#: The largest MFCC magnitude audio can give: c0 of a frame at the power floor (-100 dB on every mel band) is
+#: -100 * sqrt(40) = -632; every coefficient is bounded by such sums, so anything above this is no extraction's.
+MAX_MFCC = 1e4
+#: Ten times the AUs' own ranges (extraction clips them to the Kinect tracker's, within +-1).
+MAX_AU = 10.0
+#: The largest lip-shape coordinate (eye-corner distances from the face's centre) a real face gives (s1: 1.4).
+MAX_SHAPE = 10.0
+
 @dataclass(frozen=True)
 class SourceStamp:
     """A source file as it was when features were extracted: path, size in bytes, modification time (ns)."""
@@ -209,6 +217,19 @@ class UtteranceFeatures:
     render_mouth: JpegCrops | None = None
     mouth_scale: MouthScale = 1
 
+    def _check_ranges(self, where: str) -> None:
+        """Finite values no extraction gives are refused as NaN is: a file edited or made elsewhere, which would
+        train or score silently into figures of 1e29 (:data:`MAX_MFCC`, :data:`MAX_AU`, :data:`MAX_SHAPE`)."""
+        for name, bound, what in (("mfcc", MAX_MFCC, "any audio's MFCC"), ("au", MAX_AU, "any AU's")):
+            value = np.asarray(getattr(self, name))
+            top = float(np.max(np.abs(value))) if value.size else 0.0
+            if top > bound:
+                raise FeatureError(f"{where}: {name} holds {top:.3g}, beyond {what} (at most {bound:g})")
+        for name in ("lip_shape", "lip_neutral"):
+            value = getattr(self, name)
+            if value is not None and value.size and float(np.max(np.abs(value))) > MAX_SHAPE:
+                raise FeatureError(f"{where}: {name} holds coordinates beyond {MAX_SHAPE:g} eye-corner distances")
+
     def __post_init__(self) -> None:
         where = self.source or self.id or "features"
         cfg = self.config
@@ -242,6 +263,7 @@ class UtteranceFeatures:
         for name in ("mfcc", "au", "video_times", "lip_shape", "lip_neutral", "mouth_transforms"):
             if getattr(self, name) is not None and not np.all(np.isfinite(getattr(self, name))):
                 raise FeatureError(f"{where}: {name} holds NaN or infinite values")
+        self._check_ranges(where)
         if np.asarray(self.mouth).dtype != np.uint8 or np.asarray(self.face_valid).dtype != np.bool_:
             raise FeatureError(f"{where}: mouth must be uint8 and face_valid bool")
         if not (np.isfinite(self.fps) and self.fps > 0):
@@ -1349,7 +1371,17 @@ def load_features_dir(features_dir: PathLike) -> list[UtteranceFeatures]:
     )
     if not files:
         raise FeatureError(f"{root}: no feature files (.npz); run `avlips extract CORPUS_DIR -o {root}` first")
-    utts = [UtteranceFeatures.load(f) for f in files]
+    utts, bad = [], []
+    for f in files:  # every bad file said at once, not one per run
+        try:
+            utts.append(UtteranceFeatures.load(f))
+        except FeatureError as exc:
+            bad.append(str(exc))
+    if len(bad) == 1:
+        raise FeatureError(bad[0])
+    if bad:
+        listed = "\n  ".join(bad[:10]) + (f"\n  ... and {len(bad) - 10} more" if len(bad) > 10 else "")
+        raise FeatureError(f"{root}: {len(bad)} of its {len(files)} feature files cannot be used:\n  {listed}")
     ref = utts[0].config.to_dict()
     for f, u in zip(files, utts, strict=True):
         cfg = u.config.to_dict()
