@@ -135,6 +135,7 @@ MAX_AU = 10.0
 #: The largest lip-shape coordinate (eye-corner distances from the face's centre) a real face gives (s1: 1.4).
 MAX_SHAPE = 10.0
 
+
 @dataclass(frozen=True)
 class SourceStamp:
     """A source file as it was when features were extracted: path, size in bytes, modification time (ns)."""
