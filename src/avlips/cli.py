@@ -44,6 +44,20 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _avatar_options(p: argparse.ArgumentParser) -> None:
+    """The avatar formats' options of ``animate`` and ``live``."""
+    p.add_argument(
+        "--extended-shapes",
+        metavar="SHAPES",
+        help="rhubarb formats: the extended mouth shapes to use, as Rhubarb's option (default: GHX)",
+    )
+    p.add_argument(
+        "--rig",
+        metavar="HEAD",
+        help="--format gltf: a .glb/.gltf head with ARKit-named morph targets; OUT is that head with the animation",
+    )
+
+
 #: Seeds numpy and scikit-learn accept (``random_state`` is a 32-bit unsigned integer there).
 SEED_MAX = 2**32 - 1
 
@@ -254,16 +268,7 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
         "Lip Sync's mouth cues), gltf (--rig's head animated: .glb .gltf); default: by OUT's extension (.mp4 "
         "video, else pca)",
     )
-    p.add_argument(
-        "--extended-shapes",
-        metavar="SHAPES",
-        help="rhubarb formats: the extended mouth shapes to use, as Rhubarb's option (default: GHX)",
-    )
-    p.add_argument(
-        "--rig",
-        metavar="HEAD",
-        help="--format gltf: a .glb/.gltf head with ARKit-named morph targets; OUT is that head with the animation",
-    )
+    _avatar_options(p)
     p.add_argument(
         "-o",
         "--output",
@@ -832,16 +837,7 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
         type=_fps,
         help="avatar formats: output frame rate, 1 to 240 (default: the video's, else 25)",
     )
-    p.add_argument(
-        "--extended-shapes",
-        metavar="SHAPES",
-        help="rhubarb formats: the extended mouth shapes to use, as Rhubarb's option (default: GHX)",
-    )
-    p.add_argument(
-        "--rig",
-        metavar="HEAD",
-        help="--format gltf: a .glb/.gltf head with ARKit-named morph targets; OUT is that head with the animation",
-    )
+    _avatar_options(p)
     _common(p)
     p.set_defaults(handler=_run_live)
 
