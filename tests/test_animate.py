@@ -15,6 +15,7 @@ from avlips.animate import (
     check_model,
     default_portrait,
     eigenlips_residual,
+    length_mismatch_note,
     load_portrait,
     model_eigenlips,
     portrait_transform,
@@ -357,6 +358,10 @@ def test_separate_audio_longer_or_shorter_than_the_video(tmp_path: Path, clip: P
         write_outputs(out, inputs, lips, "speech+au", eigenlips=eigenlips)
         assert read_video(out).n_frames == n_frames, name
         assert read_audio(out).duration == pytest.approx(seconds, abs=0.03), name
+        # two lengths this far apart are likely two recordings: said (the same recording's are not)
+        note = length_mismatch_note(inputs, wav, clip)
+        assert note is not None and f"{name}.wav" in note and "differ in length" in note, name
+    assert length_mismatch_note(prepare_inputs(clip, CONFIG, video=clip), clip, clip) is None
 
 
 @pytest.mark.realdata

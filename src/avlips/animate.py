@@ -701,6 +701,23 @@ def write_outputs(
     return traj
 
 
+def length_mismatch_note(
+    inputs: AnimationInputs, audio: str | os.PathLike[str], video: str | os.PathLike[str] | np.ndarray | None
+) -> str | None:
+    """A note where the speech and a separate face video differ in length by more than half a second and a tenth:
+    likely two recordings, whose AUs then drive lips they were never spoken with."""
+    times, fps = inputs.video_times, inputs.fps
+    if times is None or fps is None or not isinstance(video, str | os.PathLike) or str(video) == str(audio):
+        return None
+    video_s, audio_s = float(times[-1] - times[0]) + 1.0 / fps, float(inputs.audio.duration)
+    if abs(video_s - audio_s) <= max(0.5, 0.1 * audio_s):
+        return None
+    return (
+        f"{audio} ({audio_s:.2f} s) and {video} ({video_s:.2f} s) differ in length: if they are not one recording, "
+        "the video's AUs drive lips they were never spoken with"
+    )
+
+
 def output_format(output: str | os.PathLike[str], fmt: str | None) -> str:
     """The output's format (:data:`OUTPUT_FORMATS`): ``fmt``, checked against the output's name, or the one its
     extension names (``.mp4`` a video, ``.csv`` / ``.tsv`` / ``.json`` / ``.npz`` the PCA trajectory). ``-`` is
@@ -1006,6 +1023,9 @@ def animate(
     timings["conversion"] = time.perf_counter() - t0
     notes: list[str] = []
     note = low_rate_note(audio, inputs.audio.sample_rate, config.sample_rate)
+    if note:
+        notes.append(note)
+    note = length_mismatch_note(inputs, audio, video)
     if note:
         notes.append(note)
     if lip_shape is not None and fmt != "pca" and gv_choice(model, gv) is not None:
