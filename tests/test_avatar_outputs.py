@@ -138,6 +138,18 @@ def test_a_crafted_model_that_converts_to_no_face_is_refused_naming_it(
         with pytest.raises(ModelFormatError, match=message):
             run_live(bad, s1_videos[4], output=out, format="arkit", converter=converter)
         assert not out.exists()
+    # arrays that would turn possible coefficients into frozen or saturated weights, or render garbage: at load
+    for key, scale, message in (
+        ("norm.mfcc.std", 1e12, "normalisation of 'mfcc' holds .* beyond any feature's"),
+        ("eigenlips.mean", 1e12, r"eigenlips mean must be grey levels in \[0, 255\]"),
+        ("shape.basis.neutral", 1e12, "lip-shape neutral holds .* beyond any face's"),
+        ("shape.calibration.full", 1e-12, r"full scales must be within \[0.0001, 2\]"),
+        ("gmm.means", 1e12, "GMM means or covariances beyond any trained on features"),
+    ):
+        bad = tmp_path / f"load-{key}.npz"
+        save_npz(bad, {**arrays, key: scale * np.asarray(arrays[key])}, meta)
+        with pytest.raises(ModelFormatError, match=f"load-{key}.npz: .*{message}"):
+            LipsModel.load(bad)
 
 
 @pytest.mark.realdata
@@ -192,10 +204,10 @@ def test_the_calibration_survives_the_model_file_and_crafted_ones_are_refused(
     arrays, meta = load_npz(model_file, kind=FORMAT, versions=(VERSION,), error=ModelFormatError)
     bad = tmp_path / "bad.npz"
     save_npz(bad, {**arrays, "shape.calibration.full": -np.asarray(arrays["shape.calibration.full"])}, meta)
-    with pytest.raises(ModelFormatError, match="bad.npz: the blendshape calibration's full scales must be positive"):
+    with pytest.raises(ModelFormatError, match=r"bad.npz: the blendshape calibration's full scales must be within"):
         LipsModel.load(bad)
     save_npz(bad, {**arrays, "shape.calibration.full": 1e12 * np.asarray(arrays["shape.calibration.full"])}, meta)
-    with pytest.raises(ModelFormatError, match="bad.npz: .*full scales must be positive and at most 2.0"):
+    with pytest.raises(ModelFormatError, match=r"bad.npz: .*full scales must be within \[0.0001, 2\]"):
         LipsModel.load(bad)  # (it would freeze every weight at 0)
     # the pause level: between the clips' silence and their speech (GRID clips start in silence)
     assert model.shape.pause_level is not None
@@ -339,6 +351,7 @@ def test_live_writes_animates_formats_from_the_streamed_frames(
     for args, message in (
         (["--fps", "30", "-o", str(tmp_path / "t.csv")], "--fps sets the frame rate of the avatar formats"),
         (["--format", "arkit", "-o", str(tmp_path / "t.tsv")], "--format arkit writes .csv or .json files"),
+        (["-o", str(tmp_path / "x.mp4")], "live renders no video"),
         (["--format", "gltf", "-o", str(tmp_path / "x.glb")], "needs --rig"),
         (["--format", "gltf", "--rig", str(tmp_path / "x.glb"), "-o", "-"], "cannot go to standard output"),
         (["--format", "rhubarb-json", "--extended-shapes", "GQ", "-o", str(tmp_path / "c.json")], "extended shapes"),

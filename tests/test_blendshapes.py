@@ -153,8 +153,10 @@ def test_a_name_the_speaker_never_moves_in_stays_near_zero() -> None:
     test += rng.normal(0, 0.003, test.shape)
     assert np.percentile(cal.weights(test)[:, j], 98) < 0.25
     # without the minimum the tracker's jitter would be blown up to full scale
-    loose = BlendshapeCalibration.fit(shapes, neutral_mouth(), min_full={"jawLeft": 1e-6})
+    loose = BlendshapeCalibration.fit(shapes, neutral_mouth(), min_full={"jawLeft": 1e-4})
     assert np.percentile(loose.weights(test)[:, j], 98) > 0.8
+    with pytest.raises(InputShapeError, match=r"min_full: 'jawLeft' must be .* in \[0.0001, 2\]"):
+        BlendshapeCalibration.fit(shapes, neutral_mouth(), min_full={"jawLeft": 1e-6})  # it would saturate at 1
     assert np.percentile(cal.weights(test)[:, IDX["jawOpen"]], 98) > 0.8
 
 

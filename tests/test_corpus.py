@@ -335,6 +335,7 @@ def test_features_are_validated() -> None:
         # finite but no extraction's: they would train and score into figures of 1e29
         ({"mfcc": np.full((100, 13), 1e6)}, "mfcc holds 1e.06, beyond any audio's MFCC"),
         ({"au": np.full((10, 4), 1e12)}, r"au holds 1e\+12, beyond any AU's \(at most 10\)"),
+        ({"video_times": np.arange(10) * 1e12}, r"video_times run from 0 to 9e\+12 s, beyond the 0.50 s of audio"),
         ({"lip_shape": shape + 1e12, "lip_neutral": neutral}, "lip_shape holds coordinates beyond 10 eye-corner"),
     ):
         with pytest.raises(FeatureError, match=f"u.mpg: .*{message}"):

@@ -751,6 +751,9 @@ def test_merging_refuses_what_is_not_one_evaluation_seed_by_seed(
         ({"results": []}, "not an `avlips evaluate` report"),
         ({**doc, "format": "avlips-score"}, "'avlips-score' file, not an `avlips evaluate` report"),
         ({**doc, "version": 2}, "report format version 2; this avlips reads version 1"),
+        ({**doc, "version": True}, "report format version True"),
+        ({**doc, "settings": {**doc["settings"], "seed": True}}, "not an `avlips evaluate` report"),
+        ({**doc, "results": [{**doc["results"][0], "mse": float("inf")}]}, "a malformed result"),
     ):
         other.mkdir(exist_ok=True)
         (other / "report.json").write_text(json.dumps(bad))

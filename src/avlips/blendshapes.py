@@ -78,7 +78,7 @@ from avlips.features.action_units import (
     UPPER_LIP_INNER,
     UPPER_LIP_OUTER,
 )
-from avlips.features.lip_shape import N_SHAPE_POINTS, column
+from avlips.features.lip_shape import MAX_COORDINATE, N_SHAPE_POINTS, column
 
 #: Apple's ARKit jaw and mouth blendshape names, in the column order of every weights array.
 ARKIT_MOUTH_NAMES: tuple[str, ...] = (
@@ -303,6 +303,8 @@ def shape_action_units(shapes: np.ndarray, neutral: np.ndarray) -> np.ndarray:
 #: The largest full scale a calibration may hold: a measure of two eye-corner distances is a whole face, not a mouth
 #: motion (a model file whose calibration is scaled by 1e12 would otherwise freeze every weight at 0).
 MAX_FULL_SCALE = 2.0
+#: ... and the smallest: a full scale of a ten-thousandth of the eye-corner distance saturates every weight at 1.
+SMALLEST_FULL_SCALE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -366,8 +368,11 @@ class BlendshapeCalibration:
             raise InputShapeError("no lip shapes to calibrate the blendshapes on")
         minima = dict(MIN_FULL_SCALE)
         for name, value in (min_full or {}).items():
-            if name not in minima or not np.isfinite(value) or value <= 0:
-                raise InputShapeError(f"min_full: {name!r} must be one of ARKIT_MOUTH_NAMES with a positive value")
+            if name not in minima or not SMALLEST_FULL_SCALE <= value <= MAX_FULL_SCALE:
+                raise InputShapeError(
+                    f"min_full: {name!r} must be one of ARKIT_MOUTH_NAMES with a value in [{SMALLEST_FULL_SCALE:g}, "
+                    f"{MAX_FULL_SCALE:g}]"
+                )
             minima[name] = float(value)
         spread = np.percentile(m, percentile, axis=0)
         full = np.maximum(spread, np.array([minima[name] for name in ARKIT_MOUTH_NAMES]))
@@ -408,11 +413,15 @@ class BlendshapeCalibration:
                 raise ModelFormatError(f"{source}: the blendshape calibration's {key} must be finite floats of "
                                        f"shape {shape}, got {a.dtype} {a.shape}")  # fmt: skip
             checked[key] = a.astype(np.float64)
-        if np.any(checked["full"] <= 0) or np.any(checked["full"] > MAX_FULL_SCALE):
+        full = checked["full"]
+        if np.any(full < SMALLEST_FULL_SCALE) or np.any(full > MAX_FULL_SCALE):
             raise ModelFormatError(
-                f"{source}: the blendshape calibration's full scales must be positive and at most {MAX_FULL_SCALE} "
-                f"(eye-corner distances; a speaker's are below 0.1), got {checked['full'].max():.3g} at most"
+                f"{source}: the blendshape calibration's full scales must be within [{SMALLEST_FULL_SCALE:g}, "
+                f"{MAX_FULL_SCALE:g}] (eye-corner distances; a speaker's are 0.01-0.1), got {full.min():.3g} to "
+                f"{full.max():.3g}"
             )
+        if float(np.max(np.abs(checked["neutral"]))) > MAX_COORDINATE:
+            raise ModelFormatError(f"{source}: the blendshape calibration's neutral lies beyond any face's")
         percentile = float(checked["percentile"])
         if not 50.0 < percentile <= 100.0:
             raise ModelFormatError(

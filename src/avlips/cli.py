@@ -283,7 +283,28 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
 def _run_animate(args: argparse.Namespace) -> int:
     from avlips.animate import animate
 
-    result = animate(
+    try:
+        result = _animate_call(animate, args)
+    except BrokenPipeError:
+        if args.output != "-":
+            raise
+        # the program reading the output has stopped (`| head`): stop too, quietly, as live and Unix filters do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    for note in result.notes:
+        _note(args, note)
+    if not args.quiet:
+        print(
+            f"wrote {'standard output' if args.output == '-' else result.output}: {result.n_frames} frames at "
+            f"{result.fps:g} fps, mode {result.mode}"
+            + ("" if result.target in (None, "none") else f", rendered into {result.target}"),
+            file=sys.stderr if args.output == "-" else sys.stdout,
+        )
+    return 0
+
+
+def _animate_call(animate: Any, args: argparse.Namespace) -> Any:
+    return animate(
         args.model,
         audio=args.audio,
         output=args.output,
@@ -302,16 +323,6 @@ def _run_animate(args: argparse.Namespace) -> int:
         extended_shapes=args.extended_shapes,
         rig=args.rig,
     )
-    for note in result.notes:
-        _note(args, note)
-    if not args.quiet:
-        print(
-            f"wrote {'standard output' if args.output == '-' else result.output}: {result.n_frames} frames at "
-            f"{result.fps:g} fps, mode {result.mode}"
-            + ("" if result.target in (None, "none") else f", rendered into {result.target}"),
-            file=sys.stderr if args.output == "-" else sys.stdout,
-        )
-    return 0
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:

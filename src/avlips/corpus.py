@@ -130,6 +130,9 @@ class _Transform(Protocol):
 #: The largest MFCC magnitude audio can give: c0 of a frame at the power floor (-100 dB on every mel band) is
 #: -100 * sqrt(40) = -632; every coefficient is bounded by such sums, so anything above this is no extraction's.
 MAX_MFCC = 1e4
+#: How far a recording's video frames may reach before or beyond its audio (seconds): a video a few minutes
+#: longer than its sound is possible, frame times of 1e12 s are not (they would make cues for 538 TiB).
+MAX_AV_OFFSET = 600.0
 #: Ten times the AUs' own ranges (extraction clips them to the Kinect tracker's, within +-1).
 MAX_AU = 10.0
 #: The largest lip-shape coordinate (eye-corner distances from the face's centre) a real face gives (s1: 1.4).
@@ -221,6 +224,13 @@ class UtteranceFeatures:
     def _check_ranges(self, where: str) -> None:
         """Finite values no extraction gives are refused as NaN is: a file edited or made elsewhere, which would
         train or score silently into figures of 1e29 (:data:`MAX_MFCC`, :data:`MAX_AU`, :data:`MAX_SHAPE`)."""
+        audio_s = len(self.mfcc) / self.config.frame_rate
+        times = np.asarray(self.video_times, dtype=np.float64)
+        if times.size and (times[0] < -MAX_AV_OFFSET or times[-1] > audio_s + MAX_AV_OFFSET):
+            raise FeatureError(
+                f"{where}: video_times run from {times[0]:.3g} to {times[-1]:.3g} s, beyond the {audio_s:.2f} s of "
+                f"audio by more than {MAX_AV_OFFSET:g} s: no recording's"
+            )
         for name, bound, what in (("mfcc", MAX_MFCC, "any audio's MFCC"), ("au", MAX_AU, "any AU's")):
             value = np.asarray(getattr(self, name))
             top = float(np.max(np.abs(value))) if value.size else 0.0

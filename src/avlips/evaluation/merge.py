@@ -10,6 +10,7 @@ is the mean and spread over all of them (:func:`avlips.evaluation.report.summari
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,7 +45,8 @@ def read_report(folder: str | os.PathLike[str]) -> dict[str, Any]:
         raise AvlipsError(f"{path}: not a readable report.json ({exc})") from exc
     if isinstance(doc, dict) and doc.get("format", REPORT_FORMAT) != REPORT_FORMAT:
         raise AvlipsError(f"{path}: a {doc.get('format')!r:.40} file, not an `avlips evaluate` report")
-    if isinstance(doc, dict) and doc.get("version", REPORT_VERSION) != REPORT_VERSION:
+    version = doc.get("version", REPORT_VERSION) if isinstance(doc, dict) else REPORT_VERSION
+    if type(version) is not int or version != REPORT_VERSION:  # (True == 1 and 1.0 == 1 in Python)
         raise AvlipsError(
             f"{path}: report format version {doc.get('version')!r:.20}; this avlips reads version {REPORT_VERSION} "
             "(run the evaluation again with this version)"
@@ -54,14 +56,14 @@ def read_report(folder: str | os.PathLike[str]) -> dict[str, Any]:
         and isinstance(doc.get("settings"), dict)
         and isinstance(doc.get("results"), list)
         and isinstance(doc.get("info"), dict)
-        and isinstance(doc["settings"].get("seed"), int)
+        and type(doc["settings"].get("seed")) is int
     ):
         raise AvlipsError(f"{path}: not an `avlips evaluate` report (settings, seed, results and info expected)")
     for e in doc["results"]:
         if not (
             isinstance(e, dict)
             and all(isinstance(e.get(k), str) for k in ("protocol", "mode", "criterion"))
-            and (e.get("mse") is None or isinstance(e.get("mse"), (int, float)))
+            and (e.get("mse") is None or (isinstance(e.get("mse"), (int, float)) and math.isfinite(e["mse"])))
             and "mse" in e
         ):
             raise AvlipsError(f"{path}: a malformed result {e!r:.120}")
@@ -144,6 +146,7 @@ def merge_reports(folders: Sequence[str | os.PathLike[str]], report_dir: str | o
     try:  # everything is made before anything is written
         summary["seeds"] = summarise_seeds(reports, seeds)
         markdown = render_markdown(summary, figures=[])
+        json.dumps(summary, allow_nan=False)  # a figure of inf or NaN in a report: refused here, not mid-write
     except (KeyError, TypeError, ValueError, ZeroDivisionError) as exc:
         names = ", ".join(r["_path"] for r in reports)
         raise AvlipsError(f"cannot merge {names}: a report lacks what `avlips evaluate` writes ({exc!r:.80})") from exc

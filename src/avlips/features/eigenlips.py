@@ -181,6 +181,8 @@ class Eigenlips:
                 raise ModelFormatError(f"{source}: eigenlips {name} holds NaN or inf")
         if not np.allclose(comps @ comps.T, np.eye(k), atol=1e-6):
             raise ModelFormatError(f"{source}: eigenlips components are not orthonormal")
+        if np.any(mean < 0.0) or np.any(mean > 255.0):
+            raise ModelFormatError(f"{source}: the eigenlips mean must be grey levels in [0, 255] (a mean crop's)")
         obj = cls(n_components=k)
         obj.mean_, obj.components_ = mean, comps
         obj.explained_variance_, obj.explained_variance_ratio_ = var, ratio

@@ -41,6 +41,10 @@ N_SHAPE_POINTS = len(LIP_SHAPE_LANDMARKS)
 _COLUMN = {mp: k for k, mp in enumerate(LIP_SHAPE_LANDMARKS)}
 
 
+#: The largest coordinate (eye-corner distances) of a landmark of the lips and jaw in a real face (s1: 1.4).
+MAX_COORDINATE = 10.0
+
+
 def column(mediapipe_index: int) -> int:
     """The column of a lip-shape array holding MediaPipe landmark ``mediapipe_index``.
 
@@ -189,6 +193,13 @@ class LipShapeBasis:
                 )
         if not 1 <= k <= width or not np.allclose(comps @ comps.T, np.eye(k), atol=1e-6):
             raise ModelFormatError(f"{source}: lip-shape components must be 1 to {width} orthonormal rows")
+        # landmarks in eye-corner units lie within a few of them (s1: 1.4); the displacements' mean is small
+        for n, bound in (("neutral", MAX_COORDINATE), ("mean", MAX_COORDINATE)):
+            if float(np.max(np.abs(a[n]))) > bound:
+                raise ModelFormatError(
+                    f"{source}: lip-shape {n} holds {float(np.max(np.abs(a[n]))):.3g} eye-corner distances, beyond "
+                    f"any face's (at most {bound:g})"
+                )
         obj = cls(k)
         obj.neutral_, obj.mean_, obj.components_ = a["neutral"].copy(), a["mean"].copy(), comps.copy()
         obj.explained_variance_ = a["explained_variance"].copy()

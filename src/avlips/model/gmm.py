@@ -98,6 +98,11 @@ def _floor_covariances(cov: np.ndarray, floor: np.ndarray) -> np.ndarray:
     return 0.5 * (out + np.swapaxes(out, 1, 2))
 
 
+#: The largest magnitude of a GMM mean in the joint space (its square bounds the variances): ten times the largest
+#: lips coefficient of 80 x 48 colour crops, 255 * sqrt(11 520).
+MAX_GMM_MEAN = 3e5
+
+
 class JointGMM:
     """Joint-density GMM over the streams of a :class:`~avlips.streams.JointLayout`, trained by EM (Eq. 1).
 
@@ -733,6 +738,13 @@ class JointGMM:
             raise ModelFormatError("GMM weights must be positive and sum to 1")
         if means.shape != (M, d):
             raise ModelFormatError(f"GMM means must be ({M}, {d}) for this layout, got {means.shape}")
+        # the joint space holds z-scored inputs and lips coefficients (at most 255 * sqrt(values), 27 400 for the
+        # 80 x 48 crops): nothing trained on them lies beyond these, while a damaged file's arrays may
+        if float(np.max(np.abs(means))) > MAX_GMM_MEAN or float(np.max(np.abs(covs))) > MAX_GMM_MEAN**2:
+            raise ModelFormatError(
+                f"GMM means or covariances beyond any trained on features (|mean| at most {MAX_GMM_MEAN:g}, "
+                f"variances at most {MAX_GMM_MEAN**2:g})"
+            )
         if covs.shape == (M, d):
             ctype = "diag"
             if np.any(covs <= 0):

@@ -63,6 +63,8 @@ _GMM_KEYS = ("weights", "means", "covariances", "stream_weights", "log_likelihoo
 MAX_MODEL_BYTES = 256 * 2**20
 #: The widest static stream a layout may declare (the settings allow at most 128 MFCC and 1024 eigenlips).
 MAX_STATIC_DIM = 1024
+#: No input stream's mean or spread exceeds the largest value a feature file may hold (MFCC, avlips.corpus.MAX_MFCC).
+MAX_FEATURE_VALUE = 1e4
 #: The most streams a layout may name (the paper's has 3).
 MAX_STREAMS = 16
 
@@ -324,6 +326,13 @@ class LipsModel:
                     )
             if np.any(np.asarray(std) <= 0):
                 raise ModelFormatError(f"{source}: normalisation std of {name!r} must be positive")
+            # the streams' own values are bounded (avlips.corpus: MFCC 1e4, AUs 10): no training gives more
+            top = max(float(np.max(np.abs(mean))), float(np.max(std)))
+            if top > MAX_FEATURE_VALUE:
+                raise ModelFormatError(
+                    f"{source}: normalisation of {name!r} holds {top:.3g}, beyond any feature's (at most "
+                    f"{MAX_FEATURE_VALUE:g})"
+                )
         if not self.eigenlips_arrays:
             raise ModelFormatError(f"{source}: no eigenlips basis")
         for key, a in self.eigenlips_arrays.items():

@@ -316,6 +316,11 @@ def run_live(
         format is None and output is not None and (to_stdout or Path(output).suffix.lower() == ".jsonl")
     )
     fmt = None if output is None or jsonl else output_format(output, format)  # written at the end: the data format
+    if fmt == "video":
+        raise AvlipsError(
+            f"{output}: live renders no video; write a trajectory or an avatar format (.csv, .json, --format ...), "
+            "or use `avlips animate` for a video and `avlips serve` for a browser"
+        )
     check_rig(fmt, rig)
     if fps is not None:
         if fmt not in AVATAR_FORMATS:
