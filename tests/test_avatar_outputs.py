@@ -279,6 +279,7 @@ def test_animate_drives_a_gltf_head(model_file: Path, s1_videos: list[Path], tmp
     for name, bad, message in (
         ("x.glb", dict(format="gltf"), "needs --rig"),
         ("x.json", dict(format="arkit", rig=head), "--rig is the head"),
+        ("x.json", dict(format="arkit", extended_shapes="GH"), "--extended-shapes is Rhubarb's option"),
     ):
         with pytest.raises(AvlipsError, match=message):
             animate(model_file, audio=s1_videos[4], output=tmp_path / name, **bad)  # type: ignore[arg-type]
@@ -352,6 +353,7 @@ def test_live_writes_animates_formats_from_the_streamed_frames(
         (["--fps", "30", "-o", str(tmp_path / "t.csv")], "--fps sets the frame rate of the avatar formats"),
         (["--format", "arkit", "-o", str(tmp_path / "t.tsv")], "--format arkit writes .csv or .json files"),
         (["-o", str(tmp_path / "x.mp4")], "live renders no video"),
+        (["--format", "arkit", "--extended-shapes", "GH", "-o", str(tmp_path / "t.csv")], "Rhubarb's option"),
         (["--format", "gltf", "-o", str(tmp_path / "x.glb")], "needs --rig"),
         (["--format", "gltf", "--rig", str(tmp_path / "x.glb"), "-o", "-"], "cannot go to standard output"),
         (["--format", "rhubarb-json", "--extended-shapes", "GQ", "-o", str(tmp_path / "c.json")], "extended shapes"),
@@ -360,6 +362,14 @@ def test_live_writes_animates_formats_from_the_streamed_frames(
         err = capsys.readouterr().err
         assert code == 1 and message in err, err
     assert not (tmp_path / "t.csv").exists() and not (tmp_path / "c.json").exists()  # refused before any work
+    from avlips.errors import MediaError
+    from avlips.media import Audio, read_audio, write_audio
+
+    short = tmp_path / "short.wav"  # 50 ms: animate refuses it, and so does live for the formats it writes at the end
+    write_audio(short, Audio(read_audio(clip, sample_rate=16000).samples[:800], 16000))
+    with pytest.raises(MediaError, match="short.wav: the audio lasts 0.050 s, too short to animate"):
+        run_live(model_file, short, output=tmp_path / "s.tsv", format="rhubarb-tsv")
+    assert not (tmp_path / "s.tsv").exists()
     pytest.importorskip("pygltflib")
     from test_gltf import make_head  # the test asset, made in the test (tests/ is on the path)
 

@@ -52,7 +52,7 @@ from avlips.formats import (
     OUTPUT_FORMATS,
     RENDERERS,
     STDOUT,
-    check_rig,
+    check_format_options,
 )
 from avlips.media import Audio, AudioFile, iter_audio, iter_video, read_video, write_video
 from avlips.modes import Mode, check_model_mode, resolve_mode, uses_au
@@ -976,7 +976,7 @@ def animate(
 
         check_extended_shapes(extended_shapes)
     # Before any work: an output it cannot write, or one that is an input (it would destroy the model or the media).
-    check_rig(fmt, rig)
+    check_format_options(fmt, rig, extended_shapes)
     if not to_stdout:
         sources = {"model": model, "audio": audio, "video": video, "avatar": avatar, "rig": rig}
         check_output(out, error=MediaError, inputs=sources)

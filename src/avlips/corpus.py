@@ -366,6 +366,9 @@ class UtteranceFeatures:
             )
         except FeatureError as exc:
             msg = str(exc)
+            source = f"{meta.get('source', '')}: "
+            if len(source) > 2 and msg.startswith(source):  # the file is what the user has; its recording may be gone
+                msg = msg[len(source) :]
             raise FeatureError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from exc
         except (KeyError, TypeError, ValueError) as exc:
             raise FeatureError(f"{path}: malformed feature file metadata ({type(exc).__name__}: {exc})") from exc

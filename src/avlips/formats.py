@@ -32,11 +32,16 @@ STDOUT = "-"
 RENDERERS: tuple[str, ...] = ("pca", "samples")
 
 
-def check_rig(fmt: str | None, rig: str | os.PathLike[str] | None) -> None:
-    """``--format gltf`` animates a head, ``--rig``, and nothing else takes one: AvlipsError for either mismatch."""
+def check_format_options(
+    fmt: str | None, rig: str | os.PathLike[str] | None, extended_shapes: str | None = None
+) -> None:
+    """The options that belong to one format: ``--format gltf`` animates a head, ``--rig``, and nothing else takes
+    one; ``--extended-shapes`` is the Rhubarb formats'. AvlipsError for a mismatch (an option that would be ignored)."""
     if (fmt == "gltf") != (rig is not None):
         raise AvlipsError(
             "--format gltf needs --rig HEAD (a .glb or .gltf head with ARKit-named morph targets)"
             if rig is None
             else "--rig is the head of --format gltf"
         )
+    if extended_shapes is not None and fmt not in ("rhubarb-json", "rhubarb-tsv"):
+        raise AvlipsError("--extended-shapes is Rhubarb's option: it goes with --format rhubarb-json or rhubarb-tsv")

@@ -37,7 +37,7 @@ import numpy as np
 from avlips.avatar import shape_target
 from avlips.errors import AvlipsError, MediaError, ModelFormatError, naming_model
 from avlips.features.audio import low_rate_note
-from avlips.formats import AVATAR_FORMATS, LIVE_FORMATS, STDOUT, check_rig
+from avlips.formats import AVATAR_FORMATS, LIVE_FORMATS, STDOUT, check_format_options
 from avlips.model.convert import neural_converter
 from avlips.modes import check_model_mode, resolve_mode
 from avlips.streaming.converter import StreamingConverter, gv_stream_note
@@ -321,7 +321,7 @@ def run_live(
             f"{output}: live renders no video; write a trajectory or an avatar format (.csv, .json, --format ...), "
             "or use `avlips animate` for a video and `avlips serve` for a browser"
         )
-    check_rig(fmt, rig)
+    check_format_options(fmt, rig, extended_shapes)
     if fps is not None:
         if fmt not in AVATAR_FORMATS:
             raise AvlipsError(
@@ -653,8 +653,12 @@ def _write_export(
             write_trajectory(export.output, traj)
         return
     assert shape is not None and export.fps is not None
-    if shape.shape[0] == 0:
-        raise MediaError(f"{audio}: too short to make a single frame")
+    from avlips.animate import MIN_AUDIO_S
+
+    if report.duration < MIN_AUDIO_S or shape.shape[0] == 0:  # as animate refuses it
+        raise MediaError(
+            f"{audio}: the audio lasts {report.duration:.3f} s, too short to animate (at least {MIN_AUDIO_S} s)"
+        )
     n = max(int(np.ceil(report.duration * export.fps - 1e-6)), 1)
     track = format_track(shape_target(lips_model), shape, conv.rate, frame_times(n, export.fps), export.fmt,
                          duration=report.duration, mfcc=conv.energy[:, None])  # fmt: skip
