@@ -64,6 +64,8 @@ def test_animate_writes_every_avatar_format(model_file: Path, s1_videos: list[Pa
     visemes = read_weights(csv)
     assert visemes.names == OCULUS_VISEMES
     np.testing.assert_allclose(visemes.weights.sum(axis=1), 1.0, atol=1e-9)
+    sil = visemes.weights[:, OCULUS_VISEMES.index("sil")]
+    assert sil[0] == 1.0 and sil[-1] == 1.0 and sil.min() < 0.5  # the pauses (the clip's silences) are silence
     cues_json = tmp_path / "cues.json"
     animate(model_file, audio=clip, output=cues_json, format="rhubarb-json", video=clip)
     doc = json.loads(cues_json.read_text())

@@ -188,3 +188,17 @@ def test_cues_of_real_speech_are_not_all_idle(grid_dir: Path, s1_videos: list[Pa
         assert np.mean(shapes_at[spoken] == "X") < 0.5, clip
         assert len({s for s, n in counts.items() if n}) >= 3, clip  # speech goes through several mouth shapes
         assert len(cues) < len(times) / 3  # runs, not frames
+
+
+def test_oculus_silence_is_the_pause() -> None:
+    w = np.zeros((6, len(ARKIT_MOUTH_NAMES)))
+    w[:, ARKIT_MOUTH_NAMES.index("jawOpen")] = 0.9  # an open mouth: geometrically far from sil
+    pauses = np.array([True, True, False, False, False, True])
+    v = oculus_visemes(w, pauses=pauses)
+    sil = OCULUS_VISEMES.index("sil")
+    np.testing.assert_array_equal(v[pauses, sil], 1.0)
+    np.testing.assert_allclose(v.sum(axis=1), 1.0)
+    assert np.all(v[~pauses, sil] < 0.1)
+    np.testing.assert_array_equal(v[~pauses], oculus_visemes(w)[~pauses])  # the other frames by their geometry
+    with pytest.raises(InputShapeError, match=r"pauses must be \(6,\) bool"):
+        oculus_visemes(w, pauses=pauses[:5])

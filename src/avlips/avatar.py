@@ -145,7 +145,8 @@ def write_avatar(
         )  # fmt: skip
     elif fmt == "visemes":
         avatar_export.write_weights(
-            output, visemes.oculus_visemes(track.arkit), track.times, fps, format=avatar_export.OCULUS_FORMAT,
+            output, visemes.oculus_visemes(track.arkit, pauses=track.pauses), track.times, fps,
+            format=avatar_export.OCULUS_FORMAT,
             file_format=file_format, meta=meta,
         )  # fmt: skip
     elif fmt in ("rhubarb-json", "rhubarb-tsv"):

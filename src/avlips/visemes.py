@@ -53,7 +53,8 @@ to half-way before the next one (the first from 0, the last to ``duration``); it
 Rhubarb's clock, runs of one shape are merged and cues of zero length dropped.
 
 **Oculus visemes** (``sil PP FF TH DD kk CH SS nn RR aa E ih oh ou``, the OVRLipSync order) are weights in [0, 1]
-that sum to 1 per frame, as OVRLipSync's are: ``softmax(-|f - p_v|^2 / (2 sigma^2))`` over the prototypes ``p_v``.
+that sum to 1 per frame, as OVRLipSync's are: ``softmax(-|f - p_v|^2 / (2 sigma^2))`` over the prototypes ``p_v``;
+with ``pauses``, a pause's frames are ``sil`` alone (OVRLipSync's silence), as they are Rhubarb's X.
 The tongue consonants (TH, DD, kk, nn) differ from each other only in what the tongue does: their prototypes differ
 by the opening alone and they share the weight of a slightly open, neutral mouth.
 
@@ -371,11 +372,17 @@ def cues_at(cues: Sequence[MouthCue], times: np.ndarray) -> np.ndarray:
 
 
 def oculus_visemes(
-    weights: np.ndarray, names: Sequence[str] = ARKIT_MOUTH_NAMES, *, sigma: float = DEFAULT_SIGMA
+    weights: np.ndarray,
+    names: Sequence[str] = ARKIT_MOUTH_NAMES,
+    *,
+    sigma: float = DEFAULT_SIGMA,
+    pauses: np.ndarray | None = None,
 ) -> np.ndarray:
     """Oculus's 15 viseme weights ``(T, 15)`` (:data:`OCULUS_VISEMES` order) in [0, 1], summing to 1 per frame.
 
-    ``sigma`` is the width of each prototype's kernel in feature units (smaller: sharper choices).
+    ``sigma`` is the width of each prototype's kernel in feature units (smaller: sharper choices). ``pauses``
+    ``(T,)`` bool (:func:`avlips.pauses.pauses_at`): those frames are OVRLipSync's silence, ``sil`` alone, as they are
+    Rhubarb's X; None: every frame by its geometry (the streamed frames, which know no pause yet).
     """
     if not (sigma > 0 and math.isfinite(sigma)):
         raise InputShapeError(f"sigma must be positive, got {sigma}")
@@ -384,4 +391,10 @@ def oculus_visemes(
     logits -= logits.max(axis=1, keepdims=True) if len(f) else 0.0
     e = np.exp(logits)
     result: np.ndarray = e / e.sum(axis=1, keepdims=True)
+    if pauses is not None:
+        pauses = np.asarray(pauses)
+        if pauses.dtype != bool or pauses.shape != (len(f),):
+            raise InputShapeError(f"pauses must be ({len(f)},) bool, got {pauses.dtype} {pauses.shape}")
+        result[pauses] = 0.0
+        result[pauses, OCULUS_VISEMES.index("sil")] = 1.0
     return result
