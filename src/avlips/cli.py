@@ -17,7 +17,7 @@ import os
 import sys
 import warnings
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 from avlips import __version__
 from avlips.errors import AvlipsError
@@ -57,6 +57,8 @@ def _avatar_options(p: argparse.ArgumentParser) -> None:
         help="--format gltf: a .glb/.gltf head with ARKit-named morph targets; OUT is that head with the animation",
     )
 
+
+T = TypeVar("T")
 
 #: Seeds numpy and scikit-learn accept (``random_state`` is a 32-bit unsigned integer there).
 SEED_MAX = 2**32 - 1
@@ -283,13 +285,29 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
 def _run_animate(args: argparse.Namespace) -> int:
     from avlips.animate import animate
 
-    try:
-        result = _animate_call(animate, args)
-    except BrokenPipeError:
-        if args.output != "-":
-            raise
-        # the program reading the output has stopped (`| head`): stop too, quietly, as live and Unix filters do
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    result = _stop_quietly_on_a_closed_pipe(
+        args,
+        lambda: animate(
+            args.model,
+            audio=args.audio,
+            output=args.output,
+            video=args.video,
+            avatar=args.avatar,
+            mode=args.mode,
+            fps=args.fps,
+            review=args.side_by_side,
+            quiet=args.quiet,
+            converter=args.converter,
+            sequence=args.sequence,
+            gv=args.gv,
+            renderer=args.renderer,
+            crf=args.crf,
+            format=args.format,
+            extended_shapes=args.extended_shapes,
+            rig=args.rig,
+        ),
+    )
+    if result is None:
         return 0
     for note in result.notes:
         _note(args, note)
@@ -303,26 +321,16 @@ def _run_animate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _animate_call(animate: Any, args: argparse.Namespace) -> Any:
-    return animate(
-        args.model,
-        audio=args.audio,
-        output=args.output,
-        video=args.video,
-        avatar=args.avatar,
-        mode=args.mode,
-        fps=args.fps,
-        review=args.side_by_side,
-        quiet=args.quiet,
-        converter=args.converter,
-        sequence=args.sequence,
-        gv=args.gv,
-        renderer=args.renderer,
-        crf=args.crf,
-        format=args.format,
-        extended_shapes=args.extended_shapes,
-        rig=args.rig,
-    )
+def _stop_quietly_on_a_closed_pipe(args: argparse.Namespace, run: Callable[[], T]) -> T | None:
+    """``run()``; None where it wrote to standard output (``-o -``) and the program reading it stopped (``| head``):
+    the command stops too, quietly, as Unix filters do (anything else a broken pipe means is raised)."""
+    try:
+        return run()
+    except BrokenPipeError:
+        if args.output != "-":
+            raise
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return None
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -856,8 +864,9 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
 def _run_live(args: argparse.Namespace) -> int:
     from avlips.streaming.live import run_live
 
-    try:
-        report = run_live(
+    report = _stop_quietly_on_a_closed_pipe(
+        args,
+        lambda: run_live(
             args.model,
             args.audio,
             video=args.video,
@@ -873,12 +882,9 @@ def _run_live(args: argparse.Namespace) -> int:
             fps=args.fps,
             extended_shapes=args.extended_shapes,
             rig=args.rig,
-        )
-    except BrokenPipeError:
-        if args.output != "-":
-            raise
-        # the program reading the frames has stopped (`| head`): stop too, quietly, as Unix filters do
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        ),
+    )
+    if report is None:
         return 0
     for note in report.notes:
         _note(args, note)
