@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from avlips.avatar import shape_target
-from avlips.errors import AvlipsError, MediaError, ModelFormatError, naming_model
+from avlips.errors import AvlipsError, MediaError, naming_model
 from avlips.features.audio import low_rate_note
 from avlips.formats import AVATAR_FORMATS, LIVE_FORMATS, STDOUT, check_format_options
 from avlips.model.convert import neural_converter
@@ -308,6 +308,7 @@ def run_live(
     from avlips.visemes import check_extended_shapes
 
     check_settings(lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, video_delay_ms=video_delay_ms)
+    model_path = model if isinstance(model, str | os.PathLike) else None
     if format is not None and format not in LIVE_FORMATS:
         raise AvlipsError(f"unknown live output format {format!r}; use one of {', '.join(LIVE_FORMATS)}")
     to_stdout = output is not None and str(output) == STDOUT
@@ -336,7 +337,7 @@ def run_live(
         check_output(
             output,
             what="JSON-lines output" if jsonl else "trajectory" if fmt == "pca" else f"{fmt} output",
-            inputs={"model": model if isinstance(model, str | os.PathLike) else None, "audio": audio, "video": video,
+            inputs={"model": model_path, "audio": audio, "video": video,
                     "rig": rig},
         )  # fmt: skip
     if is_audio_device(str(audio)):
@@ -344,18 +345,14 @@ def run_live(
     if video is not None and is_video_device(str(video)):
         _check_video_device(str(video))
     # (its sample library, most of a model file, is left unread: live renders no video)
-    lips_model = model if not isinstance(model, str | os.PathLike) else LipsModel.load(model, samples=False)
+    lips_model = model if model_path is None else LipsModel.load(model_path, samples=False)
     mode = resolve_mode(mode, has_video=video is not None)
-    try:  # what the model cannot do, said with its file's name before any work
+    with naming_model(model_path):  # what the model cannot do, said with its file's name before any work
         check_model_mode(lips_model.layout.names, mode)
         if (converter or getattr(lips_model, "converter", "gmm")) == "neural":
             neural_converter(lips_model)
         if fmt in AVATAR_FORMATS:
             shape_target(lips_model)
-    except ModelFormatError as exc:
-        if isinstance(model, str | os.PathLike):
-            raise ModelFormatError(f"{model}: {exc}") from None
-        raise
     cfg = lips_model.feature_config
     # The file is read a block at a time as it is played, never whole: memory does not grow with its length. The
     # first block opens it (an unreadable file fails here, before any work) and tells its rate and start.
@@ -393,7 +390,7 @@ def run_live(
         stream = sys.stdout if to_stdout else open(output, "w", encoding="utf-8")  # noqa: SIM115 - closed below
     try:
         export = None if fmt is None or output is None else Export(output, fmt, fps, extended_shapes, rig)
-        with naming_model(model if isinstance(model, str | os.PathLike) else None):
+        with naming_model(model_path):
             report = _play(lips_model, mode, blocks, rate, sound.expected_duration, frames, video_fps, tracker,
                            lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, realtime=realtime,
                            export=export, audio=audio, video=video, video_delay_ms=video_delay_ms,
