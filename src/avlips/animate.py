@@ -51,6 +51,7 @@ from avlips.formats import (
     FORMAT_EXTENSIONS,
     OUTPUT_FORMATS,
     RENDERERS,
+    RHUBARB_FORMATS,
     STDOUT,
     check_format_options,
 )
@@ -773,13 +774,13 @@ def _write_data(
         rate_in, duration = inputs.config.frame_rate, inputs.audio.duration
         track = avatar_track(lip_shape, converted["shape"], rate_in, times, mfcc=inputs.mfcc)
         traj.extra["au_predicted"] = track.aus
-        if fmt.startswith("rhubarb"):  # the cues at their own rate (the track's AUs stay the output frames')
+        if fmt in RHUBARB_FORMATS:  # the cues at their own rate (the track's AUs stay the output frames')
             track = format_track(
                 lip_shape, converted["shape"], rate_in, times, fmt, duration=duration, mfcc=inputs.mfcc
             )
         export_avatar(
-            output, fmt, track, fps=rate, sound_file=str(audio), duration=inputs.audio.duration,
-            extended_shapes=extended_shapes, meta={**meta, "sources": dict(inputs.sources)}, rig=rig, notes=notes,
+            output, fmt, track, fps=rate, sound_file=str(audio), duration=duration, extended_shapes=extended_shapes,
+            meta={**meta, "sources": dict(inputs.sources)}, rig=rig, notes=notes,
         )  # fmt: skip
     timings["export"] = timings.get("export", 0.0) + time.perf_counter() - t0
     return traj

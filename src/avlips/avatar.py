@@ -21,7 +21,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from avlips.errors import ModelFormatError
-from avlips.formats import AVATAR_FORMATS
+from avlips.formats import AVATAR_FORMATS, RHUBARB_FORMATS
 from avlips.model.shape import ShapeTarget
 
 
@@ -99,7 +99,7 @@ def format_track(
     from avlips.streams import frame_times
     from avlips.visemes import CUE_RATE
 
-    if fmt in ("rhubarb-json", "rhubarb-tsv"):
+    if fmt in RHUBARB_FORMATS:
         times = frame_times(max(int(np.ceil(duration * CUE_RATE - 1e-6)), 1), CUE_RATE)
     return avatar_track(target, coefs, rate, times, mfcc=mfcc)
 
@@ -149,7 +149,7 @@ def write_avatar(
             format=avatar_export.OCULUS_FORMAT,
             file_format=file_format, meta=meta,
         )  # fmt: skip
-    elif fmt in ("rhubarb-json", "rhubarb-tsv"):
+    elif fmt in RHUBARB_FORMATS:
         cues = visemes.rhubarb_cues(
             track.arkit, track.times, duration=duration, extended_shapes=extended, pauses=track.pauses
         )

@@ -14,6 +14,8 @@ import os
 from avlips.errors import AvlipsError
 
 AVATAR_FORMATS = ("arkit", "visemes", "rhubarb-json", "rhubarb-tsv", "gltf")
+#: The avatar formats of Rhubarb Lip Sync's mouth cues (``--extended-shapes``; decided at ``visemes.CUE_RATE``).
+RHUBARB_FORMATS = ("rhubarb-json", "rhubarb-tsv")
 #: The formats that cannot go to standard output.
 BINARY_FORMATS = ("video", "gltf")
 OUTPUT_FORMATS = ("video", "pca", *AVATAR_FORMATS)
@@ -43,5 +45,5 @@ def check_format_options(
             if rig is None
             else "--rig is the head of --format gltf"
         )
-    if extended_shapes is not None and fmt not in ("rhubarb-json", "rhubarb-tsv"):
+    if extended_shapes is not None and fmt not in RHUBARB_FORMATS:
         raise AvlipsError("--extended-shapes is Rhubarb's option: it goes with --format rhubarb-json or rhubarb-tsv")
