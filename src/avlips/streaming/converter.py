@@ -55,6 +55,7 @@ from avlips.modes import FALLBACK_STREAM, check_mode, check_model_mode, mode_str
 from avlips.streaming.au import AuClock, StreamingFaceAU
 from avlips.streaming.mfcc import MfccParams, StreamingMFCC
 from avlips.streaming.mlpg import WindowedMLPG
+from avlips.streaming.rows import Rows
 from avlips.streaming.windows import StreamingWindows, WindowSums
 
 #: Rows per call of the network (:meth:`StreamingConverter._predict`): a fixed shape, so the same rounding.
@@ -239,7 +240,7 @@ class StreamingConverter:
         self.shape_target = target if shape is not False else None
         self._n_shape = self.shape_target.n_components if self.shape_target is not None else 0
         self._mfcc = StreamingMFCC(MfccParams.from_config(self.config))
-        self._energy: list[np.ndarray] | None = [] if keep_energy else None
+        self._energy = Rows() if keep_energy else None  # one array, not one per chunk
         self._sr = float(self.config.sample_rate)
         self._hop = int(self.config.hop_length)
         if which == "gmm":
@@ -468,7 +469,7 @@ class StreamingConverter:
         """``(n,)``: c0 of every MFCC frame so far (the offline analysis's numbers), with ``keep_energy``."""
         if self._energy is None:
             raise InputShapeError("the converter keeps no energy: make it with keep_energy=True")
-        return np.concatenate(self._energy) if self._energy else np.zeros(0)
+        return self._energy.copy()
 
     def close(self) -> None:
         """Release the face tracker, if this converter made one."""
@@ -503,7 +504,7 @@ class StreamingConverter:
 
     def _add_mfcc(self, cep: np.ndarray, *, final: bool = False) -> None:
         if self._energy is not None:
-            self._energy.append(np.array(cep[:, 0], dtype=np.float64))
+            self._energy.append(cep[:, 0])
         stat = self.model.normalize("mfcc", cep)
         if self.converter == "neural":  # the network stacks the statics itself
             n = stat.shape[0]

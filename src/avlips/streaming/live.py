@@ -41,6 +41,7 @@ from avlips.formats import AVATAR_FORMATS, LIVE_FORMATS, STDOUT, check_format_op
 from avlips.model.convert import neural_converter
 from avlips.modes import check_model_mode, resolve_mode
 from avlips.streaming.converter import StreamingConverter, gv_stream_note
+from avlips.streaming.rows import Rows
 
 #: Accepted ranges (ms) of the session's settings: beyond them a window would take seconds per frame, or a chunk
 #: most of a clip, while nothing is gained (the converter's output converges within 250 ms of look-ahead).
@@ -526,8 +527,8 @@ def _play(
     # the frames the container's declared length makes (one per MFCC hop; at most an hour's set aside at once)
     hop = lips_model.feature_config.hop_length
     expected = 1 + int(min(expected_duration or 0.0, 3600.0) * rate) // hop
-    times_out, lips_out, au_out, lat = _Rows(expected), _Rows(expected), _Rows(expected), _Rows(expected)
-    shape_out = _Rows(expected if avatar_out else 1)  # the lip shape of every frame, for an avatar format
+    times_out, lips_out, au_out, lat = Rows(expected), Rows(expected), Rows(expected), Rows(expected)
+    shape_out = Rows(expected if avatar_out else 1)  # the lip shape of every frame, for an avatar format
     compute = cpu = 0.0
     n_in = 0
     wall0 = time.perf_counter()
@@ -699,37 +700,3 @@ def _chunks(blocks: Iterable[np.ndarray], size: int) -> Iterator[np.ndarray]:
         carry = x[whole:]
     if carry.size:
         yield carry
-
-
-class _Rows:
-    """Frames appended a few at a time into one array, so a long session's outputs take what their numbers take.
-
-    ``capacity`` (the frames expected) sets the array's length at the first rows; beyond it the array grows by half
-    (``ndarray.resize``), and it is trimmed to the rows there are at the end.
-    """
-
-    def __init__(self, capacity: int = 4096) -> None:
-        self._data: np.ndarray | None = None
-        self._capacity = max(int(capacity), 1)
-        self.n = 0
-
-    def append(self, rows: np.ndarray) -> None:
-        rows = np.asarray(rows, dtype=np.float64)
-        k = rows.shape[0]
-        if k == 0:
-            return
-        if self._data is None:
-            self._data = np.empty((max(k, self._capacity), *rows.shape[1:]), dtype=np.float64)
-        elif self.n + k > self._data.shape[0]:
-            # no view of the buffer exists until array() (the last call), so it may move
-            self._data.resize((max(self.n + k, self._data.shape[0] * 3 // 2), *self._data.shape[1:]), refcheck=False)
-        self._data[self.n : self.n + k] = rows
-        self.n += k
-
-    def array(self) -> np.ndarray:
-        """The rows appended, as one array (nothing may be appended after)."""
-        if self._data is None:
-            return np.zeros((0,))
-        self._data.resize((self.n, *self._data.shape[1:]), refcheck=False)  # give back the spare rows
-        data, self._data = self._data, None
-        return data
