@@ -4,7 +4,8 @@ Open protocol (leave-20-out folds of the 360 GRID s1 utterances, the folds of ``
 per fold, the default model is trained on the fold's training utterances and scored on its test utterances by
 ``avlips score``'s code (:mod:`avlips.evaluation.avatar_metrics`), in speech and speech+AU modes with both
 converters. The first fold is also trained without the lip-shape target, for the target's cost in training time, and
-the conversion of its test utterances is timed with and without it, side by side.
+the conversion of its test utterances is timed with and without it, side by side (on the compiled MLPG kernels and on
+LAPACK's path).
 
     python benchmarks/avatar_targets.py FEATURES_DIR [--folds 0,3,6,9,12,15] [--jobs 2] [-o report.json]
 """
@@ -30,11 +31,19 @@ from avlips.training import TrainSettings, train_model
 MODES = ("speech", "speech+au")
 
 
-def conversion_seconds(model, bare, utts, repeats: int = 15, converter=None) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+def conversion_seconds(model, bare, utts, repeats: int = 15, converter=None, lapack=False) -> tuple[float, float]:  # type: ignore[no-untyped-def]
     """Seconds to convert every utterance in both modes with ``converter`` (the model's default), with the lip shape
     (``model``) and without (``bare``): interleaved, one BLAS thread (threaded BLAS on a busy 2-core machine only
-    spins: 10x slower and noisy), the median of ``repeats``."""
+    spins: 10x slower and noisy), the median of ``repeats``. In this process training has loaded the compiled MLPG
+    kernels, so MLPG runs on them, as in ``serve`` and ``evaluate``; ``lapack`` times LAPACK's path instead, the one
+    a single ``animate`` command takes (``avlips.model.mlpg._use_kernels``)."""
+    from unittest import mock
+
     from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
+
+    if lapack:
+        with mock.patch("avlips.model.mlpg._use_kernels", lambda unknowns: False):
+            return conversion_seconds(model, bare, utts, repeats, converter)
 
     streams = [utterance_streams(u, model) for u in utts]
     times: dict[bool, list[float]] = {True: [], False: []}
@@ -83,6 +92,9 @@ def main() -> None:
                 "train_s_without": time.perf_counter() - t1,
             }
             cost["convert_s_with_shape"], cost["convert_s_without"] = conversion_seconds(model, bare, test)
+            cost["lapack_convert_s_with_shape"], cost["lapack_convert_s_without"] = conversion_seconds(
+                model, bare, test, lapack=True
+            )
             # the GMM converts the shape with its own linear experts
             cost["gmm_convert_s_with_shape"], cost["gmm_convert_s_without"] = conversion_seconds(
                 model, bare, test, converter="gmm"
@@ -121,7 +133,8 @@ def main() -> None:
     if cost:
         print(f"\ntraining {cost['train_s_with_shape']:.0f} s with the lip shape, {cost['train_s_without']:.0f} s "
               f"without ({cost['train_s_with_shape'] / cost['train_s_without']:.3f}x); conversion "
-              f"{cost['convert_s_with_shape'] / cost['convert_s_without']:.3f}x (the GMM's "
+              f"{cost['convert_s_with_shape'] / cost['convert_s_without']:.3f}x (on LAPACK's MLPG, as one animate "
+              f"command: {cost['lapack_convert_s_with_shape'] / cost['lapack_convert_s_without']:.3f}x; the GMM's "
               f"{cost['gmm_convert_s_with_shape'] / cost['gmm_convert_s_without']:.3f}x, without the shape's experts "
               f"{cost['gmm_convert_s_shape_no_experts'] / cost['gmm_convert_s_without_2']:.3f}x)")  # fmt: skip
 
