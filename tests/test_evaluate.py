@@ -781,4 +781,9 @@ def test_merging_refuses_what_is_not_one_evaluation_seed_by_seed(
         == 1
     )
     assert "leave out --protocol, --jobs" in capsys.readouterr().err
+    # named at its default value too (argparse alone cannot tell it from left out)
+    for named in (["--seed", "0"], ["--seed=0"], ["-j1"], ["--mixtures", "32"]):
+        assert main(["evaluate", "--merge", str(a), str(b), *named, "-o", str(tmp_path / "out")]) == 1
+        flag = "--jobs" if named == ["-j1"] else named[0].split("=")[0]
+        assert f"leave out {flag}" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()

@@ -16,7 +16,7 @@ import math
 import os
 import sys
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any, TypeVar
 
 from avlips import __version__
@@ -706,7 +706,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         if a.option_strings and a.dest not in ("help", "output", "merge")
     }
     _common(p)
-    p.set_defaults(handler=_run_evaluate, evaluation_options=evaluation_options)
+    p.set_defaults(handler=_run_evaluate, evaluation_options=evaluation_options, evaluate_parser=p)
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
@@ -754,12 +754,26 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _options_named(parser: argparse.ArgumentParser, tokens: Sequence[str], dests: Iterable[str]) -> set[str]:
+    """Which of ``dests`` the command line ``tokens`` names, even at its default value (``--seed 0``).
+
+    argparse gives an option left out its default, so the parsed values cannot tell; a parse into a namespace that
+    already holds a marker for each leaves the marker wherever the option was not named.
+    """
+    unset = object()
+    names = set(dests)
+    namespace = argparse.Namespace(**dict.fromkeys(names, unset))
+    parser.parse_known_args(list(tokens), namespace=namespace)
+    return {d for d in names if getattr(namespace, d) is not unset}
+
+
 def _merge_reports(args: argparse.Namespace) -> int:
     from avlips.evaluation.merge import merge_reports
 
     if args.features_dir is not None:
         raise AvlipsError(f"--merge reads seed reports, not features: leave out {args.features_dir!r}")
-    given = [flag for dest, (flag, default) in args.evaluation_options.items() if getattr(args, dest) != default]
+    named = _options_named(args.evaluate_parser, args.command_line[1:], args.evaluation_options)
+    given = [flag for dest, (flag, _) in args.evaluation_options.items() if dest in named]
     if given:
         raise AvlipsError(
             f"--merge reads finished seed reports, which say how they were run: leave out {', '.join(given)}"
@@ -1016,7 +1030,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     # the level is read when cv2 is first imported, which the commands do later.
     os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    tokens = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(tokens)
+    args.command_line = tokens  # the words as given (evaluate --merge: which options were named)
     handler: Handler | None = getattr(args, "handler", None)
     if handler is None:
         parser.print_help(sys.stderr)
