@@ -19,7 +19,7 @@ from avlips.cli import main
 from avlips.errors import AvlipsError, ModelFormatError
 from avlips.evaluation.score import score_model
 from avlips.model.io import LipsModel
-from avlips.visemes import OCULUS_VISEMES, RHUBARB_SHAPES
+from avlips.visemes import OCULUS_VISEMES, RHUBARB_SHAPES, MouthCue
 
 
 def test_the_output_format_follows_the_extension_or_the_flag() -> None:
@@ -97,6 +97,20 @@ def test_the_pauses_do_not_depend_on_the_recording_level(
         cues, _, _ = read_rhubarb_json(out)
         idle[gain] = [(c.start, c.end) for c in cues if c.value == "X"]
     assert idle[1.0] and idle[0.1] == idle[1.0] and idle[3.0] == idle[1.0]
+
+
+@pytest.mark.realdata
+def test_digital_silence_is_one_pause(model_file: Path, tmp_path: Path) -> None:
+    from avlips.media import Audio, write_audio
+    from avlips.streaming.live import run_live
+
+    wav = tmp_path / "silent.wav"  # a muted take: every frame at the floor, no two levels to split
+    write_audio(wav, Audio(np.zeros(48000, dtype=np.float32), 16000))
+    for run in (animate, run_live):
+        run(model_file, audio=wav, output=tmp_path / "s.json", format="rhubarb-json")
+        assert read_rhubarb_json(tmp_path / "s.json")[0] == [MouthCue(0.0, 3.0, "X")]
+        run(model_file, audio=wav, output=tmp_path / "v.csv", format="visemes")
+        assert np.all(read_weights(tmp_path / "v.csv").weights[:, OCULUS_VISEMES.index("sil")] == 1.0)
 
 
 @pytest.mark.realdata

@@ -31,6 +31,8 @@ def test_no_level_where_the_frames_show_no_pauses() -> None:
     rng = np.random.default_rng(1)
     assert fit_pause_level([rng.normal(-200, 40, 4000)]) is None  # speech only: one class
     assert fit_pause_level([np.full(100, -300.0)]) is None
+    # digital silence: the frames at the floor, differing by rounding (numpy cannot even bin them)
+    assert fit_pause_level([np.full(100, -2000.0) + 1e-13 * np.arange(100)]) is None
     assert fit_pause_level([]) is None
     assert fit_pause_level([np.array([np.nan, np.inf])]) is None
 

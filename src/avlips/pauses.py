@@ -39,12 +39,14 @@ _BINS = 256
 def fit_pause_level(c0: Sequence[np.ndarray]) -> float | None:
     """The Otsu split of the frames' ``c0`` (one array per recording), or None if they show no pauses.
 
-    None where the frames have fewer than two distinct finite values or the split explains less than
+    None where the frames have fewer than two distinct finite values (or differ by rounding alone) or the split
+    explains less than
     :data:`MIN_BIMODALITY` of their variance (one class: all speech or all silence).
     """
     x = np.concatenate([np.asarray(c, dtype=np.float64).ravel() for c in c0]) if len(c0) else np.empty(0)
     x = x[np.isfinite(x)]
-    if x.size < 2 or float(np.ptp(x)) == 0.0:
+    # a spread below a millionth of the level is rounding, not two classes (digital silence: every frame at the floor)
+    if x.size < 2 or not float(np.ptp(x)) > 1e-6 * max(1.0, float(np.max(np.abs(x)))):
         return None
     hist, edges = np.histogram(x, _BINS)
     centres = 0.5 * (edges[1:] + edges[:-1])
