@@ -358,6 +358,14 @@ def test_separate_audio_longer_or_shorter_than_the_video(tmp_path: Path, clip: P
         write_outputs(out, inputs, lips, "speech+au", eigenlips=eigenlips)
         assert read_video(out).n_frames == n_frames, name
         assert read_audio(out).duration == pytest.approx(seconds, abs=0.03), name
+        # a data output follows the speech, at the video's rate; beyond the video (a frame period after its last
+        # frame) no face was seen: those frames are converted from speech alone
+        data = write_outputs(tmp_path / f"{name}.json", inputs, lips, "speech+au", eigenlips=eigenlips)
+        assert len(data.times) == int(np.ceil(len(samples) / 16000 * 25)) and data.fps == 25.0, name
+        missing = inputs.au_missing_on_mfcc_clock()
+        assert missing is not None
+        on_screen = inputs.mfcc_times < 3.0 - 1e-9  # the last frame (2.96 s) is on screen for 40 ms
+        assert not missing[on_screen].any() and missing[~on_screen].all(), name
         # two lengths this far apart are likely two recordings: said (the same recording's are not)
         note = length_mismatch_note(inputs, wav, clip)
         assert note is not None and f"{name}.wav" in note and "differ in length" in note, name

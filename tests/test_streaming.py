@@ -4,6 +4,7 @@ the offline conversion as its look-ahead grows, whatever the chunking, in bounde
 from __future__ import annotations
 
 import dataclasses
+import json
 import tracemalloc
 from pathlib import Path
 from types import SimpleNamespace
@@ -36,6 +37,7 @@ from avlips.streams import (
     JointLayout,
     apply_windows,
     default_streams,
+    on_screen,
     resample_to_times,
 )
 
@@ -300,7 +302,8 @@ def _offline_statics(model: Any, x: np.ndarray, au: Any = None) -> tuple[dict[st
         times = np.arange(cep.shape[0]) / CONFIG.frame_rate
         kind = model.preparation.interpolation
         statics["au"] = resample_to_times(np.where(valid[:, None], values, 0.0), vt, times, kind=kind, valid=valid)
-        missing = np.interp(times, vt, (~valid).astype(float)) > 0
+        # no face beyond the video's frames on screen (its frame period: the converter's default 25 fps)
+        missing = (np.interp(times, vt, (~valid).astype(float)) > 0) | ~on_screen(times, vt, 0.04)
     return statics, missing
 
 
@@ -709,6 +712,36 @@ def test_live_with_a_face_video_follows_the_offline_clock(
     np.testing.assert_allclose(
         traj.au, grid_inputs.au_on_mfcc_clock(grid_model.preparation.interpolation), rtol=0, atol=1e-9
     )
+
+
+@pytest.mark.realdata
+def test_speech_longer_than_the_face_video_streams_on_time_from_speech_alone_beyond_it(
+    grid_model: Any, grid_clip: Path, tmp_path: Path
+) -> None:
+    """The video file ends 2 s before the speech: the frames after it wait for it no more and have no AUs, as
+    ``animate`` converts them."""
+    from avlips.animate import convert_lips, prepare_inputs
+    from avlips.export import read_trajectory
+    from avlips.media import Audio, read_audio, write_audio
+    from avlips.streaming.live import run_live
+
+    sound = read_audio(grid_clip, sample_rate=16000)
+    wav = tmp_path / "longer.wav"
+    write_audio(wav, Audio(np.concatenate([sound.samples, sound.samples[:32000]]), 16000))
+    report = run_live(grid_model, wav, video=grid_clip, lookahead_ms=50, output=tmp_path / "l.jsonl")
+    lines = [json.loads(line) for line in (tmp_path / "l.jsonl").read_text().splitlines()]
+    t = np.array([f["t"] for f in lines])
+    valid = np.array([f["au_valid"] for f in lines])
+    # (the first 0.4 s wait for the face tracker's warm-up at this look-ahead); the last frame (2.96 s) is on
+    # screen for 40 ms
+    assert valid[(t > 1.0) & (t < 2.9)].all() and not valid[t >= 3.0].any()
+    assert report.latencies.max() < 1.0  # none waited for the end of the stream
+    # at a long look-ahead, the offline conversion (which holds no AUs beyond the video either)
+    out = tmp_path / "lips.json"
+    run_live(grid_model, wav, video=grid_clip, lookahead_ms=5000, past_ms=5000, output=out)
+    ref = convert_lips(grid_model, prepare_inputs(wav, grid_model.feature_config, video=grid_clip), "speech+au")
+    lips = read_trajectory(out).lips
+    np.testing.assert_allclose(lips, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
 
 
 def test_live_in_real_time_paces_the_stream_by_the_wall_clock(standin_model: SimpleNamespace, tmp_path: Path) -> None:

@@ -497,11 +497,18 @@ def portrait_transform(portrait: np.ndarray, config: FeatureConfig, *, source: s
     return np.asarray(mouth_transforms(track, config)[0], dtype=np.float64)
 
 
-def _output_times(inputs: AnimationInputs, fps: float | None) -> tuple[np.ndarray, float, np.ndarray | None]:
-    """Output frame times (seconds from the start of the audio), the frame rate, and video frame indices."""
+def _output_times(
+    inputs: AnimationInputs, fps: float | None, *, video_frames: bool = True
+) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """Output frame times (seconds from the start of the audio), the frame rate, and video frame indices.
+
+    A video output shows the face video's frames, so it has those the audio covers; a data output
+    (``video_frames=False``) follows the speech, at the video's frame rate by default: beyond the face video its
+    frames are converted from speech alone.
+    """
     audio_end = inputs.audio.duration
-    if inputs.video is None:
-        rate = float(fps or DEFAULT_FPS)
+    if inputs.video is None or not video_frames:
+        rate = float(fps or inputs.fps or DEFAULT_FPS)
         n = max(int(np.ceil(audio_end * rate - 1e-6)), 1)
         return frame_times(n, rate), rate, None
     vt = inputs.video_times
@@ -654,7 +661,7 @@ def write_outputs(
         export_format(out, video=VIDEO_EXTENSIONS)  # refuses unknown extensions before any work
     fps = None if fps is None else check_fps(fps)
     check_output(out, inputs=inputs.sources, error=MediaError)  # never over the media it is made from
-    times, rate, idx = _output_times(inputs, fps)
+    times, rate, idx = _output_times(inputs, fps, video_frames=is_video)
     traj = _trajectory(inputs, lips, mode, times, rate, {**(meta or {}), "target": target_name, "review": review})
     traj.extra.update(extra or {})
     if not is_video:
@@ -766,7 +773,7 @@ def _write_data(
     from avlips.export import write_trajectory_stdout
 
     t0 = time.perf_counter()
-    times, rate, _ = _output_times(inputs, fps)
+    times, rate, _ = _output_times(inputs, fps, video_frames=False)
     traj = _trajectory(inputs, converted["lips"], mode, times, rate, meta)
     if fmt == "pca":  # (only standard output comes here)
         write_trajectory_stdout(traj)
@@ -817,16 +824,29 @@ def eigenlips_residual(eigenlips: Eigenlips, mouth: np.ndarray, valid: np.ndarra
 
 
 def other_speaker_note(
-    eigenlips: Eigenlips, mouth: np.ndarray, valid: np.ndarray | None, source: str, what: str = "video"
+    eigenlips: Eigenlips,
+    mouth: np.ndarray,
+    valid: np.ndarray | None,
+    source: str,
+    what: str = "video",
+    *,
+    rendered: bool = True,
 ) -> str | None:
-    """The note that a face is not the model's speaker's (:func:`eigenlips_residual` above the threshold), or None."""
+    """The note that a face is not the model's speaker's (:func:`eigenlips_residual` above the threshold), or None.
+
+    ``rendered``: the output is a video (the lips' colour will not match); else a data output (its mouth moves as
+    the model speaker's does)."""
     residual = eigenlips_residual(eigenlips, mouth, valid)
     if not residual > OTHER_SPEAKER_RESIDUAL:
         return None
+    what_follows = (
+        "the rendered lips are the model speaker's, so colour and shape will not match this face"
+        if rendered
+        else "the animation follows how the model's speaker moves, not this face"
+    )
     return (
         f"{source}: the mouth in this {what} is unlike the model's speaker's (eigenlips residual "
-        f"{residual:.1f} grey levels); the rendered lips are the model speaker's, so colour and shape "
-        "will not match this face: the model is speaker dependent"
+        f"{residual:.1f} grey levels); {what_follows}: the model is speaker dependent"
     )
 
 
@@ -1035,9 +1055,10 @@ def animate(
                      "as generated")  # fmt: skip
     portrait = None
     portrait_m = None
-    target_name = "video" if video is not None else "none"
+    target_name = "video" if video is not None and is_video else "none"  # (a data output is not rendered)
     if inputs.utterance is not None:
-        note = other_speaker_note(eigenlips, inputs.utterance.mouth, inputs.utterance.face_valid, str(video))
+        note = other_speaker_note(eigenlips, inputs.utterance.mouth, inputs.utterance.face_valid, str(video),
+                                  rendered=is_video)  # fmt: skip
         if note:
             notes.append(note)
     if video is None and is_video:

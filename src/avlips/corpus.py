@@ -94,7 +94,7 @@ from avlips.fileio import (
 )
 from avlips.progress import progress
 from avlips.samples import JpegCrops, jpeg_bytes_bound
-from avlips.streams import resample_to_times
+from avlips.streams import on_screen, resample_to_times
 from avlips.timing import Laps
 
 if TYPE_CHECKING:
@@ -1497,8 +1497,9 @@ def aligned_streams(
         model records which it was trained with, :class:`avlips.model.inputs.Preparation`).
     trim
         Keep only the MFCC frames within the video's span (training: no extrapolated truth). ``False`` keeps every
-        MFCC frame (animation: the output covers the whole audio), the values held beyond the video's ends (valid
-        where the edge frame is, as the streaming clock holds them).
+        MFCC frame (animation: the output covers the whole audio), the values held beyond the video's ends; valid
+        there for a frame period only (where the edge frame is on screen, :func:`avlips.streams.on_screen`), as on
+        the streaming clock: beyond, no face was seen and conversion falls back on speech.
     lip_shape
         A fitted :class:`~avlips.features.lip_shape.LipShapeBasis`: adds the ``"shape"`` stream, the PCA
         coefficients of the utterance's lip shapes (on the same clock, by the same interpolant).
@@ -1544,6 +1545,8 @@ def aligned_streams(
             raise FeatureError(f"{utt.source or utt.id}: {name} must have one row per video frame, got {values.shape}")
         filled = _fill_invalid(values, vt, valid_v)
         streams[name] = resample_to_times(filled, vt, times, kind=interpolation, valid=valid_v)
-    # A frame is valid when both video frames around it are (a cubic's outer neighbours count only when valid).
+    # A frame is valid when both video frames around it are (a cubic's outer neighbours count only when valid), and
+    # it is on screen: no face was seen more than a frame period before the video's first frame or after its last.
     invalid = np.interp(times, vt, (~valid_v).astype(np.float64))
-    return AlignedStreams(streams, face_valid=invalid == 0.0, times=times, first_frame=first)
+    return AlignedStreams(streams, face_valid=(invalid == 0.0) & on_screen(times, vt, 1.0 / utt.fps), times=times,
+                          first_frame=first)  # fmt: skip

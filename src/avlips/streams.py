@@ -304,3 +304,13 @@ def resample_trajectory(
     if traj.shape[0] == 1:
         return np.repeat(traj, len(target_times), axis=0)
     return resample_to_times(traj, frame_times(traj.shape[0], rate, start), np.asarray(target_times, float))
+
+
+def on_screen(times: np.ndarray, video_times: np.ndarray, period: float) -> np.ndarray:
+    """``(len(times),)`` bool: the times a frame of the video is on screen, from a period before its first frame's
+    time to a period after its last's (a speech track longer than the video has no face beyond it)."""
+    vt = np.asarray(video_times, dtype=np.float64)
+    if vt.size == 0:
+        return np.zeros(np.shape(times), dtype=bool)
+    eps = 1e-9
+    return (times > vt[0] - period - eps) & (times < vt[-1] + period - eps)

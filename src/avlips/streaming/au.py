@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from avlips.errors import InputShapeError
-from avlips.streams import resample_to_times
+from avlips.streams import on_screen, resample_to_times
 
 N_AU = 4
 
@@ -38,10 +38,15 @@ class AuClock:
     :meth:`forget` was last called.
     """
 
-    def __init__(self, interpolation: str = "linear") -> None:
+    def __init__(self, interpolation: str = "linear", period: float | None = None) -> None:
         if interpolation not in ("linear", "cubic"):
             raise InputShapeError(f"unknown interpolation {interpolation!r}; use 'linear' or 'cubic'")
+        if period is not None and not (np.isfinite(period) and period > 0):
+            raise InputShapeError(f"the video's frame period must be positive, got {period!r}")
         self.interpolation = interpolation
+        #: The video's frame period: a time is valid only while a known frame is on screen
+        #: (:func:`avlips.streams.on_screen`); None: held valid beyond the ends.
+        self.period = period
         # a value depends on the frames around it and, for the cubic's tangents, on one more on either side
         self._reach = 2 if interpolation == "cubic" else 1
         self._t = np.zeros(256)
@@ -113,7 +118,8 @@ class AuClock:
 
         The offline resampling (:func:`avlips.streams.resample_to_times` with this clock's interpolant): between
         the frames around each time, held before the first and after the last; a time is valid where both frames
-        around it have a face (after the last known frame: if that frame has one). A frame without a face counts
+        around it have a face (after the last known frame: if that frame has one) and, with :attr:`period`, while a
+        known frame is on screen. A frame without a face counts
         with AUs 0 (the neutral face, as :func:`avlips.features.action_units.action_units` gives it); the cubic's
         tangents leave such frames out, as offline. With no frame known, AUs are 0 and nothing is valid.
         """
@@ -125,7 +131,10 @@ class AuClock:
         vt = self._t[:n]
         lost = self._cols[N_AU, :n]
         out = resample_to_times(self._cols[:N_AU, :n].T, vt, times, kind=self.interpolation, valid=lost == 0.0)
-        return out, np.interp(times, vt, lost) == 0.0
+        valid = np.interp(times, vt, lost) == 0.0
+        if self.period is not None:
+            valid &= on_screen(times, vt, self.period)
+        return out, valid
 
     def forget(self, before: float) -> int:
         """Drop the frames no value at MFCC times ``>= before`` depends on (all but the last one or, cubic, two).

@@ -257,7 +257,7 @@ class StreamingConverter:
         self._out_valid: list[np.ndarray] = []
         self._out_shape: list[np.ndarray] = []
         # AUs
-        self._clock = AuClock(preparation.interpolation)
+        self._clock = AuClock(preparation.interpolation, period=self.video_period)
         self._face: StreamingFaceAU | None = None
         self._tracker = tracker
         self._video_last = -np.inf  # time of the latest video/AU frame pushed

@@ -563,6 +563,10 @@ def _play(
                 conv.push_video_frame(pending[1], pending[0])
                 pending = next(frames, None)
                 take()
+            if frames is not None and pending is None:  # the video file has ended before the speech: the frames
+                conv.end_video()  # after it wait for it no more (speech alone once its last frame is off screen)
+                frames = None
+                take()
             compute += time.perf_counter() - c0
             cpu += time.process_time() - p0
         c0, p0 = time.perf_counter(), time.process_time()
