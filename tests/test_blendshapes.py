@@ -134,6 +134,14 @@ def test_lips_kept_together_while_the_jaw_drops_is_mouth_close(calibration: Blen
     open_only = neutral_mouth()
     open_jaw(open_only, 0.625)  # the same 0.05 drop, the lips parting with it
     assert measures(open_only[None], neutral_mouth())[0, IDX["mouthClose"]] == pytest.approx(0.0, abs=1e-12)
+    # the weight follows ARKit's rigs, where mouthClose is a corrective on jawOpen: in the jaw's scale, so the lips
+    # held shut give mouthClose = jawOpen (the rig closes them exactly), and never above it (nor lips through lips)
+    w = calibration.weights(np.stack([s, open_only]))
+    assert w[0, IDX["mouthClose"]] == pytest.approx(w[0, IDX["jawOpen"]]) and w[0, IDX["jawOpen"]] > 0.3
+    assert w[1, IDX["mouthClose"]] == pytest.approx(0.0, abs=1e-12)
+    pressed = neutral_mouth()
+    move(pressed, OUTER_LIP[:11] + INNER_LIP[:11], dy=0.02)  # the upper lip pressed down, the jaw still
+    assert calibration.weights(pressed[None])[0, IDX["mouthClose"]] == 0.0
 
 
 def test_left_is_the_subjects_left_the_image_right() -> None:

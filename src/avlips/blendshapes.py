@@ -24,7 +24,8 @@ jawForward           17, 18, 200                       ``-(Δz - Δy)`` of their
                                                        the camera beyond the way back an opening jaw takes
                                                        (:data:`JAW_ARC_SLOPE`)
 mouthClose           17, 18, 200; 13, 14               jaw drop minus the inner-lip gap's growth: lips kept
-                                                       together while the jaw opens
+                                                       together while the jaw opens (the weight in jawOpen's
+                                                       scale, at most jawOpen: ARKit rigs' corrective)
 mouthFunnel          61, 291; 13, 14                   ``min(narrowing, opening)``: the corners come in
                                                        (``-Δ`` corner distance) while the lips part
 mouthPucker          61, 291; 13, 14                   narrowing minus the opening's growth (at least 0):
@@ -111,6 +112,7 @@ ARKIT_MOUTH_NAMES: tuple[str, ...] = (
     "mouthUpperUpRight",
 )
 N_NAMES = len(ARKIT_MOUTH_NAMES)
+_JAW_OPEN, _MOUTH_CLOSE = ARKIT_MOUTH_NAMES.index("jawOpen"), ARKIT_MOUTH_NAMES.index("mouthClose")
 
 #: The smallest change (``E``) that may mean a full weight, per name; see the module docstring. Roughly four times
 #: the tracker's jitter of the measure on GRID's resting frames, and below what speech reaches where speech moves it.
@@ -379,8 +381,15 @@ class BlendshapeCalibration:
         return cls(np.array(neutral, dtype=np.float64), full, float(percentile), spread)
 
     def weights(self, shapes: np.ndarray) -> np.ndarray:
-        """ARKit weights ``(T, 27)`` in [0, 1] (columns :data:`ARKIT_MOUTH_NAMES`) of lip shapes ``(T, 67, 3)``."""
-        w: np.ndarray = np.clip(measures(shapes, self.neutral) / self.full, 0.0, 1.0)
+        """ARKit weights ``(T, 27)`` in [0, 1] (columns :data:`ARKIT_MOUTH_NAMES`) of lip shapes ``(T, 67, 3)``.
+
+        ``mouthClose`` follows ARKit's rigs, which author it on top of ``jawOpen`` (the lips brought together while
+        the jaw is open): its measure is taken in ``jawOpen``'s full scale and never exceeds ``jawOpen``, so that a
+        rig given both closes the lips exactly and never pushes them through each other.
+        """
+        m = measures(shapes, self.neutral)
+        w: np.ndarray = np.clip(m / self.full, 0.0, 1.0)
+        w[..., _MOUTH_CLOSE] = np.clip(m[..., _MOUTH_CLOSE] / self.full[_JAW_OPEN], 0.0, w[..., _JAW_OPEN])
         return w
 
     def to_arrays(self) -> dict[str, np.ndarray]:

@@ -6,12 +6,16 @@ Both are read off five articulatory features of each frame, computed from the AR
 ============ ================================================================================================
 feature      from the weights
 ============ ================================================================================================
-``open``     ``jawOpen * (1 - mouthClose)``: how far the lips are apart (a jaw opened with the lips kept
-             together is closed)
+``open``     ``jawOpen - mouthClose``: how far the lips are apart, in the jaw's scale (``mouthClose`` is the
+             part of the jaw's opening that the lips cancel, ARKit's convention: a jaw opened with the lips
+             kept together is closed)
 ``round``    ``max(mouthPucker, mouthFunnel)``: the lips rounded, closed (pucker) or open (funnel)
 ``spread``   ``(mouthStretchLeft + mouthStretchRight) / 2``: the corners drawn out
-``press``    ``max(mouthClose, (mouthPressLeft + mouthPressRight) / 2, min(mouthRollLower, mouthRollUpper))``:
-             the lips pressed or rolled together
+``press``    ``max(closure, (mouthPressLeft + mouthPressRight) / 2, min(mouthRollLower, mouthRollUpper))``:
+             the lips pressed or rolled together, with ``closure = mouthClose / max(jawOpen,``
+             :data:`CLOSURE_JAW_FLOOR` ``)``: the share of the jaw's opening the lips hold shut, and below the
+             floor the lips held shut against the floor's opening (a barely opened jaw held shut is pressed in
+             proportion, not fully)
 ``tuck``     ``max(mouthRollLower - mouthRollUpper, 0)``: the lower lip drawn in alone (under the upper teeth)
 ============ ================================================================================================
 
@@ -132,6 +136,10 @@ OCULUS_PROTOTYPES: dict[str, tuple[float, ...]] = {
     "ou": (0.2, 1.0, 0.0, 0.0, 0.0),
 }
 DEFAULT_SIGMA = 0.15
+#: ``jawOpen`` below which the lips' closure counts against this opening rather than the jaw's own (the ``press``
+#: feature): 0.36, the ratio of ``mouthClose``'s minimum full scale (0.03 E) to the full scale of GRID s1's jaw
+#: (0.0825 E), so that a small opening held shut reads as it did when ``mouthClose`` had a scale of its own.
+CLOSURE_JAW_FLOOR = 0.36
 
 
 class MouthCue(NamedTuple):
@@ -160,14 +168,15 @@ def viseme_features(weights: np.ndarray, names: Sequence[str] = ARKIT_MOUTH_NAME
     if missing:
         raise InputShapeError(f"visemes need the ARKit weights {', '.join(missing)}")
     c = {n: np.clip(w[:, index[n]], 0.0, 1.0) for n in needed}
+    closure = c["mouthClose"] / np.maximum(c["jawOpen"], CLOSURE_JAW_FLOOR)
     return np.stack(
         [
-            c["jawOpen"] * (1.0 - c["mouthClose"]),
+            np.maximum(c["jawOpen"] - c["mouthClose"], 0.0),
             np.maximum(c["mouthPucker"], c["mouthFunnel"]),
             0.5 * (c["mouthStretchLeft"] + c["mouthStretchRight"]),
             np.maximum.reduce(
                 [
-                    c["mouthClose"],
+                    np.minimum(closure, 1.0),
                     0.5 * (c["mouthPressLeft"] + c["mouthPressRight"]),
                     np.minimum(c["mouthRollLower"], c["mouthRollUpper"]),
                 ]
