@@ -263,6 +263,17 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path: P
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
 
+def test_the_options_of_a_rendering_are_refused_with_a_data_output(tmp_path: Path) -> None:
+    eig = Eigenlips(2).fit(np.random.default_rng(0).integers(0, 255, (8, 48, 80, 3)).astype(np.uint8))
+    model = _stand_in_model(eig)
+    missing_audio = tmp_path / "never-read.wav"  # refused before any work
+    for options, flags in (({"avatar": "face.png"}, "--avatar"), ({"review": True, "renderer": "pca"},
+                                                                  "--side-by-side, --renderer")):  # fmt: skip
+        with pytest.raises(AvlipsError, match=rf"^{flags}: the options of a video output .* is data \(pca\)"):
+            animate(model, audio=missing_audio, output=tmp_path / "out.csv", **options)  # type: ignore[arg-type]
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.realdata
 def test_another_speakers_video_is_noted_as_unlike_the_models_speaker(
     tmp_path: Path, clip: Path, model_path: Path, grid_dir: Path

@@ -87,6 +87,20 @@ def test_the_morph_weights_of_the_written_animation_follow_the_curves(
     assert list(tmp_path.glob("**/*.bin")) == []  # nothing refers outside the written file
 
 
+def test_targets_spelt_as_other_rigs_spell_the_arkit_names_are_driven(tmp_path: Path) -> None:
+    spellings = ["JawOpen", "eyeBlink_L", "mouthSmile_L", "mouth_pucker"]  # Unreal's capitals, ARKit's raw _L
+    make_head(tmp_path / "head.glb", spellings)
+    w, t = curves()
+    report = apply_blendshape_animation(tmp_path / "head.glb", w, t, ARKIT_MOUTH_NAMES, tmp_path / "out.glb")
+    assert report.matched == ("jawOpen", "mouthPucker", "mouthSmileLeft")
+    back = pygltflib.GLTF2.load(str(tmp_path / "out.glb"))
+    sampler = back.animations[0].samplers[0]
+    morph = read_accessor(back, sampler.output).reshape(len(t), len(spellings))
+    for j, name in zip((0, 2, 3), ("jawOpen", "mouthSmileLeft", "mouthPucker"), strict=True):
+        np.testing.assert_allclose(morph[:, j], w[:, ARKIT_MOUTH_NAMES.index(name)], atol=1e-6, err_msg=name)
+    np.testing.assert_array_equal(morph[:, 1], 0.0)  # eyeBlinkLeft: no curve
+
+
 def test_heads_without_usable_morph_targets_are_refused_naming_the_file(tmp_path: Path) -> None:
     w, t = curves()
     unnamed = tmp_path / "unnamed.glb"

@@ -998,6 +998,11 @@ def animate(
         check_extended_shapes(extended_shapes)
     # Before any work: an output it cannot write, or one that is an input (it would destroy the model or the media).
     check_format_options(fmt, rig, extended_shapes)
+    if not is_video:  # the options of a rendering, which a data output would ignore
+        given = [flag for flag, value in (("--avatar", avatar), ("--side-by-side", review or None),
+                                          ("--renderer", renderer)) if value is not None]  # fmt: skip
+        if given:
+            raise AvlipsError(f"{', '.join(given)}: the options of a video output (.mp4); {output} is data ({fmt})")
     if not to_stdout:
         sources = {"model": model, "audio": audio, "video": video, "avatar": avatar, "rig": rig}
         check_output(out, error=MediaError, inputs=sources)

@@ -52,6 +52,18 @@ class GltfAnimationReport:
     n_frames: int
 
 
+def spelling_key(name: str) -> str:
+    """A blendshape name as rigs spell it differently, made one: case, ``_``/``-``/``.``/spaces and the
+    ``_L``/``_R`` of ARKit's own raw values (``mouthSmile_L``) or Unreal's capitals (``MouthSmileLeft``) aside, so
+    that they all match ``mouthSmileLeft``."""
+    key = name.strip()
+    for short, full in (("_L", "Left"), ("_R", "Right"), (".L", "Left"), (".R", "Right")):
+        if key.endswith(short) or key.endswith(short.lower()):
+            key = key[: -len(short)] + full
+            break
+    return "".join(ch for ch in key if ch not in "_-. ").lower()
+
+
 def _target_names(mesh: object) -> list[str] | None:
     for holder in (mesh, *getattr(mesh, "primitives", [])):
         extras = getattr(holder, "extras", None)
@@ -84,7 +96,9 @@ def apply_blendshape_animation(
     times : (T,)
         Keyframe times in seconds, >= 0 and increasing.
     names : (n,)
-        The curves' names (:data:`avlips.blendshapes.ARKIT_MOUTH_NAMES`), matched exactly to the target names.
+        The curves' names (:data:`avlips.blendshapes.ARKIT_MOUTH_NAMES`), matched to the target names exactly,
+        else by :func:`spelling_key` (``mouthSmile_L``, ``MouthSmileLeft``, ``mouth_smile_left`` all drive
+        ``mouthSmileLeft``).
     out_path
         ``.glb`` or ``.gltf``; written atomically.
     animation_name
@@ -127,6 +141,12 @@ def apply_blendshape_animation(
     except Exception as exc:  # pygltflib raises whatever its parsing meets; the user needs the file named
         raise MediaError(f"{head}: cannot read it as glTF 2.0 ({type(exc).__name__}: {exc})") from exc
 
+    exact = {n: n for n in names}
+    by_spelling = {spelling_key(n): n for n in names}
+
+    def curve_of(target: str) -> str | None:  # a target's curve: spelt exactly as it, else as a rig may spell it
+        return exact.get(target) or by_spelling.get(spelling_key(target))
+
     column = {n: i for i, n in enumerate(names)}
     channels: list[tuple[int, np.ndarray]] = []
     nodes: list[str] = []
@@ -144,13 +164,14 @@ def apply_blendshape_animation(
         if target_names is None or len(target_names) != n_targets:
             continue
         any_names = True
-        hits = [n for n in target_names if n in column]
+        curves = [curve_of(n) for n in target_names]
+        hits = [c for c in curves if c is not None]
         if not hits:
             continue
         defaults = list(mesh.weights or []) + [0.0] * n_targets
         values = np.empty((len(t), n_targets), dtype=np.float32)
-        for j, name in enumerate(target_names):
-            values[:, j] = w[:, column[name]] if name in column else defaults[j]
+        for j, curve in enumerate(curves):
+            values[:, j] = w[:, column[curve]] if curve is not None else defaults[j]
         channels.append((index, values))
         nodes.append(node.name or f"node {index}")
         matched.update(hits)
