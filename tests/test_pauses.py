@@ -76,6 +76,12 @@ def test_short_bursts_and_gaps_are_rhubarbs_voice_activity() -> None:
     assert not pause_frames(speech, -300.0, RATE, min_pause=0.0).any()
     speech[:5] = -400.0  # quiet at the recording's start is not a gap in speech
     assert pause_frames(speech, -300.0, RATE, min_pause=0.0)[:5].all()
+    # clicks in a pause, each too short to keep and closer together than a gap Rhubarb fills: still one pause (a
+    # voice detector flags none of them; filled first, they would join into a sound long enough to keep)
+    clicks = np.full(3 * n, -400.0)
+    for k in range(n, 2 * n, int(0.06 * RATE)):
+        clicks[k : k + 2] = -100.0
+    assert pause_frames(clicks, -300.0, RATE).all()
 
 
 def test_pauses_at_video_times_take_the_nearest_audio_frame() -> None:

@@ -4,8 +4,9 @@ Rhubarb's X is not a lip geometry but a time of the recording: "used for pauses 
 every pause of at least 35 cs (shorter ones hold or relax the shape around them; Rhubarb's ``pauseAnimation``).
 A frame of the audio is quiet when its MFCC ``c0`` is below the recording's **pause level** (below). As Rhubarb's voice
 activity detection does, quiet gaps of at most :data:`MAX_GAP` inside speech are filled and bursts of sound shorter
-than :data:`MIN_ACTIVITY` (a click, a breath) dropped; a frame is then in a pause when it lies in a run of quiet
-frames at least :data:`MIN_PAUSE` long.
+than :data:`MIN_ACTIVITY` (a click, a breath) dropped, here before the gaps are filled as well as after (Rhubarb's
+detector never flags a click as voice; a level does, and two clicks 60 ms apart would otherwise fill into 8 cs of
+"speech"); a frame is then in a pause when it lies in a run of quiet frames at least :data:`MIN_PAUSE` long.
 
 ``c0`` is the orthonormal DCT's first coefficient of the log mel spectrum (:mod:`avlips.features.audio`):
 ``sqrt(n_mels)`` times the mean mel band level in dB, so it follows the recording's loudness. The pause level is the
@@ -85,12 +86,18 @@ def pause_frames(c0: np.ndarray, level: float, rate: float, *, min_pause: float 
     def frames(seconds: float) -> int:
         return max(1, int(np.ceil(seconds * rate - 1e-9)))
 
+    def drop_bursts() -> None:
+        for start, stop in _runs(active):
+            if stop - start < frames(MIN_ACTIVITY):
+                active[start:stop] = False
+
+    # A click or a breath in a pause is no voice, which Rhubarb's voice activity detector (WebRTC's) never flags; a
+    # level does: such bursts are dropped before the gaps are filled too, or two of them would join into "speech".
+    drop_bursts()
     for start, stop in _runs(~active):  # fill the short gaps in speech (not the recording's ends)
         if 0 < start and stop < len(c) and stop - start <= frames(MAX_GAP):
             active[start:stop] = True
-    for start, stop in _runs(active):  # drop the short bursts
-        if stop - start < frames(MIN_ACTIVITY):
-            active[start:stop] = False
+    drop_bursts()
     out = np.zeros(c.shape, dtype=bool)
     for start, stop in _runs(~active):
         if stop - start >= frames(min_pause):
