@@ -152,6 +152,19 @@ def test_side_by_side_and_avatar_target() -> None:
         avatar_target(a, similarity(6, 5), duration=0.0, fps=25.0)
 
 
+def test_side_by_side_labels_are_white_text_on_an_outline_of_their_own_glyphs() -> None:
+    grey = np.full((288, 360, 3), 120, np.uint8)
+    out = side_by_side(grey, grey, ("original", "avlips: speech+au, neural, samples"))
+    assert np.array_equal(out[60:], np.concatenate([grey, grey], axis=1)[60:])  # nothing drawn below the labels
+    for panel in (out[:60, :360], out[:60, 360:]):
+        white = np.argwhere(panel[..., 0] > 200)
+        dark = np.argwhere(panel[..., 0] < 60)
+        assert len(white) > 50 and len(dark) > 50
+        # the outline hugs the text: no dark pixel more than 2 px beyond the white ones (OpenCV 5 had set a thicker
+        # outline's glyphs apart, half a label's width off the text)
+        assert dark[:, 1].max() <= white[:, 1].max() + 2 and dark[:, 1].min() >= white[:, 1].min() - 2
+
+
 def test_resample_trajectory_follows_the_clock() -> None:
     traj = np.arange(40.0)[:, None] * np.array([[1.0, -2.0]])  # linear in time at 200 fps
     out = resample_trajectory(traj, 200.0, np.array([0.0, 0.04, 0.1]))

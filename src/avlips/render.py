@@ -628,11 +628,17 @@ def side_by_side(left: np.ndarray, right: np.ndarray, labels: tuple[str, str] | 
         width = left.shape[1]
         scale = max(left.shape[0] / 576.0, 0.35)
         thick = max(int(round(2 * scale)), 1)
+        text_mask = np.zeros(out.shape[:2], dtype=np.uint8)
         for i, text in enumerate(labels):
             org = (i * width + max(int(8 * scale), 4), max(int(24 * scale), 12))
-            # a dark outline under white text: readable on any background
-            cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
-            cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thick, cv2.LINE_AA)
+            cv2.putText(text_mask, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, 255, thick, cv2.LINE_AA)
+        # white text on a dark outline, readable on any background; the outline is the text's own mask grown (a
+        # second, thicker putText does not cover it: OpenCV 5 spaces the glyphs of thicker text further apart)
+        outline = cv2.dilate(text_mask, np.ones((3, 3), np.uint8))
+        dark = outline[..., None].astype(np.float32) / 255.0
+        ink = text_mask[..., None].astype(np.float32) / 255.0
+        blended = out.astype(np.float32) * (1.0 - dark) * (1.0 - ink) + 255.0 * ink
+        out = np.clip(np.round(blended), 0, 255).astype(np.uint8)
     return out
 
 
