@@ -263,6 +263,38 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path: P
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
 
 
+def test_portraits_that_cannot_be_faces_are_refused_naming_them(tmp_path: Path) -> None:
+    import struct
+    import zlib
+
+    import cv2
+
+    from avlips.animate import load_portrait
+
+    def png(path: Path, w: int, h: int) -> Path:  # a small file declaring w x h pixels
+        def chunk(kind: bytes, data: bytes) -> bytes:
+            return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+        rows = zlib.compress(b"\x00" * (3 * w + 1) * min(h, 4), 9)
+        path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                         + chunk(b"IDAT", rows) + chunk(b"IEND", b""))  # fmt: skip
+        return path
+
+    photo = np.random.default_rng(0).integers(0, 255, (64, 48, 3)).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "photo.jpg"), photo[:, :, ::-1])
+    assert load_portrait(tmp_path / "photo.jpg").shape == (64, 48, 3)
+    data = (tmp_path / "photo.jpg").read_bytes()
+    (tmp_path / "cut.jpg").write_bytes(data[: len(data) // 2])  # was taken, its lower half flat grey
+    for path, message in (
+        (tmp_path / "cut.jpg", "cut.jpg: not an image it can read .*truncated"),
+        (png(tmp_path / "bomb.png", 9000, 9000), "bomb.png: a portrait of 9000x9000 pixels"),  # 243 MB decoded
+        (png(tmp_path / "huge.png", 20000, 20000), "huge.png: .*decompression bomb"),
+        (png(tmp_path / "wide.png", 60000, 1), "wide.png: a portrait of 60000x1 pixels"),  # MediaPipe would abort
+    ):
+        with pytest.raises(MediaError, match=message):
+            load_portrait(path)
+
+
 def test_the_options_of_a_rendering_are_refused_with_a_data_output(tmp_path: Path) -> None:
     eig = Eigenlips(2).fit(np.random.default_rng(0).integers(0, 255, (8, 48, 80, 3)).astype(np.uint8))
     model = _stand_in_model(eig)

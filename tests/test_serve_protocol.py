@@ -141,6 +141,8 @@ def test_video_messages_read_the_jpeg_header_before_decoding() -> None:
     bomb[i + 5 : i + 9] = struct.pack(">HH", 60000, 60000)
     assert jpeg_size(bytes(bomb)) == (60000, 60000)
     assert _code(video_message(bytes(bomb), seq=1, t=0.0)) == "too_large"
+    bomb[i + 5 : i + 9] = struct.pack(">HH", 16, 40000)  # few pixels, but a side the face tracker cannot take
+    assert _code(video_message(bytes(bomb), seq=1, t=0.0)) == "too_large"
     assert _code(video_message(jpeg, seq=1, t=0.0), Limits(max_video_bytes=100)) == "too_large"
 
 

@@ -466,17 +466,39 @@ def _convert_piece(
 
 def load_portrait(path: str | os.PathLike[str]) -> np.ndarray:
     """An RGB ``uint8`` portrait from an image file (or the first frame of a video); MediaError naming the file."""
+    from avlips.features.face import MAX_FRAME_SIDE
+
     p = Path(path)
     if not p.is_file():
         raise MediaError(f"{p}: no such file")
-    if p.suffix.lower() in IMAGE_EXTENSIONS:
-        import cv2
+    if p.suffix.lower() not in IMAGE_EXTENSIONS:  # a video: its first frame, the rest never decoded
+        first = next(iter_video(p), None)
+        if first is None:
+            raise MediaError(f"{p}: the video has no frame to take the portrait from")
+        frame = first[1]
+    else:
+        from PIL import Image, ImageOps, UnidentifiedImageError
 
-        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise MediaError(f"{p}: not an image OpenCV can read")
-        return np.ascontiguousarray(bgr[:, :, ::-1])
-    return np.ascontiguousarray(read_video(p).frames[0])
+        try:
+            with Image.open(p) as image:
+                # the size is the header's: a small file may declare a huge image (a decompression bomb)
+                w, h = image.size
+                if w * h > MAX_PORTRAIT_PIXELS or max(w, h) > MAX_FRAME_SIDE:
+                    raise MediaError(
+                        f"{p}: a portrait of {w}x{h} pixels; at most {MAX_PORTRAIT_PIXELS // 1_000_000} megapixels "
+                        f"with sides of at most {MAX_FRAME_SIDE} are taken"
+                    )
+                image.load()  # a truncated file fails here, not as a half-grey face
+                frame = np.asarray(ImageOps.exif_transpose(image).convert("RGB"))
+        except Image.DecompressionBombError as exc:  # Pillow's own refusal of a far larger one
+            raise MediaError(f"{p}: {exc}") from exc
+        except (UnidentifiedImageError, OSError, ValueError) as exc:
+            raise MediaError(f"{p}: not an image it can read ({exc})") from exc
+    return np.ascontiguousarray(frame, dtype=np.uint8)
+
+
+#: The most pixels a portrait may have (an 8K photo has 33 million).
+MAX_PORTRAIT_PIXELS = 50_000_000
 
 
 def default_portrait() -> np.ndarray:

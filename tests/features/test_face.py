@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from avlips.errors import InputShapeError
 from avlips.features.face import (
     LEFT_EYE_OUTER,
+    MAX_FRAME_SIDE,
     N_LANDMARKS,
     N_LANDMARKS_REFINED,
     RIGHT_EYE_OUTER,
@@ -186,6 +187,10 @@ def test_process_refuses_what_is_not_an_rgb_frame(tracker: FaceTracker) -> None:
     frames = [np.zeros((50, 50, 3), np.uint8), np.zeros((50, 50, 3), np.float64)]
     with pytest.raises(InputShapeError, match="clip.mp4: frame 1"):
         track_faces(frames, source="clip.mp4", tracker=tracker)
+    # a side MediaPipe cannot resample would abort the process: refused before it gets there, naming the clip
+    wide = [np.zeros((4, MAX_FRAME_SIDE + 1, 3), np.uint8)]
+    with pytest.raises(InputShapeError, match=rf"wide.avi: frame 0: a frame of {MAX_FRAME_SIDE + 1}x4 pixels"):
+        track_faces(wide, source="wide.avi", tracker=tracker)
 
 
 @pytest.mark.realdata

@@ -120,6 +120,11 @@ class FaceTrack:
         return np.einsum("tnj,tjk->tnk", centred, self.rotation) / self.scale[:, None, None]
 
 
+#: The longest side of a frame the tracker takes: MediaPipe's image resampling (OpenCV's ``remap``) aborts the whole
+#: process, with no error to catch, on a side of 32767 pixels or more.
+MAX_FRAME_SIDE = 16384
+
+
 class FaceTracker:
     """MediaPipe Face Mesh in video mode, one face; a context manager that releases the graph on exit.
 
@@ -189,6 +194,11 @@ class FaceTracker:
             raise InputShapeError(
                 f"a frame must be a uint8 (H, W, 3) RGB array, got {getattr(rgb, 'dtype', type(rgb))} "
                 f"{getattr(rgb, 'shape', '')}"
+            )
+        if max(rgb.shape[:2]) > MAX_FRAME_SIDE:  # MediaPipe's resampling aborts the process from 32767 px
+            raise InputShapeError(
+                f"a frame of {rgb.shape[1]}x{rgb.shape[0]} pixels: the face tracker takes sides of at most "
+                f"{MAX_FRAME_SIDE}"
             )
         result = self._mesh.process(np.ascontiguousarray(rgb))
         faces = result.multi_face_landmarks

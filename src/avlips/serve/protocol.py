@@ -73,6 +73,7 @@ from typing import Any
 import numpy as np
 
 from avlips.errors import AvlipsError
+from avlips.features.face import MAX_FRAME_SIDE
 from avlips.modes import MODES
 
 PROTOCOL_VERSION = 1
@@ -337,9 +338,11 @@ def parse_binary(data: bytes, limits: Limits = Limits()) -> AudioChunk | VideoFr
             raise ProtocolError("unsupported", f"video format {fmt} (1 = JPEG)")
         jpeg = bytes(payload)
         width, height = jpeg_size(jpeg)
-        if width * height > limits.max_video_pixels:
+        if width * height > limits.max_video_pixels or max(width, height) > MAX_FRAME_SIDE:
             raise ProtocolError(
-                "too_large", f"camera frames are at most {limits.max_video_pixels} pixels, got {width}x{height}"
+                "too_large",
+                f"camera frames are at most {limits.max_video_pixels} pixels with sides of at most {MAX_FRAME_SIDE}, "
+                f"got {width}x{height}",
             )
         return VideoFrame(seq=seq, t=value, jpeg=jpeg, width=width, height=height)
     if kind == KIND_LANDMARKS:
