@@ -55,7 +55,7 @@ from avlips.formats import (
     STDOUT,
     check_format_options,
 )
-from avlips.media import Audio, AudioFile, iter_audio, iter_video, read_video, write_video
+from avlips.media import Audio, AudioFile, iter_audio, iter_video, write_video
 from avlips.modes import Mode, check_model_mode, resolve_mode, uses_au
 from avlips.streams import frame_times, resample_to_times, resample_trajectory
 
