@@ -326,3 +326,24 @@ def test_a_data_output_imports_no_renderer_numba_or_progress_bar(synthetic: dict
     done = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]" and out.stat().st_size > 0
+
+
+def test_sigterm_stops_a_command_as_ctrl_c_does(tmp_path: Path) -> None:
+    """SIGTERM (a service manager's stop, `kill`) unwinds as Ctrl-C: the command says so, exits 143, and leaves no
+    temporary file behind."""
+    import signal
+    import time
+
+    out = tmp_path / "demo"
+    proc = subprocess.Popen([sys.executable, "-m", "avlips.cli", "demo", "-o", str(out), "--progress", "json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    assert proc.stderr is not None
+    started = time.monotonic()
+    for line in proc.stderr:  # until the demo is at work (its first progress event after the start)
+        if '"type": "progress"' in line or time.monotonic() - started > 120:
+            break
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert '"type": "failure", "reason": "terminated"' in err
+    assert not list(tmp_path.glob("**/*.tmp")), list(tmp_path.glob("**/*"))

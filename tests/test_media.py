@@ -248,6 +248,19 @@ def damage(data: bytes, offset: int, n: int, seed: int = 0) -> bytes:
     return bytes(out)
 
 
+def test_audio_at_a_rate_no_speech_has_is_refused_before_decoding(tmp_path: Path) -> None:
+    import struct
+
+    data = np.zeros(100_000, "<i2").tobytes()  # 200 kB at 1 Hz: 28 hours to analyse, taking gigabytes
+    for rate in (1, 3999):
+        fmt = struct.pack("<IHHIIHH", 16, 1, 1, rate, 2 * rate, 2, 16)
+        path = tmp_path / f"at{rate}.wav"
+        path.write_bytes(b"RIFF" + struct.pack("<I", 36 + len(data)) + b"WAVEfmt " + fmt + b"data"
+                         + struct.pack("<I", len(data)) + data)  # fmt: skip
+        with pytest.raises(MediaError, match=rf"at{rate}\.wav: audio at {rate} Hz; speech needs at least 4000 Hz"):
+            read_audio(path)
+
+
 def test_damaged_frames_of_a_grid_clip_are_marked(tmp_path: Path, clip: Path) -> None:
     # 16 random bytes 40% into the file: the decoder conceals damaged macroblocks of one P frame, whose errors every
     # later frame of its group of pictures (12 frames, I then P) inherits.

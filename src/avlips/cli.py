@@ -1038,6 +1038,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     from avlips import progress
+    from avlips.signals import Terminated, sigterm_stops
 
     before = os.environ.get(progress.ENV)
     progress.set_style(args.progress)  # in the environment: worker processes follow it
@@ -1051,7 +1052,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 warnings.simplefilter("ignore")  # errors only
             else:
                 warnings.showwarning = _show_warning
-            status = handler(args)
+            with sigterm_stops():  # as Ctrl-C: nothing half-written, and it says so
+                status = handler(args)
         if status == 0:
             progress.emit("done")
         else:
@@ -1065,12 +1067,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         names = [str(n) for n in (exc.filename, exc.filename2) if n is not None]
         where = f"{' -> '.join(names)}: " if names else ""
         return _fail(f"{where}{exc.strerror or exc}")
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        why = "terminated" if isinstance(exc, Terminated) else "interrupted"
         if progress.style() == "json":
-            progress.emit("failure", reason="interrupted")
+            progress.emit("failure", reason=why)
         else:
-            print("avlips: interrupted", file=sys.stderr)
-        return 130
+            print(f"avlips: {why}", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
     finally:
         progress.NATIVE_LOGS.release()
         if before is None:

@@ -94,6 +94,7 @@ from avlips.fileio import (
 )
 from avlips.progress import progress
 from avlips.samples import JpegCrops, jpeg_bytes_bound
+from avlips.signals import sigterm_stops
 from avlips.streams import on_screen, resample_to_times
 from avlips.timing import Laps
 
@@ -1141,24 +1142,6 @@ def _remove_temporary(target: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
-@contextmanager
-def _sigterm_stops() -> Iterator[None]:
-    """SIGTERM stops the extraction as Ctrl-C does (the manifest is written), unless the program handles it itself;
-    only the main thread can set a handler."""
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
-        yield
-        return
-
-    def stop(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, stop)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-
-
 def _cores() -> int:
     """The CPU cores this process may run on."""
     try:
@@ -1273,7 +1256,7 @@ def extract_corpus(
     n_workers = min(int(jobs), len(todo))
     interrupted = False
     try:
-        with _sigterm_stops():
+        with sigterm_stops():
             if n_workers <= 1 and todo:
                 from avlips.features.face import FaceTracker
 

@@ -683,6 +683,8 @@ class AudioStream:
             rate = int(stream.rate or stream.codec_context.sample_rate or 0)
             if rate <= 0:
                 raise MediaError(f"{p}: the audio track has no sample rate")
+            if rate < MIN_AUDIO_RATE:  # no speech there, and a few bytes would declare hours of it
+                raise MediaError(f"{p}: audio at {rate} Hz; speech needs at least {MIN_AUDIO_RATE} Hz")
             self.native_rate = rate
             if stream.duration is not None and stream.time_base is not None:
                 self.expected_duration = float(stream.duration * stream.time_base)
@@ -796,6 +798,11 @@ def _wav_declared_seconds(path: Path) -> float | None:
     except OSError:
         return None
     return None
+
+
+#: The lowest sample rate of a recording read (the lowest of the feature settings' range): below it a file holds
+#: no speech, and 200 kB at 1 Hz would be 28 hours of "audio" to analyse.
+MIN_AUDIO_RATE = 4000
 
 
 def iter_audio(path: PathLike, *, sample_rate: int | None = None, block_seconds: float = 10.0) -> AudioStream:
