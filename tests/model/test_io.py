@@ -209,6 +209,17 @@ def test_save_refuses_an_inconsistent_model_and_leaves_no_file(tmp_path: Path) -
     assert list(tmp_path.iterdir()) == []
 
 
+def test_save_refuses_a_model_larger_than_loading_accepts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import avlips.model.io as model_io
+
+    model = _model()
+    model.save(tmp_path / "fits.npz")
+    monkeypatch.setattr(model_io, "MAX_MODEL_BYTES", 1000)  # as a library of 150 000 mouths would overflow 256 MB
+    with pytest.raises(ModelFormatError, match=r"big\.npz: the model's arrays take .* more than a model file may hold"):
+        model.save(tmp_path / "big.npz")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fits.npz"]  # written, it would never have loaded
+
+
 def test_metadata_is_plain_json(saved: Path) -> None:
     with np.load(saved, allow_pickle=False) as data:
         meta = json.loads(str(data["__meta__"][()]))

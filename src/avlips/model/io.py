@@ -484,6 +484,14 @@ class LipsModel:
 
             sample_arrays, meta["samples"] = samples_to_arrays(self.samples)
             arrays.update(sample_arrays)
+        total = sum(int(np.asarray(a).nbytes) for a in arrays.values())
+        if total > MAX_MODEL_BYTES:  # a file load would refuse as damaged or crafted: never written
+            big = sorted(arrays, key=lambda k: -int(np.asarray(arrays[k]).nbytes))[:3]
+            raise ModelFormatError(
+                f"{path}: the model's arrays take {total / 2**20:.1f} MB, more than a model file may hold "
+                f"({MAX_MODEL_BYTES / 2**20:.0f} MB, what loading accepts); the largest are {', '.join(big)}: train "
+                "with fewer sample frames (--samples-max-frames), mixtures or a diagonal covariance"
+            )
         save_npz(path, arrays, meta)
 
     @classmethod
