@@ -86,6 +86,8 @@ def test_hello_defaults_and_fields() -> None:
         (json.dumps({"type": "hello", "version": 1, "sample_rate": 16000, "path": "/etc/passwd"}), "bad_message"),
         ('{"type": "end", "now": true}', "bad_message"),
         ('{"type": "ping", "id": {"deep": [1]}}', "bad_message"),
+        ('{"type": "ping", "id": NaN}', "bad_message"),  # Python's json reads them; no pong could carry them
+        ('{"type": "ping", "id": 1e999}', "bad_message"),
         ("[" * 100_000, "too_large"),
         ("[" * 5000 + "]" * 5000, "bad_message"),  # nested beyond the JSON parser's recursion limit
     ],

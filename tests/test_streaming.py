@@ -222,6 +222,22 @@ def test_face_au_stage_gives_the_offline_aus_and_validity() -> None:
     np.testing.assert_allclose(out[valid], ref[valid], rtol=0, atol=1e-10)
 
 
+def test_landmarks_that_span_no_face_are_no_face() -> None:
+    """A tracker's placeholder (all zeros, one point repeated, a line) cannot be aligned: it counts as a frame
+    without a face, as NaN does, rather than failing the session in the SVD of the alignment."""
+    pts, times = _talking(30)
+    kinds = [np.zeros((468, 3)), np.full((468, 3), 7.0), np.stack([np.arange(468.0)] * 3, axis=1)]
+    flat = {k: kinds[k % 3] for k in range(12, 12 + CONFIG.max_gap + 2)}  # a run too long to interpolate over
+    stage = StreamingFaceAU(neutral_frames=CONFIG.neutral_frames, max_gap=CONFIG.max_gap)
+    got: list[tuple[float, np.ndarray | None]] = []
+    for k, (p, t) in enumerate(zip(pts, times, strict=True)):
+        got += stage.push_landmarks(flat.get(k, p), t)
+    got += stage.end()
+    assert [t for t, _ in got] == list(times)
+    assert all(got[k][1] is None for k in flat) and not np.isnan(pts[list(flat)]).any()  # real faces replaced
+    assert sum(a is not None for _, a in got) > len(times) // 2  # the others still give AUs
+
+
 def test_face_au_stage_without_enough_faces_gives_no_aus() -> None:
     pts, times = _talking(12)
     pts[2:] = np.nan  # the face is seen twice, then never again: no neutral shape can be made

@@ -289,8 +289,9 @@ def parse_text(text: str, limits: Limits = Limits()) -> Hello | Control:
         if set(obj) - {"type", "id"}:
             raise ProtocolError("bad_message", "ping: only 'type' and 'id'")
         ident = obj.get("id")
-        if not (ident is None or isinstance(ident, int | float | str)) or len(str(ident)) > 64:
-            raise ProtocolError("bad_message", "ping: 'id' must be a number or a short string")
+        finite = not isinstance(ident, float) or math.isfinite(ident)  # NaN, Infinity: no JSON to answer with
+        if not (ident is None or isinstance(ident, int | float | str)) or not finite or len(str(ident)) > 64:
+            raise ProtocolError("bad_message", "ping: 'id' must be a finite number or a short string")
         return Control("ping", ident)
     raise ProtocolError("bad_message", f"unknown message type {kind!r} (hello, end_video, end, ping)")
 

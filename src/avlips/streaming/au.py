@@ -29,6 +29,14 @@ from avlips.streams import on_screen, resample_to_times
 N_AU = 4
 
 
+def _flat(points: np.ndarray) -> bool:
+    """Whether landmarks span no face: their image coordinates all equal or on one line (a tracker's placeholder;
+    the face's alignment cannot be solved from them)."""
+    xy = np.asarray(points, dtype=np.float64).reshape(-1, 3)[:, :2]
+    s = np.linalg.svd(xy - xy.mean(axis=0), compute_uv=False)
+    return not (s.size == 2 and s[0] > 1e-9 and s[1] > 1e-6 * s[0])
+
+
 class AuClock:
     """Video-rate AU frames, put on the MFCC clock the way :func:`avlips.corpus.aligned_streams` does.
 
@@ -222,8 +230,9 @@ class StreamingFaceAU:
         return self.push_landmarks(self._track(rgb), t)
 
     def push_landmarks(self, points: np.ndarray | None, t: float) -> list[tuple[float, np.ndarray | None]]:
-        """As :meth:`push`, from landmarks already tracked (``None``, or any NaN, for no face)."""
-        if points is not None and not np.all(np.isfinite(points)):
+        """As :meth:`push`, from landmarks already tracked (``None``, any NaN, or points that span no face: all
+        equal or on one line, for no face)."""
+        if points is not None and (not np.all(np.isfinite(points)) or _flat(points)):
             points = None
         self.n_frames += 1
         self.n_detected += points is not None
