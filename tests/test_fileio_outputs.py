@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from avlips.errors import FeatureError, MediaError
-from avlips.fileio import check_output, find_duplicates, writable_folder, write_json
+from avlips.fileio import check_output, find_duplicates, replaced_together, writable_folder, write_json
 
 
 def test_an_output_that_is_an_input_is_refused_under_any_name(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -91,3 +91,30 @@ def test_write_json_is_atomic_and_refuses_nan_before_writing(tmp_path: Path) -> 
 def test_find_duplicates() -> None:
     assert find_duplicates(["a", "b", "a", "c", "b", "a"]) == ["a", "b"]
     assert find_duplicates([]) == [] and find_duplicates(("x", "y")) == []
+
+
+def test_a_report_set_is_replaced_together_or_not_at_all(tmp_path: Path) -> None:
+    names = ("report.json", "report.md", "fig.png")
+    out = tmp_path / "report"
+    out.mkdir()
+    for name in names:
+        (out / name).write_text("old")
+    (out / "mine.txt").write_text("not a report file")
+
+    def contents() -> dict[str, str]:
+        return {p.name: p.read_text() for p in out.iterdir()}
+
+    with pytest.raises(KeyboardInterrupt):  # interrupted half-way: the last report stays whole
+        with replaced_together(out, names) as stage:
+            (stage / "report.json").write_text("new")
+            raise KeyboardInterrupt
+    assert contents() == {**dict.fromkeys(names, "old"), "mine.txt": "not a report file"}
+    with replaced_together(out, names) as stage:  # no figure this time: the old one goes with its report
+        (stage / "report.json").write_text("new")
+        (stage / "report.md").write_text("new")
+    assert contents() == {"report.json": "new", "report.md": "new", "mine.txt": "not a report file"}
+    with pytest.raises(ValueError, match="figure"):  # a failing figure loses nothing written before it
+        with replaced_together(out, names) as stage:
+            (stage / "report.json").write_text("newer")
+            raise ValueError("figure")
+    assert contents() == {"report.json": "newer", "mine.txt": "not a report file"}

@@ -19,7 +19,7 @@ import tempfile
 import time
 import zipfile
 import zlib
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO, NamedTuple
@@ -119,6 +119,45 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+@contextmanager
+def replaced_together(folder: str | os.PathLike[str], names: Sequence[str]) -> Iterator[Path]:
+    """Yield a staging folder inside ``folder``; the files of ``names`` written there then replace ``folder``'s as
+    one set.
+
+    Afterwards each of ``names`` in ``folder`` is this write's, or absent where this write made none (a figure of an
+    earlier run would otherwise sit beside this run's report). An error keeps what was written before it (a failing
+    figure loses nothing of the report); Ctrl-C or SIGTERM leave ``folder`` as it was. The set is moved in by
+    renames with both signals held, so no interruption leaves it half old, half new.
+    """
+    import shutil
+    import signal
+
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=_temp_prefix(out / "set"), suffix=".tmp", dir=out))
+
+    def move_in() -> None:
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            for name in names:
+                if (stage / name).exists():
+                    os.replace(stage / name, out / name)
+                else:
+                    (out / name).unlink(missing_ok=True)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
+
+    try:
+        try:
+            yield stage
+        except Exception:
+            move_in()
+            raise
+        move_in()
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def save_npz(

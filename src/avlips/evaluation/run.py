@@ -12,7 +12,8 @@ runs the folds of the protocols asked for (:mod:`avlips.evaluation.protocol`), a
 - ``fig6_au_histograms.png`` (AU distributions of the corpus' speaker and another), ``fig7_trajectories.png``
   (four AUs and the first PCA coefficient of an utterance, true and converted) and ``robustness.png``.
 
-Every file is written atomically.
+The files replace the folder's as one set (:func:`avlips.fileio.replaced_together`): an interrupted run leaves
+the last report whole.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from avlips.evaluation.protocol import (
     run_folds,
 )
 from avlips.evaluation.report import PAPER_TABLE1, render_markdown, summarise, summarise_seeds, write_text
-from avlips.fileio import check_output, writable_folder, write_json
+from avlips.fileio import check_output, replaced_together, writable_folder, write_json
 
 __all__ = [
     "CRITERIA",
@@ -257,13 +258,14 @@ def evaluate(
     summary = summarise(outcomes, settings, extra={"info": info, "notes": []})
     if len(per_seed) > 1:
         summary["seeds"] = summarise_seeds([summarise(o, s) for s, o in per_seed], runs)
-    out = Path(report_dir)
-    write_json(out / "report.json", summary)  # the figures first, so that a failing figure loses nothing
-    drawn: list[str] = []
-    if figures:
-        drawn = _figures(out, summary, utterances, other, log)
-        write_json(out / "report.json", summary)  # with the figures' notes
-    write_text(out / "report.md", render_markdown(summary, figures=drawn))
+    # one set: an interrupted run leaves the last report whole, never its json beside another run's figures
+    with replaced_together(report_dir, REPORT_FILES) as out:
+        write_json(out / "report.json", summary)  # the figures first, so that a failing figure loses nothing
+        drawn: list[str] = []
+        if figures:
+            drawn = _figures(out, summary, utterances, other, log)
+            write_json(out / "report.json", summary)  # with the figures' notes
+        write_text(out / "report.md", render_markdown(summary, figures=drawn))
     return summary
 
 
