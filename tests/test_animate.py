@@ -295,6 +295,16 @@ def test_portraits_that_cannot_be_faces_are_refused_naming_them(tmp_path: Path) 
             load_portrait(path)
 
 
+def test_audio_with_nan_samples_is_refused_naming_the_file(tmp_path: Path) -> None:
+    import soundfile
+
+    samples = np.random.default_rng(0).normal(0, 0.1, 16000).astype(np.float32)
+    samples[800] = np.nan
+    soundfile.write(tmp_path / "nan.wav", samples, 16000, subtype="FLOAT")
+    with pytest.raises(MediaError, match=r"nan\.wav: .*NaN or infinite samples"):
+        prepare_inputs(tmp_path / "nan.wav", CONFIG)
+
+
 def test_the_options_of_a_rendering_are_refused_with_a_data_output(tmp_path: Path) -> None:
     eig = Eigenlips(2).fit(np.random.default_rng(0).integers(0, 255, (8, 48, 80, 3)).astype(np.uint8))
     model = _stand_in_model(eig)

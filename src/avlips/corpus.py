@@ -672,9 +672,15 @@ def extract_recording(
     n_valid = int(np.count_nonzero(track.valid))
     if n_valid < max(config.neutral_frames, MIN_VALID_FRACTION * video.n_frames):
         left_out = f", {video.n_damaged} damaged frames left out" if video.n_damaged else ""
+        if video.n_frames < config.neutral_frames:  # a still, or a clip of a few frames: no face would do
+            raise FaceNotFoundError(
+                f"{video_path}: {video.n_frames} video frames; the lip AUs need at least {config.neutral_frames} "
+                "with the face (its neutral shape is their mean): give a video of the speaker talking"
+            )
         raise FaceNotFoundError(
             f"{video_path}: the face was tracked in only {n_valid} of {video.n_frames} frames (at least "
-            f"{MIN_VALID_FRACTION:.0%} are needed{left_out}); is the face visible, lit and frontal?"
+            f"{MIN_VALID_FRACTION:.0%} and {config.neutral_frames} are needed{left_out}); is the face visible, lit "
+            "and frontal?"
         )
     if video.n_damaged and notes is not None:
         notes.append(f"{video_path}: {_damage_text(video)}; marked invalid, never trained on")

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from avlips.avatar import shape_target
-from avlips.errors import AvlipsError, MediaError, naming_model
+from avlips.errors import AvlipsError, InputShapeError, MediaError, naming_model
 from avlips.features.audio import low_rate_note
 from avlips.formats import AVATAR_FORMATS, LIVE_FORMATS, STDOUT, check_format_options
 from avlips.model.convert import neural_converter
@@ -131,8 +131,13 @@ class LiveReport:
             f"look-ahead {self.lookahead_ms:g} ms: {self.n_frames} lips frames",
             f"algorithmic latency {self.algorithmic_latency * 1000:.1f} ms (look-ahead + the converter's input reach "
             "+ half window)",
-            f"end-to-end latency: median {self.latency_ms(50):.1f} ms, 99th percentile {self.latency_ms(99):.1f} ms, "
-            f"max {self.latency_ms(100):.1f} ms" + (" (wall clock)" if self.realtime else " (simulated arrival)"),
+            (
+                f"end-to-end latency: median {self.latency_ms(50):.1f} ms, 99th percentile {self.latency_ms(99):.1f} "
+                f"ms, max {self.latency_ms(100):.1f} ms {'(wall clock)' if self.realtime else '(simulated arrival)'}"
+                if self.latencies.size
+                else "end-to-end latency: none measured (every frame waited for the end of the stream: the look-ahead "
+                "is longer than the speech)"
+            ),
             f"compute {self.compute_per_10ms:.3f} ms per 10 ms of speech, CPU {self.cpu_per_10ms:.3f} ms "
             f"(real-time factor {self.real_time_factor:.3f}"
             + (f", face tracking {1000 * self.tracking_seconds / max(self.duration, 1e-9) * 0.01:.3f} ms)"
@@ -557,7 +562,10 @@ def _play(
                 if sink is not None:
                     sink(t, y, au, valid, out_time - t, avatar_fields(shape))
 
-            conv.push_audio(samples)
+            try:
+                conv.push_audio(samples)
+            except InputShapeError as exc:  # NaN or infinite samples: the file is at fault
+                raise MediaError(f"{audio}: {exc}") from exc
             take()  # frames that do not wait for the video frames of this chunk go out before the face is tracked
             while frames is not None and pending is not None and pending[0] <= arrival:
                 conv.push_video_frame(pending[1], pending[0])
