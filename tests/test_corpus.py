@@ -425,6 +425,21 @@ def test_frames_without_a_face_are_marked_not_filled(s1_videos: list[Path], tmp_
     assert np.all(np.isfinite(s["au"])) and np.all(np.isfinite(s["lips"]))
 
 
+def test_a_speech_file_of_another_length_than_its_video_is_noted(s1_videos: list[Path], tmp_path: Path) -> None:
+    from avlips.media import Audio, write_audio
+
+    clip = next(p for p in s1_videos if p.stem == "bbaf2n")
+    sound = read_audio(clip, sample_rate=16000)
+    write_audio(tmp_path / "short.wav", Audio(sound.samples[:800], 16000))  # 0.05 s beside a 3 s video
+    notes: list[str] = []
+    extract_recording(clip, audio_path=tmp_path / "short.wav", config=CONFIG, notes=notes)
+    assert [n for n in notes if "short.wav (0.05 s)" in n and "differ in length" in n], notes
+    notes.clear()
+    write_audio(tmp_path / "same.wav", sound)
+    extract_recording(clip, audio_path=tmp_path / "same.wav", config=CONFIG, notes=notes)
+    assert notes == []
+
+
 # -- the cache's key, the jobs ------------------------------------------------------------------------------------
 
 

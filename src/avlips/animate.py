@@ -55,7 +55,7 @@ from avlips.formats import (
     STDOUT,
     check_format_options,
 )
-from avlips.media import Audio, AudioFile, iter_audio, iter_video, write_video
+from avlips.media import Audio, AudioFile, iter_audio, iter_video, lengths_differ, write_video
 from avlips.modes import Mode, check_model_mode, resolve_mode, uses_au
 from avlips.streams import frame_times, resample_to_times, resample_trajectory
 
@@ -743,7 +743,7 @@ def length_mismatch_note(
     if times is None or fps is None or not isinstance(video, str | os.PathLike) or str(video) == str(audio):
         return None
     video_s, audio_s = float(times[-1] - times[0]) + 1.0 / fps, float(inputs.audio.duration)
-    if abs(video_s - audio_s) <= max(0.5, 0.1 * audio_s):
+    if not lengths_differ(audio_s, video_s):
         return None
     return (
         f"{audio} ({audio_s:.2f} s) and {video} ({video_s:.2f} s) differ in length: if they are not one recording, "

@@ -800,6 +800,12 @@ def _wav_declared_seconds(path: Path) -> float | None:
     return None
 
 
+def lengths_differ(audio_seconds: float, video_seconds: float) -> bool:
+    """Whether a speech file and a face video differ in length by more than half a second and a tenth of the speech:
+    likely two recordings rather than one recording's two tracks."""
+    return abs(video_seconds - audio_seconds) > max(0.5, 0.1 * audio_seconds)
+
+
 #: The lowest sample rate of a recording read (the lowest of the feature settings' range): below it a file holds
 #: no speech, and 200 kB at 1 Hz would be 28 hours of "audio" to analyse.
 MIN_AUDIO_RATE = 4000
