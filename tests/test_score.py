@@ -111,6 +111,13 @@ def test_score_refuses_a_report_over_its_model_before_the_work(model: LipsModel,
     # an unknown mode is refused before the features are read (here there are none to read)
     with pytest.raises(AvlipsError, match="unknown mode 'foo'"):
         score(path, tmp_path / "nothing-here", tmp_path / "out", modes=["speech", "foo"])
+    with pytest.raises(AvlipsError, match="modes repeat: speech, speech"):  # scored and printed twice
+        score(path, tmp_path / "nothing-here", tmp_path / "out", modes=["speech", "speech"])
+    with pytest.raises(AvlipsError, match="unknown converter 'rnn'"):
+        score(path, tmp_path / "nothing-here", tmp_path / "out", converters=["rnn"])
+    if model.neural is None:  # a converter the model lacks, before the features load
+        with pytest.raises(AvlipsError, match="no neural converter"):
+            score(path, tmp_path / "nothing-here", tmp_path / "out", converters=["neural"])
 
 
 def test_train_says_when_it_cannot_read_the_speakers_face(

@@ -24,7 +24,7 @@ from avlips.errors import AvlipsError, naming_model
 from avlips.evaluation.avatar_metrics import score_avatar, summarize
 from avlips.evaluation.metrics import Metrics, pool, score_utterance
 from avlips.fileio import atomic_path, check_output, write_json
-from avlips.model.convert import check_gv, convert_targets
+from avlips.model.convert import check_gv, convert_targets, neural_converter
 from avlips.model.inputs import utterance_streams
 from avlips.model.io import CONVERTERS, LipsModel
 from avlips.modes import MODES, check_mode, check_model_mode, mode_streams, uses_au
@@ -201,9 +201,17 @@ def score(
     # a GV choice the model cannot serve, before the features load
     source = None if isinstance(model, LipsModel) else str(model)
     check_gv(lips_model, gv, source, converters=scored_converters(lips_model, converters))
-    with naming_model(source):  # modes the model cannot convert in: before the features load too
+    with naming_model(source):  # modes and converters the model cannot serve: before the features load too
         for mode in modes or ():
             check_model_mode(lips_model.layout.names, check_mode(mode))
+        for name, chosen in (("modes", modes), ("converters", converters)):
+            if chosen is not None and len(set(chosen)) != len(chosen):
+                raise AvlipsError(f"{name} repeat: {', '.join(chosen)}")
+        for converter in converters or ():
+            if converter == "neural":
+                neural_converter(lips_model)
+            elif converter != "gmm":
+                raise AvlipsError(f"unknown converter {converter!r}; use gmm or neural")
     utterances = load_features_dir(features_dir)
     if log:
         log(f"scoring on {len(utterances)} utterances")
