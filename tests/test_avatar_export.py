@@ -97,7 +97,7 @@ def test_weights_round_trip_exactly(tmp_path: Path, fmt: str, names: tuple[str, 
     out = tmp_path / f"w{ext}"
     write_weights(out, w, t, 25.0, format=fmt, meta={"model": "s1.npz"})
     back = read_weights(out, format=fmt)
-    assert back.format == fmt and back.names == names and back.fps == pytest.approx(25.0)
+    assert back.format == fmt and back.names == names and back.fps == 25.0  # (CSV: from its rounded times)
     np.testing.assert_array_equal(back.weights, w)
     np.testing.assert_array_equal(back.times, t)
     if ext == ".json":

@@ -363,6 +363,8 @@ def test_live_writes_animates_formats_from_the_streamed_frames(
                  "-q"]) == 0  # fmt: skip
     doc = json.loads(capsys.readouterr().out)
     assert doc["fps"] == 60.0 and doc["names"] == list(OCULUS_VISEMES) and abs(len(doc["frames"]) - 60 * 2.98) < 1
+    assert (doc["meta"]["model"], doc["meta"]["mode"], doc["meta"]["converter"]) == (str(model_file), "speech",
+                                                                                      "neural")  # fmt: skip
     assert main(["live", str(model_file), "--audio", str(clip), "--format", "pca", "-o", "-", "-q"]) == 0
     assert capsys.readouterr().out.splitlines()[0].startswith("frame,time,pca_0")
     for args, message in (

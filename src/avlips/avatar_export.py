@@ -319,7 +319,8 @@ def read_weights(source: str | os.PathLike[str], *, format: str | None = None) -
                 raise ValueError("its columns are neither ARKit's mouth names nor Oculus's visemes")
             table = np.array([[float(v) for v in line.split(",")] for line in lines[1:]]).reshape(-1, len(header))
             times, weights = table[:, 1], table[:, 2:]
-            fps = 1.0 / float(np.median(np.diff(times))) if len(times) > 1 else 0.0
+            # from the times (the CSV keeps no header of its own), to a thousandth: their digits are rounded
+            fps = round(1.0 / float(np.median(np.diff(times))), 3) if len(times) > 1 else 0.0
             track = WeightTrack(fmt, VERSION, fps, names, times, weights)
         else:
             obj = json.loads(text)

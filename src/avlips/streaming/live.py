@@ -395,7 +395,10 @@ def run_live(
         # line-buffered, not atomic: the point is that a reader sees each frame as it is made
         stream = sys.stdout if to_stdout else open(output, "w", encoding="utf-8")  # noqa: SIM115 - closed below
     try:
-        export = None if fmt is None or output is None else Export(output, fmt, fps, extended_shapes, rig)
+        export = (
+            None if fmt is None or output is None
+            else Export(output, fmt, fps, extended_shapes, rig, str(model_path or ""))
+        )  # fmt: skip
         with naming_model(model_path):
             report = _play(lips_model, mode, blocks, rate, sound.expected_duration, frames, video_fps, tracker,
                            lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, realtime=realtime,
@@ -431,6 +434,7 @@ class Export:
     fps: float | None  # of the avatar formats
     extended_shapes: str | None = None
     rig: str | os.PathLike[str] | None = None
+    model: str = ""  # the model file's name, for the file's meta ("" for a model in memory)
 
 
 #: What a JSON-lines sink receives per chunk: times (k,), lips (k, K), AUs (k, 4) or None, their valid mask or None,
@@ -650,7 +654,8 @@ def _write_export(
     from avlips.streams import frame_times
 
     meta = {
-        "source": "avlips live", "audio": str(audio), "video": None if video is None else str(video),
+        "source": "avlips live", "model": export.model, "mode": report.mode, "converter": conv.converter,
+        "audio": str(audio), "video": None if video is None else str(video),
         "lookahead_ms": report.lookahead_ms, "past_ms": conv.past * 1000.0 / conv.rate,
         "video_delay_ms": video_delay_ms, "algorithmic_latency_ms": report.algorithmic_latency * 1000.0,
         "latency_median_ms": _finite(report.latency_ms(50)), "latency_p99_ms": _finite(report.latency_ms(99)),
