@@ -48,11 +48,15 @@ async def stream(
                 if m["type"] == "frames":
                     now = time.perf_counter() * 1000.0
                     lat = m["latency"]
-                    for t, lips in zip(m["times"], m["lips"], strict=True):
+                    # every per-frame field the server sends: lips, au, and where the model has them arkit,
+                    # visemes, au_predicted, ... (the protocol's OPTIONAL_FIELDS)
+                    fields = [k for k, v in m.items() if isinstance(v, list) and len(v) == len(m["times"])]
+                    for i, t in enumerate(m["times"]):
                         if lat["capture_ms"] is not None:  # the chunk's send time, echoed
                             latencies.append(now - (lat["capture_ms"] - 1000.0 * (lat["input_end"] - t)))
                         if jsonl:
-                            print(json.dumps({"t": t, "lips": lips}), flush=True)
+                            frame = {"t": t, **{k: m[k][i] for k in fields if k != "times"}}
+                            print(json.dumps(frame), flush=True)
                 elif m["type"] in ("stats", "end", "error", "note"):
                     info.setdefault(m["type"], []).append(m)
                     if m["type"] == "error":

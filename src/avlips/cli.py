@@ -981,7 +981,7 @@ def _run_serve(args: argparse.Namespace) -> int:
                 flush=True,
             )
             if info.get("note"):
-                print(f"note: {info['note']}", file=sys.stderr, flush=True)
+                print(f"avlips: note: {info['note']}", file=sys.stderr, flush=True)
 
     try:
         serve(
