@@ -49,6 +49,12 @@ def test_score_reports_every_mode_and_converter_in_the_shape_of_evaluate(
     report = score(model_path, feats, tmp_path / "report")
     on_disk = json.loads((tmp_path / "report" / "report.json").read_text())
     assert on_disk["results"] == report["results"]
+    assert report["notes"] == []  # unseen recordings of the model's speaker: nothing to say
+    # the utterances it trained on: their scores are optimistic, and the report says so
+    from avlips.evaluation.score import score_notes
+
+    (note,) = score_notes(model, features[3:5])
+    assert note.startswith(f"1 of the 2 utterances were trained on (e.g. {features[3].id})")
     assert "| speech+au | neural |" in (tmp_path / "report" / "report.md").read_text()
     got = {(e["mode"], e["converter"]) for e in report["results"]}
     assert got == {(m, c) for m in ("speech", "au", "speech+au") for c in ("neural", "gmm")}

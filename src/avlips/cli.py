@@ -598,6 +598,8 @@ def _run_score(args: argparse.Namespace) -> int:
         gv=args.gv,
         log=lambda text: _say(args, text),
     )
+    for note in report["notes"]:
+        _note(args, note)
     if not args.quiet:
         for e in report["results"]:
             _print_score(e)

@@ -44,6 +44,34 @@ def scored_converters(model: LipsModel, converters: Sequence[str] | None = None)
     return tuple(converters or [c for c in held if c == "gmm" or model.neural is not None])
 
 
+def score_notes(model: LipsModel, utterances: Sequence[UtteranceFeatures]) -> list[str]:
+    """What makes a score misleading: utterances the model was trained on (their scores are optimistic), and a face
+    unlike the model's speaker's (the model is speaker dependent; the mouths of the first 20 utterances are measured,
+    as ``animate`` measures a video's)."""
+    from avlips.animate import OTHER_SPEAKER_RESIDUAL, eigenlips_residual, model_eigenlips
+
+    notes = []
+    trained = set(model.training.settings.get("utterance_ids") or ())
+    seen = [u.id for u in utterances if u.id in trained]
+    if seen:
+        notes.append(
+            f"{len(seen)} of the {len(utterances)} utterances were trained on (e.g. {seen[0]}): their scores are "
+            "optimistic; score recordings the model never saw (train --heldout K keeps some out)"
+        )
+    some = utterances[:20]
+    residual = eigenlips_residual(
+        model_eigenlips(model),
+        np.concatenate([u.mouth for u in some]),
+        np.concatenate([np.asarray(u.face_valid, dtype=bool) for u in some]),
+    )
+    if residual > OTHER_SPEAKER_RESIDUAL:
+        notes.append(
+            f"the mouths in these recordings are unlike the model's speaker's (eigenlips residual {residual:.1f} grey "
+            "levels): the model is speaker dependent, so these scores are of another person's speech"
+        )
+    return notes
+
+
 def score_model(
     model: LipsModel,
     utterances: Sequence[UtteranceFeatures],
@@ -136,6 +164,7 @@ def render_score_markdown(report: Mapping[str, Any]) -> str:
         f"Model `{info['model']}` on {info['n_utterances']} utterances of `{info['features_dir']}` "
         f"(avlips {info['version']}, {info['seconds']:.1f} s); GV correction of the lips: {info.get('gv', 'off')}.",
         "",
+        *[f"**Note.** {n}\n" for n in report.get("notes", [])],
         "| mode | converter | criterion | mse | nmse | corr | articulation |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -217,6 +246,7 @@ def score(
         log(f"scoring on {len(utterances)} utterances")
     with naming_model(source):
         results = score_model(lips_model, utterances, modes=modes, converters=converters, gv=gv)
+    notes = score_notes(lips_model, utterances)
     report = {
         "format": FORMAT,
         "version": VERSION,
@@ -230,6 +260,7 @@ def score(
             "seconds": round(time.perf_counter() - t0, 3),
         },
         "results": results,
+        "notes": notes,
     }
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "report.json", report)
