@@ -127,9 +127,9 @@ class AuClock:
         The offline resampling (:func:`avlips.streams.resample_to_times` with this clock's interpolant): between
         the frames around each time, held before the first and after the last; a time is valid where both frames
         around it have a face (after the last known frame: if that frame has one) and, with :attr:`period`, while a
-        known frame is on screen. A frame without a face counts
-        with AUs 0 (the neutral face, as :func:`avlips.features.action_units.action_units` gives it); the cubic's
-        tangents leave such frames out, as offline. With no frame known, AUs are 0 and nothing is valid.
+        known frame is on screen. A frame without a face counts with AUs 0 (the neutral face, as
+        :func:`avlips.features.action_units.action_units` gives it); the cubic's tangents leave such frames out, as
+        offline. With no frame known, AUs are 0 and nothing is valid.
         """
         times = np.asarray(times, dtype=np.float64)
         n = self._n if n is None else n
