@@ -209,6 +209,13 @@ def test_cache_is_skipped_when_up_to_date(extracted: tuple[Path, ExtractSummary]
     status = {u.id: u.status for u in third.utterances}
     assert status["good/bbaf4p"] == "extracted"
     assert status["good/bbaf2n"] == status["good/s30_bwwy5n"] == "cached"
+    assert not [n for n in third.notes if "not from this corpus" in n]
+    # a feature file another extraction left in the folder: train and score would read it, so it is noted
+    (out / "elsewhere").mkdir(exist_ok=True)
+    shutil.copy(out / "good" / "bbaf2n.npz", out / "elsewhere" / "x.npz")
+    fourth = extract_corpus(corpus, out, config=CONFIG, jobs=1, quiet=True)
+    assert [n for n in fourth.notes if "1 feature file(s) not from this corpus (elsewhere/x.npz)" in n], fourth.notes
+    (out / "elsewhere" / "x.npz").unlink()
 
 
 def test_other_settings_are_extracted_again_and_not_mixed(

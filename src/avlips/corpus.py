@@ -1300,6 +1300,7 @@ def extract_corpus(
         entries = [statuses[r.id] for r in recs]
         _write_manifest(manifest, entries, config, corpus_dir)
         notes.extend(_scale_notes(scales, config))
+        notes.extend(_foreign_notes(out, {e.file for e in entries}))
     summary = ExtractSummary(
         entries, manifest, time.perf_counter() - start, n_workers or 1, timings, cpu_timings, notes, interrupted,
         len(recs) - len(entries),
@@ -1307,6 +1308,17 @@ def extract_corpus(
     if interrupted:
         raise ExtractInterrupted(summary)
     return summary
+
+
+def _foreign_notes(out: Path, listed: set[str]) -> list[str]:
+    """A note where the features folder holds feature files this corpus did not make (another extraction into the
+    same folder): training and scoring read every feature file in the folder, not the manifest's."""
+    found = (p.relative_to(out).as_posix() for p in out.rglob("*.npz"))
+    others = sorted(r for r in found if r not in listed and not any(part.startswith(".") for part in r.split("/")))
+    if not others:
+        return []
+    return [f"{out}: {len(others)} feature file(s) not from this corpus ({', '.join(others[:3])}"
+            f"{', ...' if len(others) > 3 else ''}): train and score read them too"]  # fmt: skip
 
 
 def _scale_notes(scales: Mapping[str, int], config: FeatureConfig) -> list[str]:
