@@ -144,6 +144,11 @@ def _window(win_length: int, n_fft: int) -> np.ndarray:
 FRAMES_PER_BATCH = 256
 
 
+def check_analysis(config: FeatureConfig) -> None:
+    """Refuse settings with which the MFCC analysis cannot work (:class:`FeatureError`), before any audio is read."""
+    _checked_params(config)
+
+
 def _checked_params(config: FeatureConfig) -> MfccParams:
     """The analysis settings of ``config``, refused when they cannot work (:class:`FeatureError`)."""
     params = MfccParams.from_config(config)

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from avlips import __version__
-from avlips.errors import AvlipsError, ModelFormatError
+from avlips.errors import AvlipsError, FeatureError, ModelFormatError
 from avlips.features.config import FeatureConfig
 from avlips.fileio import load_npz, save_npz
 from avlips.model.context import SpeechContext
@@ -301,6 +301,19 @@ class LipsModel:
         """Check that the parts fit together; raise :class:`ModelFormatError` naming ``source`` if not."""
         cfg, layout = self.feature_config, self.layout
         names = layout.names
+        from avlips.features.audio import check_analysis
+
+        try:  # settings within their ranges that still cannot analyse audio (a hop longer than the window)
+            check_analysis(cfg)
+        except FeatureError as exc:
+            raise ModelFormatError(f"{source}: its feature settings cannot be used: {exc}") from exc
+        crop = self.eigenlips_arrays.get("crop_shape")
+        crop_want = (cfg.mouth_height, cfg.mouth_width, 3)
+        if crop is not None and tuple(int(v) for v in np.asarray(crop).ravel()) != crop_want:
+            raise ModelFormatError(
+                f"{source}: the eigenlips are of {tuple(int(v) for v in np.asarray(crop).ravel())} crops but the "
+                f"feature settings say {crop_want}"
+            )
         if TARGET_STREAM not in names:
             raise ModelFormatError(f"{source}: the layout has no {TARGET_STREAM!r} stream")
         expected = {"mfcc": cfg.n_mfcc, TARGET_STREAM: cfg.n_lips_components}
