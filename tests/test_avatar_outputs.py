@@ -93,9 +93,12 @@ def test_the_pauses_do_not_depend_on_the_recording_level(
         wav = tmp_path / f"gain{gain}.wav"
         write_audio(wav, Audio(np.clip(audio.samples * gain, -1, 1).astype(np.float32), audio.sample_rate))
         out = tmp_path / f"gain{gain}.json"
-        animate(model_file, audio=wav, output=out, format="rhubarb-json")
+        notes = animate(model_file, audio=wav, output=out, format="rhubarb-json").notes
         cues, _, _ = read_rhubarb_json(out)
         idle[gain] = [(c.start, c.end) for c in cues if c.value == "X"]
+        # the lips, though, follow loudness: a level far from the training recordings' is noted
+        quiet = [n for n in notes if "dB quieter than the speaker's training recordings" in n]
+        assert len(quiet) == (gain == 0.1), (gain, notes)
     assert idle[1.0] and idle[0.1] == idle[1.0] and idle[3.0] == idle[1.0]
 
 

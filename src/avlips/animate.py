@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import os
 import time
 from collections.abc import Iterator
@@ -751,6 +752,34 @@ def length_mismatch_note(
     )
 
 
+#: Decibels by which a recording's level may differ from the speaker's training recordings before it is noted.
+LEVEL_NOTE_DB = 10.0
+
+
+def level_note(model: Any, mfcc: np.ndarray, audio: str | os.PathLike[str]) -> str | None:
+    """A note where the recording is much quieter or louder than the speaker's training recordings, or None.
+
+    The converters hear loudness (MFCC ``c0``): a recording 12 dB down opens the mouth visibly less. The levels
+    compared are the split between pauses and speech, the recording's own (:func:`avlips.pauses.fit_pause_level`)
+    and the speaker's the model keeps (``model.shape.pause_level``); ``c0`` is ``sqrt(n_mels)`` times the mean mel
+    level in dB. Nothing is said where either is unknown (a recording without pauses, a model without the level).
+    """
+    from avlips.pauses import fit_pause_level
+
+    speaker = getattr(getattr(model, "shape", None), "pause_level", None)
+    own = fit_pause_level([np.asarray(mfcc, dtype=np.float64)[:, 0]]) if np.size(mfcc) else None
+    if speaker is None or own is None:
+        return None
+    db = (own - speaker) / math.sqrt(model.feature_config.n_mels)
+    if abs(db) <= LEVEL_NOTE_DB:
+        return None
+    return (
+        f"{audio} is about {abs(db):.0f} dB {'quieter' if db < 0 else 'louder'} than the speaker's training "
+        f"recordings: the converter hears loudness, so the mouth opens {'less' if db < 0 else 'more'} than it "
+        "should; bring the recording to the training level"
+    )
+
+
 def output_format(output: str | os.PathLike[str], fmt: str | None) -> str:
     """The output's format (:data:`OUTPUT_FORMATS`): ``fmt``, checked against the output's name, or the one its
     extension names (``.mp4`` a video, ``.csv`` / ``.tsv`` / ``.json`` / ``.npz`` the PCA trajectory). ``-`` is
@@ -1077,6 +1106,9 @@ def animate(
     if note:
         notes.append(note)
     note = length_mismatch_note(inputs, audio, video)
+    if note:
+        notes.append(note)
+    note = level_note(model, inputs.mfcc, audio)
     if note:
         notes.append(note)
     if lip_shape is not None and fmt != "pca" and gv_choice(model, gv) is not None:
