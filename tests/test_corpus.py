@@ -90,6 +90,17 @@ def test_find_recordings_keeps_ids_unique(tmp_path: Path) -> None:
     assert sorted(r.id for r in find_recordings(tmp_path)) == ["a.mp4", "a.mpg", "b"]
 
 
+def test_one_file_under_two_names_is_extracted_once(tmp_path: Path) -> None:
+    corpus = tmp_path / "corpus"
+    corpus.mkdir()
+    (corpus / "a.mpg").write_bytes(b"not media")  # (fails fast: what matters is which recordings are tried)
+    (corpus / "link.mpg").symlink_to(corpus / "a.mpg")
+    os.link(corpus / "a.mpg", corpus / "hard.mpg")
+    summary = extract_corpus(corpus, tmp_path / "out", config=CONFIG, jobs=1, quiet=True)
+    assert [u.id for u in summary.utterances] == ["a"]  # trained on once, not three times
+    assert [n for n in summary.notes if "2 recording(s) are another one's file" in n and "link (= a)" in n]
+
+
 def test_empty_or_missing_folder(tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("no videos here")
     (tmp_path / "speech.wav").write_bytes(b"")

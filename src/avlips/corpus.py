@@ -1223,6 +1223,10 @@ def extract_corpus(
         raise InputShapeError(f"recordings share ids {dup[:5]}")
     out = writable_folder(out_dir, what="the features folder", error=MediaError)
     notes: list[str] = []
+    recs, twins = _one_of_each_file(recs)
+    if twins:  # a link, or the same file under two names: it would be trained on twice
+        named = ", ".join(f"{a} (= {b})" for a, b in twins[:3]) + (", ..." if len(twins) > 3 else "")
+        notes.append(f"{len(twins)} recording(s) are another one's file under a second name, left out: {named}")
     cores = _cores()
     if jobs > cores:
         notes.append(f"{jobs} jobs asked for, but this machine has {cores} core(s): using {cores}")
@@ -1308,6 +1312,26 @@ def extract_corpus(
     if interrupted:
         raise ExtractInterrupted(summary)
     return summary
+
+
+def _one_of_each_file(recs: Sequence[Recording]) -> tuple[list[Recording], list[tuple[str, str]]]:
+    """The recordings, each file once (symbolic links and hard links resolved), and the ``(left out, kept)`` ids."""
+    kept: list[Recording] = []
+    seen: dict[tuple[int, int], str] = {}
+    twins: list[tuple[str, str]] = []
+    for rec in recs:
+        try:
+            st = Path(rec.video).stat()
+            key = (st.st_dev, st.st_ino)
+        except OSError:  # missing or unreadable: extraction says so, by name
+            kept.append(rec)
+            continue
+        if key in seen:
+            twins.append((rec.id, seen[key]))
+            continue
+        seen[key] = rec.id
+        kept.append(rec)
+    return kept, twins
 
 
 def _foreign_notes(out: Path, listed: set[str]) -> list[str]:
