@@ -261,6 +261,18 @@ def test_audio_at_a_rate_no_speech_has_is_refused_before_decoding(tmp_path: Path
             read_audio(path)
 
 
+def test_audio_with_nan_or_infinite_samples_is_refused_naming_the_file(tmp_path: Path) -> None:
+    import soundfile
+
+    for bad in (np.nan, np.inf, -np.inf):
+        samples = np.zeros(16000, np.float32)
+        samples[5000] = bad
+        path = tmp_path / f"bad{bad}.wav"
+        soundfile.write(path, samples, 16000, subtype="FLOAT")
+        with pytest.raises(MediaError, match=r"bad.*\.wav: the audio holds NaN or infinite samples"):
+            read_audio(path)
+
+
 def test_damaged_frames_of_a_grid_clip_are_marked(tmp_path: Path, clip: Path) -> None:
     # 16 random bytes 40% into the file: the decoder conceals damaged macroblocks of one P frame, whose errors every
     # later frame of its group of pictures (12 frames, I then P) inherits.

@@ -748,6 +748,8 @@ class AudioStream:
                 x = joined[: max(release, 0)]
                 pending = [joined[x.size :]] if not done and x.size < joined.size else []
                 n_pending = 0 if done else joined.size - x.size
+                if not np.all(np.isfinite(x)):  # a float file's damage: clipping would turn inf into full scale
+                    raise MediaError(f"{p}: the audio holds NaN or infinite samples")
                 np.clip(x, -1.0, 1.0, out=x)
                 self.n_native += x.size
                 if done and self.n_native == 0:
