@@ -10,6 +10,7 @@ import dataclasses
 import functools
 import io
 import json
+import logging
 import math
 import time
 from collections.abc import AsyncIterator
@@ -367,6 +368,30 @@ def test_origin_host_and_files(assets: ServeAssets) -> None:
                     assert r.status == 404, path
 
     asyncio.run(run())
+
+
+@pytest.mark.realdata
+def test_malformed_http_requests_are_one_line_each(assets: ServeAssets, caplog: pytest.LogCaptureFixture) -> None:
+    async def run() -> list[bytes]:
+        answers = []
+        async with running(assets) as server:
+            for raw in (
+                b"POST /ws HTTP/1.1\r\nHost: 127.0.0.1\r\nTransfer-Encoding: chunked\r\n\r\nZZZ\r\n\r\n",
+                b"GET /" + b"a" * 20000 + b" HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n",
+            ):
+                reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+                writer.write(raw)
+                await writer.drain()
+                answers.append(await reader.read(64))
+                writer.close()
+            await asyncio.sleep(0.2)
+        return answers
+
+    with caplog.at_level(logging.WARNING, logger="aiohttp.server"):
+        answers = asyncio.run(run())
+    assert all(a.startswith(b"HTTP/1.0 400") for a in answers)  # answered, the server still up
+    records = [r for r in caplog.records if r.name == "aiohttp.server"]
+    assert len(records) == 2 and all(r.exc_info is None and "refused (" in r.getMessage() for r in records)
 
 
 def test_basis_kind_is_distinct() -> None:

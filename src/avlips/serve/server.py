@@ -31,6 +31,7 @@ from typing import Any
 from urllib.parse import urlsplit
 
 from aiohttp import WSCloseCode, WSMsgType, web
+from aiohttp.http_exceptions import HttpProcessingError
 
 from avlips.serve.protocol import (
     AudioChunk,
@@ -446,9 +447,29 @@ def check_bind(host: str, *, public: bool) -> None:
         )
 
 
+class _BadRequestsInOneLine(logging.Filter):
+    """aiohttp logs every malformed HTTP request (a bad chunk size, an over-long line: anyone's to send) with its
+    traceback, though it has answered 400: one line says it, without the traceback."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, HttpProcessingError):
+            reason = str(getattr(exc, "message", "") or exc).strip().splitlines()[0]
+            record.msg, record.args = f"{record.getMessage()}: refused ({type(exc).__name__}: {reason})", ()
+            record.exc_info = record.exc_text = None
+            record.levelno, record.levelname = logging.WARNING, "WARNING"
+        return True
+
+
+_BAD_REQUESTS = _BadRequestsInOneLine()
+
+
 async def start(server: LipsServer, host: str, port: int) -> web.AppRunner:
     """Start listening; returns the runner (``await runner.cleanup()`` stops it). ``port`` 0 picks a free port,
     written back to ``server.port``."""
+    aiohttp_server_log = logging.getLogger("aiohttp.server")
+    if _BAD_REQUESTS not in aiohttp_server_log.filters:
+        aiohttp_server_log.addFilter(_BAD_REQUESTS)
     runner = web.AppRunner(server.app(), access_log=None, handle_signals=False)
     await runner.setup()
     site = web.TCPSite(runner, host, port, reuse_address=True)
