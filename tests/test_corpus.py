@@ -101,6 +101,21 @@ def test_one_file_under_two_names_is_extracted_once(tmp_path: Path) -> None:
     assert [n for n in summary.notes if "2 recording(s) are another one's file" in n and "link (= a)" in n]
 
 
+@pytest.mark.realdata
+def test_another_corpus_into_the_same_folder_says_which_files_it_replaces(
+    s1_videos: list[Path], tmp_path: Path
+) -> None:
+    first, second = tmp_path / "a", tmp_path / "b"
+    for corpus, clip in ((first, s1_videos[0]), (second, s1_videos[1])):
+        corpus.mkdir()
+        shutil.copy(clip, corpus / "take1.mpg")  # one name, two recordings
+    extract_corpus(first, tmp_path / "out", config=CONFIG, jobs=1, quiet=True)
+    again = extract_corpus(first, tmp_path / "out", config=CONFIG, jobs=1, quiet=True)
+    assert not [n for n in again.notes if "is replaced by" in n]  # the same recording: cached, nothing to say
+    other = extract_corpus(second, tmp_path / "out", config=CONFIG, jobs=1, quiet=True)
+    assert [n for n in other.notes if n.startswith(f"take1.npz was extracted from {(first / 'take1.mpg').resolve()}")]
+
+
 def test_empty_or_missing_folder(tmp_path: Path) -> None:
     (tmp_path / "notes.txt").write_text("no videos here")
     (tmp_path / "speech.wav").write_bytes(b"")

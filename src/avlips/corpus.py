@@ -1242,6 +1242,10 @@ def extract_corpus(
             rec.id, str(rec.video), str(rec.audio) if rec.audio else None, target.relative_to(out).as_posix(), ""
         )
         statuses[rec.id] = entry
+        replaced = _other_recordings_file(target, rec)
+        if replaced:
+            notes.append(f"{target.relative_to(out).as_posix()} was extracted from {replaced}; it is replaced by "
+                         f"{rec.video}'s features (another corpus into this folder?)")  # fmt: skip
         if _is_up_to_date(target, rec, config, mouth_scale) and not (strict and rec.id in warned):
             meta = _read_meta(target) or {}
             entry.status, entry.warning = "cached", warned.get(rec.id)
@@ -1312,6 +1316,21 @@ def extract_corpus(
     if interrupted:
         raise ExtractInterrupted(summary)
     return summary
+
+
+def _other_recordings_file(target: Path, rec: Recording) -> str | None:
+    """The video a feature file about to be written over was made from, where it is another file than ``rec``'s
+    (its resolved path differs), else None."""
+    meta = _read_meta(target) if target.is_file() else None
+    sources = meta.get("sources") if isinstance(meta, dict) else None
+    old = sources[0].get("path") if isinstance(sources, list) and sources and isinstance(sources[0], dict) else None
+    if not isinstance(old, str):
+        return None
+    try:
+        now = str(Path(rec.video).resolve())
+    except OSError:
+        return None
+    return old if old != now else None
 
 
 def _one_of_each_file(recs: Sequence[Recording]) -> tuple[list[Recording], list[tuple[str, str]]]:
