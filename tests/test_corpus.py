@@ -369,6 +369,7 @@ def test_features_are_validated() -> None:
         ({"mfcc": np.full((100, 13), 1e6)}, "mfcc holds 1e.06, beyond any audio's MFCC"),
         ({"au": np.full((10, 4), 1e12)}, r"au holds 1e\+12, beyond any AU's \(at most 10\)"),
         ({"video_times": np.arange(10) * 1e12}, r"video_times run from 0 to 9e\+12 s, beyond the 0.50 s of audio"),
+        ({"video_times": 5.0 + np.arange(10) * 0.04}, r"its video frames \(5.000 to 5.360 s\) and its audio \(0 to"),
         ({"lip_shape": shape + 1e12, "lip_neutral": neutral}, "lip_shape holds coordinates beyond 10 eye-corner"),
     ):
         with pytest.raises(FeatureError, match=f"u.mpg: .*{message}"):
@@ -428,10 +429,9 @@ def test_aligned_streams_offsets_and_invalid_frames() -> None:
     np.testing.assert_allclose(s["au"][:, 0], (s.times - 0.125) * 8, atol=1e-9)
     np.testing.assert_array_equal(s.face_valid, ~((s.times > 0.375) & (s.times < 0.625)))
     assert np.all(np.isfinite(s["lips"]))
-    # No overlap at all is an error naming the recording.
-    late = dataclasses.replace(utt, video_times=10.0 + np.arange(Tv) / 8.0)
+    # No overlap at all is an error naming the recording (refused as the features are made or loaded)
     with pytest.raises(FeatureError, match="u.mpg.*do not overlap"):
-        aligned_streams(late)
+        aligned_streams(dataclasses.replace(utt, video_times=10.0 + np.arange(Tv) / 8.0))
 
 
 def test_manifest_is_json(extracted: tuple[Path, ExtractSummary]) -> None:

@@ -232,6 +232,11 @@ class UtteranceFeatures:
                 f"{where}: video_times run from {times[0]:.3g} to {times[-1]:.3g} s, beyond the {audio_s:.2f} s of "
                 f"audio by more than {MAX_AV_OFFSET:g} s: no recording's"
             )
+        if times.size and (times[0] > audio_s or times[-1] < 0.0):  # nothing to align, at training or scoring
+            raise FeatureError(
+                f"{where}: its video frames ({times[0]:.3f} to {times[-1]:.3f} s) and its audio (0 to {audio_s:.3f} s) "
+                "do not overlap"
+            )
         for name, bound, what in (("mfcc", MAX_MFCC, "any audio's MFCC"), ("au", MAX_AU, "any AU's")):
             value = np.asarray(getattr(self, name))
             top = float(np.max(np.abs(value))) if value.size else 0.0
