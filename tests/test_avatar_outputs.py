@@ -16,7 +16,7 @@ from avlips.avatar import frame_fields
 from avlips.avatar_export import read_rhubarb_json, read_rhubarb_tsv, read_weights
 from avlips.blendshapes import ARKIT_MOUTH_NAMES
 from avlips.cli import main
-from avlips.errors import AvlipsError, ModelFormatError
+from avlips.errors import AvlipsError, FaceNotFoundError, ModelFormatError
 from avlips.evaluation.score import score_model
 from avlips.model.io import LipsModel
 from avlips.visemes import OCULUS_VISEMES, RHUBARB_SHAPES, MouthCue
@@ -114,6 +114,20 @@ def test_digital_silence_is_one_pause(model_file: Path, tmp_path: Path) -> None:
         assert read_rhubarb_json(tmp_path / "s.json")[0] == [MouthCue(0.0, 3.0, "X")]
         run(model_file, audio=wav, output=tmp_path / "v.csv", format="visemes")
         assert np.all(read_weights(tmp_path / "v.csv").weights[:, OCULUS_VISEMES.index("sil")] == 1.0)
+
+
+@pytest.mark.realdata
+def test_a_data_output_from_speech_alone_needs_no_face_in_its_video(
+    model_file: Path, s1_videos: list[Path], tmp_path: Path
+) -> None:
+    from avlips.media import read_audio, write_video
+
+    grey = tmp_path / "grey.mp4"  # a video without a face: it sets only the frame rate of a speech-only output
+    write_video(grey, np.full((75, 96, 128, 3), 128, np.uint8), 25, audio=read_audio(s1_videos[4], sample_rate=16000))
+    result = animate(model_file, audio=grey, video=grey, mode="speech", output=tmp_path / "w.json", format="arkit")
+    assert result.mode == "speech" and read_weights(tmp_path / "w.json").weights.shape[0] == 75
+    with pytest.raises(FaceNotFoundError):  # the AUs of the video are another matter
+        animate(model_file, audio=grey, video=grey, output=tmp_path / "v.json", format="arkit")
 
 
 @pytest.mark.realdata

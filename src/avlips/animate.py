@@ -56,7 +56,7 @@ from avlips.formats import (
     STDOUT,
     check_format_options,
 )
-from avlips.media import Audio, AudioFile, iter_audio, iter_video, lengths_differ, write_video
+from avlips.media import Audio, AudioFile, iter_audio, iter_video, lengths_differ, video_rate, write_video
 from avlips.modes import Mode, check_model_mode, resolve_mode, uses_au
 from avlips.streams import frame_times, resample_to_times, resample_trajectory
 
@@ -1066,6 +1066,10 @@ def animate(
         # the sample library (most of the file) only renders video; it is left unread for data outputs
         model = load_model(model, samples=is_video)
     resolved = resolve_mode(mode, has_video=video is not None)
+    if video is not None and resolved == "speech" and not is_video:
+        # a data output from speech alone: the video sets only its frame rate, and its face is never needed
+        fps = fps if fps is not None else video_rate(video)
+        video = None
     if video is not None and avatar is not None:
         raise AvlipsError("give either --video (a face video as the target) or --avatar (a portrait), not both")
     from avlips.model.convert import check_gv, gv_choice, neural_converter

@@ -262,6 +262,13 @@ def _video_stream(container: Any, path: PathLike) -> Any:
     return stream
 
 
+def video_rate(path: PathLike) -> float | None:
+    """The nominal frame rate of the file's video stream, from its container (nothing decoded), or None where it
+    declares none. MediaError for a missing, empty or non-media file, or one without video."""
+    with _open(path) as container:
+        return _nominal_fps(_video_stream(container, path))
+
+
 def _nominal_fps(stream: Any) -> float | None:
     for rate in (stream.average_rate, stream.guessed_rate, stream.base_rate):
         if rate is not None and float(rate) > 0 and math.isfinite(float(rate)):
