@@ -474,6 +474,28 @@ def test_older_aus_by_a_video_delay_are_still_deterministic_and_exact_at_a_long_
     assert np.abs(undelayed - short[0]).max() > 1e-6  # the delay does change which AUs are used
 
 
+def test_a_video_delay_longer_than_the_look_ahead_holds_the_latest_aus(standin_model: SimpleNamespace) -> None:
+    """Frames past the video frames known by their deadline hold the latest AUs while the video goes on (the delay
+    asks for older AUs, not for none); only after the video has ended are frames beyond it without a face."""
+    x = _speech_like(1.2)
+    vt, values, valid = _aus(1.2)
+    counts = {}
+    for delay in (0.0, 40.0, 120.0):
+        conv = StreamingConverter(standin_model, "speech+au", lookahead_ms=0, video_delay_ms=delay)
+        k = 0
+        flags = []
+        for sl in _chunks(x.size, [160]):
+            conv.push_audio(x[sl])
+            while k < vt.size and vt[k] <= min(sl.stop, x.size) / RATE:
+                conv.push_au(values[k] if valid[k] else None, vt[k])
+                k += 1
+            flags.append(conv.pull_all()[3])
+        conv.flush()
+        flags.append(conv.pull_all()[3])
+        counts[delay] = int(np.concatenate(flags).sum())
+    assert counts[40.0] >= counts[0.0] - 10 and counts[120.0] >= counts[0.0] - 30, counts
+
+
 def test_frames_come_out_at_the_look_ahead_and_no_later(standin_model: SimpleNamespace) -> None:
     conv = StreamingConverter(standin_model, "speech", lookahead_ms=50)
     # frame t needs the audio up to t/200 s + 50 ms + 5 ms (delta) + 10 ms (half a window)

@@ -126,10 +126,10 @@ class AuClock:
 
         The offline resampling (:func:`avlips.streams.resample_to_times` with this clock's interpolant): between
         the frames around each time, held before the first and after the last; a time is valid where both frames
-        around it have a face (after the last known frame: if that frame has one) and, with :attr:`period`, while a
-        known frame is on screen. A frame without a face counts with AUs 0 (the neutral face, as
-        :func:`avlips.features.action_units.action_units` gives it); the cubic's tangents leave such frames out, as
-        offline. With no frame known, AUs are 0 and nothing is valid.
+        around it have a face (after the last known frame: if that frame has one) and, with :attr:`period`, not
+        before the video's first frame nor, once the video has ended, after its last frame's period. A frame without
+        a face counts with AUs 0 (the neutral face, as :func:`avlips.features.action_units.action_units` gives it);
+        the cubic's tangents leave such frames out, as offline. With no frame known, AUs are 0 and nothing is valid.
         """
         times = np.asarray(times, dtype=np.float64)
         n = self._n if n is None else n
@@ -141,7 +141,10 @@ class AuClock:
         out = resample_to_times(self._cols[:N_AU, :n].T, vt, times, kind=self.interpolation, valid=lost == 0.0)
         valid = np.interp(times, vt, lost) == 0.0
         if self.period is not None:
-            valid &= on_screen(times, vt, self.period)
+            # before the video's first frame, and once it has ended after its last: no face. While it goes on, a
+            # time past the frames known so far holds the latest (a video delay asks for exactly that).
+            last = self._t[self._n - 1] if self.ended else np.inf
+            valid &= on_screen(times, np.array([vt[0], last]), self.period)
         return out, valid
 
     def forget(self, before: float) -> int:
