@@ -118,3 +118,25 @@ def test_a_report_set_is_replaced_together_or_not_at_all(tmp_path: Path) -> None
             (stage / "report.json").write_text("newer")
             raise ValueError("figure")
     assert contents() == {"report.json": "newer", "mine.txt": "not a report file"}
+
+
+def test_signals_wait_for_the_set_and_a_killed_runs_staging_folder_goes(tmp_path: Path) -> None:
+    import os
+    import signal
+
+    from avlips.fileio import _host_tag
+    from avlips.signals import signals_held
+
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with signals_held():
+            os.kill(os.getpid(), signal.SIGINT)  # delivered now, taken when the block ends
+            reached.append("the end of the block")
+    assert reached == ["the end of the block"]
+    out = tmp_path / "report"
+    dead = out / f".set.999999999-{_host_tag()}.abc123.tmp"  # a staging folder of a run killed by kill -9
+    dead.mkdir(parents=True)
+    (dead / "report.json").write_text("staged, never moved in")
+    with replaced_together(out, ("report.json",)) as stage:
+        (stage / "report.json").write_text("new")
+    assert sorted(p.name for p in out.iterdir()) == ["report.json"]

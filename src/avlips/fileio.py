@@ -91,6 +91,11 @@ def remove_stale_temporaries(path: str | os.PathLike[str], *, every_target: bool
             if stale and p.is_file():
                 p.unlink()
                 removed.append(p)
+            elif stale and p.is_dir():  # a staging folder (:func:`replaced_together`)
+                import shutil
+
+                shutil.rmtree(p)
+                removed.append(p)
         except OSError:  # gone already, or not ours to remove
             continue
     return removed
@@ -129,25 +134,25 @@ def replaced_together(folder: str | os.PathLike[str], names: Sequence[str]) -> I
     Afterwards each of ``names`` in ``folder`` is this write's, or absent where this write made none (a figure of an
     earlier run would otherwise sit beside this run's report). An error keeps what was written before it (a failing
     figure loses nothing of the report); Ctrl-C or SIGTERM leave ``folder`` as it was. The set is moved in by
-    renames with both signals held, so no interruption leaves it half old, half new.
+    renames with both signals held (:func:`avlips.signals.signals_held`), so no interruption leaves it half old,
+    half new; the staging folder of a run killed outright is removed by the next.
     """
     import shutil
-    import signal
+
+    from avlips.signals import signals_held
 
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out / "set")  # a staging folder of a run killed before it moved its set in
     stage = Path(tempfile.mkdtemp(prefix=_temp_prefix(out / "set"), suffix=".tmp", dir=out))
 
     def move_in() -> None:
-        held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-        try:
+        with signals_held():
             for name in names:
                 if (stage / name).exists():
                     os.replace(stage / name, out / name)
                 else:
                     (out / name).unlink(missing_ok=True)
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
     try:
         try:

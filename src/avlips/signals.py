@@ -36,3 +36,24 @@ def sigterm_stops() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+@contextmanager
+def signals_held() -> Iterator[None]:
+    """Within the block Ctrl-C and SIGTERM wait: they take effect, as they would have, when it ends (a set of
+    renames is never left half done). Python runs signal handlers in the main thread only, so a handler that
+    records the signal defers it whichever thread the system delivered it to (a thread mask would not: BLAS's
+    threads still take it). Outside the main thread the block runs as it is."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    held = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.signal(s, lambda signum, frame: pending.append(signum)) for s in held}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if pending:
+            signal.raise_signal(pending[0])  # to the handler it would have met
