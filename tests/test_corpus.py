@@ -716,9 +716,10 @@ def test_an_interrupted_extraction_stops_at_once_and_goes_on_later(synth_clip: P
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 130, err
+    why, status = ("interrupted", 130) if how == "ctrl-c" else ("terminated", 143)
+    assert proc.returncode == status, err
     assert took < 5 and "Traceback" not in err
-    assert err.splitlines()[-1].startswith("avlips: interrupted; the manifest lists the recordings done")
+    assert err.splitlines()[-1].startswith(f"avlips: {why}; the manifest lists the recordings done")
     assert _wait_for(lambda: not any(_running(p) for p in workers), 5)
     manifest = read_manifest(out)
     listed = {e["id"] for e in manifest["utterances"]}

@@ -212,9 +212,10 @@ def _run_extract(args: argparse.Namespace) -> int:
         )  # fmt: skip
     except ExtractInterrupted as stop:
         show(stop.summary)
-        print("avlips: interrupted; the manifest lists the recordings done: run the same command to go on",
+        why = "terminated" if stop.terminated else "interrupted"
+        print(f"avlips: {why}; the manifest lists the recordings done: run the same command to go on",
               file=sys.stderr)  # fmt: skip
-        return 130
+        return 143 if stop.terminated else 130
     show(summary)
     return 0 if summary.ok else 1
 

@@ -94,7 +94,7 @@ from avlips.fileio import (
 )
 from avlips.progress import progress
 from avlips.samples import JpegCrops, jpeg_bytes_bound
-from avlips.signals import sigterm_stops
+from avlips.signals import Terminated, sigterm_stops
 from avlips.streams import on_screen, resample_to_times
 from avlips.timing import Laps
 
@@ -822,9 +822,10 @@ class ExtractInterrupted(KeyboardInterrupt):
     A :class:`KeyboardInterrupt`, so code that stops on Ctrl-C stops on it too.
     """
 
-    def __init__(self, summary: ExtractSummary) -> None:
+    def __init__(self, summary: ExtractSummary, *, terminated: bool = False) -> None:
         super().__init__(f"extraction interrupted; the manifest {summary.manifest} lists the recordings done")
         self.summary = summary
+        self.terminated = terminated  # by SIGTERM (else Ctrl-C)
 
 
 def _is_up_to_date(target: Path, rec: Recording, config: FeatureConfig, mouth_scale: MouthScale = "auto") -> bool:
@@ -1278,7 +1279,7 @@ def extract_corpus(
             entry.error, entry.status = outcome.error, "failed"
 
     n_workers = min(int(jobs), len(todo))
-    interrupted = False
+    interrupted = terminated = False
     try:
         with sigterm_stops():
             if n_workers <= 1 and todo:
@@ -1308,7 +1309,7 @@ def extract_corpus(
         _write_manifest(manifest, entries, config, corpus_dir, interrupted=True)
         if not isinstance(exc, KeyboardInterrupt):
             raise
-        interrupted = True
+        interrupted, terminated = True, isinstance(exc, Terminated)
     else:
         entries = [statuses[r.id] for r in recs]
         _write_manifest(manifest, entries, config, corpus_dir)
@@ -1319,7 +1320,7 @@ def extract_corpus(
         len(recs) - len(entries),
     )  # fmt: skip
     if interrupted:
-        raise ExtractInterrupted(summary)
+        raise ExtractInterrupted(summary, terminated=terminated)
     return summary
 
 
