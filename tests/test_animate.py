@@ -283,6 +283,10 @@ def test_portraits_that_cannot_be_faces_are_refused_naming_them(tmp_path: Path) 
     photo = np.random.default_rng(0).integers(0, 255, (64, 48, 3)).astype(np.uint8)
     cv2.imwrite(str(tmp_path / "photo.jpg"), photo[:, :, ::-1])
     assert load_portrait(tmp_path / "photo.jpg").shape == (64, 48, 3)
+    grey16 = np.linspace(0, 65535, 64 * 48).reshape(64, 48).astype(np.uint16)
+    cv2.imwrite(str(tmp_path / "grey16.png"), grey16)  # 16-bit grey: scaled to 8 bits, not clipped to white
+    back = load_portrait(tmp_path / "grey16.png")
+    assert back.shape == (64, 48, 3) and back.dtype == np.uint8 and 120 < back.mean() < 135 and back.min() == 0
     data = (tmp_path / "photo.jpg").read_bytes()
     (tmp_path / "cut.jpg").write_bytes(data[: len(data) // 2])  # was taken, its lower half flat grey
     for path, message in (

@@ -493,12 +493,25 @@ def load_portrait(path: str | os.PathLike[str]) -> np.ndarray:
                         f"with sides of at most {MAX_FRAME_SIDE} are taken"
                     )
                 image.load()  # a truncated file fails here, not as a half-grey face
-                frame = np.asarray(ImageOps.exif_transpose(image).convert("RGB"))
+                frame = _rgb8(ImageOps.exif_transpose(image), p)
         except Image.DecompressionBombError as exc:  # Pillow's own refusal of a far larger one
             raise MediaError(f"{p}: {exc}") from exc
         except (UnidentifiedImageError, OSError, ValueError) as exc:
             raise MediaError(f"{p}: not an image it can read ({exc})") from exc
     return np.ascontiguousarray(frame, dtype=np.uint8)
+
+
+def _rgb8(image: Any, path: Path) -> np.ndarray:
+    """An 8-bit RGB array of a Pillow image: 16-bit grey scaled to 8 bits (Pillow's ``convert`` clips it to white),
+    floating-point images refused (no scale to read them by)."""
+    if image.mode in ("F",):
+        raise MediaError(f"{path}: a floating-point image; give an 8- or 16-bit photo")
+    if image.mode.startswith("I"):  # 16- or 32-bit integer grey ("I;16", "I"): 16-bit data, as OpenCV reads it
+        grey = np.asarray(image, dtype=np.float64)
+        scale = 257.0 if grey.max(initial=0.0) > 255.0 else 1.0
+        grey8 = np.clip(np.round(grey / scale), 0, 255).astype(np.uint8)
+        return np.repeat(grey8[..., None], 3, axis=2)
+    return np.asarray(image.convert("RGB"))
 
 
 #: The most pixels a portrait may have (an 8K photo has 33 million).
