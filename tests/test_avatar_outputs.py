@@ -100,6 +100,17 @@ def test_the_pauses_do_not_depend_on_the_recording_level(
         quiet = [n for n in notes if "dB quieter than the speaker's training recordings" in n]
         assert len(quiet) == (gain == 0.1), (gain, notes)
     assert idle[1.0] and idle[0.1] == idle[1.0] and idle[3.0] == idle[1.0]
+    # what the pauses hold is not the speech's level: a gated silence, or a noise floor, is not noted
+    rate = audio.sample_rate
+    gated = audio.samples.copy()
+    gated[: int(0.4 * rate)] = 0.0
+    gated[-int(0.4 * rate) :] = 0.0
+    noisy = audio.samples + np.random.default_rng(0).normal(0, 0.01, audio.samples.size).astype(np.float32)
+    for name, samples in (("gated", gated), ("noisy", noisy)):
+        wav = tmp_path / f"{name}.wav"
+        write_audio(wav, Audio(np.clip(samples, -1, 1).astype(np.float32), rate))
+        notes = animate(model_file, audio=wav, output=tmp_path / f"{name}.json", format="rhubarb-json").notes
+        assert not [n for n in notes if "than the speaker's training recordings" in n], (name, notes)
 
 
 @pytest.mark.realdata

@@ -773,15 +773,20 @@ def level_note(model: Any, mfcc: np.ndarray, audio: str | os.PathLike[str]) -> s
     """A note where the recording is much quieter or louder than the speaker's training recordings, or None.
 
     The converters hear loudness (MFCC ``c0``): a recording 12 dB down opens the mouth visibly less. The levels
-    compared are the split between pauses and speech, the recording's own (:func:`avlips.pauses.fit_pause_level`)
-    and the speaker's the model keeps (``model.shape.pause_level``); ``c0`` is ``sqrt(n_mels)`` times the mean mel
-    level in dB. Nothing is said where either is unknown (a recording without pauses, a model without the level).
+    compared are those of the speech, the median ``c0`` of the frames above the pause level
+    (:func:`avlips.pauses.speech_level`: the recording's own split, else the speaker's), against the speaker's the
+    model keeps (``model.shape.speech_level``), so a gated silence or a noise floor in the pauses changes nothing;
+    ``c0`` is ``sqrt(n_mels)`` times the mean mel level in dB. Nothing is said for a model without the level.
     """
-    from avlips.pauses import fit_pause_level
+    from avlips.pauses import recording_pause_level, speech_level
 
-    speaker = getattr(getattr(model, "shape", None), "pause_level", None)
-    own = fit_pause_level([np.asarray(mfcc, dtype=np.float64)[:, 0]]) if np.size(mfcc) else None
-    if speaker is None or own is None:
+    target = getattr(model, "shape", None)
+    speaker, pause = getattr(target, "speech_level", None), getattr(target, "pause_level", None)
+    if speaker is None or pause is None or not np.size(mfcc):
+        return None
+    c0 = np.asarray(mfcc, dtype=np.float64)[:, 0]
+    own = speech_level([c0], recording_pause_level(c0, pause))
+    if own is None:
         return None
     db = (own - speaker) / math.sqrt(model.feature_config.n_mels)
     if abs(db) <= LEVEL_NOTE_DB:

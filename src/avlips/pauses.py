@@ -65,6 +65,16 @@ def fit_pause_level(c0: Sequence[np.ndarray]) -> float | None:
     return float(edges[k + 1])
 
 
+def speech_level(c0: Sequence[np.ndarray], pause_level: float | None) -> float | None:
+    """The median ``c0`` of the frames (one array per recording) above ``pause_level``: how loud the speech is,
+    whatever the pauses hold (a gated silence, a noise floor); None without a level or such frames."""
+    if pause_level is None:
+        return None
+    x = np.concatenate([np.asarray(c, dtype=np.float64).ravel() for c in c0]) if len(c0) else np.empty(0)
+    x = x[np.isfinite(x) & (x >= pause_level)]
+    return float(np.median(x)) if x.size else None
+
+
 def recording_pause_level(c0: np.ndarray, speaker_level: float) -> float:
     """The pause level of one recording: its own split (:func:`fit_pause_level`), or ``speaker_level`` where it
     shows no two classes."""

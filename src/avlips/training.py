@@ -54,7 +54,7 @@ from avlips.model.io import CONVERTERS, TARGET_STREAM, LipsModel, TrainingInfo
 from avlips.model.neural import NeuralConverter, NeuralSettings
 from avlips.model.shape import SHAPE_STREAM, ShapeTarget
 from avlips.modes import MODES, mode_of_streams, mode_streams
-from avlips.pauses import fit_pause_level
+from avlips.pauses import fit_pause_level, speech_level
 from avlips.progress import progress
 from avlips.streams import (
     INPUT_STREAMS,
@@ -589,7 +589,9 @@ def train_model_with_streams(
                 [u.lip_shape[np.asarray(u.face_valid, dtype=bool)] for u in features if u.lip_shape is not None],
                 [u.lip_neutral for u in features if u.lip_neutral is not None],
             )
-            model.shape.pause_level = fit_pause_level([np.asarray(u.mfcc)[:, 0] for u in features])
+            c0 = [np.asarray(u.mfcc)[:, 0] for u in features]
+            model.shape.pause_level = fit_pause_level(c0)
+            model.shape.speech_level = speech_level(c0, model.shape.pause_level)
             lap("shape")
         if settings.gmm_experts and settings.covariance_type == "diag":
             shape_statics = [a["shape"] for a in aligned] if model.shape is not None else None

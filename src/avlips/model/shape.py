@@ -75,6 +75,9 @@ class ShapeTarget:
         training audio: a recording that shows no two levels of its own is split there, and Rhubarb's idle shape X
         is given to the pauses found. None in models from before it, or where the training audio showed no pauses:
         X is then read off the lip geometry (:mod:`avlips.visemes`).
+    speech_level
+        The median ``c0`` of the training audio's frames above the pause level (:func:`avlips.pauses.speech_level`):
+        the loudness the converters learnt; ``animate`` notes a recording far from it. None in models from before it.
     """
 
     basis: LipShapeBasis
@@ -84,6 +87,7 @@ class ShapeTarget:
     calibration: BlendshapeCalibration | None = None
     pause_level: float | None = None
     experts: dict[str, LinearExperts] = field(default_factory=dict)
+    speech_level: float | None = None
 
     @property
     def n_components(self) -> int:
@@ -172,8 +176,9 @@ class ShapeTarget:
         out["variances"] = np.asarray(self.variances, dtype=np.float64)
         if self.calibration is not None:
             out.update({f"calibration.{k}": v for k, v in self.calibration.to_arrays().items()})
-        if self.pause_level is not None:
-            out["pause_level"] = np.array(self.pause_level, dtype=np.float64)
+        for name in ("pause_level", "speech_level"):
+            if getattr(self, name) is not None:
+                out[name] = np.array(getattr(self, name), dtype=np.float64)
         for mode, experts in self.experts.items():
             out.update(experts.to_arrays(f"experts.{mode}"))
         return out
@@ -212,21 +217,25 @@ class ShapeTarget:
             raise ModelFormatError(f"{source}: shape target variances must be positive")
         prefixes = ("basis.", "calibration.", "experts.")
         unknown = sorted(
-            k for k in arrays if k not in ("means", "variances", "pause_level") and not k.startswith(prefixes)
+            k
+            for k in arrays
+            if k not in ("means", "variances", "pause_level", "speech_level") and not k.startswith(prefixes)
         )
         if unknown:
             raise ModelFormatError(f"{source}: unknown shape target arrays {unknown[:5]}")
         cal = {k[len("calibration.") :]: v for k, v in arrays.items() if k.startswith("calibration.")}
         calibration = BlendshapeCalibration.from_arrays(cal, source) if cal else None
-        pause_level = None
-        if "pause_level" in arrays:
-            p = np.asarray(arrays["pause_level"])
-            if p.dtype != np.float64 or p.shape != () or not np.isfinite(p) or abs(float(p)) > MAX_PAUSE_LEVEL:
-                raise ModelFormatError(
-                    f"{source}: shape target pause_level must be one finite float64 within +-{MAX_PAUSE_LEVEL:g} "
-                    f"(an MFCC c0), got {p.dtype} {p.shape} {p!r:.40}"
-                )
-            pause_level = float(p)
+        levels: dict[str, float | None] = {}
+        for name in ("pause_level", "speech_level"):
+            levels[name] = None
+            if name in arrays:
+                p = np.asarray(arrays[name])
+                if p.dtype != np.float64 or p.shape != () or not np.isfinite(p) or abs(float(p)) > MAX_PAUSE_LEVEL:
+                    raise ModelFormatError(
+                        f"{source}: shape target {name} must be one finite float64 within +-{MAX_PAUSE_LEVEL:g} "
+                        f"(an MFCC c0), got {p.dtype} {p.shape} {p!r:.40}"
+                    )
+                levels[name] = float(p)
         experts = {}
         inputs = dict(expert_inputs or {})
         named = {f"shape.{k}": v for k, v in arrays.items() if k.startswith("experts.")}  # as the file names them
@@ -243,8 +252,9 @@ class ShapeTarget:
         if malformed:
             raise ModelFormatError(f"{source}: unknown shape target arrays {sorted(malformed)[:5]}")
         return cls(
-            basis, windows, np.array(arrays["means"]), np.array(arrays["variances"]), calibration, pause_level, experts
-        )
+            basis, windows, np.array(arrays["means"]), np.array(arrays["variances"]), calibration,
+            levels["pause_level"], experts, levels["speech_level"],
+        )  # fmt: skip
 
     def fit_calibration(self, shapes: Sequence[np.ndarray], neutrals: Sequence[np.ndarray]) -> None:
         """Fit :attr:`calibration` on training recordings' shapes ``(T_i, K, 3)`` (valid frames) and neutrals."""
