@@ -50,26 +50,25 @@ def score_notes(model: LipsModel, utterances: Sequence[UtteranceFeatures]) -> li
     as ``animate`` measures a video's)."""
     from avlips.animate import OTHER_SPEAKER_RESIDUAL, eigenlips_residual, model_eigenlips
 
-    notes = []
-    trained = set(model.training.settings.get("utterance_ids") or ())
-    seen = [u.id for u in utterances if u.id in trained]
-    if seen:
-        notes.append(
-            f"{len(seen)} of the {len(utterances)} utterances were trained on (e.g. {seen[0]}): their scores are "
-            "optimistic; score recordings the model never saw (train --heldout K keeps some out)"
-        )
     some = utterances[:20]
     residual = eigenlips_residual(
         model_eigenlips(model),
         np.concatenate([u.mouth for u in some]),
         np.concatenate([np.asarray(u.face_valid, dtype=bool) for u in some]),
     )
-    if residual > OTHER_SPEAKER_RESIDUAL:
-        notes.append(
+    if residual > OTHER_SPEAKER_RESIDUAL:  # (another speaker's ids say nothing: GRID's speakers share sentences)
+        return [
             f"the mouths in these recordings are unlike the model's speaker's (eigenlips residual {residual:.1f} grey "
             "levels): the model is speaker dependent, so these scores are of another person's speech"
-        )
-    return notes
+        ]
+    trained = set(model.training.settings.get("utterance_ids") or ())
+    seen = [u.id for u in utterances if u.id in trained]
+    if seen:
+        return [
+            f"{len(seen)} of the {len(utterances)} utterances were trained on (e.g. {seen[0]}): their scores are "
+            "optimistic; score recordings the model never saw (train --heldout K keeps some out)"
+        ]
+    return []
 
 
 def score_model(
