@@ -112,8 +112,12 @@ def test_another_corpus_into_the_same_folder_says_which_files_it_replaces(
     extract_corpus(first, tmp_path / "out", config=CONFIG, jobs=1, quiet=True)
     again = extract_corpus(first, tmp_path / "out", config=CONFIG, jobs=1, quiet=True)
     assert not [n for n in again.notes if "is replaced by" in n]  # the same recording: cached, nothing to say
+    moved = tmp_path / "a-moved"
+    first.rename(moved)  # the same recording in a folder of another name: not another recording
+    assert not [n for n in extract_corpus(moved, tmp_path / "out", config=CONFIG, jobs=1, quiet=True).notes
+                if "is replaced by" in n]  # fmt: skip
     other = extract_corpus(second, tmp_path / "out", config=CONFIG, jobs=1, quiet=True)
-    assert [n for n in other.notes if n.startswith(f"take1.npz was extracted from {(first / 'take1.mpg').resolve()}")]
+    assert [n for n in other.notes if n.startswith(f"take1.npz was extracted from {(moved / 'take1.mpg').resolve()}")]
 
 
 def test_empty_or_missing_folder(tmp_path: Path) -> None:

@@ -1325,18 +1325,20 @@ def extract_corpus(
 
 
 def _other_recordings_file(target: Path, rec: Recording) -> str | None:
-    """The video a feature file about to be written over was made from, where it is another file than ``rec``'s
-    (its resolved path differs), else None."""
+    """The video a feature file about to be written over was made from, where it is another recording than
+    ``rec``'s (another path, and not the same file moved: its size and modification time differ), else None."""
     meta = _read_meta(target) if target.is_file() else None
     sources = meta.get("sources") if isinstance(meta, dict) else None
-    old = sources[0].get("path") if isinstance(sources, list) and sources and isinstance(sources[0], dict) else None
+    stamp = sources[0] if isinstance(sources, list) and sources and isinstance(sources[0], dict) else {}
+    old = stamp.get("path")
     if not isinstance(old, str):
         return None
     try:
-        now = str(Path(rec.video).resolve())
+        now = SourceStamp.of(rec.video)
     except OSError:
         return None
-    return old if old != now else None
+    moved = stamp.get("size") == now.size and stamp.get("mtime_ns") == now.mtime_ns
+    return old if old != now.path and not moved else None
 
 
 def _one_of_each_file(recs: Sequence[Recording]) -> tuple[list[Recording], list[tuple[str, str]]]:
