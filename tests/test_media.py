@@ -273,6 +273,30 @@ def test_audio_with_nan_or_infinite_samples_is_refused_naming_the_file(tmp_path:
             read_audio(path)
 
 
+def test_a_frame_rate_no_video_has_is_read_off_the_frames_times(tmp_path: Path) -> None:
+    from fractions import Fraction
+
+    import av
+
+    from avlips.media import video_rate
+
+    path = tmp_path / "declares1000.mkv"  # frames 40 ms apart in a stream that declares 1000 fps
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("mpeg4", rate=1000)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
+        stream.codec_context.time_base = Fraction(1, 1000)
+        for i in range(10):
+            frame = av.VideoFrame.from_ndarray(np.full((48, 64, 3), 20 * i, np.uint8), format="rgb24")
+            frame.pts, frame.time_base = 40 * i, Fraction(1, 1000)
+            for packet in stream.encode(frame):
+                out.mux(packet)
+        for packet in stream.encode(None):
+            out.mux(packet)
+    assert video_rate(path) is None  # not believed: beyond --fps's range
+    video = read_video(path)
+    assert video.fps == pytest.approx(25.0) and video.n_frames == 10
+
+
 def test_damaged_frames_of_a_grid_clip_are_marked(tmp_path: Path, clip: Path) -> None:
     # 16 random bytes 40% into the file: the decoder conceals damaged macroblocks of one P frame, whose errors every
     # later frame of its group of pictures (12 frames, I then P) inherits.

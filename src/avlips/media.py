@@ -269,9 +269,14 @@ def video_rate(path: PathLike) -> float | None:
         return _nominal_fps(_video_stream(container, path))
 
 
+#: The frame rates a container may declare and be believed (``--fps``'s range): a file declaring 1000 fps for frames
+#: 40 ms apart is read by its frames' times instead.
+PLAUSIBLE_FPS = (1.0, 240.0)
+
+
 def _nominal_fps(stream: Any) -> float | None:
     for rate in (stream.average_rate, stream.guessed_rate, stream.base_rate):
-        if rate is not None and float(rate) > 0 and math.isfinite(float(rate)):
+        if rate is not None and PLAUSIBLE_FPS[0] <= float(rate) <= PLAUSIBLE_FPS[1]:
             return float(rate)
     return None
 
