@@ -760,3 +760,32 @@ def test_workers_die_with_their_parent(synth_clip: Path, tmp_path: Path) -> None
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.slow
+@needs_proc
+@needs_two_cores
+@pytest.mark.parametrize("how", ["sigterm", "kill"])
+def test_an_evaluation_stopped_takes_its_fold_workers_with_it(synth_clip: Path, tmp_path: Path, how: str) -> None:
+    """A stopped evaluate's workers had gone on with their folds for an hour, each on a core, results unread."""
+    features = tmp_path / "features"
+    extract_corpus(copies(synth_clip, tmp_path / "corpus", 6), features, config=CONFIG, jobs=1, quiet=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "avlips.cli", "evaluate", str(features), "-o", str(tmp_path / "report"), "--protocol",
+         "open", "--holdout", "2", "--jobs", "2", "--no-robustness", "--mixtures", "2", "-q"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        assert _wait_for(lambda: len(_workers(proc.pid)) == 2, 120)
+        workers = _workers(proc.pid)
+        time.sleep(3.0)  # at work on their folds
+        proc.send_signal(signal.SIGTERM if how == "sigterm" else signal.SIGKILL)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    if how == "sigterm":
+        assert proc.returncode == 143 and err.strip().endswith("avlips: terminated"), err
+    assert _wait_for(lambda: not any(_running(p) for p in workers), 10)
+    assert not (tmp_path / "report" / "report.json").exists()

@@ -64,7 +64,6 @@ import glob
 import json
 import os
 import signal
-import sys
 import threading
 import time
 from collections import deque
@@ -94,7 +93,7 @@ from avlips.fileio import (
 )
 from avlips.progress import progress
 from avlips.samples import JpegCrops, jpeg_bytes_bound
-from avlips.signals import Terminated, sigterm_stops
+from avlips.signals import Terminated, die_with_parent, sigterm_stops
 from avlips.streams import on_screen, resample_to_times
 from avlips.timing import Laps
 
@@ -951,34 +950,6 @@ def _extract_to_file(
 # -- worker processes
 
 
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """End this worker when the process that started it ends, however it ends (``kill -9`` included).
-
-    On Linux the kernel sends SIGKILL when the parent goes (``prctl(PR_SET_PDEATHSIG)``); everywhere, a thread also
-    checks once a second that the parent is still there (while a worker waits for its next recording, the closed
-    pipe ends it too).
-    """
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
-        except (OSError, AttributeError):  # no prctl: the watching thread below still ends the worker
-            pass
-    if os.getppid() != parent_pid:  # the parent went before the request took effect
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(1.0)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="avlips-watch-parent", daemon=True).start()
-
-
 def _worker_main(
     conn: Connection, parent_pid: int, config: FeatureConfig, strict: bool, mouth_scale: MouthScale = "auto"
 ) -> None:
@@ -987,7 +958,7 @@ def _worker_main(
     # Ctrl-C reaches the whole process group; the parent decides, and ends the workers itself. (SIGINT is ignored
     # from the start already, see _sigint_ignored; this holds where the worker was started from another thread.)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _die_with_parent(parent_pid)
+    die_with_parent(parent_pid)
     from avlips.features.face import FaceTracker
 
     # A worker reports everything through the pipe; what reaches its stderr is mediapipe's native logging (XNNPACK,

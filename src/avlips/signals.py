@@ -1,10 +1,13 @@
-"""SIGTERM stops a command as Ctrl-C does: its files are left whole or not at all, and it says why it stopped."""
+"""Signals and processes: SIGTERM stops a command as Ctrl-C does (its files whole or absent, and it says why it
+stopped), a set of renames waits for them, and worker processes end with the process that started them."""
 
 from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -57,3 +60,30 @@ def signals_held() -> Iterator[None]:
             signal.signal(s, handler)
         if pending:
             signal.raise_signal(pending[0])  # to the handler it would have met
+
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """End this worker when the process that started it ends, however it ends (``kill -9`` included).
+
+    On Linux the kernel sends SIGKILL when the parent goes (``prctl(PR_SET_PDEATHSIG)``); everywhere, a thread also
+    checks once a second that the parent is still there (extraction's and evaluation's workers).
+    """
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl: the watching thread below still ends the worker
+            pass
+    if os.getppid() != parent_pid:  # the parent went before the request took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="avlips-watch-parent", daemon=True).start()

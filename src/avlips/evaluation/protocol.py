@@ -485,11 +485,15 @@ def _robustness(
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(features_dir: str, engine: Engine) -> None:
-    """Each worker process reads the features folder once and uses one BLAS thread (the folds are the parallelism)."""
+def _init_worker(features_dir: str, engine: Engine, parent_pid: int) -> None:
+    """Each worker process reads the features folder once and uses one BLAS thread (the folds are the parallelism),
+    and ends with the evaluation (``kill -9`` included)."""
     from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
 
     from avlips.corpus import load_features_dir
+    from avlips.signals import die_with_parent
+
+    die_with_parent(parent_pid)
 
     _WORKER["limits"] = threadpool_limits(1)
     _WORKER["utterances"] = {u.id: u for u in load_features_dir(features_dir)}
@@ -535,15 +539,25 @@ def run_folds(
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")  # no fork of a process holding BLAS or tqdm threads
-        with ProcessPoolExecutor(
+        pool = ProcessPoolExecutor(
             max_workers=min(jobs, len(folds)),
             mp_context=ctx,
             initializer=_init_worker,
-            initargs=(os.fspath(features_dir), engine),
-        ) as pool:
+            initargs=(os.fspath(features_dir), engine, os.getpid()),
+        )
+        try:
             futures = [pool.submit(_run_in_worker, p, f, settings) for p, f in folds]
             for fut in progress(as_completed(futures), total=len(futures), desc="folds", quiet=quiet, unit="fold"):
                 done(fut.result())
+        except BaseException:
+            # Ctrl-C, SIGTERM, a failed fold: the workers' folds are of no use now; end them rather than wait for
+            # them (a killed evaluation's workers had gone on for an hour, each on a core)
+            workers = list((getattr(pool, "_processes", None) or {}).values())
+            pool.shutdown(wait=False, cancel_futures=True)
+            for worker in workers:
+                worker.terminate()
+            raise
+        pool.shutdown()
     order = {(p, f.index): k for k, (p, f) in enumerate(folds)}
     outcomes.sort(key=lambda o: order[(o.protocol, o.fold.index)])
     return outcomes
