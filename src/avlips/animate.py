@@ -41,7 +41,7 @@ import numpy as np
 
 from avlips.avatar import shape_target
 from avlips.blas import one_blas_thread
-from avlips.errors import AvlipsError, FaceNotFoundError, InputShapeError, MediaError, ModelFormatError, naming_model
+from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError, naming_model
 from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_trajectory
 from avlips.features.audio import low_rate_note
 from avlips.features.config import FeatureConfig
@@ -282,11 +282,8 @@ def prepare_inputs(
         if first is None:  # a few native samples that resample to none
             _check_audio(AudioFile.from_stream(stream), str(audio))
         expected = None if stream.expected_duration is None else int(stream.expected_duration * config.sample_rate)
-        try:
-            feats = mfcc_of_blocks(itertools.chain([] if first is None else [first], blocks), config,
-                                   expected_samples=expected)  # fmt: skip
-        except InputShapeError as exc:  # NaN or infinite samples: the file is at fault
-            raise MediaError(f"{audio}: {exc}") from exc
+        feats = mfcc_of_blocks(itertools.chain([] if first is None else [first], blocks), config,
+                               expected_samples=expected)  # fmt: skip
         sound = AudioFile.from_stream(stream)
         _check_audio(sound, str(audio))
         total = time.perf_counter() - t0

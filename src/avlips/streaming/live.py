@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from avlips.avatar import shape_target
-from avlips.errors import AvlipsError, InputShapeError, MediaError, naming_model
+from avlips.errors import AvlipsError, MediaError, naming_model
 from avlips.features.audio import low_rate_note
 from avlips.formats import AVATAR_FORMATS, LIVE_FORMATS, STDOUT, check_format_options
 from avlips.model.convert import neural_converter
@@ -566,10 +566,7 @@ def _play(
                 if sink is not None:
                     sink(t, y, au, valid, out_time - t, avatar_fields(shape))
 
-            try:
-                conv.push_audio(samples)
-            except InputShapeError as exc:  # NaN or infinite samples: the file is at fault
-                raise MediaError(f"{audio}: {exc}") from exc
+            conv.push_audio(samples)
             take()  # frames that do not wait for the video frames of this chunk go out before the face is tracked
             while frames is not None and pending is not None and pending[0] <= arrival:
                 conv.push_video_frame(pending[1], pending[0])
