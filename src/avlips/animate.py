@@ -501,7 +501,7 @@ def load_portrait(path: str | os.PathLike[str]) -> np.ndarray:
 def _rgb8(image: Any, path: Path) -> np.ndarray:
     """An 8-bit RGB array of a Pillow image: 16-bit grey scaled to 8 bits (Pillow's ``convert`` clips it to white),
     floating-point images refused (no scale to read them by)."""
-    if image.mode in ("F",):
+    if image.mode == "F":
         raise MediaError(f"{path}: a floating-point image; give an 8- or 16-bit photo")
     if image.mode.startswith("I"):  # 16- or 32-bit integer grey ("I;16", "I"): 16-bit data, as OpenCV reads it
         grey = np.asarray(image, dtype=np.float64)

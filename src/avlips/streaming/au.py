@@ -52,8 +52,8 @@ class AuClock:
         if period is not None and not (np.isfinite(period) and period > 0):
             raise InputShapeError(f"the video's frame period must be positive, got {period!r}")
         self.interpolation = interpolation
-        #: The video's frame period: a time is valid only while a known frame is on screen
-        #: (:func:`avlips.streams.on_screen`); None: held valid beyond the ends.
+        #: The video's frame period: no time is valid before the video's first frame, nor, once the video has ended,
+        #: a period after its last (:func:`avlips.streams.on_screen`); None: held valid beyond the ends.
         self.period = period
         # a value depends on the frames around it and, for the cubic's tangents, on one more on either side
         self._reach = 2 if interpolation == "cubic" else 1
