@@ -76,9 +76,11 @@ def clip_audio(clip: Path) -> np.ndarray:
 
 
 @contextlib.asynccontextmanager
-async def running(assets: ServeAssets, settings: ServeSettings | None = None) -> AsyncIterator[LipsServer]:
+async def running(
+    assets: ServeAssets, settings: ServeSettings | None = None, **start_options: Any
+) -> AsyncIterator[LipsServer]:
     server = LipsServer(assets, settings or ServeSettings(), port=0)
-    runner = await start(server, "127.0.0.1", 0)
+    runner = await start(server, "127.0.0.1", 0, **start_options)
     try:
         yield server
     finally:
@@ -392,6 +394,29 @@ def test_malformed_http_requests_are_one_line_each(assets: ServeAssets, caplog: 
     assert all(a.startswith(b"HTTP/1.0 400") for a in answers)  # answered, the server still up
     records = [r for r in caplog.records if r.name == "aiohttp.server"]
     assert len(records) == 2 and all(r.exc_info is None and "refused (" in r.getMessage() for r in records)
+
+
+@pytest.mark.realdata
+def test_idle_and_half_open_connections_are_closed(assets: ServeAssets) -> None:
+    """A client that connects and sends nothing, or half a request, loses its socket after the idle timeout; an
+    open websocket that idles as long does not."""
+
+    async def run() -> tuple[list[bytes], dict[str, Any]]:
+        async with running(assets, idle_timeout=0.5) as server:
+            silent, _ = await asyncio.open_connection("127.0.0.1", server.port)
+            half, half_writer = await asyncio.open_connection("127.0.0.1", server.port)
+            half_writer.write(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # no blank line: the headers never end
+            await half_writer.drain()
+            async with aiohttp.ClientSession() as http, http.ws_connect(_url(server)) as ws:
+                ends = [await asyncio.wait_for(r.read(), timeout=10) for r in (silent, half)]
+                await asyncio.sleep(1.0)  # the websocket idles past the timeout too
+                await ws.send_str(hello_message(16000, assets=False))
+                ready = json.loads((await ws.receive(timeout=30)).data)
+        return ends, ready
+
+    ends, ready = asyncio.run(run())
+    assert ends == [b"", b""]  # closed by the server, unanswered
+    assert ready["type"] == "ready"
 
 
 def test_basis_kind_is_distinct() -> None:

@@ -464,13 +464,19 @@ class _BadRequestsInOneLine(logging.Filter):
 _BAD_REQUESTS = _BadRequestsInOneLine()
 
 
-async def start(server: LipsServer, host: str, port: int) -> web.AppRunner:
+#: Seconds a connection may stay idle before its request is whole (or between requests) before the server closes it.
+#: aiohttp's default is an hour, so clients that open connections and send nothing, or half a request, held sockets
+#: and file descriptors for that long. A websocket, once open, is a running request and is not idle in this sense.
+IDLE_TIMEOUT_S = 30.0
+
+
+async def start(server: LipsServer, host: str, port: int, *, idle_timeout: float = IDLE_TIMEOUT_S) -> web.AppRunner:
     """Start listening; returns the runner (``await runner.cleanup()`` stops it). ``port`` 0 picks a free port,
-    written back to ``server.port``."""
+    written back to ``server.port``. Connections idle for ``idle_timeout`` seconds outside a request are closed."""
     aiohttp_server_log = logging.getLogger("aiohttp.server")
     if _BAD_REQUESTS not in aiohttp_server_log.filters:
         aiohttp_server_log.addFilter(_BAD_REQUESTS)
-    runner = web.AppRunner(server.app(), access_log=None, handle_signals=False)
+    runner = web.AppRunner(server.app(), access_log=None, handle_signals=False, keepalive_timeout=idle_timeout)
     await runner.setup()
     site = web.TCPSite(runner, host, port, reuse_address=True)
     await site.start()
