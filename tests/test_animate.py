@@ -165,6 +165,7 @@ def test_exports_parse_back_to_the_same_numbers(
     assert back.au is not None and traj.au is not None
     np.testing.assert_array_equal(back.au, traj.au)
     assert back.au_names == AU_NAMES and traj.times.shape == (75,)
+    assert back.au_valid is not None and back.au_valid.all()  # the face is found in every frame of a GRID clip
     # The exported AUs are the video's own, frame for frame, and the lips the trajectory at the frame times.
     assert inputs.au is not None and inputs.video_times is not None
     np.testing.assert_allclose(traj.au, inputs.au, atol=1e-9)
@@ -423,6 +424,10 @@ def test_separate_audio_longer_or_shorter_than_the_video(tmp_path: Path, clip: P
         assert missing is not None
         on_screen = inputs.mfcc_times < 3.0 - 1e-9  # the last frame (2.96 s) is on screen for 40 ms
         assert not missing[on_screen].any() and missing[~on_screen].all(), name
+        # ... and the file says which frames' AUs are filler: au_valid false from the first frame off screen
+        back = read_trajectory(tmp_path / f"{name}.json")
+        assert back.au_valid is not None, name
+        np.testing.assert_array_equal(back.au_valid, data.times < 3.0 - 1e-9, err_msg=name)
         # two lengths this far apart are likely two recordings: said (the same recording's are not)
         note = length_mismatch_note(inputs, wav, clip)
         assert note is not None and f"{name}.wav" in note and "differ in length" in note, name

@@ -31,6 +31,7 @@ def _trajectory(rng: np.random.Generator, n: int = 30, k: int = 20, with_au: boo
         fps=fps,
         mode="speech+au" if with_au else "speech",
         au=rng.standard_normal((n, 4)) if with_au else None,
+        au_valid=(np.arange(n) % 7 != 3) if with_au else None,  # a face lost now and then
         meta={"model": "m.npz", "audio": "a.wav"},
     )
 
@@ -48,8 +49,10 @@ def test_round_trip_gives_the_same_numbers(tmp_path: Path, ext: str, with_au: bo
         assert back.au is not None and traj.au is not None
         np.testing.assert_array_equal(back.au, traj.au)
         assert back.au_names == AU_NAMES
+        assert back.au_valid is not None and back.au_valid.dtype == bool
+        np.testing.assert_array_equal(back.au_valid, traj.au_valid)
     else:
-        assert back.au is None
+        assert back.au is None and back.au_valid is None
     assert back.fps == pytest.approx(traj.fps)
     if ext in (".json", ".npz"):
         assert back.mode == traj.mode and back.meta == traj.meta
@@ -60,15 +63,56 @@ def test_table_layout_is_what_the_docs_say(tmp_path: Path) -> None:
     traj = _trajectory(np.random.default_rng(2), n=3, k=2)
     write_trajectory(tmp_path / "t.tsv", traj)
     lines = (tmp_path / "t.tsv").read_text().splitlines()
-    assert lines[0].split("\t") == ["frame", "time", "pca_0", "pca_1", *AU_NAMES]
+    assert lines[0].split("\t") == ["frame", "time", "pca_0", "pca_1", *AU_NAMES, "au_valid"]
     assert len(lines) == 4
     first = lines[1].split("\t")
     assert first[0] == "0" and float(first[1]) == 0.0 and float(first[2]) == traj.lips[0, 0]
+    assert [line.split("\t")[-1] for line in lines[1:]] == ["1", "1", "1"]
     write_trajectory(tmp_path / "t.json", traj)
     doc = json.loads((tmp_path / "t.json").read_text())
     assert doc["format"] == "avlips-trajectory" and doc["fps"] == 25.0 and len(doc["frames"]) == 3
     assert doc["frames"][2]["pca"] == traj.lips[2].tolist()
     assert traj.au is not None and doc["frames"][1]["au"] == traj.au[1].tolist()
+    assert doc["version"] == 2 and doc["frames"][1]["au_valid"] is True
+
+
+def test_files_from_before_au_valid_read_as_every_frame_valid(tmp_path: Path) -> None:
+    """Version 1 had no au_valid column or field: such files still read, every frame valid."""
+    traj = _trajectory(np.random.default_rng(4), n=4, k=2)
+    write_trajectory(tmp_path / "t.csv", traj)
+    lines = (tmp_path / "t.csv").read_text().splitlines()
+    (tmp_path / "old.csv").write_text("\n".join(line.rsplit(",", 1)[0] for line in lines) + "\n")
+    write_trajectory(tmp_path / "t.json", traj)
+    doc = json.loads((tmp_path / "t.json").read_text())
+    doc["version"] = 1
+    for frame in doc["frames"]:
+        del frame["au_valid"]
+    (tmp_path / "old.json").write_text(json.dumps(doc))
+    for name in ("old.csv", "old.json"):
+        back = read_trajectory(tmp_path / name)
+        assert back.au is not None and back.au_names == AU_NAMES, name
+        np.testing.assert_array_equal(back.au, traj.au)
+        assert back.au_valid is not None and back.au_valid.all(), name
+
+
+def test_au_valid_must_be_flags(tmp_path: Path) -> None:
+    with pytest.raises(InputShapeError, match="au_valid"):
+        Trajectory(times=np.arange(2.0), lips=np.zeros((2, 1)), fps=25.0, mode="au", au=np.zeros((2, 4)),
+                   au_valid=np.array([0.5, 1.0]))  # fmt: skip
+    with pytest.raises(InputShapeError, match="au_valid without AUs"):
+        Trajectory(times=np.arange(2.0), lips=np.zeros((2, 1)), fps=25.0, mode="speech", au_valid=np.ones(2, bool))
+    write_trajectory(tmp_path / "t.csv", _trajectory(np.random.default_rng(5), n=3, k=1))
+    text = (tmp_path / "t.csv").read_text().splitlines()
+    text[2] = text[2].rsplit(",", 1)[0] + ",2"
+    (tmp_path / "bad.csv").write_text("\n".join(text) + "\n")
+    with pytest.raises(FeatureError, match=r"bad\.csv.*au_valid"):
+        read_trajectory(tmp_path / "bad.csv")
+    write_trajectory(tmp_path / "t.json", _trajectory(np.random.default_rng(5), n=3, k=1))
+    doc = json.loads((tmp_path / "t.json").read_text())
+    doc["frames"][1]["au_valid"] = 1
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    with pytest.raises(FeatureError, match=r"bad\.json.*au_valid"):
+        read_trajectory(tmp_path / "bad.json")
 
 
 def test_npz_keeps_extra_arrays(tmp_path: Path) -> None:

@@ -778,8 +778,10 @@ def test_speech_longer_than_the_face_video_streams_on_time_from_speech_alone_bey
     out = tmp_path / "lips.json"
     run_live(grid_model, wav, video=grid_clip, lookahead_ms=5000, past_ms=5000, output=out)
     ref = convert_lips(grid_model, prepare_inputs(wav, grid_model.feature_config, video=grid_clip), "speech+au")
-    lips = read_trajectory(out).lips
-    np.testing.assert_allclose(lips, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
+    back = read_trajectory(out)
+    np.testing.assert_allclose(back.lips, ref, rtol=0, atol=1e-6 * np.abs(ref).max())
+    assert back.au_valid is not None  # the file marks the frames beyond the video, as the JSON lines do
+    assert back.au_valid[back.times < 2.9].all() and not back.au_valid[back.times >= 3.0].any()
 
 
 def test_live_in_real_time_paces_the_stream_by_the_wall_clock(standin_model: SimpleNamespace, tmp_path: Path) -> None:

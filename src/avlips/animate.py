@@ -573,10 +573,13 @@ def _trajectory(
 ) -> Trajectory:
     rate = inputs.config.frame_rate
     lips_t = resample_trajectory(lips, rate, times)
-    au = None
+    au = au_valid = None
     if mode != "speech" and inputs.au is not None and inputs.video is not None:
         assert inputs.video_times is not None
         au = resample_to_times(inputs.au, inputs.video_times, times)
+        missing = inputs.au_missing_on_mfcc_clock()  # the conversion's rule: no face there, speech alone drove it
+        assert missing is not None
+        au_valid = ~missing[np.clip(np.rint(times * rate).astype(np.int64), 0, len(missing) - 1)]
     extra: dict[str, np.ndarray] = {"lips_native": lips, "mfcc_native": inputs.mfcc}
     au_native = inputs.au_on_mfcc_clock() if mode != "speech" else None
     if au_native is not None:
@@ -584,7 +587,17 @@ def _trajectory(
     if inputs.transforms is not None:
         extra["video_transforms"] = inputs.transforms
     meta = {**meta, "native_rate": rate, "feature_config": inputs.config.to_dict(), "sources": dict(inputs.sources)}
-    return Trajectory(times=times, lips=lips_t, fps=fps, mode=mode, au=au, au_names=AU_NAMES, meta=meta, extra=extra)
+    return Trajectory(
+        times=times,
+        lips=lips_t,
+        fps=fps,
+        mode=mode,
+        au=au,
+        au_names=AU_NAMES,
+        au_valid=au_valid,
+        meta=meta,
+        extra=extra,
+    )
 
 
 def _timed(frames: Iterator[np.ndarray], timings: dict[str, float], key: str) -> Iterator[np.ndarray]:

@@ -4,11 +4,14 @@ For users who drive their own (3-D) avatars, ``avlips animate ... -o OUT`` write
 
 ``.csv`` / ``.tsv``
     One header line, then one line per frame: ``frame``, ``time`` (seconds), ``pca_0`` ... ``pca_{K-1}`` and, when
-    AUs drove the conversion, one column per AU (``features.action_units.AU_NAMES``). Numbers are written with
-    Python's shortest round-trip representation, so reading them back gives the same float64 values.
+    AUs drove the conversion, one column per AU (``features.action_units.AU_NAMES``) and ``au_valid``: 1 where the
+    AUs were measured on a tracked face, 0 where there was none (no face, or beyond the video), so the conversion
+    followed speech alone and the AU values are filler (interpolated or held). Numbers are written with Python's
+    shortest round-trip representation, so reading them back gives the same float64 values.
 ``.json``
-    ``{"format": "avlips-trajectory", "version": 1, "fps", "mode", "pca_columns", "au_names", "meta", "frames":
-    [{"frame", "time", "pca": [...], "au": [...]}, ...]}`` (``au`` only when AUs drove the conversion).
+    ``{"format": "avlips-trajectory", "version": 2, "fps", "mode", "pca_columns", "au_names", "meta", "frames":
+    [{"frame", "time", "pca": [...], "au": [...], "au_valid": true}, ...]}`` (``au`` and ``au_valid`` only when AUs
+    drove the conversion). Version 1 (before ``au_valid``) is still read.
 ``.npz``
     Everything: the per-frame arrays above plus any extra arrays (the trajectory at the feature rate, the input
     streams, the transforms, ...), written with ``avlips.fileio.save_npz`` (no pickles, JSON metadata).
@@ -33,11 +36,15 @@ from avlips.streams import check_finite
 
 FORMAT = "avlips-trajectory"
 NPZ_KIND = "trajectory"
-VERSION = 1
+VERSION = 2
+#: Versions :func:`read_trajectory` reads: 1 had no ``au_valid`` (read as every frame valid).
+READ_VERSIONS = (1, 2)
+#: The column (CSV/TSV), frame field (JSON) and array (NPZ) of the AUs' validity.
+AU_VALID = "au_valid"
 #: The paper's four lip AUs (AU0, AU1, AU2, AU4), as ``features.action_units.AU_NAMES`` names them.
 AU_NAMES: tuple[str, ...] = ("upper_lip_raiser", "jaw_lowerer", "lip_stretcher", "lip_corner_depressor")
 EXTENSIONS: dict[str, str] = {".csv": "csv", ".tsv": "tsv", ".json": "json", ".npz": "npz"}
-_RESERVED = {"times", "lips", "au"}
+_RESERVED = {"times", "lips", "au", AU_VALID}
 #: Frame rates an output (a rendered video or a trajectory file) may have; 200, the feature rate, is within.
 MIN_FPS = 1.0
 MAX_FPS = 240.0
@@ -61,6 +68,9 @@ class Trajectory:
         ``(N, n_au)`` lip action units that drove the conversion, or None (speech mode).
     au_names
         Names of the AU columns.
+    au_valid
+        ``(N,)`` bool with ``au``: the frames whose AUs were measured on a tracked face (the others followed speech
+        alone; their AU values are filler). None: every frame.
     meta
         JSON-serialisable information (model, sources, settings).
     extra
@@ -73,6 +83,7 @@ class Trajectory:
     mode: str
     au: np.ndarray | None = None
     au_names: tuple[str, ...] = AU_NAMES
+    au_valid: np.ndarray | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, np.ndarray] = field(default_factory=dict)
 
@@ -89,6 +100,12 @@ class Trajectory:
             if self.au.shape != (n, len(self.au_names)):
                 raise InputShapeError(f"AUs must be ({n}, {len(self.au_names)}), got {self.au.shape}")
             check_finite("AU trajectory", self.au)
+            valid = np.ones(n, dtype=bool) if self.au_valid is None else np.asarray(self.au_valid)
+            if valid.shape != (n,) or not (valid.dtype == bool or np.isin(valid, (0, 1)).all()):
+                raise InputShapeError(f"au_valid must be ({n},) bool, got {valid.dtype} {valid.shape}")
+            self.au_valid = valid.astype(bool)
+        elif self.au_valid is not None:
+            raise InputShapeError("au_valid without AUs")
         self.au_names = tuple(self.au_names)
         self.fps = float(self.fps)
 
@@ -99,7 +116,7 @@ class Trajectory:
     @property
     def columns(self) -> list[str]:
         """Column names of the table formats, in order."""
-        return ["frame", "time", *self.pca_columns, *(self.au_names if self.au is not None else ())]
+        return ["frame", "time", *self.pca_columns, *((*self.au_names, AU_VALID) if self.au is not None else ())]
 
 
 def export_format(path: str | os.PathLike[str], *, video: Sequence[str] = ()) -> str:
@@ -151,8 +168,9 @@ def write_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None:
     fmt = export_format(path)
     if fmt == "npz":
         arrays: dict[str, np.ndarray] = {"times": traj.times, "lips": traj.lips}
-        if traj.au is not None:
+        if traj.au is not None and traj.au_valid is not None:
             arrays["au"] = traj.au
+            arrays[AU_VALID] = traj.au_valid.astype(np.uint8)
         clash = _RESERVED & set(traj.extra)
         if clash:
             raise InputShapeError(f"extra arrays may not be named {sorted(clash)}")
@@ -167,8 +185,9 @@ def write_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None:
         frames = []
         for i in range(traj.times.shape[0]):
             row: dict[str, Any] = {"frame": i, "time": float(traj.times[i]), "pca": traj.lips[i].tolist()}
-            if traj.au is not None:
+            if traj.au is not None and traj.au_valid is not None:
                 row["au"] = traj.au[i].tolist()
+                row[AU_VALID] = bool(traj.au_valid[i])
             frames.append(row)
         doc["frames"] = frames
         write_json(path, doc, indent=None)
@@ -181,9 +200,11 @@ def write_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None:
             for lo in range(0, n, ROWS_PER_WRITE):  # Python floats take 4 times an array's bytes: a block at a time
                 hi = min(lo + ROWS_PER_WRITE, n)
                 values = traj.lips[lo:hi] if traj.au is None else np.concatenate([traj.lips[lo:hi], traj.au[lo:hi]], 1)
-                for i, (t, row_values) in enumerate(zip(traj.times[lo:hi].tolist(), values.tolist(), strict=True), lo):
+                flags = [""] * (hi - lo) if traj.au_valid is None else [f"{sep}{int(v)}" for v in traj.au_valid[lo:hi]]
+                rows = zip(traj.times[lo:hi].tolist(), values.tolist(), flags, strict=True)
+                for i, (t, row_values, flag) in enumerate(rows, lo):
                     # repr of a float is its shortest exact representation: the file parses back bit for bit.
-                    fh.write(sep.join([str(i), repr(t), *map(repr, row_values)]) + "\n")
+                    fh.write(sep.join([str(i), repr(t), *map(repr, row_values)]) + flag + "\n")
 
 
 #: Rows of a .csv / .tsv trajectory turned into text at a time (memory does not grow with the length).
@@ -222,7 +243,8 @@ def _read_table(path: Path, sep: str) -> Trajectory:
     if header[:2] != ["frame", "time"] or len(header) < 3 or not header[2].startswith("pca_"):
         raise FeatureError(f"{path}: not an avlips trajectory table (header {lines[0][:80]!r})")
     n_pca = sum(1 for h in header if h.startswith("pca_"))
-    au_names = tuple(header[2 + n_pca :])
+    has_valid = header[-1] == AU_VALID  # files from before the column have none
+    au_names = tuple(header[2 + n_pca : len(header) - has_valid])
     try:
         rows = np.array([[float(v) for v in line.split(sep)] for line in lines[1:] if line], dtype=np.float64)
     except ValueError as exc:
@@ -231,7 +253,10 @@ def _read_table(path: Path, sep: str) -> Trajectory:
     if rows.shape[0] == 0:
         raise FeatureError(f"{path}: the trajectory has no frames")
     times = rows[:, 1]
-    au = rows[:, 2 + n_pca :] if au_names else None
+    au = rows[:, 2 + n_pca : 2 + n_pca + len(au_names)] if au_names else None
+    valid = rows[:, -1] if has_valid and au is not None else None
+    if valid is not None and not np.isin(valid, (0.0, 1.0)).all():
+        raise FeatureError(f"{path}: the {AU_VALID} column holds values other than 0 and 1")
     mode = "speech" if au is None else "au-driven"
     return Trajectory(
         times=times,
@@ -240,6 +265,7 @@ def _read_table(path: Path, sep: str) -> Trajectory:
         mode=mode,
         au=au,
         au_names=au_names or AU_NAMES,
+        au_valid=None if valid is None else valid.astype(bool),
     )
 
 
@@ -251,14 +277,23 @@ def _read_json(path: Path) -> Trajectory:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         found = doc.get("format") if isinstance(doc, dict) else None
         raise FeatureError(f"{path}: not an avlips trajectory (format {found!r})")
-    if doc.get("version") != VERSION:
-        raise FeatureError(f"{path}: trajectory version {doc.get('version')!r} is not supported (supported: {VERSION})")
+    if doc.get("version") not in READ_VERSIONS:
+        raise FeatureError(
+            f"{path}: trajectory version {doc.get('version')!r} is not supported (supported: "
+            f"{', '.join(map(str, READ_VERSIONS))})"
+        )
     try:
         frames = doc["frames"]
         times = np.array([f["time"] for f in frames], dtype=np.float64)
         lips = np.array([f["pca"] for f in frames], dtype=np.float64).reshape(len(frames), -1)
         au_names = tuple(doc.get("au_names") or ())
         au = np.array([f["au"] for f in frames], dtype=np.float64).reshape(len(frames), -1) if au_names else None
+        valid = None
+        if au is not None and frames and AU_VALID in frames[0]:
+            flags = [f[AU_VALID] for f in frames]
+            if not all(isinstance(v, bool) for v in flags):
+                raise ValueError(f"{AU_VALID} must be true or false in every frame")
+            valid = np.array(flags, dtype=bool)
         return Trajectory(
             times=times,
             lips=lips,
@@ -266,6 +301,7 @@ def _read_json(path: Path) -> Trajectory:
             mode=str(doc["mode"]),
             au=au,
             au_names=au_names or AU_NAMES,
+            au_valid=valid,
             meta=dict(doc.get("meta") or {}),
         )
     except (KeyError, TypeError, ValueError) as exc:
@@ -273,7 +309,7 @@ def _read_json(path: Path) -> Trajectory:
 
 
 def _read_npz(path: Path) -> Trajectory:
-    arrays, meta = load_npz(path, kind=NPZ_KIND, versions=(VERSION,), error=FeatureError)
+    arrays, meta = load_npz(path, kind=NPZ_KIND, versions=READ_VERSIONS, error=FeatureError)
     try:
         extra = {k: arrays[k] for k in meta.get("extra", [])}
         au_names = tuple(meta.get("au_names") or ())
@@ -284,6 +320,7 @@ def _read_npz(path: Path) -> Trajectory:
             mode=str(meta["mode"]),
             au=arrays.get("au") if au_names else None,
             au_names=au_names or AU_NAMES,
+            au_valid=arrays.get(AU_VALID) if au_names else None,
             meta=dict(meta.get("meta") or {}),
             extra=extra,
         )
@@ -295,8 +332,8 @@ def read_trajectory(path: str | os.PathLike[str]) -> Trajectory:
     """Parse a file written by :func:`write_trajectory` back into a :class:`Trajectory`.
 
     ``.csv`` / ``.tsv`` carry no metadata: ``fps`` is taken from the timestamps and ``mode`` is ``"speech"`` without
-    AU columns, ``"au-driven"`` with them. Raises :class:`~avlips.errors.FeatureError` naming the file when it is not
-    an avlips trajectory.
+    AU columns, ``"au-driven"`` with them. Files of version 1 (no ``au_valid``) read as every frame valid. Raises
+    :class:`~avlips.errors.FeatureError` naming the file when it is not an avlips trajectory.
     """
     p = Path(path)
     fmt = export_format(p)

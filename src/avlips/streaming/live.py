@@ -537,6 +537,7 @@ def _play(
     hop = lips_model.feature_config.hop_length
     expected = 1 + int(min(expected_duration or 0.0, 3600.0) * rate) // hop
     times_out, lips_out, au_out, lat = Rows(expected), Rows(expected), Rows(expected), Rows(expected)
+    valid_out = Rows(expected)  # with the AUs: 1 where they were measured on a face
     shape_out = Rows(expected if avatar_out else 1)  # the lip shape of every frame, for an avatar format
     compute = cpu = 0.0
     n_in = 0
@@ -560,6 +561,7 @@ def _play(
                 lips_out.append(y)
                 if au is not None:
                     au_out.append(au)
+                    valid_out.append(valid if valid is not None else np.ones(len(au)))
                 lat.append(out_time - t)
                 if avatar_out and shape is not None:
                     shape_out.append(shape)
@@ -589,6 +591,7 @@ def _play(
         lips_out.append(y)
         if au is not None:
             au_out.append(au)
+            valid_out.append(valid if valid is not None else np.ones(len(au)))
         if avatar_out and shape is not None:
             shape_out.append(shape)
         # the frames of the last milliseconds come out only when the stream ends: timed from its end
@@ -623,7 +626,8 @@ def _play(
             "fell back on speech"
         )
     if export is not None:
-        _write_export(export, lips_model, conv, report, times, lips, au_out.array() if au_out.n else None,
+        au_rows = (au_out.array(), valid_out.array() > 0.5) if au_out.n else None
+        _write_export(export, lips_model, conv, report, times, lips, au_rows,
                       shape_out.array() if avatar_out else None, audio=audio, video=video,
                       video_delay_ms=video_delay_ms)  # fmt: skip
     return report
@@ -636,7 +640,7 @@ def _write_export(
     report: LiveReport,
     times: np.ndarray,
     lips: np.ndarray,
-    au: np.ndarray | None,
+    au: tuple[np.ndarray, np.ndarray] | None,
     shape: np.ndarray | None,
     *,
     audio: str | os.PathLike[str],
@@ -658,7 +662,9 @@ def _write_export(
         "latency_median_ms": _finite(report.latency_ms(50)), "latency_p99_ms": _finite(report.latency_ms(99)),
     }  # fmt: skip
     if export.fmt == "pca":
-        traj = Trajectory(times=times, lips=lips, fps=conv.rate, mode=report.mode, au=au, au_names=AU_NAMES, meta=meta)
+        au_values, au_valid = au if au is not None else (None, None)
+        traj = Trajectory(times=times, lips=lips, fps=conv.rate, mode=report.mode, au=au_values, au_names=AU_NAMES,
+                          au_valid=au_valid, meta=meta)  # fmt: skip
         if str(export.output) == STDOUT:
             write_trajectory_stdout(traj)
         else:
