@@ -574,8 +574,9 @@ def test_serve_command_listens_answers_and_stops(
         with urllib.request.urlopen(url + "health", timeout=10) as r:
             assert json.loads(r.read())["ok"] is True
     finally:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGTERM)  # a service manager's stop: a clean shutdown, exit status 0, said
         assert proc.wait(timeout=30) == 0
+    assert proc.stderr is not None and "stopped (SIGTERM)" in proc.stderr.read()
 
 
 @pytest.mark.realdata

@@ -112,6 +112,18 @@ def _say(args: argparse.Namespace, text: str) -> None:
         message(text)
 
 
+def _line(text: str, *, stderr: bool, level: str = "info") -> None:
+    """A command's own line of text: on stdout, or on stderr where stdout carries the output or the line is a
+    warning; on stderr it is a log event with ``--progress json``, as every stderr line then is."""
+    from avlips import progress
+
+    if stderr and progress.style() == "json":
+        for part in text.splitlines():
+            progress.emit("log", level=level, message=part)
+    else:
+        print(text, file=sys.stderr if stderr else sys.stdout, flush=True)
+
+
 def _note(args: argparse.Namespace, text: str) -> None:
     """A note for the user on stderr (not with -q)."""
     if not args.quiet:
@@ -201,9 +213,10 @@ def _run_extract(args: argparse.Namespace) -> int:
         *lines, counts = summary.report().splitlines()
         for line in lines:
             if line.startswith("failed:") or not args.quiet:
-                print(f"avlips: {line}", file=sys.stderr)
+                level = "note" if line.startswith("note:") else "warning"
+                _line(f"avlips: {line}", stderr=True, level=level)
         if not args.quiet or not summary.ok:
-            print(counts, file=sys.stderr if not summary.ok else sys.stdout)
+            _line(counts, stderr=not summary.ok, level="warning")
 
     try:
         summary = extract_corpus(
@@ -213,8 +226,13 @@ def _run_extract(args: argparse.Namespace) -> int:
     except ExtractInterrupted as stop:
         show(stop.summary)
         why = "terminated" if stop.terminated else "interrupted"
-        print(f"avlips: {why}; the manifest lists the recordings done: run the same command to go on",
-              file=sys.stderr)  # fmt: skip
+        text = f"{why}; the manifest lists the recordings done: run the same command to go on"
+        from avlips import progress
+
+        if progress.style() == "json":
+            progress.emit("failure", reason=text)
+        else:
+            print(f"avlips: {text}", file=sys.stderr)
         return 143 if stop.terminated else 130
     show(summary)
     return 0 if summary.ok else 1
@@ -313,11 +331,11 @@ def _run_animate(args: argparse.Namespace) -> int:
     for note in result.notes:
         _note(args, note)
     if not args.quiet:
-        print(
+        _line(
             f"wrote {'standard output' if args.output == '-' else result.output}: {result.n_frames} frames at "
             f"{result.fps:g} fps, mode {result.mode}"
             + ("" if result.target in (None, "none") else f", rendered into {result.target}"),
-            file=sys.stderr if args.output == "-" else sys.stdout,
+            stderr=args.output == "-",
         )
     return 0
 
@@ -906,10 +924,10 @@ def _run_live(args: argparse.Namespace) -> int:
     for note in report.notes:
         _note(args, note)
     if not args.quiet:
-        out = sys.stderr if args.output == "-" else sys.stdout  # stdout carries the frames
-        print(report.summary(), file=out)
+        to_stderr = args.output == "-"  # stdout carries the frames
+        _line(report.summary(), stderr=to_stderr)
         if report.output is not None:
-            print(f"wrote {report.output}", file=out)
+            _line(f"wrote {report.output}", stderr=to_stderr)
     return 0
 
 
@@ -984,10 +1002,10 @@ def _run_serve(args: argparse.Namespace) -> int:
                 flush=True,
             )
             if info.get("note"):
-                print(f"avlips: note: {info['note']}", file=sys.stderr, flush=True)
+                _note(args, info["note"])
 
     try:
-        serve(
+        signal_name = serve(
             args.model,
             host=args.host,
             port=args.port,
@@ -997,9 +1015,11 @@ def _run_serve(args: argparse.Namespace) -> int:
             public=args.public,
             on_ready=ready,
         )
-    except KeyboardInterrupt:
-        if not args.quiet:
-            print("stopped", file=sys.stderr)
+    except KeyboardInterrupt:  # (before the loop's own handlers were in place)
+        signal_name = "SIGINT"
+    if not args.quiet:
+        # a server's stop is its normal end: exit status 0, as service managers expect of SIGTERM
+        _line(f"stopped ({signal_name or 'the server ended'})", stderr=True)
     return 0
 
 

@@ -520,8 +520,9 @@ def serve(
     allow_origins: Iterable[str] = (),
     public: bool = False,
     on_ready: Any = None,
-) -> None:
-    """Serve ``model`` until interrupted (the ``avlips serve`` command).
+) -> str | None:
+    """Serve ``model`` until interrupted (the ``avlips serve`` command); returns the name of the signal that stopped
+    it (``"SIGINT"``, ``"SIGTERM"``), a clean shutdown: the connections are closed and the port released.
 
     Parameters
     ----------
@@ -575,9 +576,14 @@ def serve(
             raise AvlipsError(f"cannot listen on {_host_port(host, port)}: {exc.strerror or exc}") from None
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
+
+        def stopped_by(sig: signal.Signals) -> None:
+            stopped.append(sig.name)
+            stop.set()
+
         for sig in (signal.SIGINT, signal.SIGTERM):  # Ctrl-C and a service manager's stop: a clean shutdown
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.add_signal_handler(sig, stop.set)
+                loop.add_signal_handler(sig, stopped_by, sig)
         try:
             url = f"http://{_host_port('127.0.0.1' if _is_wildcard(host) else host, server.port)}/"
             if on_ready is not None:
@@ -586,4 +592,6 @@ def serve(
         finally:
             await runner.cleanup()
 
+    stopped: list[str] = []
     asyncio.run(main())
+    return stopped[0] if stopped else None
