@@ -1076,6 +1076,26 @@ def test_live_command_streams_with_the_chosen_converter(
     np.testing.assert_array_equal(read_trajectory(out).lips, expected)
 
 
+@pytest.mark.realdata
+def test_live_says_the_neural_converters_latency_before_the_frames(
+    grid_neural_model: Any, grid_clip: Path, tmp_path: Path
+) -> None:
+    """A user piping `live -o -` into an engine learns before the first frame that the frames come late."""
+    from avlips.streaming.live import run_live
+
+    out = tmp_path / "l.jsonl"
+    heard: list[tuple[str, bool]] = []
+    report = run_live(grid_neural_model, grid_clip, lookahead_ms=50, output=out,
+                      on_note=lambda text: heard.append((text, out.exists())))  # fmt: skip
+    latency = [written for text, written in heard if "the neural converter reads 160 ms" in text]
+    assert latency == [False], heard  # said once, before the frames' file was opened
+    assert "--converter gmm streams at 65 ms" in heard[0][0]
+    assert not any("neural converter reads" in n for n in report.notes)  # not said again at the end
+    # without the callback the note is in the report, and the GMM streams without one
+    assert any("neural converter reads" in n for n in run_live(grid_neural_model, grid_clip, lookahead_ms=50).notes)
+    assert not run_live(grid_neural_model, grid_clip, lookahead_ms=50, converter="gmm").notes
+
+
 def test_live_says_it_streams_without_the_models_gv_correction(grid_model: Any, grid_clip: Path) -> None:
     """A model trained with --gv keeps its correction as the default: live cannot apply it, and says so."""
     import dataclasses

@@ -917,6 +917,7 @@ def _run_live(args: argparse.Namespace) -> int:
             fps=args.fps,
             extended_shapes=args.extended_shapes,
             rig=args.rig,
+            on_note=lambda text: _note(args, text),  # before the frames: that they will come late, for one
         ),
     )
     if report is None:

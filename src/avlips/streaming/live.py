@@ -258,6 +258,7 @@ def run_live(
     fps: float | None = None,
     extended_shapes: str | None = None,
     rig: str | os.PathLike[str] | None = None,
+    on_note: Callable[[str], None] | None = None,
 ) -> LiveReport:
     """Stream a recording through :class:`StreamingConverter` and report the latency.
 
@@ -298,6 +299,10 @@ def run_live(
         The Rhubarb formats' extended shapes (Rhubarb's ``--extendedShapes``; default ``GHX``).
     rig
         ``format="gltf"``: the head whose ARKit-named morph targets the animation drives.
+    on_note
+        Called with each note known before the stream starts (the audio's rate, the converter's latency), as soon as
+        it is known: a user should learn before the frames come that they will come late. Without it those notes
+        are in the report with the others.
 
     Raises
     ------
@@ -371,9 +376,13 @@ def run_live(
     note = low_rate_note(audio, sound.native_rate, cfg.sample_rate)
     if note:
         notes.append(note)
-    gv_note = gv_stream_note(lips_model)
-    if gv_note:
-        notes.append(gv_note)
+    for extra in (gv_stream_note(lips_model), latency_note(lips_model, mode, lookahead_ms, past_ms, converter)):
+        if extra:
+            notes.append(extra)
+    if on_note is not None:
+        for text in notes:
+            on_note(text)
+        notes = []
     rate = cfg.sample_rate
     video_fps = 25.0
     frames: Iterator[tuple[float, np.ndarray]] | None = None
@@ -472,6 +481,24 @@ def jsonl_writer(stream: Any) -> FrameSink:
         stream.flush()
 
     return write
+
+
+def latency_note(
+    model: Any, mode: str, lookahead_ms: float, past_ms: float, converter: str | None = None
+) -> str | None:
+    """Where the neural converter streams and the model also holds the GMM: how far ahead it reads, against the
+    GMM's latency (None otherwise)."""
+    if (converter or getattr(model, "converter", "gmm")) != "neural" or getattr(model, "gmm", None) is None:
+        return None
+    with (
+        StreamingConverter(model, mode, lookahead_ms=lookahead_ms, past_ms=past_ms, converter="neural") as own,
+        StreamingConverter(model, mode, lookahead_ms=lookahead_ms, converter="gmm") as gmm,
+    ):
+        return (
+            f"the neural converter reads {own.algorithmic_latency * 1000:.0f} ms of speech beyond each frame (its "
+            f"input window and the look-ahead); --converter gmm streams at {gmm.algorithmic_latency * 1000:.0f} ms, "
+            "with a larger error"
+        )
 
 
 def warm_up(
@@ -609,13 +636,6 @@ def _play(
         algorithmic_latency=conv.algorithmic_latency, latencies=latencies[:n_stream], compute_seconds=compute,
         cpu_seconds=cpu, tracking_seconds=tracking, chunk_ms=chunk * 1000.0 / rate, realtime=realtime,
     )  # fmt: skip
-    if conv.converter == "neural" and getattr(lips_model, "gmm", None) is not None:
-        gmm_latency = StreamingConverter(lips_model, mode, lookahead_ms=lookahead_ms, converter="gmm")
-        report.notes.append(
-            f"the neural converter reads {conv.algorithmic_latency * 1000:.0f} ms of speech beyond each frame (its "
-            f"input window and the look-ahead); --converter gmm streams at "
-            f"{gmm_latency.algorithmic_latency * 1000:.0f} ms, with a larger error"
-        )
     face = conv._face
     if face is not None and face.n_frames and face.n_detected < face.n_frames:
         share = face.n_detected / face.n_frames
