@@ -138,6 +138,21 @@ def _offline_stream(model: Any, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.realdata
+def test_the_servers_resampled_speech_gives_lives_lips(model: Any, clip: Path, clip_audio: np.ndarray) -> None:
+    """48 kHz through the server's resampler, and the file read at the model's rate (soxr), as `live` reads it: the
+    same lips but for the two filters (the resampler's delay is a wait, not a shift of the signal)."""
+    from avlips.media import read_audio
+
+    _, served = _offline_stream(model, clip_audio)
+    conv = StreamingConverter(model, "speech", past_ms=250, lookahead_ms=50)
+    conv.push_audio(read_audio(clip, sample_rate=CONFIG.sample_rate).samples)
+    conv.flush()
+    live = conv.pull_all()[1]
+    assert served.shape == live.shape
+    assert np.sqrt(np.mean((served - live) ** 2)) < 0.05 * np.sqrt(np.mean(live**2))
+
+
+@pytest.mark.realdata
 def test_speech_session_streams_the_converters_frames(model: Any, assets: ServeAssets, clip_audio: np.ndarray) -> None:
     settings = ServeSettings(limits=Limits(max_audio_ahead_s=10.0, max_queue_s=10.0))
 

@@ -205,17 +205,18 @@ def test_resampler_fixed_delay_and_chunking(rate: int) -> None:
     r2 = StreamResampler(rate, fs)
     b = np.concatenate([r2(x[i : i + 37]) for i in range(0, n, 37)] + [r2(np.zeros(0), last=True)])
     np.testing.assert_array_equal(a, b)  # the chunking changes nothing
-    # output k is the tone at k / fs - delay (away from the edges)
+    # output k is the tone at k / fs, on the input's clock (away from the edges), and there are a file's number
     k = np.arange(a.size)
-    want = np.sin(2 * np.pi * tone * (k / fs - r.delay_s))
+    assert a.size == int(np.ceil(n * fs / rate))
+    want = np.sin(2 * np.pi * tone * k / fs)
     mid = slice(200, fs - 200)
     assert np.abs(a[mid] - want[mid]).max() < 2e-3
-    # every output sample is out as soon as its input is: lag below one output period after each chunk
+    # every output sample is out as soon as its input is: lag below the delay and one output period after each chunk
     r3, n_in, n_out = StreamResampler(rate, fs), 0, 0
     for i in range(0, n, 160):
         n_in += x[i : i + 160].size
         n_out += r3(x[i : i + 160]).size
-        assert n_in / rate - n_out / fs < 1.0 / fs + 1e-12
+        assert n_in / rate - n_out / fs < r3.delay_s + 1.0 / fs + 1e-12
     assert r.delay_s <= 0.0031
 
 
@@ -247,7 +248,6 @@ def test_resampled_speech_has_the_mfcc_of_soxr(s1_videos: list) -> None:
     ref = mfcc(Audio(resample_audio(x, 48000, 16000), 16000), cfg)
     r = StreamResampler(48000, 16000)
     y = np.concatenate([r(x[i : i + 480]) for i in range(0, x.size, 480)] + [r(np.zeros(0), last=True)])
-    y = y[int(round(r.delay_s * 16000)) :]  # on the input's clock
     got = mfcc(Audio(y.astype(np.float32), 16000), cfg)
     n = min(len(got), len(ref))
     d = got[:n, 1:] - ref[:n, 1:]

@@ -5,9 +5,12 @@ streaming resampler hands its output over in blocks: fed 10 ms chunks from 48 kH
 37 ms (21 ms median) of signal, which a live session's latency would carry. This one evaluates a Kaiser-windowed
 sinc low-pass at each output instant from the input samples around it (a table of kernels per phase), so its
 delay is fixed at ``zero_crossings / target_rate`` (1.5 ms at 16 kHz) and every output sample leaves as soon as its
-input is in; the output does not depend on the chunking. Its MFCC on GRID speech resampled from 48 kHz differ from
-those of soxr's one-shot resampling by about 1 % of their RMS (soxr's pass band reaches a little closer to 8 kHz);
-it costs about 2 % of a core at 48 kHz.
+input is in; the output does not depend on the chunking. The output is on the input's clock (sample ``k`` is the
+signal at ``k / target``, as a file's resampling gives it): the delay is a wait, not a shift. (It had been a shift,
+output ``k`` the signal 1.5 ms earlier, and a 1.5 ms shift of the audio moves the GMM's MAP mixture sequence: the
+server's lips at 48 kHz differed from ``live``'s on the same file by 15 % of their RMS.) Its MFCC on GRID speech
+resampled from 48 kHz differ from those of soxr's one-shot resampling by about 1 % of their RMS (soxr's pass band
+reaches a little closer to 8 kHz); it costs about 2 % of a core at 48 kHz.
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ from avlips.errors import InputShapeError
 class StreamResampler:
     """Resample mono float PCM chunk by chunk from ``rate`` to ``target`` Hz with a fixed, short delay.
 
-    Output sample ``k`` is the band-limited signal at time ``k / target - delay`` seconds of the input stream (its
-    first sample at 0), computed once the input up to ``k / target`` is in.
+    Output sample ``k`` is the band-limited signal at time ``k / target`` seconds of the input stream (its first
+    sample at 0), computed once the input up to ``k / target + delay`` is in.
 
     Parameters
     ----------
@@ -67,9 +70,9 @@ class StreamResampler:
 
     def _first(self, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The instants of outputs ``k`` (seconds on the input clock) and the first input sample each reads."""
-        centre = k / self.target - self.delay_s
-        # the same floor for k and k + period (exact in integers where the delay is a whole number of samples)
-        return centre, np.floor(centre * self.rate + 1e-9).astype(np.int64) - self._span + 1
+        centre = k / self.target
+        # the same floor for k and k + period (k * rate / target is exact in integers at k's multiples of period)
+        return centre, np.floor(k * self.rate / self.target + 1e-9).astype(np.int64) - self._span + 1
 
     def _weights(self, k: np.ndarray) -> np.ndarray:
         centre, first = self._first(k)
@@ -87,11 +90,11 @@ class StreamResampler:
             self._buf_start = self._n_in
             return out.astype(np.float32)
         span = self._span
-        if last:  # every output sample whose instant is within the input, with silence after it
-            stop = int(math.ceil((self._n_in / self.rate + self.delay_s) * self.target))
-            self._buf = np.concatenate([self._buf, np.zeros(span + 1)])
-        else:  # output k reads input before k / target (its instant is delay earlier: the kernel's reach)
+        if last:  # every output sample whose instant is within the input (a file's count), with silence after it
             stop = int(math.ceil(self._n_in * self.target / self.rate))
+            self._buf = np.concatenate([self._buf, np.zeros(span + 1)])
+        else:  # output k reads input up to k / target + delay (the kernel's reach)
+            stop = int(math.ceil((self._n_in / self.rate - self.delay_s) * self.target))
         k = np.arange(self._k, max(self._k, stop))
         if k.size == 0:
             return np.zeros(0, dtype=np.float32)
