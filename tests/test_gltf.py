@@ -101,6 +101,26 @@ def test_targets_spelt_as_other_rigs_spell_the_arkit_names_are_driven(tmp_path: 
     np.testing.assert_array_equal(morph[:, 1], 0.0)  # eyeBlinkLeft: no curve
 
 
+@pytest.mark.parametrize("ext", [".glb", ".gltf"])
+def test_animating_an_animated_head_again_replaces_its_animation(tmp_path: Path, ext: str) -> None:
+    """A head avlips animated before: the new animation takes the old one's place (three.js's findByName finds the
+    new one), and the head's other animations stay."""
+    make_head(tmp_path / f"head{ext}")
+    w, t = curves()
+    first = apply_blendshape_animation(tmp_path / f"head{ext}", w, t, ARKIT_MOUTH_NAMES, tmp_path / f"a1{ext}")
+    assert first.replaced == 0
+    gltf = pygltflib.GLTF2.load(str(tmp_path / f"a1{ext}"))
+    gltf.animations.insert(0, pygltflib.Animation(name="wave"))  # one of the rig's own
+    gltf.save(str(tmp_path / f"a1{ext}"))
+    again = apply_blendshape_animation(tmp_path / f"a1{ext}", 1.0 - w, t, ARKIT_MOUTH_NAMES, tmp_path / f"a2{ext}")
+    assert again.replaced == 1
+    back = pygltflib.GLTF2.load(str(tmp_path / f"a2{ext}"))
+    assert [a.name for a in back.animations] == ["wave", "avlips"]
+    sampler = back.animations[1].samplers[0]
+    morph = read_accessor(back, sampler.output).reshape(len(t), len(TARGETS))
+    np.testing.assert_allclose(morph[:, 0], 1.0 - w[:, ARKIT_MOUTH_NAMES.index("jawOpen")], atol=1e-6)
+
+
 def test_heads_without_usable_morph_targets_are_refused_naming_the_file(tmp_path: Path) -> None:
     w, t = curves()
     unnamed = tmp_path / "unnamed.glb"

@@ -196,6 +196,8 @@ def export_avatar(
                 f"there ({', '.join(report.missing[:6])}{', ...' if len(report.missing) > 6 else ''}); their curves "
                 "were left out"
             )
+        if notes is not None and report.replaced:
+            notes.append(f"{rig}: its animation 'avlips' (from an earlier run) was replaced by this one")
         return
     to_stdout = str(output) == STDOUT
     write_avatar(

@@ -6,7 +6,9 @@ exporter and three.js's loader; ``primitive.extras.targetNames`` is read as well
 adds one animation with one ``weights`` channel per node whose mesh has a target named like a curve: the sampler's
 input is the frame times (seconds), its output the weights of all the mesh's targets per frame (LINEAR
 interpolation); targets without a curve keep the mesh's default weight. The head's own nodes, meshes, materials and
-animations are left as they are.
+animations are left as they are, but for an animation of the same name (a head avlips animated before): that one
+is replaced, so that a loader's ``findByName(animations, "avlips")`` finds the new one (its keyframe data stays in
+the buffer, unused).
 
 The written file holds every buffer itself: a ``.glb`` the head's buffer and the animation in its binary chunk, a
 ``.gltf`` all of them as base64 data URIs (images with a relative ``uri`` still refer to their files: write beside
@@ -44,12 +46,15 @@ class GltfAnimationReport:
         The names (or ``node <index>``) of the nodes animated.
     n_frames
         Keyframes per channel.
+    replaced
+        Animations of the same name the head had, replaced by this one.
     """
 
     matched: tuple[str, ...]
     missing: tuple[str, ...]
     nodes: tuple[str, ...]
     n_frames: int
+    replaced: int = 0
 
 
 def spelling_key(name: str) -> str:
@@ -218,7 +223,8 @@ def apply_blendshape_animation(
             pygltflib.AnimationChannel(sampler=k, target=pygltflib.AnimationChannelTarget(node=node_index,
                                                                                           path="weights"))
         )  # fmt: skip
-    gltf.animations.append(animation)
+    replaced = sum(1 for a in gltf.animations if a.name == animation_name)
+    gltf.animations = [a for a in gltf.animations if a.name != animation_name] + [animation]
 
     def data_uri(data: bytes) -> str:
         return _DATA_URI + base64.b64encode(data).decode("ascii")
@@ -245,4 +251,5 @@ def apply_blendshape_animation(
         missing=tuple(n for n in names if n not in matched),
         nodes=tuple(nodes),
         n_frames=len(t),
+        replaced=replaced,
     )
