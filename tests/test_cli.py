@@ -355,3 +355,26 @@ def test_sigterm_stops_a_command_as_ctrl_c_does(tmp_path: Path) -> None:
     assert proc.returncode == 143, err
     assert '"type": "failure", "reason": "terminated"' in err
     assert not list(tmp_path.glob("**/*.tmp")), list(tmp_path.glob("**/*"))
+
+
+def test_a_command_that_went_on_after_a_swallowed_stop_does_not_pass_for_finished(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The signal landed where a library swallowed its exception (numba compiling) and the command carried on: it
+    still ends as stopped (143 / 130), not with status 0."""
+    import signal
+
+    import avlips.cli as cli
+
+    for signame, status, word in (("SIGTERM", 143, "terminated"), ("SIGINT", 130, "interrupted")):
+
+        def carried_on(args: argparse.Namespace, signame: str = signame) -> int:
+            try:
+                signal.raise_signal(getattr(signal, signame))
+            except KeyboardInterrupt:
+                pass
+            return 0
+
+        monkeypatch.setattr(cli, "_run_score", carried_on)
+        assert cli.main(["score", str(tmp_path / "m.npz"), str(tmp_path), "-o", str(tmp_path / "r")]) == status
+        assert capsys.readouterr().err.strip() == f"avlips: {word}"

@@ -140,3 +140,28 @@ def test_signals_wait_for_the_set_and_a_killed_runs_staging_folder_goes(tmp_path
     with replaced_together(out, ("report.json",)) as stage:
         (stage / "report.json").write_text("new")
     assert sorted(p.name for p in out.iterdir()) == ["report.json"]
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_a_stop_whose_exception_was_swallowed_still_keeps_the_old_output(tmp_path: Path, signame: str) -> None:
+    """A signal that lands where its exception is swallowed (a ctypes callback while numba compiles: train went on
+    and replaced the model): the next atomic write is refused, and the old file stays."""
+    import signal
+
+    from avlips.fileio import atomic_path
+    from avlips.signals import Terminated, sigterm_stops
+
+    target = tmp_path / "model.npz"
+    target.write_text("the old model")
+    raised = Terminated if signame == "SIGTERM" else KeyboardInterrupt
+    with pytest.raises(raised), sigterm_stops():
+        try:
+            signal.raise_signal(getattr(signal, signame))
+        except KeyboardInterrupt:
+            pass  # swallowed by a library
+        with atomic_path(target) as tmp:
+            tmp.write_text("a model trained on")
+    assert target.read_text() == "the old model" and sorted(p.name for p in tmp_path.iterdir()) == ["model.npz"]
+    with atomic_path(target) as tmp:  # outside the block an old stop holds nothing back
+        tmp.write_text("new")
+    assert target.read_text() == "new"

@@ -1062,7 +1062,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     from avlips import progress
-    from avlips.signals import Terminated, sigterm_stops
+    from avlips.signals import Terminated, check_not_stopped, sigterm_stops
 
     before = os.environ.get(progress.ENV)
     progress.set_style(args.progress)  # in the environment: worker processes follow it
@@ -1077,7 +1077,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 warnings.showwarning = _show_warning
             with sigterm_stops():  # as Ctrl-C: nothing half-written, and it says so
-                status = handler(args)
+                try:
+                    status = handler(args)
+                except Exception:
+                    check_not_stopped()  # a stop whose exception a library swallowed, and then failed on
+                    raise
+                check_not_stopped()  # ... or went on from: the command must not pass for finished
         if status == 0:
             progress.emit("done")
         else:

@@ -26,6 +26,8 @@ from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 
+from avlips.signals import check_not_stopped
+
 META_KEY = "__meta__"
 
 
@@ -120,6 +122,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     os.chmod(tmp, 0o666 & ~umask)
     try:
         yield tmp
+        check_not_stopped()  # a stop whose exception a library swallowed still keeps the old file
         os.replace(tmp, target)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -147,6 +150,7 @@ def replaced_together(folder: str | os.PathLike[str], names: Sequence[str]) -> I
     stage = Path(tempfile.mkdtemp(prefix=_temp_prefix(out / "set"), suffix=".tmp", dir=out))
 
     def move_in() -> None:
+        check_not_stopped()
         with signals_held():
             for name in names:
                 if (stage / name).exists():

@@ -17,28 +17,61 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM was received: the command unwinds as from Ctrl-C (temporary files removed, manifests written)."""
 
 
+#: The stop signals (SIGINT, SIGTERM) received within :func:`sigterm_stops`. The exception a handler raises can be
+#: swallowed where the signal lands (in a ctypes callback while numba compiles, ``train`` then went on and replaced
+#: the model), so the points that commit an output look here too (:func:`check_not_stopped`).
+_received: list[int] = []
+
+
+def stop_received() -> int | None:
+    """The first stop signal received within :func:`sigterm_stops` (its number), or None."""
+    return _received[0] if _received else None
+
+
+def check_not_stopped() -> None:
+    """Raise the exception of a stop signal received within :func:`sigterm_stops` (:class:`Terminated` for SIGTERM,
+    KeyboardInterrupt for Ctrl-C), in case the one its handler raised was swallowed."""
+    sig = stop_received()
+    if sig is not None:  # (only within the block: it is cleared as the block ends)
+        raise Terminated if sig == signal.SIGTERM else KeyboardInterrupt
+
+
 @contextmanager
 def sigterm_stops() -> Iterator[None]:
     """Within the block SIGTERM raises :class:`Terminated` in this process, unless the program handles SIGTERM
     itself; only the main thread can set a handler. A process forked inside the block keeps the default (it dies),
-    so that a pool's ``terminate()`` still ends its workers."""
+    so that a pool's ``terminate()`` still ends its workers. Both SIGTERM and Ctrl-C (where Python's own handler
+    has it) are also recorded, for :func:`check_not_stopped`."""
     if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
         yield
         return
     owner = os.getpid()
+    _received.clear()
 
     def stop(signum: int, frame: Any) -> None:
         if os.getpid() != owner:  # a forked child: die as it would have
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
             os.kill(os.getpid(), signal.SIGTERM)
             return
+        _received.append(signal.SIGTERM)
         raise Terminated
 
+    def interrupt(signum: int, frame: Any) -> None:
+        if os.getpid() == owner:
+            _received.append(signal.SIGINT)
+        raise KeyboardInterrupt
+
     signal.signal(signal.SIGTERM, stop)
+    own_sigint = signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if own_sigint:
+        signal.signal(signal.SIGINT, interrupt)
     try:
         yield
     finally:
+        _received.clear()  # outside the block no write is held back by an old stop
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if own_sigint:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @contextmanager
