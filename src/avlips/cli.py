@@ -1082,7 +1082,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 except Exception:
                     check_not_stopped()  # a stop whose exception a library swallowed, and then failed on
                     raise
-                check_not_stopped()  # ... or went on from: the command must not pass for finished
+                if status == 0:
+                    check_not_stopped()  # ... or went on from: the command must not pass for finished
         if status == 0:
             progress.emit("done")
         else:

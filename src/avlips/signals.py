@@ -30,8 +30,11 @@ def stop_received() -> int | None:
 
 def check_not_stopped() -> None:
     """Raise the exception of a stop signal received within :func:`sigterm_stops` (:class:`Terminated` for SIGTERM,
-    KeyboardInterrupt for Ctrl-C), in case the one its handler raised was swallowed."""
+    KeyboardInterrupt for Ctrl-C), in case the one its handler raised was swallowed; not while that exception is
+    being handled (an ``except`` or ``finally`` it passes through writes what the stop leaves, deliberately)."""
     sig = stop_received()
+    if isinstance(sys.exc_info()[1], KeyboardInterrupt):
+        return  # the stop is being handled where it was raised (extract's manifest of what was done is written)
     if sig is not None:  # (only within the block: it is cleared as the block ends)
         raise Terminated if sig == signal.SIGTERM else KeyboardInterrupt
 
