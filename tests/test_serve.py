@@ -358,6 +358,35 @@ def test_limits_refuse_clearly(assets: ServeAssets) -> None:
 
 
 @pytest.mark.realdata
+def test_a_silent_client_loses_its_slot_and_a_stopping_server_closes_every_socket(assets: ServeAssets) -> None:
+    async def run() -> None:
+        limits = Limits(idle_timeout_s=0.5)
+        async with running(assets, ServeSettings(limits=limits)) as server, aiohttp.ClientSession() as http:
+            # a hello, then only pings: no audio, no camera frame
+            async with http.ws_connect(_url(server)) as ws:
+                await ws.send_str(hello_message(16000, assets=False))
+                assert json.loads((await ws.receive(timeout=30)).data)["type"] == "ready"
+                for k in range(4):
+                    await ws.send_str(json.dumps({"type": "ping", "id": k}))
+                    await asyncio.sleep(0.2)
+                got = [m for m in await _collect(ws, timeout=5) if isinstance(m, dict)]
+                errors = [m for m in got if m["type"] == "error"]
+                assert errors and errors[0]["code"] == "timeout" and ws.close_code == 1008, got
+            await _idle(server)
+            # the server stops with a client connected: the client hears it at once (1001, going away)
+            async with http.ws_connect(_url(server)) as ws:
+                await ws.send_str(hello_message(16000, assets=False))
+                await ws.receive(timeout=30)
+                t0 = time.monotonic()
+                await server.close_all()
+                await _collect(ws, timeout=5)
+                assert ws.close_code == 1001 and time.monotonic() - t0 < 2.0
+            await _idle(server)
+
+    asyncio.run(run())
+
+
+@pytest.mark.realdata
 def test_origin_host_and_files(assets: ServeAssets) -> None:
     async def run() -> None:
         async with running(assets) as server, aiohttp.ClientSession() as http:

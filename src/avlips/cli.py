@@ -977,7 +977,11 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         "(default: 40)",
     )
     p.add_argument("--avatar", metavar="IMAGE", help="portrait to draw the mouth on (default: the model's face)")
-    p.add_argument("--max-connections", type=_positive_int, default=8, help="concurrent connections (default: 8)")
+    p.add_argument(
+        "--max-connections",
+        type=_positive_int,
+        help="concurrent connections (default: 4, serve.protocol.Limits; each takes about a fifth of a core)",
+    )
     _common(p)
     p.set_defaults(handler=_run_serve)
 
@@ -992,7 +996,7 @@ def _run_serve(args: argparse.Namespace) -> int:
         lookahead_ms=args.lookahead_ms,
         past_ms=args.past_ms,
         video_delay_ms=args.video_delay_ms,
-        limits=Limits(max_connections=args.max_connections),
+        limits=Limits() if args.max_connections is None else Limits(max_connections=args.max_connections),
     )
 
     def ready(url: str, info: dict[str, Any]) -> None:

@@ -144,9 +144,14 @@ class Limits:
     max_queue_s
         Audio received but not yet converted: beyond it the compute cannot keep up (``overloaded``).
     max_connections
-        Concurrent WebSocket connections; one more is refused with ``busy``.
+        Concurrent WebSocket connections; one more is refused with ``busy``. Each takes about a fifth of a core
+        and the conversions share one interpreter: on the 2-core machine of the README, 4 keep up (processing p99
+        0.2-0.3 s), 6 barely (1.1-1.4 s), 8 fall behind together and are all closed as ``overloaded``.
     hello_timeout_s
         Time a client has to send its hello.
+    idle_timeout_s
+        Time after the hello (or the last audio or camera frame) without any, after which the connection is closed
+        (``timeout``): a client that sends nothing would hold its slot for ever (a microphone sends silence).
     """
 
     max_text_bytes: int = 16 * 1024
@@ -158,8 +163,9 @@ class Limits:
     burst_s: float = 2.0
     max_audio_ahead_s: float = 2.0
     max_queue_s: float = 2.0
-    max_connections: int = 8
+    max_connections: int = 4
     hello_timeout_s: float = 10.0
+    idle_timeout_s: float = 30.0
 
     @property
     def max_message_bytes(self) -> int:

@@ -128,6 +128,14 @@ class LipsServer:
         self.connections = 0
         self.refused = 0
         self.served = 0
+        self._sockets: set[web.WebSocketResponse] = set()
+
+    async def close_all(self) -> None:
+        """Close every open WebSocket with 1001 (going away): the clients learn at once that the server stops, and
+        the connections end before the runner's shutdown (it had waited 35 s for them)."""
+        for ws in list(self._sockets):
+            with contextlib.suppress(Exception):
+                await ws.close(code=WSCloseCode.GOING_AWAY, message=b"server stopping")
 
     # -------------------------------------------------------------------------------------- who may connect
     def allowed_hosts(self, port: int | None = None) -> set[str]:
@@ -206,10 +214,12 @@ class LipsServer:
             return ws
         self.connections += 1
         self.served += 1
+        self._sockets.add(ws)
         try:
             await _Connection(self, ws).run()
         finally:
             self.connections -= 1
+            self._sockets.discard(ws)
         return ws
 
     def app(self) -> web.Application:
@@ -309,13 +319,20 @@ class _Connection:
             await self.ws.send_bytes(self.server.assets.basis)
             await self.ws.send_bytes(self.server.assets.avatar)
         session = self.session
+        idle = self.limits.idle_timeout_s
+        last_media = time.monotonic()
         while True:
             if self.failed is not None:  # the conversion of an earlier message failed
                 return
-            item = await self._receive()
+            try:
+                item = await self._receive(timeout=max(last_media + idle - time.monotonic(), 0.001))
+            except TimeoutError:
+                raise ProtocolError("timeout", f"no audio or camera frame for {idle:g} s") from None
             if item is None:
                 return
             received = time.perf_counter()
+            if isinstance(item, AudioChunk | VideoFrame | Landmarks):
+                last_media = time.monotonic()
             if isinstance(item, AudioChunk):
                 self._check_pace(item, session, hello)
                 await self._submit(session.audio, item, received, queued=item.samples.size / hello.sample_rate)
@@ -590,6 +607,7 @@ def serve(
                 on_ready(url, info)
             await stop.wait()
         finally:
+            await server.close_all()
             await runner.cleanup()
 
     stopped: list[str] = []
