@@ -356,3 +356,24 @@ def test_a_library_is_bounded_by_default(basis: Eigenlips, monkeypatch: pytest.M
     monkeypatch.setattr(samples, "DEFAULT_MAX_FRAMES", 100)
     assert len(build_library(utts, basis)) <= 100
     assert len(build_library(utts, basis, max_frames=10_000)) == sum(int(u.face_valid.sum()) for u in utts)
+
+
+def test_a_sample_declaring_another_size_is_refused_before_it_is_decoded(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A crafted library's few kilobytes may declare a huge image: the header is read, the image never decoded."""
+    import cv2
+
+    from avlips.samples import decode_jpeg
+
+    ok, big = cv2.imencode(".jpg", np.zeros((2000, 3000, 3), np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 1])
+    ok2, right = cv2.imencode(".jpg", np.full((48, 80, 3), 128, np.uint8))
+    assert ok and ok2 and big.size < 100_000
+
+    def refuse(*args: object) -> None:
+        raise AssertionError("decoded")
+
+    with monkeypatch.context() as m:
+        m.setattr(cv2, "imdecode", refuse)
+        assert decode_jpeg(big, (48, 80)) is None
+        assert decode_jpeg(np.frombuffer(b"not a jpeg", np.uint8), (48, 80)) is None
+    image = decode_jpeg(right, (48, 80))
+    assert image is not None and image.shape == (48, 80, 3)

@@ -1199,26 +1199,27 @@ def animate(
             assert lip_shape is not None
             extra = {f"{k}_native": v for k, v in frame_fields(lip_shape, converted["shape"]).items()}
             extra["shape_native"] = converted["shape"]
-        traj = write_outputs(
-            out,
-            inputs,
-            lips,
-            resolved,
-            eigenlips=eigenlips,
-            avatar=portrait,
-            avatar_transform=portrait_m,
-            target_name=target_name,
-            fps=fps,
-            review=review,
-            settings=settings,
-            quiet=quiet,
-            meta=meta,
-            timings=timings,
-            samples=getattr(model, "samples", None),
-            crf=crf,
-            labels=labels,
-            extra=extra,
-        )
+        with naming_model(model_path):  # the renderer reads the model's sample library: a damaged one is named
+            traj = write_outputs(
+                out,
+                inputs,
+                lips,
+                resolved,
+                eigenlips=eigenlips,
+                avatar=portrait,
+                avatar_transform=portrait_m,
+                target_name=target_name,
+                fps=fps,
+                review=review,
+                settings=settings,
+                quiet=quiet,
+                meta=meta,
+                timings=timings,
+                samples=getattr(model, "samples", None),
+                crf=crf,
+                labels=labels,
+                extra=extra,
+            )
     return AnimationResult(
         output=out,
         mode=resolved,

@@ -96,9 +96,17 @@ def check_jpeg_arrays(
 
 
 def decode_jpeg(data: np.ndarray, shape: tuple[int, int]) -> np.ndarray | None:
-    """One stored JPEG as a ``uint8 (h, w, 3)`` RGB image, or None when it does not decode to ``shape``."""
+    """One stored JPEG as a ``uint8 (h, w, 3)`` RGB image, or None when it does not decode to ``shape``: its header
+    is read first, so that a crafted file's few kilobytes declaring a huge image are never decoded."""
     import cv2  # (imported where images are coded: a model loads without OpenCV)
 
+    from avlips.jpeg import jpeg_header_size
+
+    try:
+        if jpeg_header_size(np.ascontiguousarray(data[:65536], dtype=np.uint8).tobytes()) != (shape[1], shape[0]):
+            return None
+    except ValueError:
+        return None
     bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
     if bgr is None or bgr.shape != (shape[0], shape[1], 3):
         return None

@@ -367,9 +367,6 @@ def parse_binary(data: bytes, limits: Limits = Limits()) -> AudioChunk | VideoFr
     raise ProtocolError("unsupported", f"unknown binary message kind {kind} (1 audio, 2 video, 3 landmarks)")
 
 
-_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-
-
 def jpeg_size(data: bytes) -> tuple[int, int]:
     """``(width, height)`` from a JPEG's frame header, read before decoding (a small file may declare a huge image).
 
@@ -378,34 +375,12 @@ def jpeg_size(data: bytes) -> tuple[int, int]:
     ProtocolError
         Not a JPEG, or no frame header before the data.
     """
-    if len(data) < 4 or data[0] != 0xFF or data[1] != 0xD8:
-        raise ProtocolError("bad_message", "video: the payload is not a JPEG (no start-of-image marker)")
-    i = 2
-    while i + 4 <= len(data):
-        if data[i] != 0xFF:
-            raise ProtocolError("bad_message", "video: a damaged JPEG (a marker was expected)")
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        length = int.from_bytes(data[i + 2 : i + 4], "big")
-        if length < 2:
-            break
-        if marker in _SOF:
-            if i + 9 > len(data):
-                break
-            height = int.from_bytes(data[i + 5 : i + 7], "big")
-            width = int.from_bytes(data[i + 7 : i + 9], "big")
-            if width == 0 or height == 0:
-                break
-            return width, height
-        if marker in (0xDA, 0xD9):  # scan data or the end before any frame header
-            break
-        i += 2 + length
-    raise ProtocolError("bad_message", "video: a JPEG without a readable frame header")
+    from avlips.jpeg import jpeg_header_size
+
+    try:
+        return jpeg_header_size(data)
+    except ValueError as exc:
+        raise ProtocolError("bad_message", f"video: {exc}") from None
 
 
 # ------------------------------------------------------------------------------------- encoding (both ways)
