@@ -214,6 +214,23 @@ def test_train_on_real_grid_clips(grid_features: list[UtteranceFeatures], tmp_pa
 
 
 @pytest.mark.realdata
+def test_a_recording_that_never_shows_the_face_trains_without_it(grid_features: list[UtteranceFeatures]) -> None:
+    """Every frame's face lost (a camera covered): the recording has no lip shape or neutral to give; training
+    goes on without them (it crashed in the blendshape calibration)."""
+    import dataclasses
+
+    faceless = dataclasses.replace(grid_features[2], face_valid=np.zeros_like(grid_features[2].face_valid))
+    model = train_model(
+        [*grid_features[:2], faceless], TrainSettings(mixtures=2, max_iter=3, criterion="ml", converter="gmm"),
+        quiet=True,
+    )  # fmt: skip
+    assert model.shape is not None and model.shape.calibration is not None
+    reference = train_model(grid_features[:2], TrainSettings(mixtures=2, max_iter=3, criterion="ml", converter="gmm"),
+                            quiet=True)  # fmt: skip
+    np.testing.assert_allclose(model.shape.basis.neutral_, reference.shape.basis.neutral_)
+
+
+@pytest.mark.realdata
 def test_cli_train(grid_features: list[UtteranceFeatures], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     feats = tmp_path / "features"
     for utt in grid_features:

@@ -318,10 +318,12 @@ def _lip_shape_basis(features: Sequence[UtteranceFeatures], n_components: int) -
     """The lip-shape PCA on every valid training frame, or None (none asked for, or features without the shape)."""
     if n_components == 0 or any(u.lip_shape is None or u.lip_neutral is None for u in features):
         return None
-    shapes = [u.lip_shape for u in features if u.lip_shape is not None]
-    neutrals = [u.lip_neutral for u in features if u.lip_neutral is not None]
+    seen = [u for u in features if np.any(u.face_valid)]  # a recording that never shows the face has no neutral
+    if not seen:
+        return None  # (the eigenlips have refused such features already)
+    neutrals = [np.asarray(u.lip_neutral) for u in seen]
     displacements = np.concatenate(
-        [s[np.asarray(u.face_valid, dtype=bool)] - n for u, s, n in zip(features, shapes, neutrals, strict=True)]
+        [np.asarray(u.lip_shape)[np.asarray(u.face_valid, dtype=bool)] - n for u, n in zip(seen, neutrals, strict=True)]
     )
     return LipShapeBasis(n_components).fit(displacements, np.mean(neutrals, axis=0))
 
@@ -585,9 +587,11 @@ def train_model_with_streams(
         del frames
         if shape_basis is not None:
             model.shape = _shape_target(shape_basis, gmm, layout, prepared, aligned, stream_weights)
+            # the frames with a face: a recording without one (every frame lost) has none to give, nor a neutral
+            seen = [u for u in features if u.lip_shape is not None and u.lip_neutral is not None and u.face_valid.any()]
             model.shape.fit_calibration(
-                [u.lip_shape[np.asarray(u.face_valid, dtype=bool)] for u in features if u.lip_shape is not None],
-                [u.lip_neutral for u in features if u.lip_neutral is not None],
+                [np.asarray(u.lip_shape)[np.asarray(u.face_valid, dtype=bool)] for u in seen],
+                [np.asarray(u.lip_neutral) for u in seen],
             )
             c0 = [np.asarray(u.mfcc)[:, 0] for u in features]
             model.shape.pause_level = fit_pause_level(c0)
