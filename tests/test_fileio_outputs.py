@@ -165,3 +165,17 @@ def test_a_stop_whose_exception_was_swallowed_still_keeps_the_old_output(tmp_pat
     with atomic_path(target) as tmp:  # outside the block an old stop holds nothing back
         tmp.write_text("new")
     assert target.read_text() == "new"
+
+
+def test_a_full_disk_is_said_of_the_output(tmp_path: Path) -> None:
+    """ENOSPC from a write into the temporary file (or with no file named) names the output the user asked for."""
+    import errno
+
+    from avlips.fileio import atomic_path
+
+    target = tmp_path / "out.csv"
+    with pytest.raises(OSError) as info, atomic_path(target) as tmp:
+        tmp.write_text("a first block")
+        raise OSError(errno.ENOSPC, "No space left on device")
+    assert info.value.filename == str(target) and not target.exists()
+    assert list(tmp_path.iterdir()) == []

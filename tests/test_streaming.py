@@ -1096,6 +1096,30 @@ def test_live_says_the_neural_converters_latency_before_the_frames(
     assert not run_live(grid_neural_model, grid_clip, lookahead_ms=50, converter="gmm").notes
 
 
+@pytest.mark.realdata
+def test_json_lines_that_fail_to_write_are_removed_and_said_of_the_file(
+    grid_model: Any, grid_clip: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A disk that fills mid-stream: the half-written lines go, and the error names the file."""
+    import errno
+
+    import avlips.streaming.live as live
+    from avlips.errors import MediaError
+
+    def full_disk(stream: Any) -> Any:
+        def write(*args: Any) -> None:
+            stream.write('{"t": 0.0, "lips": [1.5, 2.')  # half a line, then the disk is full
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        return write
+
+    monkeypatch.setattr(live, "jsonl_writer", full_disk)
+    out = tmp_path / "l.jsonl"
+    with pytest.raises(MediaError, match=r"l\.jsonl: No space left on device .*were removed"):
+        live.run_live(grid_model, grid_clip, output=out)
+    assert not out.exists()
+
+
 def test_live_says_it_streams_without_the_models_gv_correction(grid_model: Any, grid_clip: Path) -> None:
     """A model trained with --gv keeps its correction as the default: live cannot apply it, and says so."""
     import dataclasses

@@ -124,8 +124,10 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         yield tmp
         check_not_stopped()  # a stop whose exception a library swallowed still keeps the old file
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.filename in (None, str(tmp), tmp):
+            exc.filename = str(target)  # a full disk is said of the output, not of its temporary file or of nothing
         raise
 
 

@@ -20,6 +20,7 @@ Sources are files; a capture device (``--audio default`` or ``--audio device:N``
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
@@ -417,14 +418,18 @@ def run_live(
         if output is not None:
             report.output = None if to_stdout else Path(output)
         return report
-    except AvlipsError as exc:
+    except (AvlipsError, OSError) as exc:
         if stream is None or to_stdout:
             raise
         # JSON lines cannot be written atomically (a reader follows them): a failed stream's lines are removed, so
         # that no partial output passes for a whole one (Ctrl-C keeps them: the session's frames so far)
-        stream.close()
+        with contextlib.suppress(OSError):  # (a full disk fails the close's flush too)
+            stream.close()
         Path(output).unlink(missing_ok=True)  # type: ignore[arg-type]
-        exc.args = (f"{exc} (the partial JSON lines written to {output} were removed)",)
+        removed = f"the partial JSON lines written to {output} were removed"
+        if isinstance(exc, OSError):
+            raise MediaError(f"{output}: {exc.strerror or exc} ({removed})") from exc
+        exc.args = (f"{exc} ({removed})",)
         raise
     finally:
         sound.close()
