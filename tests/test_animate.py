@@ -315,7 +315,8 @@ def test_the_options_of_a_rendering_are_refused_with_a_data_output(tmp_path: Pat
     model = _stand_in_model(eig)
     missing_audio = tmp_path / "never-read.wav"  # refused before any work
     for options, flags in (({"avatar": "face.png"}, "--avatar"), ({"review": True, "renderer": "pca"},
-                                                                  "--side-by-side, --renderer")):  # fmt: skip
+                                                                  "--side-by-side, --renderer"),
+                           ({"crf": 30}, "--crf")):  # fmt: skip
         with pytest.raises(AvlipsError, match=rf"^{flags}: the options of a video output .* is data \(pca\)"):
             animate(model, audio=missing_audio, output=tmp_path / "out.csv", **options)  # type: ignore[arg-type]
     assert list(tmp_path.iterdir()) == []

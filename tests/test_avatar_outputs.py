@@ -24,6 +24,7 @@ from avlips.visemes import OCULUS_VISEMES, RHUBARB_SHAPES, MouthCue
 
 def test_the_output_format_follows_the_extension_or_the_flag() -> None:
     assert output_format("a.mp4", None) == "video" and output_format("a.csv", None) == "pca"
+    assert output_format("head.glb", None) == "gltf" == output_format("head.GLTF", None)  # a head is gltf's
     assert output_format("a.json", "rhubarb-json") == "rhubarb-json" and output_format("-", "arkit") == "arkit"
     for name, fmt, message in (
         ("-", None, "needs --format"),

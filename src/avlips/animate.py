@@ -73,6 +73,8 @@ VIDEO_EXTENSIONS = (".mp4",)
 MIN_AUDIO_S = 0.1
 #: Frame rate of avatar videos and trajectory exports when neither ``fps`` nor a video sets one.
 DEFAULT_FPS = 25.0
+#: H.264 quality of a video output (x264's constant rate factor): visually lossless.
+DEFAULT_CRF = 18
 #: Seconds of driving audio decoded (and analysed) at a time: memory does not grow with the audio's length.
 AUDIO_BLOCK_S = 10.0
 #: Offline conversion in pieces of this many seconds, each with this much more on both sides (then dropped).
@@ -810,7 +812,8 @@ def level_note(model: Any, mfcc: np.ndarray, audio: str | os.PathLike[str]) -> s
 
 def output_format(output: str | os.PathLike[str], fmt: str | None) -> str:
     """The output's format (:data:`OUTPUT_FORMATS`): ``fmt``, checked against the output's name, or the one its
-    extension names (``.mp4`` a video, ``.csv`` / ``.tsv`` / ``.json`` / ``.npz`` the PCA trajectory). ``-`` is
+    extension names (``.mp4`` a video, ``.glb`` / ``.gltf`` the animated head of ``gltf``, ``.csv`` / ``.tsv`` /
+    ``.json`` / ``.npz`` the PCA trajectory). ``-`` is
     standard output, for the text formats; AvlipsError naming the output for a mismatch."""
     name = str(output)
     ext = Path(name).suffix.lower()
@@ -820,6 +823,8 @@ def output_format(output: str | os.PathLike[str], fmt: str | None) -> str:
             raise AvlipsError(f"-o - (standard output) needs --format: one of {', '.join(text)}")
         if ext in VIDEO_EXTENSIONS:
             return "video"
+        if ext in FORMAT_EXTENSIONS["gltf"]:  # a head is only ever the glTF format's (it still needs --rig)
+            return "gltf"
         export_format(name, video=VIDEO_EXTENSIONS)
         return "pca"
     if fmt not in OUTPUT_FORMATS:
@@ -1011,7 +1016,7 @@ def animate(
     sequence: str = "map",
     gv: bool | str | None = None,
     renderer: str | None = None,
-    crf: int = 18,
+    crf: int | None = None,
     format: str | None = None,
     extended_shapes: str | None = None,
     rig: str | os.PathLike[str] | None = None,
@@ -1057,7 +1062,8 @@ def animate(
         :func:`resolve_renderer`'s: :data:`DEFAULT_RENDERER` when the model holds a library. Overrides
         ``settings.renderer``.
     crf
-        ``.mp4``: H.264 quality, 0 to 51 (x264's constant rate factor; 18 is visually lossless, lower is larger).
+        ``.mp4``: H.264 quality, 0 to 51 (x264's constant rate factor; 18 is visually lossless, lower is larger);
+        default :data:`DEFAULT_CRF`. Refused with a data output, as the other video options are.
 
     Returns
     -------
@@ -1082,7 +1088,7 @@ def animate(
     check_format_options(fmt, rig, extended_shapes)
     if not is_video:  # the options of a rendering, which a data output would ignore
         given = [flag for flag, value in (("--avatar", avatar), ("--side-by-side", review or None),
-                                          ("--renderer", renderer)) if value is not None]  # fmt: skip
+                                          ("--renderer", renderer), ("--crf", crf)) if value is not None]  # fmt: skip
         if given:
             raise AvlipsError(f"{', '.join(given)}: the options of a video output (.mp4); {output} is data ({fmt})")
     if not to_stdout:
@@ -1121,6 +1127,7 @@ def animate(
         chosen = resolve_renderer(model, renderer)
     elif renderer is not None and renderer not in RENDERERS:
         raise AvlipsError(f"unknown renderer {renderer!r}; use one of {', '.join(RENDERERS)}")
+    crf = DEFAULT_CRF if crf is None else crf
     if not (isinstance(crf, int) and 0 <= crf <= 51):
         raise AvlipsError(f"crf must be an integer from 0 to 51, got {crf!r}")
     if chosen is not None:  # a video (the rendering modules are not imported for data outputs)

@@ -245,7 +245,7 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
         description="Render the model's lips for SPEECH into a face video or a portrait (OUT .mp4), or write the "
         "trajectory per frame (OUT .csv, .tsv, .json; .npz for everything).",
     )
-    p.add_argument("model", help="trained model file (.npz)")
+    p.add_argument("model", help="trained model file (from avlips train)")
     p.add_argument("--audio", required=True, metavar="SPEECH", help="driving speech: any file with an audio track")
     p.add_argument(
         "--video",
@@ -279,7 +279,7 @@ def _add_animate(sub: argparse._SubParsersAction) -> None:
         help="video: samples (real mouth crops of the model's speaker, selected along the trajectory) or pca (the "
         "eigenlips reconstruction); default: samples when the model holds its sample library, else pca",
     )
-    p.add_argument("--crf", type=_crf, default=18, help="video: H.264 quality, 0 (lossless) to 51 (default: 18)")
+    p.add_argument("--crf", type=_crf, help="video: H.264 quality, 0 (lossless) to 51 (default: 18)")
     p.add_argument("--fps", type=_fps, help="output frame rate, 1 to 240 (default: the video's, else 25)")
     p.add_argument(
         "--format",
@@ -355,10 +355,13 @@ def _stop_quietly_on_a_closed_pipe(args: argparse.Namespace, run: Callable[[], T
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
-        help="fit the eigenlips and the joint GMM (ML, then MCTE) on extracted features; write one model file",
+        help="fit the eigenlips, the neural converter (the default) and the joint GMM (ML, then MCTE) on extracted "
+        "features; write one model file",
     )
     p.add_argument("features_dir", metavar="FEATURES_DIR", help="folder of feature files from `avlips extract`")
-    p.add_argument("-o", "--output", required=True, metavar="MODEL", help="model file to write (.npz)")
+    p.add_argument(
+        "-o", "--output", required=True, metavar="MODEL", help="model file to write (any name: me.avlips, me.npz)"
+    )
     p.add_argument("--mixtures", type=_positive_int, default=32, help="GMM components (default: 32)")
     p.add_argument("--criterion", choices=("ml", "mcte"), default="mcte", help="training criterion (default: mcte)")
     p.add_argument("--covariance", choices=("diag", "full"), default="diag", help="GMM covariance (default: diag)")
@@ -395,7 +398,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         type=float,
         metavar="MS",
         help="the neural converter's input window reaches MS ahead instead of its +-300 ms (0 to 300): streaming "
-        "waits that long, so 30 gives a low-latency live or serve stream (default: 300)",
+        "waits that long, so 20 gives a low-latency live or serve stream (default: 300)",
     )
     p.add_argument(
         "--shape-components",
@@ -590,7 +593,7 @@ def _add_score(sub: argparse._SubParsersAction) -> None:
         "score",
         help="score a trained model on new recordings of its speaker (MSE, NMSE, correlation, articulation per mode)",
     )
-    p.add_argument("model", help="trained model file (.npz)")
+    p.add_argument("model", help="trained model file (from avlips train)")
     p.add_argument("features_dir", metavar="FEATURES_DIR", help="feature files of recordings the model did not see")
     p.add_argument("-o", "--output", required=True, metavar="REPORT_DIR", help="folder for report.json and report.md")
     p.add_argument("--modes", type=_csv, help="modes, comma-separated (default: every mode the model allows)")
@@ -821,7 +824,7 @@ def _add_live(sub: argparse._SubParsersAction) -> None:
         "A capture device ('default', 'device:N'; 'camera:N') needs sounddevice and a microphone (OpenCV and a "
         "camera).",
     )
-    p.add_argument("model", help="trained model file (.npz)")
+    p.add_argument("model", help="trained model file (from avlips train)")
     p.add_argument(
         "--audio",
         required=True,
@@ -941,7 +944,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         "and streams the lips back, drawn on the avatar. Listens on 127.0.0.1 unless told otherwise; stop with "
         "Ctrl-C.",
     )
-    p.add_argument("model", help="trained model file (.npz)")
+    p.add_argument("model", help="trained model file (from avlips train)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1, this machine only)")
     p.add_argument("--port", type=_port, default=8750, help="port (default: 8750; 0: any free port)")
     p.add_argument(
@@ -957,8 +960,9 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--converter",
         choices=("gmm", "neural"),
-        help="the joint GMM or the neural converter (default: the model's); the neural one's input window adds "
-        "its right half to the latency",
+        help="the joint GMM or the neural converter (default: the model's, unless its latency from speech is over "
+        "120 ms and the model holds the GMM: then the GMM, with a note); the neural one's input window adds its "
+        "right half to the latency",
     )
     p.add_argument(
         "--lookahead-ms",
