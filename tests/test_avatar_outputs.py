@@ -414,9 +414,10 @@ def test_live_writes_animates_formats_from_the_streamed_frames(
 
     short = tmp_path / "short.wav"  # 50 ms: animate refuses it, and so does live for the formats it writes at the end
     write_audio(short, Audio(read_audio(clip, sample_rate=16000).samples[:800], 16000))
-    with pytest.raises(MediaError, match="short.wav: the audio lasts 0.050 s, too short to animate"):
-        run_live(model_file, short, output=tmp_path / "s.tsv", format="rhubarb-tsv")
-    assert not (tmp_path / "s.tsv").exists()
+    for name, fmt in (("s.tsv", "rhubarb-tsv"), ("s.csv", None)):  # the trajectory too, as animate's
+        with pytest.raises(MediaError, match="short.wav: the audio lasts 0.050 s, too short to animate"):
+            run_live(model_file, short, output=tmp_path / name, format=fmt)
+        assert not (tmp_path / name).exists()
     pytest.importorskip("pygltflib")
     from test_gltf import make_head  # the test asset, made in the test (tests/ is on the path)
 

@@ -774,6 +774,7 @@ def test_speech_longer_than_the_face_video_streams_on_time_from_speech_alone_bey
     # screen for 40 ms
     assert valid[(t > 1.0) & (t < 2.9)].all() and not valid[t >= 3.0].any()
     assert report.latencies.max() < 1.0  # none waited for the end of the stream
+    assert any("longer.wav (4.98 s)" in n and "(3.00 s) differ in length" in n for n in report.notes), report.notes
     # at a long look-ahead, the offline conversion (which holds no AUs beyond the video either)
     out = tmp_path / "lips.json"
     run_live(grid_model, wav, video=grid_clip, lookahead_ms=5000, past_ms=5000, output=out)
@@ -809,7 +810,8 @@ def test_live_says_when_the_video_shows_no_face(grid_model: Any, grid_clip: Path
     black = tmp_path / "black.mp4"
     write_video(black, np.zeros((50, 96, 128, 3), np.uint8), 25.0, audio=read_audio(grid_clip))
     report = run_live(grid_model, grid_clip, video=black, lookahead_ms=50)
-    assert len(report.notes) == 1 and "black.mp4: no face was found in any of its 50 frames" in report.notes[0]
+    assert "black.mp4: no face was found in any of its 50 frames" in report.notes[0]
+    assert len(report.notes) == 2 and "(2.00 s) differ in length" in report.notes[1]  # 3 s of speech, 2 s of video
 
 
 # ------------------------------------------------------------------------------------- the neural converter
@@ -1118,6 +1120,25 @@ def test_json_lines_that_fail_to_write_are_removed_and_said_of_the_file(
     with pytest.raises(MediaError, match=r"l\.jsonl: No space left on device .*were removed"):
         live.run_live(grid_model, grid_clip, output=out)
     assert not out.exists()
+
+
+def test_live_times_video_frames_as_the_offline_reader_does(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Timestamps while they increase; from the first that does not (all 0, or missing) the index at the frame rate
+    from the first frame, as media.read_video times them (a file whose timestamps were all 0 gave one frame)."""
+    import avlips.media
+    from avlips.streaming.live import _video_frames
+
+    frame = np.zeros((2, 2, 3), np.uint8)
+    for stamps, want in (
+        ([1.0, 1.04, 1.08], [0.5, 0.54, 0.58]),
+        ([1.0, 1.0, 1.0, 1.0], [0.5, 0.54, 0.58, 0.62]),
+        ([None, None, None], [-0.5, -0.46, -0.42]),
+    ):
+        monkeypatch.setattr(avlips.media, "iter_video", lambda path, s=stamps: iter([(t, frame) for t in s]))
+        span: list[float] = []
+        got = [t for t, _ in _video_frames("v.mp4", 0.5, 25.0, span)]
+        np.testing.assert_allclose(got, want, err_msg=str(stamps))
+        assert span == pytest.approx([want[0], want[-1]])
 
 
 def test_live_says_it_streams_without_the_models_gv_correction(grid_model: Any, grid_clip: Path) -> None:

@@ -768,7 +768,13 @@ def length_mismatch_note(
     times, fps = inputs.video_times, inputs.fps
     if times is None or fps is None or not isinstance(video, str | os.PathLike) or str(video) == str(audio):
         return None
-    video_s, audio_s = float(times[-1] - times[0]) + 1.0 / fps, float(inputs.audio.duration)
+    return length_note(audio, float(inputs.audio.duration), video, float(times[-1] - times[0]) + 1.0 / fps)
+
+
+def length_note(
+    audio: str | os.PathLike[str], audio_s: float, video: str | os.PathLike[str], video_s: float
+) -> str | None:
+    """The note of :func:`length_mismatch_note` from the two lengths (``live`` knows them once it has streamed)."""
     if not lengths_differ(audio_s, video_s):
         return None
     return (

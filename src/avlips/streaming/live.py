@@ -201,16 +201,31 @@ def _check_video_device(source: str) -> None:
     )
 
 
-def _video_frames(path: str | os.PathLike[str], start: float) -> Iterator[tuple[float, np.ndarray]]:
-    """The frames of ``path`` on the audio clock (``start``: the audio track's first sample on the file's clock)."""
+def _video_frames(
+    path: str | os.PathLike[str], start: float, fps: float, span: list[float] | None = None
+) -> Iterator[tuple[float, np.ndarray]]:
+    """The frames of ``path`` on the audio clock (``start``: the audio track's first sample on the file's clock).
+
+    As the offline reader (:func:`avlips.media.read_video`) times them: by their timestamps while these increase,
+    and from the first one that does not (or is missing) by their index at ``fps`` from the first frame's (a file
+    whose timestamps are all 0 had given one frame, and no AUs). ``span`` receives the first and last time given.
+    """
     from avlips.media import iter_video
 
-    last = -np.inf
-    for t, frame in iter_video(path):
-        if not np.isfinite(t) or t - start <= last:
-            continue  # no timestamp, or not increasing: a frame the offline extraction would not time either
-        last = t - start
-        yield last, frame
+    last, first, by_index = -np.inf, None, False
+    for k, (t, frame) in enumerate(iter_video(path)):
+        ok = t is not None and np.isfinite(t)
+        if first is None:
+            first = float(t) if ok else 0.0
+        if not by_index and (not ok or t - start <= last):
+            by_index = True
+        when = (first + k / fps if by_index else float(t)) - start
+        if when <= last:
+            continue  # (a frame timed by its index behind the timestamps before it)
+        last = when
+        if span is not None:
+            span[:] = [span[0] if span else when, when]
+        yield when, frame
 
 
 def setting_error(name: str, value: object) -> str | None:
@@ -386,11 +401,12 @@ def run_live(
         notes = []
     rate = cfg.sample_rate
     video_fps = 25.0
+    video_span: list[float] = []  # the first and last frame times the stream saw, for the length note
     frames: Iterator[tuple[float, np.ndarray]] | None = None
     if video is not None and mode != "speech":
         # video times on the driving audio's clock, as the offline extraction puts them (corpus.extract_recording)
         video_fps = _nominal_fps(video)
-        frames = _video_frames(video, sound.start)
+        frames = _video_frames(video, sound.start, video_fps, video_span)
     if fmt in AVATAR_FORMATS and fps is None:
         from avlips.animate import DEFAULT_FPS
 
@@ -415,6 +431,12 @@ def run_live(
                            export=export, audio=audio, video=video, video_delay_ms=video_delay_ms,
                            converter=converter, sink=None if stream is None else jsonl_writer(stream))  # fmt: skip
         report.notes[:0] = notes
+        if video is not None and len(video_span) == 2 and str(video) != str(audio):
+            from avlips.animate import length_note
+
+            note = length_note(audio, report.duration, video, video_span[1] - video_span[0] + 1.0 / video_fps)
+            if note:
+                report.notes.append(note)
         if output is not None:
             report.output = None if to_stdout else Path(output)
         return report
@@ -686,6 +708,12 @@ def _write_export(
         "video_delay_ms": video_delay_ms, "algorithmic_latency_ms": report.algorithmic_latency * 1000.0,
         "latency_median_ms": _finite(report.latency_ms(50)), "latency_p99_ms": _finite(report.latency_ms(99)),
     }  # fmt: skip
+    from avlips.animate import MIN_AUDIO_S
+
+    if report.duration < MIN_AUDIO_S or times.size == 0:  # as animate refuses it
+        raise MediaError(
+            f"{audio}: the audio lasts {report.duration:.3f} s, too short to animate (at least {MIN_AUDIO_S} s)"
+        )
     if export.fmt == "pca":
         au_values, au_valid = au if au is not None else (None, None)
         traj = Trajectory(times=times, lips=lips, fps=conv.rate, mode=report.mode, au=au_values, au_names=AU_NAMES,
@@ -695,13 +723,7 @@ def _write_export(
         else:
             write_trajectory(export.output, traj)
         return
-    assert shape is not None and export.fps is not None
-    from avlips.animate import MIN_AUDIO_S
-
-    if report.duration < MIN_AUDIO_S or shape.shape[0] == 0:  # as animate refuses it
-        raise MediaError(
-            f"{audio}: the audio lasts {report.duration:.3f} s, too short to animate (at least {MIN_AUDIO_S} s)"
-        )
+    assert shape is not None and export.fps is not None and shape.shape[0] > 0
     n = max(int(np.ceil(report.duration * export.fps - 1e-6)), 1)
     track = format_track(shape_target(lips_model), shape, conv.rate, frame_times(n, export.fps), export.fmt,
                          duration=report.duration, mfcc=conv.energy[:, None])  # fmt: skip
