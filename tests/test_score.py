@@ -54,7 +54,7 @@ def test_score_reports_every_mode_and_converter_in_the_shape_of_evaluate(
     from avlips.evaluation.score import score_notes
 
     (note,) = score_notes(model, features[3:5])
-    assert note.startswith(f"1 of the 2 utterances were trained on (e.g. {features[3].id})")
+    assert note.startswith(f"1 of the 2 utterances was trained on (e.g. {features[3].id})")
     assert "| speech+au | neural |" in (tmp_path / "report" / "report.md").read_text()
     got = {(e["mode"], e["converter"]) for e in report["results"]}
     assert got == {(m, c) for m in ("speech", "au", "speech+au") for c in ("neural", "gmm")}

@@ -331,9 +331,16 @@ def _run_animate(args: argparse.Namespace) -> int:
     for note in result.notes:
         _note(args, note)
     if not args.quiet:
+        from avlips.animate import output_format
+        from avlips.formats import RHUBARB_FORMATS
+
+        where = "standard output" if args.output == "-" else result.output
+        if output_format(args.output, args.format) in RHUBARB_FORMATS:  # cues have no frame rate of their own
+            what = f"mouth cues over {result.n_frames / result.fps:.2f} s"
+        else:
+            what = f"{result.n_frames} frames at {result.fps:g} fps"
         _line(
-            f"wrote {'standard output' if args.output == '-' else result.output}: {result.n_frames} frames at "
-            f"{result.fps:g} fps, mode {result.mode}"
+            f"wrote {where}: {what}, mode {result.mode}"
             + ("" if result.target in (None, "none") else f", rendered into {result.target}"),
             stderr=args.output == "-",
         )

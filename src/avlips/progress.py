@@ -2,7 +2,8 @@
 
 ``auto`` (the default)
     A tqdm bar when stderr is a terminal; otherwise plain periodic lines (``EM 40/100 it (40%), 12.3 s``), one every
-    10 % of the loop or every 5 s, and one at its end, so that a log file shows progress without carriage returns.
+    10 % of the loop or every 5 s, and one at its end, so that a log file shows progress without carriage returns;
+    none for a loop done within :data:`PLAIN_DELAY` (1 s).
 ``json``
     One JSON object per line, for programs that drive avlips (like Rhubarb Lip Sync's ``--machineReadable``):
     ``{"type": "progress", "stage": "EM", "done": 40, "total": 100, "unit": "it", "elapsed": 12.3}`` (``total``
@@ -322,7 +323,8 @@ def _plain(iterable: Iterable[T], total: int | None, desc: str, unit: str) -> It
             yield item
             done += 1
             now = time.monotonic()
-            step = total is not None and total > 0 and PLAIN_STEPS * done // total > PLAIN_STEPS * last_done // total
+            # a tenth of the loop since the last line (not a tenth's boundary: 89 % and 90 % came one frame apart)
+            step = total is not None and total > 0 and PLAIN_STEPS * (done - last_done) >= total
             if (step or now - last_time >= PLAIN_SECONDS) and now - start >= PLAIN_DELAY:
                 line()
                 last_time, last_done = now, done

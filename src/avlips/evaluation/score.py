@@ -65,7 +65,8 @@ def score_notes(model: LipsModel, utterances: Sequence[UtteranceFeatures]) -> li
     seen = [u.id for u in utterances if u.id in trained]
     if seen:
         return [
-            f"{len(seen)} of the {len(utterances)} utterances were trained on (e.g. {seen[0]}): their scores are "
+            f"{len(seen)} of the {len(utterances)} utterances {'was' if len(seen) == 1 else 'were'} trained on "
+            f"(e.g. {seen[0]}): {'its score is' if len(seen) == 1 else 'their scores are'} "
             "optimistic; score recordings the model never saw (train --heldout K keeps some out)"
         ]
     return []

@@ -19,6 +19,7 @@ canonical units, which makes everything measured on them pose- and scale-invaria
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
@@ -163,6 +164,11 @@ class FaceTracker:
         NATIVE_LOGS.acquire(on_exit=self.close)
         try:
             import mediapipe as mp  # slow import (~1 s): only when a tracker is made
+
+            # mediapipe 0.10.14 calls protobuf's deprecated GetPrototype on every frame: a warning per frame that is
+            # theirs to mend, not the user's (a filter for that message alone, set once; thread-safe unlike a
+            # catch_warnings block around each frame, which serve's tracking threads would race on)
+            warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated")
 
             self._mesh = mp.solutions.face_mesh.FaceMesh(
                 static_image_mode=static_image_mode,
