@@ -179,3 +179,21 @@ def test_a_full_disk_is_said_of_the_output(tmp_path: Path) -> None:
         raise OSError(errno.ENOSPC, "No space left on device")
     assert info.value.filename == str(target) and not target.exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_what_is_no_file_to_read_is_said_as_what_it_is(tmp_path: Path) -> None:
+    from avlips.errors import MediaError
+    from avlips.fileio import not_a_file
+    from avlips.media import read_audio
+
+    (tmp_path / "a.wav").write_bytes(b"RIFF")
+    os.mkfifo(tmp_path / "pipe.wav")
+    assert not_a_file(tmp_path / "a.wav") is None
+    assert not_a_file(tmp_path / "none.wav") == "no such file"
+    assert not_a_file(tmp_path) == "a folder, not a file"
+    for special in (tmp_path / "pipe.wav", Path("/dev/null")):
+        assert not_a_file(special) == "not a regular file (a device, a pipe or a socket)"
+    with pytest.raises(MediaError, match=r"^/dev/zero: not a regular file"):
+        read_audio("/dev/zero")
+    with pytest.raises(MediaError, match=rf"^{re.escape(str(tmp_path))}: a folder, not a file"):
+        read_audio(tmp_path)

@@ -45,7 +45,7 @@ from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelForma
 from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_trajectory
 from avlips.features.audio import low_rate_note
 from avlips.features.config import FeatureConfig
-from avlips.fileio import check_output, writable_folder
+from avlips.fileio import check_output, not_a_file, writable_folder
 from avlips.formats import (
     AVATAR_FORMATS,
     BINARY_FORMATS,
@@ -472,8 +472,9 @@ def load_portrait(path: str | os.PathLike[str]) -> np.ndarray:
     from avlips.features.face import MAX_FRAME_SIDE
 
     p = Path(path)
-    if not p.is_file():
-        raise MediaError(f"{p}: no such file")
+    why = not_a_file(p)
+    if why:
+        raise MediaError(f"{p}: {why}")
     if p.suffix.lower() not in IMAGE_EXTENSIONS:  # a video: its first frame, the rest never decoded
         first = next(iter_video(p), None)
         if first is None:

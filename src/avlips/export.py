@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from avlips.errors import AvlipsError, FeatureError, InputShapeError
-from avlips.fileio import atomic_path, load_npz, save_npz, write_json
+from avlips.fileio import atomic_path, load_npz, not_a_file, save_npz, write_json
 from avlips.streams import check_finite
 
 FORMAT = "avlips-trajectory"
@@ -337,8 +337,9 @@ def read_trajectory(path: str | os.PathLike[str]) -> Trajectory:
     """
     p = Path(path)
     fmt = export_format(p)
-    if not p.is_file():
-        raise FeatureError(f"{p}: no such file")
+    why = not_a_file(p)
+    if why:
+        raise FeatureError(f"{p}: {why}")
     if fmt == "npz":
         return _read_npz(p)
     if fmt == "json":

@@ -327,8 +327,9 @@ def load_npz(
         The arrays (fully read into memory; those ``skip`` leaves out are absent) and the metadata.
     """
     p = Path(path)
-    if not p.is_file():
-        raise error(f"{p}: no such file")
+    why = not_a_file(p)
+    if why:
+        raise error(f"{p}: {why}")
     # Check the zip signature first: numpy treats any other file as a pickle and says so, which misleads users.
     try:
         with open(p, "rb") as fh:
@@ -432,6 +433,19 @@ def _read_array(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------- outputs, JSON files, ids
+
+
+def not_a_file(path: str | os.PathLike[str]) -> str | None:
+    """Why ``path`` is no regular file to read (``"no such file"``, a folder, a device or pipe), or None if it is
+    one: "no such file" had been said of folders and of ``/dev/zero`` too."""
+    p = Path(path)
+    if p.is_file():
+        return None
+    if not p.exists():
+        return "no such file"
+    if p.is_dir():
+        return "a folder, not a file"
+    return "not a regular file (a device, a pipe or a socket)"
 
 
 def _error_class(error: type[Exception] | None) -> type[Exception]:

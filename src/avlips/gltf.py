@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from avlips.errors import InputShapeError, MediaError
-from avlips.fileio import atomic_path
+from avlips.fileio import atomic_path, not_a_file
 
 _FLOAT = 5126  # glTF componentType FLOAT
 _DATA_URI = "data:application/octet-stream;base64,"
@@ -136,8 +136,9 @@ def apply_blendshape_animation(
         raise InputShapeError(f"{out}: the animated head must be written as .glb or .gltf")
     if head.suffix.lower() not in (".glb", ".gltf"):
         raise MediaError(f"{head}: a glTF head must be a .glb or .gltf file")
-    if not head.is_file():
-        raise MediaError(f"{head}: no such file")
+    why = not_a_file(head)
+    if why:
+        raise MediaError(f"{head}: {why}")
     try:
         gltf = pygltflib.GLTF2.load(str(head))
         if gltf is None:

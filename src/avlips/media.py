@@ -47,7 +47,7 @@ import av.logging
 import numpy as np
 
 from avlips.errors import InputShapeError, MediaError
-from avlips.fileio import atomic_path
+from avlips.fileio import atomic_path, not_a_file
 
 PathLike = str | os.PathLike[str]
 
@@ -198,8 +198,9 @@ def _ffmpeg_log() -> Iterator[_DecodeLog]:
 
 def _open(path: PathLike, log: _DecodeLog | None = None) -> Any:
     p = Path(path)
-    if not p.is_file():
-        raise MediaError(f"{p}: no such file")
+    why = not_a_file(p)
+    if why:
+        raise MediaError(f"{p}: {why}")
     if p.stat().st_size == 0:
         raise MediaError(f"{p}: the file is empty")
     try:
