@@ -754,6 +754,11 @@ def test_merging_refuses_what_is_not_one_evaluation_seed_by_seed(
         ({**doc, "version": True}, "report format version True"),
         ({**doc, "settings": {**doc["settings"], "seed": True}}, "not an `avlips evaluate` report"),
         ({**doc, "results": [{**doc["results"][0], "mse": float("inf")}]}, "a malformed result"),
+        (
+            {**doc, "results": [{**doc["results"][0], "mse": None}, *doc["results"][1:]]},
+            "has a figure in one report and none in the other",
+        ),
+        ({**doc, "results": [doc["results"][0], *doc["results"]]}, "twice"),
     ):
         other.mkdir(exist_ok=True)
         (other / "report.json").write_text(json.dumps(bad))

@@ -67,6 +67,10 @@ def read_report(folder: str | os.PathLike[str]) -> dict[str, Any]:
             and "mse" in e
         ):
             raise AvlipsError(f"{path}: a malformed result {e!r:.120}")
+    keys = [_key(e) for e in doc["results"]]
+    twice = sorted({k for k in keys if keys.count(k) > 1}, key=str)
+    if twice:
+        raise AvlipsError(f"{path}: the result {'/'.join(map(str, twice[0][:3]))} twice (a damaged report?)")
     avatar = doc.get("avatar") or []
     if not isinstance(avatar, list) or not all(
         isinstance(a, dict) and all(isinstance(a.get(k), str) for k in ("protocol", "mode", "converter"))
@@ -79,9 +83,18 @@ def read_report(folder: str | os.PathLike[str]) -> dict[str, Any]:
     return doc
 
 
+def _key(result: dict[str, Any]) -> tuple[Any, ...]:
+    return result["protocol"], result["mode"], result["criterion"], result.get("mixtures")
+
+
+def _without_mse(report: dict[str, Any]) -> set[tuple[Any, ...]]:
+    """The result rows without a figure (``mse`` null): the same in every seed's report of one evaluation."""
+    return {_key(e) for e in report["results"] if e.get("mse") is None}
+
+
 def _rows(report: dict[str, Any]) -> tuple[set[tuple[Any, ...]], set[tuple[Any, ...]]]:
     """The result rows a report holds, and its avatar rows with their score names: what a merge must find in each."""
-    results = {(e["protocol"], e["mode"], e["criterion"], e.get("mixtures")) for e in report["results"]}
+    results = {_key(e) for e in report["results"]}
     avatar = {(a["protocol"], a["mode"], a["converter"], *sorted(a)) for a in report.get("avatar") or []}
     return results, avatar
 
@@ -133,6 +146,13 @@ def merge_reports(folders: Sequence[str | os.PathLike[str]], report_dir: str | o
         if _rows(r) != _rows(first):
             raise AvlipsError(
                 f"{r['_path']}: other results or avatar scores than {first['_path']} (another version or evaluation)"
+            )
+        gaps = _without_mse(r) ^ _without_mse(first)
+        if gaps:
+            row = "/".join(map(str, sorted(gaps, key=str)[0][:3]))
+            raise AvlipsError(
+                f"{r['_path']}: the result {row} has a figure in one report and none in the other ({first['_path']}):"
+                " a damaged report? (the merge would take its mean over fewer seeds than it names)"
             )
         if _test_ids(r) != _test_ids(first):
             raise AvlipsError(f"{r['_path']}: other test utterances than {first['_path']}")
