@@ -35,7 +35,7 @@ from avlips.errors import FeatureError, MediaError
 from avlips.features.audio import mfcc
 from avlips.features.config import FeatureConfig
 from avlips.features.lip_shape import N_SHAPE_POINTS, column
-from avlips.fileio import save_npz
+from avlips.fileio import load_npz, save_npz
 from avlips.media import Audio, read_audio, read_video, write_video
 
 CONFIG = FeatureConfig()
@@ -334,6 +334,13 @@ def test_load_features_dir_refuses_bad_folders(tmp_path: Path, extracted: tuple[
     with pytest.raises(FeatureError, match=r"old\.npz: feature file version 1 .*lip shape.*avlips extract"):
         load_features_dir(tmp_path)
     (tmp_path / "old.npz").unlink()
+    stored = {k: v for k, v in np.load(out / "good" / "bbaf2n.npz").items() if not k.startswith("__")}
+    _, good_meta = load_npz(out / "good" / "bbaf2n.npz", kind="avlips-features", versions=(FEATURES_VERSION,),
+                            error=FeatureError)  # fmt: skip
+    save_npz(tmp_path / "fps.npz", stored, {**good_meta, "fps": "25"})  # a number written as text: damaged
+    with pytest.raises(FeatureError, match=r"fps\.npz: the metadata's fps must be a number, got '25'"):
+        load_features_dir(tmp_path)
+    (tmp_path / "fps.npz").unlink()
     save_npz(tmp_path / "model.npz", {"w": np.ones(3)}, {"format": "avlips-model", "version": 1})
     with pytest.raises(FeatureError, match=r"model\.npz: not an avlips-features file \(its format is .avlips-model.\)"):
         load_features_dir(tmp_path)

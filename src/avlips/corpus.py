@@ -358,7 +358,7 @@ class UtteranceFeatures:
                 face_valid=arrays["face_valid"],
                 mouth=arrays["mouth"],
                 video_times=arrays["video_times"],
-                fps=float(meta["fps"]),
+                fps=_meta_number(meta, "fps", str(path)),
                 config=config,
                 source=str(meta["source"]),
                 audio_source=str(meta.get("audio_source", "")),
@@ -1293,6 +1293,14 @@ def extract_corpus(
     if interrupted:
         raise ExtractInterrupted(summary, terminated=terminated)
     return summary
+
+
+def _meta_number(meta: dict[str, Any], key: str, source: str) -> float:
+    """A number of a feature file's metadata, as the writer stores it (a string such as "25" is a damaged file)."""
+    value = meta[key]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise FeatureError(f"{source}: the metadata's {key} must be a number, got {value!r:.40}")
+    return float(value)
 
 
 def _other_recordings_file(target: Path, rec: Recording) -> str | None:
