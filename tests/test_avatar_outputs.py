@@ -403,11 +403,14 @@ def test_live_writes_animates_formats_from_the_streamed_frames(
         (["--format", "arkit", "--extended-shapes", "GH", "-o", str(tmp_path / "t.csv")], "Rhubarb's option"),
         (["--format", "gltf", "-o", str(tmp_path / "x.glb")], "needs --rig"),
         (["--format", "gltf", "--rig", str(tmp_path / "x.glb"), "-o", "-"], "cannot go to standard output"),
-        (["--format", "rhubarb-json", "--extended-shapes", "GQ", "-o", str(tmp_path / "c.json")], "extended shapes"),
     ):
         code = main(["live", str(model_file), "--audio", str(clip), *args, "-q"])
         err = capsys.readouterr().err
         assert code == 1 and message in err, err
+    with pytest.raises(SystemExit) as usage:  # a value no option takes is a usage error, as argparse's own
+        main(["live", str(model_file), "--audio", str(clip), "--format", "rhubarb-json", "--extended-shapes", "GQ",
+              "-o", str(tmp_path / "c.json")])  # fmt: skip
+    assert usage.value.code == 2 and "extended shapes must be some of G, H, X" in capsys.readouterr().err
     assert not (tmp_path / "t.csv").exists() and not (tmp_path / "c.json").exists()  # refused before any work
     from avlips.errors import MediaError
     from avlips.media import Audio, read_audio, write_audio

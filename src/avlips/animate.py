@@ -1088,7 +1088,7 @@ def animate(
     is_video = not to_stdout and out.suffix.lower() in VIDEO_EXTENSIONS
     fps = None if fps is None else check_fps(fps)
     if extended_shapes is not None:
-        from avlips.visemes import check_extended_shapes
+        from avlips.formats import check_extended_shapes
 
         check_extended_shapes(extended_shapes)
     # Before any work: an output it cannot write, or one that is an input (it would destroy the model or the media).

@@ -57,7 +57,8 @@ import numpy as np
 from avlips.blendshapes import ARKIT_MOUTH_NAMES
 from avlips.errors import FeatureError, InputShapeError
 from avlips.fileio import atomic_path
-from avlips.visemes import DEFAULT_EXTENDED, OCULUS_VISEMES, RHUBARB_SHAPES, MouthCue, check_extended_shapes
+from avlips.formats import check_extended_shapes
+from avlips.visemes import DEFAULT_EXTENDED, OCULUS_VISEMES, RHUBARB_SHAPES, MouthCue
 
 ARKIT_FORMAT = "avlips-arkit"
 OCULUS_FORMAT = "avlips-oculus-visemes"

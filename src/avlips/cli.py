@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 
 from avlips import __version__
 from avlips.errors import AvlipsError
-from avlips.formats import LIVE_FORMATS, OUTPUT_FORMATS
+from avlips.formats import LIVE_FORMATS, OUTPUT_FORMATS, check_extended_shapes
 from avlips.model.gv import GV_METHODS
 from avlips.modes import MODES
 
@@ -49,6 +49,7 @@ def _avatar_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--extended-shapes",
         metavar="SHAPES",
+        type=_extended_shapes,
         help="rhubarb formats: the extended mouth shapes to use, as Rhubarb's option (default: GHX)",
     )
     p.add_argument(
@@ -603,7 +604,7 @@ def _add_score(sub: argparse._SubParsersAction) -> None:
     p.add_argument("model", help="trained model file (from avlips train)")
     p.add_argument("features_dir", metavar="FEATURES_DIR", help="feature files of recordings the model did not see")
     p.add_argument("-o", "--output", required=True, metavar="REPORT_DIR", help="folder for report.json and report.md")
-    p.add_argument("--modes", type=_csv, help="modes, comma-separated (default: every mode the model allows)")
+    p.add_argument("--modes", type=_modes, help="modes, comma-separated (default: every mode the model allows)")
     p.add_argument(
         "--converter",
         choices=("gmm", "neural"),
@@ -669,6 +670,24 @@ def _csv(text: str) -> tuple[str, ...]:
     return tuple(t.strip() for t in text.split(",") if t.strip())
 
 
+def _modes(text: str) -> tuple[str, ...]:
+    """Comma-separated conversion modes, checked as they are parsed (a usage error, exit status 2)."""
+    modes = _csv(text)
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise argparse.ArgumentTypeError(f"unknown mode {bad[0] if bad else text!r}; use some of {', '.join(MODES)}")
+    return modes
+
+
+def _extended_shapes(text: str) -> str:
+    from avlips.errors import InputShapeError
+
+    try:
+        return check_extended_shapes(text)
+    except InputShapeError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _csv_ints(text: str) -> tuple[int, ...]:
     try:
         return tuple(int(t) for t in _csv(text))
@@ -701,7 +720,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--holdout", type=_positive_int, default=20, help="K of leave-K-out (default: 20)")
     p.add_argument(
-        "--modes", type=_csv, default=MODES, help="conversion modes, comma-separated (default: speech,au,speech+au)"
+        "--modes", type=_modes, default=MODES, help="conversion modes, comma-separated (default: speech,au,speech+au)"
     )
     p.add_argument("--criteria", type=_csv, default=("ml", "mcte"), help="training criteria (default: ml,mcte)")
     p.add_argument(

@@ -30,6 +30,26 @@ FORMAT_EXTENSIONS: dict[str, tuple[str, ...]] = {
 }  # fmt: skip
 #: The output name of standard output.
 STDOUT = "-"
+#: Rhubarb's extended mouth shapes (``--extended-shapes``, Rhubarb's ``--extendedShapes``).
+EXTENDED_SHAPES: tuple[str, ...] = ("G", "H", "X")
+
+
+def check_extended_shapes(extended_shapes: str) -> str:
+    """``extended_shapes`` as Rhubarb's ``--extendedShapes`` takes it (any of G, H, X, each once); else an error
+    (here, with the formats, so that the command line checks it as it parses, without numpy)."""
+    from avlips.errors import InputShapeError
+
+    if (
+        not isinstance(extended_shapes, str)
+        or any(ch not in EXTENDED_SHAPES for ch in extended_shapes)
+        or len(set(extended_shapes)) != len(extended_shapes)
+    ):
+        raise InputShapeError(
+            f"extended shapes must be some of G, H, X, each once (Rhubarb's --extendedShapes), got {extended_shapes!r}"
+        )
+    return extended_shapes
+
+
 #: The renderers of ``video``: eigenlips reconstruction, or trajectory-guided selection of real mouth crops.
 RENDERERS: tuple[str, ...] = ("pca", "samples")
 

@@ -86,13 +86,13 @@ import numpy as np
 
 from avlips.blendshapes import ARKIT_MOUTH_NAMES
 from avlips.errors import InputShapeError
+from avlips.formats import check_extended_shapes
 
 FEATURE_NAMES: tuple[str, ...] = ("open", "round", "spread", "press", "tuck")
 
 #: Rhubarb's shapes, in Rhubarb's order.
 RHUBARB_SHAPES: tuple[str, ...] = ("A", "B", "C", "D", "E", "F", "G", "H", "X")
 BASIC_SHAPES: tuple[str, ...] = ("A", "B", "C", "D", "E", "F")
-EXTENDED_SHAPES: tuple[str, ...] = ("G", "H", "X")
 #: What Rhubarb puts in place of an extended shape that is not in the target set.
 BASIC_OF: dict[str, str] = {"G": "A", "H": "C", "X": "A"}
 DEFAULT_EXTENDED = "GHX"
@@ -191,19 +191,6 @@ def _distances(features: np.ndarray, prototypes: dict[str, tuple[float, ...]]) -
     p = np.array(list(prototypes.values()))
     d: np.ndarray = np.linalg.norm(features[:, None, :] - p[None, :, :], axis=2)
     return d
-
-
-def check_extended_shapes(extended_shapes: str) -> str:
-    """``extended_shapes`` as Rhubarb's ``--extendedShapes`` takes it (any of G, H, X, each once); else an error."""
-    if (
-        not isinstance(extended_shapes, str)
-        or any(ch not in EXTENDED_SHAPES for ch in extended_shapes)
-        or len(set(extended_shapes)) != len(extended_shapes)
-    ):
-        raise InputShapeError(
-            f"extended shapes must be some of G, H, X, each once (Rhubarb's --extendedShapes), got {extended_shapes!r}"
-        )
-    return extended_shapes
 
 
 def frame_shapes(

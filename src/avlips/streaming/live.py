@@ -330,9 +330,9 @@ def run_live(
     from avlips.animate import output_format
     from avlips.export import check_fps
     from avlips.fileio import check_output
+    from avlips.formats import check_extended_shapes
     from avlips.media import iter_audio
     from avlips.model.io import LipsModel
-    from avlips.visemes import check_extended_shapes
 
     check_settings(lookahead_ms=lookahead_ms, past_ms=past_ms, chunk_ms=chunk_ms, video_delay_ms=video_delay_ms)
     model_path = model if isinstance(model, str | os.PathLike) else None
