@@ -690,7 +690,10 @@ class AudioStream:
         with container:
             if not container.streams.audio:
                 kinds = sorted({s.type for s in container.streams}) or ["none"]
-                raise MediaError(f"{p}: no audio track in the file (streams: {', '.join(kinds)}); give an audio file")
+                raise MediaError(
+                    f"{p}: no audio track in the file (streams: {', '.join(kinds)}); give an audio file (a file "
+                    "cut short before its first audio packet reads this way too)"
+                )
             stream = container.streams.audio[0]
             origin = _container_start(container)
             rate = int(stream.rate or stream.codec_context.sample_rate or 0)
