@@ -662,3 +662,31 @@ def test_a_neural_default_too_late_for_live_gives_way_to_the_gmm(grid_shape_mode
     assert live_converter(gmm_default, ServeSettings()) == (ServeSettings(), None)
     no_gmm = dataclasses.replace(grid_shape_model, gmm=None)
     assert live_converter(no_gmm, ServeSettings()) == (ServeSettings(), None)  # nothing else to serve with
+
+
+def test_an_overloaded_server_sheds_its_newest_connection_not_all(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Connections fall behind together on shared cores: the newest goes (shed), the others get time to catch up;
+    one twice the limit behind goes regardless (eight clients on two cores had all been closed at once)."""
+    import avlips.serve.server as srv
+
+    class Stub:
+        def __init__(self) -> None:
+            self.shed_with: list[str] = []
+
+        def shed(self, exc: Exception) -> None:
+            self.shed_with.append(str(exc))
+
+    server = LipsServer(None, ServeSettings(limits=Limits(max_queue_s=2.0)))  # type: ignore[arg-type]
+    old, middle, new = Stub(), Stub(), Stub()
+    server._open = [old, middle, new]  # type: ignore[list-item]
+    clock = [100.0]
+    monkeypatch.setattr(srv.time, "monotonic", lambda: clock[0])
+    assert server.overloaded(old, 2.5) is False and len(new.shed_with) == 1  # the newest is shed, the old stays
+    assert "cannot keep up with 3 connections" in new.shed_with[0]
+    assert server.overloaded(middle, 2.5) is False and len(new.shed_with) == 1  # within the grace: no second shed
+    assert server.overloaded(old, 4.5) is True  # twice the limit behind: it goes itself
+    server._open = [old, middle]  # type: ignore[list-item]
+    assert server.overloaded(middle, 2.1) is True  # the newest falls behind: it goes
+    clock[0] += srv.SHED_GRACE_S
+    assert server.overloaded(old, 2.1) is False and len(middle.shed_with) == 1  # after the grace, the next newest
+    assert old.shed_with == []

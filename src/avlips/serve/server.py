@@ -129,6 +129,8 @@ class LipsServer:
         self.refused = 0
         self.served = 0
         self._sockets: set[web.WebSocketResponse] = set()
+        self._open: list[_Connection] = []  # in the order they came
+        self._last_shed = -math.inf
 
     async def close_all(self) -> None:
         """Close every open WebSocket with 1001 (going away): the clients learn at once that the server stops, and
@@ -215,12 +217,36 @@ class LipsServer:
         self.connections += 1
         self.served += 1
         self._sockets.add(ws)
+        connection = _Connection(self, ws)
+        self._open.append(connection)
         try:
-            await _Connection(self, ws).run()
+            await connection.run()
         finally:
             self.connections -= 1
             self._sockets.discard(ws)
+            self._open.remove(connection)
         return ws
+
+    def overloaded(self, connection: _Connection, lag_s: float) -> bool:
+        """``connection``'s conversion is ``lag_s`` behind its audio, beyond the limit: whether it must close now.
+
+        The connections share the cores and fall behind together, so closing each as it crosses the limit closed
+        them all at once (eight real-time clients on two cores). Instead the newest connection goes: at once if it
+        is ``connection`` itself, else it is shed and the others are given :data:`SHED_GRACE_S` to catch up before
+        another goes; a connection twice the limit behind goes regardless.
+        """
+        max_queue = self.settings.limits.max_queue_s
+        newest = self._open[-1] if self._open else connection
+        if newest is connection or lag_s > 2.0 * max_queue:
+            return True
+        now = time.monotonic()
+        if now - self._last_shed >= SHED_GRACE_S:
+            self._last_shed = now
+            newest.shed(
+                ProtocolError("overloaded", f"the server cannot keep up with {len(self._open)} connections: the "
+                              "newest is closed so that the others keep up")  # fmt: skip
+            )
+        return False
 
     def app(self) -> web.Application:
         """The aiohttp application."""
@@ -240,6 +266,10 @@ async def _refuse(ws: web.WebSocketResponse, exc: ProtocolError) -> None:
     with contextlib.suppress(ConnectionError, RuntimeError):
         await ws.send_str(error_message(exc.code, str(exc)))
     await ws.close(code=exc.close_code, message=exc.code.encode())
+
+
+#: Seconds the other connections are given to catch up after the newest was shed for load (:meth:`overloaded`).
+SHED_GRACE_S = 2.0
 
 
 class _Connection:
@@ -262,6 +292,13 @@ class _Connection:
         self.first_audio: float | None = None
         self.received_s = 0.0
         self.failed: ProtocolError | None = None
+
+    def shed(self, exc: ProtocolError) -> None:
+        """Close this connection for the server's load (from another connection's handler, in the event loop)."""
+        if self.failed is None:
+            self.failed = exc
+            log.warning("shedding a connection: %s", exc)
+            self.pipelines.add(asyncio.ensure_future(_refuse(self.ws, exc)))
 
     async def run(self) -> None:
         sender = asyncio.create_task(self._send_loop())
@@ -370,7 +407,7 @@ class _Connection:
                 f"the audio runs {ahead:.1f} s ahead of the wall clock (at most {self.limits.max_audio_ahead_s:g} s): "
                 "send it at the pace it is captured",
             )
-        if session.queued_s > self.limits.max_queue_s:
+        if session.queued_s > self.limits.max_queue_s and self.server.overloaded(self, session.queued_s):
             raise ProtocolError(
                 "overloaded", f"the conversion is {session.queued_s:.1f} s behind the audio received: the server "
                 "cannot keep up (too many connections for its cores?)"
