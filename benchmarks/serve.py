@@ -87,9 +87,12 @@ def _speech(seconds: float) -> np.ndarray:
 async def _client(url: str, x: np.ndarray, index: int) -> dict[str, Any]:
     """One connection playing ``x`` at its pace (examples/ws_client.py's stream), summarised."""
     sys.path.insert(0, str(ROOT / "examples"))
-    from ws_client import stream
+    from ws_client import Refused, stream
 
-    info = await stream(url.replace("http", "ws") + "ws", x, RATE, client=f"bench {index}")
+    try:
+        info = await stream(url.replace("http", "ws") + "ws", x, RATE, client=f"bench {index}")
+    except Refused as refused:  # the server closed it (overloaded: shed)
+        return {"refused": str(refused)}
     ms = info["latency_ms"][: max(1, info["latency_ms"].size - 100)]  # the last frames wait for the end
     stats = info.get("stats", [])
     cpu = [s["cpu_share"] for s in stats[1:-1]] or [s["cpu_share"] for s in stats]
@@ -128,6 +131,9 @@ def clients(args: argparse.Namespace) -> None:
         f"{args.load0:.1f}/{os.getloadavg()[0]:.1f}, {os.cpu_count()} cores)"
     )
     for i, r in enumerate(results):
+        if "refused" in r:
+            print(f"  connection {i}: {r['refused']}")
+            continue
         print(
             f"  connection {i}: latency median {r['p50']:.1f} ms, p99 {r['p99']:.1f} ms, max {r['max']:.1f} ms "
             f"(algorithmic {r['algorithmic']} ms); {r['frames']} frames; CPU share {r['cpu_share']:.3f} of a core "

@@ -25,6 +25,10 @@ from avlips.media import read_audio
 from avlips.serve.protocol import audio_message, hello_message
 
 
+class Refused(Exception):
+    """The server refused the session or closed it with an error (busy, overloaded, ...)."""
+
+
 async def stream(
     url: str, samples: np.ndarray, rate: int, *, chunk_ms: float = 10.0, jsonl: bool = False, client: str = "ws_client"
 ) -> dict:
@@ -37,7 +41,7 @@ async def stream(
         await ws.send_str(hello_message(rate, mode="speech", assets=False, client=client))
         ready = json.loads((await ws.receive()).data)
         if ready.get("type") != "ready":
-            raise SystemExit(f"server refused: {ready}")
+            raise Refused(f"the server refused: {ready.get('code')}: {ready.get('message')}")
         info["ready"] = ready
 
         async def receive() -> None:
@@ -60,16 +64,19 @@ async def stream(
                 elif m["type"] in ("stats", "end", "error", "note"):
                     info.setdefault(m["type"], []).append(m)
                     if m["type"] == "error":
-                        raise SystemExit(f"the server refused: {m['code']}: {m['message']}")
+                        raise Refused(f"the server refused: {m['code']}: {m['message']}")
 
         reader = asyncio.create_task(receive())
         t0 = time.perf_counter()
         for seq, i in enumerate(range(0, samples.size, chunk)):
             # a live source delivers each chunk when its last sample is captured (the server refuses faster)
             await asyncio.sleep(max(0.0, t0 + (i + chunk) / rate - time.perf_counter()))
+            if reader.done():  # the server closed the session (its error is raised below)
+                break
             await ws.send_bytes(audio_message(samples[i : i + chunk], seq=seq, capture_ms=time.perf_counter() * 1e3))
         info["send_late_s"] = time.perf_counter() - (t0 + samples.size / rate)  # behind the pace at the end?
-        await ws.send_str(json.dumps({"type": "end"}))
+        if not reader.done():
+            await ws.send_str(json.dumps({"type": "end"}))
         await reader
     info["latency_ms"] = np.asarray(latencies)
     return info
@@ -84,7 +91,10 @@ def main() -> None:
     p.add_argument("--jsonl", action="store_true", help="print each frame as a JSON line on stdout")
     args = p.parse_args()
     samples = np.asarray(read_audio(args.audio, sample_rate=args.rate).samples, dtype=np.float32)
-    info = asyncio.run(stream(args.url, samples, args.rate, chunk_ms=args.chunk_ms, jsonl=args.jsonl))
+    try:
+        info = asyncio.run(stream(args.url, samples, args.rate, chunk_ms=args.chunk_ms, jsonl=args.jsonl))
+    except Refused as exc:
+        raise SystemExit(str(exc)) from None
     ready = info["ready"]
     ms = info["latency_ms"][:-40]  # the last frames come out only when the stream ends
     lat = {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99))} if ms.size else {}

@@ -672,9 +672,13 @@ def test_an_overloaded_server_sheds_its_newest_connection_not_all(monkeypatch: p
     class Stub:
         def __init__(self) -> None:
             self.shed_with: list[str] = []
+            self.failed: Exception | None = None
+            self.lag_mark: tuple[float, float] | None = None
+            self.lag_growing = True
 
         def shed(self, exc: Exception) -> None:
             self.shed_with.append(str(exc))
+            self.failed = exc
 
     server = LipsServer(None, ServeSettings(limits=Limits(max_queue_s=2.0)))  # type: ignore[arg-type]
     old, middle, new = Stub(), Stub(), Stub()
@@ -683,10 +687,13 @@ def test_an_overloaded_server_sheds_its_newest_connection_not_all(monkeypatch: p
     monkeypatch.setattr(srv.time, "monotonic", lambda: clock[0])
     assert server.overloaded(old, 2.5) is False and len(new.shed_with) == 1  # the newest is shed, the old stays
     assert "cannot keep up with 3 connections" in new.shed_with[0]
-    assert server.overloaded(middle, 2.5) is False and len(new.shed_with) == 1  # within the grace: no second shed
-    assert server.overloaded(old, 4.5) is True  # twice the limit behind: it goes itself
-    server._open = [old, middle]  # type: ignore[list-item]
-    assert server.overloaded(middle, 2.1) is True  # the newest falls behind: it goes
+    assert server.overloaded(middle, 2.5) is False and middle.shed_with == []  # within the grace: nobody goes
+    assert server.overloaded(old, 2.0 * srv.SHED_CAP + 0.5) is True  # far behind: it goes itself
     clock[0] += srv.SHED_GRACE_S
-    assert server.overloaded(old, 2.1) is False and len(middle.shed_with) == 1  # after the grace, the next newest
+    assert server.overloaded(old, 2.6) is False and middle.shed_with == []  # catching up (lag not grown): none goes
+    clock[0] += srv.SHED_GRACE_S
+    # still falling behind: the next newest goes (the one shed before is still open, its close not yet answered)
+    assert server.overloaded(old, 3.5) is False and len(middle.shed_with) == 1 and len(new.shed_with) == 1
+    clock[0] += srv.SHED_GRACE_S
+    assert server.overloaded(old, 4.0) is True  # the last one left, falling behind: it goes itself
     assert old.shed_with == []

@@ -231,21 +231,30 @@ class LipsServer:
         """``connection``'s conversion is ``lag_s`` behind its audio, beyond the limit: whether it must close now.
 
         The connections share the cores and fall behind together, so closing each as it crosses the limit closed
-        them all at once (eight real-time clients on two cores). Instead the newest connection goes: at once if it
-        is ``connection`` itself, else it is shed and the others are given :data:`SHED_GRACE_S` to catch up before
-        another goes; a connection twice the limit behind goes regardless.
+        them all at once (eight real-time clients on two cores). Instead one connection goes at a time, the newest
+        (``connection`` itself, or another, shed), and the others are given :data:`SHED_GRACE_S` to catch up before
+        the next goes, and none goes while the one reporting is catching up (its lag lower than a grace period
+        before: its backlog drains); one :data:`SHED_CAP` times the limit behind goes regardless.
         """
-        max_queue = self.settings.limits.max_queue_s
-        newest = self._open[-1] if self._open else connection
-        if newest is connection or lag_s > 2.0 * max_queue:
+        if lag_s > SHED_CAP * self.settings.limits.max_queue_s:
             return True
         now = time.monotonic()
-        if now - self._last_shed >= SHED_GRACE_S:
-            self._last_shed = now
-            newest.shed(
-                ProtocolError("overloaded", f"the server cannot keep up with {len(self._open)} connections: the "
-                              "newest is closed so that the others keep up")  # fmt: skip
-            )
+        mark = connection.lag_mark  # its lag a grace period ago: is it still falling behind, or catching up?
+        if mark is None or now - mark[0] >= SHED_GRACE_S:
+            if mark is not None:
+                connection.lag_growing = lag_s > mark[1] + SHED_GROWTH * self.settings.limits.max_queue_s
+            connection.lag_mark = (now, lag_s)
+        if not connection.lag_growing or now - self._last_shed < SHED_GRACE_S:
+            return False  # catching up its backlog, or the last one shed is still taking effect
+        self._last_shed = now
+        going = [c for c in self._open if c.failed is None]  # (one shed stays open until its close is answered)
+        newest = going[-1] if going else connection
+        if newest is connection:
+            return True
+        newest.shed(
+            ProtocolError("overloaded", f"the server cannot keep up with {len(going)} connections: the newest "
+                          "is closed so that the others keep up")  # fmt: skip
+        )
         return False
 
     def app(self) -> web.Application:
@@ -269,7 +278,11 @@ async def _refuse(ws: web.WebSocketResponse, exc: ProtocolError) -> None:
 
 
 #: Seconds the other connections are given to catch up after the newest was shed for load (:meth:`overloaded`).
-SHED_GRACE_S = 2.0
+SHED_GRACE_S = 1.0
+#: A connection this many times the queue limit behind is closed whatever the others do.
+SHED_CAP = 3.0
+#: How much (in queue limits) a connection's lag must grow over a grace period for it to count as falling behind.
+SHED_GROWTH = 0.1
 
 
 class _Connection:
@@ -292,6 +305,8 @@ class _Connection:
         self.first_audio: float | None = None
         self.received_s = 0.0
         self.failed: ProtocolError | None = None
+        self.lag_mark: tuple[float, float] | None = None  # (time, lag) of its overload, for LipsServer.overloaded
+        self.lag_growing = True
 
     def shed(self, exc: ProtocolError) -> None:
         """Close this connection for the server's load (from another connection's handler, in the event loop)."""
@@ -450,7 +465,9 @@ class _Connection:
 
         def work() -> list[str]:
             try:
-                return list(fn(*args))
+                # a connection closed (shed for load, or failed) converts nothing more of what it had queued: its
+                # backlog would take the cores the others need to catch up
+                return [] if self.failed is not None else list(fn(*args))
             finally:
                 session.queued_s -= queued
 
