@@ -252,8 +252,11 @@ class LipsServer:
         if newest is connection:
             return True
         newest.shed(
-            ProtocolError("overloaded", f"the server cannot keep up with {len(going)} connections: the newest "
-                          "is closed so that the others keep up")  # fmt: skip
+            ProtocolError(
+                "overloaded",
+                f"the server cannot keep up with {len(going)} connections: the newest "
+                "is closed so that the others keep up",
+            )  # fmt: skip
         )
         return False
 
