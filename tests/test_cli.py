@@ -378,3 +378,22 @@ def test_a_command_that_went_on_after_a_swallowed_stop_does_not_pass_for_finishe
         monkeypatch.setattr(cli, "_run_score", carried_on)
         assert cli.main(["score", str(tmp_path / "m.npz"), str(tmp_path), "-o", str(tmp_path / "r")]) == status
         assert capsys.readouterr().err.strip() == f"avlips: {word}"
+
+
+def test_an_interrupted_extract_ends_with_one_failure_event(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With --progress json the stream ends with exactly one done or failure event, the extract's own stop too."""
+    import avlips.corpus as corpus
+    from avlips.cli import main
+
+    def stopped(*args: object, **kwargs: object) -> None:
+        summary = corpus.ExtractSummary([], tmp_path / "out" / "manifest.json", 1.0, 1, {}, {}, [], True, 3)
+        raise corpus.ExtractInterrupted(summary, terminated=True)
+
+    monkeypatch.setattr(corpus, "extract_corpus", stopped)
+    assert main(["extract", str(tmp_path), "-o", str(tmp_path / "out"), "--progress", "json"]) == 143
+    events = [json.loads(line) for line in capsys.readouterr().err.splitlines()]
+    finals = [e for e in events if e["type"] in ("done", "failure")]
+    assert finals == [{"type": "failure", "reason": "terminated"}] and events[-1] == finals[0], events
+    assert any(e["type"] == "log" and "run the same command to go on" in e["message"] for e in events)

@@ -179,6 +179,16 @@ def test_a_full_disk_is_said_of_the_output(tmp_path: Path) -> None:
         raise OSError(errno.ENOSPC, "No space left on device")
     assert info.value.filename == str(target) and not target.exists()
     assert list(tmp_path.iterdir()) == []
+    # an error that is not the output's (no file named, not a full disk) is left as it is
+    with pytest.raises(OSError) as other, atomic_path(target) as tmp:
+        raise BrokenPipeError(errno.EPIPE, "Broken pipe")
+    assert other.value.filename is None
+    # the rename onto a folder: said once, of the output
+    (tmp_path / "dir.csv").mkdir()
+    (tmp_path / "dir.csv" / "x").write_text("")
+    with pytest.raises(OSError) as rename, atomic_path(tmp_path / "dir.csv") as tmp:
+        tmp.write_text("rows")
+    assert rename.value.filename == str(tmp_path / "dir.csv") and rename.value.filename2 is None
 
 
 def test_what_is_no_file_to_read_is_said_as_what_it_is(tmp_path: Path) -> None:

@@ -621,6 +621,17 @@ def test_serve_command_listens_answers_and_stops(
         proc.send_signal(signal.SIGTERM)  # a service manager's stop: a clean shutdown, exit status 0, said
         assert proc.wait(timeout=30) == 0
     assert proc.stderr is not None and "stopped (SIGTERM)" in proc.stderr.read()
+    # a signal while it starts (importing, loading the model): the same clean stop, naming the signal
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        proc = subprocess.Popen([*cmd, "--progress", "json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)  # fmt: skip
+        assert proc.stderr is not None
+        assert '"type": "start"' in proc.stderr.readline()  # the command has begun
+        time.sleep(0.5)  # within its start-up (its imports and the model's load take longer)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0 and f"stopped ({sig.name})" in err, (sig, out, err)
+        assert '"type": "done"' in err and "failure" not in err
 
 
 @pytest.mark.realdata

@@ -1122,9 +1122,23 @@ def test_json_lines_that_fail_to_write_are_removed_and_said_of_the_file(
     assert not out.exists()
 
 
+@pytest.mark.realdata
+def test_live_notes_a_face_video_longer_than_the_speech(grid_model: Any, grid_clip: Path, tmp_path: Path) -> None:
+    """The stream ends with the speech, before the video: its length is the container's, and the note animate
+    gives is given (it had been left out: only the frames streamed were counted)."""
+    from avlips.media import Audio, read_audio, write_audio
+    from avlips.streaming.live import run_live
+
+    sound = read_audio(grid_clip, sample_rate=16000)
+    short = tmp_path / "short.wav"
+    write_audio(short, Audio(sound.samples[:24000], 16000))
+    report = run_live(grid_model, short, video=grid_clip, lookahead_ms=50)
+    assert any("short.wav (1.50 s)" in n and "differ in length" in n for n in report.notes), report.notes
+
+
 def test_live_times_video_frames_as_the_offline_reader_does(monkeypatch: pytest.MonkeyPatch) -> None:
     """Timestamps while they increase; from the first that does not (all 0, or missing) the index at the frame rate
-    from the first frame, as media.read_video times them (a file whose timestamps were all 0 gave one frame)."""
+    from the first frame, as media.read_video times a file whose timestamps are all bad (all 0 gave one frame)."""
     import avlips.media
     from avlips.streaming.live import _video_frames
 
@@ -1133,6 +1147,8 @@ def test_live_times_video_frames_as_the_offline_reader_does(monkeypatch: pytest.
         ([1.0, 1.04, 1.08], [0.5, 0.54, 0.58]),
         ([1.0, 1.0, 1.0, 1.0], [0.5, 0.54, 0.58, 0.62]),
         ([None, None, None], [-0.5, -0.46, -0.42]),
+        # midway: the earlier timestamps stay (a stream cannot look ahead), then the index; frames behind them drop
+        ([1.0, 1.04, 1.12, 1.16, 1.16, 1.20], [0.5, 0.54, 0.62, 0.66, 0.70]),
     ):
         monkeypatch.setattr(avlips.media, "iter_video", lambda path, s=stamps: iter([(t, frame) for t in s]))
         span: list[float] = []

@@ -12,6 +12,7 @@ a bar on a terminal, else a plain line every 10 % or 5 s; ``json``: one JSON obj
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import os
 import sys
@@ -227,13 +228,9 @@ def _run_extract(args: argparse.Namespace) -> int:
     except ExtractInterrupted as stop:
         show(stop.summary)
         why = "terminated" if stop.terminated else "interrupted"
-        text = f"{why}; the manifest lists the recordings done: run the same command to go on"
-        from avlips import progress
-
-        if progress.style() == "json":
-            progress.emit("failure", reason=text)
-        else:
-            print(f"avlips: {text}", file=sys.stderr)
+        # (a log line: the command's one final event, the failure, comes from main)
+        _line(f"avlips: {why}; the manifest lists the recordings done: run the same command to go on", stderr=True,
+              level="warning")  # fmt: skip
         return 143 if stop.terminated else 130
     show(summary)
     return 0 if summary.ok else 1
@@ -1017,6 +1014,21 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_serve(args: argparse.Namespace) -> int:
+    from avlips.signals import Terminated, forget_stop
+
+    try:
+        signal_name = _serve_until_stopped(args)
+    except KeyboardInterrupt as exc:  # before the loop's own handlers were in place (imports, loading the model)
+        signal_name = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+    forget_stop()  # for a server either signal is its normal end, not a command cut short
+    if not args.quiet:
+        # exit status 0, as service managers expect of SIGTERM
+        _line(f"stopped ({signal_name or 'the server ended'})", stderr=True)
+    return 0
+
+
+def _serve_until_stopped(args: argparse.Namespace) -> str | None:
+    """``serve`` with the command's settings; the name of the signal that stopped it."""
     from avlips.serve.protocol import Limits
     from avlips.serve.server import serve
     from avlips.serve.session import ServeSettings
@@ -1039,23 +1051,16 @@ def _run_serve(args: argparse.Namespace) -> int:
             if info.get("note"):
                 _note(args, info["note"])
 
-    try:
-        signal_name = serve(
-            args.model,
-            host=args.host,
-            port=args.port,
-            settings=settings,
-            avatar=args.avatar,
-            allow_origins=args.allow_origin,
-            public=args.public,
-            on_ready=ready,
-        )
-    except KeyboardInterrupt:  # (before the loop's own handlers were in place)
-        signal_name = "SIGINT"
-    if not args.quiet:
-        # a server's stop is its normal end: exit status 0, as service managers expect of SIGTERM
-        _line(f"stopped ({signal_name or 'the server ended'})", stderr=True)
-    return 0
+    return serve(
+        args.model,
+        host=args.host,
+        port=args.port,
+        settings=settings,
+        avatar=args.avatar,
+        allow_origins=args.allow_origin,
+        public=args.public,
+        on_ready=ready,
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -1099,12 +1104,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     from avlips.signals import Terminated, check_not_stopped, sigterm_stops
 
     before = os.environ.get(progress.ENV)
+    log_lines = progress.LogLines(logging.ERROR if args.quiet else logging.WARNING)  # (-q: errors only)
     progress.set_style(args.progress)  # in the environment: worker processes follow it
-    progress.emit("start", command=args.command, version=__version__)
-    # Native libraries' log lines (mediapipe's, wherever it is used: the tracker, the synthetic face's rig) are
-    # dropped for the whole command; everything else on stderr passes.
-    progress.NATIVE_LOGS.acquire()
     try:
+        progress.emit("start", command=args.command, version=__version__)
+        # Native libraries' log lines (mediapipe's, wherever it is used: the tracker, the synthetic face's rig) are
+        # dropped for the whole command; everything else on stderr passes. (Inside the try: a Ctrl-C this early is
+        # an interrupted command too, not a traceback.)
+        progress.NATIVE_LOGS.acquire()
+        for name in progress.LOGGERS:  # warnings of the server and its HTTP layer as the command's own lines
+            logging.getLogger(name).addHandler(log_lines)
         with warnings.catch_warnings():
             if args.quiet:
                 warnings.simplefilter("ignore")  # errors only
@@ -1121,7 +1130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if status == 0:
             progress.emit("done")
         else:
-            progress.emit("failure", reason=f"exit status {status}")
+            why = {130: "interrupted", 143: "terminated"}.get(status, f"exit status {status}")
+            progress.emit("failure", reason=why)
         return status
     except AvlipsError as exc:
         return _fail(f"{exc}")
@@ -1139,6 +1149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"avlips: {why}", file=sys.stderr)
         return 143 if isinstance(exc, Terminated) else 130
     finally:
+        for name in progress.LOGGERS:
+            logging.getLogger(name).removeHandler(log_lines)
         progress.NATIVE_LOGS.release()
         if before is None:
             os.environ.pop(progress.ENV, None)

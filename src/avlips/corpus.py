@@ -93,7 +93,7 @@ from avlips.fileio import (
 )
 from avlips.progress import progress
 from avlips.samples import JpegCrops, jpeg_bytes_bound
-from avlips.signals import Terminated, die_with_parent, sigterm_stops
+from avlips.signals import Terminated, check_not_stopped, die_with_parent, sigterm_stops
 from avlips.streams import on_screen, resample_to_times
 from avlips.timing import Laps
 
@@ -1274,6 +1274,7 @@ def extract_corpus(
                 finally:
                     for rec, target, outcome in pool.stop():  # finished as the run was stopped
                         finish(rec, target, outcome)
+            check_not_stopped()  # a stop a library swallowed is a stop: the manifest below says so
     except BaseException as exc:
         # Ctrl-C, SIGTERM, or workers that cannot start: the manifest still lists what was done, and only that.
         entries = [statuses[r.id] for r in recs if statuses[r.id].status]

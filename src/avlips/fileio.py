@@ -8,6 +8,7 @@ Loading never allows pickles and checks the kind and version before anything els
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import math
@@ -126,9 +127,22 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         os.replace(tmp, target)
     except BaseException as exc:
         tmp.unlink(missing_ok=True)
-        if isinstance(exc, OSError) and exc.filename in (None, str(tmp), tmp):
-            exc.filename = str(target)  # a full disk is said of the output, not of its temporary file or of nothing
+        if isinstance(exc, OSError):
+            _name_the_output(exc, tmp, target)
         raise
+
+
+#: The errors of a write that fails for want of room (said of the output when they name no file).
+_NO_ROOM = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+def _name_the_output(exc: OSError, tmp: Path, target: Path) -> None:
+    """Make ``exc`` name the output where it names its temporary file (``os.replace`` names both), or where it is
+    a full disk that names nothing; other errors (an input's, a pipe's) are left as they are."""
+    if exc.filename in (str(tmp), tmp) or (exc.filename is None and exc.errno in _NO_ROOM):
+        exc.filename = str(target)
+    if exc.filename2 in (str(tmp), tmp, str(target), target):
+        exc.filename2 = None
 
 
 @contextmanager

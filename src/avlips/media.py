@@ -270,6 +270,15 @@ def video_rate(path: PathLike) -> float | None:
         return _nominal_fps(_video_stream(container, path))
 
 
+def video_duration(path: PathLike) -> float | None:
+    """The video stream's duration as its container declares it, in seconds (nothing decoded), or None."""
+    with _open(path) as container:
+        stream = _video_stream(container, path)
+        if stream.duration is not None and stream.time_base is not None:
+            return float(stream.duration * stream.time_base)
+        return None if container.duration is None else float(container.duration) / av.time_base
+
+
 #: The frame rates a container may declare and be believed (``--fps``'s range): a file declaring 1000 fps for frames
 #: 40 ms apart is read by its frames' times instead.
 PLAUSIBLE_FPS = (1.0, 240.0)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import atexit
 import io
 import json
+import logging
 import os
 import re
 import select
@@ -299,6 +300,20 @@ def message(text: str, *, level: str = "info") -> None:
         else:  # no bar was ever drawn (tqdm is imported with the first; its import costs 40 ms of start-up)
             print(text, file=sys.stderr)
         sys.stderr.flush()
+
+
+class LogLines(logging.Handler):
+    """Log records as :func:`message` lines (``avlips: warning: ...``; a log event in ``json``): the server's
+    warnings, and aiohttp's, had reached stderr as Python's bare last-resort lines, plain text in the json style."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        level = "warning" if record.levelno >= logging.WARNING else "info"
+        text = record.getMessage()
+        message(text if style() == "json" else f"avlips: {level}: {text}", level=level)
+
+
+#: The loggers of avlips and of the libraries whose records a command shows (:class:`LogLines`).
+LOGGERS = ("avlips", "aiohttp")
 
 
 def _fraction(done: int, total: int | None) -> str:

@@ -28,6 +28,11 @@ def stop_received() -> int | None:
     return _received[0] if _received else None
 
 
+def forget_stop() -> None:
+    """A stop the command took as its normal end (``serve``): :func:`check_not_stopped` no longer raises it."""
+    _received.clear()
+
+
 def check_not_stopped() -> None:
     """Raise the exception of a stop signal received within :func:`sigterm_stops` (:class:`Terminated` for SIGTERM,
     KeyboardInterrupt for Ctrl-C), in case the one its handler raised was swallowed; not while that exception is

@@ -130,14 +130,21 @@ class LipsServer:
         self.served = 0
         self._sockets: set[web.WebSocketResponse] = set()
         self._open: list[_Connection] = []  # in the order they came
+        self.stopping = False
         self._last_shed = -math.inf
 
-    async def close_all(self) -> None:
-        """Close every open WebSocket with 1001 (going away): the clients learn at once that the server stops, and
-        the connections end before the runner's shutdown (it had waited 35 s for them)."""
-        for ws in list(self._sockets):
+    async def close_all(self, timeout: float = 2.0) -> None:
+        """Close every open WebSocket with 1001 (going away), all at once and within ``timeout`` (a close waits for
+        the client's answer): the clients learn at once that the server stops, and the connections end before the
+        runner's shutdown (it had waited 35 s for them). No connection is taken after this."""
+        self.stopping = True
+
+        async def close(ws: web.WebSocketResponse) -> None:
             with contextlib.suppress(Exception):
                 await ws.close(code=WSCloseCode.GOING_AWAY, message=b"server stopping")
+
+        if self._sockets:  # (not cancelled at the timeout: a close cut short would reach the client as 1006)
+            await asyncio.wait([asyncio.ensure_future(close(ws)) for ws in list(self._sockets)], timeout=timeout)
 
     # -------------------------------------------------------------------------------------- who may connect
     def allowed_hosts(self, port: int | None = None) -> set[str]:
@@ -209,6 +216,9 @@ class LipsServer:
         # a kind's limit and that, the protocol replies with an error first
         ws = web.WebSocketResponse(max_msg_size=2 * limits.max_message_bytes, compress=False, heartbeat=30.0)
         await ws.prepare(request)
+        if self.stopping:
+            await ws.close(code=WSCloseCode.GOING_AWAY, message=b"server stopping")
+            return ws
         if self.connections >= limits.max_connections:
             self.refused += 1
             await _refuse(ws, ProtocolError("busy", f"the server serves {limits.max_connections} connections at once; "

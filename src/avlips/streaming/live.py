@@ -206,9 +206,11 @@ def _video_frames(
 ) -> Iterator[tuple[float, np.ndarray]]:
     """The frames of ``path`` on the audio clock (``start``: the audio track's first sample on the file's clock).
 
-    As the offline reader (:func:`avlips.media.read_video`) times them: by their timestamps while these increase,
-    and from the first one that does not (or is missing) by their index at ``fps`` from the first frame's (a file
-    whose timestamps are all 0 had given one frame, and no AUs). ``span`` receives the first and last time given.
+    By their timestamps while these increase, and from the first one that does not (or is missing) by their index
+    at ``fps`` from the first frame's: for a file whose timestamps are all 0 or missing that is the offline reader's
+    timing (:func:`avlips.media.read_video`; such a file had given one frame here, and no AUs). A file whose
+    timestamps fail midway keeps its earlier ones here, where the offline reader, which sees them all first, retimes
+    every frame: a stream cannot look ahead. ``span`` receives the first and last time given.
     """
     from avlips.media import iter_video
 
@@ -433,8 +435,11 @@ def run_live(
         report.notes[:0] = notes
         if video is not None and len(video_span) == 2 and str(video) != str(audio):
             from avlips.animate import length_note
+            from avlips.media import video_duration
 
-            note = length_note(audio, report.duration, video, video_span[1] - video_span[0] + 1.0 / video_fps)
+            # the frames streamed end with the speech: a longer video's length is what its container declares
+            seen = video_span[1] - video_span[0] + 1.0 / video_fps
+            note = length_note(audio, report.duration, video, max(seen, video_duration(video) or 0.0))
             if note:
                 report.notes.append(note)
         if output is not None:
