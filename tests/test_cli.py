@@ -296,12 +296,12 @@ def test_quiet_prints_nothing_and_json_progress_is_json_only(synthetic: dict[str
     assert any(e["type"] == "log" and e["message"].startswith("EM iteration 3") for e in events)
     assert any(e["type"] == "progress" and e["stage"] == "EM" for e in events) and events[-1] == {"type": "done"}
     # where stdout carries the output (-o -), the commands' summaries go to stderr: JSON there too
-    for command, first_words in (("animate", "wrote standard output"), ("live", "")):
+    for command, first_words in (("animate", "wrote standard output"), ("live", "streamed ")):
         run = _avlips(command, str(model), "--audio", str(clip), "-o", "-", "--format", "pca", "--progress", "json")
         assert run.returncode == 0 and run.stdout.startswith("frame,time,pca_0"), run.stderr
         events = [json.loads(line) for line in run.stderr.splitlines()]  # every line is one JSON object
         logs = [e["message"] for e in events if e["type"] == "log"]
-        assert logs and all(m.startswith(first_words) for m in logs[-1:]), logs
+        assert any(m.startswith(first_words) for m in logs), logs  # the summary, as log events
         assert events[-1] == {"type": "done"}, command
 
 

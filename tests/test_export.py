@@ -88,7 +88,16 @@ def test_files_from_before_au_valid_read_as_every_frame_valid(tmp_path: Path) ->
     for frame in doc["frames"]:
         del frame["au_valid"]
     (tmp_path / "old.json").write_text(json.dumps(doc))
-    for name in ("old.csv", "old.json"):
+    from avlips.fileio import save_npz
+
+    meta = {"format": "trajectory", "version": 1, "fps": 25.0, "mode": "speech+au", "frame_count": 4,
+            "pca_columns": traj.pca_columns, "au_names": list(AU_NAMES), "meta": {}, "extra": ["au_valid"]}  # fmt: skip
+    assert traj.au is not None
+    # version 1 did not reserve the name: an extra array called au_valid is the user's there
+    save_npz(tmp_path / "old.npz", {"times": traj.times, "lips": traj.lips, "au": traj.au,
+                                    "au_valid": np.zeros(4, np.uint8)}, meta, compress=True)  # fmt: skip
+    assert "au_valid" in read_trajectory(tmp_path / "old.npz").extra
+    for name in ("old.csv", "old.json", "old.npz"):
         back = read_trajectory(tmp_path / name)
         assert back.au is not None and back.au_names == AU_NAMES, name
         np.testing.assert_array_equal(back.au, traj.au)
@@ -112,6 +121,11 @@ def test_au_valid_must_be_flags(tmp_path: Path) -> None:
     doc["frames"][1]["au_valid"] = 1
     (tmp_path / "bad.json").write_text(json.dumps(doc))
     with pytest.raises(FeatureError, match=r"bad\.json.*au_valid"):
+        read_trajectory(tmp_path / "bad.json")
+    doc["frames"][1]["au_valid"] = True
+    doc["version"] = True  # (True == 1 in Python)
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    with pytest.raises(FeatureError, match=r"bad\.json: trajectory version True is not supported"):
         read_trajectory(tmp_path / "bad.json")
 
 

@@ -277,7 +277,8 @@ def _read_json(path: Path) -> Trajectory:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         found = doc.get("format") if isinstance(doc, dict) else None
         raise FeatureError(f"{path}: not an avlips trajectory (format {found!r})")
-    if doc.get("version") not in READ_VERSIONS:
+    version = doc.get("version")
+    if type(version) is not int or version not in READ_VERSIONS:  # (True == 1 and 1.0 == 1 in Python)
         raise FeatureError(
             f"{path}: trajectory version {doc.get('version')!r} is not supported (supported: "
             f"{', '.join(map(str, READ_VERSIONS))})"
@@ -289,8 +290,8 @@ def _read_json(path: Path) -> Trajectory:
         au_names = tuple(doc.get("au_names") or ())
         au = np.array([f["au"] for f in frames], dtype=np.float64).reshape(len(frames), -1) if au_names else None
         valid = None
-        if au is not None and frames and AU_VALID in frames[0]:
-            flags = [f[AU_VALID] for f in frames]
+        if au is not None and frames and version >= 2:
+            flags = [f[AU_VALID] for f in frames]  # (every frame of a version-2 file with AUs has it)
             if not all(isinstance(v, bool) for v in flags):
                 raise ValueError(f"{AU_VALID} must be true or false in every frame")
             valid = np.array(flags, dtype=bool)
@@ -313,6 +314,8 @@ def _read_npz(path: Path) -> Trajectory:
     try:
         extra = {k: arrays[k] for k in meta.get("extra", [])}
         au_names = tuple(meta.get("au_names") or ())
+        # version 1 did not reserve the name: an extra array called au_valid there is the user's, not the mask
+        valid = arrays.get(AU_VALID) if au_names and meta.get("version") != 1 else None
         return Trajectory(
             times=arrays["times"],
             lips=arrays["lips"],
@@ -320,7 +323,7 @@ def _read_npz(path: Path) -> Trajectory:
             mode=str(meta["mode"]),
             au=arrays.get("au") if au_names else None,
             au_names=au_names or AU_NAMES,
-            au_valid=arrays.get(AU_VALID) if au_names else None,
+            au_valid=valid,
             meta=dict(meta.get("meta") or {}),
             extra=extra,
         )

@@ -14,7 +14,7 @@ _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 
 
 def jpeg_header_size(data: bytes | bytearray | memoryview) -> tuple[int, int]:
     """``(width, height)`` of the JPEG ``data`` from its frame header; ValueError saying why where there is none."""
-    data = bytes(data[:65536]) if len(data) > 65536 else bytes(data)  # the headers come first
+    data = bytes(data)  # (the frame header may follow large ICC or EXIF segments: read as far as it takes)
     if len(data) < 4 or data[0] != 0xFF or data[1] != 0xD8:
         raise ValueError("the payload is not a JPEG (no start-of-image marker)")
     i = 2

@@ -103,7 +103,7 @@ def decode_jpeg(data: np.ndarray, shape: tuple[int, int]) -> np.ndarray | None:
     from avlips.jpeg import jpeg_header_size
 
     try:
-        if jpeg_header_size(np.ascontiguousarray(data[:65536], dtype=np.uint8).tobytes()) != (shape[1], shape[0]):
+        if jpeg_header_size(np.ascontiguousarray(data, dtype=np.uint8).tobytes()) != (shape[1], shape[0]):
             return None
     except ValueError:
         return None

@@ -86,7 +86,7 @@ import numpy as np
 
 from avlips.blendshapes import ARKIT_MOUTH_NAMES
 from avlips.errors import InputShapeError
-from avlips.formats import check_extended_shapes
+from avlips.formats import EXTENDED_SHAPES, check_extended_shapes  # noqa: F401 - re-exported (they lived here)
 
 FEATURE_NAMES: tuple[str, ...] = ("open", "round", "spread", "press", "tuck")
 

@@ -63,6 +63,7 @@ def read_report(folder: str | os.PathLike[str]) -> dict[str, Any]:
         if not (
             isinstance(e, dict)
             and all(isinstance(e.get(k), str) for k in ("protocol", "mode", "criterion"))
+            and (e.get("mixtures") is None or type(e.get("mixtures")) is int)
             and (e.get("mse") is None or (isinstance(e.get("mse"), (int, float)) and math.isfinite(e["mse"])))
             and "mse" in e
         ):

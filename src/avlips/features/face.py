@@ -166,8 +166,8 @@ class FaceTracker:
             import mediapipe as mp  # slow import (~1 s): only when a tracker is made
 
             # mediapipe 0.10.14 calls protobuf's deprecated GetPrototype on every frame: a warning per frame that is
-            # theirs to mend, not the user's (a filter for that message alone, set once; thread-safe unlike a
-            # catch_warnings block around each frame, which serve's tracking threads would race on)
+            # theirs to mend, not the user's (a filter for that message alone: adding it again replaces it;
+            # thread-safe unlike a catch_warnings block around each frame, which serve's tracking threads race on)
             warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype\(\) is deprecated")
 
             self._mesh = mp.solutions.face_mesh.FaceMesh(
