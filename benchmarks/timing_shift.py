@@ -3,8 +3,8 @@
 The speech of the clips a model was not trained on (``avlips train ... --heldout K`` keeps their ids in the model) is
 converted as it is and delayed by 1.5 ms (24 samples at 16 kHz, a third of a 5 ms frame: what a resampler's delay or
 a capture's jitter gives), and the RMS difference of the two lips trajectories is reported over the first's RMS, per
-converter (the GMM with its MAP and soft mixture sequences, the network). A shift of the trajectory itself by 1.5 ms
-moves it by about 2.4 %; what a converter adds above that is its sensitivity to timing.
+converter (the GMM with its MAP and soft mixture sequences, the network), beside what delaying a converted trajectory
+itself by as much does: what a converter adds above that is its sensitivity to timing.
 
     python benchmarks/timing_shift.py MODEL [--clips 6] [--shift-samples 24]
 """
@@ -41,6 +41,7 @@ def main() -> None:
     if getattr(model, "neural", None) is not None:
         systems["neural"] = {"converter": "neural"}
     out: dict[str, list[float]] = {name: [] for name in systems}
+    shift_only: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
         for uid in held[: args.clips]:
             x = read_audio(data / f"{uid}.mpg", sample_rate=rate).samples
@@ -53,9 +54,15 @@ def main() -> None:
                 a, b = (convert_lips(model, i, "speech", **options) for i in inputs)  # type: ignore[arg-type]
                 n = min(len(a), len(b))
                 out[name].append(float(np.sqrt(np.mean((a[:n] - b[:n]) ** 2)) / np.sqrt(np.mean(a[:n] ** 2))))
+                if name == "neural" or (name == "gmm, soft" and "neural" not in systems):
+                    # the trajectory itself delayed: what the shift alone would do (linear interpolation)
+                    t = np.arange(len(a), dtype=np.float64)
+                    lag = args.shift_samples / rate * model.feature_config.frame_rate  # frames
+                    moved = np.stack([np.interp(t - lag, t, a[:, k]) for k in range(a.shape[1])], axis=1)
+                    shift_only.append(float(np.sqrt(np.mean((a - moved) ** 2)) / np.sqrt(np.mean(a**2))))
     print(f"a {1000 * args.shift_samples / rate:.2f} ms delay of the speech, {len(out[next(iter(out))])} clips:")
-    for name, values in out.items():
-        print(f"  {name:10s} lips moved by {100 * np.mean(values):.1f} % of their RMS (clips: "
+    for name, values in {**out, "the shift alone": shift_only}.items():
+        print(f"  {name:15s} lips moved by {100 * np.mean(values):.1f} % of their RMS (clips: "
               f"{', '.join(f'{100 * v:.1f}' for v in values)})")  # fmt: skip
 
 
