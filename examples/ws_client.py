@@ -78,6 +78,8 @@ async def stream(
         if not reader.done():
             await ws.send_str(json.dumps({"type": "end"}))
         await reader
+        if "end" not in info:  # the server went away (stopped: 1001) before the session's end
+            raise Refused(f"the server closed the session before its end (close code {ws.close_code})")
     info["latency_ms"] = np.asarray(latencies)
     return info
 

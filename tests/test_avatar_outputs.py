@@ -411,6 +411,9 @@ def test_live_writes_animates_formats_from_the_streamed_frames(
         main(["live", str(model_file), "--audio", str(clip), "--format", "rhubarb-json", "--extended-shapes", "GQ",
               "-o", str(tmp_path / "c.json")])  # fmt: skip
     assert usage.value.code == 2 and "extended shapes must be some of G, H, X" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as usage:
+        main(["score", str(model_file), str(tmp_path), "-o", str(tmp_path / "r"), "--modes", "speech,speech"])
+    assert usage.value.code == 2 and "modes repeat" in capsys.readouterr().err
     assert not (tmp_path / "t.csv").exists() and not (tmp_path / "c.json").exists()  # refused before any work
     from avlips.errors import MediaError
     from avlips.media import Audio, read_audio, write_audio

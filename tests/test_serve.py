@@ -632,6 +632,13 @@ def test_serve_command_listens_answers_and_stops(
         out, err = proc.communicate(timeout=60)
         assert proc.returncode == 0 and f"stopped ({sig.name})" in err, (sig, out, err)
         assert '"type": "done"' in err and "failure" not in err
+    # -q: errors only, but the URL is the command's output (with --port 0 nothing else tells the port)
+    proc = subprocess.Popen([*cmd, "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert line.startswith("serving http://127.0.0.1:") and proc.returncode == 0 and err == "", (line, err)
 
 
 @pytest.mark.realdata

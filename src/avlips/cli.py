@@ -673,6 +673,8 @@ def _modes(text: str) -> tuple[str, ...]:
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
         raise argparse.ArgumentTypeError(f"unknown mode {bad[0] if bad else text!r}; use some of {', '.join(MODES)}")
+    if len(set(modes)) != len(modes):
+        raise argparse.ArgumentTypeError(f"modes repeat in {text!r}; name each once")
     return modes
 
 
@@ -1042,14 +1044,18 @@ def _serve_until_stopped(args: argparse.Namespace) -> str | None:
     )
 
     def ready(url: str, info: dict[str, Any]) -> None:
-        if not args.quiet:
-            print(
-                f"serving {url} (converter {info['converter']}, algorithmic latency "
-                f"{info['algorithmic_latency_ms']:g} ms from speech); Ctrl-C stops",
-                flush=True,
-            )
-            if info.get("note"):
-                _note(args, info["note"])
+        from avlips import progress
+
+        # the URL is the command's output, not a message: said even with -q (with --port 0 nothing else tells it)
+        print(
+            f"serving {url} (converter {info['converter']}, algorithmic latency "
+            f"{info['algorithmic_latency_ms']:g} ms from speech); Ctrl-C stops",
+            flush=True,
+        )
+        progress.emit("serving", url=url, converter=info["converter"],
+                      algorithmic_latency_ms=info["algorithmic_latency_ms"])  # fmt: skip
+        if info.get("note"):
+            _note(args, info["note"])
 
     return serve(
         args.model,
