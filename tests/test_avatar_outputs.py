@@ -396,17 +396,18 @@ def test_live_writes_animates_formats_from_the_streamed_frames(
                                                                                       "neural")  # fmt: skip
     assert main(["live", str(model_file), "--audio", str(clip), "--format", "pca", "-o", "-", "-q"]) == 0
     assert capsys.readouterr().out.splitlines()[0].startswith("frame,time,pca_0")
-    for args, message in (
-        (["--fps", "30", "-o", str(tmp_path / "t.csv")], "--fps sets the frame rate of the avatar formats"),
-        (["--format", "arkit", "-o", str(tmp_path / "t.tsv")], "--format arkit writes .csv or .json files"),
-        (["-o", str(tmp_path / "x.mp4")], "live renders no video"),
-        (["--format", "arkit", "--extended-shapes", "GH", "-o", str(tmp_path / "t.csv")], "Rhubarb's option"),
-        (["--format", "gltf", "-o", str(tmp_path / "x.glb")], "needs --rig"),
-        (["--format", "gltf", "--rig", str(tmp_path / "x.glb"), "-o", "-"], "cannot go to standard output"),
+    # options that do not go together are usage errors (exit 2, as argparse's); outputs it cannot write, errors (1)
+    for args, message, status in (
+        (["--fps", "30", "-o", str(tmp_path / "t.csv")], "--fps sets the frame rate of the avatar formats", 2),
+        (["--format", "arkit", "-o", str(tmp_path / "t.tsv")], "--format arkit writes .csv or .json files", 1),
+        (["-o", str(tmp_path / "x.mp4")], "live renders no video", 1),
+        (["--format", "arkit", "--extended-shapes", "GH", "-o", str(tmp_path / "t.csv")], "Rhubarb's option", 2),
+        (["--format", "gltf", "-o", str(tmp_path / "x.glb")], "needs --rig", 2),
+        (["--format", "gltf", "--rig", str(tmp_path / "x.glb"), "-o", "-"], "cannot go to standard output", 1),
     ):
         code = main(["live", str(model_file), "--audio", str(clip), *args, "-q"])
         err = capsys.readouterr().err
-        assert code == 1 and message in err, err
+        assert code == status and message in err, (args, code, err)
     with pytest.raises(SystemExit) as usage:  # a value no option takes is a usage error, as argparse's own
         main(["live", str(model_file), "--audio", str(clip), "--format", "rhubarb-json", "--extended-shapes", "GQ",
               "-o", str(tmp_path / "c.json")])  # fmt: skip

@@ -603,7 +603,7 @@ def test_serve_command_listens_answers_and_stops(
 
     path = tmp_path / "model.npz"
     model.save(path)
-    assert main(["serve", str(path), "--host", "0.0.0.0"]) == 1
+    assert main(["serve", str(path), "--host", "0.0.0.0"]) == 2  # options that do not go together: usage error
     assert "--public" in capsys.readouterr().err
     with pytest.raises(SystemExit) as info:
         main(["serve", str(path), "--port", "70000"])

@@ -41,7 +41,7 @@ import numpy as np
 
 from avlips.avatar import shape_target
 from avlips.blas import one_blas_thread
-from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError, naming_model
+from avlips.errors import AvlipsError, FaceNotFoundError, MediaError, ModelFormatError, OptionsError, naming_model
 from avlips.export import AU_NAMES, Trajectory, check_fps, export_format, write_trajectory
 from avlips.features.audio import low_rate_note
 from avlips.features.config import FeatureConfig
@@ -1097,7 +1097,7 @@ def animate(
         given = [flag for flag, value in (("--avatar", avatar), ("--side-by-side", review or None),
                                           ("--renderer", renderer), ("--crf", crf)) if value is not None]  # fmt: skip
         if given:
-            raise AvlipsError(f"{', '.join(given)}: the options of a video output (.mp4); {output} is data ({fmt})")
+            raise OptionsError(f"{', '.join(given)}: the options of a video output (.mp4); {output} is data ({fmt})")
     if not to_stdout:
         sources = {"model": model, "audio": audio, "video": video, "avatar": avatar, "rig": rig}
         check_output(out, error=MediaError, inputs=sources)

@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any, TypeVar
 
 from avlips import __version__
-from avlips.errors import AvlipsError
+from avlips.errors import AvlipsError, OptionsError
 from avlips.formats import LIVE_FORMATS, OUTPUT_FORMATS, check_extended_shapes
 from avlips.model.gv import GV_METHODS
 from avlips.modes import MODES
@@ -1139,6 +1139,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             why = {130: "interrupted", 143: "terminated"}.get(status, f"exit status {status}")
             progress.emit("failure", reason=why)
         return status
+    except OptionsError as exc:  # options that do not go together: a usage error, as argparse's (exit status 2)
+        return _fail(f"{exc}", status=2)
     except AvlipsError as exc:
         return _fail(f"{exc}")
     except OSError as exc:
@@ -1164,15 +1166,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             os.environ[progress.ENV] = before
 
 
-def _fail(reason: str) -> int:
-    """Say why the command failed: one line on stderr (a failure event with --progress json); exit status 1."""
+def _fail(reason: str, *, status: int = 1) -> int:
+    """Say why the command failed: one line on stderr (a failure event with --progress json); exit ``status``."""
     from avlips import progress
 
     if progress.style() == "json":
         progress.emit("failure", reason=reason)
     else:
         print(f"avlips: error: {reason}", file=sys.stderr)
-    return 1
+    return status
 
 
 def _show_warning(

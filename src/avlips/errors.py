@@ -15,6 +15,11 @@ class AvlipsError(Exception):
     """Base class of every error avlips raises on bad input or bad use."""
 
 
+class OptionsError(AvlipsError):
+    """Options that do not go together (``--crf`` with a data output, ``--rig`` without ``--format gltf``): a usage
+    error, exit status 2 on the command line as argparse's own (a bad value of one option)."""
+
+
 class MediaError(AvlipsError):
     """A media file cannot be read or written: corrupt, empty, unsupported, or missing a needed track."""
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 
-from avlips.errors import AvlipsError
+from avlips.errors import OptionsError
 
 AVATAR_FORMATS = ("arkit", "visemes", "rhubarb-json", "rhubarb-tsv", "gltf")
 #: The avatar formats of Rhubarb Lip Sync's mouth cues (``--extended-shapes``; decided at ``visemes.CUE_RATE``).
@@ -58,12 +58,13 @@ def check_format_options(
     fmt: str | None, rig: str | os.PathLike[str] | None, extended_shapes: str | None = None
 ) -> None:
     """The options that belong to one format: ``--format gltf`` animates a head, ``--rig``, and nothing else takes
-    one; ``--extended-shapes`` is the Rhubarb formats'. AvlipsError for a mismatch (an option that would be ignored)."""
+    one; ``--extended-shapes`` is the Rhubarb formats'. OptionsError for a mismatch (an option that would be
+    ignored)."""
     if (fmt == "gltf") != (rig is not None):
-        raise AvlipsError(
+        raise OptionsError(
             "--format gltf needs --rig HEAD (a .glb or .gltf head with ARKit-named morph targets)"
             if rig is None
             else "--rig is the head of --format gltf"
         )
     if extended_shapes is not None and fmt not in RHUBARB_FORMATS:
-        raise AvlipsError("--extended-shapes is Rhubarb's option: it goes with --format rhubarb-json or rhubarb-tsv")
+        raise OptionsError("--extended-shapes is Rhubarb's option: it goes with --format rhubarb-json or rhubarb-tsv")

@@ -517,7 +517,7 @@ def check_bind(host: str, *, public: bool) -> None:
     AvlipsError
         A host that is not a loopback address or ``localhost``.
     """
-    from avlips.errors import AvlipsError
+    from avlips.errors import OptionsError
 
     if host == "localhost":
         return
@@ -526,7 +526,7 @@ def check_bind(host: str, *, public: bool) -> None:
     except ValueError:
         loopback = False
     if not loopback and not public:
-        raise AvlipsError(
+        raise OptionsError(
             f"--host {host}: the server would accept connections from other machines; add --public to mean it"
         )
 

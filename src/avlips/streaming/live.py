@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from avlips.avatar import shape_target
-from avlips.errors import AvlipsError, MediaError, naming_model
+from avlips.errors import AvlipsError, MediaError, OptionsError, naming_model
 from avlips.features.audio import low_rate_note
 from avlips.formats import AVATAR_FORMATS, LIVE_FORMATS, STDOUT, check_format_options
 from avlips.model.convert import neural_converter
@@ -354,7 +354,7 @@ def run_live(
     check_format_options(fmt, rig, extended_shapes)
     if fps is not None:
         if fmt not in AVATAR_FORMATS:
-            raise AvlipsError(
+            raise OptionsError(
                 "--fps sets the frame rate of the avatar formats (arkit, visemes, rhubarb-json, rhubarb-tsv, gltf); "
                 "the trajectory and the JSON lines have the converter's frames (200 a second)"
             )
