@@ -1009,7 +1009,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--max-connections",
         type=_positive_int,
-        help="concurrent connections (default: 4, serve.protocol.Limits; each takes about a fifth of a core)",
+        help="concurrent connections (default: 3, serve.protocol.Limits; each takes about a quarter of a core)",
     )
     _common(p)
     p.set_defaults(handler=_run_serve)

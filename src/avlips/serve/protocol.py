@@ -144,9 +144,10 @@ class Limits:
     max_queue_s
         Audio received but not yet converted: beyond it the compute cannot keep up (``overloaded``).
     max_connections
-        Concurrent WebSocket connections; one more is refused with ``busy``. Each takes about a fifth of a core
-        and the conversions share one interpreter: on the 2-core machine of the README, 4 keep up (processing p99
-        0.2-0.3 s), 6 barely (1.1-1.4 s), 8 fall behind together and are all closed as ``overloaded``.
+        Concurrent WebSocket connections; one more is refused with ``busy``. Each takes about a quarter of a core
+        (the GMM, the lip shape's ARKit weights and visemes, resampling from 48 kHz) and the conversions share one
+        interpreter: on the 2-core machine of the README, 3 real-time clients keep up (latency p99 0.2-0.35 s), 4
+        do not (two are shed) (``benchmarks/serve.py MODEL clients --connections N``).
     hello_timeout_s
         Time a client has to send its hello.
     idle_timeout_s
@@ -163,7 +164,7 @@ class Limits:
     burst_s: float = 2.0
     max_audio_ahead_s: float = 2.0
     max_queue_s: float = 2.0
-    max_connections: int = 4
+    max_connections: int = 3
     hello_timeout_s: float = 10.0
     idle_timeout_s: float = 30.0
 
