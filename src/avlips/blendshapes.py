@@ -62,6 +62,7 @@ full-scale noise. The minima are in ``E`` (0.01 E is about 1 mm on an adult face
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
@@ -214,6 +215,20 @@ def _quantities(x: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
+@functools.lru_cache(maxsize=16)
+def _cached_neutral(data: bytes) -> dict[str, np.ndarray]:
+    q = _quantities(np.frombuffer(data, dtype=np.float64).reshape(N_SHAPE_POINTS, 3))
+    for value in q.values():
+        value.setflags(write=False)  # (shared by every call)
+    return q
+
+
+def _neutral_quantities(neutral: np.ndarray) -> dict[str, np.ndarray]:
+    """:func:`_quantities` of a speaker's neutral shape, computed once per neutral: a live session measures a few
+    frames at a time, and the neutral's half of the work was done again for each chunk."""
+    return _cached_neutral(np.ascontiguousarray(neutral, dtype=np.float64).tobytes())
+
+
 def measures(shapes: np.ndarray, neutral: np.ndarray) -> np.ndarray:
     """Each name's measure (the module docstring's table): its change from the neutral shape, in ``E``.
 
@@ -234,7 +249,7 @@ def measures(shapes: np.ndarray, neutral: np.ndarray) -> np.ndarray:
     n = _check_shapes(neutral, "the neutral lip shape")
     if n.shape != (N_SHAPE_POINTS, 3):
         raise InputShapeError(f"the neutral lip shape must be ({N_SHAPE_POINTS}, 3), got {n.shape}")
-    q, q0 = _quantities(x), _quantities(n)
+    q, q0 = _quantities(x), _neutral_quantities(n)
     d = {k: q[k] - q0[k] for k in q}
     narrowing = -d["width"]
     opening = d["gap"]
@@ -270,6 +285,20 @@ def measures(shapes: np.ndarray, neutral: np.ndarray) -> np.ndarray:
     return np.stack([columns[name] for name in ARKIT_MOUTH_NAMES], axis=-1)
 
 
+@functools.lru_cache(maxsize=16)
+def _neutral_lip_measures(data: bytes, used: tuple[int, ...]) -> np.ndarray:
+    """The AU measures of a neutral shape (:func:`shape_action_units`'s reference), once per neutral."""
+    from avlips.features.action_units import lip_measures
+
+    n = np.frombuffer(data, dtype=np.float64).reshape(N_SHAPE_POINTS, 3)
+    mesh = np.zeros((1, MOUTH_CORNER_LEFT + 1, 3))
+    for k in used:
+        mesh[0, k] = n[column(k)]
+    out: np.ndarray = lip_measures(mesh)[0]
+    out.setflags(write=False)  # (shared by every call)
+    return out
+
+
 def shape_action_units(shapes: np.ndarray, neutral: np.ndarray) -> np.ndarray:
     """The four lip AUs of :mod:`avlips.features.action_units` measured on lip shapes, ``(T, 4)``.
 
@@ -294,7 +323,7 @@ def shape_action_units(shapes: np.ndarray, neutral: np.ndarray) -> np.ndarray:
 
     low = np.array([r[0] for r in AU_RANGES])
     high = np.array([r[1] for r in AU_RANGES])
-    m0 = lip_measures(on_face_mesh(n[None]))[0]
+    m0 = _neutral_lip_measures(np.ascontiguousarray(n, dtype=np.float64).tobytes(), used)
     out = np.empty((len(flat), len(AU_NAMES)))
     for lo in range(0, len(flat), 4096):  # bounded temporary memory for long recordings
         out[lo : lo + 4096] = (lip_measures(on_face_mesh(flat[lo : lo + 4096])) - m0) / FULL_CHANGE
