@@ -116,6 +116,9 @@ class AnimationInputs:
     video: Path | None = None
     utterance: UtteranceFeatures | None = None
     sources: dict[str, str] = field(default_factory=dict)
+    #: The utterance's streams on the MFCC clock, per interpolation: the conversion, the face validity of the output
+    #: frames and the exported AUs read them, and aligning is a pass over every stream (once is enough).
+    _aligned_by: dict[str, AlignedStreams] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def fps(self) -> float | None:
@@ -178,9 +181,11 @@ class AnimationInputs:
     def _aligned(self, interpolation: str) -> AlignedStreams | None:
         if self.utterance is None:
             return None
-        from avlips.corpus import aligned_streams
+        if interpolation not in self._aligned_by:
+            from avlips.corpus import aligned_streams
 
-        return aligned_streams(self.utterance, interpolation=interpolation, trim=False)
+            self._aligned_by[interpolation] = aligned_streams(self.utterance, interpolation=interpolation, trim=False)
+        return self._aligned_by[interpolation]
 
 
 @dataclass
