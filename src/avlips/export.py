@@ -110,6 +110,13 @@ class Trajectory:
         self.fps = float(self.fps)
 
     @property
+    def au_flags(self) -> np.ndarray:
+        """``au_valid`` of a trajectory with AUs (set by the constructor whenever ``au`` is)."""
+        if self.au_valid is None:
+            raise InputShapeError("a trajectory without AUs has no au_valid")
+        return self.au_valid
+
+    @property
     def pca_columns(self) -> list[str]:
         return [f"pca_{k}" for k in range(self.lips.shape[1])]
 
@@ -168,9 +175,9 @@ def write_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None:
     fmt = export_format(path)
     if fmt == "npz":
         arrays: dict[str, np.ndarray] = {"times": traj.times, "lips": traj.lips}
-        if traj.au is not None and traj.au_valid is not None:
+        if traj.au is not None:
             arrays["au"] = traj.au
-            arrays[AU_VALID] = traj.au_valid.astype(np.uint8)
+            arrays[AU_VALID] = traj.au_flags.astype(np.uint8)
         clash = _RESERVED & set(traj.extra)
         if clash:
             raise InputShapeError(f"extra arrays may not be named {sorted(clash)}")
@@ -185,9 +192,9 @@ def write_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None:
         frames = []
         for i in range(traj.times.shape[0]):
             row: dict[str, Any] = {"frame": i, "time": float(traj.times[i]), "pca": traj.lips[i].tolist()}
-            if traj.au is not None and traj.au_valid is not None:
+            if traj.au is not None:
                 row["au"] = traj.au[i].tolist()
-                row[AU_VALID] = bool(traj.au_valid[i])
+                row[AU_VALID] = bool(traj.au_flags[i])
             frames.append(row)
         doc["frames"] = frames
         write_json(path, doc, indent=None)
@@ -200,7 +207,7 @@ def write_trajectory(path: str | os.PathLike[str], traj: Trajectory) -> None:
             for lo in range(0, n, ROWS_PER_WRITE):  # Python floats take 4 times an array's bytes: a block at a time
                 hi = min(lo + ROWS_PER_WRITE, n)
                 values = traj.lips[lo:hi] if traj.au is None else np.concatenate([traj.lips[lo:hi], traj.au[lo:hi]], 1)
-                flags = [""] * (hi - lo) if traj.au_valid is None else [f"{sep}{int(v)}" for v in traj.au_valid[lo:hi]]
+                flags = [""] * (hi - lo) if traj.au is None else [f"{sep}{int(v)}" for v in traj.au_flags[lo:hi]]
                 rows = zip(traj.times[lo:hi].tolist(), values.tolist(), flags, strict=True)
                 for i, (t, row_values, flag) in enumerate(rows, lo):
                     # repr of a float is its shortest exact representation: the file parses back bit for bit.
