@@ -56,7 +56,7 @@ from avlips.formats import (
     STDOUT,
     check_format_options,
 )
-from avlips.media import Audio, AudioFile, iter_audio, iter_video, lengths_differ, video_rate, write_video
+from avlips.media import Audio, AudioFile, iter_audio, iter_video, length_note, video_rate, write_video
 from avlips.modes import Mode, check_model_mode, resolve_mode, uses_au
 from avlips.streams import frame_times, resample_to_times, resample_trajectory
 
@@ -774,19 +774,12 @@ def length_mismatch_note(
     times, fps = inputs.video_times, inputs.fps
     if times is None or fps is None or not isinstance(video, str | os.PathLike) or str(video) == str(audio):
         return None
-    return length_note(audio, float(inputs.audio.duration), video, float(times[-1] - times[0]) + 1.0 / fps)
+    video_s = float(times[-1] - times[0]) + 1.0 / fps
+    return length_note(audio, float(inputs.audio.duration), video, video_s, risk=LENGTH_RISK)
 
 
-def length_note(
-    audio: str | os.PathLike[str], audio_s: float, video: str | os.PathLike[str], video_s: float
-) -> str | None:
-    """The note of :func:`length_mismatch_note` from the two lengths (``live`` knows them once it has streamed)."""
-    if not lengths_differ(audio_s, video_s):
-        return None
-    return (
-        f"{audio} ({audio_s:.2f} s) and {video} ({video_s:.2f} s) differ in length: if they are not one recording, "
-        "the video's AUs drive lips they were never spoken with"
-    )
+#: What pairing two recordings of different lengths does to an animation (:func:`avlips.media.length_note`).
+LENGTH_RISK = "the video's AUs drive lips they were never spoken with"
 
 
 #: Decibels by which a recording's level may differ from the speaker's training recordings before it is noted.

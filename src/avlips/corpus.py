@@ -688,11 +688,11 @@ def extract_recording(
         )
     if video.n_damaged and notes is not None:
         notes.append(f"{video_path}: {_damage_text(video)}; marked invalid, never trained on")
-    if audio_file is not None and notes is not None and media.lengths_differ(audio.duration, video.duration):
-        notes.append(
-            f"{audio_file} ({audio.duration:.2f} s) and {video_path} ({video.duration:.2f} s) differ in length: if "
-            "they are not one recording, the lips are trained on speech they were not spoken with"
-        )
+    if audio_file is not None and notes is not None:
+        note = media.length_note(audio_file, audio.duration, video_path, video.duration,
+                                 risk="the lips are trained on speech they were not spoken with")  # fmt: skip
+        if note:
+            notes.append(note)
     with _timed(timings, cpu_timings, "aus"):
         neutral = neutral_shape(track, config.neutral_frames)
         au = action_units(track, neutral)

@@ -833,6 +833,17 @@ def lengths_differ(audio_seconds: float, video_seconds: float) -> bool:
     return abs(video_seconds - audio_seconds) > max(0.5, 0.1 * audio_seconds)
 
 
+def length_note(audio: PathLike, audio_s: float, video: PathLike, video_s: float, *, risk: str) -> str | None:
+    """The note where a speech file and a face video differ in length (:func:`lengths_differ`), ``risk`` saying what
+    pairing two recordings would do (extraction, ``animate`` and ``live`` each say theirs), or None."""
+    if not lengths_differ(audio_s, video_s):
+        return None
+    return (
+        f"{audio} ({audio_s:.2f} s) and {video} ({video_s:.2f} s) differ in length: if they are not one recording, "
+        f"{risk}"
+    )
+
+
 #: The lowest sample rate of a recording read (the lowest of the feature settings' range): below it a file holds
 #: no speech, and 200 kB at 1 Hz would be 28 hours of "audio" to analyse.
 MIN_AUDIO_RATE = 4000

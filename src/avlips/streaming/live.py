@@ -434,12 +434,13 @@ def run_live(
                            converter=converter, sink=None if stream is None else jsonl_writer(stream))  # fmt: skip
         report.notes[:0] = notes
         if video is not None and len(video_span) == 2 and str(video) != str(audio):
-            from avlips.animate import length_note
-            from avlips.media import video_duration
+            from avlips.animate import LENGTH_RISK
+            from avlips.media import length_note, video_duration
 
             # the frames streamed end with the speech: a longer video's length is what its container declares
             seen = video_span[1] - video_span[0] + 1.0 / video_fps
-            note = length_note(audio, report.duration, video, max(seen, video_duration(video) or 0.0))
+            video_s = max(seen, video_duration(video) or 0.0)
+            note = length_note(audio, report.duration, video, video_s, risk=LENGTH_RISK)
             if note:
                 report.notes.append(note)
         if output is not None:
