@@ -314,11 +314,17 @@ def _eigenlips_crops(features: Sequence[UtteranceFeatures], max_samples: int, rn
     return np.stack([features[index[k][0]].mouth[index[k][1]] for k in pick])
 
 
+def _with_a_face(features: Sequence[UtteranceFeatures]) -> list[UtteranceFeatures]:
+    """The recordings with a face in some frame: one that never shows it (every frame lost) has no lip shape to give,
+    nor a neutral."""
+    return [u for u in features if np.any(u.face_valid)]
+
+
 def _lip_shape_basis(features: Sequence[UtteranceFeatures], n_components: int) -> LipShapeBasis | None:
     """The lip-shape PCA on every valid training frame, or None (none asked for, or features without the shape)."""
     if n_components == 0 or any(u.lip_shape is None or u.lip_neutral is None for u in features):
         return None
-    seen = [u for u in features if np.any(u.face_valid)]  # a recording that never shows the face has no neutral
+    seen = _with_a_face(features)
     if not seen:
         return None  # (the eigenlips have refused such features already)
     neutrals = [np.asarray(u.lip_neutral) for u in seen]
@@ -587,8 +593,7 @@ def train_model_with_streams(
         del frames
         if shape_basis is not None:
             model.shape = _shape_target(shape_basis, gmm, layout, prepared, aligned, stream_weights)
-            # the frames with a face: a recording without one (every frame lost) has none to give, nor a neutral
-            seen = [u for u in features if u.lip_shape is not None and u.lip_neutral is not None and u.face_valid.any()]
+            seen = _with_a_face(features)  # (all hold a lip shape: shape_basis is fitted)
             model.shape.fit_calibration(
                 [np.asarray(u.lip_shape)[np.asarray(u.face_valid, dtype=bool)] for u in seen],
                 [np.asarray(u.lip_neutral) for u in seen],
