@@ -6,6 +6,10 @@ a capture's jitter gives), and the RMS difference of the two lips trajectories i
 converter (the GMM with its MAP and soft mixture sequences, the network), beside what delaying a converted trajectory
 itself by as much does: what a converter adds above that is its sensitivity to timing.
 
+Then the same clips as ``serve`` hears them from a 48 kHz client (its streaming resampler, in 10 ms chunks) against
+the file read at the model's rate (as ``live`` reads it), through the streaming converter of each converter: what
+remains there is the two resamplers' filters.
+
     python benchmarks/timing_shift.py MODEL [--clips 6] [--shift-samples 24]
 """
 
@@ -64,6 +68,38 @@ def main() -> None:
     for name, values in {**out, "the shift alone": shift_only}.items():
         print(f"  {name:15s} lips moved by {100 * np.mean(values):.1f} % of their RMS (clips: "
               f"{', '.join(f'{100 * v:.1f}' for v in values)})")  # fmt: skip
+    gaps = resampler_gap(model, [data / f"{uid}.mpg" for uid in held[: args.clips]])
+    print("48 kHz through serve's resampler against the file read at the model's rate, streamed (look-ahead 50 ms):")
+    for name, values in gaps.items():
+        print(f"  {name:15s} lips differ by {100 * np.mean(values):.1f} % of their RMS (clips: "
+              f"{', '.join(f'{100 * v:.1f}' for v in values)})")  # fmt: skip
+
+
+def resampler_gap(model: LipsModel, clips: list[Path]) -> dict[str, list[float]]:
+    """Per converter, the RMS difference (over the RMS) of the streamed lips from 48 kHz through the server's
+    resampler and from the file read at the model's rate."""
+    from avlips.serve.resample import StreamResampler
+    from avlips.streaming.converter import StreamingConverter
+
+    rate = model.feature_config.sample_rate
+    out: dict[str, list[float]] = {}
+    for clip in clips:
+        direct = read_audio(clip, sample_rate=rate).samples
+        x48 = np.asarray(read_audio(clip, sample_rate=48000).samples)
+        r = StreamResampler(48000, rate)
+        pieces = [r(x48[i : i + 480]) for i in range(0, x48.size, 480)] + [r(np.zeros(0), last=True)]
+        served = np.concatenate(pieces).astype(np.float32)
+        for converter in ("gmm", "neural") if getattr(model, "neural", None) is not None else ("gmm",):
+            lips = []
+            for samples in (direct, served):
+                with StreamingConverter(model, "speech", lookahead_ms=50, converter=converter) as conv:
+                    conv.push_audio(samples)
+                    conv.flush()
+                    lips.append(conv.pull_all()[1])
+            n = min(len(lips[0]), len(lips[1]))
+            a, b = lips[0][:n], lips[1][:n]
+            out.setdefault(converter, []).append(float(np.sqrt(np.mean((a - b) ** 2)) / np.sqrt(np.mean(a**2))))
+    return out
 
 
 if __name__ == "__main__":
